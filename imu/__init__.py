@@ -1,0 +1,1 @@
+"""attitude-rig IMU layer: MEMS error-model simulator, datasheet presets, Allan variance, protocol decoders."""

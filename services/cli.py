@@ -1,0 +1,42 @@
+"""The `rig` command line: one typer app; each command group lives in its own ``cli_*`` module.
+
+Every module exposes ``register(app)``. Bad input anywhere raises :class:`fusion.errors.RigInputError`
+(or an ``OSError`` for unreadable files); :func:`main` turns it into one ``rig: error: ...`` line and
+exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from fusion.errors import RigInputError
+from services import cli_evaluate, cli_fuse, cli_imu, cli_net, cli_simulate, cli_vision
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(
+    name="rig",
+    help="attitude-rig: vision + IMU attitude fusion for dynamic wind-tunnel rigs, over Eclipse Zenoh.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+for _module in (cli_net, cli_simulate, cli_vision, cli_fuse, cli_evaluate, cli_imu):
+    _module.register(app)
+
+
+def main() -> None:
+    """Console entry point `rig`."""
+    try:
+        app()
+    except RigInputError as exc:
+        print(f"rig: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        print(f"rig: error: {exc.strerror}: {exc.filename}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        sys.exit(130)

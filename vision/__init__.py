@@ -1,0 +1,1 @@
+"""attitude-rig vision layer: cameras, aircraft model, renderer and two-camera attitude estimators."""
