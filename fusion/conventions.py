@@ -110,14 +110,14 @@ def quaternion_normalize(q: ArrayLike) -> FloatArray:
     n = np.linalg.norm(qa, axis=-1, keepdims=True)
     if not np.all(np.isfinite(n)) or np.any(n < 1e-12):
         raise RigInputError("quaternion has zero or non-finite norm")
-    return qa / n
+    return _f64(qa / n)
 
 
 def quaternion_canonical(q: ArrayLike) -> FloatArray:
     """Same attitude with the sign chosen so that ``w >= 0``; shape (..., 4)."""
     qa = _f64(q)
     sign = np.where(qa[..., :1] < 0.0, -1.0, 1.0)
-    return qa * sign
+    return _f64(qa * sign)
 
 
 def quaternion_conjugate(q: ArrayLike) -> FloatArray:
@@ -151,21 +151,21 @@ def _quat(rot: Rotation) -> FloatArray:
 
 def rotate_vector(q_eb: ArrayLike, v_b: ArrayLike) -> FloatArray:
     """``v_e = R_eb(q_eb) v_b``; ``q_eb`` (..., 4), ``v_b`` (..., 3), broadcast."""
-    return np.einsum("...ij,...j->...i", matrix_from_quaternion(q_eb), _f64(v_b))
+    return _f64(np.einsum("...ij,...j->...i", matrix_from_quaternion(q_eb), _f64(v_b)))
 
 
 def matrix_from_quaternion(q_eb: ArrayLike) -> FloatArray:
     """Rotation matrix ``R_eb`` (body → earth), shape (..., 3, 3), from ``q_eb`` (..., 4)."""
     qa = quaternion_normalize(q_eb)
     w, x, y, z = np.moveaxis(qa, -1, 0)
-    return np.stack(
+    return _f64(np.stack(
         [
             np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
             np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
             np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
         ],
         axis=-2,
-    )
+    ))
 
 
 def quaternion_from_matrix(R_eb: ArrayLike) -> FloatArray:

@@ -1,0 +1,339 @@
+"""CSV files of attitude-rig (SPEC §4): attitude (truth, vision, fused) and IMU.
+
+Format: comma separated, one header row, ``#`` comment lines (and blank lines) allowed before and between
+data rows. Degrees and seconds in files, radians inside (:class:`AttitudeTable`).
+
+Attitude columns: ``t_s, roll_deg, pitch_deg, yaw_deg`` required; optional ``roll_rate_deg_s, pitch_rate_deg_s,
+yaw_rate_deg_s`` (Euler rates), ``roll_sigma_deg, pitch_sigma_deg, yaw_sigma_deg`` (1σ), ``qw, qx, qy, qz``,
+``p_rad_s, q_rad_s, r_rad_s`` (body rates). IMU columns: ``t_s, gx_rad_s, gy_rad_s, gz_rad_s, ax_m_s2, ay_m_s2,
+az_m_s2`` (body FRD), optional ``temp_c``. Other columns are kept in ``extra`` when numeric, else ignored.
+
+Readers raise :class:`FormatError` naming file, line and column for: a missing required column, a column with
+the wrong unit (``roll_rad`` where ``roll_deg`` is required), a non-numeric or NaN value in a used column, and
+non-increasing time.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.errors import RigInputError
+
+__all__ = [
+    "ATTITUDE_COLUMNS",
+    "IMU_COLUMNS",
+    "AttitudeTable",
+    "FormatError",
+    "ImuTable",
+    "read_attitude_csv",
+    "read_imu_csv",
+    "write_attitude_csv",
+    "write_imu_csv",
+]
+
+FloatArray = NDArray[np.float64]
+
+ATTITUDE_COLUMNS = ("t_s", "roll_deg", "pitch_deg", "yaw_deg")
+_RATE_COLUMNS = ("roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s")
+_SIGMA_COLUMNS = ("roll_sigma_deg", "pitch_sigma_deg", "yaw_sigma_deg")
+_Q_COLUMNS = ("qw", "qx", "qy", "qz")
+_BODY_RATE_COLUMNS = ("p_rad_s", "q_rad_s", "r_rad_s")
+IMU_COLUMNS = ("t_s", "gx_rad_s", "gy_rad_s", "gz_rad_s", "ax_m_s2", "ay_m_s2", "az_m_s2")
+
+
+class FormatError(RigInputError):
+    """A CSV file that does not follow SPEC §4; the message names file, line and column."""
+
+
+@dataclass(frozen=True)
+class AttitudeTable:
+    """Attitude time series. All angles in radians; arrays indexed by sample."""
+
+    t_s: FloatArray
+    """(N,) time, s (sensor time), strictly increasing."""
+    euler_rad: FloatArray
+    """(N, 3) roll, pitch, yaw."""
+    euler_rate_rad_s: FloatArray | None = None
+    """(N, 3) Euler rates, or None."""
+    sigma_rad: FloatArray | None = None
+    """(N, 3) 1σ of roll, pitch, yaw, or None."""
+    q_eb: FloatArray | None = None
+    """(N, 4) quaternion [w, x, y, z], body → earth, or None."""
+    body_rate_rad_s: FloatArray | None = None
+    """(N, 3) body rates p, q, r, or None."""
+    extra: dict[str, FloatArray] = field(default_factory=dict)
+    """Other numeric columns by name, (N,) each."""
+
+    def __post_init__(self) -> None:
+        n = self.t_s.shape[0]
+        for label, arr, width in (
+            ("euler_rad", self.euler_rad, 3),
+            ("euler_rate_rad_s", self.euler_rate_rad_s, 3),
+            ("sigma_rad", self.sigma_rad, 3),
+            ("q_eb", self.q_eb, 4),
+            ("body_rate_rad_s", self.body_rate_rad_s, 3),
+        ):
+            if arr is not None and arr.shape != (n, width):
+                raise RigInputError(f"AttitudeTable.{label} must have shape ({n}, {width}), got {arr.shape}")
+        for name, col in self.extra.items():
+            if col.shape != (n,):
+                raise RigInputError(f"AttitudeTable.extra[{name!r}] must have shape ({n},), got {col.shape}")
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+    @property
+    def euler_deg(self) -> FloatArray:
+        """(N, 3) roll, pitch, yaw in degrees."""
+        return np.rad2deg(self.euler_rad)
+
+
+@dataclass(frozen=True)
+class ImuTable:
+    """IMU samples in body FRD axes."""
+
+    t_s: FloatArray
+    """(N,) sample time, s, strictly increasing."""
+    gyro_rad_s: FloatArray
+    """(N, 3) angular rate about body x, y, z, rad/s."""
+    accel_m_s2: FloatArray
+    """(N, 3) specific force along body x, y, z, m/s² (level at rest: z = −9.80665)."""
+    temp_c: FloatArray | None = None
+    """(N,) sensor temperature, °C, or None."""
+
+    def __post_init__(self) -> None:
+        n = self.t_s.shape[0]
+        if self.gyro_rad_s.shape != (n, 3) or self.accel_m_s2.shape != (n, 3):
+            raise RigInputError(
+                f"ImuTable needs gyro and accel of shape ({n}, 3), got {self.gyro_rad_s.shape}, {self.accel_m_s2.shape}"
+            )
+        if self.temp_c is not None and self.temp_c.shape != (n,):
+            raise RigInputError(f"ImuTable.temp_c must have shape ({n},), got {self.temp_c.shape}")
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+# --- reading -----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Csv:
+    path: str
+    header: list[str]
+    header_line: int
+    rows: list[list[str]]
+    row_lines: list[int]
+
+    def col(self, name: str) -> int:
+        return self.header.index(name)
+
+
+def _load(path: str | Path) -> _Csv:
+    p = str(path)
+    try:
+        with open(p, encoding="utf-8", newline="") as fh:
+            text = fh.read()
+    except UnicodeDecodeError as exc:
+        raise FormatError(f"{p}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from exc
+    header: list[str] | None = None
+    header_line = 0
+    rows: list[list[str]] = []
+    row_lines: list[int] = []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        if header is None:
+            header = cells
+            header_line = lineno
+            dup = {c for c in cells if cells.count(c) > 1}
+            if dup:
+                raise FormatError(f"{p}:{lineno}: duplicate column(s) {', '.join(sorted(dup))} in header")
+            continue
+        rows.append(cells)
+        row_lines.append(lineno)
+    if header is None:
+        raise FormatError(f"{p}: no header row (file is empty or only comments)")
+    return _Csv(p, header, header_line, rows, row_lines)
+
+
+def _require(csv: _Csv, names: Sequence[str]) -> None:
+    for name in names:
+        if name in csv.header:
+            continue
+        base = name.split("_")[0]
+        wrong = [c for c in csv.header if c.split("_")[0] == base and c != name]
+        if wrong:
+            raise FormatError(
+                f"{csv.path}:{csv.header_line}: column {wrong[0]!r} has the wrong unit or name; expected {name!r}"
+            )
+        raise FormatError(f"{csv.path}:{csv.header_line}: missing required column {name!r}")
+
+
+def _column(csv: _Csv, name: str) -> FloatArray:
+    j = csv.col(name)
+    out = np.empty(len(csv.rows), dtype=np.float64)
+    for i, row in enumerate(csv.rows):
+        if j >= len(row) or row[j] == "":
+            raise FormatError(f"{csv.path}:{csv.row_lines[i]}: column {name!r} is empty")
+        try:
+            v = float(row[j])
+        except ValueError:
+            raise FormatError(f"{csv.path}:{csv.row_lines[i]}: column {name!r}: {row[j]!r} is not a number") from None
+        if not math.isfinite(v):
+            raise FormatError(f"{csv.path}:{csv.row_lines[i]}: column {name!r} is {row[j]} (must be finite)")
+        out[i] = v
+    return out
+
+
+def _columns(csv: _Csv, names: Sequence[str]) -> FloatArray:
+    return np.stack([_column(csv, n) for n in names], axis=-1)
+
+
+def _optional(csv: _Csv, names: Sequence[str]) -> FloatArray | None:
+    present = [n for n in names if n in csv.header]
+    if not present:
+        return None
+    if len(present) != len(names):
+        missing = [n for n in names if n not in csv.header]
+        raise FormatError(f"{csv.path}:{csv.header_line}: column group incomplete, missing {', '.join(missing)}")
+    return _columns(csv, names)
+
+
+def _check_rows(csv: _Csv) -> None:
+    width = len(csv.header)
+    for i, row in enumerate(csv.rows):
+        if len(row) != width:
+            raise FormatError(f"{csv.path}:{csv.row_lines[i]}: {len(row)} fields, header has {width}")
+    if not csv.rows:
+        raise FormatError(f"{csv.path}: header but no data rows")
+
+
+def _time(csv: _Csv) -> FloatArray:
+    t = _column(csv, "t_s")
+    bad = np.nonzero(np.diff(t) <= 0.0)[0]
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise FormatError(
+            f"{csv.path}:{csv.row_lines[i]}: column 't_s': time {t[i]!r} does not increase (previous {t[i - 1]!r})"
+        )
+    return t
+
+
+def _extra(csv: _Csv, used: Iterable[str]) -> dict[str, FloatArray]:
+    used_set = set(used)
+    out: dict[str, FloatArray] = {}
+    for name in csv.header:
+        if name in used_set:
+            continue
+        j = csv.col(name)
+        try:
+            out[name] = np.array([float(r[j]) for r in csv.rows], dtype=np.float64)
+        except ValueError:
+            continue  # non-numeric extra columns are allowed and ignored
+    return out
+
+
+def read_attitude_csv(path: str | Path) -> AttitudeTable:
+    """Read an attitude CSV (SPEC §4) into an :class:`AttitudeTable` (radians)."""
+    csv = _load(path)
+    _require(csv, ATTITUDE_COLUMNS)
+    _check_rows(csv)
+    t = _time(csv)
+    euler = np.deg2rad(_columns(csv, ATTITUDE_COLUMNS[1:]))
+    rates = _optional(csv, _RATE_COLUMNS)
+    sigma = _optional(csv, _SIGMA_COLUMNS)
+    q = _optional(csv, _Q_COLUMNS)
+    pqr = _optional(csv, _BODY_RATE_COLUMNS)
+    if sigma is not None and np.any(sigma < 0):
+        i = int(np.nonzero(np.any(sigma < 0, axis=1))[0][0])
+        raise FormatError(f"{csv.path}:{csv.row_lines[i]}: sigma columns must be >= 0")
+    if q is not None:
+        norms = np.linalg.norm(q, axis=1)
+        bad = np.nonzero(np.abs(norms - 1.0) > 1e-3)[0]
+        if bad.size:
+            i = int(bad[0])
+            raise FormatError(f"{csv.path}:{csv.row_lines[i]}: quaternion qw..qz has norm {norms[i]:.6f}, not 1")
+    used = (*ATTITUDE_COLUMNS, *_RATE_COLUMNS, *_SIGMA_COLUMNS, *_Q_COLUMNS, *_BODY_RATE_COLUMNS)
+    return AttitudeTable(
+        t_s=t,
+        euler_rad=euler,
+        euler_rate_rad_s=None if rates is None else np.deg2rad(rates),
+        sigma_rad=None if sigma is None else np.deg2rad(sigma),
+        q_eb=q,
+        body_rate_rad_s=pqr,
+        extra=_extra(csv, used),
+    )
+
+
+def read_imu_csv(path: str | Path) -> ImuTable:
+    """Read an IMU CSV (SPEC §4) into an :class:`ImuTable`."""
+    csv = _load(path)
+    _require(csv, IMU_COLUMNS)
+    _check_rows(csv)
+    t = _time(csv)
+    return ImuTable(
+        t_s=t,
+        gyro_rad_s=_columns(csv, IMU_COLUMNS[1:4]),
+        accel_m_s2=_columns(csv, IMU_COLUMNS[4:7]),
+        temp_c=_column(csv, "temp_c") if "temp_c" in csv.header else None,
+    )
+
+
+# --- writing -----------------------------------------------------------------------------------------------
+
+
+def _write(
+    path: str | Path, names: list[str], cols: list[FloatArray], fmts: list[str], comments: Iterable[str]
+) -> None:
+    data = np.column_stack(cols) if cols else np.empty((0, 0))
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with open(p, "w", encoding="utf-8", newline="\n") as fh:
+        for c in comments:
+            for line in str(c).splitlines():
+                fh.write(f"# {line}\n")
+        fh.write(",".join(names) + "\n")
+        np.savetxt(fh, data, fmt=fmts, delimiter=",")
+
+
+def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterable[str] = ()) -> None:
+    """Write an :class:`AttitudeTable` as SPEC §4 attitude CSV (degrees); ``extra`` columns appended."""
+    names = list(ATTITUDE_COLUMNS)
+    cols: list[FloatArray] = [table.t_s, *np.rad2deg(table.euler_rad).T]
+    fmts = ["%.6f"] + ["%.6f"] * 3
+    for group, arr, scale, fmt in (
+        (_RATE_COLUMNS, table.euler_rate_rad_s, 180.0 / math.pi, "%.6f"),
+        (_SIGMA_COLUMNS, table.sigma_rad, 180.0 / math.pi, "%.6g"),
+        (_Q_COLUMNS, table.q_eb, 1.0, "%.9f"),
+        (_BODY_RATE_COLUMNS, table.body_rate_rad_s, 1.0, "%.8f"),
+    ):
+        if arr is not None:
+            names.extend(group)
+            cols.extend((arr * scale).T)
+            fmts.extend([fmt] * len(group))
+    for name, col in table.extra.items():
+        names.append(name)
+        cols.append(col)
+        fmts.append("%.9g")
+    _write(path, names, cols, fmts, comments)
+
+
+def write_imu_csv(path: str | Path, table: ImuTable, comments: Iterable[str] = ()) -> None:
+    """Write an :class:`ImuTable` as SPEC §4 IMU CSV."""
+    names = list(IMU_COLUMNS)
+    cols: list[FloatArray] = [table.t_s, *table.gyro_rad_s.T, *table.accel_m_s2.T]
+    fmts = ["%.6f"] + ["%.9g"] * 6
+    if table.temp_c is not None:
+        names.append("temp_c")
+        cols.append(table.temp_c)
+        fmts.append("%.3f")
+    _write(path, names, cols, fmts, comments)
