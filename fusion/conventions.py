@@ -122,7 +122,7 @@ def quaternion_canonical(q: ArrayLike) -> FloatArray:
 
 def quaternion_conjugate(q: ArrayLike) -> FloatArray:
     """Conjugate (inverse of a unit quaternion); shape (..., 4)."""
-    return _f64(q) * np.array([1.0, -1.0, -1.0, -1.0])
+    return _f64(_f64(q) * np.array([1.0, -1.0, -1.0, -1.0]))
 
 
 def quaternion_multiply(a: ArrayLike, b: ArrayLike) -> FloatArray:

@@ -223,7 +223,8 @@ def _time(csv: _Csv) -> FloatArray:
     if bad.size:
         i = int(bad[0]) + 1
         raise FormatError(
-            f"{csv.path}:{csv.row_lines[i]}: column 't_s': time {float(t[i])!r} does not increase (previous {float(t[i - 1])!r})"
+            f"{csv.path}:{csv.row_lines[i]}: column 't_s': time {float(t[i])!r} does not increase"
+            f" (previous {float(t[i - 1])!r})"
         )
     return t
 
