@@ -1,14 +1,283 @@
-"""Placeholder: the `net` commands are being built (see the open issue); replaced by the real module."""
+"""The zenoh side of ``rig``: demo, up, service NAME, listen [KEY], router, record, replay."""
 
 from __future__ import annotations
 
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
 import typer
 
+from fusion.errors import RigInputError
+from services.messages import (
+    FusedAttitude,
+    Health,
+    ImuSample,
+    Message,
+    PayloadError,
+    Truth,
+    VisionAttitude,
+    decode_for_key,
+    message_type_for_key,
+)
+from services.node import Node, NodeSettings, RigFile, load_rig_file
+from services.zenoh_config import MODES, ZenohSettings, router_settings
 
+__all__ = ["register"]
+
+# ----------------------------------------------------------------------------- shared options
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="Rig file (TOML): [rig], [scenario], [imu], [cameras.*], [zenoh], [services.*]."),
+]
+RigOpt = Annotated[
+    str | None, typer.Option("--rig", help="Rig name: keys are rig/<rig>/... (default: [rig] name or 'demo').")
+]
+ConnectOpt = Annotated[
+    list[str] | None,
+    typer.Option("--connect", help="Zenoh endpoint to connect to (repeatable), default tcp/127.0.0.1:7447."),
+]
+ListenOpt = Annotated[list[str] | None, typer.Option("--listen", help="Zenoh endpoint to listen on (repeatable).")]
+ModeOpt = Annotated[str | None, typer.Option("--mode", help=f"Zenoh mode: {', '.join(MODES)} (default client).")]
+ZenohConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--zenoh-config", help="A zenoh JSON5 config file (TLS, custom transports); flags override it."),
+]
+
+
+def _zenoh_from_flags(
+    connect: list[str] | None, listen: list[str] | None, mode: str | None, zenoh_config: Path | None
+) -> ZenohSettings:
+    return ZenohSettings(
+        mode=mode,
+        connect=tuple(connect) if connect else None,
+        listen=tuple(listen) if listen else None,
+        config_file=zenoh_config,
+    )
+
+
+def node_setup(
+    service: str,
+    config: Path | None,
+    rig: str | None,
+    connect: list[str] | None,
+    listen: list[str] | None,
+    mode: str | None,
+    zenoh_config: Path | None,
+    *,
+    announce: bool = True,
+) -> tuple[RigFile, NodeSettings]:
+    """Rig file + node settings from the shared flags (flags override the file's [zenoh] table)."""
+    rigfile = load_rig_file(config)
+    zs = rigfile.zenoh.merged(_zenoh_from_flags(connect, listen, mode, zenoh_config))
+    return rigfile, NodeSettings(service=service, rig=rig or rigfile.rig_name, zenoh=zs, announce=announce)
+
+
+# ----------------------------------------------------------------------------- live line formatting
+def _fmt(x: float | None, width: int = 7, prec: int = 2) -> str:
+    return " " * (width - 1) + "-" if x is None else f"{x:+{width}.{prec}f}"
+
+
+def format_line(msg: Message, *, t0_ns: int | None = None, lag_ms: float | None = None) -> str:
+    """One human line summarising ``msg`` (used by ``rig listen``)."""
+    t = (msg.t_ns - t0_ns) / 1e9 if t0_ns is not None else msg.t_ns / 1e9
+    head = f"t={t:10.3f}s seq={msg.seq:<7d}"
+    tail = f" lag={lag_ms:6.1f}ms" if lag_ms is not None else ""
+    if isinstance(msg, FusedAttitude):
+        return (
+            f"{head} roll={_fmt(msg.roll_deg)}° pitch={_fmt(msg.pitch_deg)}° yaw={_fmt(msg.yaw_deg)}° "
+            f"σ=({msg.roll_sigma_deg:.2f},{msg.pitch_sigma_deg:.2f},{msg.yaw_sigma_deg:.2f})° "
+            f"q={_fmt(msg.q_rad_s, 6)}rad/s mode={msg.mode}{' IMU-LOST' if msg.imu_lost else ''}{tail}"
+        )
+    if isinstance(msg, VisionAttitude | Truth):
+        extra = f" ok={msg.ok} n={msg.n_points}" if isinstance(msg, VisionAttitude) else ""
+        return (
+            f"{head} roll={_fmt(msg.roll_deg)}° pitch={_fmt(msg.pitch_deg)}° yaw={_fmt(msg.yaw_deg)}°{extra}{tail}"
+        )
+    if isinstance(msg, ImuSample):
+        return (
+            f"{head} g=({_fmt(msg.gx_rad_s, 7, 3)},{_fmt(msg.gy_rad_s, 7, 3)},{_fmt(msg.gz_rad_s, 7, 3)})rad/s "
+            f"a=({_fmt(msg.ax_m_s2)},{_fmt(msg.ay_m_s2)},{_fmt(msg.az_m_s2)})m/s²{tail}"
+        )
+    ins = " ".join(
+        f"[{i.key.rsplit('/', 2)[-2] + '/' + i.key.rsplit('/', 1)[-1]} {i.rate_hz:.0f}Hz gaps={i.seq_gaps} "
+        f"bad={i.decode_errors} drops={i.queue_drops}]"
+        for i in msg.inputs
+    )
+    return f"{msg.service}: {msg.status} up={msg.uptime_s:.0f}s {ins} {msg.message}"
+
+
+def run_listen(
+    node_settings: NodeSettings,
+    key: str,
+    *,
+    as_json: bool,
+    count: int | None,
+    duration_s: float | None,
+    out: Any = None,
+) -> int:
+    """Print samples of ``key``: one line updated in place (TTY) or JSON lines (``as_json``)."""
+    stream = out or sys.stdout
+    state: dict[str, Any] = {"n": 0, "last_print": 0.0, "t0": None}
+    in_place = not as_json and stream.isatty() and message_type_for_key(key) is not Health
+
+    def on_raw(k: str, payload: bytes, arrival_ns: int) -> None:
+        if as_json:
+            try:
+                obj = json.loads(payload)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                obj = {"payload_text": payload.decode("utf-8", "replace")}
+            if isinstance(obj, dict):
+                obj = {"key": k, **obj}
+            stream.write(json.dumps(obj) + "\n")
+            stream.flush()
+            state["n"] += 1
+            return
+        try:
+            msg = decode_for_key(k, payload)
+        except PayloadError as exc:
+            stream.write(f"{k}: bad payload: {exc}\n")
+            return
+        state["n"] += 1
+        if isinstance(msg, Truth) and state["t0"] is None:
+            state["t0"] = msg.t_ns - round(msg.t_s * 1e9)
+        now = time.monotonic()
+        if in_place and now - state["last_print"] < 0.1 and (count is None or state["n"] < count):
+            return
+        state["last_print"] = now
+        line = format_line(msg, lag_ms=(arrival_ns - msg.t_ns) / 1e6 if not isinstance(msg, Health) else None)
+        if in_place:
+            stream.write("\r\x1b[2K" + line[:200])
+        else:
+            stream.write(line + "\n")
+        stream.flush()
+
+    with Node(node_settings) as node:
+        node.subscribe_raw(key, on_raw)
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        while node.running and (count is None or state["n"] < count):
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            node.poll(0.1)
+    if in_place:
+        stream.write("\n")
+    n: int = state["n"]
+    return n
+
+
+# ----------------------------------------------------------------------------- registration
 def register(app: typer.Typer) -> None:
-    """Register a command that says it is not yet available."""
+    """Add the zenoh commands."""
+    service_app = typer.Typer(
+        help="Run one service process (sim, imu, vision, fusion) connected to the zenoh network.",
+        no_args_is_help=True,
+    )
+    app.add_typer(service_app, name="service")
 
-    @app.command("net-pending", hidden=True)
-    def _pending() -> None:
-        typer.echo("not yet available", err=True)
-        raise typer.Exit(2)
+    @app.command("router")
+    def router_cmd(
+        listen: ListenOpt = None,
+        zenoh_config: ZenohConfigOpt = None,
+        rig: Annotated[str, typer.Option("--rig", help="Rig name for the router's liveliness token.")] = "demo",
+    ) -> None:
+        """Run a zenoh router (default listening on tcp/127.0.0.1:7447; use --listen tcp/0.0.0.0:7447 for a LAN)."""
+        from services.supervisor import run_router
+
+        run_router(router_settings(tuple(listen) if listen else None, zenoh_config), rig=rig)
+
+    @service_app.command("sim")
+    def service_sim(
+        config: ConfigOpt = None,
+        rig: RigOpt = None,
+        connect: ConnectOpt = None,
+        listen: ListenOpt = None,
+        mode: ModeOpt = None,
+        zenoh_config: ZenohConfigOpt = None,
+        scenario: Annotated[
+            str | None, typer.Option(help="Built-in scenario (default: the rig file's [scenario], else paper-pitch).")
+        ] = None,
+        rate: Annotated[float | None, typer.Option("--rate", help="Truth publication rate, Hz (default 100).")] = None,
+        duration: Annotated[float | None, typer.Option(help="Stop after this much scenario time, s.")] = None,
+        start_ns: Annotated[
+            int | None, typer.Option(help="Rig-clock time of scenario t=0 (UNIX ns); default now + start delay.")
+        ] = None,
+    ) -> None:
+        """Publish ground truth of the scenario on rig/<rig>/truth (owns the scenario clock)."""
+        from services.service_sim import SimServiceSettings, run_sim_service, scenario_for
+
+        rigfile, ns = node_setup("sim", config, rig, connect, listen, mode, zenoh_config)
+        settings = SimServiceSettings.from_table(
+            rigfile.service_table("sim"), rate_hz=rate, duration_s=duration, start_ns=start_ns
+        )
+        run_sim_service(ns, settings, scenario_for(rigfile.body, scenario))
+
+    @app.command("listen")
+    def listen_cmd(
+        key: Annotated[
+            str | None, typer.Argument(help="Key expression (default rig/<rig>/attitude/fused); wildcards allowed.")
+        ] = None,
+        as_json: Annotated[bool, typer.Option("--json", help="One JSON line per sample (adds key).")] = False,
+        count: Annotated[int | None, typer.Option(help="Exit after this many samples.")] = None,
+        duration: Annotated[float | None, typer.Option(help="Exit after this many seconds.")] = None,
+        config: ConfigOpt = None,
+        rig: RigOpt = None,
+        connect: ConnectOpt = None,
+        listen: ListenOpt = None,
+        mode: ModeOpt = None,
+        zenoh_config: ZenohConfigOpt = None,
+    ) -> None:
+        """Show a topic live: one line updated in place (angles in degrees), or --json lines for scripts."""
+        _, ns = node_setup("listen", config, rig, connect, listen, mode, zenoh_config, announce=False)
+        from services.messages import topics
+
+        run_listen(ns, key or topics(ns.rig).fused, as_json=as_json, count=count, duration_s=duration)
+
+    @app.command("record")
+    def record_cmd(
+        out: Annotated[Path, typer.Argument(help="Recording to write (JSON lines, .jsonl).")],
+        keys: Annotated[str | None, typer.Option(help="Key expression to record (default rig/<rig>/**).")] = None,
+        duration: Annotated[float | None, typer.Option(help="Stop after this many seconds (default: Ctrl-C).")] = None,
+        config: ConfigOpt = None,
+        rig: RigOpt = None,
+        connect: ConnectOpt = None,
+        listen: ListenOpt = None,
+        mode: ModeOpt = None,
+        zenoh_config: ZenohConfigOpt = None,
+    ) -> None:
+        """Record zenoh traffic (every sample with its arrival time, ns) to a JSON-lines file."""
+        from services.record import run_record
+
+        _, ns = node_setup("record", config, rig, connect, listen, mode, zenoh_config)
+        n = run_record(ns, out, keys or f"rig/{ns.rig}/**", duration_s=duration)
+        typer.echo(f"{n} samples recorded to {out}", err=True)
+
+    @app.command("replay")
+    def replay_cmd(
+        recording: Annotated[Path, typer.Argument(help="A recording written by `rig record` (or `rig demo`).")],
+        speed: Annotated[float, typer.Option(help="Playback speed factor (2 = twice as fast).")] = 1.0,
+        to_rig: Annotated[str | None, typer.Option(help="Publish under rig/<to-rig>/... instead.")] = None,
+        fused: Annotated[bool, typer.Option(help="Also replay attitude/fused (off: a live fusion redoes it).")] = True,
+        config: ConfigOpt = None,
+        rig: RigOpt = None,
+        connect: ConnectOpt = None,
+        listen: ListenOpt = None,
+        mode: ModeOpt = None,
+        zenoh_config: ZenohConfigOpt = None,
+    ) -> None:
+        """Republish a recording at its recorded pace (imu/raw, vision/attitude, truth, attitude/fused)."""
+        from services.record import replay
+
+        if not recording.is_file():
+            raise RigInputError(f"recording {str(recording)!r} does not exist")
+        _, ns = node_setup("replay", config, rig, connect, listen, mode, zenoh_config)
+        include = ("imu/raw", "vision/attitude", "truth", *(("attitude/fused",) if fused else ()))
+        n = replay(ns, recording, speed=speed, rig=to_rig, include=include)
+        typer.echo(f"{n} samples replayed from {recording}", err=True)
+
+    _register_services(app, service_app)
+
+
+def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
+    """`rig service imu|vision|fusion`, `rig up`, `rig demo`."""

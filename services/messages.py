@@ -194,7 +194,7 @@ class Health(_Msg, frozen=True, kw_only=True):
 
 
 Message = ImuSample | VisionAttitude | FusedAttitude | Truth | Health
-M = TypeVar("M", ImuSample, VisionAttitude, FusedAttitude, Truth, Health)
+M = TypeVar("M", bound=_Msg)
 
 _ENCODER: Final = msgspec.json.Encoder()
 _DECODERS: Final[dict[type[Any], msgspec.json.Decoder[Any]]] = {

@@ -1,0 +1,618 @@
+"""The one skeleton of every attitude-rig service process.
+
+A :class:`Node` owns one zenoh session (``with Node(...) as node``), a liveliness token
+``rig/<rig>/alive/<service>``, and a 1 Hz health message on ``rig/<rig>/health/<service>`` (per input: rate,
+sequence gaps, decode errors, queue drops, lag; per output: rate; plus service notes). Subscriptions decode
+in the service's own thread: the zenoh callback only copies the payload into one bounded inbox (oldest
+dropped and counted when full), and :meth:`Node.poll` dispatches in arrival order, so handlers never race.
+Malformed payloads are counted and logged (rate-limited), never fatal. SIGINT/SIGTERM set a stop flag that
+every wait observes, so a service exits within well under 2 s. Logs are one ``key=value`` line per event on
+stderr (``RIG_LOG_FORMAT=json`` for JSON lines).
+
+Never create a Node before forking: spawn child processes (see ``services/supervisor.py``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+import tomllib
+from collections import deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType, TracebackType
+from typing import Any, Final, Generic, TypeVar
+
+import zenoh
+
+from fusion.errors import RigInputError
+from services.messages import (
+    Health,
+    InputHealth,
+    Message,
+    OutputHealth,
+    PayloadError,
+    Topics,
+    decode,
+    encode,
+    topics,
+)
+from services.zenoh_config import ZenohSettings, zenoh_settings_from_table
+
+__all__ = [
+    "SERVICE_NAMES",
+    "InputPort",
+    "Logger",
+    "Node",
+    "NodeSettings",
+    "OutputPort",
+    "Pacer",
+    "RigFile",
+    "load_rig_file",
+    "settings_from_table",
+]
+
+SERVICE_NAMES: Final = ("sim", "imu", "vision", "fusion")
+
+M = TypeVar("M", bound=Message)
+
+LAG_WINDOW_MAX: Final = 20_000
+"""Lag samples kept per health window (per input); beyond this the window keeps the latest."""
+DECODE_ERROR_LOG_EVERY_S: Final = 5.0
+"""At most one log line per input per this many seconds about bad payloads (all are counted)."""
+SEQ_RESET_BACKSTEP: Final = 1000
+"""A sequence number this far below the last one is a publisher restart, not a late message."""
+
+
+class Logger:
+    """Structured log lines on stderr: ``t=... level=... svc=... event=... key=value ...`` or JSON lines."""
+
+    def __init__(self, service: str, *, json_lines: bool | None = None, quiet: bool = False) -> None:
+        self.service = service
+        self.quiet = quiet
+        fmt = os.environ.get("RIG_LOG_FORMAT", "kv")
+        self.json_lines = json_lines if json_lines is not None else fmt == "json"
+        self.debug_enabled = os.environ.get("RIG_LOG_LEVEL", "info") == "debug"
+
+    def log(self, level: str, event: str, **fields: Any) -> None:
+        """Write one line (``level`` is debug/info/warning/error)."""
+        if (level == "debug" and not self.debug_enabled) or (self.quiet and level in ("debug", "info")):
+            return
+        now = time.time()
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(now)) + f".{int(now % 1 * 1000):03d}Z"
+        record: dict[str, Any] = {"t": stamp, "level": level, "svc": self.service, "event": event, **fields}
+        if self.json_lines:
+            line = json.dumps(record, default=str)
+        else:
+            parts = []
+            for k, v in record.items():
+                text = v if isinstance(v, str) else json.dumps(v, default=str)
+                if isinstance(v, str) and (not v or any(c in v for c in ' ="')):
+                    text = json.dumps(v)
+                parts.append(f"{k}={text}")
+            line = " ".join(parts)
+        # stderr closed (parent gone): logging must never kill a service
+        with contextlib.suppress(BrokenPipeError, ValueError):
+            print(line, file=sys.stderr, flush=True)
+
+    def debug(self, event: str, **fields: Any) -> None:
+        self.log("debug", event, **fields)
+
+    def info(self, event: str, **fields: Any) -> None:
+        self.log("info", event, **fields)
+
+    def warning(self, event: str, **fields: Any) -> None:
+        self.log("warning", event, **fields)
+
+    def error(self, event: str, **fields: Any) -> None:
+        self.log("error", event, **fields)
+
+
+@dataclass
+class _InputStats:
+    received: int = 0
+    decoded: int = 0
+    seq_gaps: int = 0
+    seq_resets: int = 0
+    out_of_order: int = 0
+    decode_errors: int = 0
+    handler_errors: int = 0
+    queue_drops: int = 0
+    last_seq: int | None = None
+    last_arrival_mono: float | None = None
+    window_count: int = 0
+    window_lag_ms: deque[float] = field(default_factory=lambda: deque(maxlen=LAG_WINDOW_MAX))
+    last_error_log_mono: float = -1e9
+
+
+class InputPort(Generic[M]):
+    """One subscription: key, message type, handler ``(msg, arrival_ns) -> None`` and its counters."""
+
+    def __init__(
+        self, node: Node, key: str, msg_type: type[M], handler: Callable[[M, int], None], *, check_seq: bool
+    ) -> None:
+        self.node = node
+        self.key = key
+        self.msg_type = msg_type
+        self.handler = handler
+        self.check_seq = check_seq
+        self.stats = _InputStats()
+        self.raw_handler: Callable[[str, bytes, int], None] | None = None
+        self._subscriber: Any = None
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # zenoh thread: copy and enqueue only; decoding happens in the service thread.
+        key = str(sample.key_expr) if self.raw_handler is not None else self.key
+        self.node._enqueue(self, (key, sample.payload.to_bytes()), time.time_ns())
+
+    def _dispatch(self, item: tuple[str, bytes], arrival_ns: int) -> None:
+        st = self.stats
+        key, payload = item
+        if self.raw_handler is not None:
+            st.decoded += 1
+            st.window_count += 1
+            st.last_arrival_mono = time.monotonic()
+            self.raw_handler(key, payload, arrival_ns)
+            return
+        try:
+            msg = decode(payload, self.msg_type)
+        except PayloadError as exc:
+            st.decode_errors += 1
+            now = time.monotonic()
+            if now - st.last_error_log_mono >= DECODE_ERROR_LOG_EVERY_S:
+                st.last_error_log_mono = now
+                self.node.log.warning("bad_payload", key=self.key, error=str(exc)[:200], total=st.decode_errors)
+            return
+        st.decoded += 1
+        st.window_count += 1
+        st.last_arrival_mono = time.monotonic()
+        st.window_lag_ms.append((arrival_ns - msg.t_ns) / 1e6)
+        if self.check_seq:
+            last = st.last_seq
+            if last is not None:
+                if msg.seq > last + 1:
+                    st.seq_gaps += msg.seq - last - 1
+                elif msg.seq <= last:
+                    if msg.seq + SEQ_RESET_BACKSTEP < last or msg.seq == 0:
+                        st.seq_resets += 1
+                    else:
+                        st.out_of_order += 1
+            if last is None or msg.seq > last or msg.seq + SEQ_RESET_BACKSTEP < last or msg.seq == 0:
+                st.last_seq = msg.seq
+        try:
+            self.handler(msg, arrival_ns)
+        except RigInputError as exc:
+            st.handler_errors += 1
+            self.node.log.warning("rejected_input", key=self.key, error=str(exc)[:200], total=st.handler_errors)
+
+    def health(self, window_s: float, now_mono: float) -> InputHealth:
+        st = self.stats
+        lags = sorted(st.window_lag_ms)
+        out = InputHealth(
+            key=self.key,
+            received=st.received,
+            rate_hz=round(st.window_count / window_s, 3) if window_s > 0 else 0.0,
+            seq_gaps=st.seq_gaps,
+            seq_resets=st.seq_resets,
+            out_of_order=st.out_of_order,
+            decode_errors=st.decode_errors,
+            queue_drops=st.queue_drops,
+            lag_ms_p50=round(lags[len(lags) // 2], 4) if lags else None,
+            lag_ms_max=round(lags[-1], 4) if lags else None,
+            last_age_ms=round((now_mono - st.last_arrival_mono) * 1e3, 3) if st.last_arrival_mono is not None else None,
+        )
+        st.window_count = 0
+        st.window_lag_ms.clear()
+        return out
+
+
+class OutputPort:
+    """One publisher with its sequence counter: build messages with ``seq=port.seq``, then :meth:`put`."""
+
+    def __init__(self, node: Node, key: str, publisher: Any) -> None:
+        self.node = node
+        self.key = key
+        self._publisher = publisher
+        self.seq = 0
+        self.published = 0
+        self._window = 0
+
+    def put(self, msg: Message) -> None:
+        """Encode and publish ``msg``; advances :attr:`seq`."""
+        self.put_raw(encode(msg))
+
+    def put_raw(self, payload: bytes) -> None:
+        """Publish raw bytes (record replay, tests); advances :attr:`seq` like :meth:`put`."""
+        self._publisher.put(payload)
+        self.seq += 1
+        self.published += 1
+        self._window += 1
+
+    def health(self, window_s: float) -> OutputHealth:
+        out = OutputHealth(
+            key=self.key, published=self.published, rate_hz=round(self._window / window_s, 3) if window_s > 0 else 0.0
+        )
+        self._window = 0
+        return out
+
+
+@dataclass(frozen=True)
+class NodeSettings:
+    """Settings shared by every service process."""
+
+    service: str
+    rig: str = "demo"
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    health_period_s: float = 1.0
+    inbox_size: int = 16_384
+    open_timeout_s: float | None = 30.0
+    install_signal_handlers: bool = True
+    announce: bool = True
+    """Declare the liveliness token and publish health (False for tools such as ``rig listen``)."""
+
+    def __post_init__(self) -> None:
+        topics(self.rig)  # validates the rig name
+        if not self.service or "/" in self.service or "*" in self.service:
+            raise RigInputError(f"service name {self.service!r}: one key chunk without '/' or '*'")
+        if not self.health_period_s > 0:
+            raise RigInputError(f"health_period_s = {self.health_period_s!r}: must be > 0")
+        if self.inbox_size < 16:
+            raise RigInputError(f"inbox_size = {self.inbox_size!r}: must be >= 16")
+        if self.open_timeout_s is not None and self.open_timeout_s < 0:
+            raise RigInputError(f"open_timeout_s = {self.open_timeout_s!r}: must be >= 0 (or None: forever)")
+
+
+_QUERY_MARK: Final = object()
+
+
+class Node:
+    """One service process's zenoh presence: session, liveliness, health, inputs, outputs, queryables."""
+
+    def __init__(self, settings: NodeSettings) -> None:
+        self.settings = settings
+        self.service = settings.service
+        self.topics: Topics = topics(settings.rig)
+        self.log = Logger(settings.service, quiet=not settings.announce)
+        self.status = "starting"
+        self.message = ""
+        self.notes: dict[str, float | int | str | bool | None] = {}
+        self.session: zenoh.Session | None = None
+        self._stop = threading.Event()
+        self._cond = threading.Condition()
+        self._inbox: deque[tuple[Any, Any, int]] = deque()
+        self._inputs: list[InputPort[Any]] = []
+        self._outputs: list[OutputPort] = []
+        self._declared: list[Any] = []
+        self._token: Any = None
+        self._health_port: OutputPort | None = None
+        self._t_start_mono = time.monotonic()
+        self._last_health_mono = self._t_start_mono
+        self._next_health_mono = self._t_start_mono
+        self._old_handlers: dict[int, Any] = {}
+        self.stop_reason = ""
+
+    # ---------------------------------------------------------------- lifecycle
+    def __enter__(self) -> Node:
+        if self.settings.install_signal_handlers and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+        self.log.info("starting", rig=self.settings.rig, pid=os.getpid(), zenoh=self.settings.zenoh.describe())
+        self.session = self._open_session()
+        if self.session is None:
+            self._restore_signals()
+            raise RigInputError(f"{self.service}: stopped before the zenoh session opened ({self.stop_reason})")
+        if self.settings.announce:
+            self._token = self.session.liveliness().declare_token(self.topics.alive(self.service))
+            self._health_port = self.publish(self.topics.health(self.service))
+        self.status = "ok"
+        self.log.info("started", alive=self.topics.alive(self.service) if self.settings.announce else None)
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.status = "stopping"
+        if self.session is not None and exc_type is None and self._health_port is not None:
+            try:
+                self.publish_health()
+            except Exception as err:  # the session may already be unusable; exiting matters more
+                self.log.debug("final_health_failed", error=str(err))
+        if self.session is not None:
+            self.session.close()  # type: ignore[no-untyped-call]  # undeclares subscribers, publishers, queryables and the liveliness token
+            self.session = None
+        self._restore_signals()
+        self.log.info("stopped", reason=self.stop_reason or (exc_type.__name__ if exc_type else "done"))
+
+    def _restore_signals(self) -> None:
+        for sig, handler in self._old_handlers.items():
+            signal.signal(sig, handler)
+        self._old_handlers.clear()
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        self.stop(signal.Signals(signum).name)
+
+    def _open_session(self) -> zenoh.Session | None:
+        deadline = None if self.settings.open_timeout_s is None else time.monotonic() + self.settings.open_timeout_s
+        delay = 0.05
+        attempt = 0
+        while not self._stop.is_set():
+            conf = self.settings.zenoh.to_config()
+            try:
+                return zenoh.open(conf)
+            except zenoh.ZError as exc:
+                attempt += 1
+                if attempt == 1 or attempt % 20 == 0:
+                    self.log.warning("zenoh_open_retry", error=str(exc)[:200], attempt=attempt)
+                if deadline is not None and time.monotonic() + delay > deadline:
+                    raise RigInputError(
+                        f"{self.service}: cannot open zenoh session ({self.settings.zenoh.describe()}): {exc}"
+                    ) from None
+                self._stop.wait(delay)
+                delay = min(delay * 2, 0.5)
+        return None
+
+    @property
+    def running(self) -> bool:
+        """False once :meth:`stop` was called (signal, handler, or test)."""
+        return not self._stop.is_set()
+
+    def stop(self, reason: str = "stop") -> None:
+        """Ask the service loop to end (thread- and signal-safe)."""
+        if not self.stop_reason:
+            self.stop_reason = reason
+        self._stop.set()
+        # Waking the loop from a signal handler must not block on the condition's lock (it may be held by
+        # the interrupted frame); poll() waits with a short timeout, so the flag is seen within 50 ms anyway.
+        if self._cond.acquire(blocking=False):
+            try:
+                self._cond.notify_all()
+            finally:
+                self._cond.release()
+
+    # ---------------------------------------------------------------- declarations
+    def _require_session(self) -> zenoh.Session:
+        if self.session is None:
+            raise RuntimeError("Node used outside its `with` block")
+        return self.session
+
+    def subscribe(
+        self, key: str, msg_type: type[M], handler: Callable[[M, int], None], *, check_seq: bool = True
+    ) -> InputPort[M]:
+        """Subscribe ``key``; ``handler(msg, arrival_ns)`` runs in :meth:`poll`'s thread."""
+        port: InputPort[M] = InputPort(self, key, msg_type, handler, check_seq=check_seq)
+        port._subscriber = self._require_session().declare_subscriber(key, port._on_sample)
+        self._inputs.append(port)
+        return port
+
+    def subscribe_raw(self, key: str, handler: Callable[[str, bytes, int], None]) -> InputPort[Any]:
+        """Subscribe ``key`` (wildcards allowed) without decoding: ``handler(key, payload, arrival_ns)``."""
+        port: InputPort[Any] = InputPort(self, key, Health, lambda _m, _a: None, check_seq=False)
+        port.raw_handler = handler
+        port._subscriber = self._require_session().declare_subscriber(key, port._on_sample)
+        self._inputs.append(port)
+        return port
+
+    def publish(self, key: str, *, express: bool = False) -> OutputPort:
+        """Declare a JSON publisher on ``key``."""
+        pub = self._require_session().declare_publisher(
+            key, encoding=zenoh.Encoding.APPLICATION_JSON, express=express, congestion_control=None
+        )
+        port = OutputPort(self, key, pub)
+        self._outputs.append(port)
+        return port
+
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
+        """Answer queries on ``key``; ``handler(query)`` runs in :meth:`poll`'s thread and must reply."""
+
+        def on_query(query: zenoh.Query) -> None:
+            self._enqueue(_QUERY_MARK, (handler, query), time.time_ns())
+
+        self._declared.append(self._require_session().declare_queryable(key, on_query))
+
+    # ---------------------------------------------------------------- loop
+    def _enqueue(self, port: Any, payload: Any, arrival_ns: int) -> None:
+        with self._cond:
+            if len(self._inbox) >= self.settings.inbox_size:
+                dropped_port, _, _ = self._inbox.popleft()
+                if isinstance(dropped_port, InputPort):
+                    dropped_port.stats.queue_drops += 1
+            if isinstance(port, InputPort):
+                port.stats.received += 1
+            self._inbox.append((port, payload, arrival_ns))
+            self._cond.notify()
+
+    def poll(self, timeout_s: float) -> int:
+        """Wait up to ``timeout_s`` for inputs, dispatch everything queued, publish health when due.
+
+        Returns the number of items dispatched (0 on timeout or stop)."""
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        n = 0
+        while True:
+            with self._cond:
+                while not self._inbox and not self._stop.is_set():
+                    now = time.monotonic()
+                    remaining = min(deadline, self._next_health_mono) - now
+                    if remaining <= 0:
+                        break
+                    self._cond.wait(min(remaining, 0.05))
+                items = list(self._inbox)
+                self._inbox.clear()
+            for port, payload, arrival_ns in items:
+                if port is _QUERY_MARK:
+                    handler, query = payload
+                    try:
+                        handler(query)
+                    except RigInputError as exc:
+                        query.reply_err(json.dumps({"error": str(exc)}))
+                    finally:
+                        query.drop()
+                else:
+                    port._dispatch(payload, arrival_ns)
+            n += len(items)
+            now = time.monotonic()
+            if now >= self._next_health_mono:
+                self.publish_health()
+            if items or now >= deadline or self._stop.is_set():
+                return n
+
+    def sleep_until(self, t_mono: float) -> None:
+        """Keep dispatching inputs and health until monotonic time ``t_mono`` (or stop)."""
+        while self.running:
+            remaining = t_mono - time.monotonic()
+            if remaining <= 0:
+                return
+            self.poll(remaining)
+
+    def spin(self) -> None:
+        """Dispatch until stopped (for purely reactive services)."""
+        while self.running:
+            self.poll(0.25)
+
+    # ---------------------------------------------------------------- health
+    def health(self) -> Health:
+        """The current health record (resets the per-window counters)."""
+        now = time.monotonic()
+        window = now - self._last_health_mono
+        self._last_health_mono = now
+        port = self._health_port
+        return Health(
+            t_ns=time.time_ns(),
+            seq=port.seq if port is not None else 0,
+            service=self.service,
+            status=self.status,
+            host=socket.gethostname(),
+            pid=os.getpid(),
+            uptime_s=round(now - self._t_start_mono, 3),
+            inputs=[p.health(window, now) for p in self._inputs],
+            outputs=[p.health(window) for p in self._outputs if p is not port],
+            notes=dict(self.notes),
+            message=self.message,
+        )
+
+    def publish_health(self) -> Health:
+        """Publish :meth:`health` now and schedule the next one."""
+        msg = self.health()
+        self._next_health_mono = time.monotonic() + self.settings.health_period_s
+        if self._health_port is not None:
+            self._health_port.put(msg)
+        return msg
+
+
+class Pacer:
+    """Maps scenario / sensor time ``t_s`` to the rig clock: ``t_ns = start_ns + t_s·1e9`` (UNIX epoch, ns),
+    and waits for it on the monotonic clock while the node keeps dispatching."""
+
+    def __init__(self, node: Node, start_ns: int) -> None:
+        self.node = node
+        self.start_ns = int(start_ns)
+        self._mono0 = time.monotonic() + (self.start_ns - time.time_ns()) / 1e9
+
+    def t_ns(self, t_s: float) -> int:
+        """Rig-clock time (ns) of scenario time ``t_s`` (s)."""
+        return self.start_ns + round(t_s * 1e9)
+
+    def now_s(self) -> float:
+        """Scenario time now (s; negative before the start)."""
+        return time.monotonic() - self._mono0
+
+    def wait_until(self, t_s: float) -> None:
+        """Dispatch inputs until scenario time ``t_s`` (s) has come (or the node stops)."""
+        self.node.sleep_until(self._mono0 + t_s)
+
+
+# --------------------------------------------------------------------------- configuration
+_T = TypeVar("_T")
+
+_RIGFILE_SERVICE_TABLES: Final = ("zenoh", "services")
+
+
+def settings_from_table(cls: type[_T], table: Mapping[str, Any], where: str, **fixed: Any) -> _T:
+    """Build the frozen settings dataclass ``cls`` from a TOML table; unknown keys are rejected with their
+    names, lists become tuples, type/range errors come from ``cls.__post_init__``. ``fixed`` overrides."""
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls!r} is not a dataclass")
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(table) - names)
+    if unknown:
+        raise RigInputError(f"{where}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(names))}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+    values.update(fixed)
+    try:
+        return cls(**values)
+    except TypeError as exc:
+        raise RigInputError(f"{where}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class RigFile:
+    """A ``rig.toml`` as the services read it: the ``[zenoh]`` and ``[services]`` tables (owned here) and the
+    rest (``[rig]``, ``[scenario]``, ``[imu]``, ``[cameras.*]``, ... parsed by ``services.rigfile``)."""
+
+    path: Path | None
+    rig_name: str
+    zenoh: ZenohSettings
+    services: Mapping[str, Any]
+    body: Mapping[str, Any]
+
+    def service_table(self, name: str) -> Mapping[str, Any]:
+        """``[services.<name>]`` (empty if absent)."""
+        table = self.services.get(name, {})
+        if not isinstance(table, Mapping):
+            raise RigInputError(f"{self.where}: [services.{name}] must be a table")
+        return table
+
+    @property
+    def where(self) -> str:
+        return str(self.path) if self.path is not None else "<defaults>"
+
+    @property
+    def run_dir(self) -> Path | None:
+        """The directory of the rig file (a simulated run directory holds its rig.toml)."""
+        return self.path.parent if self.path is not None else None
+
+
+_SERVICES_KEYS: Final = frozenset({"run", "restart_backoff_s", "restart_backoff_max_s", "router", *SERVICE_NAMES})
+
+
+def load_rig_file(path: str | Path | None) -> RigFile:
+    """Read ``path`` (or defaults when None). Unknown ``[services]`` keys are rejected here; the rest of the file
+    is validated by ``services.rigfile`` when a service needs it."""
+    if path is None:
+        return RigFile(path=None, rig_name="demo", zenoh=ZenohSettings(), services={}, body={})
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise RigInputError(f"rig file {str(p)!r} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise RigInputError(f"{p}: {exc}") from None
+    zenoh_table = data.get("zenoh", {})
+    services = data.get("services", {})
+    if not isinstance(zenoh_table, Mapping) or not isinstance(services, Mapping):
+        raise RigInputError(f"{p}: [zenoh] and [services] must be tables")
+    unknown = sorted(set(services) - _SERVICES_KEYS)
+    if unknown:
+        allowed = ", ".join(sorted(_SERVICES_KEYS))
+        raise RigInputError(f"{p}: [services] unknown key(s) {', '.join(unknown)}; allowed: {allowed}")
+    rig_table = data.get("rig", {})
+    rig_name = rig_table.get("name", "demo") if isinstance(rig_table, Mapping) else "demo"
+    if not isinstance(rig_name, str):
+        raise RigInputError(f"{p}: [rig] name = {rig_name!r}: expected a string")
+    topics(rig_name)
+    body = {k: v for k, v in data.items() if k not in _RIGFILE_SERVICE_TABLES}
+    return RigFile(
+        path=p,
+        rig_name=rig_name,
+        zenoh=zenoh_settings_from_table(zenoh_table, f"{p} [zenoh]"),
+        services=services,
+        body=body,
+    )
