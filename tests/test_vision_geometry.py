@@ -1,0 +1,156 @@
+"""Vision geometry on synthetic projections: DLT, eq. 40, Kabsch, the joint pose fit and its 1σ, the paper's
+skeleton back-projection, the §III.H Jacobians, Euler-rate estimators and mesh ray casting."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusion.conventions import euler_from_matrix, matrix_from_euler
+from vision.aircraft import default_aircraft
+from vision.camera import default_cameras
+from vision.estimators.geometry import (
+    kabsch_rotation,
+    paper_rotation,
+    ray_mesh_intersect,
+    triangulate_dlt,
+    undistort_to_ideal_pixels,
+)
+from vision.estimators.posefit import PoseObservations, euler_covariance, fit_pose
+from vision.estimators.surface import cast_pixels
+from vision.pipeline import euler_rates
+from vision.sensitivity import euler_from_skeletons, skeleton_sensitivity
+from vision.skeleton import assemble_skeleton
+
+DLT_TOL_M = 1e-9
+ROTATION_TOL = 1e-9
+FIT_TOL_DEG = 0.1
+FIT_MAX_SIGMAS = 5.0
+SIGMA_RATIO_RANGE = (0.6, 1.6)
+PAPER_SKELETON_PITCH_TOL_DEG = 0.1
+JACOBIAN_TOL = 1e-6
+SAVGOL_RATE_TOL_RAD_S = 2e-3
+RAY_TOL_PX = 1e-6
+
+EULER_CASES_DEG = [(0.0, 0.0, 0.0), (5.0, -10.0, 30.0), (-20.0, 25.0, 170.0), (12.0, 3.0, -95.0)]
+
+
+@pytest.fixture(scope="module")
+def cams():
+    return default_cameras(640, 512)
+
+
+@pytest.fixture(scope="module")
+def skeleton_b():
+    return np.array(list(default_aircraft().skeleton_b_m.values()))
+
+
+def _project(cams, points_b, euler_deg, c=(0.0, 0.0, 0.0)):
+    R = matrix_from_euler(np.radians(euler_deg))
+    Pe = points_b @ R.T + np.asarray(c)
+    return R, Pe, [cam.project(Pe) for cam in cams]
+
+
+@pytest.mark.parametrize("euler_deg", EULER_CASES_DEG)
+def test_dlt_triangulation_is_exact_on_noise_free_pixels(cams, skeleton_b, euler_deg):
+    _, Pe, uv = _project(cams, skeleton_b, euler_deg, c=(0.02, -0.01, -0.1))
+    X = triangulate_dlt(cams[0], cams[1], uv[0], uv[1])
+    assert np.max(np.abs(X - Pe)) < DLT_TOL_M
+
+
+def test_paper_rotation_is_exact_without_translation_and_not_a_rotation_with_it(skeleton_b):
+    R = matrix_from_euler(np.radians([5.0, -10.0, 30.0]))
+    Pi = skeleton_b.T
+    assert np.max(np.abs(paper_rotation(R @ Pi, Pi) - R)) < ROTATION_TOL
+    shifted = paper_rotation(R @ Pi + np.array([[0.05], [0.0], [0.0]]), Pi)
+    # R = P_f P_i† soaks up a translation: no longer orthogonal.
+    assert np.max(np.abs(shifted @ shifted.T - np.eye(3))) > 1e-3
+    K = kabsch_rotation(Pi.T, (R @ Pi).T + np.array([0.05, 0.0, 0.0]))
+    assert np.max(np.abs(K - R)) < ROTATION_TOL
+    assert np.linalg.det(K) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("euler_deg", EULER_CASES_DEG)
+def test_joint_pose_fit_recovers_pose_and_sigma_is_consistent(cams, euler_deg):
+    rng = np.random.default_rng(7)
+    pts_b = rng.uniform(-0.35, 0.35, (40, 3))
+    R, _, uv = _project(cams, pts_b, euler_deg, c=(0.01, 0.0, -0.05))
+    noise_px = 0.3
+    errors, sigmas = [], []
+    for _ in range(30):
+        obs = [PoseObservations(cam, undistort_to_ideal_pixels(cam, u + rng.normal(0, noise_px, u.shape)), pts_b,
+                                np.ones(len(pts_b))) for cam, u in zip(cams, uv, strict=True)]
+        R0 = matrix_from_euler(np.radians(np.asarray(euler_deg) + 2.0))
+        fit = fit_pose(obs, R0, np.zeros(3), huber_px=3.0)
+        assert fit.converged
+        e = np.degrees(euler_from_matrix(fit.R_eb) - euler_from_matrix(R))
+        errors.append(e)
+        sigmas.append(np.degrees(np.sqrt(np.diag(euler_covariance(fit.R_eb, fit.cov[:3, :3])))))
+    errors, sigmas = np.array(errors), np.array(sigmas)
+    assert np.max(np.abs(errors)) < FIT_TOL_DEG
+    assert np.all(np.max(np.abs(errors), axis=0) < FIT_MAX_SIGMAS * np.mean(sigmas, axis=0))
+    ratio = np.std(errors, axis=0) / np.mean(sigmas, axis=0)
+    assert np.all(ratio > SIGMA_RATIO_RANGE[0])
+    assert np.all(ratio < SIGMA_RATIO_RANGE[1])
+
+
+def test_paper_skeleton_back_projection_tracks_pure_pitch(cams, skeleton_b):
+    valid = np.ones((2, len(skeleton_b)), dtype=bool)
+    _, _, uv0 = _project(cams, skeleton_b, (0.0, 0.0, 0.0))
+    P_i = assemble_skeleton(cams, np.stack(uv0), valid, np.zeros(3))
+    for pitch in (5.0, 10.0, 20.0):
+        _, _, uv = _project(cams, skeleton_b, (0.0, pitch, 0.0))
+        P_f = assemble_skeleton(cams, np.stack(uv), valid, np.zeros(3))
+        e = np.degrees(euler_from_matrix(paper_rotation(P_f.T, P_i.T)))
+        assert e[1] == pytest.approx(pitch, abs=PAPER_SKELETON_PITCH_TOL_DEG)
+
+
+def test_sensitivity_jacobians_match_finite_differences(cams, skeleton_b):
+    valid = np.ones((2, len(skeleton_b)), dtype=bool)
+    P = [assemble_skeleton(cams, np.stack(_project(cams, skeleton_b, e)[2]), valid, np.zeros(3)).T
+         for e in ((0.0, 0.0, 0.0), (0.0, 15.0, 0.0))]
+    P_i, P_f = P
+    res = skeleton_sensitivity(P_f, P_i, perturbation_m=1e-4, seed=3)
+    h = 1e-6
+    for n in range(P_f.shape[1]):
+        for k in range(3):
+            d = np.zeros_like(P_f)
+            d[k, n] = h
+            num_f = (euler_from_skeletons(P_f + d, P_i) - euler_from_skeletons(P_f - d, P_i)) / (2 * h)
+            num_i = (euler_from_skeletons(P_f, P_i + d) - euler_from_skeletons(P_f, P_i - d)) / (2 * h)
+            assert np.max(np.abs(num_f - res.J_f[:, n, k])) < JACOBIAN_TOL
+            assert np.max(np.abs(num_i - res.J_i[:, n, k])) < JACOBIAN_TOL
+    # First order (eqs. 44-46) predicts the exact change of a small perturbation.
+    assert np.max(np.abs(res.change_rad - res.change_exact_rad)) < 0.05 * np.max(np.abs(res.change_exact_rad))
+
+
+def test_euler_rates_backward_lags_and_savgol_does_not():
+    t = np.arange(0.0, 4.0, 0.01)
+    w = 2 * np.pi * 0.5
+    e = np.zeros((len(t), 3))
+    e[:, 1] = np.radians(20.0) * np.sin(w * t)
+    truth = np.radians(20.0) * w * np.cos(w * t)
+    sg = euler_rates(t, e, "savgol", window=15, order=3)
+    bwd = euler_rates(t, e, "backward")
+    assert np.max(np.abs(sg[:, 1] - truth)) < SAVGOL_RATE_TOL_RAD_S
+    # Backward difference is half a sample late: error ≈ |θ''| Δt / 2.
+    assert np.max(np.abs(bwd[1:, 1] - truth[1:])) > 5 * SAVGOL_RATE_TOL_RAD_S
+
+
+def test_ray_casting_hits_the_mesh_where_it_projects(cams):
+    model = default_aircraft()
+    tri = model.vertices_b_m[model.faces]
+    cam = cams[0]
+    rng = np.random.default_rng(1)
+    # Face centroids of faces seen from above (normal pointing up, −z) are on the visible surface.
+    cen = tri.mean(axis=1)
+    uv = cam.project(cen[rng.choice(len(cen), 60, replace=False)])
+    pts, faces = cast_pixels(cam, uv, tri)
+    hit = faces >= 0
+    assert np.mean(hit) > 0.9
+    assert np.max(np.abs(cam.project(pts[hit]) - uv[hit])) < RAY_TOL_PX
+    # The brute-force Möller–Trumbore agrees on the first hit.
+    t_bf, f_bf = ray_mesh_intersect(cam.center_e_m, cam.rays_e(uv[hit]), tri)
+    d = np.linalg.norm(pts[hit] - cam.center_e_m, axis=1)
+    assert np.allclose(t_bf, d, atol=1e-9)
+    assert np.all(f_bf == faces[hit])

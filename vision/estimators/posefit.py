@@ -1,0 +1,210 @@
+"""Joint two-camera pose fit: robust (Huber, IRLS) Levenberg–Marquardt on reprojection error.
+
+Model: a body point ``X_b`` is seen by camera c at the ideal (undistorted) pixel
+
+    u = π(K_c (R_ce (R_eb X_b + c_e) + t_ce)),
+
+with the attitude perturbed on the left in earth axes, ``R_eb ← exp([δ]×) R_eb``, and the centre of rotation
+``c_e`` (earth NED metres). The parameters are ``x = (δ (3) rad, Δc (3) m)``, or ``δ`` only when the position
+is held. The 1σ of the fit comes from ``Σ = σ̂² (JᵀWJ)⁻¹`` with ``σ̂²`` the weighted residual variance, mapped
+to Euler angles by the Jacobian of :func:`fusion.conventions.euler_from_matrix`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.conventions import euler_from_matrix, skew
+from vision.camera import Camera
+
+__all__ = ["PoseFit", "PoseObservations", "euler_covariance", "fit_pose", "rotation_exp"]
+
+FloatArray = NDArray[np.float64]
+
+_EULER_JAC_STEP_RAD = 1e-6
+
+
+def rotation_exp(rotvec: FloatArray) -> FloatArray:
+    """Rotation matrix (3, 3) of a rotation vector (3,) (Rodrigues)."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle < 1e-12:
+        return np.asarray(np.eye(3) + skew(rotvec), dtype=np.float64)
+    k = skew(rotvec / angle)
+    return np.asarray(np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class PoseObservations:
+    """What one camera saw: ideal pixels ``uv_px`` (N, 2) of body points ``points_b_m`` (N, 3) FRD metres,
+    with prior weights ``weights`` (N,) (1 = nominal pixel noise)."""
+
+    camera: Camera
+    uv_px: FloatArray
+    points_b_m: FloatArray
+    weights: FloatArray
+
+
+@dataclass(frozen=True)
+class PoseFit:
+    """Result of :func:`fit_pose`.
+
+    Attributes:
+        R_eb: (3, 3) body → earth attitude.
+        position_e_m: (3,) centre of rotation, earth NED metres.
+        cov: (k, k) covariance of (δ rad [, Δc m]), earth axes, k = 6 or 3.
+        rms_px: weighted RMS reprojection residual (pixels).
+        n_points: number of observations used; n_inliers: those within the Huber threshold.
+        iterations: LM iterations; converged: the step fell below tolerance.
+        residual_px: (N_total,) per-observation residual norms at the solution (cameras concatenated).
+    """
+
+    R_eb: FloatArray
+    position_e_m: FloatArray
+    cov: FloatArray
+    rms_px: float
+    n_points: int
+    n_inliers: int
+    iterations: int
+    converged: bool
+    residual_px: FloatArray
+
+
+def _residuals_and_jacobian(
+    obs: Sequence[PoseObservations], R_eb: FloatArray, c_e: FloatArray, with_position: bool
+) -> tuple[FloatArray, FloatArray]:
+    res: list[FloatArray] = []
+    jac: list[FloatArray] = []
+    for o in obs:
+        cam = o.camera
+        X_r = o.points_b_m @ R_eb.T  # R_eb X_b (N, 3)
+        X_c = (X_r + c_e) @ cam.R_ce.T + cam.t_ce_m
+        z = X_c[:, 2]
+        xn = X_c[:, 0] / z
+        yn = X_c[:, 1] / z
+        K2 = cam.K[:2, :2]
+        uv = np.column_stack([xn, yn]) @ K2.T + cam.K[:2, 2]
+        res.append((uv - o.uv_px).reshape(-1))
+        # d(xn, yn)/dX_c (N, 2, 3)
+        dn = np.zeros((len(z), 2, 3))
+        dn[:, 0, 0] = 1.0 / z
+        dn[:, 0, 2] = -xn / z
+        dn[:, 1, 1] = 1.0 / z
+        dn[:, 1, 2] = -yn / z
+        duv_dXc = np.einsum("ij,njk->nik", K2, dn)  # (N, 2, 3)
+        duv_dXe = duv_dXc @ cam.R_ce  # (N, 2, 3)
+        # d(R X_b)/dδ = −[R X_b]×
+        sk = np.zeros((len(z), 3, 3))
+        sk[:, 0, 1], sk[:, 0, 2] = -X_r[:, 2], X_r[:, 1]
+        sk[:, 1, 0], sk[:, 1, 2] = X_r[:, 2], -X_r[:, 0]
+        sk[:, 2, 0], sk[:, 2, 1] = -X_r[:, 1], X_r[:, 0]
+        J_rot = -np.einsum("nij,njk->nik", duv_dXe, sk)
+        J = np.concatenate([J_rot, duv_dXe], axis=2) if with_position else J_rot
+        jac.append(J.reshape(-1, J.shape[2]))
+    return np.concatenate(res), np.concatenate(jac, axis=0)
+
+
+def fit_pose(
+    obs: Sequence[PoseObservations],
+    R0_eb: FloatArray,
+    c0_e_m: FloatArray,
+    *,
+    fit_position: bool = True,
+    huber_px: float = 1.0,
+    max_iterations: int = 15,
+    tol_step: float = 1e-9,
+) -> PoseFit:
+    """Robust joint fit of attitude (and position) to all cameras' observations, warm-started at
+    ``(R0_eb (3, 3), c0_e_m (3,))``.
+
+    Levenberg–Marquardt with Huber IRLS weights on each point's 2D residual norm (``huber_px``).
+    """
+    R = np.asarray(R0_eb, dtype=np.float64).copy()
+    c = np.asarray(c0_e_m, dtype=np.float64).copy()
+    w_prior = np.concatenate([np.repeat(o.weights, 2) for o in obs]) if obs else np.zeros(0)
+    n_pts = int(sum(len(o.uv_px) for o in obs))
+    k = 6 if fit_position else 3
+    lam = 1e-3
+    converged = False
+    it = 0
+    r, J = _residuals_and_jacobian(obs, R, c, fit_position)
+
+    def robust_w(res: FloatArray) -> FloatArray:
+        norm = np.sqrt(res[0::2] ** 2 + res[1::2] ** 2)
+        wr = np.where(norm <= huber_px, 1.0, huber_px / np.maximum(norm, 1e-12))
+        return np.asarray(np.repeat(wr, 2) * w_prior, dtype=np.float64)
+
+    def cost(res: FloatArray) -> float:
+        norm = np.sqrt(res[0::2] ** 2 + res[1::2] ** 2)
+        rho = np.where(norm <= huber_px, 0.5 * norm**2, huber_px * (norm - 0.5 * huber_px))
+        return float(np.sum(rho * w_prior[0::2]))
+
+    cur = cost(r)
+    for it in range(1, max_iterations + 1):  # noqa: B007 - iteration count is reported
+        w = robust_w(r)
+        JtW = J.T * w
+        H = JtW @ J
+        g = JtW @ r
+        step_ok = False
+        for _ in range(8):
+            try:
+                dx = np.asarray(-np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g), dtype=np.float64)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            R_new = rotation_exp(dx[:3]) @ R
+            c_new = c + dx[3:] if fit_position else c
+            r_new, J_new = _residuals_and_jacobian(obs, R_new, c_new, fit_position)
+            new = cost(r_new)
+            if new <= cur:
+                R, c, r, J, cur = R_new, c_new, r_new, J_new, new
+                lam = max(lam * 0.3, 1e-7)
+                step_ok = True
+                break
+            lam *= 10.0
+        if not step_ok or float(np.max(np.abs(dx))) < tol_step:
+            converged = True
+            break
+    # Re-orthonormalise: repeated left-multiplication accumulates round-off.
+    U, _, Vt = np.linalg.svd(R)
+    R = U @ Vt
+    w = robust_w(r)
+    JtW = J.T * w
+    H = JtW @ J
+    dof = max(2 * n_pts - k, 1)
+    sigma2 = float(np.sum(w * r * r) / dof)
+    try:
+        cov = sigma2 * np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        cov = np.full((k, k), np.inf)
+    norms = np.sqrt(r[0::2] ** 2 + r[1::2] ** 2)
+    wsum = float(np.sum(w_prior[0::2]))
+    rms = float(np.sqrt(np.sum(w_prior[0::2] * norms**2) / wsum)) if wsum > 0 else float("inf")
+    return PoseFit(
+        R_eb=np.asarray(R, dtype=np.float64),
+        position_e_m=np.asarray(c, dtype=np.float64),
+        cov=np.asarray(cov, dtype=np.float64),
+        rms_px=rms,
+        n_points=n_pts,
+        n_inliers=int(np.sum(norms <= huber_px)),
+        iterations=it,
+        converged=converged,
+        residual_px=np.asarray(norms, dtype=np.float64),
+    )
+
+
+def euler_covariance(R_eb: FloatArray, cov_rot: FloatArray) -> FloatArray:
+    """Covariance (3, 3) of Euler angles [φ, θ, ψ] (rad²) given the covariance (3, 3) of a left earth-axes
+    rotation perturbation ``δ`` about ``R_eb``: ``J Σ Jᵀ`` with J = ∂euler/∂δ by central differences."""
+    J = np.zeros((3, 3))
+    for i in range(3):
+        d = np.zeros(3)
+        d[i] = _EULER_JAC_STEP_RAD
+        ep = euler_from_matrix(rotation_exp(d) @ R_eb)
+        em = euler_from_matrix(rotation_exp(-d) @ R_eb)
+        diff = np.mod(ep - em + np.pi, 2 * np.pi) - np.pi
+        J[:, i] = diff / (2 * _EULER_JAC_STEP_RAD)
+    return np.asarray(J @ cov_rot @ J.T, dtype=np.float64)
