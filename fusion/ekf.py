@@ -1,0 +1,976 @@
+"""Multiplicative (error-state) extended Kalman filter: gyro-propagated attitude, vision and gravity updates.
+
+State
+    Nominal: attitude ``q_eb`` (unit quaternion, body → earth), gyro bias ``b`` (rad/s, body) and the gyro
+    correction matrix ``C`` (3×3, ``ω = C (ω_meas − b)``; ``C ≈ (I + S + M)⁻¹`` undoes scale-factor errors
+    S (diagonal) and misalignment M (off-diagonal)).
+    Error state (filterpy ``KalmanFilter.x``, always zero between updates): ``δθ`` (3, rad, body axes of
+    the estimate, ``q_true = q ⊗ exp(δθ)``), ``δb`` (3) and ``δc`` (9 for ``calibration="full"``, row-major
+    ``δC``; 3 for ``"scale"`` — the diagonal; 0 for ``"none"``).
+
+Propagation (every gyro sample, its own dt, trapezoidal rate between samples; sub-sample to a measurement's
+time stamp with a linearly interpolated rate)::
+
+    u = (g_a + g_b)/2 − b ;  ω = C u ;  q ← q ⊗ exp(ω dt)
+    δθ⁺ = R(ω dt)ᵀ δθ − C dt δb + U(u) dt δc + noise        (closed-form error transition Φ)
+    P⁺  = Φ P Φᵀ + diag(σ_g², σ_bw², σ_c²) dt
+
+Updates (filterpy ``KalmanFilter.update``: Joseph form; NIS from its Mahalanobis distance; chi-square gate):
+
+- vision: ``z = log(q⁻¹ ⊗ q_vision) ≈ δθ + v``, ``H = [I 0]``, ``R`` from the measurement's Euler sigma
+  mapped to body axes (or ``settings.vision_sigma_rad``);
+- gravity: ``z = f − f̂``, ``f̂ = R(q)ᵀ(−g_e)``, ``H = [[f̂]× 0]``, with the accelerometer compensated for the
+  lever arm (``f − ω̇ × r − ω × (ω × r)``) and used only when ``| |f| − g |`` and ``|ω|`` are small.
+
+After each update the error is injected (``q ← q ⊗ exp(δθ)``, ``b ← b + δb``, ``C ← C + δC``) and reset
+to zero with the reset Jacobian ``G = blockdiag(I − [δθ/2]×, I)``: ``P ← G P Gᵀ``. filterpy has no hook
+for this multiplicative reset, so it is done explicitly here after every ``update`` call.
+
+Delays: every IMU sample leaves a record (state, covariance, raw sample) in a ring of ``history_s``; a
+measurement stamped in the past rewinds to the record before its stamp and re-propagates the stored IMU
+samples, re-applying every measurement of that window in time order (so late, out-of-order and
+duplicated measurements give the same result as in-order ones). Measurements stamped after the latest
+IMU sample wait until the IMU reaches them; older than the history → rejected and counted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from numpy.typing import ArrayLike, NDArray
+
+from fusion.conventions import (
+    GRAVITY_M_S2,
+    GimbalLockError,
+    body_rates_from_euler_rates,
+    euler_from_quaternion,
+    euler_rates_from_body_rates,
+    quaternion_from_euler,
+)
+from fusion.errors import RigInputError
+from fusion.filter_math import Quat, quat_exp, quat_log, quat_mul, quat_normalize, rot_matrix_rows
+from fusion.filter_settings import CALIBRATION_MODES, FilterSettings
+
+__all__ = [
+    "CALIBRATION_MODES",
+    "FLAG_BITS",
+    "AttitudeFilter",
+    "Epoch",
+    "FilterSettings",
+    "ForwardRecord",
+    "FusedEstimate",
+    "FusionFlags",
+    "UpdateResult",
+    "euler_rate_matrix",
+    "euler_sigma_rad",
+]
+
+FloatArray = NDArray[np.float64]
+
+FLAG_BITS: dict[str, int] = {
+    "initialised": 1,
+    "vision_ok": 2,
+    "coasting": 4,
+    "gravity_used": 8,
+    "vision_rejected": 16,
+    "reinitialised": 32,
+    "imu_gap": 64,
+    "yaw_unobserved": 128,
+}
+"""Bit of each flag in the integer ``flags`` column of fused CSV files."""
+
+_INIT, _VIS_OK, _COAST, _GRAV, _VIS_REJ, _REINIT, _GAP, _YAW_UNOBS = (
+    FLAG_BITS[k]
+    for k in (
+        "initialised",
+        "vision_ok",
+        "coasting",
+        "gravity_used",
+        "vision_rejected",
+        "reinitialised",
+        "imu_gap",
+        "yaw_unobserved",
+    )
+)
+
+_DUPLICATE_TOL_S = 1e-9
+
+
+@dataclass(frozen=True)
+class FusionFlags:
+    """Per-output flags (see :data:`FLAG_BITS` for the integer form)."""
+
+    initialised: bool = False
+    """Attitude initialised (from vision or accelerometer tilt); outputs before this are not valid."""
+    vision_ok: bool = False
+    """A vision update was accepted within ``vision_timeout_s``."""
+    coasting: bool = False
+    """Initialised but without accepted vision for ``vision_timeout_s``: IMU only, covariance growing."""
+    gravity_used: bool = False
+    """A gravity (accelerometer tilt) update was accepted recently."""
+    vision_rejected: bool = False
+    """The latest vision measurement(s) failed the NIS gate."""
+    reinitialised: bool = False
+    """The attitude was re-initialised from vision in this sample interval."""
+    imu_gap: bool = False
+    """The IMU interval ending at this sample was longer than ``max_imu_gap_s``."""
+    yaw_unobserved: bool = False
+    """Initialised from accelerometer tilt and no vision since: yaw is the assumed ``initial_yaw_rad``."""
+
+    def to_bits(self) -> int:
+        """Integer bit mask (:data:`FLAG_BITS`)."""
+        return sum(bit for name, bit in FLAG_BITS.items() if getattr(self, name))
+
+    @classmethod
+    def from_bits(cls, bits: int) -> FusionFlags:
+        """Flags from an integer bit mask."""
+        return cls(**{name: bool(int(bits) & bit) for name, bit in FLAG_BITS.items()})
+
+
+@dataclass(frozen=True)
+class FusedEstimate:
+    """One fused output, at an IMU sample time. Angles in radians, rates in rad/s."""
+
+    t_s: float
+    """Sample time, s (sensor time)."""
+    q_eb: FloatArray
+    """(4,) attitude quaternion [w, x, y, z], body → earth."""
+    euler_rad: FloatArray
+    """(3,) roll, pitch, yaw."""
+    euler_rate_rad_s: FloatArray
+    """(3,) Euler rates from the corrected gyro through the kinematic relation (NaN at gimbal lock)."""
+    body_rate_rad_s: FloatArray
+    """(3,) bias-, scale- and misalignment-corrected body rates p, q, r."""
+    sigma_rad: FloatArray
+    """(3,) 1σ of roll, pitch, yaw (filter covariance mapped to Euler angles)."""
+    gyro_bias_rad_s: FloatArray
+    """(3,) estimated gyro bias, body axes."""
+    nis: float
+    """NIS of the latest vision measurement (NaN before any)."""
+    flags: FusionFlags
+    """State flags."""
+    gyro_correction: FloatArray = field(default_factory=lambda: np.eye(3))
+    """(3, 3) estimated gyro correction matrix C (ω = C (ω_meas − b))."""
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """What happened to one vision measurement."""
+
+    t_s: float
+    """Its capture time, s."""
+    status: str
+    """``accepted``, ``rejected`` (NIS gate), ``initialised``, ``reinitialised``, ``pending`` (stamped after the
+    latest IMU sample; applied when the IMU gets there), ``duplicate``, ``too_old``, ``future``."""
+    nis: float = math.nan
+    """Its NIS (NaN unless gated)."""
+
+
+class _Meas:
+    """A vision measurement inside the history window."""
+
+    __slots__ = ("R", "counted", "nis", "q", "status", "t")
+
+    def __init__(self, t: float, q: Quat, R: FloatArray) -> None:
+        self.t = t
+        self.q = q
+        self.R = R
+        self.counted = False
+        self.status = "pending"
+        self.nis = math.nan
+
+
+class Epoch:
+    """One epoch of the forward pass (a propagation end: an IMU sample or a measurement time stamp).
+
+    Kept by :class:`ForwardRecord` for offline outputs and the RTS smoother.
+    """
+
+    __slots__ = ("C", "P", "P_pred", "Phi", "b", "bits", "brk", "dx", "gyro", "nis", "q", "sample", "t")
+
+    def __init__(self, t: float) -> None:
+        self.t = t
+        self.sample = False
+        """True at IMU sample times (these are the outputs)."""
+        self.brk = False
+        """True where the state was (re-)initialised: smoothing does not cross it."""
+        self.q: Quat = (math.nan, math.nan, math.nan, math.nan)
+        self.b: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+        self.C: tuple[float, ...] = ()
+        self.P: FloatArray | None = None
+        """Posterior covariance (after any update and reset at this epoch)."""
+        self.P_pred: FloatArray | None = None
+        """Predicted covariance (before updates), when smoothing."""
+        self.Phi: FloatArray | None = None
+        """Error transition from the previous epoch, when smoothing."""
+        self.dx: FloatArray | None = None
+        """Sum of the error corrections injected at this epoch (None if none)."""
+        self.gyro: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+        """Raw gyro sample (sample epochs)."""
+        self.nis = math.nan
+        self.bits = 0
+
+
+class ForwardRecord:
+    """Epochs of a forward pass, in time order (a rewind truncates and re-records)."""
+
+    def __init__(self, *, smoother: bool) -> None:
+        self.smoother = smoother
+        self.epochs: list[Epoch] = []
+
+    def truncate_after(self, t_s: float) -> None:
+        """Drop epochs later than ``t_s`` (the filter rewound to ``t_s``)."""
+        e = self.epochs
+        while e and e[-1].t > t_s:
+            e.pop()
+
+
+def euler_sigma_rad(euler_rad: ArrayLike, P_att: ArrayLike) -> FloatArray:
+    """1σ of roll, pitch, yaw (..., 3) from the body-axis attitude-error covariance ``P_att`` (..., 3, 3).
+
+    ``δe = W(e) δθ`` with ``W`` the Euler-rate matrix (:func:`fusion.conventions.euler_rates_from_body_rates`
+    applied to the unit vectors); NaN at gimbal lock.
+    """
+    e = np.asarray(euler_rad, dtype=np.float64)
+    P = np.asarray(P_att, dtype=np.float64)
+    W = euler_rate_matrix(e)
+    var = np.einsum("...ij,...jk,...ik->...i", W, P, W)
+    return np.asarray(np.sqrt(np.maximum(var, 0.0)), dtype=np.float64)
+
+
+def euler_rate_matrix(e: FloatArray) -> FloatArray:
+    """``W`` (..., 3, 3) with ``ė = W ω``; NaN rows at gimbal lock."""
+    flat = e.reshape(-1, 3)
+    out = np.full((flat.shape[0], 3, 3), np.nan)
+    ok = np.abs(np.cos(flat[:, 1])) >= 1e-6
+    if np.any(ok):
+        ee = flat[ok]
+        for j in range(3):
+            unit = np.zeros_like(ee)
+            unit[:, j] = 1.0
+            out[ok, :, j] = euler_rates_from_body_rates(ee, unit)
+    return out.reshape((*e.shape[:-1], 3, 3))
+
+
+def _body_from_euler_matrix(e: FloatArray) -> FloatArray:
+    """``W⁻¹`` (3, 3) with ``ω = W⁻¹ ė`` at Euler angles ``e`` (3,) (defined everywhere)."""
+    out = np.empty((3, 3))
+    for j in range(3):
+        unit = np.zeros(3)
+        unit[j] = 1.0
+        out[:, j] = body_rates_from_euler_rates(e, unit)
+    return out
+
+
+def _as3(v: ArrayLike, what: str) -> tuple[float, float, float]:
+    """Three finite floats from a (3,) array or sequence (fast path for the per-sample inner loop)."""
+    try:
+        x, y, z = (float(c) for c in v)  # type: ignore[union-attr,arg-type]
+    except (TypeError, ValueError):
+        raise RigInputError(f"{what} must be 3 finite numbers, got {v!r}") from None
+    if not math.isfinite(x + y + z):
+        raise RigInputError(f"{what} must be 3 finite numbers, got {v!r}")
+    return (x, y, z)
+
+
+class AttitudeFilter:
+    """The fusion filter; feed it IMU samples and vision attitudes (any order, late is fine).
+
+    ``add_imu`` returns the fused estimate at each IMU sample (``None`` until initialised); ``add_vision``
+    takes a capture-time-stamped attitude. Counters and state: :meth:`snapshot`.
+    """
+
+    def __init__(self, settings: FilterSettings | None = None) -> None:
+        self.settings = settings if settings is not None else FilterSettings()
+        s = self.settings
+        self._n = s.n_states
+        self._nc = s.n_calibration_states
+        self._eye = np.eye(self._n)
+        q_diag = [s.gyro_noise_density_rad_s_rthz**2] * 3 + [s.gyro_bias_rw_rad_s2_rthz**2] * 3
+        q_diag += [s.calibration_rw_rthz**2] * self._nc
+        self._Q_rate = np.diag(q_diag)
+        self._H_att = np.zeros((3, self._n))
+        self._H_att[:, :3] = np.eye(3)
+        self._gate_vision = s.vision_gate_nis
+        self._gate_gravity = s.gravity_gate_nis
+        self._R_grav = np.eye(3) * s.gravity_sigma_m_s2**2
+        self._R_vision_default = np.eye(3) * s.vision_sigma_rad**2
+        self._arm = s.lever_arm_b_m
+        self._use_arm = any(v != 0.0 for v in self._arm)
+        self._kf = KalmanFilter(dim_x=self._n, dim_z=3)
+        self._recorder: ForwardRecord | None = None
+        self.reset()
+
+    # --- public API -----------------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget everything (state, history, pending measurements, counters)."""
+        s = self.settings
+        self._initialised = False
+        self._t: float | None = None
+        self._t_first: float | None = None
+        self._g: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._a: tuple[float, float, float] = (0.0, 0.0, -GRAVITY_M_S2)
+        self._q: Quat = (1.0, 0.0, 0.0, 0.0)
+        self._b: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._C: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+        self._kf.x = np.zeros((self._n, 1))
+        self._kf.P = self._prior_cov(np.eye(3) * s.vision_sigma_rad**2)
+        self._last_vision_t: float | None = None
+        self._rej_since_t: float | None = None
+        self._rej_count = 0
+        self._nis = math.nan
+        self._last_gravity_t: float | None = None
+        self._yaw_unobserved = False
+        self._bits = 0  # event bits of the current sample interval
+        self._history: deque[tuple[Any, ...]] = deque()
+        self._applied: list[_Meas] = []
+        self._pending: list[_Meas] = []
+        self._keys: set[int] = set()  # time keys of applied + pending measurements (duplicate detection)
+        self._replaying = False
+        self.counters: dict[str, int] = dict.fromkeys(
+            (
+                "imu_samples",
+                "imu_out_of_order",
+                "imu_gaps",
+                "vision_received",
+                "vision_accepted",
+                "vision_rejected",
+                "vision_too_old",
+                "vision_future",
+                "vision_duplicate",
+                "vision_late",
+                "gravity_accepted",
+                "gravity_rejected",
+                "gravity_skipped",
+                "initialisations",
+                "reinitialisations",
+                "rewinds",
+            ),
+            0,
+        )
+        if self._recorder is not None:
+            self._recorder.epochs.clear()
+
+    def record(self, *, smoother: bool = False) -> ForwardRecord:
+        """Start keeping every epoch (for batch outputs; with ``smoother`` also Φ and predicted P)."""
+        self._recorder = ForwardRecord(smoother=smoother)
+        return self._recorder
+
+    @property
+    def initialised(self) -> bool:
+        """True once the attitude has been initialised."""
+        return self._initialised
+
+    def add_imu(self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike) -> FusedEstimate | None:
+        """Propagate to an IMU sample and return the fused estimate there (None until initialised).
+
+        ``gyro_rad_s`` (3,) body rates as measured (rad/s, FRD); ``accel_m_s2`` (3,) specific force (m/s²).
+        A sample not later than the previous one is counted (``imu_out_of_order``) and ignored (None).
+        """
+        if not self.advance_imu(t_s, gyro_rad_s, accel_m_s2) or self._t != float(t_s):
+            return None
+        return self.estimate()
+
+    def advance_imu(self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike) -> bool:
+        """As :meth:`add_imu` without building the output (batch fast path); returns ``initialised``."""
+        t1 = float(t_s)
+        g1 = _as3(gyro_rad_s, "gyro_rad_s")
+        a1 = _as3(accel_m_s2, "accel_m_s2")
+        if not math.isfinite(t1):
+            raise RigInputError(f"IMU sample time must be finite, got {t_s!r}")
+        if self._t is None:
+            self._t = self._t_first = t1
+            self._g, self._a = g1, a1
+            self.counters["imu_samples"] += 1
+            self._drop_too_old_pending()
+            self._push_record()
+            return self._initialised
+        if t1 <= self._t:
+            self.counters["imu_out_of_order"] += 1
+            return self._initialised
+        self.counters["imu_samples"] += 1
+        meas: list[_Meas] = []
+        pend = self._pending
+        while pend and pend[0].t <= t1:
+            m = pend.pop(0)
+            meas.append(m)
+            self._applied.append(m)
+        self._advance(t1, g1, a1, meas)
+        return self._initialised
+
+    def add_vision(self, t_s: float, q_eb: ArrayLike, sigma_rad: ArrayLike | None = None) -> UpdateResult:
+        """Fuse a vision attitude stamped at its capture time ``t_s`` (s).
+
+        ``q_eb`` (4,) body → earth; ``sigma_rad`` (3,) 1σ of roll, pitch, yaw (None: the settings' default).
+        Late (t_s before the latest IMU sample), out-of-order and duplicated measurements are handled; see
+        :class:`UpdateResult` for the outcomes.
+        """
+        t = float(t_s)
+        try:
+            qw, qx, qy, qz = (float(c) for c in q_eb)  # type: ignore[union-attr,arg-type]
+        except (TypeError, ValueError):
+            raise RigInputError(f"vision q_eb must be 4 finite numbers, got {q_eb!r}") from None
+        if not math.isfinite(t + qw + qx + qy + qz):
+            raise RigInputError(f"vision measurement needs a finite time and quaternion, got t={t_s!r}, q={q_eb!r}")
+        if qw * qw + qx * qx + qy * qy + qz * qz < 1e-18:
+            raise RigInputError("vision quaternion has zero norm")
+        q: Quat = quat_normalize((qw, qx, qy, qz))
+        self.counters["vision_received"] += 1
+        if sigma_rad is None:
+            R = self._R_vision_default
+        else:
+            sig = np.asarray(sigma_rad, dtype=np.float64).reshape(-1)
+            if sig.shape != (3,) or not np.all(np.isfinite(sig)) or np.any(sig < 0.0):
+                raise RigInputError(f"vision sigma_rad must be 3 finite numbers >= 0, got {sigma_rad!r}")
+            sig = np.maximum(sig, self.settings.vision_sigma_floor_rad)
+            Winv = _body_from_euler_matrix(euler_from_quaternion(np.array(q)))
+            R = Winv @ np.diag(sig**2) @ Winv.T
+        key = round(t / _DUPLICATE_TOL_S)
+        if key in self._keys:
+            self.counters["vision_duplicate"] += 1
+            return UpdateResult(t, "duplicate")
+        m = _Meas(t, q, R)
+        if self._t is None or t > self._t:
+            if self._t is not None and t > self._t + self.settings.max_future_s:
+                self.counters["vision_future"] += 1
+                return UpdateResult(t, "future")
+            self._insert_sorted(self._pending, m)
+            self._keys.add(key)
+            return UpdateResult(t, "pending")
+        # Late: rewind to the last record strictly before t and re-propagate.
+        hist = self._history
+        k = len(hist) - 1
+        while k >= 0 and hist[k][0] >= t:
+            k -= 1
+        if k < 0:
+            self.counters["vision_too_old"] += 1
+            return UpdateResult(t, "too_old")
+        self.counters["vision_late"] += 1
+        self._insert_sorted(self._applied, m)
+        self._keys.add(key)
+        self._rewind_and_replay(k)
+        return UpdateResult(t, m.status, m.nis)
+
+    def estimate(self) -> FusedEstimate | None:
+        """The fused estimate at the latest IMU sample (None until initialised)."""
+        if not self._initialised or self._t is None:
+            return None
+        q = np.array(self._q)
+        e = euler_from_quaternion(q)
+        w = np.array(self._body_rate(self._g))
+        P = self._kf.P
+        try:
+            rates = euler_rates_from_body_rates(e, w)
+        except GimbalLockError:
+            rates = np.full(3, np.nan)
+        return FusedEstimate(
+            t_s=self._t,
+            q_eb=q,
+            euler_rad=e,
+            euler_rate_rad_s=rates,
+            body_rate_rad_s=w,
+            sigma_rad=euler_sigma_rad(e, P[:3, :3]),
+            gyro_bias_rad_s=np.array(self._b),
+            nis=self._nis,
+            flags=FusionFlags.from_bits(self._output_bits()),
+            gyro_correction=self._c_matrix(),
+        )
+
+    def snapshot(self) -> dict[str, Any]:
+        """State, settings and counters as plain data (for a queryable / health message)."""
+        est = self.estimate()
+        P = self._kf.P
+        return {
+            "t_s": self._t,
+            "initialised": self._initialised,
+            "q_eb": list(self._q),
+            "euler_deg": None if est is None else np.rad2deg(est.euler_rad).tolist(),
+            "sigma_deg": None if est is None else np.rad2deg(est.sigma_rad).tolist(),
+            "gyro_bias_rad_s": list(self._b),
+            "gyro_bias_sigma_rad_s": np.sqrt(np.diag(P)[3:6]).tolist(),
+            "gyro_correction": self._c_matrix().tolist(),
+            "nis": None if math.isnan(self._nis) else self._nis,
+            "flags": None if est is None else {f.name: getattr(est.flags, f.name) for f in fields(est.flags)},
+            "pending_vision": len(self._pending),
+            "history_samples": len(self._history),
+            "counters": dict(self.counters),
+            "settings": self.settings.to_dict(),
+        }
+
+    # --- internals: state records ---------------------------------------------------------------------------
+
+    def _state_tuple(self) -> tuple[Any, ...]:
+        return (
+            self._initialised,
+            self._q,
+            self._b,
+            self._C,
+            self._kf.P,
+            self._last_vision_t,
+            self._rej_since_t,
+            self._rej_count,
+            self._nis,
+            self._last_gravity_t,
+            self._yaw_unobserved,
+        )
+
+    def _push_record(self) -> None:
+        assert self._t is not None
+        hist = self._history
+        hist.append((self._t, self._g, self._a, self._state_tuple()))
+        limit = self._t - self.settings.history_s
+        while len(hist) > 2 and hist[0][0] < limit:
+            hist.popleft()
+        applied = self._applied
+        if applied and applied[0].t <= hist[0][0]:
+            oldest = hist[0][0]
+            i = 0
+            while i < len(applied) and applied[i].t <= oldest:
+                self._keys.discard(round(applied[i].t / _DUPLICATE_TOL_S))
+                i += 1
+            del applied[:i]
+
+    def _restore(self, rec: tuple[Any, ...]) -> None:
+        self._t, self._g, self._a, st = rec
+        (
+            self._initialised,
+            self._q,
+            self._b,
+            self._C,
+            P,
+            self._last_vision_t,
+            self._rej_since_t,
+            self._rej_count,
+            self._nis,
+            self._last_gravity_t,
+            self._yaw_unobserved,
+        ) = st
+        self._kf.P = P
+        self._kf.x = np.zeros((self._n, 1))
+
+    def _rewind_and_replay(self, k: int) -> None:
+        """Restore record ``k`` and re-propagate the later stored IMU samples with every measurement."""
+        self.counters["rewinds"] += 1
+        hist = self._history
+        later = [hist.pop() for _ in range(len(hist) - 1 - k)]
+        later.reverse()
+        self._restore(hist[k])
+        if self._recorder is not None:
+            self._recorder.truncate_after(hist[k][0])
+        self._replaying = True
+        try:
+            applied = self._applied
+            i = 0
+            while i < len(applied) and applied[i].t <= hist[k][0]:
+                i += 1
+            for t1, g1, a1, _ in later:
+                meas: list[_Meas] = []
+                while i < len(applied) and applied[i].t <= t1:
+                    meas.append(applied[i])
+                    i += 1
+                self._advance(t1, g1, a1, meas)
+        finally:
+            self._replaying = False
+
+    @staticmethod
+    def _insert_sorted(lst: list[_Meas], m: _Meas) -> None:
+        i = len(lst)
+        while i > 0 and lst[i - 1].t > m.t:
+            i -= 1
+        lst.insert(i, m)
+
+    def _drop_too_old_pending(self) -> None:
+        assert self._t is not None
+        keep = []
+        for m in self._pending:
+            if m.t < self._t:
+                self.counters["vision_too_old"] += 1
+                self._keys.discard(round(m.t / _DUPLICATE_TOL_S))
+            else:
+                keep.append(m)
+        self._pending = keep
+
+    # --- internals: one IMU interval -------------------------------------------------------------------------
+
+    def _advance(
+        self, t1: float, g1: tuple[float, float, float], a1: tuple[float, float, float], meas: list[_Meas]
+    ) -> None:
+        """Integrate the interval (t0, t1] with the measurements stamped inside it, then record sample t1."""
+        assert self._t is not None
+        t0, g0 = self._t, self._g
+        span = t1 - t0
+        self._bits = 0
+        if span > self.settings.max_imu_gap_s:
+            self._bits |= _GAP
+            if not self._replaying:
+                self.counters["imu_gaps"] += 1
+        # Exact mode (smoother recording): nominal *and* covariance propagated to each measurement stamp.
+        # Fast mode: the nominal state (which the residual is formed from) goes to the stamp exactly; the
+        # covariance is propagated once per IMU interval, so a measurement inside the interval uses P of
+        # the interval start (its growth over < 1 sample is negligible against R; the error frame rotates
+        # by |ω|·Δt < 0.2° there — second order). Halves the matrix work at 100 Hz vision.
+        exact = self._recorder is not None and self._recorder.smoother
+        tc, gc = t0, g0
+        tcov, gcov = t0, g0
+        for m in meas:
+            f = (m.t - t0) / span
+            gm = (g0[0] + f * (g1[0] - g0[0]), g0[1] + f * (g1[1] - g0[1]), g0[2] + f * (g1[2] - g0[2]))
+            if self._initialised and m.t > tc:
+                if exact:
+                    self._propagate_cov(tc, gc, m.t, gm)
+                self._propagate_nominal(tc, gc, m.t, gm)
+            was_init = self._initialised
+            tc, gc = m.t, gm
+            self._vision(m)
+            if exact or not was_init:
+                tcov, gcov = tc, gc
+        grav_due = False
+        if self._initialised:
+            if t1 > tc:
+                self._propagate_nominal(tc, gc, t1, g1)
+            if t1 > tcov:
+                self._propagate_cov(tcov, gcov, t1, g1)
+            ivl = self.settings.gravity_interval_s
+            grav_due = self.settings.gravity_enabled and math.floor(t1 / ivl) != math.floor(t0 / ivl)
+            if grav_due and not self.settings.gravity_with_vision and self._last_vision_t is not None:
+                grav_due = t1 - self._last_vision_t > self.settings.vision_timeout_s
+        self._t, self._g, self._a = t1, g1, a1
+        if self._initialised:
+            if grav_due:
+                self._gravity(t0, g0, t1, g1, a1)
+        else:
+            self._maybe_accel_init(t1)
+        self._push_record()
+        rec = self._recorder
+        if rec is not None:
+            ep = rec.epochs[-1] if rec.epochs and rec.epochs[-1].t == t1 else None
+            if ep is None:
+                ep = Epoch(t1)
+                rec.epochs.append(ep)
+            self._fill_epoch(ep)
+            ep.sample = True
+            ep.gyro = g1
+            ep.nis = self._nis
+            ep.bits = self._output_bits()
+
+    def _output_bits(self) -> int:
+        bits = self._bits
+        if not self._initialised or self._t is None:
+            return bits & ~_INIT
+        t = self._t
+        bits |= _INIT
+        s = self.settings
+        if self._last_vision_t is not None and t - self._last_vision_t <= s.vision_timeout_s:
+            bits |= _VIS_OK
+        else:
+            bits |= _COAST
+        if self._last_gravity_t is not None and t - self._last_gravity_t <= 2.0 * s.gravity_interval_s:
+            bits |= _GRAV
+        if self._rej_count > 0:
+            bits |= _VIS_REJ
+        if self._yaw_unobserved:
+            bits |= _YAW_UNOBS
+        return bits
+
+    def _body_rate(self, g: tuple[float, float, float]) -> tuple[float, float, float]:
+        b, C = self._b, self._C
+        ux, uy, uz = g[0] - b[0], g[1] - b[1], g[2] - b[2]
+        return (
+            C[0] * ux + C[1] * uy + C[2] * uz,
+            C[3] * ux + C[4] * uy + C[5] * uz,
+            C[6] * ux + C[7] * uy + C[8] * uz,
+        )
+
+    def _c_matrix(self) -> FloatArray:
+        return np.array(self._C, dtype=np.float64).reshape(3, 3)
+
+    def _propagate_nominal(
+        self, ta: float, ga: tuple[float, float, float], tb: float, gb: tuple[float, float, float]
+    ) -> None:
+        """Nominal attitude from ``ta`` to ``tb`` with the trapezoidal corrected rate: q ← q ⊗ exp(ω dt)."""
+        dt = tb - ta
+        b, C = self._b, self._C
+        ux = 0.5 * (ga[0] + gb[0]) - b[0]
+        uy = 0.5 * (ga[1] + gb[1]) - b[1]
+        uz = 0.5 * (ga[2] + gb[2]) - b[2]
+        wx = C[0] * ux + C[1] * uy + C[2] * uz
+        wy = C[3] * ux + C[4] * uy + C[5] * uz
+        wz = C[6] * ux + C[7] * uy + C[8] * uz
+        self._q = quat_normalize(quat_mul(self._q, quat_exp(wx * dt, wy * dt, wz * dt)))
+
+    def _propagate_cov(
+        self, ta: float, ga: tuple[float, float, float], tb: float, gb: tuple[float, float, float]
+    ) -> None:
+        """Covariance from ``ta`` to ``tb``: P ← Φ P Φᵀ + Q dt with the closed-form error transition."""
+        dt = tb - ta
+        b, C = self._b, self._C
+        ux = 0.5 * (ga[0] + gb[0]) - b[0]
+        uy = 0.5 * (ga[1] + gb[1]) - b[1]
+        uz = 0.5 * (ga[2] + gb[2]) - b[2]
+        wx = C[0] * ux + C[1] * uy + C[2] * uz
+        wy = C[3] * ux + C[4] * uy + C[5] * uz
+        wz = C[6] * ux + C[7] * uy + C[8] * uz
+        # δθ⁺ = R(ω dt)ᵀ δθ − C dt δb + U(u) dt δc   (Φ's top rows; the other states are random walks).
+        r = rot_matrix_rows(quat_exp(wx * dt, wy * dt, wz * dt))
+        cdt = [-c * dt for c in C]
+        nc = self._nc
+        if nc == 9:
+            vx, vy, vz = ux * dt, uy * dt, uz * dt
+            top = [
+                [r[0], r[3], r[6], cdt[0], cdt[1], cdt[2], vx, vy, vz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                [r[1], r[4], r[7], cdt[3], cdt[4], cdt[5], 0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0],
+                [r[2], r[5], r[8], cdt[6], cdt[7], cdt[8], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, vx, vy, vz],
+            ]
+        elif nc == 3:
+            # Diagonal δC: ω error = diag(u) δs (the off-diagonal C terms held at their estimate).
+            top = [
+                [r[0], r[3], r[6], cdt[0], cdt[1], cdt[2], ux * dt, 0.0, 0.0],
+                [r[1], r[4], r[7], cdt[3], cdt[4], cdt[5], 0.0, uy * dt, 0.0],
+                [r[2], r[5], r[8], cdt[6], cdt[7], cdt[8], 0.0, 0.0, uz * dt],
+            ]
+        else:
+            top = [
+                [r[0], r[3], r[6], cdt[0], cdt[1], cdt[2]],
+                [r[1], r[4], r[7], cdt[3], cdt[4], cdt[5]],
+                [r[2], r[5], r[8], cdt[6], cdt[7], cdt[8]],
+            ]
+        Phi = self._eye.copy()
+        Phi[:3] = top
+        P = Phi @ self._kf.P @ Phi.T + self._Q_rate * dt
+        self._kf.P = P
+        rec = self._recorder
+        if rec is not None and rec.smoother:
+            ep = Epoch(tb)
+            ep.Phi = Phi
+            ep.P_pred = P
+            rec.epochs.append(ep)
+            self._fill_epoch(ep)
+
+    def _fill_epoch(self, ep: Epoch) -> None:
+        ep.q, ep.b, ep.C, ep.P = self._q, self._b, self._C, self._kf.P
+
+    # --- internals: updates ----------------------------------------------------------------------------------
+
+    def _kalman_update(self, z: FloatArray, R: FloatArray, H: FloatArray, gate: float) -> tuple[bool, float]:
+        """filterpy's Joseph-form update of the (zero) error state; NIS from its Mahalanobis distance.
+
+        Rejected (NIS > gate) → the prior covariance is kept. Accepted → the error is injected into the
+        nominal state and reset (explicitly: filterpy has no hook for the multiplicative reset).
+        """
+        kf = self._kf
+        P_prior = kf.P
+        kf.x = np.zeros((self._n, 1))
+        kf.update(z.reshape(3, 1), R=R, H=H)
+        nis = float(kf.mahalanobis) ** 2
+        if not nis <= gate:  # also rejects NaN
+            kf.P = P_prior
+            kf.x = np.zeros((self._n, 1))
+            return False, nis
+        dx = kf.x[:, 0].copy()
+        self._inject(dx)
+        return True, nis
+
+    def _inject(self, dx: FloatArray) -> None:
+        """Multiplicative injection ``q ← q ⊗ exp(δθ)``, additive for bias and C; then the reset."""
+        dth = (float(dx[0]), float(dx[1]), float(dx[2]))
+        self._q = quat_normalize(quat_mul(self._q, quat_exp(*dth)))
+        self._b = (self._b[0] + float(dx[3]), self._b[1] + float(dx[4]), self._b[2] + float(dx[5]))
+        nc = self._nc
+        if nc == 9:
+            self._C = tuple(c + float(d) for c, d in zip(self._C, dx[6:15], strict=True))
+        elif nc == 3:
+            Cl = list(self._C)
+            Cl[0] += float(dx[6])
+            Cl[4] += float(dx[7])
+            Cl[8] += float(dx[8])
+            self._C = tuple(Cl)
+        # Reset: the error is now expressed about the corrected attitude; G = I − [δθ/2]× on the attitude
+        # block (first order), P ← G P Gᵀ, symmetrised against round-off.
+        # Only the attitude rows/columns change; kf.P is the fresh array filterpy's update just made (the
+        # history holds earlier ones), so it is modified in place.
+        hx, hy, hz = 0.5 * dth[0], 0.5 * dth[1], 0.5 * dth[2]
+        G3 = np.array([[1.0, hz, -hy], [-hz, 1.0, hx], [hy, -hx, 1.0]])
+        P = self._kf.P
+        P[:3, :] = G3 @ P[:3, :]
+        P[:, :3] = P[:, :3] @ G3.T
+        P = 0.5 * (P + P.T)
+        self._kf.P = P
+        self._kf.x = np.zeros((self._n, 1))
+        rec = self._recorder
+        if rec is not None and rec.smoother and rec.epochs:
+            ep = rec.epochs[-1]
+            ep.dx = dx if ep.dx is None else ep.dx + dx
+            self._fill_epoch(ep)
+
+    def _vision(self, m: _Meas) -> None:
+        """Apply vision measurement ``m`` at the current nominal time (== m.t)."""
+        s = self.settings
+        first = not m.counted
+        m.counted = True
+        if not self._initialised:
+            self._init_attitude(m.t, m.q, m.R, keep_calibration=False)
+            m.status = "initialised"
+            self._last_vision_t = m.t
+            if first:
+                self.counters["initialisations"] += 1
+            return
+        if self._yaw_unobserved:
+            # Initialised from accelerometer tilt with an assumed yaw: take the first vision attitude whole.
+            self._init_attitude(m.t, m.q, m.R, keep_calibration=True)
+            self._yaw_unobserved = False
+            m.status = "reinitialised"
+            self._last_vision_t = m.t
+            self._bits |= _REINIT
+            if first:
+                self.counters["reinitialisations"] += 1
+            return
+        qe = quat_mul((self._q[0], -self._q[1], -self._q[2], -self._q[3]), m.q)
+        z = np.array(quat_log(qe))
+        ok, nis = self._kalman_update(z, m.R, self._H_att, self._gate_vision)
+        m.nis = nis
+        self._nis = nis
+        if ok:
+            m.status = "accepted"
+            self._last_vision_t = m.t
+            self._rej_since_t = None
+            self._rej_count = 0
+            if first:
+                self.counters["vision_accepted"] += 1
+            return
+        m.status = "rejected"
+        self._bits |= _VIS_REJ
+        if first:
+            self.counters["vision_rejected"] += 1
+        if self._rej_since_t is None:
+            self._rej_since_t = m.t
+        self._rej_count += 1
+        if self._rej_count >= s.reinit_min_rejections and m.t - self._rej_since_t >= s.reinit_after_s:
+            # Vision has disagreed for too long: trust it again (the IMU-propagated attitude has diverged).
+            self._init_attitude(m.t, m.q, m.R, keep_calibration=True)
+            m.status = "reinitialised"
+            self._last_vision_t = m.t
+            self._rej_since_t = None
+            self._rej_count = 0
+            self._bits |= _REINIT
+            if first:
+                self.counters["reinitialisations"] += 1
+
+    def _gravity(
+        self,
+        t0: float,
+        g0: tuple[float, float, float],
+        t1: float,
+        g1: tuple[float, float, float],
+        a1: tuple[float, float, float],
+    ) -> None:
+        """Gravity (roll/pitch) update from the accelerometer sample at t1, lever-arm compensated."""
+        s = self.settings
+        w1 = self._body_rate(g1)
+        fx, fy, fz = a1
+        if self._use_arm:
+            w0 = self._body_rate(g0)
+            inv = 1.0 / (t1 - t0)
+            al = ((w1[0] - w0[0]) * inv, (w1[1] - w0[1]) * inv, (w1[2] - w0[2]) * inv)
+            r = self._arm
+            # f_imu = f_centre + ω̇ × r + ω × (ω × r): remove the rotational terms.
+            wr = (w1[1] * r[2] - w1[2] * r[1], w1[2] * r[0] - w1[0] * r[2], w1[0] * r[1] - w1[1] * r[0])
+            cx = al[1] * r[2] - al[2] * r[1] + w1[1] * wr[2] - w1[2] * wr[1]
+            cy = al[2] * r[0] - al[0] * r[2] + w1[2] * wr[0] - w1[0] * wr[2]
+            cz = al[0] * r[1] - al[1] * r[0] + w1[0] * wr[1] - w1[1] * wr[0]
+            fx, fy, fz = fx - cx, fy - cy, fz - cz
+        fnorm = math.sqrt(fx * fx + fy * fy + fz * fz)
+        wnorm = math.sqrt(w1[0] ** 2 + w1[1] ** 2 + w1[2] ** 2)
+        if abs(fnorm - GRAVITY_M_S2) > s.gravity_gate_m_s2 or wnorm > s.gravity_max_rate_rad_s:
+            if not self._replaying:
+                self.counters["gravity_skipped"] += 1
+            return
+        r9 = rot_matrix_rows(self._q)
+        # f̂ = R(q)ᵀ (−g_e): minus g times the third row of R.
+        px, py, pz = -GRAVITY_M_S2 * r9[6], -GRAVITY_M_S2 * r9[7], -GRAVITY_M_S2 * r9[8]
+        z = np.array([fx - px, fy - py, fz - pz])
+        H = np.zeros((3, self._n))
+        H[:, :3] = [[0.0, -pz, py], [pz, 0.0, -px], [-py, px, 0.0]]
+        ok, _nis = self._kalman_update(z, self._R_grav, H, self._gate_gravity)
+        if ok:
+            self._last_gravity_t = t1
+        if not self._replaying:
+            self.counters["gravity_accepted" if ok else "gravity_rejected"] += 1
+
+    # --- internals: initialisation ---------------------------------------------------------------------------
+
+    def _prior_cov(self, P_att: FloatArray) -> FloatArray:
+        s = self.settings
+        d = [0.0] * 3 + [s.gyro_bias_sigma_rad_s**2] * 3
+        if self._nc == 9:
+            for i in range(3):
+                for j in range(3):
+                    d.append(s.scale_sigma**2 if i == j else s.misalignment_sigma_rad**2)
+        elif self._nc == 3:
+            d += [s.scale_sigma**2] * 3
+        P = np.diag(d)
+        P[:3, :3] = P_att
+        return P
+
+    def _init_attitude(self, t: float, q: Quat, P_att: FloatArray, *, keep_calibration: bool) -> None:
+        self._q = q
+        if keep_calibration:
+            P = self._kf.P.copy()
+            P[:3, :] = 0.0
+            P[:, :3] = 0.0
+            P[:3, :3] = P_att
+        else:
+            self._b = (0.0, 0.0, 0.0)
+            self._C = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+            P = self._prior_cov(P_att)
+        self._kf.P = P
+        self._kf.x = np.zeros((self._n, 1))
+        self._initialised = True
+        self._yaw_unobserved = False
+        rec = self._recorder
+        if rec is not None:
+            if rec.epochs and rec.epochs[-1].t == t:
+                ep = rec.epochs[-1]
+            else:
+                ep = Epoch(t)
+                rec.epochs.append(ep)
+            ep.brk = True
+            ep.Phi = ep.P_pred = ep.dx = None
+            self._fill_epoch(ep)
+
+    def _maybe_accel_init(self, t1: float) -> None:
+        """Initialise roll and pitch from the mean specific force when static enough (yaw assumed)."""
+        s = self.settings
+        assert self._t_first is not None
+        if t1 - self._t_first < s.accel_init_wait_s:
+            return
+        lo = t1 - s.accel_init_window_s
+        acc = [self._a]
+        gyr = [self._g]
+        for rec in reversed(self._history):
+            if rec[0] < lo:
+                break
+            acc.append(rec[2])
+            gyr.append(rec[1])
+        f = np.mean(np.array(acc), axis=0)
+        w = np.mean(np.array(gyr), axis=0)
+        if abs(float(np.linalg.norm(f)) - GRAVITY_M_S2) > s.gravity_gate_m_s2:
+            return
+        if float(np.linalg.norm(w)) > s.gravity_max_rate_rad_s:
+            return
+        roll = math.atan2(-float(f[1]), -float(f[2]))
+        pitch = math.atan2(float(f[0]), math.hypot(float(f[1]), float(f[2])))
+        e = np.array([roll, pitch, s.initial_yaw_rad])
+        qa = quaternion_from_euler(e)
+        Winv = _body_from_euler_matrix(e)
+        sig = np.array([s.initial_tilt_sigma_rad, s.initial_tilt_sigma_rad, s.initial_yaw_sigma_rad])
+        P_att = Winv @ np.diag(sig**2) @ Winv.T
+        self._init_attitude(t1, (float(qa[0]), float(qa[1]), float(qa[2]), float(qa[3])), P_att, keep_calibration=False)
+        self._yaw_unobserved = True
+        if not self._replaying:
+            self.counters["initialisations"] += 1

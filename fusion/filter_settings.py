@@ -1,0 +1,246 @@
+"""Settings of the attitude filter: one frozen, validated object; defaults in one place.
+
+Defaults describe a low-cost MEMS IMU (MPU-6050 class: gyro noise 0.005 °/s/√Hz, turn-on bias up to
+~0.5 °/s, scale and misalignment errors ~0.3 %) and a vision system with ~0.05° per-axis noise. Services tie
+them to an IMU preset with :meth:`FilterSettings.from_imu_noise`; ``rig fuse --config FILE`` reads a TOML
+table of these fields with :meth:`FilterSettings.from_mapping`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from scipy.stats import chi2
+
+from fusion.errors import RigInputError
+
+__all__ = ["CALIBRATION_MODES", "FilterSettings"]
+
+CALIBRATION_MODES = ("full", "scale", "none")
+"""Gyro calibration states: ``full`` = 3×3 correction matrix (3 scale + 6 misalignment, 15-state filter),
+``scale`` = diagonal only (9 states), ``none`` = attitude and bias only (6 states)."""
+
+_DEG = math.pi / 180.0
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """Noise model, priors, gates and delays of :class:`fusion.ekf.AttitudeFilter`.
+
+    Units are in the names: ``_rad_s_rthz`` is rad/s/√Hz (angle random walk density), ``_rad_s2_rthz`` is
+    rad/s²/√Hz = rad/s/√s (bias random walk), ``_m_s2`` m/s², ``_s`` seconds.
+    """
+
+    # --- gyro noise model -------------------------------------------------------------------------------------
+    gyro_noise_density_rad_s_rthz: float = 0.005 * _DEG
+    """Gyro white noise (angle random walk) density."""
+    gyro_bias_rw_rad_s2_rthz: float = 2.0e-5
+    """Gyro bias random walk density."""
+    gyro_bias_sigma_rad_s: float = 0.6 * _DEG
+    """Prior 1σ of the unknown turn-on gyro bias (per axis)."""
+    calibration: str = "full"
+    """Gyro calibration states, one of :data:`CALIBRATION_MODES`."""
+    scale_sigma: float = 0.005
+    """Prior 1σ of each gyro scale-factor error (fraction; 0.005 = 0.5 %)."""
+    misalignment_sigma_rad: float = 0.005
+    """Prior 1σ of each gyro cross-axis (misalignment) term (rad)."""
+    calibration_rw_rthz: float = 1.0e-6
+    """Random walk density of the calibration terms (1/√s); keeps them adaptable."""
+    # --- accelerometer / gravity update -----------------------------------------------------------------------
+    gravity_enabled: bool = True
+    """Use the accelerometer's gravity direction to correct roll and pitch."""
+    gravity_with_vision: bool = False
+    """Also apply gravity updates while vision is OK (off: with 0.05° vision at 50–100 Hz a gravity sample
+    (σ ≈ 1° in tilt) carries < 0.1 % of the weight and the accelerometer bias it brings is not modelled)."""
+    gravity_sigma_m_s2: float = 0.15
+    """1σ of one accelerometer sample as a gravity measurement (noise + uncompensated bias + dynamics)."""
+    gravity_interval_s: float = 0.05
+    """Interval between gravity updates."""
+    gravity_gate_m_s2: float = 0.4
+    """Use a sample only when | |f| − g | (after lever-arm compensation) is below this."""
+    gravity_max_rate_rad_s: float = 3.0
+    """... and the body rate magnitude is below this."""
+    lever_arm_b_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """IMU position relative to the centre of rotation, body FRD, m (for ω̇ × r + ω × (ω × r))."""
+    # --- vision update ----------------------------------------------------------------------------------------
+    vision_sigma_rad: float = 0.05 * _DEG
+    """1σ per axis of a vision attitude when the measurement carries no sigma."""
+    vision_sigma_floor_rad: float = 1.0e-5
+    """Lower bound on any vision sigma (guards against a zero sigma column)."""
+    # --- gates, recovery --------------------------------------------------------------------------------------
+    vision_gate_probability: float = 0.9995
+    """Chi-square (3 dof) probability of the vision NIS gate."""
+    gravity_gate_probability: float = 0.999
+    """Chi-square (3 dof) probability of the gravity NIS gate."""
+    vision_timeout_s: float = 0.25
+    """No accepted vision for this long → output flagged ``coasting`` (IMU only)."""
+    reinit_after_s: float = 1.0
+    """Vision rejected continuously for this long ...."""
+    reinit_min_rejections: int = 10
+    """... and at least this many times → re-initialise the attitude from vision."""
+    # --- timing -----------------------------------------------------------------------------------------------
+    history_s: float = 0.5
+    """Length of the state/IMU history for late (delayed) measurements."""
+    max_future_s: float = 1.0
+    """A measurement stamped more than this ahead of the latest IMU sample is rejected."""
+    max_imu_gap_s: float = 0.05
+    """An IMU interval longer than this is flagged ``imu_gap`` (still integrated)."""
+    # --- initialisation ---------------------------------------------------------------------------------------
+    accel_init_wait_s: float = 0.5
+    """Without vision for this long after the first IMU sample, initialise from accelerometer tilt."""
+    accel_init_window_s: float = 0.1
+    """Accelerometer samples averaged for the tilt initialisation."""
+    initial_tilt_sigma_rad: float = 2.0 * _DEG
+    """1σ of roll and pitch after an accelerometer initialisation."""
+    initial_yaw_rad: float = 0.0
+    """Yaw assumed by an accelerometer initialisation (yaw is not observable from gravity)."""
+    initial_yaw_sigma_rad: float = 0.5
+    """1σ of that assumed yaw."""
+
+    def __post_init__(self) -> None:
+        positive = (
+            "gyro_noise_density_rad_s_rthz",
+            "gyro_bias_sigma_rad_s",
+            "scale_sigma",
+            "misalignment_sigma_rad",
+            "gravity_sigma_m_s2",
+            "gravity_interval_s",
+            "gravity_gate_m_s2",
+            "gravity_max_rate_rad_s",
+            "vision_sigma_rad",
+            "vision_sigma_floor_rad",
+            "vision_timeout_s",
+            "reinit_after_s",
+            "history_s",
+            "max_future_s",
+            "max_imu_gap_s",
+            "initial_tilt_sigma_rad",
+            "initial_yaw_sigma_rad",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0.0:
+                raise RigInputError(f"FilterSettings.{name} must be a positive finite number, got {v!r}")
+        non_negative = ("gyro_bias_rw_rad_s2_rthz", "calibration_rw_rthz", "accel_init_wait_s", "accel_init_window_s")
+        for name in non_negative:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0.0:
+                raise RigInputError(f"FilterSettings.{name} must be a finite number >= 0, got {v!r}")
+        if not isinstance(self.initial_yaw_rad, int | float) or not math.isfinite(self.initial_yaw_rad):
+            raise RigInputError(f"FilterSettings.initial_yaw_rad must be finite, got {self.initial_yaw_rad!r}")
+        if self.calibration not in CALIBRATION_MODES:
+            raise RigInputError(
+                f"FilterSettings.calibration must be one of {', '.join(CALIBRATION_MODES)}, got {self.calibration!r}"
+            )
+        for name in ("vision_gate_probability", "gravity_gate_probability"):
+            p = getattr(self, name)
+            if isinstance(p, bool) or not isinstance(p, int | float) or not 0.0 < p < 1.0:
+                raise RigInputError(f"FilterSettings.{name} must be in (0, 1), got {p!r}")
+        if isinstance(self.reinit_min_rejections, bool) or not isinstance(self.reinit_min_rejections, int) or (
+            self.reinit_min_rejections < 1
+        ):
+            raise RigInputError(
+                f"FilterSettings.reinit_min_rejections must be an integer >= 1, got {self.reinit_min_rejections!r}"
+            )
+        for name in ("gravity_enabled", "gravity_with_vision"):
+            if not isinstance(getattr(self, name), bool):
+                raise RigInputError(f"FilterSettings.{name} must be true or false, got {getattr(self, name)!r}")
+        arm = self.lever_arm_b_m
+        if (
+            not isinstance(arm, tuple | list)
+            or len(arm) != 3
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in arm)
+        ):
+            raise RigInputError(f"FilterSettings.lever_arm_b_m must be 3 finite numbers (m), got {arm!r}")
+        object.__setattr__(self, "lever_arm_b_m", tuple(float(v) for v in arm))
+
+    # --- derived ----------------------------------------------------------------------------------------------
+    @property
+    def vision_gate_nis(self) -> float:
+        """NIS threshold of the vision gate (chi-square, 3 dof)."""
+        return float(chi2.ppf(self.vision_gate_probability, 3))
+
+    @property
+    def gravity_gate_nis(self) -> float:
+        """NIS threshold of the gravity gate (chi-square, 3 dof)."""
+        return float(chi2.ppf(self.gravity_gate_probability, 3))
+
+    @property
+    def n_calibration_states(self) -> int:
+        """Number of gyro calibration error states (9, 3 or 0)."""
+        return {"full": 9, "scale": 3, "none": 0}[self.calibration]
+
+    @property
+    def n_states(self) -> int:
+        """Error-state dimension: δθ (3) + gyro bias (3) + calibration terms."""
+        return 6 + self.n_calibration_states
+
+    def replace(self, **changes: Any) -> FilterSettings:
+        """A validated copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (TOML-able) of every field."""
+        d = dataclasses.asdict(self)
+        d["lever_arm_b_m"] = list(self.lever_arm_b_m)
+        return d
+
+    @classmethod
+    def from_mapping(cls, d: Mapping[str, Any], *, source: str = "settings") -> FilterSettings:
+        """Settings from a mapping of field names (e.g. a TOML table); unknown keys are rejected.
+
+        ``source`` names the file in error messages.
+        """
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise RigInputError(
+                f"{source}: unknown filter setting(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}"
+            )
+        values = dict(d)
+        if "lever_arm_b_m" in values and isinstance(values["lever_arm_b_m"], list):
+            values["lever_arm_b_m"] = tuple(values["lever_arm_b_m"])
+        try:
+            return cls(**values)
+        except RigInputError as exc:
+            raise RigInputError(f"{source}: {exc}") from exc
+        except TypeError as exc:  # e.g. a string where a number was expected, caught by comparisons
+            raise RigInputError(f"{source}: {exc}") from exc
+
+    @classmethod
+    def from_imu_noise(
+        cls,
+        *,
+        gyro_noise_density_rad_s_rthz: float,
+        gyro_bias_rw_rad_s2_rthz: float,
+        turn_on_bias_rad_s: float,
+        accel_noise_density_m_s2_rthz: float,
+        accel_bias_m_s2: float = 0.05,
+        rate_hz: float = 200.0,
+        scale_error: float = 0.003,
+        misalignment_rad: float = 0.003,
+        base: FilterSettings | None = None,
+    ) -> FilterSettings:
+        """Settings tied to an IMU's datasheet / preset figures.
+
+        ``turn_on_bias_rad_s``, ``scale_error`` (fraction) and ``misalignment_rad`` are 1σ-like magnitudes of
+        the unknown errors; the priors are set somewhat wider (×1.5) so that the filter is not overconfident.
+        The gravity-measurement sigma combines the per-sample accelerometer noise at ``rate_hz`` with the
+        uncompensated accelerometer bias. Other fields come from ``base`` (default: the defaults).
+        """
+        b = base or cls()
+        per_sample = accel_noise_density_m_s2_rthz * math.sqrt(max(rate_hz, 1e-9) / 2.0)
+        gravity_sigma = math.sqrt(per_sample**2 + accel_bias_m_s2**2 + 0.05**2)
+        return dataclasses.replace(
+            b,
+            gyro_noise_density_rad_s_rthz=float(gyro_noise_density_rad_s_rthz),
+            gyro_bias_rw_rad_s2_rthz=float(gyro_bias_rw_rad_s2_rthz),
+            gyro_bias_sigma_rad_s=max(1.5 * float(turn_on_bias_rad_s), 1e-6),
+            scale_sigma=max(1.5 * float(scale_error), 1e-6),
+            misalignment_sigma_rad=max(1.5 * float(misalignment_rad), 1e-6),
+            gravity_sigma_m_s2=gravity_sigma,
+        )

@@ -1,0 +1,138 @@
+"""Offline fusion of an IMU table and (optionally) a vision attitude table: ``rig fuse``.
+
+Vision measurements are fed to the filter in capture-time order just before the IMU sample that passes
+them, so the run needs no rewinds (the filter would handle late ones the same way). Output: one row per
+IMU sample from initialisation on (earlier samples have no valid attitude and are left out), with the
+SPEC §4 attitude columns plus ``extra`` columns ``gyro_bias_x_rad_s``, ``gyro_bias_y_rad_s``,
+``gyro_bias_z_rad_s``, ``nis`` (latest vision NIS; NaN before any) and ``flags`` (bit mask,
+:data:`fusion.ekf.FLAG_BITS`). With ``smooth=True`` a fixed-interval RTS smoother replaces the attitude,
+rates, bias and sigma by their smoothed values (``nis``/``flags`` stay those of the forward pass).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.conventions import euler_from_quaternion, quaternion_from_euler
+from fusion.ekf import AttitudeFilter, Epoch, FilterSettings, ForwardRecord, euler_rate_matrix, euler_sigma_rad
+from fusion.errors import RigInputError
+from fusion.formats import AttitudeTable, ImuTable
+from fusion.smoother import rts_smooth
+
+__all__ = ["EXTRA_COLUMNS", "ProgressFn", "fuse_offline", "run_forward"]
+
+FloatArray = NDArray[np.float64]
+ProgressFn = Callable[[int, int], None]
+"""Called as ``progress(done, total)`` with sample counts."""
+
+EXTRA_COLUMNS = ("gyro_bias_x_rad_s", "gyro_bias_y_rad_s", "gyro_bias_z_rad_s", "nis", "flags")
+_PROGRESS_EVERY = 2000
+
+
+def _vision_arrays(vision: AttitudeTable) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+    q = vision.q_eb if vision.q_eb is not None else quaternion_from_euler(vision.euler_rad)
+    keep = np.ones(len(vision), dtype=bool)
+    ok = vision.extra.get("ok")
+    if ok is not None:
+        keep &= ok != 0.0
+    sigma = vision.sigma_rad
+    return vision.t_s[keep], q[keep], None if sigma is None else sigma[keep]
+
+
+def run_forward(
+    imu: ImuTable,
+    vision: AttitudeTable | None,
+    settings: FilterSettings | None = None,
+    *,
+    smoother: bool = False,
+    progress: ProgressFn | None = None,
+) -> tuple[AttitudeFilter, ForwardRecord]:
+    """Run the filter over the data; returns it (counters) and its forward record."""
+    filt = AttitudeFilter(settings)
+    rec = filt.record(smoother=smoother)
+    if vision is not None:
+        tv, qv, sv = _vision_arrays(vision)
+    else:
+        tv, qv, sv = np.zeros(0), np.zeros((0, 4)), None
+    # Plain lists: per-element numpy indexing would dominate the per-sample cost.
+    t_imu, gyro, accel = imu.t_s.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
+    n = len(t_imu)
+    j, nv = 0, tv.size
+    tvl, qvl = tv.tolist(), qv.tolist()
+    add_v, adv = filt.add_vision, filt.advance_imu
+    for i in range(n):
+        ti = t_imu[i]
+        while j < nv and tvl[j] <= ti:
+            add_v(tvl[j], qvl[j], None if sv is None else sv[j])
+            j += 1
+        adv(ti, gyro[i], accel[i])
+        if progress is not None and (i % _PROGRESS_EVERY == 0 or i == n - 1):
+            progress(i + 1, n)
+    return filt, rec
+
+
+def fuse_offline(
+    imu: ImuTable,
+    vision: AttitudeTable | None,
+    settings: FilterSettings | None = None,
+    smooth: bool = False,
+    progress: ProgressFn | None = None,
+) -> AttitudeTable:
+    """Fused attitude at every IMU sample (from initialisation on) as an :class:`AttitudeTable`.
+
+    ``imu`` body-frame gyro/accel; ``vision`` capture-time-stamped attitudes (``q_eb`` or Euler angles,
+    ``sigma_rad`` per row when present; rows with an extra column ``ok`` = 0 are skipped).
+    """
+    if len(imu) < 2:
+        raise RigInputError("fuse: the IMU table needs at least 2 samples")
+    filt, rec = run_forward(imu, vision, settings, smoother=smooth, progress=progress)
+    samples: list[Epoch] = [ep for ep in rec.epochs if ep.sample]
+    bits = np.array([ep.bits for ep in samples], dtype=np.int64)
+    good = (bits & 1) != 0
+    if not np.any(good):
+        raise RigInputError(
+            "fuse: the filter never initialised (no usable vision attitude and no static accelerometer window)"
+        )
+    t = np.array([ep.t for ep in samples])
+    gyro = np.array([ep.gyro for ep in samples], dtype=np.float64)
+    if smooth:
+        sm = rts_smooth(rec)
+        idx = sm.index
+        q = sm.q_eb
+        b = sm.gyro_bias_rad_s
+        u = gyro[idx] - b
+        w = np.einsum("nij,nj->ni", sm.gyro_correction, u)
+        P_att = sm.P_att
+    else:
+        idx = np.nonzero(good)[0]
+        sel = [samples[k] for k in idx]
+        q = np.array([ep.q for ep in sel], dtype=np.float64)
+        b = np.array([ep.b for ep in sel], dtype=np.float64)
+        C = np.array([ep.C for ep in sel], dtype=np.float64).reshape(-1, 3, 3)
+        w = np.einsum("nij,nj->ni", C, gyro[idx] - b)
+        P_att = np.array([ep.P[:3, :3] for ep in sel if ep.P is not None]).reshape(-1, 3, 3)
+    euler = euler_from_quaternion(q)
+    W = euler_rate_matrix(euler)
+    rates = np.einsum("nij,nj->ni", W, w)
+    sigma = euler_sigma_rad(euler, P_att)
+    nis = np.array([samples[k].nis for k in idx], dtype=np.float64)
+    extra = {
+        EXTRA_COLUMNS[0]: b[:, 0].copy(),
+        EXTRA_COLUMNS[1]: b[:, 1].copy(),
+        EXTRA_COLUMNS[2]: b[:, 2].copy(),
+        "nis": nis,
+        "flags": bits[idx].astype(np.float64),
+    }
+    del filt
+    return AttitudeTable(
+        t_s=t[idx],
+        euler_rad=euler,
+        euler_rate_rad_s=rates,
+        sigma_rad=sigma,
+        q_eb=q,
+        body_rate_rad_s=w,
+        extra=extra,
+    )

@@ -1,0 +1,114 @@
+"""Fixed-interval Rauch-Tung-Striebel smoother over a recorded forward pass of the error-state filter.
+
+The forward filter (:class:`fusion.ekf.AttitudeFilter` with ``record(smoother=True)``) keeps, at every epoch
+``i`` (each IMU sample and each measurement time stamp): the nominal state ``n_i`` after injection and reset,
+the posterior covariance ``P_i``, the predicted covariance ``P⁻_i``, the error transition ``Φ_i`` from epoch
+``i−1`` and the correction ``δ_i`` injected at ``i``. In the multiplicative formulation the forward
+*error* state is zero at every epoch, so the RTS recursion runs on the smoothed error ``e_i`` of the
+smoothed state relative to the forward nominal state (``s_i = n_i ⊕ e_i``)::
+
+    G_i  = P_i Φ_{i+1}ᵀ (P⁻_{i+1})⁻¹
+    e_i  = G_i (e_{i+1} + δ_{i+1})            (s_{i+1} relative to the *predicted* nominal n⁻_{i+1}, first order)
+    Pˢ_i = P_i + G_i (Pˢ_{i+1} − P⁻_{i+1}) G_iᵀ
+
+and the smoothed attitude is ``q_i ⊗ exp(e_i[δθ])`` (bias and gyro correction additive). Epochs where the
+filter (re-)initialised break the chain: each segment is smoothed on its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.ekf import Epoch, ForwardRecord
+from fusion.errors import RigInputError
+from fusion.filter_math import quat_exp, quat_mul, quat_normalize
+
+__all__ = ["SmoothedStates", "rts_smooth"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SmoothedStates:
+    """Smoothed states at the IMU-sample epochs of a forward record (M samples, initialised ones only)."""
+
+    index: NDArray[np.int64]
+    """(M,) index of each sample among the record's sample epochs."""
+    q_eb: FloatArray
+    """(M, 4) smoothed attitude."""
+    gyro_bias_rad_s: FloatArray
+    """(M, 3) smoothed gyro bias."""
+    gyro_correction: FloatArray
+    """(M, 3, 3) smoothed gyro correction matrix C."""
+    P_att: FloatArray
+    """(M, 3, 3) smoothed attitude-error covariance, body axes, rad²."""
+
+
+def _apply(ep: Epoch, e: FloatArray, nc: int) -> tuple[tuple[float, float, float, float], FloatArray, FloatArray]:
+    q = quat_normalize(quat_mul(ep.q, quat_exp(float(e[0]), float(e[1]), float(e[2]))))
+    b = np.array(ep.b) + e[3:6]
+    C = np.array(ep.C, dtype=np.float64).reshape(3, 3)
+    if nc == 9:
+        C = C + e[6:15].reshape(3, 3)
+    elif nc == 3:
+        C = C + np.diag(e[6:9])
+    return q, b, C
+
+
+def rts_smooth(record: ForwardRecord) -> SmoothedStates:
+    """Run the RTS backward pass over ``record`` (made with ``smoother=True``)."""
+    if not record.smoother:
+        raise RigInputError("rts_smooth needs a forward record made with record(smoother=True)")
+    eps = record.epochs
+    n_ep = len(eps)
+    sample_idx = np.cumsum([1 if ep.sample else 0 for ep in eps]) - 1
+    valid = [i for i, ep in enumerate(eps) if ep.P is not None and not np.isnan(ep.q[0])]
+    first_init = next((i for i, ep in enumerate(eps) if ep.brk), None)
+    out_q: dict[int, tuple[float, float, float, float]] = {}
+    out_b: dict[int, FloatArray] = {}
+    out_C: dict[int, FloatArray] = {}
+    out_P: dict[int, FloatArray] = {}
+    if first_init is None or not valid:
+        empty = np.zeros((0,), dtype=np.int64)
+        return SmoothedStates(empty, np.zeros((0, 4)), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
+    P0 = eps[first_init].P
+    assert P0 is not None
+    n = P0.shape[0]
+    nc = n - 6
+    e = np.zeros(n)
+    Ps: FloatArray | None = None
+    for i in range(n_ep - 1, first_init - 1, -1):
+        ep = eps[i]
+        P = ep.P
+        assert P is not None
+        nxt = eps[i + 1] if i + 1 < n_ep else None
+        if nxt is None or nxt.brk or nxt.Phi is None or nxt.P_pred is None:
+            e = np.zeros(n)
+            Ps = P
+        else:
+            assert Ps is not None
+            Phi, Pp = nxt.Phi, nxt.P_pred
+            try:
+                GT = np.linalg.solve(Pp, Phi @ P)
+            except np.linalg.LinAlgError:
+                GT = np.linalg.lstsq(Pp, Phi @ P, rcond=None)[0]
+            G = GT.T
+            delta = e if nxt.dx is None else e + nxt.dx
+            e = G @ delta
+            Ps = P + G @ (Ps - Pp) @ GT
+            Ps = 0.5 * (Ps + Ps.T)
+        if ep.sample:
+            q, b, C = _apply(ep, e, nc)
+            k = int(sample_idx[i])
+            out_q[k], out_b[k], out_C[k], out_P[k] = q, b, C, Ps[:3, :3].copy()
+    keys = sorted(out_q)
+    return SmoothedStates(
+        index=np.array(keys, dtype=np.int64),
+        q_eb=np.array([out_q[k] for k in keys], dtype=np.float64).reshape(-1, 4),
+        gyro_bias_rad_s=np.array([out_b[k] for k in keys], dtype=np.float64).reshape(-1, 3),
+        gyro_correction=np.array([out_C[k] for k in keys], dtype=np.float64).reshape(-1, 3, 3),
+        P_att=np.array([out_P[k] for k in keys], dtype=np.float64).reshape(-1, 3, 3),
+    )
