@@ -281,3 +281,79 @@ def register(app: typer.Typer) -> None:
 
 def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
     """`rig service imu|vision|fusion`, `rig up`, `rig demo`."""
+
+    @service_app.command("imu")
+    def service_imu(
+        config: ConfigOpt = None,
+        rig: RigOpt = None,
+        connect: ConnectOpt = None,
+        listen: ListenOpt = None,
+        mode: ModeOpt = None,
+        zenoh_config: ZenohConfigOpt = None,
+        source: Annotated[str | None, typer.Option(help="sim | csv | serial (default sim).")] = None,
+        path: Annotated[
+            Path | None, typer.Option(help="csv source: IMU CSV (default imu.csv next to --config).")
+        ] = None,
+        port: Annotated[str | None, typer.Option(help="serial source: port or pyserial URL (loop://).")] = None,
+        protocol: Annotated[str | None, typer.Option(help="serial source: csvline | vectornav | witmotion.")] = None,
+        baud: Annotated[int | None, typer.Option(help="serial source: baud rate, bit/s.")] = None,
+        clock: Annotated[
+            str | None, typer.Option(help="Simulated sources: 'sim' (epoch from rig/<rig>/truth) or 'local'.")
+        ] = None,
+        start_ns: Annotated[int | None, typer.Option(help="Rig-clock time of scenario t=0, UNIX ns.")] = None,
+        scenario: Annotated[str | None, typer.Option(help="sim source: built-in scenario (default: rig file).")] = None,
+        preset: Annotated[str | None, typer.Option(help="sim source: IMU preset (default [imu] preset).")] = None,
+        rate: Annotated[float | None, typer.Option("--rate", help="sim source: sample rate, Hz.")] = None,
+        seed: Annotated[int | None, typer.Option(help="sim source: noise seed.")] = None,
+    ) -> None:
+        """Publish IMU samples (rad/s, m/s², body FRD) on rig/<rig>/imu/raw at their sensor times."""
+        from services.service_imu import ImuServiceSettings, run_imu_service, sim_spec_from_body
+        from services.service_sim import scenario_for
+
+        rigfile, ns = node_setup("imu", config, rig, connect, listen, mode, zenoh_config)
+        settings = ImuServiceSettings.from_table(
+            rigfile.service_table("imu"),
+            source=source,
+            path=str(path) if path else None,
+            port=port,
+            protocol=protocol,
+            baud=baud,
+            clock=clock,
+            start_ns=start_ns,
+        )
+        sim_spec = None
+        csv_path = None
+        if settings.source == "sim":
+            sim_spec = sim_spec_from_body(
+                rigfile.body, scenario_for(rigfile.body, scenario), preset=preset, rate_hz=rate, seed=seed
+            )
+        elif settings.source == "csv":
+            csv_path = Path(settings.path) if settings.path else (rigfile.run_dir or Path()) / "imu.csv"
+        run_imu_service(ns, settings, sim_spec=sim_spec, csv_path=csv_path)
+
+    @service_app.command("fusion")
+    def service_fusion(
+        config: ConfigOpt = None,
+        rig: RigOpt = None,
+        connect: ConnectOpt = None,
+        listen: ListenOpt = None,
+        mode: ModeOpt = None,
+        zenoh_config: ZenohConfigOpt = None,
+        decimate: Annotated[int | None, typer.Option(help="Publish every n-th IMU-rate estimate (default 1).")] = None,
+        imu_timeout_ms: Annotated[
+            float | None, typer.Option(help="No IMU for this long → IMU lost, vision-only output (ms, default 100).")
+        ] = None,
+        imu_preset: Annotated[
+            str | None, typer.Option(help="Filter noise model from this IMU preset (default [imu] preset).")
+        ] = None,
+    ) -> None:
+        """Fuse rig/<rig>/imu/raw and rig/<rig>/vision/attitude (EKF); publish rig/<rig>/attitude/fused."""
+        from services.service_fusion import FusionServiceSettings, filter_settings_for, run_fusion_service
+
+        rigfile, ns = node_setup("fusion", config, rig, connect, listen, mode, zenoh_config)
+        settings = FusionServiceSettings.from_table(
+            rigfile.service_table("fusion"), decimate=decimate, imu_timeout_ms=imu_timeout_ms, imu_preset=imu_preset
+        )
+        imu_table = rigfile.body.get("imu", {})
+        filter_settings = filter_settings_for(settings, imu_table if isinstance(imu_table, dict) else {})
+        run_fusion_service(ns, settings, filter_settings)

@@ -311,7 +311,7 @@ class Node:
             raise RigInputError(f"{self.service}: stopped before the zenoh session opened ({self.stop_reason})")
         if self.settings.announce:
             self._token = self.session.liveliness().declare_token(self.topics.alive(self.service))
-            self._health_port = self.publish(self.topics.health(self.service))
+            self._health_port = self.publish(self.topics.health(self.service), block=False)
         self.status = "ok"
         self.log.info("started", alive=self.topics.alive(self.service) if self.settings.announce else None)
         return self
@@ -392,6 +392,14 @@ class Node:
         self._inputs.append(port)
         return port
 
+    def unsubscribe(self, port: InputPort[Any]) -> None:
+        """Undeclare one subscription (its counters leave the health record)."""
+        if port._subscriber is not None:
+            port._subscriber.undeclare()
+            port._subscriber = None
+        if port in self._inputs:
+            self._inputs.remove(port)
+
     def subscribe_raw(self, key: str, handler: Callable[[str, bytes, int], None]) -> InputPort[Any]:
         """Subscribe ``key`` (wildcards allowed) without decoding: ``handler(key, payload, arrival_ns)``."""
         port: InputPort[Any] = InputPort(self, key, Health, lambda _m, _a: None, check_seq=False)
@@ -400,10 +408,16 @@ class Node:
         self._inputs.append(port)
         return port
 
-    def publish(self, key: str, *, express: bool = False) -> OutputPort:
-        """Declare a JSON publisher on ``key``."""
+    def publish(self, key: str, *, express: bool = False, block: bool = True) -> OutputPort:
+        """Declare a JSON publisher on ``key``: reliable, and by default blocking when the transmit queue is full
+        (``block``; zenoh's default would silently drop samples under load, which shows up as sequence gaps).
+        ``express`` sends each sample at once instead of batching (lower latency, more packets)."""
         pub = self._require_session().declare_publisher(
-            key, encoding=zenoh.Encoding.APPLICATION_JSON, express=express, congestion_control=None
+            key,
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            express=express,
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            reliability=zenoh.Reliability.RELIABLE,
         )
         port = OutputPort(self, key, pub)
         self._outputs.append(port)

@@ -1,0 +1,412 @@
+"""The ``fusion`` service: IMU + vision → EKF → ``rig/<rig>/attitude/fused``.
+
+* Subscribes ``rig/<rig>/imu/raw`` and ``rig/<rig>/vision/attitude``; the filter runs on sensor time
+  (``t_ns``), so late vision (capture time in the past) and out-of-order messages are handled by the filter's
+  history; an IMU sample older than the newest one is counted (``imu_out_of_order``) and skipped.
+* Publishes one :class:`~services.messages.FusedAttitude` per IMU sample (or every ``decimate``-th),
+  stamped with that IMU sample's ``t_ns``: ``mode`` = ``fused`` / ``imu_only`` (no recent vision).
+* IMU loss: no IMU for ``imu_timeout_ms`` of wall-clock time → ``imu_lost = true``, ``mode = vision_only``,
+  one message per usable vision measurement (attitude from vision, rates by finite differences). When IMU
+  samples come back the filter is reset and re-initialised from them and the next vision measurement; until it
+  is, output stays vision_only (flag ``recovering``).
+* Queryable ``rig/<rig>/fusion/state`` (JSON: mode, counters, settings, filter snapshot; with parameter
+  ``reset=true`` it resets first) and ``rig/<rig>/fusion/reset`` (resets the filter, replies the counters).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import numpy as np
+import zenoh
+
+from fusion.conventions import body_rates_from_euler_rates, wrap_angle_rad
+from fusion.errors import RigInputError
+from services.messages import FusedAttitude, ImuSample, VisionAttitude
+from services.node import Node, NodeSettings, OutputPort, settings_from_table
+
+__all__ = ["FusionService", "FusionServiceSettings", "filter_settings_for", "run_fusion_service"]
+
+DEFAULT_VISION_SIGMA_DEG: Final = 0.5
+"""1σ reported for a vision-only attitude whose measurement carried no sigma (deg)."""
+
+
+@dataclass(frozen=True)
+class FusionServiceSettings:
+    """``[services.fusion]``: output decimation, IMU-loss timeout, and the filter settings table."""
+
+    decimate: int = 1
+    """Publish every n-th IMU-rate estimate (1 = every IMU sample)."""
+    imu_timeout_ms: float = 100.0
+    """No IMU sample for this long (wall clock) → IMU lost, publish vision-only attitude."""
+    filter: Mapping[str, Any] = field(default_factory=dict)
+    """``[services.fusion.filter]``: fields of :class:`fusion.filter_settings.FilterSettings`."""
+    imu_preset: str | None = None
+    """Tie the filter noise model to this IMU preset (default: the rig file's ``[imu] preset``)."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.decimate, int) and self.decimate >= 1):
+            raise RigInputError(f"[services.fusion] decimate = {self.decimate!r}: expected an integer >= 1")
+        if not (isinstance(self.imu_timeout_ms, int | float) and 5 <= self.imu_timeout_ms <= 60_000):
+            raise RigInputError(f"[services.fusion] imu_timeout_ms = {self.imu_timeout_ms!r}: expected 5..60000 ms")
+        if not isinstance(self.filter, Mapping):
+            raise RigInputError("[services.fusion] filter must be a table")
+
+    @classmethod
+    def from_table(cls, table: Mapping[str, Any], **overrides: Any) -> FusionServiceSettings:
+        given = {k: v for k, v in overrides.items() if v is not None}
+        return settings_from_table(cls, table, "[services.fusion]", **given)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if hasattr(x, "__dataclass_fields__"):
+        import dataclasses
+
+        return _jsonable(dataclasses.asdict(x))
+    return x
+
+
+def _flag_names(flags: Any) -> list[str]:
+    """FusionFlags (dataclass of bools, an enum.Flag, or a sequence of names) → sorted list of set names."""
+    if flags is None:
+        return []
+    if isinstance(flags, list | tuple | set | frozenset):
+        return sorted(str(f) for f in flags)
+    if hasattr(flags, "__dataclass_fields__"):
+        return [k for k in flags.__dataclass_fields__ if getattr(flags, k) is True]
+    if hasattr(flags, "name") and hasattr(flags, "__iter__"):  # enum.Flag
+        return [str(f.name) for f in flags]
+    return [str(flags)]
+
+
+class FusionService:
+    """The fusion service state machine (zenoh-free apart from the publish port; unit-testable)."""
+
+    def __init__(self, node: Node, pub: OutputPort, settings: FusionServiceSettings, filter_settings: Any) -> None:
+        from fusion.ekf import AttitudeFilter
+
+        self.node = node
+        self.pub = pub
+        self.settings = settings
+        self.filter_settings = filter_settings
+        self.filter = AttitudeFilter(filter_settings)
+        self.t_ref_ns: int | None = None
+        self.last_imu_t_ns: int | None = None
+        self.last_imu_arrival_mono: float | None = None
+        self.imu_lost = False
+        self.recovering = False
+        self.n_imu = 0
+        self.counters: dict[str, int] = {
+            "imu_used": 0,
+            "imu_out_of_order": 0,
+            "vision_used": 0,
+            "vision_accepted": 0,
+            "vision_rejected": 0,
+            "vision_pending": 0,
+            "vision_withheld": 0,
+            "fused_published": 0,
+            "vision_only_published": 0,
+            "imu_lost_events": 0,
+            "resets": 0,
+        }
+        self.last_vision: VisionAttitude | None = None
+        self.last_vision_accept_t_ns: int | None = None
+        self.last_nis: float | None = None
+        self.mode = "initialising"
+
+    # ------------------------------------------------------------------ time
+    def _t_s(self, t_ns: int) -> float:
+        if self.t_ref_ns is None:
+            self.t_ref_ns = t_ns
+        return (t_ns - self.t_ref_ns) / 1e9
+
+    # ------------------------------------------------------------------ inputs
+    def on_imu(self, msg: ImuSample, _arrival_ns: int) -> None:
+        now = time.monotonic()
+        if self.imu_lost:
+            self.imu_lost = False
+            self.recovering = True
+            self._reset_filter("imu_recovered")
+            self.node.log.info("imu_recovered", t_ns=msg.t_ns)
+        self.last_imu_arrival_mono = now
+        if self.last_imu_t_ns is not None and msg.t_ns <= self.last_imu_t_ns:
+            self.counters["imu_out_of_order"] += 1
+            return
+        self.last_imu_t_ns = msg.t_ns
+        est = self.filter.add_imu(
+            self._t_s(msg.t_ns),
+            np.array([msg.gx_rad_s, msg.gy_rad_s, msg.gz_rad_s]),
+            np.array([msg.ax_m_s2, msg.ay_m_s2, msg.az_m_s2]),
+        )
+        self.counters["imu_used"] += 1
+        if est is None:
+            self.mode = "initialising"
+            return
+        self.recovering = False
+        self.n_imu += 1
+        if self.n_imu % self.settings.decimate:
+            return
+        self._publish_estimate(est, msg.t_ns)
+
+    def on_vision(self, msg: VisionAttitude, _arrival_ns: int) -> None:
+        if not msg.ok:
+            self.counters["vision_withheld"] += 1
+            return
+        previous = self.last_vision
+        self.last_vision = msg
+        self.counters["vision_used"] += 1
+        if self.imu_lost or self.recovering:
+            self._publish_vision_only(msg, previous)
+        if self.imu_lost:
+            return  # the filter is reset when the IMU comes back; nothing to propagate against now
+        sig = [msg.roll_sigma_deg, msg.pitch_sigma_deg, msg.yaw_sigma_deg]
+        sigma_rad = None if any(s is None for s in sig) else np.radians(np.array(sig, dtype=np.float64))
+        q = np.array([msg.qw, msg.qx, msg.qy, msg.qz])
+        result = self.filter.add_vision(self._t_s(msg.t_ns), q, sigma_rad)
+        status = str(result.status)
+        nis = float(result.nis)
+        if math.isfinite(nis):
+            self.last_nis = nis
+        if status in ("accepted", "initialised", "reinitialised"):
+            self.counters["vision_accepted"] += 1
+            self.last_vision_accept_t_ns = msg.t_ns
+        elif status == "pending":
+            self.counters["vision_pending"] += 1
+        else:
+            self.counters["vision_rejected"] += 1
+            self.counters[f"vision_{status}"] = self.counters.get(f"vision_{status}", 0) + 1
+
+    # ------------------------------------------------------------------ outputs
+    def _publish_estimate(self, est: Any, t_ns: int) -> None:
+        e_deg = np.degrees(np.asarray(est.euler_rad, dtype=np.float64))
+        de_deg = np.degrees(np.asarray(est.euler_rate_rad_s, dtype=np.float64))
+        extra_flags = []
+        if not np.all(np.isfinite(de_deg)):  # gimbal lock: Euler rates undefined (body rates still valid)
+            de_deg = np.nan_to_num(de_deg, nan=0.0, posinf=0.0, neginf=0.0)
+            extra_flags.append("euler_rates_undefined")
+        s_deg = np.degrees(np.asarray(est.sigma_rad, dtype=np.float64))
+        q = np.asarray(est.q_eb, dtype=np.float64)
+        w = np.asarray(est.body_rate_rad_s, dtype=np.float64)
+        b = np.asarray(est.gyro_bias_rad_s, dtype=np.float64)
+        flags = _flag_names(getattr(est, "flags", None)) + extra_flags
+        coasting = "coasting" in flags
+        self.mode = "imu_only" if coasting else "fused"
+        nis = getattr(est, "nis", None)
+        nis_f = float(nis) if nis is not None and math.isfinite(float(nis)) else self.last_nis
+        age = None if self.last_vision_accept_t_ns is None else (t_ns - self.last_vision_accept_t_ns) / 1e6
+        self.pub.put(
+            FusedAttitude(
+                t_ns=t_ns,
+                seq=self.pub.seq,
+                roll_deg=float(e_deg[0]),
+                pitch_deg=float(e_deg[1]),
+                yaw_deg=float(e_deg[2]),
+                roll_rate_deg_s=float(de_deg[0]),
+                pitch_rate_deg_s=float(de_deg[1]),
+                yaw_rate_deg_s=float(de_deg[2]),
+                roll_sigma_deg=float(s_deg[0]),
+                pitch_sigma_deg=float(s_deg[1]),
+                yaw_sigma_deg=float(s_deg[2]),
+                qw=float(q[0]),
+                qx=float(q[1]),
+                qy=float(q[2]),
+                qz=float(q[3]),
+                p_rad_s=float(w[0]),
+                q_rad_s=float(w[1]),
+                r_rad_s=float(w[2]),
+                bgx_rad_s=float(b[0]),
+                bgy_rad_s=float(b[1]),
+                bgz_rad_s=float(b[2]),
+                nis=nis_f,
+                mode=self.mode,
+                imu_lost=False,
+                vision_age_ms=None if age is None else round(age, 3),
+                flags=flags,
+            )
+        )
+        self.counters["fused_published"] += 1
+
+    def _publish_vision_only(self, msg: VisionAttitude, previous: VisionAttitude | None) -> None:
+        e = np.radians([msg.roll_deg, msg.pitch_deg, msg.yaw_deg])
+        rate = np.zeros(3)
+        flags = ["imu_lost" if self.imu_lost else "recovering", "vision_only"]
+        if previous is not None and msg.t_ns > previous.t_ns:
+            dt = (msg.t_ns - previous.t_ns) / 1e9
+            e_prev = np.radians([previous.roll_deg, previous.pitch_deg, previous.yaw_deg])
+            rate = np.asarray(wrap_angle_rad(e - e_prev), dtype=np.float64) / dt
+            flags.append("rates_from_vision")
+        else:
+            flags.append("rates_unknown")
+        try:
+            pqr = np.asarray(body_rates_from_euler_rates(e, rate), dtype=np.float64)
+        except RigInputError:  # gimbal lock: body rates undefined from Euler rates
+            pqr = np.zeros(3)
+        sig = [msg.roll_sigma_deg, msg.pitch_sigma_deg, msg.yaw_sigma_deg]
+        sig_f = [DEFAULT_VISION_SIGMA_DEG if s is None else float(s) for s in sig]
+        q = np.array([msg.qw, msg.qx, msg.qy, msg.qz])
+        q = q / np.linalg.norm(q)
+        self.mode = "vision_only"
+        self.pub.put(
+            FusedAttitude(
+                t_ns=msg.t_ns,
+                seq=self.pub.seq,
+                roll_deg=msg.roll_deg,
+                pitch_deg=msg.pitch_deg,
+                yaw_deg=msg.yaw_deg,
+                roll_rate_deg_s=float(np.degrees(rate[0])),
+                pitch_rate_deg_s=float(np.degrees(rate[1])),
+                yaw_rate_deg_s=float(np.degrees(rate[2])),
+                roll_sigma_deg=sig_f[0],
+                pitch_sigma_deg=sig_f[1],
+                yaw_sigma_deg=sig_f[2],
+                qw=float(q[0]),
+                qx=float(q[1]),
+                qy=float(q[2]),
+                qz=float(q[3]),
+                p_rad_s=float(pqr[0]),
+                q_rad_s=float(pqr[1]),
+                r_rad_s=float(pqr[2]),
+                nis=None,
+                mode="vision_only",
+                imu_lost=self.imu_lost,
+                vision_age_ms=0.0,
+                flags=flags,
+            )
+        )
+        self.counters["vision_only_published"] += 1
+
+    # ------------------------------------------------------------------ supervision
+    def check_imu(self) -> None:
+        """Flag IMU loss after ``imu_timeout_ms`` without IMU samples (call from the loop)."""
+        if self.imu_lost or self.last_imu_arrival_mono is None:
+            return
+        if (time.monotonic() - self.last_imu_arrival_mono) * 1e3 > self.settings.imu_timeout_ms:
+            self.imu_lost = True
+            self.mode = "vision_only"
+            self.counters["imu_lost_events"] += 1
+            self.node.log.warning("imu_lost", timeout_ms=self.settings.imu_timeout_ms, last_t_ns=self.last_imu_t_ns)
+
+    def _reset_filter(self, reason: str) -> None:
+        self.filter.reset()
+        self.t_ref_ns = None
+        self.last_imu_t_ns = None
+        self.last_vision_accept_t_ns = None
+        self.last_nis = None
+        self.n_imu = 0
+        self.counters["resets"] += 1
+        self.node.log.info("filter_reset", reason=reason)
+
+    def update_notes(self) -> None:
+        self.node.notes.update(self.counters)
+        self.node.notes.update(mode=self.mode, imu_lost=self.imu_lost, last_nis=self.last_nis)
+        self.node.status = "degraded" if self.imu_lost else ("ok" if self.mode in ("fused",) else "degraded")
+        self.node.message = {
+            "fused": "",
+            "imu_only": "no recent vision: coasting on the IMU",
+            "vision_only": "IMU lost: publishing vision-only attitude",
+            "initialising": "waiting for IMU/vision to initialise the filter",
+        }.get(self.mode, "")
+
+    def state(self) -> dict[str, Any]:
+        snap: Any
+        try:
+            snap = self.filter.snapshot()
+        except Exception as exc:  # the snapshot is diagnostic; a failure must not break the queryable
+            snap = {"error": str(exc)}
+        out: dict[str, Any] = _jsonable(
+            {
+                "service": self.node.service,
+                "t_ns": time.time_ns(),
+                "mode": self.mode,
+                "imu_lost": self.imu_lost,
+                "last_imu_t_ns": self.last_imu_t_ns,
+                "t_ref_ns": self.t_ref_ns,
+                "counters": dict(self.counters),
+                "settings": {
+                    "decimate": self.settings.decimate,
+                    "imu_timeout_ms": self.settings.imu_timeout_ms,
+                    "filter": self.filter_settings,
+                },
+                "filter": snap,
+            }
+        )
+        return out
+
+    def on_state_query(self, query: zenoh.Query) -> None:
+        reset = (query.parameters.get("reset") or "").lower() in ("1", "true", "yes")
+        if reset:
+            self._reset_filter("query")
+        query.reply(query.key_expr, json.dumps(self.state()), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+    def on_reset_query(self, query: zenoh.Query) -> None:
+        self._reset_filter("query")
+        query.reply(
+            query.key_expr,
+            json.dumps({"ok": True, "resets": self.counters["resets"]}),
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+        )
+
+
+def filter_settings_for(
+    settings: FusionServiceSettings, imu_table: Mapping[str, Any], *, where: str = "[services.fusion.filter]"
+) -> Any:
+    """FilterSettings: the ``filter`` table over the defaults, with the noise model of the IMU preset
+    (``settings.imu_preset`` or the rig's ``[imu] preset``) and the rig's ``[imu] lever_arm_b_m``, unless the
+    table sets those fields itself."""
+    from fusion.filter_settings import FilterSettings
+
+    table = dict(settings.filter)
+    base = FilterSettings.from_mapping(table, source=where) if table else FilterSettings()
+    preset = settings.imu_preset or imu_table.get("preset")
+    if preset is not None:
+        from imu.presets import get_preset
+
+        model = get_preset(str(preset))
+        g, a = model.gyro, model.accel
+        tuned = FilterSettings.from_imu_noise(
+            gyro_noise_density_rad_s_rthz=max(g.noise_density_rad_s_rthz, 1e-6),
+            gyro_bias_rw_rad_s2_rthz=max(g.rate_random_walk_rad_s2_rthz, 1e-7),
+            turn_on_bias_rad_s=max(g.turn_on_bias_rad_s, 1e-4),
+            accel_noise_density_m_s2_rthz=max(a.noise_density_m_s2_rthz, 1e-5),
+            accel_bias_m_s2=a.turn_on_bias_m_s2,
+            rate_hz=float(imu_table.get("rate_hz", model.nominal_rate_hz)),
+            scale_error=g.scale_factor_ppm * 1e-6,
+            misalignment_rad=g.misalignment_rad,
+            base=base,
+        )
+        # fields the user set explicitly win over the preset-derived ones
+        base = tuned.replace(**{k: getattr(base, k) for k in table}) if table else tuned
+    if "lever_arm_b_m" not in table and "lever_arm_b_m" in imu_table:
+        base = base.replace(lever_arm_b_m=tuple(float(v) for v in imu_table["lever_arm_b_m"]))
+    return base
+
+
+def run_fusion_service(node_settings: NodeSettings, settings: FusionServiceSettings, filter_settings: Any) -> None:
+    """Run the fusion service until stopped."""
+    with Node(node_settings) as node:
+        pub = node.publish(node.topics.fused, express=True)
+        svc = FusionService(node, pub, settings, filter_settings)
+        node.subscribe(node.topics.imu, ImuSample, svc.on_imu)
+        node.subscribe(node.topics.vision, VisionAttitude, svc.on_vision)
+        node.queryable(node.topics.fusion_state, svc.on_state_query)
+        node.queryable(node.topics.fusion_reset, svc.on_reset_query)
+        check_period_s = min(0.02, settings.imu_timeout_ms / 4e3)
+        while node.running:
+            node.poll(check_period_s)
+            svc.check_imu()
+            svc.update_notes()

@@ -1,0 +1,270 @@
+"""The ``imu`` service: publishes :class:`~services.messages.ImuSample` on ``rig/<rig>/imu/raw``.
+
+Sources
+    ``sim``     — :class:`imu.simulator.ImuSimulator` driven by the rig's scenario, each sample published at
+                  its sensor time (generated a few tens of ms ahead, paced on the clock).
+    ``csv``     — an IMU CSV (SPEC §4), e.g. a simulated run directory's ``imu.csv``, replayed at its times.
+    ``serial``  — a real IMU on a serial port (``--port URL --protocol NAME``), stamped at reception
+                  (``services.serial_imu``).
+
+Clock (simulated sources): ``sim`` takes the scenario epoch from the first ``rig/<rig>/truth`` message (so
+the IMU is on the sim service's clock, also after a restart); ``local`` starts the scenario now (+ delay);
+``start_ns`` pins it. A restarted simulated IMU resumes at the current scenario time.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+
+from fusion.errors import RigInputError
+from fusion.formats import ImuTable, read_imu_csv
+from fusion.motion import Scenario
+from services.messages import ImuSample, Truth
+from services.node import Node, NodeSettings, OutputPort, Pacer, settings_from_table
+
+__all__ = [
+    "SOURCES",
+    "ImuServiceSettings",
+    "SimImuSpec",
+    "imu_messages",
+    "run_imu_service",
+    "sim_spec_from_body",
+    "wait_for_sim_clock",
+]
+
+SOURCES: Final = ("sim", "csv", "serial")
+CLOCKS: Final = ("sim", "local")
+SIM_LOOKAHEAD_S: Final = 0.05
+"""The simulator generates this much sensor time ahead of the clock (s); samples still go out on time."""
+
+
+@dataclass(frozen=True)
+class ImuServiceSettings:
+    """``[services.imu]``: source and its parameters; clock for simulated sources."""
+
+    source: str = "sim"
+    path: str | None = None
+    """``csv`` source: the IMU CSV (default: ``imu.csv`` next to the rig file)."""
+    port: str | None = None
+    """``serial`` source: a pyserial URL (``/dev/ttyUSB0``, ``loop://``, ``socket://host:port``)."""
+    protocol: str = "csvline"
+    baud: int = 115_200
+    clock: str = "sim"
+    start_ns: int | None = None
+    start_delay_s: float = 0.5
+    clock_timeout_s: float = 60.0
+    """How long to wait for the sim clock (truth) before giving up (s)."""
+
+    def __post_init__(self) -> None:
+        if self.source not in SOURCES:
+            raise RigInputError(f"[services.imu] source = {self.source!r}: expected one of {', '.join(SOURCES)}")
+        if self.clock not in CLOCKS:
+            raise RigInputError(f"[services.imu] clock = {self.clock!r}: expected one of {', '.join(CLOCKS)}")
+        if self.source == "serial" and not self.port:
+            raise RigInputError("[services.imu] source = 'serial' needs port (e.g. /dev/ttyUSB0 or loop://)")
+        if not (isinstance(self.baud, int) and self.baud > 0):
+            raise RigInputError(f"[services.imu] baud = {self.baud!r}: expected a positive integer")
+        if not (isinstance(self.start_delay_s, int | float) and 0 <= self.start_delay_s <= 3600):
+            raise RigInputError(f"[services.imu] start_delay_s = {self.start_delay_s!r}: expected 0..3600 s")
+        if not (isinstance(self.clock_timeout_s, int | float) and self.clock_timeout_s > 0):
+            raise RigInputError(f"[services.imu] clock_timeout_s = {self.clock_timeout_s!r}: expected > 0 s")
+
+    @classmethod
+    def from_table(cls, table: Mapping[str, Any], **overrides: Any) -> ImuServiceSettings:
+        given = {k: v for k, v in overrides.items() if v is not None}
+        return settings_from_table(cls, table, "[services.imu]", **given)
+
+
+@dataclass(frozen=True)
+class SimImuSpec:
+    """What the simulated IMU needs from the rig file (``[imu]``) and the scenario."""
+
+    scenario: Scenario
+    preset: str = "mpu6050"
+    rate_hz: float = 1000.0
+    lever_arm_b_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    seed: int = 1
+    faults: tuple[Any, ...] = field(default=())
+
+
+def sim_spec_from_body(body: Mapping[str, Any], scenario: Scenario, **overrides: Any) -> SimImuSpec:
+    """The simulated IMU of a rig file's ``[imu]`` table (preset, rate_hz, lever_arm_b_m, seed, faults)."""
+    table = body.get("imu", {})
+    if not isinstance(table, Mapping):
+        raise RigInputError("[imu] must be a table")
+    values: dict[str, Any] = {}
+    for key in ("preset", "rate_hz", "lever_arm_b_m", "seed"):
+        if key in table:
+            values[key] = tuple(table[key]) if key == "lever_arm_b_m" else table[key]
+    if "faults" in table:
+        from imu.faults import faults_from_sequence
+
+        values["faults"] = faults_from_sequence(table["faults"])
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return SimImuSpec(scenario=scenario, **values)
+
+
+def imu_messages(table: ImuTable, pacer: Pacer, seq0: int) -> list[ImuSample]:
+    """ImuSample records for the rows of ``table`` (times in scenario seconds), sequence numbers from ``seq0``."""
+    g = table.gyro_rad_s.tolist()
+    a = table.accel_m_s2.tolist()
+    temp = table.temp_c.tolist() if table.temp_c is not None else [None] * len(table)
+    return [
+        ImuSample(
+            t_ns=pacer.t_ns(t),
+            seq=seq0 + i,
+            gx_rad_s=g[i][0],
+            gy_rad_s=g[i][1],
+            gz_rad_s=g[i][2],
+            ax_m_s2=a[i][0],
+            ay_m_s2=a[i][1],
+            az_m_s2=a[i][2],
+            temp_c=temp[i],
+        )
+        for i, t in enumerate(table.t_s.tolist())
+    ]
+
+
+def wait_for_sim_clock(node: Node, timeout_s: float) -> int | None:
+    """Scenario epoch (rig-clock ns of t_s = 0) from the first truth message, or None if stopped."""
+    found: dict[str, int] = {}
+
+    def on_truth(msg: Truth, _arrival_ns: int) -> None:
+        found.setdefault("start_ns", msg.t_ns - round(msg.t_s * 1e9))
+
+    port = node.subscribe(node.topics.truth, Truth, on_truth, check_seq=False)
+    node.status = "waiting_clock"
+    node.log.info("waiting_for_clock", key=node.topics.truth)
+    deadline = time.monotonic() + timeout_s
+    while node.running and "start_ns" not in found:
+        if time.monotonic() > deadline:
+            raise RigInputError(f"{node.service}: no truth on {node.topics.truth} within {timeout_s} s (sim clock)")
+        node.poll(0.1)
+    node.unsubscribe(port)
+    node.status = "ok"
+    return found.get("start_ns")
+
+
+def _start_ns(node: Node, settings: ImuServiceSettings) -> int | None:
+    if settings.start_ns is not None:
+        return settings.start_ns
+    if settings.clock == "sim":
+        return wait_for_sim_clock(node, settings.clock_timeout_s)
+    return time.time_ns() + round(settings.start_delay_s * 1e9)
+
+
+def _publish_paced(node: Node, pub: OutputPort, pacer: Pacer, msgs: list[ImuSample], t_s: list[float]) -> None:
+    for msg, t in zip(msgs, t_s, strict=True):
+        pacer.wait_until(t)
+        if not node.running:
+            return
+        pub.put(msg)
+
+
+def _run_sim(node: Node, pub: OutputPort, settings: ImuServiceSettings, spec: SimImuSpec) -> None:
+    from imu.presets import get_preset
+    from imu.simulator import ImuSimulator
+
+    start_ns = _start_ns(node, settings)
+    if start_ns is None:
+        return
+    pacer = Pacer(node, start_ns)
+    # Resume at the current scenario time (a restarted IMU does not replay the past); the first sample is
+    # on the rate grid so restarts see the same sample times as an uninterrupted run.
+    t0 = max(0.0, math.ceil(pacer.now_s() * spec.rate_hz) / spec.rate_hz)
+    sim = ImuSimulator(
+        spec.scenario, get_preset(spec.preset), spec.rate_hz, spec.lever_arm_b_m, spec.seed, spec.faults, t0_s=t0
+    )
+    node.notes.update(source="sim", preset=spec.preset, rate_hz=spec.rate_hz, start_ns=start_ns, t0_s=t0)
+    node.log.info("imu_sim", preset=spec.preset, rate_hz=spec.rate_hz, t0_s=t0, start_ns=start_ns)
+    while node.running:
+        table = sim.next_samples(max(pacer.now_s(), sim.next_t_s) + SIM_LOOKAHEAD_S)
+        if len(table) == 0:
+            pacer.wait_until(sim.next_t_s)
+            continue
+        _publish_paced(node, pub, pacer, imu_messages(table, pacer, pub.seq), table.t_s.tolist())
+
+
+def _run_csv(node: Node, pub: OutputPort, settings: ImuServiceSettings, path: Path) -> None:
+    table = read_imu_csv(path)
+    start_ns = _start_ns(node, settings)
+    if start_ns is None:
+        return
+    pacer = Pacer(node, start_ns)
+    now = pacer.now_s()
+    first = int(np.searchsorted(table.t_s, now)) if now > table.t_s[0] else 0
+    node.notes.update(source="csv", path=str(path), start_ns=start_ns, samples=len(table))
+    node.log.info("imu_csv", path=str(path), samples=len(table), first=first)
+    chunk = 200
+    for i in range(first, len(table), chunk):
+        if not node.running:
+            return
+        sub = ImuTable(
+            t_s=table.t_s[i : i + chunk],
+            gyro_rad_s=table.gyro_rad_s[i : i + chunk],
+            accel_m_s2=table.accel_m_s2[i : i + chunk],
+            temp_c=None if table.temp_c is None else table.temp_c[i : i + chunk],
+        )
+        _publish_paced(node, pub, pacer, imu_messages(sub, pacer, pub.seq), sub.t_s.tolist())
+    node.stop("end of file")
+
+
+def _run_serial(node: Node, pub: OutputPort, settings: ImuServiceSettings) -> None:
+    try:
+        serial_imu: Any = importlib.import_module("services.serial_imu")
+    except ImportError as exc:  # the serial driver module is another area's; say so instead of crashing
+        raise RigInputError(f"serial IMU source unavailable: {exc}") from None
+    source = serial_imu.open_serial_imu(settings.port, protocol=settings.protocol, baud=settings.baud)
+    node.notes.update(source="serial", port=str(settings.port), protocol=settings.protocol)
+    try:
+        while node.running:
+            for sample in source.read(timeout_s=0.05):
+                pub.put(
+                    ImuSample(
+                        t_ns=sample.t_ns,
+                        seq=pub.seq,
+                        gx_rad_s=sample.gyro_rad_s[0],
+                        gy_rad_s=sample.gyro_rad_s[1],
+                        gz_rad_s=sample.gyro_rad_s[2],
+                        ax_m_s2=sample.accel_m_s2[0],
+                        ay_m_s2=sample.accel_m_s2[1],
+                        az_m_s2=sample.accel_m_s2[2],
+                        temp_c=sample.temp_c,
+                    )
+                )
+            node.notes.update(source.counters())
+            node.poll(0.0)
+    finally:
+        source.close()
+
+
+def run_imu_service(
+    node_settings: NodeSettings,
+    settings: ImuServiceSettings,
+    *,
+    sim_spec: SimImuSpec | None = None,
+    csv_path: Path | None = None,
+) -> None:
+    """Run the imu service until stopped (or the end of a CSV)."""
+    if settings.source == "sim" and sim_spec is None:
+        raise RigInputError("imu --source sim needs a scenario and [imu] settings")
+    if settings.source == "csv" and (csv_path is None or not csv_path.is_file()):
+        raise RigInputError(f"imu --source csv: IMU CSV {str(csv_path)!r} does not exist")
+    with Node(node_settings) as node:
+        pub = node.publish(node.topics.imu, express=True)
+        if settings.source == "sim":
+            assert sim_spec is not None
+            _run_sim(node, pub, settings, sim_spec)
+        elif settings.source == "csv":
+            assert csv_path is not None
+            _run_csv(node, pub, settings, csv_path)
+        else:
+            _run_serial(node, pub, settings)
