@@ -80,11 +80,14 @@ def fuse_offline(
     settings: FilterSettings | None = None,
     smooth: bool = False,
     progress: ProgressFn | None = None,
+    *,
+    counters_out: dict[str, int] | None = None,
 ) -> AttitudeTable:
     """Fused attitude at every IMU sample (from initialisation on) as an :class:`AttitudeTable`.
 
     ``imu`` body-frame gyro/accel; ``vision`` capture-time-stamped attitudes (``q_eb`` or Euler angles,
-    ``sigma_rad`` per row when present; rows with an extra column ``ok`` = 0 are skipped).
+    ``sigma_rad`` per row when present; rows with an extra column ``ok`` = 0 are skipped). The filter's
+    counters (accepted / rejected / too-old measurements, ...) are copied into ``counters_out`` if given.
     """
     if len(imu) < 2:
         raise RigInputError("fuse: the IMU table needs at least 2 samples")
@@ -126,7 +129,8 @@ def fuse_offline(
         "nis": nis,
         "flags": bits[idx].astype(np.float64),
     }
-    del filt
+    if counters_out is not None:
+        counters_out.update(filt.counters)
     return AttitudeTable(
         t_s=t[idx],
         euler_rad=euler,

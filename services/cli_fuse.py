@@ -1,14 +1,146 @@
-"""Placeholder: the `fuse` commands are being built (see the open issue); replaced by the real module."""
+"""`rig fuse`: offline fusion of an IMU CSV and a vision attitude CSV into a fused attitude CSV (SPEC §4).
+
+Also :func:`settings_for_imu_model`, which ties the filter's noise settings to an :mod:`imu` preset.
+"""
 
 from __future__ import annotations
 
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
 import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from fusion.ekf import FLAG_BITS, FilterSettings
+from fusion.errors import RigInputError
+from fusion.formats import read_attitude_csv, read_imu_csv, write_attitude_csv
+from fusion.offline import fuse_offline
+from imu.model import ImuModel
+
+__all__ = ["load_filter_config", "register", "settings_for_imu_model"]
+
+
+def settings_for_imu_model(model: ImuModel, rate_hz: float, base: FilterSettings | None = None) -> FilterSettings:
+    """Filter settings for an IMU error model (an :mod:`imu.presets` preset) sampled at ``rate_hz``.
+
+    Gyro white noise includes the quantisation noise (LSB²/12 per sample); the bias random walk includes
+    a random-walk equivalent of the bias instability over ~10 s (0.664·B·√(3/10)); turn-on bias, scale
+    factor and misalignment priors come from the model's 1σ figures.
+    """
+    g, a = model.gyro, model.accel
+    quant = g.lsb_rad_s / math.sqrt(12.0 * rate_hz) if g.lsb_rad_s > 0 else 0.0
+    noise = math.hypot(g.noise_density_rad_s_rthz, quant)
+    bias_rw = math.hypot(g.rate_random_walk_rad_s2_rthz, 0.664 * g.bias_instability_rad_s * math.sqrt(0.3))
+    return FilterSettings.from_imu_noise(
+        gyro_noise_density_rad_s_rthz=max(noise, 1e-7),
+        gyro_bias_rw_rad_s2_rthz=bias_rw,
+        turn_on_bias_rad_s=max(g.turn_on_bias_rad_s, 1e-5),
+        accel_noise_density_m_s2_rthz=a.noise_density_m_s2_rthz,
+        accel_bias_m_s2=a.turn_on_bias_m_s2,
+        rate_hz=rate_hz,
+        scale_error=max(g.scale_factor_ppm * 1e-6, 1e-5),
+        misalignment_rad=max(g.misalignment_rad, 1e-5),
+        base=base,
+    )
+
+
+def load_filter_config(path: Path, base: FilterSettings | None = None) -> FilterSettings:
+    """FilterSettings from a TOML file: fields at top level or in a ``[fusion]`` table, over ``base``."""
+    try:
+        data: dict[str, Any] = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise RigInputError(f"{path}: not valid TOML: {exc}") from None
+    table = data.get("fusion", data)
+    if not isinstance(table, dict):
+        raise RigInputError(f"{path}: [fusion] must be a table")
+    merged = (base or FilterSettings()).to_dict()
+    merged.update(table)
+    return FilterSettings.from_mapping(merged, source=str(path))
 
 
 def register(app: typer.Typer) -> None:
-    """Register a command that says it is not yet available."""
+    """Add `rig fuse`."""
 
-    @app.command("fuse-pending", hidden=True)
-    def _pending() -> None:
-        typer.echo("not yet available", err=True)
-        raise typer.Exit(2)
+    @app.command("fuse")
+    def fuse(
+        imu: Annotated[Path, typer.Option(help="IMU CSV (SPEC §4: t_s, gx_rad_s.. rad/s, ax_m_s2.. m/s², body FRD).")],
+        out: Annotated[Path, typer.Option(help="Fused attitude CSV to write (degrees, deg/s, SPEC §4 + extras).")],
+        vision: Annotated[
+            Path | None, typer.Option(help="Vision attitude CSV (capture-time t_s, degrees; sigma columns used).")
+        ] = None,
+        smooth: Annotated[
+            bool, typer.Option("--smooth", help="Fixed-interval RTS smoother over the whole run (post-test).")
+        ] = False,
+        config: Annotated[
+            Path | None,
+            typer.Option(help="TOML of filter settings (FilterSettings fields, top level or [fusion]).", exists=False),
+        ] = None,
+        imu_preset: Annotated[
+            str | None,
+            typer.Option(help="Tie the noise settings to an IMU preset (mpu6050, icm20948, bmi088, ...)."),
+        ] = None,
+    ) -> None:
+        """Offline fusion: gyro-propagated multiplicative EKF with vision and gravity updates.
+
+        Output rows at every IMU sample from initialisation on: roll/pitch/yaw (deg), Euler rates (deg/s),
+        1σ (deg), quaternion, body rates p/q/r (rad/s, bias/scale corrected), plus gyro_bias_[xyz]_rad_s,
+        nis (latest vision NIS) and flags (bit mask: initialised=1, vision_ok=2, coasting=4,
+        gravity_used=8, vision_rejected=16, reinitialised=32, imu_gap=64, yaw_unobserved=128).
+        """
+        imu_table = read_imu_csv(imu)
+        vision_table = read_attitude_csv(vision) if vision is not None else None
+        rate_hz = 1.0 / float(np.median(np.diff(imu_table.t_s))) if len(imu_table) > 1 else 200.0
+        settings = FilterSettings()
+        if imu_preset is not None:
+            from imu.presets import get_preset
+
+            settings = settings_for_imu_model(get_preset(imu_preset), rate_hz)
+        if config is not None:
+            settings = load_filter_config(config, settings)
+        n = len(imu_table)
+        with Progress(
+            TextColumn("fuse"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} IMU samples"),
+            TimeRemainingColumn(),
+            transient=True,
+            console=_stderr_console(),
+        ) as bar:
+            task = bar.add_task("fuse", total=n)
+
+            def progress(done: int, total: int) -> None:
+                bar.update(task, completed=done, total=total)
+
+            counters: dict[str, int] = {}
+            table = fuse_offline(
+                imu_table, vision_table, settings, smooth=smooth, progress=progress, counters_out=counters
+            )
+        comments = [
+            f"rig fuse --imu {imu}" + (f" --vision {vision}" if vision else "") + (" --smooth" if smooth else ""),
+            "flags bits: " + ", ".join(f"{k}={v}" for k, v in FLAG_BITS.items()),
+            f"filter settings: {settings.to_dict()}",
+        ]
+        write_attitude_csv(out, table, comments=comments)
+        flags = table.extra["flags"].astype(np.int64)
+        coasting = int(np.count_nonzero(flags & FLAG_BITS["coasting"]))
+        typer.echo(
+            f"fused {len(table)} of {n} IMU samples -> {out}"
+            f" ({'smoothed' if smooth else 'forward filter'}; {coasting} samples coasting on IMU only)",
+            err=True,
+        )
+        typer.echo(
+            "vision: {vision_accepted} accepted, {vision_rejected} rejected by the NIS gate, {vision_too_old} too old,"
+            " {vision_duplicate} duplicates; {reinitialisations} re-initialisations; gravity: {gravity_accepted}"
+            " accepted, {gravity_rejected} rejected".format(**counters),
+            err=True,
+        )
+
+
+def _stderr_console() -> Any:
+    from rich.console import Console
+
+    return Console(stderr=True)
+
