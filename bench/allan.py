@@ -21,11 +21,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fusion.motion import make_scenario  # noqa: E402
-from imu.allan import analyse_imu, plot_allan  # noqa: E402
-from imu.model import ImuModel, TemperatureProfile  # noqa: E402
-from imu.presets import PRESET_NAMES, get_preset  # noqa: E402
-from imu.simulator import simulate_imu  # noqa: E402
+from fusion.motion import make_scenario
+from imu.allan import analyse_imu, plot_allan
+from imu.model import ImuModel, TemperatureProfile
+from imu.presets import PRESET_NAMES, get_preset
+from imu.simulator import simulate_imu
 
 MAX_SAMPLES = 4_000_000
 RUN_LENGTH_TAU_C = 3000.0

@@ -8,7 +8,8 @@ is computed by :func:`allantools.oadev` (frequency data). From the log-log curve
   ±``SLOPE_TOLERANCE`` of −½; N is its
   value at τ = 1 s. (Quantisation and the low-pass give other slopes at the shortest τ; those points are
   excluded by the slope test.)
-* **bias instability B** (unit): the minimum σ_min divided by 0.664 (flicker floor factor), at τ_min.
+* **bias instability B** (unit): the minimum σ_min divided by 0.664 (flicker floor factor), at τ_min,
+  searched up to ``MIN_SEARCH_FRACTION`` of the record length.
 * **random walk K** (RRW, unit/√s): a slope +½ line σ = K·√(τ/3) fitted to the longest run of points right of
   the minimum with local slope within the tolerance of +½; K is its value at τ = 3 s. None when no such region exists
   (run too short).
@@ -45,6 +46,9 @@ TAUS_PER_DECADE = 12
 """Averaging-time grid density."""
 MAX_TAU_FRACTION = 1.0 / 9.0
 """Largest τ as a fraction of the record length (the estimate gets too few averages beyond)."""
+MIN_SEARCH_FRACTION = 1.0 / 20.0
+"""The minimum (bias instability) is searched for τ up to this fraction of the record: beyond, the curve has
+too few independent averages and its downward fluctuations would bias B low."""
 MIN_SAMPLES = 100
 """Fewer samples than this cannot give a useful Allan curve."""
 
@@ -139,13 +143,19 @@ def _longest_run(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
     return out
 
 
-def fit_allan(taus_s: ArrayLike, adev: ArrayLike) -> AllanFit:
-    """Fit white noise, bias instability and random walk to one Allan curve (see the module docstring)."""
+def fit_allan(taus_s: ArrayLike, adev: ArrayLike, max_tau_for_min_s: float | None = None) -> AllanFit:
+    """Fit white noise, bias instability and random walk to one Allan curve (see the module docstring).
+
+    ``max_tau_for_min_s``: search the minimum only up to this τ (default: all; :func:`analyse_imu` passes
+    ``MIN_SEARCH_FRACTION`` of the record)."""
     taus = np.asarray(taus_s, dtype=np.float64)
     ad = np.asarray(adev, dtype=np.float64)
     if taus.size < 3:
         raise RigInputError("Allan fit needs at least 3 averaging times")
-    i_min = int(np.argmin(ad))
+    searchable = taus <= max_tau_for_min_s if max_tau_for_min_s is not None else np.ones(taus.size, dtype=bool)
+    if not searchable.any():
+        searchable[0] = True
+    i_min = int(np.flatnonzero(searchable)[np.argmin(ad[searchable])])
     log_t, log_a = np.log(taus), np.log(ad)
     # Local slope at each point: centred difference (one-sided at the ends).
     slope = np.gradient(log_a, log_t)
@@ -196,8 +206,9 @@ def analyse_imu(table: ImuTable, rate_hz: float | None = None) -> AllanReport:
     notes: list[str] = []
     if n_gaps:
         notes.append(f"{n_gaps} gaps longer than 1.5 sample periods: data treated as uniformly sampled")
-    fits_g = tuple(fit_allan(*allan_deviation(table.gyro_rad_s[:, i], rate)) for i in range(3))
-    fits_a = tuple(fit_allan(*allan_deviation(table.accel_m_s2[:, i], rate)) for i in range(3))
+    tau_cap = MIN_SEARCH_FRACTION * t.size / rate
+    fits_g = tuple(fit_allan(*allan_deviation(table.gyro_rad_s[:, i], rate), tau_cap) for i in range(3))
+    fits_a = tuple(fit_allan(*allan_deviation(table.accel_m_s2[:, i], rate), tau_cap) for i in range(3))
     return AllanReport(
         rate_hz=rate,
         duration_s=float(t[-1] - t[0]),
