@@ -191,7 +191,7 @@ class Epoch:
     Kept by :class:`ForwardRecord` for offline outputs and the RTS smoother.
     """
 
-    __slots__ = ("C", "P", "P_pred", "Phi", "b", "bits", "brk", "dx", "gyro", "nis", "q", "sample", "t")
+    __slots__ = ("C", "G", "P", "P_pred", "Phi", "accel", "b", "bits", "brk", "dx", "gyro", "nis", "q", "sample", "t")
 
     def __init__(self, t: float) -> None:
         self.t = t
@@ -202,6 +202,7 @@ class Epoch:
         self.q: Quat = (math.nan, math.nan, math.nan, math.nan)
         self.b: tuple[float, float, float] = (math.nan, math.nan, math.nan)
         self.C: tuple[float, ...] = ()
+        self.G: tuple[float, ...] = ()
         self.P: FloatArray | None = None
         """Posterior covariance (after any update and reset at this epoch)."""
         self.P_pred: FloatArray | None = None
@@ -212,6 +213,8 @@ class Epoch:
         """Sum of the error corrections injected at this epoch (None if none)."""
         self.gyro: tuple[float, float, float] = (math.nan, math.nan, math.nan)
         """Raw gyro sample (sample epochs)."""
+        self.accel: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+        """Raw accelerometer sample (sample epochs)."""
         self.nis = math.nan
         self.bits = 0
 
@@ -219,8 +222,12 @@ class Epoch:
 class ForwardRecord:
     """Epochs of a forward pass, in time order (a rewind truncates and re-records)."""
 
-    def __init__(self, *, smoother: bool) -> None:
+    def __init__(self, *, smoother: bool, n_calibration: int = 9, n_g_sensitivity: int = 0) -> None:
         self.smoother = smoother
+        self.n_calibration = n_calibration
+        """Calibration error states of the filter (9, 3 or 0)."""
+        self.n_g_sensitivity = n_g_sensitivity
+        """g-sensitivity error states (9 or 0)."""
         self.epochs: list[Epoch] = []
 
     def truncate_after(self, t_s: float) -> None:
@@ -290,9 +297,11 @@ class AttitudeFilter:
         s = self.settings
         self._n = s.n_states
         self._nc = s.n_calibration_states
+        self._ng = s.n_g_sensitivity_states
         self._eye = np.eye(self._n)
         q_diag = [s.gyro_noise_density_rad_s_rthz**2] * 3 + [s.gyro_bias_rw_rad_s2_rthz**2] * 3
         q_diag += [s.calibration_rw_rthz**2] * self._nc
+        q_diag += [(0.1 * s.calibration_rw_rthz * s.g_sensitivity_sigma_rad_s_per_m_s2) ** 2] * self._ng
         self._Q_rate = np.diag(q_diag)
         self._H_att = np.zeros((3, self._n))
         self._H_att[:, :3] = np.eye(3)
@@ -302,6 +311,7 @@ class AttitudeFilter:
         self._R_vision_default = np.eye(3) * s.vision_sigma_rad**2
         self._arm = s.lever_arm_b_m
         self._use_arm = any(v != 0.0 for v in self._arm)
+        self._imu_delay_s = s.imu_delay_s
         self._kf = KalmanFilter(dim_x=self._n, dim_z=3)
         self._recorder: ForwardRecord | None = None
         self.reset()
@@ -319,6 +329,7 @@ class AttitudeFilter:
         self._q: Quat = (1.0, 0.0, 0.0, 0.0)
         self._b: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._C: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+        self._G: tuple[float, ...] = (0.0,) * 9
         self._kf.x = np.zeros((self._n, 1))
         self._kf.P = self._prior_cov(np.eye(3) * s.vision_sigma_rad**2)
         self._last_vision_t: float | None = None
@@ -359,7 +370,7 @@ class AttitudeFilter:
 
     def record(self, *, smoother: bool = False) -> ForwardRecord:
         """Start keeping every epoch (for batch outputs; with ``smoother`` also Φ and predicted P)."""
-        self._recorder = ForwardRecord(smoother=smoother)
+        self._recorder = ForwardRecord(smoother=smoother, n_calibration=self._nc, n_g_sensitivity=self._ng)
         return self._recorder
 
     @property
@@ -371,15 +382,16 @@ class AttitudeFilter:
         """Propagate to an IMU sample and return the fused estimate there (None until initialised).
 
         ``gyro_rad_s`` (3,) body rates as measured (rad/s, FRD); ``accel_m_s2`` (3,) specific force (m/s²).
-        A sample not later than the previous one is counted (``imu_out_of_order``) and ignored (None).
+        A sample not later than the previous one is counted (``imu_out_of_order``) and ignored (None). The
+        estimate is stamped ``t_s − settings.imu_delay_s``.
         """
-        if not self.advance_imu(t_s, gyro_rad_s, accel_m_s2) or self._t != float(t_s):
+        if not self.advance_imu(t_s, gyro_rad_s, accel_m_s2) or self._t != float(t_s) - self._imu_delay_s:
             return None
         return self.estimate()
 
     def advance_imu(self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike) -> bool:
         """As :meth:`add_imu` without building the output (batch fast path); returns ``initialised``."""
-        t1 = float(t_s)
+        t1 = float(t_s) - self._imu_delay_s
         g1 = _as3(gyro_rad_s, "gyro_rad_s")
         a1 = _as3(accel_m_s2, "accel_m_s2")
         if not math.isfinite(t1):
@@ -463,7 +475,7 @@ class AttitudeFilter:
             return None
         q = np.array(self._q)
         e = euler_from_quaternion(q)
-        w = np.array(self._body_rate(self._g))
+        w = np.array(self._body_rate(self._g, self._a))
         P = self._kf.P
         try:
             rates = euler_rates_from_body_rates(e, w)
@@ -511,6 +523,7 @@ class AttitudeFilter:
             self._q,
             self._b,
             self._C,
+            self._G,
             self._kf.P,
             self._last_vision_t,
             self._rej_since_t,
@@ -543,6 +556,7 @@ class AttitudeFilter:
             self._q,
             self._b,
             self._C,
+            self._G,
             P,
             self._last_vision_t,
             self._rej_since_t,
@@ -603,8 +617,10 @@ class AttitudeFilter:
     ) -> None:
         """Integrate the interval (t0, t1] with the measurements stamped inside it, then record sample t1."""
         assert self._t is not None
-        t0, g0 = self._t, self._g
+        t0, g0, a0 = self._t, self._g, self._a
         span = t1 - t0
+        # Mean specific force over the interval, for the g-sensitivity term G f.
+        fm = (0.5 * (a0[0] + a1[0]), 0.5 * (a0[1] + a1[1]), 0.5 * (a0[2] + a1[2]))
         self._bits = 0
         if span > self.settings.max_imu_gap_s:
             self._bits |= _GAP
@@ -623,8 +639,8 @@ class AttitudeFilter:
             gm = (g0[0] + f * (g1[0] - g0[0]), g0[1] + f * (g1[1] - g0[1]), g0[2] + f * (g1[2] - g0[2]))
             if self._initialised and m.t > tc:
                 if exact:
-                    self._propagate_cov(tc, gc, m.t, gm)
-                self._propagate_nominal(tc, gc, m.t, gm)
+                    self._propagate_cov(tc, gc, m.t, gm, fm)
+                self._propagate_nominal(tc, gc, m.t, gm, fm)
             was_init = self._initialised
             tc, gc = m.t, gm
             self._vision(m)
@@ -633,9 +649,9 @@ class AttitudeFilter:
         grav_due = False
         if self._initialised:
             if t1 > tc:
-                self._propagate_nominal(tc, gc, t1, g1)
+                self._propagate_nominal(tc, gc, t1, g1, fm)
             if t1 > tcov:
-                self._propagate_cov(tcov, gcov, t1, g1)
+                self._propagate_cov(tcov, gcov, t1, g1, fm)
             ivl = self.settings.gravity_interval_s
             grav_due = self.settings.gravity_enabled and math.floor(t1 / ivl) != math.floor(t0 / ivl)
             if grav_due and not self.settings.gravity_with_vision and self._last_vision_t is not None:
@@ -656,6 +672,7 @@ class AttitudeFilter:
             self._fill_epoch(ep)
             ep.sample = True
             ep.gyro = g1
+            ep.accel = a1
             ep.nis = self._nis
             ep.bits = self._output_bits()
 
@@ -678,9 +695,12 @@ class AttitudeFilter:
             bits |= _YAW_UNOBS
         return bits
 
-    def _body_rate(self, g: tuple[float, float, float]) -> tuple[float, float, float]:
-        b, C = self._b, self._C
-        ux, uy, uz = g[0] - b[0], g[1] - b[1], g[2] - b[2]
+    def _body_rate(self, g: tuple[float, float, float], f: tuple[float, float, float]) -> tuple[float, float, float]:
+        """Corrected body rate ``C (g − b − G f)`` of a raw gyro ``g`` and accelerometer ``f`` sample."""
+        b, C, G = self._b, self._C, self._G
+        ux = g[0] - b[0] - (G[0] * f[0] + G[1] * f[1] + G[2] * f[2])
+        uy = g[1] - b[1] - (G[3] * f[0] + G[4] * f[1] + G[5] * f[2])
+        uz = g[2] - b[2] - (G[6] * f[0] + G[7] * f[1] + G[8] * f[2])
         return (
             C[0] * ux + C[1] * uy + C[2] * uz,
             C[3] * ux + C[4] * uy + C[5] * uz,
@@ -690,33 +710,51 @@ class AttitudeFilter:
     def _c_matrix(self) -> FloatArray:
         return np.array(self._C, dtype=np.float64).reshape(3, 3)
 
+    def _rate_terms(
+        self, ga: tuple[float, float, float], gb: tuple[float, float, float], fm: tuple[float, float, float]
+    ) -> tuple[float, float, float, float, float, float]:
+        """``u = (g_a + g_b)/2 − b − G f`` and ``ω = C u`` for one propagation step."""
+        b, C = self._b, self._C
+        ux = 0.5 * (ga[0] + gb[0]) - b[0]
+        uy = 0.5 * (ga[1] + gb[1]) - b[1]
+        uz = 0.5 * (ga[2] + gb[2]) - b[2]
+        if self._ng:
+            G = self._G
+            ux -= G[0] * fm[0] + G[1] * fm[1] + G[2] * fm[2]
+            uy -= G[3] * fm[0] + G[4] * fm[1] + G[5] * fm[2]
+            uz -= G[6] * fm[0] + G[7] * fm[1] + G[8] * fm[2]
+        wx = C[0] * ux + C[1] * uy + C[2] * uz
+        wy = C[3] * ux + C[4] * uy + C[5] * uz
+        wz = C[6] * ux + C[7] * uy + C[8] * uz
+        return ux, uy, uz, wx, wy, wz
+
     def _propagate_nominal(
-        self, ta: float, ga: tuple[float, float, float], tb: float, gb: tuple[float, float, float]
+        self,
+        ta: float,
+        ga: tuple[float, float, float],
+        tb: float,
+        gb: tuple[float, float, float],
+        fm: tuple[float, float, float],
     ) -> None:
         """Nominal attitude from ``ta`` to ``tb`` with the trapezoidal corrected rate: q ← q ⊗ exp(ω dt)."""
         dt = tb - ta
-        b, C = self._b, self._C
-        ux = 0.5 * (ga[0] + gb[0]) - b[0]
-        uy = 0.5 * (ga[1] + gb[1]) - b[1]
-        uz = 0.5 * (ga[2] + gb[2]) - b[2]
-        wx = C[0] * ux + C[1] * uy + C[2] * uz
-        wy = C[3] * ux + C[4] * uy + C[5] * uz
-        wz = C[6] * ux + C[7] * uy + C[8] * uz
+        _, _, _, wx, wy, wz = self._rate_terms(ga, gb, fm)
         self._q = quat_normalize(quat_mul(self._q, quat_exp(wx * dt, wy * dt, wz * dt)))
 
     def _propagate_cov(
-        self, ta: float, ga: tuple[float, float, float], tb: float, gb: tuple[float, float, float]
+        self,
+        ta: float,
+        ga: tuple[float, float, float],
+        tb: float,
+        gb: tuple[float, float, float],
+        fm: tuple[float, float, float],
     ) -> None:
         """Covariance from ``ta`` to ``tb``: P ← Φ P Φᵀ + Q dt with the closed-form error transition."""
         dt = tb - ta
-        b, C = self._b, self._C
-        ux = 0.5 * (ga[0] + gb[0]) - b[0]
-        uy = 0.5 * (ga[1] + gb[1]) - b[1]
-        uz = 0.5 * (ga[2] + gb[2]) - b[2]
-        wx = C[0] * ux + C[1] * uy + C[2] * uz
-        wy = C[3] * ux + C[4] * uy + C[5] * uz
-        wz = C[6] * ux + C[7] * uy + C[8] * uz
-        # δθ⁺ = R(ω dt)ᵀ δθ − C dt δb + U(u) dt δc   (Φ's top rows; the other states are random walks).
+        ux, uy, uz, wx, wy, wz = self._rate_terms(ga, gb, fm)
+        C = self._C
+        # δθ⁺ = R(ω dt)ᵀ δθ − C dt δb + C U(u) dt δc − C F(f) dt δg  (Φ's top rows; the other states are
+        # random walks). C U ≈ U and is used as U: C − I is a fraction of a percent, a second-order term.
         r = rot_matrix_rows(quat_exp(wx * dt, wy * dt, wz * dt))
         cdt = [-c * dt for c in C]
         nc = self._nc
@@ -740,6 +778,12 @@ class AttitudeFilter:
                 [r[1], r[4], r[7], cdt[3], cdt[4], cdt[5]],
                 [r[2], r[5], r[8], cdt[6], cdt[7], cdt[8]],
             ]
+        if self._ng:
+            # ∂ω/∂δG_kj = −C[:, k] f_j  →  row i: −dt C_ik f_j for (k, j) row-major.
+            fx, fy, fz = fm
+            for i in range(3):
+                c0, c1, c2 = cdt[3 * i], cdt[3 * i + 1], cdt[3 * i + 2]
+                top[i] += [c0 * fx, c0 * fy, c0 * fz, c1 * fx, c1 * fy, c1 * fz, c2 * fx, c2 * fy, c2 * fz]
         Phi = self._eye.copy()
         Phi[:3] = top
         P = Phi @ self._kf.P @ Phi.T + self._Q_rate * dt
@@ -753,7 +797,7 @@ class AttitudeFilter:
             self._fill_epoch(ep)
 
     def _fill_epoch(self, ep: Epoch) -> None:
-        ep.q, ep.b, ep.C, ep.P = self._q, self._b, self._C, self._kf.P
+        ep.q, ep.b, ep.C, ep.G, ep.P = self._q, self._b, self._C, self._G, self._kf.P
 
     # --- internals: updates ----------------------------------------------------------------------------------
 
@@ -790,6 +834,9 @@ class AttitudeFilter:
             Cl[4] += float(dx[7])
             Cl[8] += float(dx[8])
             self._C = tuple(Cl)
+        if self._ng:
+            o = 6 + nc
+            self._G = tuple(g + float(d) for g, d in zip(self._G, dx[o : o + 9], strict=True))
         # Reset: the error is now expressed about the corrected attitude; G = I − [δθ/2]× on the attitude
         # block (first order), P ← G P Gᵀ, symmetrised against round-off.
         # Only the attitude rows/columns change; kf.P is the fresh array filterpy's update just made (the
@@ -871,10 +918,10 @@ class AttitudeFilter:
     ) -> None:
         """Gravity (roll/pitch) update from the accelerometer sample at t1, lever-arm compensated."""
         s = self.settings
-        w1 = self._body_rate(g1)
+        w1 = self._body_rate(g1, a1)
         fx, fy, fz = a1
         if self._use_arm:
-            w0 = self._body_rate(g0)
+            w0 = self._body_rate(g0, a1)
             inv = 1.0 / (t1 - t0)
             al = ((w1[0] - w0[0]) * inv, (w1[1] - w0[1]) * inv, (w1[2] - w0[2]) * inv)
             r = self._arm
@@ -913,6 +960,7 @@ class AttitudeFilter:
                     d.append(s.scale_sigma**2 if i == j else s.misalignment_sigma_rad**2)
         elif self._nc == 3:
             d += [s.scale_sigma**2] * 3
+        d += [s.g_sensitivity_sigma_rad_s_per_m_s2**2] * self._ng
         P = np.diag(d)
         P[:3, :3] = P_att
         return P
@@ -927,6 +975,7 @@ class AttitudeFilter:
         else:
             self._b = (0.0, 0.0, 0.0)
             self._C = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+            self._G = (0.0,) * 9
             P = self._prior_cov(P_att)
         self._kf.P = P
         self._kf.x = np.zeros((self._n, 1))

@@ -48,6 +48,11 @@ class FilterSettings:
     """Prior 1σ of each gyro scale-factor error (fraction; 0.005 = 0.5 %)."""
     misalignment_sigma_rad: float = 0.005
     """Prior 1σ of each gyro cross-axis (misalignment) term (rad)."""
+    g_sensitivity_states: bool = False
+    """Also estimate the gyro's g-sensitivity matrix G (9 states; ω_meas includes G f): worth it for MEMS
+    parts with ~0.1 °/s/g when the rig tilts (gravity in body axes changes with attitude)."""
+    g_sensitivity_sigma_rad_s_per_m_s2: float = 2.0e-4
+    """Prior 1σ of each element of G ((rad/s)/(m/s²); 0.1 °/s/g ≈ 1.8e-4)."""
     calibration_rw_rthz: float = 1.0e-6
     """Random walk density of the calibration terms (1/√s); keeps them adaptable."""
     # --- accelerometer / gravity update -----------------------------------------------------------------------
@@ -87,6 +92,9 @@ class FilterSettings:
     """Length of the state/IMU history for late (delayed) measurements."""
     max_future_s: float = 1.0
     """A measurement stamped more than this ahead of the latest IMU sample is rejected."""
+    imu_delay_s: float = 0.0
+    """Signal delay of the IMU samples (e.g. the group delay of its digital low-pass filter): a sample stamped
+    t is treated as measured at t − imu_delay_s (outputs carry the compensated time)."""
     max_imu_gap_s: float = 0.05
     """An IMU interval longer than this is flagged ``imu_gap`` (still integrated)."""
     # --- initialisation ---------------------------------------------------------------------------------------
@@ -107,6 +115,7 @@ class FilterSettings:
             "gyro_bias_sigma_rad_s",
             "scale_sigma",
             "misalignment_sigma_rad",
+            "g_sensitivity_sigma_rad_s_per_m_s2",
             "gravity_sigma_m_s2",
             "gravity_interval_s",
             "gravity_gate_m_s2",
@@ -125,7 +134,13 @@ class FilterSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0.0:
                 raise RigInputError(f"FilterSettings.{name} must be a positive finite number, got {v!r}")
-        non_negative = ("gyro_bias_rw_rad_s2_rthz", "calibration_rw_rthz", "accel_init_wait_s", "accel_init_window_s")
+        non_negative = (
+            "gyro_bias_rw_rad_s2_rthz",
+            "calibration_rw_rthz",
+            "accel_init_wait_s",
+            "accel_init_window_s",
+            "imu_delay_s",
+        )
         for name in non_negative:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0.0:
@@ -146,7 +161,7 @@ class FilterSettings:
             raise RigInputError(
                 f"FilterSettings.reinit_min_rejections must be an integer >= 1, got {self.reinit_min_rejections!r}"
             )
-        for name in ("gravity_enabled", "gravity_with_vision"):
+        for name in ("gravity_enabled", "gravity_with_vision", "g_sensitivity_states"):
             if not isinstance(getattr(self, name), bool):
                 raise RigInputError(f"FilterSettings.{name} must be true or false, got {getattr(self, name)!r}")
         arm = self.lever_arm_b_m
@@ -175,9 +190,14 @@ class FilterSettings:
         return {"full": 9, "scale": 3, "none": 0}[self.calibration]
 
     @property
+    def n_g_sensitivity_states(self) -> int:
+        """Number of g-sensitivity error states (9 or 0)."""
+        return 9 if self.g_sensitivity_states else 0
+
+    @property
     def n_states(self) -> int:
-        """Error-state dimension: δθ (3) + gyro bias (3) + calibration terms."""
-        return 6 + self.n_calibration_states
+        """Error-state dimension: δθ (3) + gyro bias (3) + calibration terms + g-sensitivity terms."""
+        return 6 + self.n_calibration_states + self.n_g_sensitivity_states
 
     def replace(self, **changes: Any) -> FilterSettings:
         """A validated copy with some fields changed."""
@@ -223,6 +243,8 @@ class FilterSettings:
         rate_hz: float = 200.0,
         scale_error: float = 0.003,
         misalignment_rad: float = 0.003,
+        imu_delay_s: float = 0.0,
+        g_sensitivity_rad_s_per_m_s2: float = 0.0,
         base: FilterSettings | None = None,
     ) -> FilterSettings:
         """Settings tied to an IMU's datasheet / preset figures.
@@ -230,7 +252,9 @@ class FilterSettings:
         ``turn_on_bias_rad_s``, ``scale_error`` (fraction) and ``misalignment_rad`` are 1σ-like magnitudes of
         the unknown errors; the priors are set somewhat wider (×1.5) so that the filter is not overconfident.
         The gravity-measurement sigma combines the per-sample accelerometer noise at ``rate_hz`` with the
-        uncompensated accelerometer bias. Other fields come from ``base`` (default: the defaults).
+        uncompensated accelerometer bias; ``imu_delay_s`` is the IMU's signal delay (low-pass group delay);
+        a non-zero ``g_sensitivity_rad_s_per_m_s2`` (1σ per element) turns on the g-sensitivity states.
+        Other fields come from ``base`` (default: the defaults).
         """
         b = base or cls()
         per_sample = accel_noise_density_m_s2_rthz * math.sqrt(max(rate_hz, 1e-9) / 2.0)
@@ -243,4 +267,7 @@ class FilterSettings:
             scale_sigma=max(1.5 * float(scale_error), 1e-6),
             misalignment_sigma_rad=max(1.5 * float(misalignment_rad), 1e-6),
             gravity_sigma_m_s2=gravity_sigma,
+            imu_delay_s=float(imu_delay_s),
+            g_sensitivity_states=b.g_sensitivity_states or g_sensitivity_rad_s_per_m_s2 > 0.0,
+            g_sensitivity_sigma_rad_s_per_m_s2=max(1.5 * float(g_sensitivity_rad_s_per_m_s2), 1e-6),
         )

@@ -101,12 +101,13 @@ def fuse_offline(
         )
     t = np.array([ep.t for ep in samples])
     gyro = np.array([ep.gyro for ep in samples], dtype=np.float64)
+    accel = np.array([ep.accel for ep in samples], dtype=np.float64)
     if smooth:
         sm = rts_smooth(rec)
         idx = sm.index
         q = sm.q_eb
         b = sm.gyro_bias_rad_s
-        u = gyro[idx] - b
+        u = gyro[idx] - b - np.einsum("nij,nj->ni", sm.g_sensitivity, accel[idx])
         w = np.einsum("nij,nj->ni", sm.gyro_correction, u)
         P_att = sm.P_att
     else:
@@ -115,7 +116,9 @@ def fuse_offline(
         q = np.array([ep.q for ep in sel], dtype=np.float64)
         b = np.array([ep.b for ep in sel], dtype=np.float64)
         C = np.array([ep.C for ep in sel], dtype=np.float64).reshape(-1, 3, 3)
-        w = np.einsum("nij,nj->ni", C, gyro[idx] - b)
+        G = np.array([ep.G for ep in sel], dtype=np.float64).reshape(-1, 3, 3)
+        u = gyro[idx] - b - np.einsum("nij,nj->ni", G, accel[idx])
+        w = np.einsum("nij,nj->ni", C, u)
         P_att = np.array([ep.P[:3, :3] for ep in sel if ep.P is not None]).reshape(-1, 3, 3)
     euler = euler_from_quaternion(q)
     W = euler_rate_matrix(euler)

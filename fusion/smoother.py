@@ -43,11 +43,15 @@ class SmoothedStates:
     """(M, 3) smoothed gyro bias."""
     gyro_correction: FloatArray
     """(M, 3, 3) smoothed gyro correction matrix C."""
+    g_sensitivity: FloatArray
+    """(M, 3, 3) smoothed gyro g-sensitivity matrix G ((rad/s)/(m/s²); zeros unless estimated)."""
     P_att: FloatArray
     """(M, 3, 3) smoothed attitude-error covariance, body axes, rad²."""
 
 
-def _apply(ep: Epoch, e: FloatArray, nc: int) -> tuple[tuple[float, float, float, float], FloatArray, FloatArray]:
+def _apply(
+    ep: Epoch, e: FloatArray, nc: int
+) -> tuple[tuple[float, float, float, float], FloatArray, FloatArray, FloatArray]:
     q = quat_normalize(quat_mul(ep.q, quat_exp(float(e[0]), float(e[1]), float(e[2]))))
     b = np.array(ep.b) + e[3:6]
     C = np.array(ep.C, dtype=np.float64).reshape(3, 3)
@@ -55,7 +59,10 @@ def _apply(ep: Epoch, e: FloatArray, nc: int) -> tuple[tuple[float, float, float
         C = C + e[6:15].reshape(3, 3)
     elif nc == 3:
         C = C + np.diag(e[6:9])
-    return q, b, C
+    G = np.array(ep.G, dtype=np.float64).reshape(3, 3)
+    if e.size > 6 + nc:
+        G = G + e[6 + nc : 6 + nc + 9].reshape(3, 3)
+    return q, b, C, G
 
 
 def rts_smooth(record: ForwardRecord) -> SmoothedStates:
@@ -70,14 +77,16 @@ def rts_smooth(record: ForwardRecord) -> SmoothedStates:
     out_q: dict[int, tuple[float, float, float, float]] = {}
     out_b: dict[int, FloatArray] = {}
     out_C: dict[int, FloatArray] = {}
+    out_G: dict[int, FloatArray] = {}
     out_P: dict[int, FloatArray] = {}
     if first_init is None or not valid:
         empty = np.zeros((0,), dtype=np.int64)
-        return SmoothedStates(empty, np.zeros((0, 4)), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
+        z33 = np.zeros((0, 3, 3))
+        return SmoothedStates(empty, np.zeros((0, 4)), np.zeros((0, 3)), z33, z33, z33)
     P0 = eps[first_init].P
     assert P0 is not None
     n = P0.shape[0]
-    nc = n - 6
+    nc = record.n_calibration
     e = np.zeros(n)
     Ps: FloatArray | None = None
     for i in range(n_ep - 1, first_init - 1, -1):
@@ -101,14 +110,15 @@ def rts_smooth(record: ForwardRecord) -> SmoothedStates:
             Ps = P + G @ (Ps - Pp) @ GT
             Ps = 0.5 * (Ps + Ps.T)
         if ep.sample:
-            q, b, C = _apply(ep, e, nc)
+            q, b, C, G = _apply(ep, e, nc)
             k = int(sample_idx[i])
-            out_q[k], out_b[k], out_C[k], out_P[k] = q, b, C, Ps[:3, :3].copy()
+            out_q[k], out_b[k], out_C[k], out_G[k], out_P[k] = q, b, C, G, Ps[:3, :3].copy()
     keys = sorted(out_q)
     return SmoothedStates(
         index=np.array(keys, dtype=np.int64),
         q_eb=np.array([out_q[k] for k in keys], dtype=np.float64).reshape(-1, 4),
         gyro_bias_rad_s=np.array([out_b[k] for k in keys], dtype=np.float64).reshape(-1, 3),
         gyro_correction=np.array([out_C[k] for k in keys], dtype=np.float64).reshape(-1, 3, 3),
+        g_sensitivity=np.array([out_G[k] for k in keys], dtype=np.float64).reshape(-1, 3, 3),
         P_att=np.array([out_P[k] for k in keys], dtype=np.float64).reshape(-1, 3, 3),
     )

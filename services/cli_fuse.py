@@ -28,9 +28,11 @@ def settings_for_imu_model(model: ImuModel, rate_hz: float, base: FilterSettings
 
     Gyro white noise includes the quantisation noise (LSB²/12 per sample); the bias random walk includes
     a random-walk equivalent of the bias instability over ~10 s (0.664·B·√(3/10)); turn-on bias, scale
-    factor and misalignment priors come from the model's 1σ figures.
+    factor and misalignment priors come from the model's 1σ figures; ``imu_delay_s`` is the group delay of
+    the model's gyro low-pass filter (bandwidth_hz) at low frequency.
     """
     g, a = model.gyro, model.accel
+    delay = _lowpass_delay_s(g.bandwidth_hz, rate_hz)
     quant = g.lsb_rad_s / math.sqrt(12.0 * rate_hz) if g.lsb_rad_s > 0 else 0.0
     noise = math.hypot(g.noise_density_rad_s_rthz, quant)
     bias_rw = math.hypot(g.rate_random_walk_rad_s2_rthz, 0.664 * g.bias_instability_rad_s * math.sqrt(0.3))
@@ -43,8 +45,23 @@ def settings_for_imu_model(model: ImuModel, rate_hz: float, base: FilterSettings
         rate_hz=rate_hz,
         scale_error=max(g.scale_factor_ppm * 1e-6, 1e-5),
         misalignment_rad=max(g.misalignment_rad, 1e-5),
+        imu_delay_s=delay,
+        g_sensitivity_rad_s_per_m_s2=g.g_sensitivity_rad_s_per_m_s2,
         base=base,
     )
+
+
+def _lowpass_delay_s(bandwidth_hz: float, rate_hz: float) -> float:
+    """Low-frequency group delay (s) of the simulator's 2nd-order Butterworth gyro low-pass (0 when off)."""
+    from scipy.signal import butter, group_delay
+
+    from imu.simulator import LOWPASS_MAX_FRACTION_OF_RATE
+
+    if not 0.0 < bandwidth_hz < LOWPASS_MAX_FRACTION_OF_RATE * rate_hz:
+        return 0.0
+    b, a = butter(2, bandwidth_hz / (0.5 * rate_hz))
+    _, gd = group_delay((b, a), w=[1e-3])
+    return float(gd[0]) / rate_hz
 
 
 def load_filter_config(path: Path, base: FilterSettings | None = None) -> FilterSettings:
