@@ -375,20 +375,10 @@ def filter_settings_for(
     preset = settings.imu_preset or imu_table.get("preset")
     if preset is not None:
         from imu.presets import get_preset
+        from services.cli_fuse import settings_for_imu_model
 
         model = get_preset(str(preset))
-        g, a = model.gyro, model.accel
-        tuned = FilterSettings.from_imu_noise(
-            gyro_noise_density_rad_s_rthz=max(g.noise_density_rad_s_rthz, 1e-6),
-            gyro_bias_rw_rad_s2_rthz=max(g.rate_random_walk_rad_s2_rthz, 1e-7),
-            turn_on_bias_rad_s=max(g.turn_on_bias_rad_s, 1e-4),
-            accel_noise_density_m_s2_rthz=max(a.noise_density_m_s2_rthz, 1e-5),
-            accel_bias_m_s2=a.turn_on_bias_m_s2,
-            rate_hz=float(imu_table.get("rate_hz", model.nominal_rate_hz)),
-            scale_error=g.scale_factor_ppm * 1e-6,
-            misalignment_rad=g.misalignment_rad,
-            base=base,
-        )
+        tuned = settings_for_imu_model(model, float(imu_table.get("rate_hz", 1000.0)), base=base)
         # fields the user set explicitly win over the preset-derived ones
         base = tuned.replace(**{k: getattr(base, k) for k in table}) if table else tuned
     if "lever_arm_b_m" not in table and "lever_arm_b_m" in imu_table:

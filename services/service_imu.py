@@ -14,7 +14,6 @@ the IMU is on the sim service's clock, also after a restart); ``local`` starts t
 
 from __future__ import annotations
 
-import importlib
 import math
 import time
 from collections.abc import Mapping
@@ -218,11 +217,10 @@ def _run_csv(node: Node, pub: OutputPort, settings: ImuServiceSettings, path: Pa
 
 
 def _run_serial(node: Node, pub: OutputPort, settings: ImuServiceSettings) -> None:
-    try:
-        serial_imu: Any = importlib.import_module("services.serial_imu")
-    except ImportError as exc:  # the serial driver module is another area's; say so instead of crashing
-        raise RigInputError(f"serial IMU source unavailable: {exc}") from None
-    source = serial_imu.open_serial_imu(settings.port, protocol=settings.protocol, baud=settings.baud)
+    from services.serial_imu import open_serial_imu
+
+    assert settings.port is not None
+    source = open_serial_imu(settings.port, protocol=settings.protocol, baud=settings.baud)
     node.notes.update(source="serial", port=str(settings.port), protocol=settings.protocol)
     try:
         while node.running:
@@ -240,7 +238,9 @@ def _run_serial(node: Node, pub: OutputPort, settings: ImuServiceSettings) -> No
                         temp_c=sample.temp_c,
                     )
                 )
-            node.notes.update(source.counters())
+            node.notes.update(
+                {k: v for k, v in source.counters().items() if isinstance(v, int | float | str | bool)}
+            )
             node.poll(0.0)
     finally:
         source.close()
