@@ -147,7 +147,8 @@ def wait_for_sim_clock(node: Node, timeout_s: float) -> int | None:
         if time.monotonic() > deadline:
             raise RigInputError(f"{node.service}: no truth on {node.topics.truth} within {timeout_s} s (sim clock)")
         node.poll(0.1)
-    node.unsubscribe(port)
+    # stay subscribed: truth is this service's clock input, its rate / gaps / bad payloads show in health
+    _ = port
     node.status = "ok"
     return found.get("start_ns")
 
