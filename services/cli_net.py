@@ -357,3 +357,122 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         imu_table = rigfile.body.get("imu", {})
         filter_settings = filter_settings_for(settings, imu_table if isinstance(imu_table, dict) else {})
         run_fusion_service(ns, settings, filter_settings)
+
+    @service_app.command("vision")
+    def service_vision(
+        config: ConfigOpt = None,
+        rig: RigOpt = None,
+        connect: ConnectOpt = None,
+        listen: ListenOpt = None,
+        mode: ModeOpt = None,
+        zenoh_config: ZenohConfigOpt = None,
+        source: Annotated[str | None, typer.Option(help="run-dir | video | camera (default run-dir).")] = None,
+        path: Annotated[
+            Path | None, typer.Option(help="run-dir source: run directory (default: directory of --config).")
+        ] = None,
+        video: Annotated[
+            list[Path] | None, typer.Option(help="video source: top then side video file (give twice).")
+        ] = None,
+        device: Annotated[
+            list[str] | None, typer.Option(help="camera source: top then side device index or URL (give twice).")
+        ] = None,
+        fps: Annotated[float | None, typer.Option(help="video/camera frame rate, Hz.")] = None,
+        method: Annotated[str | None, typer.Option(help="Vision method (default: the most accurate).")] = None,
+        clock: Annotated[str | None, typer.Option(help="run-dir: 'sim' (epoch from truth) or 'local'.")] = None,
+        start_ns: Annotated[int | None, typer.Option(help="Rig-clock time of scenario t=0, UNIX ns.")] = None,
+        max_lag_ms: Annotated[
+            float | None, typer.Option(help="Skip to the newest frame when further behind than this, ms.")
+        ] = None,
+    ) -> None:
+        """Estimate attitude from two cameras; publish rig/<rig>/vision/attitude stamped at capture time."""
+        from services.service_vision import VisionServiceSettings, run_vision_service
+
+        rigfile, ns = node_setup("vision", config, rig, connect, listen, mode, zenoh_config)
+        settings = VisionServiceSettings.from_table(
+            rigfile.service_table("vision"),
+            source=source,
+            path=str(path) if path else None,
+            videos=tuple(str(v) for v in video) if video else None,
+            devices=tuple(int(d) if d.isdigit() else d for d in device) if device else None,
+            fps=fps,
+            method=method,
+            clock=clock,
+            start_ns=start_ns,
+            max_lag_ms=max_lag_ms,
+        )
+        estimator, frames = vision_inputs(rigfile, settings)
+        run_vision_service(ns, settings, estimator=estimator, frames=frames)
+
+
+def vision_inputs(rigfile: RigFile, settings: Any) -> tuple[Any, Any]:
+    """(estimator, frame iterator or None) for the vision service from the rig file (cameras, model, scenario)."""
+    import numpy as np
+
+    from services.cli_vision import FrameSource, iter_run_frames, iter_video_frames
+    from vision.pipeline import DEFAULT_METHOD, VisionSettings, make_estimator
+
+    if rigfile.path is None:
+        raise RigInputError("rig service vision needs --config RIG.toml (cameras and model)")
+    cameras, model, scenario = rig_parts(rigfile.path)
+    frames: Any = None
+    t_first = 0.0
+    if settings.source == "run-dir":
+        run_dir = Path(settings.path) if settings.path else rigfile.path.parent
+        if not (run_dir / "frames.csv").is_file():
+            raise RigInputError(f"{run_dir}: no frames.csv (simulate it with `rig simulate ... --out {run_dir}`)")
+        t_first = _first_frame_time(run_dir / "frames.csv")
+        frames = iter_run_frames(run_dir, [c.name for c in cameras], FrameSource())
+    elif settings.source == "video":
+        frames = iter_video_frames([Path(v) for v in settings.videos], settings.fps, FrameSource())
+    ref = settings.reference_euler_deg
+    ref_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    if ref is None and scenario is not None and settings.source == "run-dir":
+        st = scenario.sample(np.array([t_first]))
+        ref = tuple(float(x) for x in np.degrees(st.euler_rad[0]))
+        ref_pos = (float(st.position_e_m[0, 0]), float(st.position_e_m[0, 1]), float(st.position_e_m[0, 2]))
+    vs = VisionSettings(reference_euler_deg=ref or (0.0, 0.0, 0.0), reference_position_m=ref_pos)
+    estimator = make_estimator(settings.method or DEFAULT_METHOD, cameras, model, vs)
+    return estimator, frames
+
+
+def _first_frame_time(frames_csv: Path) -> float:
+    import csv
+
+    with frames_csv.open(newline="") as fh:
+        lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
+    for row in csv.DictReader(lines):
+        return float(row["t_s"])
+    return 0.0
+
+
+def rig_parts(rig_path: Path) -> tuple[Any, Any, Any]:
+    """(cameras, model, scenario or None) of a rig file, through ``services.rigfile`` (the file's owner).
+
+    The services' own tables ([zenoh], [services]) are removed first, so that the rig-file parser (which
+    rejects unknown keys) sees only its sections."""
+    import tempfile
+    import tomllib
+
+    import tomli_w
+
+    from services.rigfile import load_rig
+
+    with rig_path.open("rb") as fh:
+        data = tomllib.load(fh)
+    if "zenoh" in data or "services" in data:
+        body = {k: v for k, v in data.items() if k not in ("zenoh", "services")}
+        with tempfile.NamedTemporaryFile("wb", suffix=".toml", dir=rig_path.parent, delete=False) as tmp:
+            tomli_w.dump(body, tmp)
+        try:
+            cfg = load_rig(Path(tmp.name))
+        finally:
+            Path(tmp.name).unlink(missing_ok=True)
+    else:
+        cfg = load_rig(rig_path)
+    cams = cfg.cameras
+    if isinstance(cams, dict):
+        cams = tuple(cams.values())
+    model = cfg.model
+    if hasattr(model, "load"):
+        model = model.load()
+    return tuple(cams), model, getattr(cfg, "scenario", None)

@@ -1,0 +1,251 @@
+"""The ``vision`` service: camera frames → vision pipeline → ``rig/<rig>/vision/attitude``.
+
+Sources
+    ``run-dir`` — a simulated run directory (``frames.csv``, ``top/``, ``side/``): each frame pair is delivered
+                  at its capture time on the rig clock, as the cameras would deliver it (clock ``sim``: the
+                  epoch of the sim service's truth; ``local``: now).
+    ``video``   — two synchronised video files (top, side), delivered at their frame rate from now.
+    ``camera``  — two live camera devices (``cv2.VideoCapture``), stamped at grab time.
+
+Each frame pair is processed by :func:`vision.pipeline.make_estimator` ``.process`` and published as a
+:class:`~services.messages.VisionAttitude` stamped at *capture* time (``t_ns``), with ``proc_ms`` (delivery to
+publish). When processing falls behind by more than ``max_lag_ms``, older frames are skipped to catch up
+(counted as ``frames_skipped``); a frame that cannot be read is counted and skipped.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.errors import RigInputError
+from services.messages import VisionAttitude
+from services.node import Node, NodeSettings, OutputPort, Pacer, settings_from_table
+
+__all__ = ["SOURCES", "VisionServiceSettings", "measurement_message", "run_vision_service"]
+
+SOURCES: Final = ("run-dir", "video", "camera")
+CLOCKS: Final = ("sim", "local")
+
+Frame = tuple[float, Sequence[NDArray[np.uint8] | None]]
+
+
+@dataclass(frozen=True)
+class VisionServiceSettings:
+    """``[services.vision]``: source, method, clock and catch-up policy."""
+
+    source: str = "run-dir"
+    path: str | None = None
+    """``run-dir``: the run directory (default: the directory of the rig file)."""
+    videos: tuple[str, ...] = ()
+    """``video``: top and side video files."""
+    devices: tuple[int | str, ...] = (0, 1)
+    """``camera``: top and side devices (index or URL for ``cv2.VideoCapture``)."""
+    fps: float | None = None
+    """``video``: frame rate override (Hz); ``camera``: requested frame rate."""
+    method: str | None = None
+    """Vision method (default: :data:`vision.pipeline.DEFAULT_METHOD`)."""
+    clock: str = "sim"
+    start_ns: int | None = None
+    start_delay_s: float = 0.5
+    clock_timeout_s: float = 60.0
+    max_lag_ms: float = 500.0
+    """Skip to the newest frame when the one due is older than this (ms)."""
+    reference_euler_deg: tuple[float, float, float] | None = None
+    """Model attitude in the first frame (deg); default: the scenario's at the first frame time (run-dir)."""
+
+    def __post_init__(self) -> None:
+        if self.source not in SOURCES:
+            raise RigInputError(f"[services.vision] source = {self.source!r}: expected one of {', '.join(SOURCES)}")
+        if self.clock not in CLOCKS:
+            raise RigInputError(f"[services.vision] clock = {self.clock!r}: expected one of {', '.join(CLOCKS)}")
+        if self.source == "video" and len(self.videos) != 2:
+            raise RigInputError(f"[services.vision] source = 'video' needs videos = [top, side], got {self.videos!r}")
+        if self.source == "camera" and len(self.devices) != 2:
+            raise RigInputError(f"[services.vision] devices = {self.devices!r}: expected [top, side]")
+        if self.fps is not None and not (isinstance(self.fps, int | float) and self.fps > 0):
+            raise RigInputError(f"[services.vision] fps = {self.fps!r}: expected > 0 Hz")
+        if not (isinstance(self.max_lag_ms, int | float) and self.max_lag_ms > 0):
+            raise RigInputError(f"[services.vision] max_lag_ms = {self.max_lag_ms!r}: expected > 0 ms")
+        if self.reference_euler_deg is not None and len(self.reference_euler_deg) != 3:
+            raise RigInputError(f"[services.vision] reference_euler_deg = {self.reference_euler_deg!r}: expected 3")
+
+    @classmethod
+    def from_table(cls, table: Mapping[str, Any], **overrides: Any) -> VisionServiceSettings:
+        given = {k: v for k, v in overrides.items() if v is not None}
+        return settings_from_table(cls, table, "[services.vision]", **given)
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def measurement_message(m: Any, t_ns: int, seq: int, proc_ms: float) -> VisionAttitude:
+    """A :class:`VisionAttitude` from a :class:`vision.pipeline.VisionMeasurement` (radians → degrees)."""
+    e = np.degrees(np.asarray(m.euler_rad, dtype=np.float64))
+    s = np.degrees(np.asarray(m.sigma_rad, dtype=np.float64))
+    q = np.asarray(m.q_eb, dtype=np.float64)
+    ok = bool(m.ok) and bool(np.all(np.isfinite(e))) and bool(np.all(np.isfinite(q)))
+    if not np.all(np.isfinite(e)) or not np.all(np.isfinite(q)):
+        e = np.zeros(3)
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+    quality = float(m.quality) if np.isfinite(m.quality) else 0.0
+    return VisionAttitude(
+        t_ns=t_ns,
+        seq=seq,
+        roll_deg=float(e[0]),
+        pitch_deg=float(e[1]),
+        yaw_deg=float(e[2]),
+        roll_sigma_deg=_finite_or_none(s[0]),
+        pitch_sigma_deg=_finite_or_none(s[1]),
+        yaw_sigma_deg=_finite_or_none(s[2]),
+        qw=float(q[0]),
+        qx=float(q[1]),
+        qy=float(q[2]),
+        qz=float(q[3]),
+        ok=ok,
+        quality=quality,
+        n_points=int(m.n_points),
+        flags=[str(f) for f in m.flags],
+        proc_ms=round(proc_ms, 3),
+    )
+
+
+class _Counters:
+    def __init__(self) -> None:
+        self.frames = 0
+        self.published = 0
+        self.withheld = 0
+        self.skipped = 0
+        self.unreadable = 0
+        self.proc_ms_last = 0.0
+        self.proc_ms_max = 0.0
+
+
+def _process_and_publish(
+    node: Node, pub: OutputPort, estimator: Any, t_s: float, t_ns: int, images: Sequence[Any], c: _Counters
+) -> None:
+    t0 = time.monotonic()
+    m = estimator.process(t_s, images)
+    proc_ms = (time.monotonic() - t0) * 1e3
+    msg = measurement_message(m, t_ns, pub.seq, proc_ms)
+    pub.put(msg)
+    c.frames += 1
+    c.published += 1
+    c.withheld += 0 if msg.ok else 1
+    c.proc_ms_last = proc_ms
+    c.proc_ms_max = max(c.proc_ms_max, proc_ms)
+    node.notes.update(
+        frames=c.frames,
+        withheld=c.withheld,
+        frames_skipped=c.skipped,
+        frames_unreadable=c.unreadable,
+        proc_ms_last=round(proc_ms, 2),
+        proc_ms_max=round(c.proc_ms_max, 2),
+    )
+
+
+def _run_timed(
+    node: Node, pub: OutputPort, estimator: Any, frames: Iterator[Frame], pacer: Pacer, settings: VisionServiceSettings
+) -> None:
+    """Deliver each frame at its capture time ``t_s`` (scenario seconds), skipping ahead when too far behind."""
+    c = _Counters()
+    max_lag_s = settings.max_lag_ms / 1e3
+    pending: Frame | None = None
+    for frame in frames:
+        if not node.running:
+            return
+        t_s, images = frame
+        if pacer.now_s() - t_s > max_lag_s:
+            # behind: this frame is stale; keep it only as the newest candidate
+            if pending is not None:
+                c.skipped += 1
+            pending = frame
+            continue
+        if pending is not None:
+            c.skipped += 1  # a fresher frame exists: drop the stale one
+            pending = None
+        pacer.wait_until(t_s)
+        if not node.running:
+            return
+        if any(img is None for img in images):
+            c.unreadable += 1
+        _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), images, c)
+    if pending is not None and node.running:
+        t_s, images = pending
+        _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), images, c)
+
+
+def _run_camera(node: Node, pub: OutputPort, estimator: Any, settings: VisionServiceSettings) -> None:
+    import cv2
+
+    caps: list[Any] = []
+    for dev in settings.devices:
+        cap = cv2.VideoCapture(int(dev) if isinstance(dev, int) or str(dev).isdigit() else str(dev))
+        if not cap.isOpened():
+            for opened in caps:
+                opened.release()
+            raise RigInputError(f"camera device {dev!r}: cannot open (cv2.VideoCapture)")
+        if settings.fps is not None:
+            cap.set(cv2.CAP_PROP_FPS, float(settings.fps))
+        caps.append(cap)
+    c = _Counters()
+    t_first_ns: int | None = None
+    try:
+        while node.running:
+            # grab both first (close in time), then decode: the pair is stamped at the first grab
+            t_ns = time.time_ns()
+            grabbed = [cap.grab() for cap in caps]
+            images: list[Any] = []
+            for ok, cap in zip(grabbed, caps, strict=True):
+                frame = cap.retrieve()[1] if ok else None
+                if frame is not None and frame.ndim == 3:
+                    frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+                images.append(None if frame is None else np.ascontiguousarray(frame, dtype=np.uint8))
+            if all(img is None for img in images):
+                c.unreadable += 1
+                node.poll(0.05)
+                continue
+            if t_first_ns is None:
+                t_first_ns = t_ns
+            _process_and_publish(node, pub, estimator, (t_ns - t_first_ns) / 1e9, t_ns, images, c)
+            node.poll(0.0)
+    finally:
+        for cap in caps:
+            cap.release()
+
+
+def run_vision_service(
+    node_settings: NodeSettings,
+    settings: VisionServiceSettings,
+    *,
+    estimator: Any,
+    frames: Iterator[Frame] | None,
+) -> None:
+    """Run the vision service until stopped / end of the frames. ``frames`` (run-dir, video) yields
+    ``(t_s, [top, side])`` with ``t_s`` in scenario seconds (run-dir) or from the first frame (video)."""
+    from services.service_imu import wait_for_sim_clock
+
+    with Node(node_settings) as node:
+        pub = node.publish(node.topics.vision)
+        node.notes.update(source=settings.source, method=str(getattr(estimator, "method", settings.method)))
+        if settings.source == "camera":
+            _run_camera(node, pub, estimator, settings)
+            return
+        assert frames is not None
+        if settings.start_ns is not None:
+            start_ns: int | None = settings.start_ns
+        elif settings.clock == "sim" and settings.source == "run-dir":
+            start_ns = wait_for_sim_clock(node, settings.clock_timeout_s)
+        else:
+            start_ns = time.time_ns() + round(settings.start_delay_s * 1e9)
+        if start_ns is None:
+            return
+        _run_timed(node, pub, estimator, frames, Pacer(node, start_ns), settings)
+        if node.running:
+            node.stop("end of frames")
