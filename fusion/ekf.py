@@ -339,6 +339,7 @@ class AttitudeFilter:
         self._last_gravity_t: float | None = None
         self._yaw_unobserved = False
         self._bits = 0  # event bits of the current sample interval
+        self._gap_var_rate = 0.0
         self._history: deque[tuple[Any, ...]] = deque()
         self._applied: list[_Meas] = []
         self._pending: list[_Meas] = []
@@ -622,16 +623,20 @@ class AttitudeFilter:
         # Mean specific force over the interval, for the g-sensitivity term G f.
         fm = (0.5 * (a0[0] + a1[0]), 0.5 * (a0[1] + a1[1]), 0.5 * (a0[2] + a1[2]))
         self._bits = 0
-        if span > self.settings.max_imu_gap_s:
+        gap = span > self.settings.max_imu_gap_s
+        self._gap_var_rate = 0.0
+        if gap:
             self._bits |= _GAP
             if not self._replaying:
                 self.counters["imu_gaps"] += 1
+            # Attitude variance per second of the hole from integrating an interpolated rate.
+            self._gap_var_rate = (self.settings.gap_angular_accel_rad_s2 * span * span / 4.0) ** 2 / span
         # Exact mode (smoother recording): nominal *and* covariance propagated to each measurement stamp.
         # Fast mode: the nominal state (which the residual is formed from) goes to the stamp exactly; the
         # covariance is propagated once per IMU interval, so a measurement inside the interval uses P of
         # the interval start (its growth over < 1 sample is negligible against R; the error frame rotates
         # by |ω|·Δt < 0.2° there — second order). Halves the matrix work at 100 Hz vision.
-        exact = self._recorder is not None and self._recorder.smoother
+        exact = gap or (self._recorder is not None and self._recorder.smoother)
         tc, gc = t0, g0
         tcov, gcov = t0, g0
         for m in meas:
@@ -787,6 +792,10 @@ class AttitudeFilter:
         Phi = self._eye.copy()
         Phi[:3] = top
         P = Phi @ self._kf.P @ Phi.T + self._Q_rate * dt
+        if self._gap_var_rate:
+            P[0, 0] += self._gap_var_rate * dt
+            P[1, 1] += self._gap_var_rate * dt
+            P[2, 2] += self._gap_var_rate * dt
         self._kf.P = P
         rec = self._recorder
         if rec is not None and rec.smoother:
@@ -855,27 +864,37 @@ class AttitudeFilter:
             ep.dx = dx if ep.dx is None else ep.dx + dx
             self._fill_epoch(ep)
 
+    _STATUS_COUNTER: dict[str, str] = {  # noqa: RUF012 (constant lookup table)
+        "accepted": "vision_accepted",
+        "rejected": "vision_rejected",
+        "initialised": "initialisations",
+        "reinitialised": "reinitialisations",
+    }
+
+    def _set_status(self, m: _Meas, status: str) -> None:
+        """Record a measurement's outcome; counters follow its latest outcome (a rewind may change it)."""
+        c = self.counters
+        if m.counted:
+            c[self._STATUS_COUNTER[m.status]] -= 1
+        c[self._STATUS_COUNTER[status]] += 1
+        m.counted = True
+        m.status = status
+
     def _vision(self, m: _Meas) -> None:
         """Apply vision measurement ``m`` at the current nominal time (== m.t)."""
         s = self.settings
-        first = not m.counted
-        m.counted = True
         if not self._initialised:
             self._init_attitude(m.t, m.q, m.R, keep_calibration=False)
-            m.status = "initialised"
+            self._set_status(m, "initialised")
             self._last_vision_t = m.t
-            if first:
-                self.counters["initialisations"] += 1
             return
         if self._yaw_unobserved:
             # Initialised from accelerometer tilt with an assumed yaw: take the first vision attitude whole.
             self._init_attitude(m.t, m.q, m.R, keep_calibration=True)
             self._yaw_unobserved = False
-            m.status = "reinitialised"
+            self._set_status(m, "reinitialised")
             self._last_vision_t = m.t
             self._bits |= _REINIT
-            if first:
-                self.counters["reinitialisations"] += 1
             return
         qe = quat_mul((self._q[0], -self._q[1], -self._q[2], -self._q[3]), m.q)
         z = np.array(quat_log(qe))
@@ -883,30 +902,25 @@ class AttitudeFilter:
         m.nis = nis
         self._nis = nis
         if ok:
-            m.status = "accepted"
+            self._set_status(m, "accepted")
             self._last_vision_t = m.t
             self._rej_since_t = None
             self._rej_count = 0
-            if first:
-                self.counters["vision_accepted"] += 1
             return
-        m.status = "rejected"
         self._bits |= _VIS_REJ
-        if first:
-            self.counters["vision_rejected"] += 1
         if self._rej_since_t is None:
             self._rej_since_t = m.t
         self._rej_count += 1
         if self._rej_count >= s.reinit_min_rejections and m.t - self._rej_since_t >= s.reinit_after_s:
             # Vision has disagreed for too long: trust it again (the IMU-propagated attitude has diverged).
             self._init_attitude(m.t, m.q, m.R, keep_calibration=True)
-            m.status = "reinitialised"
+            self._set_status(m, "reinitialised")
             self._last_vision_t = m.t
             self._rej_since_t = None
             self._rej_count = 0
             self._bits |= _REINIT
-            if first:
-                self.counters["reinitialisations"] += 1
+            return
+        self._set_status(m, "rejected")
 
     def _gravity(
         self,

@@ -96,7 +96,12 @@ class FilterSettings:
     """Signal delay of the IMU samples (e.g. the group delay of its digital low-pass filter): a sample stamped
     t is treated as measured at t − imu_delay_s (outputs carry the compensated time)."""
     max_imu_gap_s: float = 0.05
-    """An IMU interval longer than this is flagged ``imu_gap`` (still integrated)."""
+    """An IMU interval longer than this is flagged ``imu_gap``; it is still integrated (rate interpolated
+    linearly), with the covariance propagated to every measurement inside it and inflated for the
+    unknown rate changes in the hole (see ``gap_angular_accel_rad_s2``)."""
+    gap_angular_accel_rad_s2: float = 3.0
+    """Typical angular acceleration of the rig: a gap of length T adds (a·T²/4)² per axis to the attitude
+    variance (the error of integrating a linearly interpolated rate)."""
     # --- initialisation ---------------------------------------------------------------------------------------
     accel_init_wait_s: float = 0.5
     """Without vision for this long after the first IMU sample, initialise from accelerometer tilt."""
@@ -127,6 +132,7 @@ class FilterSettings:
             "history_s",
             "max_future_s",
             "max_imu_gap_s",
+            "gap_angular_accel_rad_s2",
             "initial_tilt_sigma_rad",
             "initial_yaw_sigma_rad",
         )

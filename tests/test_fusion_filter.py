@@ -1,0 +1,347 @@
+"""Behaviour of the attitude filter: math helpers, settings, initialisation, delays, gating, recovery, flags.
+
+Seeded simulated data from :mod:`fusion.filter_sim` (small stand-alone IMU model, vision = truth ⊗ noise).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fusion.conventions import (
+    attitude_error_rotvec,
+    euler_rates_from_body_rates,
+    matrix_from_quaternion,
+    quaternion_from_rotvec,
+    quaternion_multiply,
+    rotvec_from_quaternion,
+)
+from fusion.ekf import FLAG_BITS, AttitudeFilter, FilterSettings, FusedEstimate, FusionFlags
+from fusion.errors import RigInputError
+from fusion.filter_math import quat_exp, quat_log, quat_mul, rot_matrix_rows
+from fusion.filter_sim import SimpleImuErrors, simulate_gyro_accel, simulate_vision, truth_table
+from fusion.formats import ImuTable
+from fusion.motion import make_scenario
+from fusion.offline import fuse_offline, run_forward
+
+DEG = math.pi / 180.0
+VISION_SIGMA_RAD = 0.05 * DEG
+IMU_RATE_HZ = 200.0
+VISION_RATE_HZ = 100.0
+LATENCY_S = 0.030
+
+SAME_STATE_TOL_RAD = 1e-9
+"""Late / out-of-order / duplicated delivery must give the in-order result to round-off."""
+TILT_INIT_TOL_DEG = 0.5
+"""Accelerometer-tilt initialisation of a static rig (bias 0.03 m/s² ≈ 0.2°)."""
+REINIT_TOL_DEG = 0.05
+"""After re-initialising onto a shifted vision attitude, the estimate follows it this closely."""
+STEADY_TOL_DEG = 0.03
+"""Fused total attitude error (0.05° vision) well after convergence, per sample."""
+
+
+def _data(name: str = "paper-pitch", duration_s: float = 8.0, seed: int = 0, **vision_kw: object):
+    sc = make_scenario(name)
+    imu, truth = simulate_gyro_accel(sc, rate_hz=IMU_RATE_HZ, duration_s=duration_s, seed=seed)
+    vis = simulate_vision(
+        sc,
+        rate_hz=VISION_RATE_HZ,
+        duration_s=duration_s,
+        sigma_rad=VISION_SIGMA_RAD,
+        seed=1000 + seed,
+        t0_s=0.0031,
+        latency_s=LATENCY_S,
+        **vision_kw,  # type: ignore[arg-type]
+    )
+    return sc, imu, truth, vis
+
+
+def _feed(filt: AttitudeFilter, imu: ImuTable, events: list[tuple[float, int]], vis) -> None:
+    """Feed IMU samples and the vision measurements ``j`` that *arrive* at the given times (the rest at the end)."""
+    events = sorted(events)
+    k = 0
+    for i in range(len(imu)):
+        t = float(imu.t_s[i])
+        while k < len(events) and events[k][0] <= t:
+            j = events[k][1]
+            filt.add_vision(float(vis.t_s[j]), vis.q_eb[j])
+            k += 1
+        filt.advance_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i])
+    for _, j in events[k:]:
+        filt.add_vision(float(vis.t_s[j]), vis.q_eb[j])
+
+
+# --- math helpers pinned to fusion.conventions -------------------------------------------------------------
+
+
+def test_scalar_quaternion_helpers_match_conventions() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        a = rng.standard_normal(3) * rng.uniform(0.0, 3.0)
+        b = rng.standard_normal(3) * 1e-5
+        qa, qb = quaternion_from_rotvec(a), quaternion_from_rotvec(b)
+        assert np.allclose(quat_exp(*a), qa, atol=1e-12)
+        assert np.allclose(quat_exp(*b), qb, atol=1e-15)
+        assert np.allclose(quat_mul(tuple(qa), tuple(qb)), quaternion_multiply(qa, qb), atol=1e-12)
+        assert np.allclose(quat_log(tuple(qa)), rotvec_from_quaternion(qa), atol=1e-9)
+        assert np.allclose(np.array(rot_matrix_rows(tuple(qa))).reshape(3, 3), matrix_from_quaternion(qa), atol=1e-12)
+
+
+# --- settings ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("gyro_noise_density_rad_s_rthz", -1.0),
+        ("vision_sigma_rad", 0.0),
+        ("calibration", "everything"),
+        ("vision_gate_probability", 1.5),
+        ("history_s", math.nan),
+        ("lever_arm_b_m", (0.0, 1.0)),
+        ("reinit_min_rejections", 0),
+        ("gravity_enabled", "yes"),
+    ],
+)
+def test_settings_reject_bad_values_naming_them(field: str, value: object) -> None:
+    with pytest.raises(RigInputError, match=field):
+        FilterSettings(**{field: value})  # type: ignore[arg-type]
+
+
+def test_settings_from_mapping_and_imu_noise() -> None:
+    with pytest.raises(RigInputError, match="bogus"):
+        FilterSettings.from_mapping({"bogus": 1}, source="cfg.toml")
+    s = FilterSettings.from_mapping({"calibration": "scale", "lever_arm_b_m": [0.1, 0, 0]})
+    assert s.n_states == 9 and s.lever_arm_b_m == (0.1, 0.0, 0.0)
+    s2 = FilterSettings.from_imu_noise(
+        gyro_noise_density_rad_s_rthz=1e-4,
+        gyro_bias_rw_rad_s2_rthz=1e-5,
+        turn_on_bias_rad_s=0.01,
+        accel_noise_density_m_s2_rthz=0.004,
+        g_sensitivity_rad_s_per_m_s2=1e-4,
+    )
+    assert s2.gyro_noise_density_rad_s_rthz == 1e-4
+    assert s2.gyro_bias_sigma_rad_s > 0.01
+    assert s2.g_sensitivity_states and s2.n_states == 24
+    assert FilterSettings.from_mapping(s2.to_dict()) == s2
+
+
+# --- initialisation and outputs ------------------------------------------------------------------------------
+
+
+def test_outputs_none_until_vision_initialises_then_flagged_estimates() -> None:
+    sc, imu, _, vis = _data(duration_s=2.0)
+    filt = AttitudeFilter()
+    first_vision_t = float(vis.t_s[0])
+    outs = []
+    j = 0
+    for i in range(len(imu)):
+        t = float(imu.t_s[i])
+        while j < vis.t_s.size and vis.t_s[j] <= t:
+            filt.add_vision(float(vis.t_s[j]), vis.q_eb[j])
+            j += 1
+        outs.append(filt.add_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i]))
+    assert outs[0] is None
+    est = [o for o in outs if o is not None]
+    assert est and isinstance(est[0], FusedEstimate)
+    assert est[0].t_s >= first_vision_t
+    assert all(o.flags.initialised and o.flags.vision_ok and not o.flags.coasting for o in est[5:])
+    last = est[-1]
+    truth = truth_table(sc, np.array([last.t_s]))
+    err = np.linalg.norm(attitude_error_rotvec(truth.q_eb[0], last.q_eb))
+    assert err < 0.1 * DEG
+    # Euler rates come from the corrected body rates through the kinematic relation.
+    assert np.allclose(last.euler_rate_rad_s, euler_rates_from_body_rates(last.euler_rad, last.body_rate_rad_s))
+    snap = filt.snapshot()
+    assert snap["initialised"] and snap["counters"]["vision_accepted"] > 100
+    assert FusionFlags.from_bits(last.flags.to_bits()) == last.flags
+
+
+def test_accelerometer_tilt_initialisation_without_vision() -> None:
+    sc = make_scenario("static", offset_deg=(10.0, -5.0, 30.0))
+    imu, _ = simulate_gyro_accel(sc, rate_hz=IMU_RATE_HZ, duration_s=3.0, seed=3)
+    out = fuse_offline(imu, None, FilterSettings())
+    flags = out.extra["flags"].astype(int)
+    assert np.all(flags & FLAG_BITS["initialised"])
+    assert np.all(flags & FLAG_BITS["yaw_unobserved"])
+    assert np.all(flags & FLAG_BITS["coasting"])
+    assert out.t_s[0] >= FilterSettings().accel_init_wait_s - 1e-9
+    roll_pitch_err = np.rad2deg(out.euler_rad[-1, :2]) - np.array([10.0, -5.0])
+    assert np.all(np.abs(roll_pitch_err) < TILT_INIT_TOL_DEG)
+    assert out.extra["flags"][-1] != 0 and int(flags[-1]) & FLAG_BITS["gravity_used"]
+
+
+def test_vision_after_tilt_init_takes_over_the_attitude() -> None:
+    sc, imu, _, vis = _data(name="rig-3dof", duration_s=6.0)
+    late = vis.t_s >= 2.0
+    table = vis.table()
+    from fusion.formats import AttitudeTable
+
+    v2 = AttitudeTable(t_s=table.t_s[late], euler_rad=table.euler_rad[late], q_eb=table.q_eb[late])
+    counters: dict[str, int] = {}
+    out = fuse_offline(imu, v2, counters_out=counters)
+    assert counters["reinitialisations"] == 1
+    tr = truth_table(sc, out.t_s)
+    err = np.rad2deg(np.linalg.norm(attitude_error_rotvec(tr.q_eb, out.q_eb), axis=1))
+    assert np.all(err[out.t_s > 3.0] < 0.1)
+    assert not np.any(out.extra["flags"][out.t_s > 2.1].astype(int) & FLAG_BITS["yaw_unobserved"])
+
+
+# --- delays, ordering, duplicates ------------------------------------------------------------------------------
+
+
+def test_late_out_of_order_and_duplicated_vision_give_the_in_order_result() -> None:
+    _, imu, _, vis = _data(name="rig-3dof", duration_s=4.0)
+    n = vis.t_s.size
+    early = [(float(vis.t_s[j]) - 0.5, j) for j in range(n)]  # arrive before the IMU gets there: applied on time
+    late = [(float(vis.arrival_s[j]), j) for j in range(n)]  # 30 ms after capture
+    rng = np.random.default_rng(5)
+    shuffled = [(float(vis.arrival_s[j] + rng.uniform(0.0, 0.1)), j) for j in range(n)]
+    dup = range(0, n, 7)
+    shuffled += [(float(vis.arrival_s[j] + 0.05), j) for j in dup]  # duplicates
+    f_a, f_b, f_c = AttitudeFilter(), AttitudeFilter(), AttitudeFilter()
+    _feed(f_a, imu, early, vis)
+    _feed(f_b, imu, late, vis)
+    _feed(f_c, imu, shuffled, vis)
+    assert f_a.counters["rewinds"] == 0 and f_a.counters["vision_accepted"] > 0.95 * n
+    assert f_b.counters["rewinds"] == n
+    assert f_c.counters["vision_duplicate"] == len(dup)
+    for other in (f_b, f_c):
+        assert other.counters["vision_accepted"] == f_a.counters["vision_accepted"]
+        # the whole retained history (0.5 s of states) is the in-order one
+        assert len(other._history) == len(f_a._history)
+        for ra, ro in zip(f_a._history, other._history, strict=True):
+            qa, qo = np.array(ra[3][1]), np.array(ro[3][1])
+            assert np.max(np.abs(attitude_error_rotvec(qo, qa))) < SAME_STATE_TOL_RAD
+            assert np.allclose(ra[3][2], ro[3][2], atol=1e-12)  # bias
+            assert np.allclose(ra[3][5], ro[3][5], atol=1e-15)  # covariance
+
+
+def test_too_old_and_future_measurements_are_rejected_and_counted() -> None:
+    _, imu, _, vis = _data(duration_s=3.0)
+    filt = AttitudeFilter()
+    for i in range(len(imu)):
+        filt.advance_imu(float(imu.t_s[i]), imu.gyro_rad_s[i], imu.accel_m_s2[i])
+        if i == 10:
+            assert filt.add_vision(float(imu.t_s[i]) - 0.001, vis.q_eb[0]).status == "initialised"
+    t_end = float(imu.t_s[-1])
+    assert filt.add_vision(t_end - 0.9, vis.q_eb[0]).status == "too_old"
+    assert filt.add_vision(t_end + 5.0, vis.q_eb[0]).status == "future"
+    assert filt.add_vision(t_end + 0.003, vis.q_eb[0]).status == "pending"
+    assert filt.counters["vision_too_old"] == 1 and filt.counters["vision_future"] == 1
+    with pytest.raises(RigInputError):
+        filt.add_vision(t_end, [1.0, 0.0, math.nan, 0.0])
+    with pytest.raises(RigInputError):
+        filt.add_imu(t_end + 0.01, [0.0, 0.0], [0.0, 0.0, -9.8])
+
+
+def test_irregular_and_missing_imu_samples() -> None:
+    sc = make_scenario("rig-3dof")
+    errors = SimpleImuErrors(timestamp_jitter_s=0.0008, drop_probability=0.05)
+    imu, _ = simulate_gyro_accel(sc, rate_hz=IMU_RATE_HZ, duration_s=8.0, seed=9, errors=errors)
+    # and one long hole of 0.2 s
+    keep = ~((imu.t_s > 5.0) & (imu.t_s < 5.2))
+    imu = ImuTable(t_s=imu.t_s[keep], gyro_rad_s=imu.gyro_rad_s[keep], accel_m_s2=imu.accel_m_s2[keep])
+    vis = simulate_vision(sc, rate_hz=VISION_RATE_HZ, duration_s=8.0, sigma_rad=VISION_SIGMA_RAD, seed=19)
+    counters: dict[str, int] = {}
+    out = fuse_offline(imu, vis.table(), counters_out=counters)
+    assert counters["imu_gaps"] >= 1
+    assert np.any(out.extra["flags"].astype(int) & FLAG_BITS["imu_gap"])
+    tr = truth_table(sc, out.t_s)
+    err = np.rad2deg(np.linalg.norm(attitude_error_rotvec(tr.q_eb, out.q_eb), axis=1))
+    assert np.sqrt(np.mean(err[out.t_s > 3.0] ** 2)) < STEADY_TOL_DEG
+
+
+# --- gating and recovery ----------------------------------------------------------------------------------------
+
+
+def test_nis_gate_rejects_outliers_and_counts_them() -> None:
+    _, imu, _, vis = _data(duration_s=6.0, outlier_fraction=0.05)
+    counters: dict[str, int] = {}
+    fuse_offline(imu, vis.table(), counters_out=counters)
+    n_out = int(np.count_nonzero(vis.outlier[1:]))
+    assert n_out > 10
+    assert counters["vision_rejected"] >= n_out
+    assert counters["vision_rejected"] <= n_out + 0.01 * vis.t_s.size + 2
+    assert counters["reinitialisations"] == 0
+
+
+def test_reinitialise_from_vision_after_persistent_rejection() -> None:
+    sc, imu, _, vis = _data(duration_s=8.0)
+    shift = quaternion_from_rotvec(np.array([0.0, 0.0, 10.0 * DEG]))
+    q = vis.q_eb.copy()
+    after = vis.t_s >= 3.0
+    q[after] = quaternion_multiply(shift, q[after])  # vision now says yaw + 10° (e.g. re-surveyed camera)
+    from fusion.formats import AttitudeTable
+
+    table = AttitudeTable(t_s=vis.t_s, euler_rad=np.zeros((vis.t_s.size, 3)), q_eb=q)
+    counters: dict[str, int] = {}
+    out = fuse_offline(imu, table, counters_out=counters)
+    assert counters["reinitialisations"] == 1
+    flags = out.extra["flags"].astype(int)
+    reinit_t = out.t_s[np.nonzero(flags & FLAG_BITS["reinitialised"])[0][0]]
+    s = FilterSettings()
+    assert 3.0 + s.reinit_after_s <= reinit_t < 3.0 + s.reinit_after_s + 0.1
+    rejected = (out.t_s > 3.1) & (out.t_s < reinit_t)
+    assert np.all(flags[rejected] & FLAG_BITS["vision_rejected"])
+    tr = truth_table(sc, out.t_s)
+    target = quaternion_multiply(shift, tr.q_eb)
+    err = np.rad2deg(np.linalg.norm(attitude_error_rotvec(target, out.q_eb), axis=1))
+    assert np.all(err[out.t_s > reinit_t + 0.5] < REINIT_TOL_DEG)
+
+
+def test_dropout_coasts_flagged_with_growing_sigma() -> None:
+    _, imu, _, vis = _data(duration_s=10.0, dropouts_s=((4.0, 7.0),))
+    out = fuse_offline(imu, vis.table())
+    flags = out.extra["flags"].astype(int)
+    s = FilterSettings()
+    coast = (flags & FLAG_BITS["coasting"]) != 0
+    expect = (out.t_s > 4.0 + s.vision_timeout_s + 0.02) & (out.t_s < 7.0)
+    assert np.all(coast[expect])
+    assert not np.any(coast[(out.t_s > 7.05) | ((out.t_s > 1.0) & (out.t_s < 4.0))])
+    # Yaw has no aiding while coasting (gravity bounds roll and pitch): its σ grows.
+    sig = out.sigma_rad[:, 2]
+    idx = np.searchsorted(out.t_s, [4.05, 5.0, 6.0, 6.99])
+    assert np.all(np.diff(sig[idx]) > 0.0)
+    assert sig[idx[-1]] > 2.0 * sig[idx[0]]
+
+
+# --- gravity / lever arm -------------------------------------------------------------------------------------------
+
+
+def test_gravity_update_with_lever_arm_compensation_bounds_tilt_imu_only() -> None:
+    sc = make_scenario("paper-pitch")
+    arm = (0.25, 0.0, -0.1)
+    imu, _ = simulate_gyro_accel(sc, rate_hz=IMU_RATE_HZ, duration_s=20.0, seed=4, lever_arm_b_m=arm)
+    base = FilterSettings(accel_init_wait_s=0.0)
+    errs = {}
+    for label, s in (("comp", base.replace(lever_arm_b_m=arm)), ("none", base)):
+        out = fuse_offline(imu, None, s)
+        tr = truth_table(sc, out.t_s)
+        k = out.t_s > 5.0
+        errs[label] = float(np.sqrt(np.mean(np.rad2deg(out.euler_rad[k, 1] - tr.euler_rad[k, 1]) ** 2)))
+    assert errs["comp"] < 0.3
+    assert errs["comp"] < 0.5 * errs["none"]
+
+
+# --- smoother ---------------------------------------------------------------------------------------------------
+
+
+def test_rts_smoother_improves_accuracy_and_sigma() -> None:
+    sc, imu, _, vis = _data(name="rig-3dof", duration_s=8.0, seed=2)
+    fwd = fuse_offline(imu, vis.table(), smooth=False)
+    smo = fuse_offline(imu, vis.table(), smooth=True)
+    assert np.array_equal(fwd.t_s, smo.t_s)
+    k = (fwd.t_s > 2.0) & (fwd.t_s < 7.0)
+    tr = truth_table(sc, fwd.t_s)
+
+    def rms(t):
+        return float(np.sqrt(np.mean(np.sum(attitude_error_rotvec(tr.q_eb[k], t.q_eb[k]) ** 2, axis=1))))
+
+    assert rms(smo) < 0.85 * rms(fwd)
+    assert np.all(smo.sigma_rad[k] <= fwd.sigma_rad[k] + 1e-12)
+    # recorded forward pass carries what the smoother needs
+    _, rec = run_forward(imu, vis.table(), smoother=True)
+    assert sum(ep.Phi is not None for ep in rec.epochs) > len(imu)
