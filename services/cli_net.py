@@ -404,6 +404,43 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         run_vision_service(ns, settings, estimator=estimator, frames=frames)
 
 
+    @app.command("up")
+    def up_cmd(
+        config: ConfigOpt = None,
+        rig: RigOpt = None,
+        connect: ConnectOpt = None,
+        mode: ModeOpt = None,
+        zenoh_config: ZenohConfigOpt = None,
+        only: Annotated[
+            list[str] | None, typer.Option(help="Start only these services (repeatable; default [services] run).")
+        ] = None,
+        router: Annotated[
+            bool | None, typer.Option("--router/--no-router", help="Also run the zenoh router (default yes).")
+        ] = None,
+        router_listen: Annotated[
+            list[str] | None,
+            typer.Option(help="Router listen endpoint (repeatable; default the services' connect endpoint)."),
+        ] = None,
+    ) -> None:
+        """Start the configured services (and a router) as child processes; restart crashed ones; Ctrl-C stops all."""
+        import dataclasses
+
+        from services.supervisor import Supervisor, supervisor_settings_from_rigfile, up_specs
+
+        rigfile = load_rig_file(config)
+        sup = supervisor_settings_from_rigfile(rigfile)
+        if only:
+            sup = dataclasses.replace(sup, run=tuple(only))
+        elif config is None:
+            sup = dataclasses.replace(sup, run=tuple(n for n in sup.run if n != "vision"))
+            typer.echo("rig up: no --config: starting sim, imu, fusion (vision needs a rig file)", err=True)
+        if router is not None:
+            sup = dataclasses.replace(sup, router=router)
+        zs = rigfile.zenoh.merged(_zenoh_from_flags(connect, None, mode, zenoh_config))
+        specs = up_specs(config, sup, zs, rig=rig, router_listen=router_listen)
+        Supervisor(specs, backoff_s=sup.restart_backoff_s, backoff_max_s=sup.restart_backoff_max_s).run()
+
+
 def vision_inputs(rigfile: RigFile, settings: Any) -> tuple[Any, Any]:
     """(estimator, frame iterator or None) for the vision service from the rig file (cameras, model, scenario)."""
     import numpy as np
