@@ -10,9 +10,9 @@ import time
 from pathlib import Path
 
 import zenoh
+from test_services_helpers import free_port, spawn, stop
 
 from services.zenoh_config import ZenohSettings
-from test_services_helpers import free_port, spawn, stop
 
 RIG = "uptest"
 STARTUP_TIMEOUT_S = 45.0
