@@ -81,11 +81,11 @@ def main() -> None:
     scenario = make_scenario("static")
     print("| preset | sensor | run | N preset | N fit | ratio | B preset | B fit | ratio | K preset | K fit | ratio |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for name in names:
+    for k, name in enumerate(names):
         model = bench_model(get_preset(name))
         duration, rate = run_length(model, args.quick)
         t0 = time.perf_counter()
-        table = simulate_imu(scenario, rate_hz=rate, duration_s=duration, model=model, seed=SEED)
+        table = simulate_imu(scenario, rate_hz=rate, duration_s=duration, model=model, seed=SEED + k)
         report = analyse_imu(table)
         elapsed = time.perf_counter() - t0
         run = f"{duration / 3600:.0f} h @ {rate:.3g} Hz ({elapsed:.0f} s)"

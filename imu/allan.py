@@ -108,7 +108,7 @@ def allan_deviation(y: ArrayLike, rate_hz: float, taus_s: ArrayLike | None = Non
         taus = np.asarray(taus_s, dtype=np.float64)
     t_out, ad, _err, _n = allantools.oadev(data, rate=rate_hz, data_type="freq", taus=taus)
     t_arr, ad_arr = np.asarray(t_out, dtype=np.float64), np.asarray(ad, dtype=np.float64)
-    good = np.isfinite(ad_arr) & (ad_arr > 0)
+    good = np.isfinite(ad_arr) & (ad_arr >= 0)
     return t_arr[good], ad_arr[good]
 
 
@@ -150,8 +150,14 @@ def fit_allan(taus_s: ArrayLike, adev: ArrayLike, max_tau_for_min_s: float | Non
     ``MIN_SEARCH_FRACTION`` of the record)."""
     taus = np.asarray(taus_s, dtype=np.float64)
     ad = np.asarray(adev, dtype=np.float64)
+    if taus.size and np.all(ad == 0.0):
+        # A constant signal (ideal sensor at rest, or an axis pinned at its range): no noise at all.
+        return AllanFit(taus_s=taus, adev=ad, white_noise=0.0, bias_instability=0.0, tau_min_s=float(taus[0]),
+                        random_walk=None)
+    keep = ad > 0.0
+    taus, ad = taus[keep], ad[keep]
     if taus.size < 3:
-        raise RigInputError("Allan fit needs at least 3 averaging times")
+        raise RigInputError("Allan fit needs at least 3 averaging times with non-zero deviation")
     searchable = taus <= max_tau_for_min_s if max_tau_for_min_s is not None else np.ones(taus.size, dtype=bool)
     if not searchable.any():
         searchable[0] = True
@@ -232,6 +238,8 @@ def plot_allan(report: AllanReport, path: str, title: str = "") -> None:
         (axes[1], report.accel, "m/s²", "accel"),
     ):
         for axis_name, fit, colour in zip("xyz", fits, ("C0", "C1", "C2"), strict=True):
+            if not np.any(fit.adev > 0):
+                continue
             ax.loglog(fit.taus_s, fit.adev, color=colour, label=f"{name} {axis_name}")
             t = fit.taus_s
             if fit.white_noise is not None:

@@ -8,13 +8,16 @@
 * ``0x53`` angle: roll, pitch, yaw (``/32768 × 180°``), version (kept as :attr:`last_rpy_deg`).
 * ``0x54``…``0x5A`` (magnetometer, pressure, GPS, quaternion, ...): valid but unused (counted unsupported).
 
-A sample is emitted when a rate frame arrives after an acceleration frame of the same output cycle (the
-module sends them in order 0x50, 0x51, 0x52, 0x53, ... each cycle; enable at least acceleration and angular
-velocity). Its time is the cycle's 0x50 frame if one came, else None (the reader stamps host time).
+A sample is emitted when a rate frame (0x52) directly follows an acceleration frame (0x51) in the byte stream
+(the module sends 0x50, 0x51, 0x52, 0x53, ... back to back each cycle; enable at least acceleration and
+angular velocity). Frames separated by anything else are never paired, so losses never mix two cycles. The
+sample's time is that of a 0x50 frame directly before the 0x51, else None (the reader stamps host time).
 
 Re-sync is by checksum: at every candidate ``0x55`` followed by a known type byte the checksum is tested; on
 failure the decoder advances **one byte** (not 11, not to the next 0x55 after the frame) and searches again,
-so a 0x55 inside data never costs a valid frame that follows.
+so a 0x55 inside data never costs a valid frame that follows. An 8-bit sum passes by chance 1 time in 256
+(e.g. a truncated frame followed by the start of a real one); when a checksum-valid frame has another valid
+frame starting inside it, the one followed by a further valid frame (frames come back to back) wins.
 
 WitMotion axes are x forward, y left, z up as printed on the case (at rest level az = +1 g): default
 mounting ``"flu"``.
@@ -91,6 +94,46 @@ def encode_time(t_s: float) -> bytes:
                                         when.second, ms))
 
 
+def _valid_at(buf: bytes, k: int, n: int) -> bool | None:
+    """Whether a valid frame starts at ``k`` (None: not enough bytes yet to tell)."""
+    if k >= n:
+        return None
+    if buf[k] != HEADER:
+        return False
+    if k + 1 >= n:
+        return None
+    if buf[k + 1] not in KNOWN_TYPES:
+        return False
+    if k + FRAME_BYTES > n:
+        return None
+    return sum(buf[k : k + 10]) & 0xFF == buf[k + 10]
+
+
+def _overlap_verdict(buf: bytes, i: int, n: int) -> int | None:
+    """For a checksum-valid frame at ``i``: ``i`` to accept it, ``j > i`` to resync at a rival frame start ``j``
+    inside it, None when more bytes are needed to decide.
+
+    A random 11-byte window passes the 8-bit checksum 1 time in 256, e.g. a truncated frame followed by the
+    start of a real one. Real frames come back to back, so a rival valid frame at ``j`` inside this one wins
+    if a valid frame follows it (at ``j + 11``) and none follows this one (at ``i + 11``). Rivals are rare
+    (a 0x55 and a type byte inside the data), so this almost never delays a frame."""
+    for j in range(i + 1, i + FRAME_BYTES):
+        if buf[j] != HEADER:
+            continue
+        rival = _valid_at(buf, j, n)
+        if rival is None:
+            return None
+        if not rival:
+            continue
+        after_i = _valid_at(buf, i + FRAME_BYTES, n)
+        after_j = _valid_at(buf, j + FRAME_BYTES, n)
+        if after_i is None or after_j is None:
+            return None
+        if after_j and not after_i:
+            return j
+    return i
+
+
 class WitMotionDecoder(Decoder):
     """Decoder of WitMotion 0x55 frames. ``mounting``: see :func:`imu.mounting.mounting_matrix`."""
 
@@ -103,9 +146,13 @@ class WitMotionDecoder(Decoder):
         self.gyro_scale = math.radians(gyro_range_dps) / 32768.0
         self.counters = new_counters()
         self._buf = b""
+        self._base = 0  # stream offset of self._buf[0]
+        self._accel_end = -1  # stream offset just after the last 0x51 frame
+        self._time_end = -1  # stream offset just after the last 0x50 frame
         self._accel: tuple[float, float, float] | None = None
         self._temp: float | None = None
         self._time: float | None = None
+        self._accel_time: float | None = None
         self.last_rpy_deg: tuple[float, float, float] | None = None
         """Roll, pitch, yaw (deg, module axes) of the last 0x53 frame."""
 
@@ -135,7 +182,16 @@ class WitMotionDecoder(Decoder):
                 c["garbage_bytes"] += 1
                 i += 1
                 continue
-            sample = self._frame(kind, buf[i + 2 : i + 10])
+            verdict = _overlap_verdict(buf, i, n)
+            if verdict is None:
+                break  # a rival frame start inside this frame cannot be judged yet: wait for more bytes
+            if verdict > i:
+                # This frame is a checksum coincidence straddling a real frame that starts inside it.
+                c["checksum_errors"] += 1
+                c["garbage_bytes"] += verdict - i
+                i = verdict
+                continue
+            sample = self._frame(kind, buf[i + 2 : i + 10], self._base + i)
             i += FRAME_BYTES
             if sample is not None:
                 out.append(sample)
@@ -148,30 +204,34 @@ class WitMotionDecoder(Decoder):
         elif j > 0:
             c["garbage_bytes"] += j
             rest = rest[j:]
+        self._base += n - len(rest)
         self._buf = rest
         return out
 
-    def _frame(self, kind: int, d: bytes) -> ImuSample | None:
+    def _frame(self, kind: int, d: bytes, at: int) -> ImuSample | None:
+        """Handle one valid frame of ``kind`` with data ``d`` that starts at stream offset ``at``."""
         c = self.counters
+        end = at + FRAME_BYTES
         if kind == TYPE_ACCEL:
             ax, ay, az, t = struct.unpack("<hhhh", d)
             self._accel = (ax * self.accel_scale, ay * self.accel_scale, az * self.accel_scale)
             self._temp = t / 100.0
+            self._accel_time = self._time if self._time_end == at else None
+            self._accel_end = end
             c["frames_ok"] += 1
             return None
         if kind == TYPE_GYRO:
             wx, wy, wz, _v = struct.unpack("<hhhh", d)
             c["frames_ok"] += 1
-            if self._accel is None:
+            if self._accel is None or self._accel_end != at:
                 return None
             sample = ImuSample(
-                t_s=self._time,
+                t_s=self._accel_time,
                 gyro_rad_s=to_body(self.R_bs, [wx * self.gyro_scale, wy * self.gyro_scale, wz * self.gyro_scale]),
                 accel_m_s2=to_body(self.R_bs, list(self._accel)),
                 temp_c=self._temp,
             )
             self._accel = None
-            self._time = None
             return sample
         if kind == TYPE_ANGLE:
             r, p, y, _ver = struct.unpack("<hhhH", d)
@@ -186,6 +246,7 @@ class WitMotionDecoder(Decoder):
                 c["parse_errors"] += 1
                 return None
             self._time = (when - EPOCH).total_seconds()
+            self._time_end = end
             c["frames_ok"] += 1
             return None
         c["unsupported_messages"] += 1

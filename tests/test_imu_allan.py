@@ -1,0 +1,95 @@
+"""Allan deviation: the fits recover the simulator's noise terms; the CLI prints them and writes the plot."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fusion.formats import write_imu_csv
+from fusion.motion import make_scenario
+from imu.allan import allan_deviation, analyse_imu, fit_allan
+from imu.model import AccelModel, GyroModel, ImuModel
+from imu.presets import floor_design
+from imu.simulator import simulate_imu
+
+RECOVERY_REL_TOL = 0.15
+"""The issue's target: Allan fits within 15 % of the simulated parameters."""
+STATIC = make_scenario("static")
+RIG = [str(Path(sys.executable).with_name("rig"))]
+
+
+def _flicker_model(n_g: float, b_g: float, n_a: float, b_a: float) -> ImuModel:
+    t_g, k_g = floor_design(n_g, b_g)
+    t_a, k_a = floor_design(n_a, b_a)
+    return ImuModel(
+        name="allan-test",
+        gyro=GyroModel(noise_density_rad_s_rthz=n_g, bias_instability_rad_s=b_g, bias_correlation_times_s=t_g,
+                       rate_random_walk_rad_s2_rthz=k_g),
+        accel=AccelModel(noise_density_m_s2_rthz=n_a, bias_instability_m_s2=b_a, bias_correlation_times_s=t_a,
+                         bias_random_walk_m_s3_rthz=k_a),
+    )
+
+
+def test_numpy_overlapping_adev_equals_allantools() -> None:
+    rng = np.random.default_rng(0)
+    y = np.cumsum(rng.standard_normal(5000)) * 1e-3 + rng.standard_normal(5000)
+    taus, ad = allan_deviation(y, 10.0, [0.1, 0.5, 2.0, 10.0])
+    # Independent overlapping Allan deviation from its definition.
+    x = np.concatenate([[0.0], np.cumsum(y) / 10.0])
+    for tau, a in zip(taus, ad, strict=True):
+        m = round(tau * 10)
+        d = x[2 * m :] - 2 * x[m:-m] + x[: -2 * m]
+        assert a == pytest.approx(np.sqrt(np.mean(d**2) / (2 * tau**2)), rel=1e-9)
+
+
+def test_recovers_white_noise_and_bias_instability_on_a_long_static_run() -> None:
+    # τc = (N / 0.664 B)² = 1 s for both sensors: the floor holds 2 s … 1000 s, minimum near 32 s.
+    n_g, n_a = 1e-4, 2e-3
+    model = _flicker_model(n_g, n_g / 0.664, n_a, n_a / 0.664)
+    table = simulate_imu(STATIC, rate_hz=20.0, duration_s=4 * 3600.0, model=model, seed=21)
+    report = analyse_imu(table)
+    for fits, n, b in ((report.gyro, n_g, n_g / 0.664), (report.accel, n_a, n_a / 0.664)):
+        for fit in fits:
+            assert fit.white_noise == pytest.approx(n, rel=RECOVERY_REL_TOL)
+            assert fit.bias_instability == pytest.approx(b, rel=RECOVERY_REL_TOL)
+            assert 5.0 < fit.tau_min_s < 700.0
+
+
+def test_recovers_rate_random_walk() -> None:
+    n, k = 2e-4, 2e-5  # white/RRW crossing at √3·N/K ≈ 17 s
+    model = ImuModel(gyro=GyroModel(noise_density_rad_s_rthz=n, rate_random_walk_rad_s2_rthz=k))
+    table = simulate_imu(STATIC, rate_hz=20.0, duration_s=3 * 3600.0, model=model, seed=5)
+    for fit in analyse_imu(table).gyro:
+        assert fit.white_noise == pytest.approx(n, rel=RECOVERY_REL_TOL)
+        assert fit.random_walk is not None
+        assert fit.random_walk == pytest.approx(k, rel=RECOVERY_REL_TOL)
+
+
+def test_pure_white_noise_has_no_random_walk_region() -> None:
+    rng = np.random.default_rng(3)
+    fit = fit_allan(*allan_deviation(rng.standard_normal(20000) * 0.01 * np.sqrt(100.0), 100.0))
+    assert fit.white_noise == pytest.approx(0.01, rel=0.05)
+    assert fit.random_walk is None
+
+
+def test_cli_allan_prints_fits_and_writes_plot(tmp_path: Path) -> None:
+    model = _flicker_model(1e-4, 1.5e-4, 2e-3, 3e-3)
+    model = dataclasses.replace(model, name="cli")
+    table = simulate_imu(STATIC, rate_hz=50.0, duration_s=600.0, model=model, seed=2)
+    path = tmp_path / "imu.csv"
+    write_imu_csv(path, table)
+    res = subprocess.run([*RIG, "imu", "allan", str(path), "--json"], capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
+    import json
+
+    out = json.loads(res.stdout)
+    assert out["gyro"][0]["white_noise"] == pytest.approx(1e-4, rel=RECOVERY_REL_TOL)
+    assert Path(out["plot"]).stat().st_size > 10_000
+    res = subprocess.run([*RIG, "imu", "allan", str(tmp_path / "missing.csv")], capture_output=True, text=True,
+                         check=False)
+    assert res.returncode == 2 and res.stderr.startswith("rig: error:") and "Traceback" not in res.stderr
