@@ -441,6 +441,51 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         Supervisor(specs, backoff_s=sup.restart_backoff_s, backoff_max_s=sup.restart_backoff_max_s).run()
 
 
+    @app.command("demo")
+    def demo_cmd(
+        duration: Annotated[float, typer.Option(help="Scenario length, s (real time).")] = 20.0,
+        scenario: Annotated[str, typer.Option(help="Built-in scenario (paper-pitch, rig-3dof, heave, static).")] = (
+            "paper-pitch"
+        ),
+        run_dir: Annotated[Path, typer.Option(help="Pre-rendered run directory (reused while settings match).")] = Path(
+            "runs/demo"
+        ),
+        fresh: Annotated[bool, typer.Option(help="Render the simulated run again even if cached.")] = False,
+        camera_rate: Annotated[float, typer.Option(help="Camera frame rate, Hz.")] = 25.0,
+        imu_rate: Annotated[float, typer.Option(help="IMU sample rate, Hz.")] = 1000.0,
+        imu: Annotated[str, typer.Option(help="IMU preset of the simulated IMU (and filter noise model).")] = "mpu6050",
+        seed: Annotated[int, typer.Option(help="Seed of the simulated run.")] = 1,
+        method: Annotated[str | None, typer.Option(help="Vision method (default: the most accurate).")] = None,
+        port: Annotated[int, typer.Option(help="Router port on 127.0.0.1 (services and your subscribers).")] = 7447,
+        rig: Annotated[str, typer.Option(help="Rig name (keys rig/<rig>/...).")] = "demo",
+        kill_imu_at: Annotated[
+            float | None, typer.Option(help="Kill the imu process at this scenario time, s (shows IMU-loss handling).")
+        ] = None,
+        no_live: Annotated[bool, typer.Option("--no-live", help="No live line (summary only).")] = False,
+    ) -> None:
+        """Everything simulated on this machine over zenoh, in real time: live fused vs truth, then a summary
+        (vision-only vs fused vs the paper, lags), plots and recordings under RUN_DIR/live-<time>/."""
+        from services.demo import DemoSettings, run_demo
+
+        run_demo(
+            DemoSettings(
+                scenario=scenario,
+                duration_s=duration,
+                camera_rate_hz=camera_rate,
+                imu_rate_hz=imu_rate,
+                imu_preset=imu,
+                seed=seed,
+                method=method,
+                run_dir=run_dir,
+                fresh=fresh,
+                port=port,
+                rig=rig,
+                kill_imu_at_s=kill_imu_at,
+                live=not no_live,
+            )
+        )
+
+
 def vision_inputs(rigfile: RigFile, settings: Any) -> tuple[Any, Any]:
     """(estimator, frame iterator or None) for the vision service from the rig file (cameras, model, scenario)."""
     import numpy as np
