@@ -63,7 +63,7 @@ class RenderSettings:
     """Renderer settings; defaults are the simulator's (rig.toml ``[render]``).
 
     Attributes:
-        samples: MSAA samples per pixel (1 = no anti-aliasing; 2, 4, 8).
+        samples: MSAA samples per pixel (1 = no anti-aliasing; 2, 4; 8 where the driver has it).
         read_noise_dn: sensor read noise, 1σ in 8-bit digital numbers (0 = off).
         shot_noise_gain: photon-noise variance per DN of signal (σ² = read² + gain·I); 0 = off.
         exposure_s: exposure time for motion blur (0 = instantaneous).
@@ -276,8 +276,8 @@ def _tunnel_textures(seed: int = 3) -> tuple[U8Array, U8Array]:
                     int(rng.integers(60, 160)), -1, cv2.LINE_AA)
     cv2.line(f8, (0, n // 2 + 60), (n - 1, n // 2 + 60), 175, 6, cv2.LINE_AA)
     cv2.line(f8, (0, n // 2 - 60), (n - 1, n // 2 - 60), 175, 6, cv2.LINE_AA)
-    wall = 92.0 + 10.0 * fractal_noise((n, n), rng, base_cells=6, octaves=8, persistence=0.7)
-    w8 = np.clip(wall + 4.0 * rng.standard_normal((n, n)), 0, 255).astype(np.uint8)
+    wall = 96.0 + 20.0 * fractal_noise((n, n), rng, base_cells=8, octaves=8, persistence=0.72)
+    w8 = np.clip(wall + 7.0 * rng.standard_normal((n, n)), 0, 255).astype(np.uint8)
     for i in range(8):
         for j in range(6):
             x0, y0 = i * n // 8, j * n // 6
@@ -423,6 +423,8 @@ class Renderer:
             K_canvas[0, 2] += mx
             K_canvas[1, 2] += my
         s = self.settings.samples
+        if s > ctx.max_samples:
+            raise RenderError(f"render.samples = {s}: this OpenGL driver supports at most {ctx.max_samples}")
         msaa = ctx.framebuffer([ctx.renderbuffer(canvas, 2, samples=s if s > 1 else 0)],
                                ctx.depth_renderbuffer(canvas, samples=s if s > 1 else 0))
         resolve_tex = ctx.texture(canvas, 2)
