@@ -103,6 +103,18 @@ def detect_harris(
 ) -> FloatArray:
     """Harris (or Shi–Tomasi with ``use_harris=False``) corners (N, 2) pixels in ``mask``, refined to
     sub-pixel accuracy with ``cv2.cornerSubPix``."""
+    off = np.zeros(2)
+    if mask is not None:
+        # Detect on the mask's bounding box only (much faster for a small model in a large frame).
+        ys, xs = np.nonzero(mask)
+        if len(xs) == 0:
+            return np.zeros((0, 2))
+        pad = settings.harris_block_px + settings.subpix_window_px + 2
+        x0, y0 = max(int(xs.min()) - pad, 0), max(int(ys.min()) - pad, 0)
+        x1, y1 = min(int(xs.max()) + pad + 1, image.shape[1]), min(int(ys.max()) + pad + 1, image.shape[0])
+        image = np.ascontiguousarray(image[y0:y1, x0:x1])
+        mask = np.ascontiguousarray(mask[y0:y1, x0:x1])
+        off = np.array([x0, y0], dtype=np.float64)
     pts = cv2.goodFeaturesToTrack(
         image,
         maxCorners=settings.max_corners,
@@ -119,7 +131,7 @@ def detect_harris(
     w = settings.subpix_window_px
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.001)
     refined = cv2.cornerSubPix(image, pts, (w, w), (-1, -1), criteria)
-    return np.asarray(refined.reshape(-1, 2), dtype=np.float64)
+    return np.asarray(refined.reshape(-1, 2), dtype=np.float64) + off
 
 
 def crop_box(points_px: FloatArray, shape: tuple[int, int], margin_px: int) -> tuple[int, int, int, int]:

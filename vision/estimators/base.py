@@ -53,6 +53,8 @@ class VisionSettings:
         huber_px: Huber threshold of the robust pose fits (pixels).
         fit_position: fit the centre of rotation too (needed for heave); False holds the reference position.
         surface_points_per_view: target number of tracked surface points per camera ("surface").
+        surface_klt: always move "surface" points by KLT before the patch alignment; False starts the alignment
+            at the predicted position and uses KLT only when too few points align (faster, as accurate).
         template_half_px: half-size of the reference-appearance patches ("surface").
         template_iterations: Gauss–Newton iterations of the patch alignment.
         min_ncc: patches correlating less with their reference appearance are not used.
@@ -74,12 +76,13 @@ class VisionSettings:
     huber_px: float = 1.0
     fit_position: bool = True
     surface_points_per_view: int = 160
+    surface_klt: bool = False
     template_half_px: int = 7
     template_iterations: int = 4
     min_ncc: float = 0.9
     max_patch_shift_px: float = 2.0
     facing_min_cos: float = 0.3
-    occlusion_check_every: int = 5
+    occlusion_check_every: int = 20
     redetect_fraction: float = 0.6
     min_points: int = 8
     max_rms_px: float = 2.0

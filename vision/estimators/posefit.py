@@ -115,7 +115,7 @@ def fit_pose(
     fit_position: bool = True,
     huber_px: float = 1.0,
     max_iterations: int = 15,
-    tol_step: float = 1e-9,
+    tol_step: float = 1e-8,
 ) -> PoseFit:
     """Robust joint fit of attitude (and position) to all cameras' observations, warm-started at
     ``(R0_eb (3, 3), c0_e_m (3,))``.

@@ -37,6 +37,8 @@ FloatArray = NDArray[np.float64]
 
 SKELETON_METHODS = ("paper", "dlt", "kabsch", "reprojection")
 
+_SKELETON_OUTLIER_PX = 3.0
+"""A skeleton corner whose reprojection residual exceeds this is considered lost ("reprojection")."""
 _SIGMA_STEP_PX = 0.05
 """Pixel step of the numerical Jacobian used to propagate corner noise to Euler-angle 1σ."""
 
@@ -62,6 +64,7 @@ class SkeletonEstimator:
         self.valid: NDArray[np.bool_] | None = None  # (V, N)
         self.prev_images: list[NDArray[np.uint8]] | None = None
         self.P_i: FloatArray | None = None  # (N, 3) initial 3D skeleton (earth)
+        self.obs_b_m = np.zeros((len(cameras), len(self.names), 3))  # "reprojection": body point per corner
         self.R_last = self.R_ref.copy()
         self.c_last = self.c_ref.copy()
         self.last_euler: FloatArray | None = None
@@ -140,6 +143,7 @@ class SkeletonEstimator:
             self.P_i, _ = self._points_3d(self.pixels, self.valid)
             if self._method == "reprojection":
                 self.P_i = self.points_b_m @ self.R_ref.T + self.c_ref
+                self.obs_b_m = self._observed_body_points(self.pixels)
         else:
             assert self.pixels is not None
             assert self.valid is not None
@@ -179,26 +183,52 @@ class SkeletonEstimator:
         return VisionMeasurement(meas.t_s, meas.q_eb, meas.euler_rad, meas.sigma_rad, meas.ok, meas.quality,
                                  meas.n_points, meas.flags, rate, meas.position_e_m, meas.rms_px)
 
+    def _observed_body_points(self, pixels: FloatArray) -> FloatArray:
+        """(V, N, 3) body points that the reference corners actually are: on each corner's viewing ray at the
+        reference pose, the point nearest the model's skeleton point (a Harris corner is near, not at, it)."""
+        out = np.zeros((len(self.cameras), len(self.names), 3))
+        P_e = self.points_b_m @ self.R_ref.T + self.c_ref
+        for v, cam in enumerate(self.cameras):
+            d = cam.rays_e(pixels[v])
+            o = cam.center_e_m
+            s = np.sum((P_e - o) * d, axis=1)
+            X_e = o + d * s[:, None]
+            out[v] = (X_e - self.c_ref) @ self.R_ref
+        return out
+
     def _reprojection(self, t_s: float, flags: list[str]) -> VisionMeasurement:
         assert self.pixels is not None
         assert self.valid is not None
         s = self.settings
-        obs = []
-        for v, cam in enumerate(self.cameras):
-            ok = self.valid[v]
-            if not np.any(ok):
-                continue
-            uv = undistort_to_ideal_pixels(cam, self.pixels[v, ok])
-            obs.append(PoseObservations(cam, uv, self.points_b_m[ok], np.ones(int(np.sum(ok)))))
-        n = sum(len(o.uv_px) for o in obs)
-        if n < 4:
-            return self._withheld(t_s, ("few_points",))
-        fit = fit_pose(obs, self.R_last, self.c_last, fit_position=s.fit_position, huber_px=s.huber_px * 3.0)
+        fit = None
+        n = 0
+        for _attempt in range(3):
+            obs: list[PoseObservations] = []
+            where: list[tuple[int, int]] = []
+            for v, cam in enumerate(self.cameras):
+                ok = self.valid[v]
+                if not np.any(ok):
+                    continue
+                uv = undistort_to_ideal_pixels(cam, self.pixels[v, ok])
+                obs.append(PoseObservations(cam, uv, self.obs_b_m[v, ok], np.ones(int(np.sum(ok)))))
+                where.extend((v, int(k)) for k in np.nonzero(ok)[0])
+            n = sum(len(o.uv_px) for o in obs)
+            if n < 4:
+                return self._withheld(t_s, ("few_points",))
+            fit = fit_pose(obs, self.R_last, self.c_last, fit_position=s.fit_position, huber_px=s.huber_px)
+            # Corners that slid off their point (silhouettes, edges) are lost for good: drop the worst.
+            worst = int(np.argmax(fit.residual_px))
+            if fit.residual_px[worst] <= _SKELETON_OUTLIER_PX or n <= 6:
+                break
+            v, k = where[worst]
+            self.valid[v, k] = False
+            flags.append("dropped_corner")
+        assert fit is not None
         cov_e = euler_covariance(fit.R_eb, fit.cov[:3, :3])
         sigma = np.sqrt(np.maximum(np.diag(cov_e), 0.0))
         euler = euler_from_matrix(fit.R_eb)
         ok = True
-        if fit.rms_px > s.max_rms_px * 3.0:
+        if fit.rms_px > s.max_rms_px:
             flags.append("high_residual")
             ok = False
         if np.any(sigma > np.radians(s.max_sigma_deg)):

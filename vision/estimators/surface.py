@@ -40,7 +40,7 @@ from fusion.conventions import (
 from fusion.errors import RigInputError
 from vision.camera import Camera
 from vision.estimators.base import ModelLike, VisionMeasurement, VisionSettings
-from vision.estimators.geometry import undistort_to_ideal_pixels
+from vision.estimators.geometry import project_pinhole, undistort_to_ideal_pixels
 from vision.estimators.posefit import PoseObservations, euler_covariance, fit_pose, rotation_exp
 from vision.features import crop_box, detect_harris, track_lk
 
@@ -61,10 +61,14 @@ _POOL_FACTOR = 4
 """Retired points are purged when the pool exceeds this multiple of the per-view target."""
 _DETECT_SPACING_PX = 9.0
 """Minimum spacing of surface features (pixels)."""
+_REDETECT_MIN_GAP = 10
+"""Frames between re-detection attempts in one view (detection costs tens of milliseconds)."""
+_KLT_FALLBACK_FRACTION = 0.5
+"""If fewer than this fraction of a view's points align from the predicted pose, KLT tracks them first."""
 
 
 def _unit(v: FloatArray) -> FloatArray:
-    return np.asarray(v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-15), dtype=np.float64)
+    return np.asarray(v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-15))
 
 
 def mesh_mask(camera: Camera, triangles_e_m: FloatArray) -> NDArray[np.uint8]:
@@ -73,7 +77,9 @@ def mesh_mask(camera: Camera, triangles_e_m: FloatArray) -> NDArray[np.uint8]:
     mask = np.zeros((camera.height, camera.width), dtype=np.uint8)
     good = np.all(np.isfinite(uv), axis=(1, 2)) & np.all(np.abs(uv) < 1e5, axis=(1, 2))
     pts = np.round(uv[good] * 4.0).astype(np.int32)
-    cv2.fillPoly(mask, list(pts), 255, lineType=cv2.LINE_8, shift=2)
+    # One call per triangle: fillPoly on a list of overlapping polygons fills by the even-odd rule.
+    for tri in pts:
+        cv2.fillConvexPoly(mask, tri, 255, lineType=cv2.LINE_8, shift=2)
     return mask
 
 
@@ -83,7 +89,8 @@ def cast_pixels(
     """Cast the viewing rays of pixels (N, 2) onto earth triangles (F, 3, 3).
 
     Only (ray, face) pairs whose projected face bounding box contains the pixel are tested (a cheap 2D
-    prefilter), then Möller–Trumbore. ``tri_uv_px`` (F, 3, 2) may pass the projected triangles if known.
+    prefilter), then Möller–Trumbore. ``tri_uv_px`` (F, 3, 2) may pass the triangles' *ideal* (pinhole,
+    :func:`vision.estimators.geometry.project_pinhole`) pixels if known.
 
     Returns: ``(points_e_m (N, 3), face (N,))``, NaN / −1 where the ray misses the mesh.
     """
@@ -92,12 +99,16 @@ def cast_pixels(
     faces = np.full(n, -1, dtype=np.int64)
     if n == 0:
         return pts, faces
+    # The 2D prefilter works on ideal (distortion-free) pixels: a pinhole projection is cheap.
     if tri_uv_px is None:
-        tri_uv_px = camera.project(triangles_e_m.reshape(-1, 3)).reshape(-1, 3, 2)
+        tri_uv_px = project_pinhole(camera, triangles_e_m.reshape(-1, 3)).reshape(-1, 3, 2)
+    uv_px = undistort_to_ideal_pixels(camera, uv_px)
     lo = tri_uv_px.min(axis=1) - 1.0
     hi = tri_uv_px.max(axis=1) + 1.0
     origin = camera.center_e_m
-    dirs = camera.rays_e(uv_px)
+    xy = (uv_px - camera.K[:2, 2]) @ np.linalg.inv(camera.K[:2, :2]).T
+    d_c = np.column_stack([xy, np.ones(n)])
+    dirs = _unit(d_c @ camera.R_ce)
     v0 = triangles_e_m[:, 0]
     e1 = triangles_e_m[:, 1] - v0
     e2 = triangles_e_m[:, 2] - v0
@@ -143,14 +154,29 @@ def _remap(img_f32: NDArray[np.float32], pos: FloatArray) -> NDArray[np.float32]
     """Bilinear samples of an image at positions (..., 2) (pixels)."""
     shape = pos.shape[:-1]
     flat = pos.reshape(-1, 2)
-    mx = np.ascontiguousarray(flat[:, 0].astype(np.float32).reshape(-1, 1))
-    my = np.ascontiguousarray(flat[:, 1].astype(np.float32).reshape(-1, 1))
+    n = len(flat)
+    cols = 1024
+    rows = -(-n // cols)
+    buf = np.zeros((rows * cols, 2), dtype=np.float32)  # cv2.remap needs maps under 32767 rows/cols
+    buf[:n] = flat
+    mx = np.ascontiguousarray(buf[:, 0].reshape(rows, cols))
+    my = np.ascontiguousarray(buf[:, 1].reshape(rows, cols))
     out = cv2.remap(img_f32, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return np.asarray(out, dtype=np.float32).reshape(shape)
+    return np.asarray(out, dtype=np.float32).reshape(-1)[:n].reshape(shape)
+
+
+def _remap_xy(img_f32: NDArray[np.float32], x: FloatArray, y: FloatArray) -> NDArray[np.float32]:
+    """Bilinear samples (N, P) float32 at pixel coordinates x, y (N, P), P <= 32767."""
+    mx = np.ascontiguousarray(x, dtype=np.float32)
+    my = np.ascontiguousarray(y, dtype=np.float32)
+    if mx.shape[0] >= 32767:
+        return _remap(img_f32, np.stack([x, y], axis=-1))
+    out = cv2.remap(img_f32, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(out, dtype=np.float32)
 
 
 def _patch_offsets(half: int) -> FloatArray:
-    r = np.arange(-half, half + 1, dtype=np.float64)
+    r = np.arange(-half, half + 1)
     gx, gy = np.meshgrid(r, r)
     return np.column_stack([gx.ravel(), gy.ravel()])
 
@@ -171,8 +197,8 @@ def align_templates(
     img_f32: NDArray[np.float32],
     start_px: FloatArray,
     A: FloatArray,
-    tmpl: FloatArray,
-    tmpl_grad: FloatArray,
+    tmpl: NDArray[np.float32],
+    tmpl_grad: NDArray[np.float32],
     half: int,
     iterations: int,
 ) -> tuple[FloatArray, FloatArray]:
@@ -191,30 +217,39 @@ def align_templates(
     n = len(p)
     if n == 0:
         return p, np.zeros(0)
+    det_a = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
     with np.errstate(all="ignore"):
-        A_inv = np.linalg.inv(A)
-    G = np.einsum("npk,nkj->npj", tmpl_grad, A_inv)  # (N, P, 2)
-    H = np.einsum("npi,npj->nij", G, G)
-    det = H[:, 0, 0] * H[:, 1, 1] - H[:, 0, 1] ** 2
+        ia = 1.0 / det_a
+    # G = ∇T · A⁻¹ (N, P, 2), written out: einsum is slow for these tiny inner dimensions.
+    gx, gy = tmpl_grad[..., 0], tmpl_grad[..., 1]
+    a00, a01 = (A[:, 1, 1] * ia)[:, None], (-A[:, 0, 1] * ia)[:, None]
+    a10, a11 = (-A[:, 1, 0] * ia)[:, None], (A[:, 0, 0] * ia)[:, None]
+    f32 = np.float32
+    G0 = (gx * a00 + gy * a10).astype(f32)
+    G1 = (gx * a01 + gy * a11).astype(f32)
+    h00 = np.einsum("np,np->n", G0, G0)
+    h01 = np.einsum("np,np->n", G0, G1)
+    h11 = np.einsum("np,np->n", G1, G1)
+    det = h00 * h11 - h01 * h01
     good = np.isfinite(det) & (det > 1e-9)
-    H_inv = np.zeros_like(H)
-    H_inv[good, 0, 0] = H[good, 1, 1] / det[good]
-    H_inv[good, 1, 1] = H[good, 0, 0] / det[good]
-    H_inv[good, 0, 1] = H_inv[good, 1, 0] = -H[good, 0, 1] / det[good]
-    st = tmpl - tmpl.mean(axis=1, keepdims=True)
-    st_norm = np.sqrt(np.sum(st * st, axis=1))
-    warp_off = np.einsum("nij,pj->npi", A, off)  # (N, P, 2)
+    safe = np.where(good, det, 1.0)
+    i00, i01, i11 = h11 / safe, -h01 / safe, h00 / safe
+    st = (tmpl - tmpl.mean(axis=1, keepdims=True)).astype(f32)
+    st_norm = np.sqrt(np.einsum("np,np->n", st, st))
+    wx = A[:, 0, 0][:, None] * off[None, :, 0] + A[:, 0, 1][:, None] * off[None, :, 1]
+    wy = A[:, 1, 0][:, None] * off[None, :, 0] + A[:, 1, 1][:, None] * off[None, :, 1]
     ncc = np.zeros(n)
     for _ in range(iterations):
-        samp = _remap(img_f32, p[:, None, :] + warp_off).astype(np.float64)
+        samp = _remap_xy(img_f32, p[:, 0:1] + wx, p[:, 1:2] + wy)
         sc = samp - samp.mean(axis=1, keepdims=True)
-        sc_norm2 = np.sum(sc * sc, axis=1)
-        cross = np.sum(sc * st, axis=1)
+        sc_norm2 = np.einsum("np,np->n", sc, sc)
+        cross = np.einsum("np,np->n", sc, st)
         alpha = np.where(sc_norm2 > 1e-9, cross / np.maximum(sc_norm2, 1e-9), 0.0)
-        r = alpha[:, None] * sc - st
-        g = np.einsum("npj,np->nj", G, r)
-        dp = -np.einsum("nij,nj->ni", H_inv, g)
-        dp = np.clip(dp, -2.0, 2.0)
+        # r = α sc − st; g = Gᵀ r, expanded to avoid forming r.
+        g0 = alpha * np.einsum("np,np->n", G0, sc) - np.einsum("np,np->n", G0, st)
+        g1 = alpha * np.einsum("np,np->n", G1, sc) - np.einsum("np,np->n", G1, st)
+        dp = -np.stack([i00 * g0 + i01 * g1, i01 * g0 + i11 * g1], axis=1)
+        dp = np.clip(np.where(good[:, None], dp, 0.0), -2.0, 2.0)
         p += dp
         ncc = cross / np.maximum(np.sqrt(sc_norm2) * st_norm, 1e-9)
         if float(np.max(np.abs(dp), initial=0.0)) < 1e-3:
@@ -231,8 +266,8 @@ class _ViewState:
     n_b: FloatArray  # (M, 3) outward (camera-side) normals at detection, body
     t1_b: FloatArray  # (M, 3) tangents
     t2_b: FloatArray
-    tmpl: FloatArray  # (M, P) reference appearance
-    tmpl_grad: FloatArray  # (M, P, 2)
+    tmpl: NDArray[np.float32]  # (M, P) reference appearance
+    tmpl_grad: NDArray[np.float32]  # (M, P, 2)
     J_ref_inv: FloatArray  # (M, 2, 2) inverse of the reference tangent → pixel Jacobian
     last_px: FloatArray  # (M, 2)
     tracked: BoolArray  # (M,) position in the previous frame was measured
@@ -244,7 +279,7 @@ class _ViewState:
     @classmethod
     def empty(cls, p: int) -> _ViewState:
         z3 = np.zeros((0, 3))
-        return cls(z3, z3.copy(), z3.copy(), z3.copy(), np.zeros((0, p)), np.zeros((0, p, 2)),
+        return cls(z3, z3.copy(), z3.copy(), z3.copy(), np.zeros((0, p), np.float32), np.zeros((0, p, 2), np.float32),
                    np.zeros((0, 2, 2)), np.zeros((0, 2)), np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
                    np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64))
 
@@ -258,14 +293,15 @@ class SurfaceEstimator:
     """Streaming many-point surface estimator (method ``"surface"``); see the module docstring."""
 
     def __init__(self, cameras: Sequence[Camera], model: ModelLike, settings: VisionSettings,
-                 *, use_klt: bool = True, method: str = "surface") -> None:
+                 *, method: str = "surface") -> None:
         if len(cameras) < 1:
             raise RigInputError("vision method 'surface' needs at least one camera")
         self._method = method
         self.cameras = tuple(cameras)
         self.settings = settings
-        self.use_klt = use_klt
-        verts = np.asarray(model.vertices_b_m, dtype=np.float64)
+        self.use_klt = settings.surface_klt
+        self._klt_fallback = False
+        verts = np.asarray(model.vertices_b_m)
         faces = np.asarray(model.faces, dtype=np.int64)
         if verts.ndim != 2 or verts.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
             raise RigInputError("vision method 'surface' needs a triangle mesh (vertices (V,3), faces (F,3))")
@@ -274,7 +310,10 @@ class SurfaceEstimator:
         self.half = settings.template_half_px
         P = (2 * self.half + 1) ** 2
         self.views = [_ViewState.empty(P) for _ in cameras]
-        self.R = np.asarray(np.eye(3), dtype=np.float64)
+        self._cur_view = self.views[0]
+        self._last_detect = [0 for _ in cameras]
+        self._after_detect = [settings.surface_points_per_view for _ in cameras]
+        self.R = np.asarray(np.eye(3))
         from fusion.conventions import matrix_from_quaternion
 
         self.R = matrix_from_quaternion(settings.reference_q_eb)
@@ -320,7 +359,7 @@ class SurfaceEstimator:
         st = self.views[v]
         s = self.settings
         tri_e = self.tri_b @ R.T + c
-        tri_uv = cam.project(tri_e.reshape(-1, 3)).reshape(-1, 3, 2)
+        tri_uv = project_pinhole(cam, tri_e.reshape(-1, 3)).reshape(-1, 3, 2)
         mask = mesh_mask(cam, tri_e)
         k = 2 * (self.half + 3) + 1
         mask = np.asarray(cv2.erode(mask, np.ones((k, k), dtype=np.uint8)), dtype=np.uint8)
@@ -366,6 +405,7 @@ class SurfaceEstimator:
         t2 = np.cross(n_b, t1)
         img_f = image.astype(np.float32)
         tmpl, grad = sample_templates(img_f, px, self.half)
+        tmpl, grad = tmpl.astype(np.float32), grad.astype(np.float32)
         _, J = self._jacobians(cam, X_b, t1, t2, R, c)
         with np.errstate(all="ignore"):
             J_inv = np.linalg.inv(J)
@@ -394,18 +434,37 @@ class SurfaceEstimator:
         if len(idx) == 0:
             return
         tri_e = self.tri_b @ R.T + c
+        # Only faces turned towards the camera can hide a point (the mesh is consistently wound, outwards).
+        front = np.einsum("fj,fj->f", self.face_n_b @ R.T, cam.center_e_m - tri_e[:, 0]) > 0
         X_e = st.X_b[idx] @ R.T + c
         uv = cam.project(X_e)
-        hits, _ = cast_pixels(cam, uv, tri_e)
+        hits, _ = cast_pixels(cam, uv, tri_e[front])
         d_pt = np.linalg.norm(X_e - cam.center_e_m, axis=1)
         d_hit = np.linalg.norm(hits - cam.center_e_m, axis=1)
         st.occluded[idx] = np.isfinite(d_hit) & (d_hit < d_pt - 2e-3)
+
+    def _align(self, image: NDArray[np.uint8], start: FloatArray, A: FloatArray,
+               idx: NDArray[np.int64]) -> tuple[FloatArray, BoolArray]:
+        """Reference-patch alignment of view points ``idx`` from ``start`` (K, 2): positions and acceptance."""
+        st_tmpl = self._cur_view.tmpl[idx]
+        st_grad = self._cur_view.tmpl_grad[idx]
+        s = self.settings
+        reach = int(np.ceil(np.max(np.abs(A).sum(axis=2)) * self.half)) + 10
+        x0, y0, x1, y1 = crop_box(start, image.shape[:2], reach)
+        crop = image[y0:y1, x0:x1].astype(np.float32)
+        off = np.array([x0, y0])
+        pos, ncc = align_templates(crop, start - off, A, st_tmpl, st_grad, self.half, s.template_iterations)
+        pos += off
+        shift = np.linalg.norm(pos - start, axis=1)
+        good = (ncc >= s.min_ncc) & (shift <= s.max_patch_shift_px) & np.all(np.isfinite(pos), axis=1)
+        return pos, good
 
     def _observe(self, v: int, image: NDArray[np.uint8], R_p: FloatArray, c_p: FloatArray,
                  first: bool) -> tuple[NDArray[np.int64], FloatArray, int]:
         """Measure view v's points in ``image``: (indices, pixels (K, 2), number of candidates)."""
         cam = self.cameras[v]
         st = self.views[v]
+        self._cur_view = st
         s = self.settings
         m = len(st.X_b)
         if m == 0:
@@ -427,24 +486,21 @@ class SurfaceEstimator:
         idx = np.nonzero(cand)[0]
         if len(idx) == 0:
             return idx, np.zeros((0, 2)), 0
+        A = np.einsum("nij,njk->nik", J_cur[idx], st.J_ref_inv[idx])
         start = uv_pred[idx].copy()
-        if self.use_klt and st.prev_image is not None:
+        pos, good = self._align(image, start, A, idx)
+        use_klt = self.use_klt
+        if not use_klt and st.prev_image is not None and np.mean(good) < _KLT_FALLBACK_FRACTION:
+            use_klt = True
+            self._klt_fallback = True
+        if use_klt and st.prev_image is not None:
             tr = st.tracked[idx]
             if np.any(tr):
                 lk = track_lk(st.prev_image, image, st.last_px[idx[tr]], s.features, initial_px=uv_pred[idx[tr]])
                 sub = start[tr]
                 sub[lk.ok] = lk.points_px[lk.ok]
                 start[tr] = sub
-        A = np.einsum("nij,njk->nik", J_cur[idx], st.J_ref_inv[idx])
-        reach = int(np.ceil(np.max(np.abs(A).sum(axis=2)) * self.half)) + 6
-        x0, y0, x1, y1 = crop_box(start, image.shape[:2], reach)
-        crop = image[y0:y1, x0:x1].astype(np.float32)
-        off = np.array([x0, y0], dtype=np.float64)
-        pos, ncc = align_templates(crop, start - off, A, st.tmpl[idx], st.tmpl_grad[idx], self.half,
-                                   s.template_iterations)
-        pos += off
-        shift = np.linalg.norm(pos - start, axis=1)
-        good = (ncc >= s.min_ncc) & (shift <= s.max_patch_shift_px) & np.all(np.isfinite(pos), axis=1)
+                pos, good = self._align(image, start, A, idx)
         miss = idx[~good]
         st.misses[miss] += 1
         st.tracked[miss] = False
@@ -473,10 +529,11 @@ class SurfaceEstimator:
         imgs = [np.asarray(im) for im in images if im is not None]
         s = self.settings
         first = self.frame == 0
+        self._klt_fallback = False
         if first:
             R_p, c_p = self.R.copy(), self.c.copy()
             for v in range(len(self.cameras)):
-                self._detect(v, imgs[v], R_p, c_p, s.surface_points_per_view)
+                self._after_detect[v] = max(self._detect(v, imgs[v], R_p, c_p, s.surface_points_per_view), 1)
         else:
             R_p, c_p = self._predict(t_s)
         obs: list[PoseObservations] = []
@@ -490,7 +547,7 @@ class SurfaceEstimator:
                 obs.append(PoseObservations(cam, undistort_to_ideal_pixels(cam, px), self.views[v].X_b[idx],
                                             np.ones(len(idx))))
         n_obs = sum(len(o.uv_px) for o in obs)
-        flags: list[str] = []
+        flags: list[str] = ["klt_fallback"] if self._klt_fallback else []
         fit = None
         if n_obs >= max(s.min_points, 4):
             fit = fit_pose(obs, R_p, c_p, fit_position=s.fit_position, huber_px=s.huber_px)
@@ -549,9 +606,13 @@ class SurfaceEstimator:
         if ok:
             for v in range(len(self.cameras)):
                 n_here = len(per_view[v][0])
-                if n_here < s.redetect_fraction * s.surface_points_per_view:
+                due = self.frame - self._last_detect[v] >= _REDETECT_MIN_GAP
+                floor = s.redetect_fraction * min(s.surface_points_per_view, self._after_detect[v])
+                if due and n_here < floor:
+                    self._last_detect[v] = self.frame
                     added = self._detect(v, imgs[v], fit.R_eb, fit.position_e_m,
                                          s.surface_points_per_view - n_here)
+                    self._after_detect[v] = max(n_here + added, 1)
                     if added:
                         flags.append(f"redetect_{self.cameras[v].name}")
                 st = self.views[v]
