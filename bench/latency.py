@@ -83,6 +83,7 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=1000.0, help="IMU rate, Hz (default 1000)")
     ap.add_argument("--no-vision", action="store_true", help="IMU only (no vision stream)")
     ap.add_argument("--json", action="store_true", help="also print one JSON line with the figures")
+    ap.add_argument("--dispatch", default="callback", choices=("callback", "queue"), help="fusion node dispatch")
     args = ap.parse_args()
 
     port = free_port()
@@ -97,7 +98,8 @@ def main() -> int:
         wait_port(port)
         procs.append(
             subprocess.Popen(
-                [*rig_command(), "service", "fusion", "--rig", rig, "--connect", endpoint, "--imu-timeout-ms", "2000"],
+                [*rig_command(), "service", "fusion", "--rig", rig, "--connect", endpoint, "--imu-timeout-ms", "2000",
+                 "--dispatch", args.dispatch],
                 env=env,
                 stderr=log,
             )

@@ -346,13 +346,20 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         imu_preset: Annotated[
             str | None, typer.Option(help="Filter noise model from this IMU preset (default [imu] preset).")
         ] = None,
+        dispatch: Annotated[
+            str | None, typer.Option(help="'callback' (lowest latency, default) or 'queue' (bounded inbox).")
+        ] = None,
     ) -> None:
         """Fuse rig/<rig>/imu/raw and rig/<rig>/vision/attitude (EKF); publish rig/<rig>/attitude/fused."""
         from services.service_fusion import FusionServiceSettings, filter_settings_for, run_fusion_service
 
         rigfile, ns = node_setup("fusion", config, rig, connect, listen, mode, zenoh_config)
         settings = FusionServiceSettings.from_table(
-            rigfile.service_table("fusion"), decimate=decimate, imu_timeout_ms=imu_timeout_ms, imu_preset=imu_preset
+            rigfile.service_table("fusion"),
+            decimate=decimate,
+            imu_timeout_ms=imu_timeout_ms,
+            imu_preset=imu_preset,
+            dispatch=dispatch,
         )
         imu_table = rigfile.body.get("imu", {})
         filter_settings = filter_settings_for(settings, imu_table if isinstance(imu_table, dict) else {})

@@ -151,7 +151,14 @@ class InputPort(Generic[M]):
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # zenoh thread: copy and enqueue only; decoding happens in the service thread.
         key = str(sample.key_expr) if self.raw_handler is not None else self.key
-        self.node._enqueue(self, (key, sample.payload.to_bytes()), time.time_ns())
+        arrival_ns = time.time_ns()
+        if self.node.settings.dispatch == "callback":
+            # low-latency mode: handle right here on the zenoh thread, serialised by the node lock
+            with self.node.lock:
+                self.stats.received += 1
+                self._dispatch((key, sample.payload.to_bytes()), arrival_ns)
+            return
+        self.node._enqueue(self, (key, sample.payload.to_bytes()), arrival_ns)
 
     def _dispatch(self, item: tuple[str, bytes], arrival_ns: int) -> None:
         st = self.stats
@@ -257,6 +264,10 @@ class NodeSettings:
     install_signal_handlers: bool = True
     announce: bool = True
     """Declare the liveliness token and publish health (False for tools such as ``rig listen``)."""
+    dispatch: str = "queue"
+    """``queue``: zenoh callbacks only enqueue, handlers run in :meth:`Node.poll` (bounded inbox, drops counted).
+    ``callback``: handlers run directly on zenoh's thread under :attr:`Node.lock` (one thread hop less: lower
+    latency under CPU load; a slow handler then back-pressures the link instead of dropping)."""
 
     def __post_init__(self) -> None:
         topics(self.rig)  # validates the rig name
@@ -266,6 +277,8 @@ class NodeSettings:
             raise RigInputError(f"health_period_s = {self.health_period_s!r}: must be > 0")
         if self.inbox_size < 16:
             raise RigInputError(f"inbox_size = {self.inbox_size!r}: must be >= 16")
+        if self.dispatch not in ("queue", "callback"):
+            raise RigInputError(f"dispatch = {self.dispatch!r}: expected 'queue' or 'callback'")
         if self.open_timeout_s is not None and self.open_timeout_s < 0:
             raise RigInputError(f"open_timeout_s = {self.open_timeout_s!r}: must be >= 0 (or None: forever)")
 
@@ -287,6 +300,8 @@ class Node:
         self.session: zenoh.Session | None = None
         self._stop = threading.Event()
         self._cond = threading.Condition()
+        self.lock = threading.RLock()
+        """Serialises handlers, queries and health (hold it when touching handler state from the loop)."""
         self._inbox: deque[tuple[Any, Any, int]] = deque()
         self._inputs: list[InputPort[Any]] = []
         self._outputs: list[OutputPort] = []
@@ -459,21 +474,24 @@ class Node:
                     self._cond.wait(min(remaining, 0.05))
                 items = list(self._inbox)
                 self._inbox.clear()
-            for port, payload, arrival_ns in items:
-                if port is _QUERY_MARK:
-                    handler, query = payload
-                    try:
-                        handler(query)
-                    except RigInputError as exc:
-                        query.reply_err(json.dumps({"error": str(exc)}))
-                    finally:
-                        query.drop()
-                else:
-                    port._dispatch(payload, arrival_ns)
+            if items:
+                with self.lock:
+                    for port, payload, arrival_ns in items:
+                        if port is _QUERY_MARK:
+                            handler, query = payload
+                            try:
+                                handler(query)
+                            except RigInputError as exc:
+                                query.reply_err(json.dumps({"error": str(exc)}))
+                            finally:
+                                query.drop()
+                        else:
+                            port._dispatch(payload, arrival_ns)
             n += len(items)
             now = time.monotonic()
             if now >= self._next_health_mono:
-                self.publish_health()
+                with self.lock:
+                    self.publish_health()
             if items or now >= deadline or self._stop.is_set():
                 return n
 

@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -48,6 +49,8 @@ class FusionServiceSettings:
     """``[services.fusion.filter]``: fields of :class:`fusion.filter_settings.FilterSettings`."""
     imu_preset: str | None = None
     """Tie the filter noise model to this IMU preset (default: the rig file's ``[imu] preset``)."""
+    dispatch: str = "callback"
+    """Node dispatch mode (:class:`services.node.NodeSettings`): ``callback`` = lowest latency."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.decimate, int) and self.decimate >= 1):
@@ -75,8 +78,6 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, float) and not math.isfinite(x):
         return None
     if hasattr(x, "__dataclass_fields__"):
-        import dataclasses
-
         return _jsonable(dataclasses.asdict(x))
     return x
 
@@ -388,6 +389,7 @@ def filter_settings_for(
 
 def run_fusion_service(node_settings: NodeSettings, settings: FusionServiceSettings, filter_settings: Any) -> None:
     """Run the fusion service until stopped."""
+    node_settings = dataclasses.replace(node_settings, dispatch=settings.dispatch)
     with Node(node_settings) as node:
         pub = node.publish(node.topics.fused, express=True)
         svc = FusionService(node, pub, settings, filter_settings)
@@ -398,5 +400,6 @@ def run_fusion_service(node_settings: NodeSettings, settings: FusionServiceSetti
         check_period_s = min(0.02, settings.imu_timeout_ms / 4e3)
         while node.running:
             node.poll(check_period_s)
-            svc.check_imu()
-            svc.update_notes()
+            with node.lock:
+                svc.check_imu()
+                svc.update_notes()
