@@ -312,8 +312,11 @@ class AttitudeFilter:
         self._arm = s.lever_arm_b_m
         self._use_arm = any(v != 0.0 for v in self._arm)
         self._imu_delay_s = s.imu_delay_s
+        self._horizon_s = s.delay_horizon_s
         self._kf = KalmanFilter(dim_x=self._n, dim_z=3)
         self._recorder: ForwardRecord | None = None
+        self.nis_log: dict[float, float] | None = None
+        """Set to a dict to collect {capture time: NIS} of every gated vision measurement (evaluation)."""
         self.reset()
 
     # --- public API -----------------------------------------------------------------------------------------
@@ -341,6 +344,12 @@ class AttitudeFilter:
         self._bits = 0  # event bits of the current sample interval
         self._gap_var_rate = 0.0
         self._history: deque[tuple[Any, ...]] = deque()
+        # output predictor: IMU samples not yet in the state, and the product of their increments
+        self._queue: deque[tuple[float, tuple[float, float, float], tuple[float, float, float], Quat]] = deque()
+        self._dq_window: Quat = (1.0, 0.0, 0.0, 0.0)
+        self._newest_t: float | None = None
+        self._newest_g: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._newest_a: tuple[float, float, float] = (0.0, 0.0, -GRAVITY_M_S2)
         self._applied: list[_Meas] = []
         self._pending: list[_Meas] = []
         self._keys: set[int] = set()  # time keys of applied + pending measurements (duplicate detection)
@@ -380,33 +389,68 @@ class AttitudeFilter:
         return self._initialised
 
     def add_imu(self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike) -> FusedEstimate | None:
-        """Propagate to an IMU sample and return the fused estimate there (None until initialised).
+        """Add an IMU sample and return the fused estimate at it (None until initialised).
 
         ``gyro_rad_s`` (3,) body rates as measured (rad/s, FRD); ``accel_m_s2`` (3,) specific force (m/s²).
         A sample not later than the previous one is counted (``imu_out_of_order``) and ignored (None). The
         estimate is stamped ``t_s − settings.imu_delay_s``.
         """
-        if not self.advance_imu(t_s, gyro_rad_s, accel_m_s2) or self._t != float(t_s) - self._imu_delay_s:
+        newest = self._newest_t
+        if not self.advance_imu(t_s, gyro_rad_s, accel_m_s2) or self._newest_t == newest:
             return None
         return self.estimate()
 
     def advance_imu(self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike) -> bool:
-        """As :meth:`add_imu` without building the output (batch fast path); returns ``initialised``."""
+        """As :meth:`add_imu` without building the output (batch fast path); returns ``initialised``.
+
+        The sample joins the queue of the output predictor; queued samples older than the newest by more
+        than ``delay_horizon_s`` are integrated into the filter state.
+        """
         t1 = float(t_s) - self._imu_delay_s
         g1 = _as3(gyro_rad_s, "gyro_rad_s")
         a1 = _as3(accel_m_s2, "accel_m_s2")
         if not math.isfinite(t1):
             raise RigInputError(f"IMU sample time must be finite, got {t_s!r}")
+        newest = self._newest_t
+        if newest is not None and t1 <= newest:
+            self.counters["imu_out_of_order"] += 1
+            return self._initialised
+        # Output predictor: q_newest = q_state ⊗ Δq, Δq the product of the queued samples' increments.
+        if newest is None:
+            dq: Quat = (1.0, 0.0, 0.0, 0.0)
+        else:
+            pg, pa = self._newest_g, self._newest_a
+            fm = (0.5 * (pa[0] + a1[0]), 0.5 * (pa[1] + a1[1]), 0.5 * (pa[2] + a1[2]))
+            _, _, _, wx, wy, wz = self._rate_terms(pg, g1, fm)
+            dt = t1 - newest
+            dq = quat_exp(wx * dt, wy * dt, wz * dt)
+            self._dq_window = quat_mul(self._dq_window, dq)
+        self._queue.append((t1, g1, a1, dq))
+        self._newest_t, self._newest_g, self._newest_a = t1, g1, a1
+        limit = t1 - self._horizon_s
+        queue = self._queue
+        while queue and queue[0][0] <= limit:
+            tq, gq, aq, dq0 = queue.popleft()
+            self._dq_window = quat_normalize(quat_mul((dq0[0], -dq0[1], -dq0[2], -dq0[3]), self._dq_window))
+            self._process_imu(tq, gq, aq)
+        return self._initialised
+
+    def flush(self) -> None:
+        """Integrate every queued IMU sample into the filter state (end of a batch run)."""
+        while self._queue:
+            tq, gq, aq, _ = self._queue.popleft()
+            self._process_imu(tq, gq, aq)
+        self._dq_window = (1.0, 0.0, 0.0, 0.0)
+
+    def _process_imu(self, t1: float, g1: tuple[float, float, float], a1: tuple[float, float, float]) -> None:
+        """Advance the filter state to one IMU sample (with the measurements stamped up to it)."""
         if self._t is None:
             self._t = self._t_first = t1
             self._g, self._a = g1, a1
             self.counters["imu_samples"] += 1
             self._drop_too_old_pending()
             self._push_record()
-            return self._initialised
-        if t1 <= self._t:
-            self.counters["imu_out_of_order"] += 1
-            return self._initialised
+            return
         self.counters["imu_samples"] += 1
         meas: list[_Meas] = []
         pend = self._pending
@@ -415,7 +459,6 @@ class AttitudeFilter:
             meas.append(m)
             self._applied.append(m)
         self._advance(t1, g1, a1, meas)
-        return self._initialised
 
     def add_vision(self, t_s: float, q_eb: ArrayLike, sigma_rad: ArrayLike | None = None) -> UpdateResult:
         """Fuse a vision attitude stamped at its capture time ``t_s`` (s).
@@ -450,7 +493,7 @@ class AttitudeFilter:
             return UpdateResult(t, "duplicate")
         m = _Meas(t, q, R)
         if self._t is None or t > self._t:
-            if self._t is not None and t > self._t + self.settings.max_future_s:
+            if self._newest_t is not None and t > self._newest_t + self.settings.max_future_s:
                 self.counters["vision_future"] += 1
                 return UpdateResult(t, "future")
             self._insert_sorted(self._pending, m)
@@ -470,29 +513,61 @@ class AttitudeFilter:
         self._rewind_and_replay(k)
         return UpdateResult(t, m.status, m.nis)
 
+    def _predicted(self) -> tuple[float, Quat, tuple[float, float, float], FloatArray]:
+        """Newest-sample time, attitude, corrected body rate and attitude covariance (output predictor)."""
+        assert self._newest_t is not None
+        assert self._t is not None
+        q = quat_normalize(quat_mul(self._q, self._dq_window))
+        rate = self._body_rate(self._newest_g, self._newest_a)
+        P = self._kf.P[:3, :3]
+        lag = self._newest_t - self._t
+        if lag > 0.0:
+            P = P + np.eye(3) * (self.settings.gyro_noise_density_rad_s_rthz**2 * lag)
+        return self._newest_t, q, rate, P
+
     def estimate(self) -> FusedEstimate | None:
-        """The fused estimate at the latest IMU sample (None until initialised)."""
+        """The fused estimate at the newest IMU sample (None until initialised)."""
         if not self._initialised or self._t is None:
             return None
-        q = np.array(self._q)
+        t, qt, wt, P = self._predicted()
+        q = np.array(qt)
         e = euler_from_quaternion(q)
-        w = np.array(self._body_rate(self._g, self._a))
-        P = self._kf.P
+        w = np.array(wt)
         try:
             rates = euler_rates_from_body_rates(e, w)
         except GimbalLockError:
             rates = np.full(3, np.nan)
         return FusedEstimate(
-            t_s=self._t,
+            t_s=t,
             q_eb=q,
             euler_rad=e,
             euler_rate_rad_s=rates,
             body_rate_rad_s=w,
-            sigma_rad=euler_sigma_rad(e, P[:3, :3]),
-            gyro_bias_rad_s=np.array(self._b),
+            sigma_rad=euler_sigma_rad(e, P),
+            gyro_bias_rad_s=np.array(self._effective_bias(self._newest_a)),
             nis=self._nis,
             flags=FusionFlags.from_bits(self._output_bits()),
             gyro_correction=self._c_matrix(),
+        )
+
+    def raw_state(
+        self,
+    ) -> tuple[float | None, Quat, tuple[float, float, float], FloatArray, tuple[float, float, float], int]:
+        """Cheap accessor for batch evaluation, at the newest sample: ``(t_s, q_eb, body_rate_rad_s,
+        P_att (3, 3), effective gyro bias, flag bits)``; ``t_s`` is None until initialised."""
+        if not self._initialised or self._t is None:
+            return None, self._q, (math.nan,) * 3, np.full((3, 3), math.nan), self._b, self._output_bits()
+        t, q, rate, P = self._predicted()
+        return t, q, rate, P, self._effective_bias(self._newest_a), self._output_bits()
+
+    def _effective_bias(self, f: tuple[float, float, float]) -> tuple[float, float, float]:
+        """Gyro offset at specific force ``f``: ``b + G f`` (the g-sensitivity is not separable from the bias
+        at a constant attitude, so this is the meaningful "bias" output)."""
+        b, G = self._b, self._G
+        return (
+            b[0] + G[0] * f[0] + G[1] * f[1] + G[2] * f[2],
+            b[1] + G[3] * f[0] + G[4] * f[1] + G[5] * f[2],
+            b[2] + G[6] * f[0] + G[7] * f[1] + G[8] * f[2],
         )
 
     def snapshot(self) -> dict[str, Any]:
@@ -500,7 +575,8 @@ class AttitudeFilter:
         est = self.estimate()
         P = self._kf.P
         return {
-            "t_s": self._t,
+            "t_s": self._newest_t,
+            "state_t_s": self._t,
             "initialised": self._initialised,
             "q_eb": list(self._q),
             "euler_deg": None if est is None else np.rad2deg(est.euler_rad).tolist(),
@@ -512,6 +588,7 @@ class AttitudeFilter:
             "flags": None if est is None else {f.name: getattr(est.flags, f.name) for f in fields(est.flags)},
             "pending_vision": len(self._pending),
             "history_samples": len(self._history),
+            "queued_imu_samples": len(self._queue),
             "counters": dict(self.counters),
             "settings": self.settings.to_dict(),
         }
@@ -901,6 +978,8 @@ class AttitudeFilter:
         ok, nis = self._kalman_update(z, m.R, self._H_att, self._gate_vision)
         m.nis = nis
         self._nis = nis
+        if self.nis_log is not None:
+            self.nis_log[m.t] = nis
         if ok:
             self._set_status(m, "accepted")
             self._last_vision_t = m.t

@@ -88,6 +88,10 @@ class FilterSettings:
     reinit_min_rejections: int = 10
     """... and at least this many times → re-initialise the attitude from vision."""
     # --- timing -----------------------------------------------------------------------------------------------
+    delay_horizon_s: float = 0.05
+    """Live use: the filter state runs this far behind the newest IMU sample, so that vision measurements
+    up to this late are applied in time order without rewinding; the outputs are predicted forward to the
+    newest sample with the corrected gyro (as PX4's EKF2 output predictor). Later ones rewind the history."""
     history_s: float = 0.5
     """Length of the state/IMU history for late (delayed) measurements."""
     max_future_s: float = 1.0
@@ -146,6 +150,7 @@ class FilterSettings:
             "accel_init_wait_s",
             "accel_init_window_s",
             "imu_delay_s",
+            "delay_horizon_s",
         )
         for name in non_negative:
             v = getattr(self, name)

@@ -4,7 +4,8 @@ Vision measurements are fed to the filter in capture-time order just before the 
 them, so the run needs no rewinds (the filter would handle late ones the same way). Output: one row per
 IMU sample from initialisation on (earlier samples have no valid attitude and are left out), with the
 SPEC §4 attitude columns plus ``extra`` columns ``gyro_bias_x_rad_s``, ``gyro_bias_y_rad_s``,
-``gyro_bias_z_rad_s``, ``nis`` (latest vision NIS; NaN before any) and ``flags`` (bit mask,
+``gyro_bias_z_rad_s`` (effective gyro offset ``b + G f``, rad/s), ``nis`` (latest vision NIS; NaN before any)
+and ``flags`` (bit mask,
 :data:`fusion.ekf.FLAG_BITS`). With ``smooth=True`` a fixed-interval RTS smoother replaces the attitude,
 rates, bias and sigma by their smoothed values (``nis``/``flags`` stay those of the forward pass).
 """
@@ -71,6 +72,10 @@ def run_forward(
         adv(ti, gyro[i], accel[i])
         if progress is not None and (i % _PROGRESS_EVERY == 0 or i == n - 1):
             progress(i + 1, n)
+    while j < nv:  # measurements after the last IMU sample: still pending → counted, never applied
+        add_v(tvl[j], qvl[j], None if sv is None else sv[j])
+        j += 1
+    filt.flush()
     return filt, rec
 
 
@@ -125,10 +130,11 @@ def fuse_offline(
     rates = np.einsum("nij,nj->ni", W, w)
     sigma = euler_sigma_rad(euler, P_att)
     nis = np.array([samples[k].nis for k in idx], dtype=np.float64)
+    b_eff = gyro[idx] - u  # = b + G f: the gyro offset at the current specific force
     extra = {
-        EXTRA_COLUMNS[0]: b[:, 0].copy(),
-        EXTRA_COLUMNS[1]: b[:, 1].copy(),
-        EXTRA_COLUMNS[2]: b[:, 2].copy(),
+        EXTRA_COLUMNS[0]: b_eff[:, 0].copy(),
+        EXTRA_COLUMNS[1]: b_eff[:, 1].copy(),
+        EXTRA_COLUMNS[2]: b_eff[:, 2].copy(),
         "nis": nis,
         "flags": bits[idx].astype(np.float64),
     }

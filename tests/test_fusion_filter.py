@@ -201,14 +201,22 @@ def test_late_out_of_order_and_duplicated_vision_give_the_in_order_result() -> N
     shuffled = [(float(vis.arrival_s[j] + rng.uniform(0.0, 0.1)), j) for j in range(n)]
     dup = range(0, n, 7)
     shuffled += [(float(vis.arrival_s[j] + 0.05), j) for j in dup]  # duplicates
-    f_a, f_b, f_c = AttitudeFilter(), AttitudeFilter(), AttitudeFilter()
+    no_horizon = FilterSettings(delay_horizon_s=0.0)  # every late measurement rewinds the history
+    f_a, f_b, f_c = AttitudeFilter(no_horizon), AttitudeFilter(no_horizon), AttitudeFilter(no_horizon)
+    f_d, f_e = AttitudeFilter(), AttitudeFilter()  # default 50 ms horizon: late ones applied in order
     _feed(f_a, imu, early, vis)
     _feed(f_b, imu, late, vis)
     _feed(f_c, imu, shuffled, vis)
+    _feed(f_d, imu, late, vis)
+    _feed(f_e, imu, shuffled, vis)
+    for f in (f_a, f_b, f_c, f_d, f_e):
+        f.flush()
     assert f_a.counters["rewinds"] == 0 and f_a.counters["vision_accepted"] > 0.95 * n
     assert f_b.counters["rewinds"] == n
     assert f_c.counters["vision_duplicate"] == len(dup)
-    for other in (f_b, f_c):
+    assert f_d.counters["rewinds"] == 0
+    assert 0 < f_e.counters["rewinds"] < n
+    for other in (f_b, f_c, f_d, f_e):
         assert other.counters["vision_accepted"] == f_a.counters["vision_accepted"]
         # the whole retained history (0.5 s of states) is the in-order one
         assert len(other._history) == len(f_a._history)
@@ -221,7 +229,7 @@ def test_late_out_of_order_and_duplicated_vision_give_the_in_order_result() -> N
 
 def test_too_old_and_future_measurements_are_rejected_and_counted() -> None:
     _, imu, _, vis = _data(duration_s=3.0)
-    filt = AttitudeFilter()
+    filt = AttitudeFilter(FilterSettings(delay_horizon_s=0.0))
     for i in range(len(imu)):
         filt.advance_imu(float(imu.t_s[i]), imu.gyro_rad_s[i], imu.accel_m_s2[i])
         if i == 10:

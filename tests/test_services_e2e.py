@@ -13,6 +13,8 @@ import json
 import math
 import random
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -22,6 +24,7 @@ from typing import Any
 import zenoh
 from test_services_helpers import router, spawn, stop
 
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "subscriber.py"
 RIG = "e2e"
 IMU_RATE_HZ = 400
 VISION_EVERY_N_TRUTH = 4  # truth at 100 Hz → vision at 25 Hz
@@ -38,6 +41,12 @@ FUSED_FIELDS = (
     "p_rad_s", "q_rad_s", "r_rad_s", "bgx_rad_s", "bgy_rad_s", "bgz_rad_s", "nis", "mode", "imu_lost",
     "vision_age_ms", "flags",
 )  # fmt: skip
+
+
+def _query_json(session: zenoh.Session, selector: str) -> Any:
+    replies = [r.ok for r in session.get(selector, timeout=10.0) if r.ok is not None]
+    assert len(replies) == 1, f"{selector}: {len(replies)} replies"
+    return json.loads(replies[0].payload.to_bytes())
 
 
 def _client(endpoint: str) -> zenoh.Config:
@@ -179,6 +188,27 @@ def test_fusion_imu_loss_recovery_and_malformed_inputs(tmp_path: Path) -> None:
                 assert world.pitch_error_deg(steady[len(steady) // 2 :]) < FUSED_TRACK_TOL_DEG
                 q = steady[-1]
                 assert abs(q["qw"] ** 2 + q["qx"] ** 2 + q["qy"] ** 2 + q["qz"] ** 2 - 1.0) < 1e-6
+
+                # the README's minimal subscriber (plain zenoh-python) decodes the same stream
+                example = subprocess.run(  # noqa: PLW1510 (the return code is asserted below)
+                    [sys.executable, str(EXAMPLE), "--connect", endpoint, "--rig", RIG, "--count", "5"],
+                    capture_output=True,
+                    text=True,
+                    timeout=60,
+                )
+                assert example.returncode == 0, example.stderr
+                lines = example.stdout.strip().splitlines()
+                assert len(lines) == 5 and all("pitch=" in ln and "mode=" in ln for ln in lines), lines
+
+                # the fusion queryables: state (counters, settings, filter snapshot) and reset
+                state = _query_json(session, f"rig/{RIG}/fusion/state")
+                assert state["mode"] == "fused" and state["counters"]["fused_published"] > 0
+                assert state["filter"]["initialised"] is True
+                resets = state["counters"]["resets"]
+                reply = _query_json(session, f"rig/{RIG}/fusion/reset")
+                assert reply == {"ok": True, "resets": resets + 1}
+                mark = world.mark()
+                world.wait_for(lambda m: m["mode"] == "fused", mark + 1, RECOVERY_TIMEOUT_S, "fused after reset")
 
                 # 2. kill the IMU: fusion flags the loss and continues on vision
                 procs["imu"].send_signal(signal.SIGKILL)
