@@ -1,0 +1,281 @@
+"""``rig simulate`` core: write a simulated run directory (SPEC §4).
+
+Contents of ``OUT/``::
+
+    rig.toml      the rig used (services.rigfile): scenario, IMU, cameras, model, render and run settings
+    truth.csv     truth attitude at every camera frame time t_i = i / camera_rate_hz (also with --no-images):
+                  t_s, roll/pitch/yaw_deg, Euler rates, qw..qz, p/q/r_rad_s, z_m (heave of the centre of
+                  rotation, NED m) — the same rows as frames.csv, so ``rig evaluate --truth`` can be used on
+                  vision (frame times) and, by its cubic-spline interpolation, on fused output at IMU times
+    imu.csv       the simulated IMU (imu.simulator.simulate_imu) over [0, duration_s) at imu.rate_hz
+    frames.csv    index, t_s, top, side (image paths relative to OUT)        (not with --no-images)
+    top/, side/   000000.png, ... 8-bit grayscale PNGs                        (not with --no-images)
+    profile.csv   the user CSV profile, copied (only for a CSV scenario; [scenario] path points to it)
+
+Deterministic: the IMU uses ``[imu] seed``, the camera noise of frame ``i`` the seed
+``vision.render.frame_seed(run.seed, i, 0)`` (the renderer derives one per camera), so the same rig gives
+identical bytes. Rendering is the slow part: the GL thread renders while a small thread pool encodes and
+writes the PNGs (OpenCV releases the GIL), with a bounded queue.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fusion.errors import RigInputError
+from fusion.formats import AttitudeTable, write_attitude_csv, write_imu_csv
+from fusion.motion import CsvProfile, Scenario, make_scenario, scenario_from_csv
+from services.rigfile import (
+    CAMERA_NAMES,
+    DEFAULT_CAMERA_RATE_HZ,
+    DEFAULT_IMU_PRESET,
+    DEFAULT_IMU_RATE_HZ,
+    ImuConfig,
+    ModelConfig,
+    RigConfig,
+    RunConfig,
+    dump_rig,
+)
+from vision.camera import default_cameras
+from vision.render import RenderSettings
+
+__all__ = ["PNG_COMPRESSION", "Progress", "SimulateResult", "build_rig", "frame_paths", "frame_times_s", "simulate_run"]
+
+PNG_COMPRESSION = 1
+"""zlib level of the PNGs: 1 is ~2× faster than OpenCV's default 3 at nearly the same size (noisy images)."""
+_PNG_WRITERS = 2
+"""Threads encoding/writing PNGs while the GL thread renders."""
+_MAX_PENDING = 8
+"""Frames (pairs) rendered but not yet written: bounds memory."""
+_OWNED = ("rig.toml", "truth.csv", "imu.csv", "frames.csv", "profile.csv")
+
+Progress = Callable[[str, int, int], None]
+"""progress(stage, done, total): stage is "imu" or "frames"."""
+
+
+@dataclass(frozen=True)
+class SimulateResult:
+    """What :func:`simulate_run` wrote and how long it took."""
+
+    out_dir: Path
+    n_frames: int
+    n_imu: int
+    images: bool
+    wall_s: float
+    """Whole run, s (model + renderer setup included)."""
+    render_s: float
+    """Time spent in the frame loop (render + waiting for writes), s."""
+
+    @property
+    def frames_per_s(self) -> float:
+        """Frame pairs per second of the frame loop (each pair = one top + one side image)."""
+        return self.n_frames / self.render_s if self.render_s > 0 else math.inf
+
+
+def frame_times_s(run: RunConfig) -> np.ndarray:
+    """Camera frame times (N,) s: t_i = i / camera_rate_hz for t_i < duration_s."""
+    return np.arange(run.n_frames, dtype=np.float64) / run.camera_rate_hz
+
+
+def _heave_range(scenario: Scenario, duration_s: float) -> tuple[float, float]:
+    t = np.linspace(0.0, duration_s, max(2, min(20_001, int(duration_s * 200) + 2)))
+    z = scenario.sample(t).position_e_m[:, 2]
+    return float(z.min()), float(z.max())
+
+
+def build_rig(
+    *,
+    scenario: str | Scenario = "paper-pitch",
+    duration_s: float,
+    seed: int = 1,
+    imu_preset: str = DEFAULT_IMU_PRESET,
+    imu_rate_hz: float | None = None,
+    lever_arm_b_m: Sequence[float] = (0.0, 0.0, 0.0),
+    imu_faults: Sequence[dict[str, Any]] = (),
+    camera_rate_hz: float = DEFAULT_CAMERA_RATE_HZ,
+    width: int = 1280,
+    height: int = 1024,
+    mesh: str | Path | None = None,
+    skeleton: str | Path | None = None,
+    images: bool = True,
+    render: RenderSettings | None = None,
+    name: str = "demo",
+) -> RigConfig:
+    """The rig of a ``rig simulate`` call: default top/side cameras (raised/widened for the scenario's heave),
+    the procedural Hawk or a user mesh, the IMU preset. RigInputError on any bad value."""
+    scen = make_scenario(scenario) if isinstance(scenario, str) else scenario
+    run = RunConfig(camera_rate_hz=camera_rate_hz, duration_s=duration_s, seed=seed, images=images,
+                    width=width, height=height)
+    if (mesh is None) != (skeleton is None):
+        raise RigInputError("--mesh and --skeleton go together (a user mesh needs its skeleton TOML)")
+    if mesh is not None and skeleton is not None:
+        for label, p in (("--mesh", Path(mesh)), ("--skeleton", Path(skeleton))):
+            if not p.is_file():
+                raise RigInputError(f"{label} {p}: file not found")
+        model = ModelConfig.user(mesh, skeleton)
+    else:
+        model = ModelConfig()
+    imu = ImuConfig(preset=imu_preset, rate_hz=DEFAULT_IMU_RATE_HZ if imu_rate_hz is None else imu_rate_hz,
+                    lever_arm_b_m=(float(lever_arm_b_m[0]), float(lever_arm_b_m[1]), float(lever_arm_b_m[2])),
+                    seed=seed, faults=tuple(dict(f) for f in imu_faults))
+    cams = default_cameras(width, height, heave_range_e_m=_heave_range(scen, duration_s))
+    return RigConfig(name=name, scenario=scen, imu=imu, cameras=cams, model_config=model,
+                     render=render if render is not None else RenderSettings(), run=run)
+
+
+def _prepare_out(out: Path, force: bool) -> None:
+    """Refuse a non-empty directory that is not a previous run (no rig.toml) unless ``force``; clear the files
+    a previous run wrote (so no stale frames remain)."""
+    if out.exists() and not out.is_dir():
+        raise RigInputError(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        if not force and not (out / "rig.toml").is_file():
+            raise RigInputError(f"--out {out}: directory is not empty and not a previous run (use --force)")
+        for name in _OWNED:
+            (out / name).unlink(missing_ok=True)
+        for cam in CAMERA_NAMES:
+            d = out / cam
+            if d.is_dir():
+                for png in d.glob("*.png"):
+                    png.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def _truth_table(scenario: Scenario, t_s: np.ndarray) -> AttitudeTable:
+    st = scenario.sample(t_s)
+    return AttitudeTable(
+        t_s=st.t_s, euler_rad=st.euler_rad, euler_rate_rad_s=st.euler_rate_rad_s, q_eb=st.q_eb,
+        body_rate_rad_s=st.omega_b_rad_s, extra={"z_m": st.position_e_m[:, 2].copy()},
+    )
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION]):
+        raise RigInputError(f"{path}: cannot write the image")
+
+
+def simulate_run(
+    cfg: RigConfig,
+    out_dir: str | Path,
+    *,
+    force: bool = False,
+    progress: Progress | None = None,
+) -> SimulateResult:
+    """Write the run directory of ``cfg`` (see the module docstring) into ``out_dir``.
+
+    ``cfg.scenario`` must be set. A CSV-profile scenario is copied into the run directory as ``profile.csv``.
+    """
+    from imu.faults import faults_from_sequence
+    from imu.presets import get_preset
+    from imu.simulator import simulate_imu
+
+    t_start = time.perf_counter()
+    if cfg.scenario is None:
+        raise RigInputError("simulate: the rig has no [scenario]")
+    out = Path(out_dir)
+    _prepare_out(out, force)
+    scenario = cfg.scenario
+    if isinstance(scenario, CsvProfile):
+        src = Path(scenario.path).resolve()
+        dst = (out / "profile.csv").resolve()
+        if src != dst:
+            shutil.copyfile(src, dst)
+        scenario = scenario_from_csv(dst)
+        cfg = _replace_scenario(cfg, scenario)
+    run = cfg.run
+    dump_rig(cfg, out / "rig.toml")
+
+    t_frames = frame_times_s(run)
+    comment = (f"rig simulate: scenario {scenario.name}, seed {run.seed}, truth at the camera frame times "
+               f"({run.camera_rate_hz:g} Hz)")
+    write_attitude_csv(out / "truth.csv", _truth_table(scenario, t_frames), comments=(comment,))
+
+    if progress:
+        progress("imu", 0, 1)
+    imu_table = simulate_imu(
+        scenario, rate_hz=cfg.imu.rate_hz, duration_s=run.duration_s, model=get_preset(cfg.imu.preset),
+        lever_arm_b_m=cfg.imu.lever_arm_b_m, seed=cfg.imu.seed, faults=faults_from_sequence(cfg.imu.faults),
+    )
+    write_imu_csv(out / "imu.csv", imu_table, comments=(
+        f"rig simulate: preset {cfg.imu.preset}, {cfg.imu.rate_hz:g} Hz, lever arm {list(cfg.imu.lever_arm_b_m)} m, "
+        f"seed {cfg.imu.seed}",))
+    if progress:
+        progress("imu", 1, 1)
+
+    render_s = 0.0
+    if run.images:
+        render_s = _render_frames(cfg, scenario, t_frames, out, progress)
+        _write_frames_csv(out / "frames.csv", t_frames)
+    return SimulateResult(out_dir=out, n_frames=len(t_frames) if run.images else 0, n_imu=len(imu_table),
+                          images=run.images, wall_s=time.perf_counter() - t_start, render_s=render_s)
+
+
+def _replace_scenario(cfg: RigConfig, scenario: Scenario) -> RigConfig:
+    from dataclasses import replace
+
+    new = replace(cfg, scenario=scenario)
+    if "model" in cfg.__dict__:  # keep an already built model
+        new.__dict__["model"] = cfg.__dict__["model"]
+    return new
+
+
+def frame_paths(index: int) -> tuple[str, str]:
+    """Relative image paths of frame ``index`` (top, side)."""
+    return f"top/{index:06d}.png", f"side/{index:06d}.png"
+
+
+def _write_frames_csv(path: Path, t_frames: np.ndarray) -> None:
+    with path.open("w", encoding="utf-8", newline="\n") as fh:
+        fh.write("index,t_s,top,side\n")
+        for i, t in enumerate(t_frames.tolist()):
+            top, side = frame_paths(i)
+            fh.write(f"{i},{t:.6f},{top},{side}\n")
+
+
+def _render_frames(cfg: RigConfig, scenario: Scenario, t_frames: np.ndarray, out: Path,
+                   progress: Progress | None) -> float:
+    from vision.render import Renderer, frame_seed
+
+    for cam in CAMERA_NAMES:
+        (out / cam).mkdir(exist_ok=True)
+    offsets = cfg.render.subframe_offsets_s()
+    n, s = len(t_frames), len(offsets)
+    # every sub-frame pose of the run at once (the scenario is vectorised)
+    st = scenario.sample((t_frames[:, None] + offsets[None, :]).reshape(-1))
+    q = st.q_eb.reshape(n, s, 4)
+    p = st.position_e_m.reshape(n, s, 3)
+    model = cfg.model
+    if progress:
+        progress("frames", 0, n)
+    with Renderer(model, cfg.cameras, cfg.render) as renderer, ThreadPoolExecutor(_PNG_WRITERS) as pool:
+        t0 = time.perf_counter()
+        pending: deque[Future[None]] = deque()
+        done = 0
+        for i in range(n):
+            images = renderer.render(q[i] if s > 1 else q[i, 0], p[i] if s > 1 else p[i, 0],
+                                     seed=frame_seed(cfg.run.seed, i, 0))
+            for rel, image in zip(frame_paths(i), images, strict=True):
+                pending.append(pool.submit(_write_png, out / rel, image))
+            while len(pending) > 2 * _MAX_PENDING:
+                pending.popleft().result()
+                done += 1
+                if progress and done % 2 == 0:
+                    progress("frames", done // 2, n)
+        while pending:
+            pending.popleft().result()
+            done += 1
+        if progress:
+            progress("frames", n, n)
+        return time.perf_counter() - t0
