@@ -38,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fusion.conventions import quaternion_from_euler
 from services.messages import FusedAttitude, Health, ImuSample, VisionAttitude, decode, encode, topics
+from services.node import Logger, apply_process_priority
 from services.supervisor import rig_command
 from services.zenoh_config import ZenohSettings
 
@@ -84,12 +85,23 @@ def main() -> int:
     ap.add_argument("--no-vision", action="store_true", help="IMU only (no vision stream)")
     ap.add_argument("--json", action="store_true", help="also print one JSON line with the figures")
     ap.add_argument("--dispatch", default="callback", choices=("callback", "queue"), help="fusion node dispatch")
+    ap.add_argument("--nice", type=int, default=None,
+                    help="run router, fusion and this publisher at this niceness (RIG_NICE, e.g. -10; needs root)")
+    ap.add_argument("--rt", type=int, default=None,
+                    help="... or SCHED_FIFO at this priority (RIG_RT_PRIORITY, e.g. 10; needs root)")
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "out" / "latency.md",
+                    help="markdown report (default bench/out/latency.md)")
+    ap.add_argument("--raw", type=Path, help="also save (IMU t_ns, latency ms) of every fused message to this .npy")
     args = ap.parse_args()
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     rig = f"bench{os.getpid()}"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if args.nice is not None:
+        env["RIG_NICE"] = str(args.nice)
+    if args.rt is not None:
+        env["RIG_RT_PRIORITY"] = str(args.rt)
     log = open(os.devnull, "w")  # noqa: SIM115  (children's logs; closed at exit)
     procs = [
         subprocess.Popen([*rig_command(), "router", "--listen", endpoint], env=env, stderr=log),
@@ -104,6 +116,7 @@ def main() -> int:
                 stderr=log,
             )
         )
+        apply_process_priority(Logger("bench"), nice=args.nice, rt_priority=args.rt)
         conf = ZenohSettings(connect=(endpoint,)).to_config()
         with zenoh.open(conf) as session:
             return run(session, args, rig)
@@ -160,6 +173,7 @@ def run(session: zenoh.Session, args: argparse.Namespace, rig: str) -> int:
         return 2
     time.sleep(0.5)  # routes settle
 
+    load0 = os.getloadavg()[0]
     rng = np.random.default_rng(7)
     dt = 1.0 / args.rate
     n_total = round(args.duration * args.rate)
@@ -229,6 +243,8 @@ def run(session: zenoh.Session, args: argparse.Namespace, rig: str) -> int:
         stamps = np.array(stamp_ns, dtype=np.int64)
         seqs = list(fused_seqs)
     steady = lats[stamps >= start_ns + int(WARMUP_S * 1e9)]
+    if args.raw is not None:
+        np.save(args.raw, np.column_stack([(stamps - start_ns) / 1e9, lats]))
     fused_gaps = sum(b - a - 1 for a, b in itertools.pairwise(seqs) if b > a + 1)
     fused_nonmono = sum(1 for a, b in itertools.pairwise(seqs) if b <= a)
     h = health.get("fusion")
@@ -243,24 +259,50 @@ def run(session: zenoh.Session, args: argparse.Namespace, rig: str) -> int:
         med = p90 = p99 = mx = math.nan
     ok = fused_gaps == 0 and imu_gaps == 0 and med <= TARGET_MEDIAN_MS and p99 <= TARGET_P99_MS
     load = os.getloadavg()[0]
-    print(f"IMU published          {n_total} samples in {elapsed:.1f} s ({n_total / elapsed:.1f} Hz); "
-          f"publisher max behind schedule {behind_max_ms:.1f} ms")
-    print(f"fused received         {len(seqs)} (first at {first_s:.2f} s = filter initialisation; "
-          f"expected after that {expected})")
-    print(f"sequence gaps          fused: {fused_gaps} (non-monotonic {fused_nonmono}); "
-          f"imu at fusion: {imu_gaps} (queue drops {imu_drops})")
-    print(f"latency IMU->fused ms  median {med:.3f}  p90 {p90:.3f}  p99 {p99:.3f}  max {mx:.3f}  "
-          f"(n = {steady.size}, after {WARMUP_S} s warm-up)")
-    print(f"targets                zero gaps, median <= {TARGET_MEDIAN_MS} ms, p99 <= {TARGET_P99_MS} ms: "
-          f"{'PASS' if ok else 'FAIL'}")
-    print(f"machine                {os.cpu_count()} cores, 1-min load average {load:.2f} (shared: pessimistic)")
+    # stalls: one-second windows whose worst latency exceeds the p99 target (CPU contention shows up here)
+    sec = ((stamps - start_ns) // 1_000_000_000).astype(np.int64) if stamps.size else np.zeros(0, np.int64)
+    worst = [float(lats[sec == k].max()) for k in np.unique(sec) if k >= WARMUP_S]
+    stalls = sum(1 for w_ms in worst if w_ms > TARGET_P99_MS)
+    prio = f"SCHED_FIFO {args.rt}" if args.rt is not None else (f"nice {args.nice}" if args.nice is not None else
+                                                                    "default (nice 0, SCHED_OTHER)")
+    lines = [
+        f"IMU published          {n_total} samples in {elapsed:.1f} s ({n_total / elapsed:.1f} Hz); "
+        f"publisher max behind schedule {behind_max_ms:.1f} ms",
+        f"fused received         {len(seqs)} (first at {first_s:.2f} s = filter initialisation; "
+        f"expected after that {expected})",
+        f"sequence gaps          fused: {fused_gaps} (non-monotonic {fused_nonmono}); "
+        f"imu at fusion: {imu_gaps} (queue drops {imu_drops})",
+        f"latency IMU->fused ms  median {med:.3f}  p90 {p90:.3f}  p99 {p99:.3f}  max {mx:.3f}  "
+        f"(n = {steady.size}, after {WARMUP_S} s warm-up)",
+        f"stalls                 {stalls} of {len(worst)} one-second windows had a latency > {TARGET_P99_MS} ms",
+        f"targets                zero gaps, median <= {TARGET_MEDIAN_MS} ms, p99 <= {TARGET_P99_MS} ms: "
+        f"{'PASS' if ok else 'FAIL'}",
+        f"machine                {os.cpu_count()} cores, 1-min load average {load0:.2f} at start, {load:.2f} at end "
+        f"(other work on the machine competes for the CPU); priority {prio}; dispatch {args.dispatch}",
+    ]
+    print("\n".join(lines))
     if args.json:
         print(json.dumps({
             "imu_published": n_total, "fused_received": len(seqs), "fused_seq_gaps": fused_gaps,
             "imu_seq_gaps": imu_gaps, "imu_queue_drops": imu_drops, "median_ms": med, "p90_ms": p90,
-            "p99_ms": p99, "max_ms": mx, "rate_hz": args.rate, "duration_s": args.duration, "pass": ok,
-            "load_average": load,
+            "p99_ms": p99, "max_ms": mx, "stall_windows": stalls, "rate_hz": args.rate, "duration_s": args.duration,
+            "pass": ok, "load_average": [load0, load], "priority": prio,
         }))  # fmt: skip
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        cmd = " ".join(["python", "bench/latency.py", *sys.argv[1:]])
+        vision = "" if args.no_vision else (
+            f", plus {VISION_RATE_HZ:.0f} Hz vision published {VISION_DELAY_S * 1e3:.0f} ms late"
+        )
+        args.out.write_text(
+            "# Latency: IMU publish -> fused publish (zenoh, loopback)\n\n"
+            f"`{cmd}` — {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}\n\n"
+            "Router, `rig service fusion` and this publisher/subscriber as separate processes on 127.0.0.1; "
+            f"{args.rate:.0f} Hz IMU for {args.duration:.0f} s{vision}. "
+            "Latency = arrival of the fused message at the subscriber − the IMU sample's publish time.\n\n"
+            "```\n" + "\n".join(lines) + "\n```\n"
+        )
+        print(f"written {args.out}")
     return 0 if ok else 1
 
 

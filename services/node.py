@@ -56,6 +56,7 @@ __all__ = [
     "OutputPort",
     "Pacer",
     "RigFile",
+    "apply_process_priority",
     "load_rig_file",
     "settings_from_table",
 ]
@@ -70,6 +71,38 @@ DECODE_ERROR_LOG_EVERY_S: Final = 5.0
 """At most one log line per input per this many seconds about bad payloads (all are counted)."""
 SEQ_RESET_BACKSTEP: Final = 1000
 """A sequence number this far below the last one is a publisher restart, not a late message."""
+
+
+def apply_process_priority(log: Logger, *, nice: int | None = None, rt_priority: int | None = None) -> str:
+    """Raise this process's scheduling priority before any thread exists (call before ``zenoh.open``: every
+    thread zenoh starts later inherits it). ``nice`` (−20…19) or ``rt_priority`` (1…99, SCHED_FIFO); each
+    defaults to the environment variable ``RIG_NICE`` / ``RIG_RT_PRIORITY``. Without the privilege (root or
+    CAP_SYS_NICE) a warning is logged and the service runs at normal priority. Returns what was applied."""
+    env_nice = os.environ.get("RIG_NICE", "").strip()
+    env_rt = os.environ.get("RIG_RT_PRIORITY", "").strip()
+    try:
+        nice = nice if nice is not None else (int(env_nice) if env_nice else None)
+        rt_priority = rt_priority if rt_priority is not None else (int(env_rt) if env_rt else None)
+    except ValueError:
+        raise RigInputError(f"RIG_NICE={env_nice!r} / RIG_RT_PRIORITY={env_rt!r}: expected integers") from None
+    applied = []
+    if nice is not None:
+        if not -20 <= nice <= 19:
+            raise RigInputError(f"nice = {nice!r}: expected -20..19")
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+            applied.append(f"nice={nice}")
+        except OSError as exc:
+            log.warning("priority_not_set", nice=nice, error=str(exc))
+    if rt_priority is not None:
+        if not 1 <= rt_priority <= 99:
+            raise RigInputError(f"rt_priority = {rt_priority!r}: expected 1..99 (SCHED_FIFO)")
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+            applied.append(f"fifo={rt_priority}")
+        except (OSError, AttributeError) as exc:
+            log.warning("priority_not_set", rt_priority=rt_priority, error=str(exc))
+    return ",".join(applied)
 
 
 class Logger:
@@ -319,7 +352,11 @@ class Node:
         if self.settings.install_signal_handlers and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._old_handlers[sig] = signal.signal(sig, self._on_signal)
-        self.log.info("starting", rig=self.settings.rig, pid=os.getpid(), zenoh=self.settings.zenoh.describe())
+        priority = apply_process_priority(self.log)
+        self.log.info(
+            "starting", rig=self.settings.rig, pid=os.getpid(), zenoh=self.settings.zenoh.describe(),
+            priority=priority or "default",
+        )
         self.session = self._open_session()
         if self.session is None:
             self._restore_signals()

@@ -24,7 +24,7 @@ import zenoh
 
 from fusion.errors import RigInputError
 from services.messages import topics
-from services.node import SERVICE_NAMES, Logger, RigFile, settings_from_table
+from services.node import SERVICE_NAMES, Logger, RigFile, apply_process_priority, settings_from_table
 from services.zenoh_config import ZenohSettings
 
 __all__ = [
@@ -58,6 +58,7 @@ def run_router(settings: ZenohSettings, stop: threading.Event | None = None, *, 
         for sig in (signal.SIGINT.value, signal.SIGTERM.value):
             old[sig] = signal.signal(sig, on_signal)
     try:
+        priority = apply_process_priority(log)
         conf = settings.to_config()
         try:
             session = zenoh.open(conf)
@@ -65,7 +66,7 @@ def run_router(settings: ZenohSettings, stop: threading.Event | None = None, *, 
             raise RigInputError(f"cannot start the zenoh router ({settings.describe()}): {exc}") from None
         with session:
             token = session.liveliness().declare_token(topics(rig).alive("router"))
-            log.info("router_up", zenoh=settings.describe(), pid=os.getpid())
+            log.info("router_up", zenoh=settings.describe(), pid=os.getpid(), priority=priority or "default")
             while not stop.wait(0.1):
                 pass
             token.undeclare()  # type: ignore[no-untyped-call]
