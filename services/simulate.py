@@ -49,10 +49,12 @@ from services.rigfile import (
 from vision.camera import default_cameras
 from vision.render import RenderSettings
 
-__all__ = ["PNG_COMPRESSION", "Progress", "SimulateResult", "build_rig", "frame_paths", "frame_times_s", "simulate_run"]
+__all__ = ["PNG_COMPRESSION", "Progress", "SimulateResult", "build_rig", "frame_paths", "frame_times_s", "png_params",
+           "simulate_run"]
 
 PNG_COMPRESSION = 1
-"""zlib level of the PNGs: 1 is ~2× faster than OpenCV's default 3 at nearly the same size (noisy images)."""
+"""zlib level of the PNGs. With Huffman-only coding and the AVG row filter (:func:`png_params`) a noisy
+1280×1024 frame encodes in ~12 ms to ~0.63 MB, against ~50 ms / 0.71 MB for OpenCV's default (level 3)."""
 _PNG_WRITERS = 2
 """Threads encoding/writing PNGs while the GL thread renders."""
 _MAX_PENDING = 8
@@ -159,10 +161,21 @@ def _truth_table(scenario: Scenario, t_s: np.ndarray) -> AttitudeTable:
     )
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
+def png_params() -> list[int]:
+    """cv2.imwrite parameters of the run PNGs (lossless; fast on noisy grey images)."""
     import cv2
 
-    if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION]):
+    params = [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION, cv2.IMWRITE_PNG_STRATEGY,
+              cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.10
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_AVG]
+    return params
+
+
+def _write_png(path: Path, image: np.ndarray, params: list[int]) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), image, params):
         raise RigInputError(f"{path}: cannot write the image")
 
 
@@ -257,6 +270,7 @@ def _render_frames(cfg: RigConfig, scenario: Scenario, t_frames: np.ndarray, out
     q = st.q_eb.reshape(n, s, 4)
     p = st.position_e_m.reshape(n, s, 3)
     model = cfg.model
+    params = png_params()
     if progress:
         progress("frames", 0, n)
     with Renderer(model, cfg.cameras, cfg.render) as renderer, ThreadPoolExecutor(_PNG_WRITERS) as pool:
@@ -267,7 +281,7 @@ def _render_frames(cfg: RigConfig, scenario: Scenario, t_frames: np.ndarray, out
             images = renderer.render(q[i] if s > 1 else q[i, 0], p[i] if s > 1 else p[i, 0],
                                      seed=frame_seed(cfg.run.seed, i, 0))
             for rel, image in zip(frame_paths(i), images, strict=True):
-                pending.append(pool.submit(_write_png, out / rel, image))
+                pending.append(pool.submit(_write_png, out / rel, image, params))
             while len(pending) > 2 * _MAX_PENDING:
                 pending.popleft().result()
                 done += 1

@@ -181,15 +181,14 @@ _SENSOR_FS = """
 #version 330
 // Packs 4 horizontally adjacent output pixels per fragment (RGBA8 target of width ceil(W/4)): llvmpipe's
 // per-fragment and per-fetch overheads dominate, so this is ~3x faster than one pixel per fragment.
+// Compiled in variants (#define USE_MAP, USE_BG, USE_NOISE, COMPOSITE): llvmpipe executes both sides of
+// a branch under a lane mask, so run-time switches would pay for every path on every pixel. The frame is
+// drawn as a background(+noise) pass over the whole image and a COMPOSITE pass scissored to the model's box.
 uniform sampler2D model_tex;   // canvas: premultiplied grey, coverage
 uniform sampler2D map_tex;     // per output pixel: canvas texture coordinates (RG32F)
 uniform sampler2D bg_tex;      // packed background grey, 4 pixels per texel (RGBA8)
-uniform int use_map;
-uniform int use_bg;
-uniform int use_noise;
 uniform vec2 canvas_size;
 uniform vec2 margin;           // canvas offset of the image (pixels), no-map case
-uniform ivec4 out_bbox;        // output pixels where the model may be: x0, y0, x1, y1 (exclusive)
 uniform vec4 canvas_bbox;      // canvas pixels drawn this frame, inset so bilinear taps stay inside
 uniform uint seed;
 uniform float read_var;        // (read noise / 255)^2
@@ -209,28 +208,45 @@ float unit_deviate(uint h) {
 
 void main() {
     ivec2 q = ivec2(gl_FragCoord.xy);
-    vec4 v = use_bg == 1 ? texelFetch(bg_tex, q, 0) : vec4(0.0);
+#ifdef USE_BG
+    vec4 v = texelFetch(bg_tex, q, 0);
+#else
+    vec4 v = vec4(0.0);
+#endif
+#ifdef COMPOSITE
     int x0 = 4 * q.x;
-    if (q.y >= out_bbox.y && q.y < out_bbox.w && x0 + 3 >= out_bbox.x && x0 < out_bbox.z) {
-        for (int i = 0; i < 4; ++i) {
-            ivec2 p = ivec2(x0 + i, q.y);
-            vec2 c = use_map == 1 ? texelFetch(map_tex, p, 0).rg : (vec2(p) + margin + 0.5) / canvas_size;
-            vec2 cp = c * canvas_size;
-            if (cp.x >= canvas_bbox.x && cp.y >= canvas_bbox.y && cp.x <= canvas_bbox.z && cp.y <= canvas_bbox.w) {
-                vec2 m = texture(model_tex, c).rg;
-                v[i] = m.r + (1.0 - m.g) * v[i];
-            }
+    for (int i = 0; i < 4; ++i) {
+        ivec2 p = ivec2(x0 + i, q.y);
+#ifdef USE_MAP
+        vec2 c = texelFetch(map_tex, p, 0).rg;
+#else
+        vec2 c = (vec2(p) + margin + 0.5) / canvas_size;
+#endif
+        vec2 cp = c * canvas_size;
+        if (cp.x >= canvas_bbox.x && cp.y >= canvas_bbox.y && cp.x <= canvas_bbox.z && cp.y <= canvas_bbox.w) {
+            vec2 m = texture(model_tex, c).rg;
+            v[i] = m.r + (1.0 - m.g) * v[i];
         }
     }
-    if (use_noise == 1) {
-        uint h0 = hash(uint(q.x) ^ hash(uint(q.y) ^ seed));
-        vec4 g = vec4(unit_deviate(hash(h0)), unit_deviate(hash(h0 ^ 0x9e3779b9u)),
-                      unit_deviate(hash(h0 ^ 0x85ebca6bu)), unit_deviate(hash(h0 ^ 0xc2b2ae35u)));
-        v += g * sqrt(read_var + shot_gain * max(v, vec4(0.0)));
-    }
+#endif
+#ifdef USE_NOISE
+    uint h0 = hash(uint(q.x) ^ hash(uint(q.y) ^ seed));
+    vec4 g = vec4(unit_deviate(hash(h0)), unit_deviate(hash(h0 ^ 0x9e3779b9u)),
+                  unit_deviate(hash(h0 ^ 0x85ebca6bu)), unit_deviate(hash(h0 ^ 0xc2b2ae35u)));
+    v += g * sqrt(read_var + shot_gain * max(v, vec4(0.0)));
+#endif
     frag = v;
 }
 """
+
+
+def _sensor_source(*, use_map: bool, use_bg: bool, use_noise: bool, composite: bool) -> str:
+    """The sensor fragment shader with its compile-time switches."""
+    defines = [name for name, on in (("USE_MAP", use_map), ("USE_BG", use_bg), ("USE_NOISE", use_noise),
+                                     ("COMPOSITE", composite)) if on]
+    head, body = _SENSOR_FS.split("\n", 2)[1], _SENSOR_FS.split("\n", 2)[2]
+    return head + "\n" + "".join(f"#define {d}\n" for d in defines) + body
+
 
 # light directions in earth NED (towards the light): key above, ahead and to starboard; fill from starboard.
 _KEY_DIR_E = np.array([0.35, 0.30, -1.0]) / np.linalg.norm([0.35, 0.30, -1.0])
@@ -356,10 +372,10 @@ class Renderer:
         ctx = self.ctx
         self._model_prog = ctx.program(vertex_shader=_MODEL_VS, fragment_shader=_MODEL_FS)
         self._accum_prog = ctx.program(vertex_shader=_QUAD_VS, fragment_shader=_ACCUM_FS)
-        self._sensor_prog = ctx.program(vertex_shader=_QUAD_VS, fragment_shader=_SENSOR_FS)
+        self._sensor_progs: dict[tuple[bool, bool, bool, bool], tuple[Any, Any]] = {}
         quad = ctx.buffer(np.array([-1, -1, 3, -1, -1, 3], dtype=np.float32).tobytes())
         self._quad_accum = ctx.vertex_array(self._accum_prog, [(quad, "2f", "in_xy")])
-        self._quad_sensor = ctx.vertex_array(self._sensor_prog, [(quad, "2f", "in_xy")])
+        self._quad = quad
         self._model_vao, self._model_tex = self._upload_mesh(
             self.model.vertices_b_m, self.model.faces, self.model.normals_b, self.model.uv, self.model.texture,
             self.model.vertex_albedo)
@@ -534,32 +550,56 @@ class Renderer:
         return (max(0, math.floor(uv[:, 0].min()) - 2), max(0, math.floor(uv[:, 1].min()) - 2),
                 min(W, math.ceil(uv[:, 0].max()) + 3), min(H, math.ceil(uv[:, 1].max()) + 3))
 
+    def _sensor_prog(self, key: tuple[bool, bool, bool, bool]) -> tuple[Any, Any]:
+        """(program, quad vertex array) of one sensor-shader variant (use_map, use_bg, use_noise, composite)."""
+        if key not in self._sensor_progs:
+            src = _sensor_source(use_map=key[0], use_bg=key[1], use_noise=key[2], composite=key[3])
+            prog = self.ctx.program(vertex_shader=_QUAD_VS, fragment_shader=src)
+            self._sensor_progs[key] = (prog, self.ctx.vertex_array(prog, [(self._quad, "2f", "in_xy")]))
+        return self._sensor_progs[key]
+
     def _sensor(self, view: _View, fbo: Any, model_tex: Any, bbox: tuple[int, int, int, int], *, use_bg: bool,
                 seed: int | None) -> None:
-        prog = self._sensor_prog
+        """Sensor pass into ``fbo``: background (+ noise) everywhere, model composited inside its output box."""
         st = self.settings
+        ctx = self.ctx
         fbo.use()
-        self.ctx.disable(_depth_flag())
+        ctx.disable(_depth_flag())
         model_tex.use(0)
-        prog["model_tex"].value = 0
         if view.map_tex is not None:
             view.map_tex.use(1)
-            prog["map_tex"].value = 1
         if view.bg_tex is not None:
             view.bg_tex.use(2)
-            prog["bg_tex"].value = 2
-        prog["use_map"].value = 1 if view.map_tex is not None else 0
-        prog["use_bg"].value = 1 if (use_bg and view.bg_tex is not None) else 0
+        use_map = view.map_tex is not None
+        use_bg = use_bg and view.bg_tex is not None
         noise = seed is not None and (st.read_noise_dn > 0 or st.shot_noise_gain > 0)
-        prog["use_noise"].value = 1 if noise else 0
-        prog["canvas_size"].value = (float(view.canvas[0]), float(view.canvas[1]))
-        prog["margin"].value = (float(view.margin[0]), float(view.margin[1]))
-        prog["out_bbox"].value = self._out_bbox(view, bbox)
-        prog["canvas_bbox"].value = (bbox[0] + 1.5, bbox[1] + 1.5, bbox[2] - 1.5, bbox[3] - 1.5)
-        prog["seed"].value = int(np.random.SeedSequence(int(seed or 0) & 0xFFFFFFFF).generate_state(1)[0])
-        prog["read_var"].value = (st.read_noise_dn / 255.0) ** 2
-        prog["shot_gain"].value = st.shot_noise_gain / 255.0
-        self._quad_sensor.render(mode=_triangles())
+        values: dict[str, Any] = {
+            "model_tex": 0, "map_tex": 1, "bg_tex": 2,
+            "canvas_size": (float(view.canvas[0]), float(view.canvas[1])),
+            "margin": (float(view.margin[0]), float(view.margin[1])),
+            "canvas_bbox": (bbox[0] + 1.5, bbox[1] + 1.5, bbox[2] - 1.5, bbox[3] - 1.5),
+            "seed": int(np.random.SeedSequence(int(seed or 0) & 0xFFFFFFFF).generate_state(1)[0]),
+            "read_var": (st.read_noise_dn / 255.0) ** 2,
+            "shot_gain": st.shot_noise_gain / 255.0,
+        }
+        ox0, oy0, ox1, oy1 = self._out_bbox(view, bbox)
+        W, H = view.camera.width, view.camera.height
+        qx0, qx1 = max(0, ox0 // 4), min((W + 3) // 4, (ox1 + 3) // 4)
+        oy0, oy1 = max(0, oy0), min(H, oy1)
+        boxed = qx1 > qx0 and oy1 > oy0
+        whole = boxed and qx0 == 0 and oy0 == 0 and qx1 == (W + 3) // 4 and oy1 == H
+        passes: list[tuple[tuple[bool, bool, bool, bool], tuple[int, int, int, int] | None]] = [
+            ((use_map, use_bg, noise, whole), None)]
+        if boxed and not whole:
+            passes.append(((use_map, use_bg, noise, True), (qx0, oy0, qx1 - qx0, oy1 - oy0)))
+        for key, scissor in passes:
+            prog, vao = self._sensor_prog(key)
+            for name, value in values.items():
+                if name in prog:
+                    prog[name].value = value
+            ctx.scissor = scissor
+            vao.render(mode=_triangles())
+        ctx.scissor = None
 
     def render(self, q_eb: ArrayLike, position_e_m: ArrayLike = (0.0, 0.0, 0.0), *, seed: int) -> list[U8Array]:
         """One image per camera (same order), each (H, W) uint8 grey.
