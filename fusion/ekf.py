@@ -99,6 +99,16 @@ _INIT, _VIS_OK, _COAST, _GRAV, _VIS_REJ, _REINIT, _GAP, _YAW_UNOBS = (
 )
 
 _DUPLICATE_TOL_S = 1e-9
+_EMPTY_BLOCK: tuple[float, float, float, float, float, float, float, Quat] = (
+    0.0,
+    0.0,
+    0.0,
+    0.0,
+    0.0,
+    0.0,
+    0.0,
+    (1.0, 0.0, 0.0, 0.0),
+)
 
 
 @dataclass(frozen=True)
@@ -274,10 +284,28 @@ def _body_from_euler_matrix(e: FloatArray) -> FloatArray:
     return out
 
 
-def _as3(v: ArrayLike, what: str) -> tuple[float, float, float]:
+def _inv3(S: FloatArray) -> FloatArray:
+    """Inverse of a 3×3 matrix by cofactors (NaN for a singular one, which then fails every gate)."""
+    a, b, c, d, e, f, g, h, i = S.ravel().tolist()
+    A, B, Cc = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * Cc
+    if det == 0.0 or not math.isfinite(det):
+        return np.full((3, 3), math.nan)
+    k = 1.0 / det
+    return np.array(
+        [
+            [A * k, (c * h - b * i) * k, (b * f - c * e) * k],
+            [B * k, (a * i - c * g) * k, (c * d - a * f) * k],
+            [Cc * k, (b * g - a * h) * k, (a * e - b * d) * k],
+        ]
+    )
+
+
+def _as3(v: Any, what: str) -> tuple[float, float, float]:
     """Three finite floats from a (3,) array or sequence (fast path for the per-sample inner loop)."""
     try:
-        x, y, z = (float(c) for c in v)  # type: ignore[union-attr,arg-type]
+        a, b, c = v
+        x, y, z = float(a), float(b), float(c)
     except (TypeError, ValueError):
         raise RigInputError(f"{what} must be 3 finite numbers, got {v!r}") from None
     if not math.isfinite(x + y + z):
@@ -303,6 +331,12 @@ class AttitudeFilter:
         q_diag += [s.calibration_rw_rthz**2] * self._nc
         q_diag += [(0.1 * s.calibration_rw_rthz * s.g_sensitivity_sigma_rad_s_per_m_s2) ** 2] * self._ng
         self._Q_rate = np.diag(q_diag)
+        self._q_diag_rate = np.array(q_diag)
+        self._diag = np.arange(self._n)
+        self._eye3 = np.eye(3)
+        self._cov_interval_s = s.covariance_interval_s
+        self._T = np.zeros((3, self._n))  # scratch: the attitude rows of the error transition
+        self._x0 = np.zeros((self._n, 1))  # the (always zero) error state handed to filterpy
         self._H_att = np.zeros((3, self._n))
         self._H_att[:, :3] = np.eye(3)
         self._gate_vision = s.vision_gate_nis
@@ -314,6 +348,7 @@ class AttitudeFilter:
         self._imu_delay_s = s.imu_delay_s
         self._horizon_s = s.delay_horizon_s
         self._kf = KalmanFilter(dim_x=self._n, dim_z=3)
+        self._kf.inv = _inv3  # filterpy's hook for S⁻¹; S is 3×3 here (np.linalg.inv's overhead dominates)
         self._recorder: ForwardRecord | None = None
         self.nis_log: dict[float, float] | None = None
         """Set to a dict to collect {capture time: NIS} of every gated vision measurement (evaluation)."""
@@ -343,6 +378,7 @@ class AttitudeFilter:
         self._yaw_unobserved = False
         self._bits = 0  # event bits of the current sample interval
         self._gap_var_rate = 0.0
+        self._acc: tuple[float, float, float, float, float, float, float, Quat] = _EMPTY_BLOCK
         self._history: deque[tuple[Any, ...]] = deque()
         # output predictor: IMU samples not yet in the state, and the product of their increments
         self._queue: deque[tuple[float, tuple[float, float, float], tuple[float, float, float], Quat]] = deque()
@@ -441,6 +477,8 @@ class AttitudeFilter:
             tq, gq, aq, _ = self._queue.popleft()
             self._process_imu(tq, gq, aq)
         self._dq_window = (1.0, 0.0, 0.0, 0.0)
+        if self._initialised:
+            self._flush_cov()
 
     def _process_imu(self, t1: float, g1: tuple[float, float, float], a1: tuple[float, float, float]) -> None:
         """Advance the filter state to one IMU sample (with the measurements stamped up to it)."""
@@ -520,9 +558,9 @@ class AttitudeFilter:
         q = quat_normalize(quat_mul(self._q, self._dq_window))
         rate = self._body_rate(self._newest_g, self._newest_a)
         P = self._kf.P[:3, :3]
-        lag = self._newest_t - self._t
+        lag = self._newest_t - (self._t - self._acc[0])  # P is at the start of the pending block
         if lag > 0.0:
-            P = P + np.eye(3) * (self.settings.gyro_noise_density_rad_s_rthz**2 * lag)
+            P = P + self._eye3 * (self.settings.gyro_noise_density_rad_s_rthz**2 * lag)
         return self._newest_t, q, rate, P
 
     def estimate(self) -> FusedEstimate | None:
@@ -609,6 +647,7 @@ class AttitudeFilter:
             self._nis,
             self._last_gravity_t,
             self._yaw_unobserved,
+            self._acc,
         )
 
     def _push_record(self) -> None:
@@ -642,6 +681,7 @@ class AttitudeFilter:
             self._nis,
             self._last_gravity_t,
             self._yaw_unobserved,
+            self._acc,
         ) = st
         self._kf.P = P
         self._kf.x = np.zeros((self._n, 1))
@@ -701,6 +741,9 @@ class AttitudeFilter:
         fm = (0.5 * (a0[0] + a1[0]), 0.5 * (a0[1] + a1[1]), 0.5 * (a0[2] + a1[2]))
         self._bits = 0
         gap = span > self.settings.max_imu_gap_s
+        exact = gap or (self._recorder is not None and self._recorder.smoother)
+        if exact and self._acc[0] > 0.0:
+            self._flush_cov()
         self._gap_var_rate = 0.0
         if gap:
             self._bits |= _GAP
@@ -708,12 +751,12 @@ class AttitudeFilter:
                 self.counters["imu_gaps"] += 1
             # Attitude variance per second of the hole from integrating an interpolated rate.
             self._gap_var_rate = (self.settings.gap_angular_accel_rad_s2 * span * span / 4.0) ** 2 / span
-        # Exact mode (smoother recording): nominal *and* covariance propagated to each measurement stamp.
-        # Fast mode: the nominal state (which the residual is formed from) goes to the stamp exactly; the
-        # covariance is propagated once per IMU interval, so a measurement inside the interval uses P of
-        # the interval start (its growth over < 1 sample is negligible against R; the error frame rotates
-        # by |ω|·Δt < 0.2° there — second order). Halves the matrix work at 100 Hz vision.
-        exact = gap or (self._recorder is not None and self._recorder.smoother)
+        # Exact mode (smoother recording, IMU gaps): nominal *and* covariance propagated to each measurement
+        # stamp, every IMU interval. Fast mode: the nominal state (which the residual is formed from) goes
+        # to the stamp exactly; the covariance is propagated in blocks of IMU intervals (up to
+        # covariance_interval_s, and always up to the start of the interval holding a measurement), so a
+        # measurement inside an interval uses P of the interval start (its growth over < 1 sample is
+        # negligible against R; the error frame rotates by |ω|·Δt < 0.2° there — second order).
         tc, gc = t0, g0
         tcov, gcov = t0, g0
         for m in meas:
@@ -725,6 +768,8 @@ class AttitudeFilter:
                 self._propagate_nominal(tc, gc, m.t, gm, fm)
             was_init = self._initialised
             tc, gc = m.t, gm
+            if was_init and not exact:
+                self._flush_cov()
             self._vision(m)
             if exact or not was_init:
                 tcov, gcov = tc, gc
@@ -733,7 +778,10 @@ class AttitudeFilter:
             if t1 > tc:
                 self._propagate_nominal(tc, gc, t1, g1, fm)
             if t1 > tcov:
-                self._propagate_cov(tcov, gcov, t1, g1, fm)
+                if exact:
+                    self._propagate_cov(tcov, gcov, t1, g1, fm)
+                else:
+                    self._accumulate_cov(tcov, gcov, t1, g1, fm)
             ivl = self.settings.gravity_interval_s
             grav_due = self.settings.gravity_enabled and math.floor(t1 / ivl) != math.floor(t0 / ivl)
             if grav_due and not self.settings.gravity_with_vision and self._last_vision_t is not None:
@@ -741,6 +789,7 @@ class AttitudeFilter:
         self._t, self._g, self._a = t1, g1, a1
         if self._initialised:
             if grav_due:
+                self._flush_cov()
                 self._gravity(t0, g0, t1, g1, a1)
         else:
             self._maybe_accel_init(t1)
@@ -831,56 +880,118 @@ class AttitudeFilter:
         gb: tuple[float, float, float],
         fm: tuple[float, float, float],
     ) -> None:
-        """Covariance from ``ta`` to ``tb``: P ← Φ P Φᵀ + Q dt with the closed-form error transition."""
+        """Covariance from ``ta`` to ``tb`` (one IMU interval or part of it), recorded for the smoother."""
         dt = tb - ta
         ux, uy, uz, wx, wy, wz = self._rate_terms(ga, gb, fm)
+        self._cov_step(dt, (ux, uy, uz), quat_exp(wx * dt, wy * dt, wz * dt), fm, self._gap_var_rate)
+        rec = self._recorder
+        if rec is not None and rec.smoother:
+            Phi = self._eye.copy()
+            Phi[:3] = self._T
+            ep = Epoch(tb)
+            ep.Phi = Phi
+            ep.P_pred = self._kf.P
+            rec.epochs.append(ep)
+            self._fill_epoch(ep)
+
+    def _accumulate_cov(
+        self,
+        ta: float,
+        ga: tuple[float, float, float],
+        tb: float,
+        gb: tuple[float, float, float],
+        fm: tuple[float, float, float],
+    ) -> None:
+        """Add the interval (ta, tb] to the pending covariance block; propagate when the block is long enough.
+
+        The block keeps Σdt, Σu·dt, Σf·dt and the product of the rotation increments, and is propagated as
+        one step with its mean u and f (the transition a 1/Σdt-rate IMU would give: the error frame's
+        rotation inside the block is neglected in the bias/calibration columns, ≤ |ω|·Σdt/2 relative).
+        """
+        dt = tb - ta
+        ux, uy, uz, wx, wy, wz = self._rate_terms(ga, gb, fm)
+        n, sux, suy, suz, sfx, sfy, sfz, dq = self._acc
+        n += dt
+        self._acc = (
+            n,
+            sux + ux * dt,
+            suy + uy * dt,
+            suz + uz * dt,
+            sfx + fm[0] * dt,
+            sfy + fm[1] * dt,
+            sfz + fm[2] * dt,
+            quat_mul(dq, quat_exp(wx * dt, wy * dt, wz * dt)),
+        )
+        if n >= self._cov_interval_s:
+            self._flush_cov()
+
+    def _flush_cov(self) -> None:
+        """Propagate the covariance over the pending block (no-op when empty)."""
+        n, sux, suy, suz, sfx, sfy, sfz, dq = self._acc
+        if n <= 0.0:
+            return
+        k = 1.0 / n
+        self._acc = _EMPTY_BLOCK
+        self._cov_step(n, (sux * k, suy * k, suz * k), quat_normalize(dq), (sfx * k, sfy * k, sfz * k), 0.0)
+
+    def _cov_step(
+        self,
+        dt: float,
+        u: tuple[float, float, float],
+        q_rot: Quat,
+        fm: tuple[float, float, float],
+        gap_var_rate: float,
+    ) -> None:
+        """P ← Φ P Φᵀ + Q dt over ``dt`` with the closed-form error transition.
+
+        ``u`` = mean bias-corrected raw rate ``ω_meas − b − G f``, ``q_rot`` the nominal rotation over dt
+        (exp(ω dt)), ``fm`` the mean specific force, ``gap_var_rate`` extra attitude variance per second.
+        """
+        ux, uy, uz = u
         C = self._C
         # δθ⁺ = R(ω dt)ᵀ δθ − C dt δb + C U(u) dt δc − C F(f) dt δg  (Φ's top rows; the other states are
         # random walks). C U ≈ U and is used as U: C − I is a fraction of a percent, a second-order term.
-        r = rot_matrix_rows(quat_exp(wx * dt, wy * dt, wz * dt))
-        cdt = [-c * dt for c in C]
+        r = rot_matrix_rows(q_rot)
+        c0, c1, c2, c3, c4, c5, c6, c7, c8 = (-c * dt for c in C)
         nc = self._nc
+        # Rows of T, concatenated (row-major 3 × n): attitude, bias, calibration, g-sensitivity columns.
         if nc == 9:
             vx, vy, vz = ux * dt, uy * dt, uz * dt
-            top = [
-                [r[0], r[3], r[6], cdt[0], cdt[1], cdt[2], vx, vy, vz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                [r[1], r[4], r[7], cdt[3], cdt[4], cdt[5], 0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0],
-                [r[2], r[5], r[8], cdt[6], cdt[7], cdt[8], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, vx, vy, vz],
-            ]
+            row0 = [r[0], r[3], r[6], c0, c1, c2, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+            row1 = [r[1], r[4], r[7], c3, c4, c5, 0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0]
+            row2 = [r[2], r[5], r[8], c6, c7, c8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, vx, vy, vz]
         elif nc == 3:
             # Diagonal δC: ω error = diag(u) δs (the off-diagonal C terms held at their estimate).
-            top = [
-                [r[0], r[3], r[6], cdt[0], cdt[1], cdt[2], ux * dt, 0.0, 0.0],
-                [r[1], r[4], r[7], cdt[3], cdt[4], cdt[5], 0.0, uy * dt, 0.0],
-                [r[2], r[5], r[8], cdt[6], cdt[7], cdt[8], 0.0, 0.0, uz * dt],
-            ]
+            row0 = [r[0], r[3], r[6], c0, c1, c2, ux * dt, 0.0, 0.0]
+            row1 = [r[1], r[4], r[7], c3, c4, c5, 0.0, uy * dt, 0.0]
+            row2 = [r[2], r[5], r[8], c6, c7, c8, 0.0, 0.0, uz * dt]
         else:
-            top = [
-                [r[0], r[3], r[6], cdt[0], cdt[1], cdt[2]],
-                [r[1], r[4], r[7], cdt[3], cdt[4], cdt[5]],
-                [r[2], r[5], r[8], cdt[6], cdt[7], cdt[8]],
-            ]
+            row0 = [r[0], r[3], r[6], c0, c1, c2]
+            row1 = [r[1], r[4], r[7], c3, c4, c5]
+            row2 = [r[2], r[5], r[8], c6, c7, c8]
         if self._ng:
             # ∂ω/∂δG_kj = −C[:, k] f_j  →  row i: −dt C_ik f_j for (k, j) row-major.
             fx, fy, fz = fm
-            for i in range(3):
-                c0, c1, c2 = cdt[3 * i], cdt[3 * i + 1], cdt[3 * i + 2]
-                top[i] += [c0 * fx, c0 * fy, c0 * fz, c1 * fx, c1 * fy, c1 * fz, c2 * fx, c2 * fy, c2 * fz]
-        Phi = self._eye.copy()
-        Phi[:3] = top
-        P = Phi @ self._kf.P @ Phi.T + self._Q_rate * dt
-        if self._gap_var_rate:
-            P[0, 0] += self._gap_var_rate * dt
-            P[1, 1] += self._gap_var_rate * dt
-            P[2, 2] += self._gap_var_rate * dt
+            row0 += [c0 * fx, c0 * fy, c0 * fz, c1 * fx, c1 * fy, c1 * fz, c2 * fx, c2 * fy, c2 * fz]
+            row1 += [c3 * fx, c3 * fy, c3 * fz, c4 * fx, c4 * fy, c4 * fz, c5 * fx, c5 * fy, c5 * fz]
+            row2 += [c6 * fx, c6 * fy, c6 * fz, c7 * fx, c7 * fy, c7 * fz, c8 * fx, c8 * fy, c8 * fz]
+        T = self._T
+        T.flat[:] = row0 + row1 + row2
+        # Φ = [[T], [0 I]] (only the attitude rows differ from I), so Φ P Φᵀ needs one 3×n product:
+        # M = T P;  P⁺[:3, :3] = M Tᵀ,  P⁺[:3, 3:] = M[:, 3:] (and its transpose),  P⁺[3:, 3:] = P[3:, 3:].
+        # A fresh array every step: the history keeps references to earlier covariances.
+        P0 = self._kf.P
+        M = T @ P0
+        P = P0.copy()
+        P[:3, :3] = M @ T.T
+        Mb = M[:, 3:]
+        P[:3, 3:] = Mb
+        P[3:, :3] = Mb.T
+        diag = P.reshape(-1)[:: self._n + 1]  # a view of P's diagonal
+        diag += self._q_diag_rate * dt
+        if gap_var_rate:
+            diag[:3] += gap_var_rate * dt
         self._kf.P = P
-        rec = self._recorder
-        if rec is not None and rec.smoother:
-            ep = Epoch(tb)
-            ep.Phi = Phi
-            ep.P_pred = P
-            rec.epochs.append(ep)
-            self._fill_epoch(ep)
 
     def _fill_epoch(self, ep: Epoch) -> None:
         ep.q, ep.b, ep.C, ep.G, ep.P = self._q, self._b, self._C, self._G, self._kf.P
@@ -895,12 +1006,12 @@ class AttitudeFilter:
         """
         kf = self._kf
         P_prior = kf.P
-        kf.x = np.zeros((self._n, 1))
+        kf.x = self._x0  # filterpy rebinds x (x + K y), never writes into it
         kf.update(z.reshape(3, 1), R=R, H=H)
         nis = float(kf.mahalanobis) ** 2
         if not nis <= gate:  # also rejects NaN
             kf.P = P_prior
-            kf.x = np.zeros((self._n, 1))
+            kf.x = self._x0
             return False, nis
         dx = kf.x[:, 0].copy()
         self._inject(dx)
@@ -908,21 +1019,23 @@ class AttitudeFilter:
 
     def _inject(self, dx: FloatArray) -> None:
         """Multiplicative injection ``q ← q ⊗ exp(δθ)``, additive for bias and C; then the reset."""
-        dth = (float(dx[0]), float(dx[1]), float(dx[2]))
+        d = dx.tolist()
+        dth = (d[0], d[1], d[2])
         self._q = quat_normalize(quat_mul(self._q, quat_exp(*dth)))
-        self._b = (self._b[0] + float(dx[3]), self._b[1] + float(dx[4]), self._b[2] + float(dx[5]))
+        b = self._b
+        self._b = (b[0] + d[3], b[1] + d[4], b[2] + d[5])
         nc = self._nc
         if nc == 9:
-            self._C = tuple(c + float(d) for c, d in zip(self._C, dx[6:15], strict=True))
+            self._C = tuple(c + dc for c, dc in zip(self._C, d[6:15], strict=True))
         elif nc == 3:
             Cl = list(self._C)
-            Cl[0] += float(dx[6])
-            Cl[4] += float(dx[7])
-            Cl[8] += float(dx[8])
+            Cl[0] += d[6]
+            Cl[4] += d[7]
+            Cl[8] += d[8]
             self._C = tuple(Cl)
         if self._ng:
             o = 6 + nc
-            self._G = tuple(g + float(d) for g, d in zip(self._G, dx[o : o + 9], strict=True))
+            self._G = tuple(g + dg for g, dg in zip(self._G, d[o : o + 9], strict=True))
         # Reset: the error is now expressed about the corrected attitude; G = I − [δθ/2]× on the attitude
         # block (first order), P ← G P Gᵀ, symmetrised against round-off.
         # Only the attitude rows/columns change; kf.P is the fresh array filterpy's update just made (the
@@ -931,10 +1044,8 @@ class AttitudeFilter:
         G3 = np.array([[1.0, hz, -hy], [-hz, 1.0, hx], [hy, -hx, 1.0]])
         P = self._kf.P
         P[:3, :] = G3 @ P[:3, :]
-        P[:, :3] = P[:, :3] @ G3.T
-        P = 0.5 * (P + P.T)
-        self._kf.P = P
-        self._kf.x = np.zeros((self._n, 1))
+        P[:, :3] = P[:, :3] @ G3.T  # G P Gᵀ with G = blockdiag(G3, I): symmetric as P was
+        self._kf.x = self._x0
         rec = self._recorder
         if rec is not None and rec.smoother and rec.epochs:
             ep = rec.epochs[-1]
@@ -1059,6 +1170,7 @@ class AttitudeFilter:
         return P
 
     def _init_attitude(self, t: float, q: Quat, P_att: FloatArray, *, keep_calibration: bool) -> None:
+        self._flush_cov()
         self._q = q
         if keep_calibration:
             P = self._kf.P.copy()

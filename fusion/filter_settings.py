@@ -92,6 +92,10 @@ class FilterSettings:
     """Live use: the filter state runs this far behind the newest IMU sample, so that vision measurements
     up to this late are applied in time order without rewinding; the outputs are predicted forward to the
     newest sample with the corrected gyro (as PX4's EKF2 output predictor). Later ones rewind the history."""
+    covariance_interval_s: float = 0.02
+    """The covariance is propagated in blocks of IMU intervals up to this long (and always up to each
+    measurement); the nominal attitude still follows every IMU sample. 0 = every IMU interval. Speed: the
+    24×24 propagation is the largest per-sample cost."""
     history_s: float = 0.5
     """Length of the state/IMU history for late (delayed) measurements."""
     max_future_s: float = 1.0
@@ -151,6 +155,7 @@ class FilterSettings:
             "accel_init_window_s",
             "imu_delay_s",
             "delay_horizon_s",
+            "covariance_interval_s",
         )
         for name in non_negative:
             v = getattr(self, name)
@@ -166,8 +171,10 @@ class FilterSettings:
             p = getattr(self, name)
             if isinstance(p, bool) or not isinstance(p, int | float) or not 0.0 < p < 1.0:
                 raise RigInputError(f"FilterSettings.{name} must be in (0, 1), got {p!r}")
-        if isinstance(self.reinit_min_rejections, bool) or not isinstance(self.reinit_min_rejections, int) or (
-            self.reinit_min_rejections < 1
+        if (
+            isinstance(self.reinit_min_rejections, bool)
+            or not isinstance(self.reinit_min_rejections, int)
+            or (self.reinit_min_rejections < 1)
         ):
             raise RigInputError(
                 f"FilterSettings.reinit_min_rejections must be an integer >= 1, got {self.reinit_min_rejections!r}"

@@ -20,22 +20,35 @@ from fusion.formats import read_attitude_csv, read_imu_csv, write_attitude_csv
 from fusion.offline import fuse_offline
 from imu.model import ImuModel
 
-__all__ = ["load_filter_config", "register", "settings_for_imu_model"]
+__all__ = ["BIAS_TRACKING_TIME_S", "load_filter_config", "register", "settings_for_imu_model"]
+
+BIAS_TRACKING_TIME_S = 3.0
+"""Time scale (s) over which the filter's bias estimate averages with 0.05° vision at 50–100 Hz (its
+bandwidth (q_b/r)^¼ ≈ 0.5–1 rad/s): the bias-instability and temperature terms are matched to a random walk
+there."""
 
 
 def settings_for_imu_model(model: ImuModel, rate_hz: float, base: FilterSettings | None = None) -> FilterSettings:
     """Filter settings for an IMU error model (an :mod:`imu.presets` preset) sampled at ``rate_hz``.
 
-    Gyro white noise includes the quantisation noise (LSB²/12 per sample); the bias random walk includes
-    a random-walk equivalent of the bias instability over ~10 s (0.664·B·√(3/10)); turn-on bias, scale
-    factor and misalignment priors come from the model's 1σ figures; ``imu_delay_s`` is the group delay of
-    the model's gyro low-pass filter (bandwidth_hz) at low frequency.
+    Gyro white noise includes the quantisation noise (LSB²/12 per sample). The bias random walk adds, to the
+    rate random walk, random-walk equivalents over the filter's bias-tracking time τ
+    (:data:`BIAS_TRACKING_TIME_S`) of the bias instability (Allan floor 0.664·B matched at τ: 0.664·B·√(3/τ))
+    and of the temperature-driven bias ramp at warm-up (k_T·|ΔT|/τ_T, a ramp a ≈ a random walk a·√τ) — both
+    measured in ``bench/fusion.py``: with the 10 s equivalent and no temperature term the average NEES was
+    ≈ 4 instead of 3. Turn-on bias, scale factor and misalignment priors come from the model's 1σ
+    figures; ``imu_delay_s`` is the group delay of the model's gyro low-pass filter (bandwidth_hz) at low
+    frequency.
     """
     g, a = model.gyro, model.accel
     delay = _lowpass_delay_s(g.bandwidth_hz, rate_hz)
     quant = g.lsb_rad_s / math.sqrt(12.0 * rate_hz) if g.lsb_rad_s > 0 else 0.0
     noise = math.hypot(g.noise_density_rad_s_rthz, quant)
-    bias_rw = math.hypot(g.rate_random_walk_rad_s2_rthz, 0.664 * g.bias_instability_rad_s * math.sqrt(0.3))
+    tau = BIAS_TRACKING_TIME_S
+    k_bi = 0.664 * g.bias_instability_rad_s * math.sqrt(3.0 / tau)
+    tp = model.temperature
+    ramp = g.temp_coeff_rad_s_per_c * abs(tp.final_c - tp.start_c) / tp.time_constant_s
+    bias_rw = math.sqrt(g.rate_random_walk_rad_s2_rthz**2 + k_bi**2 + (ramp * math.sqrt(tau)) ** 2)
     return FilterSettings.from_imu_noise(
         gyro_noise_density_rad_s_rthz=max(noise, 1e-7),
         gyro_bias_rw_rad_s2_rthz=bias_rw,
@@ -160,4 +173,3 @@ def _stderr_console() -> Any:
     from rich.console import Console
 
     return Console(stderr=True)
-
