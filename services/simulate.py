@@ -211,7 +211,7 @@ def simulate_run(
     dump_rig(cfg, out / "rig.toml")
 
     t_frames = frame_times_s(run)
-    comment = (f"rig simulate: scenario {scenario.name}, seed {run.seed}, truth at the camera frame times "
+    comment = (f"rig simulate: scenario {scenario.name}, truth at the camera frame times "
                f"({run.camera_rate_hz:g} Hz)")
     write_attitude_csv(out / "truth.csv", _truth_table(scenario, t_frames), comments=(comment,))
 
