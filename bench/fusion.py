@@ -12,8 +12,13 @@ they have no attitude-measurement input). Errors from t ≥ ``--warmup`` s. Peer
 calibrated once on an ideal-IMU run (printed). Peers' Euler rates: their attitude with the raw gyro through
 the kinematic relation.
 
-Run: ``.venv/bin/python bench/fusion.py [--seeds N] [--duration S] [--quick] [--no-peers] [--ablation]``.
-Timings are wall-clock on a shared 2-core machine (pessimistic).
+Studies per seed: 5 s vision dropout (20–25 s), 5 % of the vision measurements replaced by 5° outliers.
+Targets of issue 6 are checked at the end (mean over seeds and worst seed) and the tables are written to
+``bench/out/fusion.md``.
+
+Run: ``.venv/bin/python bench/fusion.py [--seeds N] [--duration S] [--quick] [--no-peers] [--ablation]``
+(20 seeds × 40 s: about 10 min on 2 cores; ``--quick``: 3 seeds × 32 s, about a minute).
+Timings are process CPU time, best of ``--repeat`` runs (the machine is shared).
 """
 
 from __future__ import annotations
@@ -68,6 +73,8 @@ TARGET_DROPOUT_MAX_DEG = 0.2
 TARGET_RECOVERY_DEG = 0.02
 TARGET_OUTLIER_CHANGE = 0.10
 TARGET_SAMPLES_PER_S = 20000.0
+BIAS_AFTER_S = 30.0
+OUT_MD = Path(__file__).resolve().parent / "out" / "fusion.md"
 
 
 def low_cost_mems() -> ImuModel:
@@ -139,7 +146,7 @@ def ours_online(run: Run, settings: FilterSettings, *, use_vision: bool = True) 
     filt.nis_log = {}
     rows = []
     j = 0
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for i in range(len(tl)):
         ti = tl[i]
         while j < len(arr) and arr[j] <= ti:
@@ -147,7 +154,7 @@ def ours_online(run: Run, settings: FilterSettings, *, use_vision: bool = True) 
             j += 1
         if filt.advance_imu(ti, gl[i], al[i]):
             rows.append(filt.raw_state())
-    elapsed = time.perf_counter() - t0
+    elapsed = time.process_time() - t0
     nis = [v for t, v in filt.nis_log.items() if t >= WARMUP_NIS_S]
     t = np.array([r[0] for r in rows])
     return Output(
@@ -163,9 +170,9 @@ def ours_online(run: Run, settings: FilterSettings, *, use_vision: bool = True) 
 
 
 def ours_offline(run: Run, settings: FilterSettings, *, smooth: bool) -> Output:
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     out = fuse_offline(run.imu, run.vision.table(), settings, smooth=smooth)
-    elapsed = time.perf_counter() - t0
+    elapsed = time.process_time() - t0
     return Output(
         t_s=out.t_s,
         q_eb=out.q_eb if out.q_eb is not None else np.zeros((0, 4)),
@@ -274,9 +281,9 @@ def calibrate_peer(peer: Peer) -> tuple[PeerConvention, float]:
 
 def run_peer(peer: Peer, conv: PeerConvention, run: Run) -> Output:
     g, a = conv.inputs(run.imu.gyro_rad_s, run.imu.accel_m_s2)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     q = peer(g, a, IMU_RATE_HZ)
-    elapsed = time.perf_counter() - t0
+    elapsed = time.process_time() - t0
     return Output(t_s=run.imu.t_s, q_eb=conv.q_eb(q), rate_b=run.imu.gyro_rad_s, elapsed_s=elapsed, n_imu=len(run.imu))
 
 
@@ -320,66 +327,324 @@ def rms(x: FloatArray) -> FloatArray:
 
 
 @dataclass
+@dataclass
 class Row:
+    """Per-seed results of one method."""
+
     name: str
     angle_rms: list[FloatArray] = field(default_factory=list)
     angle_max: list[FloatArray] = field(default_factory=list)
     rate_rms: list[FloatArray] = field(default_factory=list)
     rate_max: list[FloatArray] = field(default_factory=list)
-    us: list[float] = field(default_factory=list)
 
-    def add(self, e: Errors, out: Output) -> None:
+    def add(self, e: Errors) -> None:
         self.angle_rms.append(rms(e.angle_deg))
         self.angle_max.append(np.max(np.abs(e.angle_deg), axis=0))
         if e.rate is not None:
             self.rate_rms.append(rms(e.rate))
             self.rate_max.append(np.max(np.abs(e.rate), axis=0))
-        if out.n_imu:
-            self.us.append(out.elapsed_s / out.n_imu * 1e6)
 
 
 def fmt3(v: FloatArray, f: str) -> str:
     return " ".join(format(float(x), f) for x in v)
 
 
-def print_table(title: str, rows: list[Row]) -> None:
-    print(f"\n{title}")
-    print(
-        f"{'method':<24} {'angle RMS deg (r p y)':>26} {'angle max deg (r p y)':>26}"
-        f" {'Euler-rate RMS rad/s':>26} {'Euler-rate max rad/s':>26} {'us/sample':>9}"
+@dataclass
+class Target:
+    """One target of issue 6 with its measured value (mean over seeds, worst seed)."""
+
+    scenario: str
+    name: str
+    ok: bool
+    mean: str
+    worst: str
+    limit: str
+
+
+@dataclass
+class ScenarioResult:
+    name: str
+    rows: dict[str, Row]
+    us: dict[str, float]
+    targets: list[Target]
+    notes: list[str]
+
+
+# --- timing ------------------------------------------------------------------------------------------------------
+
+
+def _best_of(fn: Callable[[], object], repeat: int) -> float:
+    """Minimum process CPU time of ``repeat`` calls (robust to other processes on a shared machine)."""
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - t0)
+    return best
+
+
+def timing(run: Run, settings: FilterSettings, convs: dict[str, PeerConvention], repeat: int) -> dict[str, float]:
+    """µs per IMU sample of every method on one run (best of ``repeat``)."""
+    n = len(run.imu)
+    us = {
+        "ours IMU+vision (live)": _best_of(lambda: ours_online(run, settings), repeat),
+        "ours IMU+vision offline": _best_of(lambda: ours_offline(run, settings, smooth=False), repeat),
+        "ours smoothed (RTS)": _best_of(lambda: ours_offline(run, settings, smooth=True), max(1, repeat - 1)),
+        "ours IMU only": _best_of(lambda: ours_online(run, settings, use_vision=False), repeat),
+    }
+    for name, conv in convs.items():
+        g, a = conv.inputs(run.imu.gyro_rad_s, run.imu.accel_m_s2)
+        us[name] = _best_of(lambda p=PEERS[name], g=g, a=a: p(g, a, IMU_RATE_HZ), 1 if name == "ahrs-ekf" else repeat)
+    return {k: v / n * 1e6 for k, v in us.items()}
+
+
+# --- one scenario ------------------------------------------------------------------------------------------------
+
+
+def bias_errors(run: Run, out: Output, settings: FilterSettings, t_from: float) -> tuple[FloatArray, FloatArray]:
+    """Per-axis RMS and max |error| (°/s) of the effective gyro bias estimate from ``t_from`` on."""
+    assert out.bias is not None
+    late = out.t_s >= t_from
+    idx = np.searchsorted(run.imu.t_s, out.t_s[late] + settings.imu_delay_s - 1e-9)
+    idx = np.clip(idx, 0, len(run.imu) - 1)
+    err = np.rad2deg(out.bias[late] - run.true_bias[idx])
+    return rms(err), np.max(np.abs(err), axis=0)
+
+
+def run_scenario(
+    sc_name: str,
+    model: ImuModel,
+    settings: FilterSettings,
+    convs: dict[str, PeerConvention],
+    seeds: int,
+    duration: float,
+    warmup: float,
+    repeat: int,
+) -> ScenarioResult:
+    sc = make_scenario(sc_name)
+    names = ["ours IMU+vision (live)", "ours IMU+vision offline", "ours smoothed (RTS)", "ours IMU only"]
+    rows = {n: Row(n) for n in (*names, "vision alone", *convs)}
+    nees_runs: list[FloatArray] = []
+    nis_runs: list[FloatArray] = []
+    bias_rms: list[FloatArray] = []
+    bias_max: list[FloatArray] = []
+    drop_max, recov, clean_rms, dirty_rms = [], [], [], []
+    a, b = DROPOUT_S
+    t_bias = BIAS_AFTER_S
+    for seed in range(seeds):
+        run = make_run(sc, model, seed, duration)
+        live = ours_online(run, settings)
+        e_live = errors(run, live, warmup)
+        rows["ours IMU+vision (live)"].add(e_live)
+        assert e_live.nees is not None
+        nees_runs.append(e_live.nees)
+        nis_runs.append(np.array(live.nis))
+        br, bm = bias_errors(run, live, settings, t_bias)
+        bias_rms.append(br)
+        bias_max.append(bm)
+        clean_rms.append(rms(e_live.angle_deg))
+        for name, smooth in (("ours IMU+vision offline", False), ("ours smoothed (RTS)", True)):
+            rows[name].add(errors(run, ours_offline(run, settings, smooth=smooth), warmup))
+        rows["ours IMU only"].add(errors(run, ours_online(run, settings, use_vision=False), warmup))
+        rows["vision alone"].add(errors(run, vision_alone(run), warmup))
+        for name, conv in convs.items():
+            rows[name].add(errors(run, run_peer(PEERS[name], conv, run), warmup))
+        # 5 s vision dropout
+        e = errors(run := make_run(sc, model, seed, duration, dropout=True), ours_online(run, settings), warmup)
+        steady = e.total_deg[(e.t_s >= 10.0) & (e.t_s < a)]
+        drop_max.append(float(np.max(e.total_deg[(e.t_s >= a) & (e.t_s < b + 0.05)])))
+        after = e.total_deg[(e.t_s >= b + 1.0) & (e.t_s < b + 3.0)]
+        recov.append(float(np.max(after) - np.max(steady)))
+        # 5 % outliers of 5°
+        dirty = make_run(sc, model, seed, duration, outliers=0.05)
+        dirty_rms.append(rms(errors(dirty, ours_online(dirty, settings), warmup).angle_deg))
+        print(f"  {sc_name} seed {seed} done", file=sys.stderr)
+    us = timing(make_run(sc, model, 0, duration), settings, convs, repeat)
+    targets: list[Target] = []
+    notes: list[str] = []
+
+    def add(name: str, ok: bool, mean: str, worst: str, limit: str) -> None:
+        targets.append(Target(sc_name, name, ok, mean, worst, limit))
+
+    # consistency: the N-run average NEES per epoch against chi2(3N)/N (Bar-Shalom), time-averaged
+    m = min(x.size for x in nees_runs)
+    nees_mat = np.stack([x[:m] for x in nees_runs])
+    avg = nees_mat.mean(axis=0)
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * seeds) / seeds
+    inside = float(np.mean((avg >= lo) & (avg <= hi)))
+    per_seed = nees_mat.mean(axis=1)
+    add(
+        "average NEES (3 dof) in 95 % bounds",
+        bool(lo <= avg.mean() <= hi),
+        f"{avg.mean():.2f} (inside for {inside * 100:.0f} % of epochs)",
+        f"{per_seed.max():.2f}",
+        f"[{lo:.2f}, {hi:.2f}]",
     )
-    for r in rows:
-        a_rms = np.mean(r.angle_rms, axis=0)
-        a_max = np.max(r.angle_max, axis=0)
-        rr = fmt3(np.mean(r.rate_rms, axis=0), "8.5f") if r.rate_rms else f"{'-':>26}"
-        rm = fmt3(np.max(r.rate_max, axis=0), "8.5f") if r.rate_max else f"{'-':>26}"
-        us = f"{np.median(r.us):9.1f}" if r.us else f"{'-':>9}"
-        print(f"{r.name:<24} {fmt3(a_rms, '8.4f'):>26} {fmt3(a_max, '8.4f'):>26} {rr:>26} {rm:>26} {us}")
+    nis_all = np.concatenate(nis_runs)
+    nlo, nhi = chi2.ppf([0.025, 0.975], 3 * nis_all.size) / nis_all.size
+    nis_seed = np.array([x.mean() for x in nis_runs])
+    k_w = int(np.argmax(np.abs(nis_seed - 3.0)))
+    wlo, whi = chi2.ppf([0.025, 0.975], 3 * nis_runs[k_w].size) / nis_runs[k_w].size
+    add(
+        "average NIS (3 dof) in 95 % bounds",
+        bool(nlo <= nis_all.mean() <= nhi),
+        f"{nis_all.mean():.3f} ({nis_all.size} updates)",
+        f"{nis_seed[k_w]:.3f} (its bound [{wlo:.2f}, {whi:.2f}])",
+        f"[{nlo:.3f}, {nhi:.3f}]",
+    )
+    vis_deg = np.rad2deg(VISION_SIGMA_RAD)
+    ratio = np.array(rows["ours IMU+vision (live)"].angle_rms) / vis_deg
+    add(
+        "fused RMS / vision sigma (r p y)",
+        bool(np.all(ratio.mean(axis=0) <= TARGET_RMS_RATIO)),
+        fmt3(ratio.mean(axis=0), ".3f"),
+        fmt3(ratio.max(axis=0), ".3f"),
+        f"<= {TARGET_RMS_RATIO}",
+    )
+    rr = np.array(rows["ours IMU+vision (live)"].rate_rms)
+    add(
+        "Euler-rate RMS rad/s (r p y)",
+        bool(np.all(rr.mean(axis=0) <= TARGET_RATE_RMS)),
+        fmt3(rr.mean(axis=0), ".5f"),
+        fmt3(rr.max(axis=0), ".5f"),
+        f"<= {TARGET_RATE_RMS}",
+    )
+    brm, bmx = np.array(bias_rms), np.array(bias_max)
+    add(
+        f"gyro bias error RMS after {t_bias:.0f} s, deg/s (x y z)",
+        bool(np.all(brm.max(axis=0) <= TARGET_BIAS_DEG_S)),
+        fmt3(brm.mean(axis=0), ".4f"),
+        fmt3(brm.max(axis=0), ".4f"),
+        f"<= {TARGET_BIAS_DEG_S}",
+    )
+    add(
+        f"gyro bias max abs error after {t_bias:.0f} s, deg/s (x y z)",
+        bool(np.all(bmx.max(axis=0) <= TARGET_BIAS_DEG_S)),
+        fmt3(bmx.mean(axis=0), ".4f"),
+        fmt3(bmx.max(axis=0), ".4f"),
+        f"<= {TARGET_BIAS_DEG_S}",
+    )
+    add(
+        f"{b - a:.0f} s dropout: max total error, deg",
+        max(drop_max) <= TARGET_DROPOUT_MAX_DEG,
+        f"{np.mean(drop_max):.4f}",
+        f"{max(drop_max):.4f}",
+        f"<= {TARGET_DROPOUT_MAX_DEG}",
+    )
+    add(
+        "1-3 s after vision returns: max error - steady max, deg",
+        max(recov) <= TARGET_RECOVERY_DEG,
+        f"{np.mean(recov):+.4f}",
+        f"{max(recov):+.4f}",
+        f"<= {TARGET_RECOVERY_DEG}",
+    )
+    change = np.mean(dirty_rms, axis=0) / np.mean(clean_rms, axis=0) - 1.0
+    change_seed = np.array(dirty_rms) / np.array(clean_rms) - 1.0
+    add(
+        "5 % of 5 deg outliers: RMS change (r p y)",
+        bool(np.all(np.abs(change) < TARGET_OUTLIER_CHANGE)),
+        fmt3(change * 100, "+.1f") + " %",
+        fmt3(change_seed.max(axis=0) * 100, "+.1f") + " %",
+        f"< {TARGET_OUTLIER_CHANGE * 100:.0f} %",
+    )
+    for key, label in (("ours IMU+vision (live)", "live"), ("ours IMU+vision offline", "offline")):
+        rate = 1e6 / us[key]
+        add(f"speed, {label}: IMU samples/s", rate >= TARGET_SAMPLES_PER_S, f"{rate:,.0f}", "-", ">= 20,000")
+    if convs:
+        ours = np.array(rows["ours IMU+vision (live)"].angle_rms)
+        best_peer = np.min([np.mean(rows[n].angle_rms, axis=0) for n in convs], axis=0)
+        per_seed_ok = [
+            bool(np.all(ours[k] < np.min([rows[n].angle_rms[k] for n in convs], axis=0))) for k in range(seeds)
+        ]
+        add(
+            "ours (IMU+vision) RMS < every peer, per axis",
+            bool(np.all(ours.mean(axis=0) < best_peer)),
+            f"{fmt3(ours.mean(axis=0), '.4f')} vs best peer {fmt3(best_peer, '.3f')}",
+            f"{sum(per_seed_ok)}/{seeds} seeds on all axes",
+            "<",
+        )
+        imu_only = np.mean(rows["ours IMU only"].angle_rms, axis=0)
+        notes.append(
+            f"IMU only (no vision), roll/pitch RMS: ours {fmt3(imu_only[:2], '.3f')} deg vs best peer"
+            f" {fmt3(best_peer[:2], '.3f')} deg"
+        )
+    return ScenarioResult(sc_name, rows, us, targets, notes)
+
+
+# --- output --------------------------------------------------------------------------------------------------------
+
+
+def table_lines(res: ScenarioResult) -> list[str]:
+    out = [
+        "| method | angle RMS deg (r p y) | angle max deg (r p y) | Euler-rate RMS rad/s (r p y) |"
+        " Euler-rate max rad/s (r p y) | µs/sample |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in res.rows.values():
+        a_rms = fmt3(np.mean(r.angle_rms, axis=0), ".4f")
+        a_max = fmt3(np.max(r.angle_max, axis=0), ".4f")
+        rr = fmt3(np.mean(r.rate_rms, axis=0), ".5f") if r.rate_rms else "-"
+        rm = fmt3(np.max(r.rate_max, axis=0), ".5f") if r.rate_max else "-"
+        us = f"{res.us[r.name]:.1f}" if r.name in res.us else "-"
+        out.append(f"| {r.name} | {a_rms} | {a_max} | {rr} | {rm} | {us} |")
+    return out
+
+
+def target_lines(results: list[ScenarioResult]) -> list[str]:
+    out = ["| scenario | target | limit | mean over seeds | worst seed | |", "|---|---|---|---|---|---|"]
+    for res in results:
+        for t in res.targets:
+            out.append(f"| {t.scenario} | {t.name} | {t.limit} | {t.mean} | {t.worst} | {'PASS' if t.ok else 'MISS'} |")
+    return out
+
+
+def write_markdown(path: Path, header: list[str], results: list[ScenarioResult]) -> None:
+    lines = ["# Fusion benchmark (bench/fusion.py)", "", *header, "", "## Targets (issue 6)", ""]
+    lines += target_lines(results)
+    for res in results:
+        lines += ["", f"## {res.name}", "", *table_lines(res)]
+        lines += [""] + [f"- {n}" for n in res.notes] if res.notes else []
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
 # --- main ----------------------------------------------------------------------------------------------------------
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20, help="Monte Carlo seeds per scenario (default 20)")
     ap.add_argument("--duration", type=float, default=40.0, help="run length, s (default 40)")
     ap.add_argument("--warmup", type=float, default=5.0, help="errors counted from this time, s (default 5)")
-    ap.add_argument("--quick", action="store_true", help="3 seeds, 32 s, no dropout/outlier/ablation studies")
+    ap.add_argument("--quick", action="store_true", help="3 seeds x 32 s (about a minute); not for the record")
     ap.add_argument("--no-peers", action="store_true", help="skip imufusion / ahrs")
     ap.add_argument("--ablation", action="store_true", help="also compare the calibration-state choices")
     ap.add_argument("--scenarios", default="paper-pitch,rig-3dof")
+    ap.add_argument("--repeat", type=int, default=3, help="timing: best of N runs (default 3)")
+    ap.add_argument("--out", type=Path, default=OUT_MD, help=f"markdown table (default {OUT_MD})")
     args = ap.parse_args(argv)
     seeds = 3 if args.quick else args.seeds
     duration = 32.0 if args.quick else args.duration
+    if duration < DROPOUT_S[1] + 3.0 or duration <= BIAS_AFTER_S:
+        ap.error(f"--duration must be >= {DROPOUT_S[1] + 3.0:.0f} s (dropout study) and > {BIAS_AFTER_S:.0f} s")
     model = low_cost_mems()
     settings = settings_for_imu_model(model, IMU_RATE_HZ)
-    print(f"IMU: {model.name} modified (turn-on bias 0.5 deg/s, scale/misalignment 0.3 %), {IMU_RATE_HZ:.0f} Hz")
-    print(
-        f"vision: sigma {np.rad2deg(VISION_SIGMA_RAD):.3f} deg, latency {LATENCY_S * 1e3:.0f} ms,"
-        f" rates {VISION_RATE_HZ}"
-    )
-    print(f"seeds {seeds}, duration {duration:.0f} s, warm-up {args.warmup:.0f} s; filter: {settings.n_states} states")
+    cmd = "bench/fusion.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    header = [
+        f"Command: `.venv/bin/python {cmd.strip()}`",
+        "",
+        f"- IMU: `{model.name}` preset (noise 0.005 °/s/√Hz, bias instability 15 °/h, g-sensitivity 0.1 °/s/g,"
+        f" 42 Hz low-pass, 131 LSB/(°/s), temperature drift) with turn-on bias 0.5 °/s and scale factor /"
+        f" misalignment 0.3 % (1σ), {IMU_RATE_HZ:.0f} Hz, `imu.simulator`",
+        f"- vision: truth ⊗ noise {np.rad2deg(VISION_SIGMA_RAD):.2f}° 1σ per axis, "
+        + ", ".join(f"{k} {v:.0f} Hz" for k, v in VISION_RATE_HZ.items())
+        + f", stamped at capture, delivered {LATENCY_S * 1e3:.0f} ms late (live filter: arrival order)",
+        f"- {seeds} seeds × {duration:.0f} s per scenario; errors from t = {args.warmup:.0f} s; dropout"
+        f" {DROPOUT_S[0]:.0f}–{DROPOUT_S[1]:.0f} s; filter: {settings.n_states} error states",
+        "- µs/sample: process CPU time, best of the timing runs (seed 0), shared 2-core machine",
+    ]
+    for line in header:
+        print(line)
     print(f"filter settings: {settings}")
     convs: dict[str, PeerConvention] = {}
     if not args.no_peers:
@@ -387,170 +652,42 @@ def main(argv: list[str] | None = None) -> int:
             conv, err = calibrate_peer(peer)
             convs[name] = conv
             print(f"peer {name}: convention {conv} (ideal-IMU roll/pitch RMS {np.rad2deg(err):.3f} deg)")
-    verdicts: list[tuple[str, bool, str]] = []
+    results: list[ScenarioResult] = []
     for sc_name in args.scenarios.split(","):
-        sc = make_scenario(sc_name)
-        rows = {
-            n: Row(n)
-            for n in (
-                "ours IMU+vision (live)",
-                "ours IMU+vision offline",
-                "ours smoothed (RTS)",
-                "ours IMU only",
-                "vision alone",
-                *convs,
-            )
-        }
-        nees_runs: list[FloatArray] = []
-        nis_all: list[float] = []
-        bias_err: list[float] = []
-        for seed in range(seeds):
-            run = make_run(sc, model, seed, duration)
-            live = ours_online(run, settings)
-            e_live = errors(run, live, args.warmup)
-            rows["ours IMU+vision (live)"].add(e_live, live)
-            assert e_live.nees is not None
-            nees_runs.append(e_live.nees)
-            nis_all.extend(live.nis)
-            assert live.bias is not None
-            tb = np.array([run.true_bias[np.searchsorted(run.imu.t_s, t - 1e-9)] for t in live.t_s[-1:]])
-            late = live.t_s >= 30.0
-            if np.any(late):
-                idx = np.searchsorted(run.imu.t_s, live.t_s[late] + settings.imu_delay_s - 1e-9)
-                idx = np.clip(idx, 0, len(run.imu) - 1)
-                bias_err.append(float(np.max(np.abs(live.bias[late] - run.true_bias[idx]))))
-            del tb
-            for name, smooth in (("ours IMU+vision offline", False), ("ours smoothed (RTS)", True)):
-                o = ours_offline(run, settings, smooth=smooth)
-                rows[name].add(errors(run, o, args.warmup), o)
-            imu_only = ours_online(run, settings, use_vision=False)
-            rows["ours IMU only"].add(errors(run, imu_only, args.warmup), imu_only)
-            v = vision_alone(run)
-            rows["vision alone"].add(errors(run, v, args.warmup), v)
-            for name, conv in convs.items():
-                o = run_peer(PEERS[name], conv, run)
-                rows[name].add(errors(run, o, args.warmup), o)
-            print(f"  {sc_name} seed {seed} done", file=sys.stderr)
-        print_table(
-            f"== {sc_name}: {seeds} seeds x {duration:.0f} s (errors from t = {args.warmup:.0f} s)", list(rows.values())
-        )
-        # consistency
-        m = min(x.size for x in nees_runs)
-        nees_mat = np.stack([x[:m] for x in nees_runs])
-        per_epoch = nees_mat.mean(axis=0)
-        lo, hi = chi2.ppf([0.025, 0.975], 3 * seeds) / seeds
-        inside = float(np.mean((per_epoch >= lo) & (per_epoch <= hi)))
-        n_all = nees_mat.size
-        glo, ghi = chi2.ppf([0.025, 0.975], 3 * n_all) / n_all
-        nis = np.array(nis_all)
-        nlo, nhi = chi2.ppf([0.025, 0.975], 3 * nis.size) / nis.size
-        print(
-            f"NEES (live, 3 dof): mean {nees_mat.mean():.3f}; per-epoch {seeds}-run average inside"
-            f" [{lo:.2f}, {hi:.2f}] for {inside * 100:.1f} % of epochs; grand-mean bound [{glo:.3f}, {ghi:.3f}]"
-        )
-        print(f"NIS (vision, 3 dof): mean {nis.mean():.3f} over {nis.size} updates; bound [{nlo:.3f}, {nhi:.3f}]")
-        live_rms = np.mean(rows["ours IMU+vision (live)"].angle_rms, axis=0)
-        ratio = live_rms / np.rad2deg(VISION_SIGMA_RAD)
-        rate_rms = np.mean(rows["ours IMU+vision (live)"].rate_rms, axis=0)
-        print(f"fused RMS / vision sigma (live): {fmt3(ratio, '.3f')}; Euler-rate RMS {fmt3(rate_rms, '.5f')} rad/s")
-        if bias_err:
-            print(
-                f"gyro bias error after 30 s: max {np.rad2deg(max(bias_err)):.5f} deg/s,"
-                f" median of runs {np.rad2deg(np.median(bias_err)):.5f} deg/s"
-            )
-            verdicts.append(
-                (
-                    f"{sc_name} bias < 0.01 deg/s",
-                    np.rad2deg(max(bias_err)) < TARGET_BIAS_DEG_S,
-                    f"{np.rad2deg(max(bias_err)):.4f}",
-                )
-            )
-        verdicts.append((f"{sc_name} RMS <= 0.3 vision", bool(np.all(ratio <= TARGET_RMS_RATIO)), fmt3(ratio, ".3f")))
-        verdicts.append(
-            (f"{sc_name} rate RMS <= 0.003", bool(np.all(rate_rms <= TARGET_RATE_RMS)), fmt3(rate_rms, ".5f"))
-        )
-        verdicts.append((f"{sc_name} NEES mean in bounds", bool(lo <= nees_mat.mean() <= hi), f"{nees_mat.mean():.3f}"))
-        verdicts.append((f"{sc_name} NIS mean in bounds", bool(nlo <= nis.mean() <= nhi), f"{nis.mean():.3f}"))
-        us_live = np.median(rows["ours IMU+vision (live)"].us)
-        us_off = np.median(rows["ours IMU+vision offline"].us)
-        verdicts.append((f"{sc_name} speed offline", 1e6 / us_off >= TARGET_SAMPLES_PER_S, f"{1e6 / us_off:.0f}/s"))
-        verdicts.append((f"{sc_name} speed live", 1e6 / us_live >= TARGET_SAMPLES_PER_S, f"{1e6 / us_live:.0f}/s"))
-        if convs:
-            total = {n: float(np.mean([np.sqrt(np.mean(a**2)) for a in rows[n].angle_rms])) for n in rows}
-            best_peer = min(total[n] for n in convs)
-            verdicts.append(
-                (f"{sc_name} ours beats every peer", total["ours IMU+vision (live)"] < best_peer, f"{best_peer:.3f}")
-            )
-        if not args.quick:
-            study_dropout_outliers(sc, model, settings, seeds, duration, args.warmup, verdicts)
+        res = run_scenario(sc_name, model, settings, convs, seeds, duration, args.warmup, args.repeat)
+        results.append(res)
+        print(f"\n== {sc_name}")
+        print("\n".join(table_lines(res)))
+        for n in res.notes:
+            print(n)
         if args.ablation:
-            ablation(sc, model, settings, min(seeds, 8), duration, args.warmup)
-    print("\ntarget check:")
-    for name, ok, val in verdicts:
-        print(f"  {'PASS' if ok else 'MISS'}  {name}: {val}")
+            ablation(make_scenario(sc_name), model, settings, min(seeds, 8), duration, args.warmup)
+    print("\n== targets")
+    print("\n".join(target_lines(results)))
+    write_markdown(args.out, header, results)
+    print(f"\nwrote {args.out}")
     return 0
-
-
-def study_dropout_outliers(
-    sc: Scenario,
-    model: ImuModel,
-    settings: FilterSettings,
-    seeds: int,
-    duration: float,
-    warmup: float,
-    verdicts: list[tuple[str, bool, str]],
-) -> None:
-    a, b = DROPOUT_S
-    drop_max, recov, clean_rms, dirty_rms = [], [], [], []
-    for seed in range(seeds):
-        run = make_run(sc, model, seed, duration, dropout=True)
-        e = errors(run, ours_online(run, settings), warmup)
-        steady = e.total_deg[(e.t_s >= 10.0) & (e.t_s < a)]
-        drop_max.append(float(np.max(e.total_deg[(e.t_s >= a) & (e.t_s < b + 0.05)])))
-        after = e.total_deg[(e.t_s >= b + 1.0) & (e.t_s < b + 3.0)]
-        recov.append(float(np.max(after) - np.max(steady)))
-        clean = make_run(sc, model, seed, duration)
-        dirty = make_run(sc, model, seed, duration, outliers=0.05)
-        clean_rms.append(rms(errors(clean, ours_online(clean, settings), warmup).angle_deg))
-        dirty_rms.append(rms(errors(dirty, ours_online(dirty, settings), warmup).angle_deg))
-    change = np.mean(dirty_rms, axis=0) / np.mean(clean_rms, axis=0) - 1.0
-    print(
-        f"dropout {a:.0f}-{b:.0f} s: max total error during dropout {max(drop_max):.4f} deg"
-        f" (median {np.median(drop_max):.4f}); 1-3 s after return, max error exceeds the steady-state max by"
-        f" {max(recov):+.4f} deg at worst (median {np.median(recov):+.4f})"
-    )
-    print(f"5 % outliers of 5 deg: RMS change per axis {fmt3(change * 100, '+.2f')} %")
-    verdicts.append(
-        (f"{sc.name} dropout max <= 0.2 deg", max(drop_max) <= TARGET_DROPOUT_MAX_DEG, f"{max(drop_max):.4f}")
-    )
-    verdicts.append((f"{sc.name} recovery within 0.02 deg", max(recov) <= TARGET_RECOVERY_DEG, f"{max(recov):+.4f}"))
-    verdicts.append(
-        (
-            f"{sc.name} outliers change < 10 %",
-            bool(np.all(np.abs(change) < TARGET_OUTLIER_CHANGE)),
-            fmt3(change, "+.3f"),
-        )
-    )
 
 
 def ablation(
     sc: Scenario, model: ImuModel, settings: FilterSettings, seeds: int, duration: float, warmup: float
 ) -> None:
-    print(f"ablation ({sc.name}, {seeds} seeds): fused RMS / vision sigma, us/sample (live)")
+    print(f"ablation ({sc.name}, {seeds} seeds): fused RMS / vision sigma; bias RMS after 30 s (deg/s); us/sample")
     for label, s in (
         ("15+9 (full + g-sens)", settings),
         ("15 (full: scale+misalignment)", settings.replace(g_sensitivity_states=False)),
         ("9 (scale only)", settings.replace(g_sensitivity_states=False, calibration="scale")),
         ("6 (bias only)", settings.replace(g_sensitivity_states=False, calibration="none")),
     ):
-        r, us = [], []
+        r, us, br = [], [], []
         for seed in range(seeds):
             run = make_run(sc, model, seed, duration)
             o = ours_online(run, s)
             r.append(rms(errors(run, o, warmup).angle_deg))
+            br.append(bias_errors(run, o, s, BIAS_AFTER_S)[0])
             us.append(o.elapsed_s / o.n_imu * 1e6)
         ratio = np.mean(r, axis=0) / np.rad2deg(VISION_SIGMA_RAD)
-        print(f"  {label:<32} {fmt3(ratio, '.3f')}   {np.median(us):.1f} us")
+        print(f"  {label:<32} {fmt3(ratio, '.3f')}   {fmt3(np.mean(br, axis=0), '.4f')}   {np.median(us):.1f} us")
 
 
 if __name__ == "__main__":

@@ -451,6 +451,10 @@ class AttitudeFilter:
         if newest is not None and t1 <= newest:
             self.counters["imu_out_of_order"] += 1
             return self._initialised
+        if self._horizon_s == 0.0:  # no output predictor: the state is at the newest sample
+            self._newest_t, self._newest_g, self._newest_a = t1, g1, a1
+            self._process_imu(t1, g1, a1)
+            return self._initialised
         # Output predictor: q_newest = q_state ⊗ Δq, Δq the product of the queued samples' increments.
         if newest is None:
             dq: Quat = (1.0, 0.0, 0.0, 0.0)
@@ -759,6 +763,14 @@ class AttitudeFilter:
         # negligible against R; the error frame rotates by |ω|·Δt < 0.2° there — second order).
         tc, gc = t0, g0
         tcov, gcov = t0, g0
+        if not meas and not exact and self._initialised:
+            # The common case (no measurement inside the interval): one rate and one increment serve the
+            # nominal attitude and the covariance block.
+            ux, uy, uz, wx, wy, wz = self._rate_terms(g0, g1, fm)
+            dq = quat_exp(wx * span, wy * span, wz * span)
+            self._q = quat_normalize(quat_mul(self._q, dq))
+            self._accumulate(span, ux, uy, uz, fm, dq)
+            tc = tcov = t1
         for m in meas:
             f = (m.t - t0) / span
             gm = (g0[0] + f * (g1[0] - g0[0]), g0[1] + f * (g1[1] - g0[1]), g0[2] + f * (g1[2] - g0[2]))
@@ -910,6 +922,11 @@ class AttitudeFilter:
         """
         dt = tb - ta
         ux, uy, uz, wx, wy, wz = self._rate_terms(ga, gb, fm)
+        self._accumulate(dt, ux, uy, uz, fm, quat_exp(wx * dt, wy * dt, wz * dt))
+
+    def _accumulate(
+        self, dt: float, ux: float, uy: float, uz: float, fm: tuple[float, float, float], dq_step: Quat
+    ) -> None:
         n, sux, suy, suz, sfx, sfy, sfz, dq = self._acc
         n += dt
         self._acc = (
@@ -920,7 +937,7 @@ class AttitudeFilter:
             sfx + fm[0] * dt,
             sfy + fm[1] * dt,
             sfz + fm[2] * dt,
-            quat_mul(dq, quat_exp(wx * dt, wy * dt, wz * dt)),
+            quat_mul(dq, dq_step),
         )
         if n >= self._cov_interval_s:
             self._flush_cov()
@@ -1037,7 +1054,7 @@ class AttitudeFilter:
             o = 6 + nc
             self._G = tuple(g + dg for g, dg in zip(self._G, d[o : o + 9], strict=True))
         # Reset: the error is now expressed about the corrected attitude; G = I − [δθ/2]× on the attitude
-        # block (first order), P ← G P Gᵀ, symmetrised against round-off.
+        # block (first order), P ← G P Gᵀ (two 3×n products: G = blockdiag(G3, I)).
         # Only the attitude rows/columns change; kf.P is the fresh array filterpy's update just made (the
         # history holds earlier ones), so it is modified in place.
         hx, hy, hz = 0.5 * dth[0], 0.5 * dth[1], 0.5 * dth[2]

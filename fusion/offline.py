@@ -52,7 +52,9 @@ def run_forward(
     progress: ProgressFn | None = None,
 ) -> tuple[AttitudeFilter, ForwardRecord]:
     """Run the filter over the data; returns it (counters) and its forward record."""
-    filt = AttitudeFilter(settings)
+    # Offline the measurements are fed in time order just before the IMU sample that passes them: the
+    # live output predictor (delay_horizon_s) would only add work, so the state follows every sample.
+    filt = AttitudeFilter((settings or FilterSettings()).replace(delay_horizon_s=0.0))
     rec = filt.record(smoother=smoother)
     if vision is not None:
         tv, qv, sv = _vision_arrays(vision)
