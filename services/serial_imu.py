@@ -228,29 +228,54 @@ class SerialImuSource:
         if not decoded:
             return []
         self._own["samples"] += len(decoded)
-        out = [self._stamp(s, host_t, len(decoded) - 1 - j) for j, s in enumerate(decoded)]
+        offsets = self._sensor_offsets(decoded, host_t)
+        n = len(decoded)
+        out = [self._stamp(s, host_t, n - 1 - j, off) for j, (s, off) in enumerate(zip(decoded, offsets, strict=True))]
         if self._last_read_t is not None:
             dt = (host_t - self._last_read_t) / len(decoded)
             self._dt_est = dt if self._dt_est is None else 0.9 * self._dt_est + 0.1 * dt
         self._last_read_t = host_t
         return out
 
-    def _stamp(self, s: ImuSample, host_t: float, back: int) -> SerialSample:
-        if s.t_s is not None:
+    def _sensor_offsets(self, decoded: list[ImuSample], host_t: float) -> list[float | None]:
+        """Sensor → host offset (s) for each sample of one read (None: no sensor time).
+
+        The samples of one read all arrive at ``host_t``; the last one bounds the offset tightest, so every
+        sample of a segment (samples between clock resyncs) gets the offset reached at the segment's end: the
+        sensor spacing within a read is kept exactly."""
+        segment: list[int | None] = []  # per sample: index of its resync segment
+        ends: list[float] = []  # per segment: the offset at its last sample
+        for s in decoded:
+            if s.t_s is None:
+                segment.append(None)
+                continue
             candidate = host_t - s.t_s
             if self._offset is None or self._last_sensor_t is None:
-                self._offset = candidate
+                self._offset, resync = candidate, True
             else:
-                crept = self._offset + CLOCK_DRIFT_ALLOWANCE * max(0.0, s.t_s - self._last_sensor_t)
-                if candidate - crept > RESYNC_THRESHOLD_S or s.t_s < self._last_sensor_t:
-                    self._own["time_resyncs"] += 1
-                    self._offset = candidate
-                else:
-                    self._offset = min(crept, candidate)
+                resync = self._advance_offset(s.t_s, candidate)
+            if resync or not ends:
+                ends.append(self._offset)
+            else:
+                ends[-1] = self._offset
             self._last_sensor_t = s.t_s
-            t = s.t_s + self._offset
-        else:
-            t = host_t - back * (self._dt_est or 0.0)
+            segment.append(len(ends) - 1)
+        return [None if k is None else ends[k] for k in segment]
+
+    def _advance_offset(self, sensor_t: float, candidate: float) -> bool:
+        """Update the offset with one sample's ``candidate`` (host − sensor); True if it re-anchored."""
+        assert self._offset is not None
+        assert self._last_sensor_t is not None
+        crept = self._offset + CLOCK_DRIFT_ALLOWANCE * max(0.0, sensor_t - self._last_sensor_t)
+        if candidate - crept > RESYNC_THRESHOLD_S or sensor_t < self._last_sensor_t:
+            self._own["time_resyncs"] += 1
+            self._offset = candidate
+            return True
+        self._offset = min(crept, candidate)
+        return False
+
+    def _stamp(self, s: ImuSample, host_t: float, back: int, offset: float | None) -> SerialSample:
+        t = host_t - back * (self._dt_est or 0.0) if s.t_s is None or offset is None else s.t_s + offset
         if self._last_t is not None and t <= self._last_t:
             t = self._last_t + MIN_STEP_S
         self._last_t = t

@@ -26,6 +26,11 @@ from services.serial_imu import SerialImuSource, SerialSample
 RIG = str(Path(sys.executable).with_name("rig"))
 N_FRAMES = 200
 READ_DEADLINE_S = 5.0
+WRITE_CHUNK_BYTES = 512
+"""Bytes per write into the pty / loop:// (both buffer ~4 KB; the reader drains between writes)."""
+DRAIN_TIMEOUT_S = 0.02
+EPOCH_FLOAT_RESOLUTION_S = 5e-7
+"""Two float64 ulps of a Unix-epoch time in seconds (2.4e-7 s near 1.8e9 s)."""
 EMULATE_RATE_HZ = 200.0
 EMULATE_READ_S = 1.5
 RATE_REL_TOL = 0.35
@@ -57,6 +62,14 @@ def _read_n(src: SerialImuSource, n: int, deadline_s: float = READ_DEADLINE_S) -
     t_end = time.monotonic() + deadline_s
     while len(out) < n and time.monotonic() < t_end:
         out.extend(src.read(0.1))
+    return out
+
+
+def _drain(src: SerialImuSource) -> list[SerialSample]:
+    """Everything decodable that has arrived (reads until a short read returns nothing)."""
+    out: list[SerialSample] = []
+    while batch := src.read(DRAIN_TIMEOUT_S):
+        out.extend(batch)
     return out
 
 
@@ -92,8 +105,11 @@ def test_driver_through_a_pty(protocol: str, pty_pair: tuple[int, str]) -> None:
         assert src.connected
         os.write(master, b"\x00\xffjunk\n" + data[:1000])
         got = _read_n(src, 5)
-        for i in range(1000, len(data), 512):  # the rest in small writes, as a UART delivers it
-            os.write(master, data[i : i + 512])
+        # The rest in small writes, as a UART delivers it, read as it comes: the pty buffer holds only ~4 KB, a
+        # writer that runs ahead of the reader blocks (as a real UART would overrun).
+        for i in range(1000, len(data), WRITE_CHUNK_BYTES):
+            os.write(master, data[i : i + WRITE_CHUNK_BYTES])
+            got += _drain(src)
         got += _read_n(src, N_FRAMES - len(got))
         _check(protocol, got, gyros)
         c = src.counters()
@@ -104,9 +120,11 @@ def test_driver_through_a_pty(protocol: str, pty_pair: tuple[int, str]) -> None:
 def test_driver_through_loop_url(protocol: str) -> None:
     data, gyros = _frames(protocol, N_FRAMES)
     with SerialImuSource("loop://", protocol, mounting="frd") as src:
-        for i in range(0, len(data), 300):
-            assert src.send(data[i : i + 300])
-        got = _read_n(src, N_FRAMES)
+        got: list[SerialSample] = []
+        for i in range(0, len(data), WRITE_CHUNK_BYTES):  # loop:// queues at most 4096 bytes: read as we write
+            assert src.send(data[i : i + WRITE_CHUNK_BYTES])
+            got += _drain(src)
+        got += _read_n(src, N_FRAMES - len(got))
         _check(protocol, got, gyros)
         assert src.counters["checksum_errors"] == 0
 
@@ -118,7 +136,7 @@ def test_sensor_time_is_mapped_onto_the_host_clock() -> None:
         got = _read_n(src, 50)
     sensor = np.array([s.sensor_t_s for s in got])
     t = np.array([s.t_s for s in got])
-    assert np.allclose(np.diff(t), np.diff(sensor), atol=1e-9)  # sensor spacing kept exactly
+    assert np.allclose(np.diff(t), np.diff(sensor), atol=EPOCH_FLOAT_RESOLUTION_S)  # sensor spacing kept
     assert abs(t[-1] - time.time()) < 5.0  # on the host clock
 
 
