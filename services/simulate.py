@@ -77,6 +77,8 @@ class SimulateResult:
     """Whole run, s (model + renderer setup included)."""
     render_s: float
     """Time spent in the frame loop (render + waiting for writes), s."""
+    render_cpu_s: float = 0.0
+    """CPU time of this process (all threads) in the frame loop, s."""
 
     @property
     def frames_per_s(self) -> float:
@@ -227,12 +229,13 @@ def simulate_run(
     if progress:
         progress("imu", 1, 1)
 
-    render_s = 0.0
+    render_s = render_cpu_s = 0.0
     if run.images:
-        render_s = _render_frames(cfg, scenario, t_frames, out, progress)
+        render_s, render_cpu_s = _render_frames(cfg, scenario, t_frames, out, progress)
         _write_frames_csv(out / "frames.csv", t_frames)
     return SimulateResult(out_dir=out, n_frames=len(t_frames) if run.images else 0, n_imu=len(imu_table),
-                          images=run.images, wall_s=time.perf_counter() - t_start, render_s=render_s)
+                          images=run.images, wall_s=time.perf_counter() - t_start, render_s=render_s,
+                          render_cpu_s=render_cpu_s)
 
 
 def _replace_scenario(cfg: RigConfig, scenario: Scenario) -> RigConfig:
@@ -258,7 +261,8 @@ def _write_frames_csv(path: Path, t_frames: np.ndarray) -> None:
 
 
 def _render_frames(cfg: RigConfig, scenario: Scenario, t_frames: np.ndarray, out: Path,
-                   progress: Progress | None) -> float:
+                   progress: Progress | None) -> tuple[float, float]:
+    """Render and write every frame; returns (wall s, process CPU s) of the frame loop."""
     from vision.render import Renderer, frame_seed
 
     for cam in CAMERA_NAMES:
@@ -274,7 +278,7 @@ def _render_frames(cfg: RigConfig, scenario: Scenario, t_frames: np.ndarray, out
     if progress:
         progress("frames", 0, n)
     with Renderer(model, cfg.cameras, cfg.render) as renderer, ThreadPoolExecutor(_PNG_WRITERS) as pool:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         pending: deque[Future[None]] = deque()
         done = 0
         for i in range(n):
@@ -292,4 +296,4 @@ def _render_frames(cfg: RigConfig, scenario: Scenario, t_frames: np.ndarray, out
             done += 1
         if progress:
             progress("frames", n, n)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0

@@ -1,0 +1,149 @@
+"""Rendering speed of the simulator at 1280×1024 per view (target ≥ 30 frames/s per view on 2 cores).
+
+    .venv/bin/python bench/render.py [--frames N] [--width W --height H] [--write-figures]
+
+Measures, for the default rig (procedural Hawk, top + side cameras, tunnel background, 4× MSAA, noise) over
+the ``paper-pitch`` scenario:
+
+* **render only**, each view on its own renderer (frames/s per view) and both views together;
+* **render + PNG write** through :func:`services.simulate.simulate_run`'s frame loop (GL thread renders while
+  a thread pool encodes the PNGs), frames/s per view;
+
+and prints the figures; writes ``bench/out/render.md``. ``--write-figures`` also writes the README pictures
+``docs/img/top.png`` and ``docs/img/side.png`` (paper-pitch at t = 0.5 s, pitch +20°, 1280×1024 rendered,
+saved at 640×512).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from fusion.motion import make_scenario  # noqa: E402
+from vision.aircraft import default_aircraft  # noqa: E402
+from vision.camera import default_cameras  # noqa: E402
+from vision.render import Renderer, RenderSettings, frame_seed  # noqa: E402
+
+WARMUP_FRAMES = 5
+"""Frames rendered before timing (shader compilation, first-touch of buffers)."""
+FIGURE_T_S = 0.5
+"""Frame time of the README figures: paper-pitch at its +20° peak."""
+FIGURE_WIDTH_PX = 640
+
+
+def _render_fps(model: object, cameras: tuple, settings: RenderSettings, n: int) -> tuple[float, float]:
+    """(frames/s wall, CPU ms per frame of this process, all threads: llvmpipe's rasteriser threads too)."""
+    scen = make_scenario("paper-pitch")
+    st = scen.sample(np.arange(n + WARMUP_FRAMES) / 100.0)
+    with Renderer(model, cameras, settings) as r:  # type: ignore[arg-type]
+        for i in range(WARMUP_FRAMES):
+            r.render(st.q_eb[i], st.position_e_m[i], seed=i)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for i in range(WARMUP_FRAMES, WARMUP_FRAMES + n):
+            r.render(st.q_eb[i], st.position_e_m[i], seed=frame_seed(1, i, 0))
+        return n / (time.perf_counter() - t0), (time.process_time() - c0) / n * 1e3
+
+
+def _simulate_fps(model: object, width: int, height: int, n: int) -> tuple[float, float, float]:
+    """(frame pairs/s of simulate_run's frame loop, CPU ms per pair, MB per image)."""
+    from services.simulate import build_rig, simulate_run
+
+    cfg = build_rig(scenario="paper-pitch", duration_s=n / 100.0, width=width, height=height)
+    cfg = cfg.with_model(model)  # type: ignore[arg-type]
+    with tempfile.TemporaryDirectory(prefix="bench-render-") as tmp:
+        res = simulate_run(cfg, tmp, force=True)
+        size = sum(p.stat().st_size for p in Path(tmp).glob("*/*.png")) / max(1, 2 * res.n_frames) / 1e6
+    return res.frames_per_s, res.render_cpu_s / res.n_frames * 1e3, size
+
+
+def write_figures(model: object, out_dir: Path) -> list[Path]:
+    """README pictures: one paper-pitch frame (t = FIGURE_T_S) per view, rendered at 1280×1024."""
+    import cv2
+
+    st = make_scenario("paper-pitch").sample(np.array([FIGURE_T_S]))
+    cams = default_cameras(1280, 1024)
+    with Renderer(model, cams, RenderSettings()) as r:  # type: ignore[arg-type]
+        images = r.render(st.q_eb[0], st.position_e_m[0], seed=frame_seed(1, 50, 0))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for cam, img in zip(cams, images, strict=True):
+        h = round(img.shape[0] * FIGURE_WIDTH_PX / img.shape[1])
+        small = cv2.resize(img, (FIGURE_WIDTH_PX, h), interpolation=cv2.INTER_AREA)
+        p = out_dir / f"{cam.name}.png"
+        cv2.imwrite(str(p), small, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        paths.append(p)
+    return paths
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=60, help="timed frames per measurement (default 60)")
+    ap.add_argument("--width", type=int, default=1280)
+    ap.add_argument("--height", type=int, default=1024)
+    ap.add_argument("--write-figures", action="store_true", help="write docs/img/top.png and docs/img/side.png")
+    args = ap.parse_args()
+
+    t0 = time.perf_counter()
+    model = default_aircraft()
+    t_model = time.perf_counter() - t0
+    cams = default_cameras(args.width, args.height)
+    settings = RenderSettings()
+    t0 = time.perf_counter()
+    Renderer(model, cams, settings).close()
+    t_setup = time.perf_counter() - t0
+
+    load0 = os.getloadavg()[0]
+    per_view = {c.name: _render_fps(model, (c,), settings, args.frames) for c in cams}
+    both = _render_fps(model, cams, settings, args.frames)
+    msaa1 = _render_fps(model, cams, RenderSettings(samples=1), args.frames)
+    sim_pairs, sim_cpu, mb = _simulate_fps(model, args.width, args.height, args.frames)
+    load1 = os.getloadavg()[0]
+
+    with Renderer(model, cams[:1], settings) as r:
+        gl = r.ctx.info.get("GL_RENDERER", "?")
+    cores = os.cpu_count() or 1
+    rows = [
+        ("render only, top view alone", per_view["top"], per_view["top"][1], 1),
+        ("render only, side view alone", per_view["side"], per_view["side"][1], 1),
+        ("render only, both views (per view)", both, both[1], 2),
+        ("render only, both views, 1× MSAA (per view)", msaa1, msaa1[1], 2),
+        ("render + PNG write, `rig simulate` loop (per view)", (sim_pairs, sim_cpu), sim_cpu, 2),
+    ]
+    lines = [
+        f"# Render speed ({args.width}×{args.height} per view, {args.frames} frames, paper-pitch)",
+        "",
+        f"Machine: {cores} cores, {platform.machine()}, GL: {gl}. Model build {t_model:.1f} s, renderer setup "
+        f"{t_setup:.1f} s (once per run). Load average {load0:.1f} → {load1:.1f} during the measurement: wall "
+        "figures are lower when other processes share the cores; the CPU-bound figure is "
+        f"{cores} cores / (CPU s per frame), i.e. what the machine gives with nothing else running (llvmpipe "
+        "and the PNG threads use both cores).",
+        "",
+        "| measurement | frames/s per view (wall) | CPU ms per frame (pair) | frames/s per view, CPU-bound |",
+        "|---|---:|---:|---:|",
+        *[f"| {a} | {w[0]:.1f} | {cpu:.1f} | {cores * 1e3 / cpu:.1f} |" for a, w, cpu, _ in rows],
+        "",
+        f"PNG size ≈ {mb:.2f} MB per image (lossless: zlib level 1, Huffman-only, AVG filter).",
+        "",
+    ]
+    text = "\n".join(lines)
+    print(text)
+    out = ROOT / "bench" / "out"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "render.md").write_text(text, encoding="utf-8")
+    if args.write_figures:
+        for p in write_figures(model, ROOT / "docs" / "img"):
+            print(f"wrote {p.relative_to(ROOT)}")
+
+
+if __name__ == "__main__":
+    main()
