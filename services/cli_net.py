@@ -460,6 +460,8 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         fresh: Annotated[bool, typer.Option(help="Render the simulated run again even if cached.")] = False,
         camera_rate: Annotated[float, typer.Option(help="Camera frame rate, Hz.")] = 25.0,
         imu_rate: Annotated[float, typer.Option(help="IMU sample rate, Hz.")] = 1000.0,
+        width: Annotated[int, typer.Option(help="Camera image width, px (1280 = full sensor; see README).")] = 640,
+        height: Annotated[int, typer.Option(help="Camera image height, px.")] = 512,
         imu: Annotated[str, typer.Option(help="IMU preset of the simulated IMU (and filter noise model).")] = "mpu6050",
         seed: Annotated[int, typer.Option(help="Seed of the simulated run.")] = 1,
         method: Annotated[str | None, typer.Option(help="Vision method (default: the most accurate).")] = None,
@@ -480,6 +482,8 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
                 duration_s=duration,
                 camera_rate_hz=camera_rate,
                 imu_rate_hz=imu_rate,
+                width=width,
+                height=height,
                 imu_preset=imu,
                 seed=seed,
                 method=method,
@@ -497,7 +501,7 @@ def vision_inputs(rigfile: RigFile, settings: Any) -> tuple[Any, Any]:
     """(estimator, frame iterator or None) for the vision service from the rig file (cameras, model, scenario)."""
     import numpy as np
 
-    from services.cli_vision import FrameSource, iter_run_frames, iter_video_frames
+    from services.cli_vision import FrameSource, iter_video_frames
     from vision.pipeline import DEFAULT_METHOD, VisionSettings, make_estimator
 
     if rigfile.path is None:
@@ -509,8 +513,10 @@ def vision_inputs(rigfile: RigFile, settings: Any) -> tuple[Any, Any]:
         run_dir = Path(settings.path) if settings.path else rigfile.path.parent
         if not (run_dir / "frames.csv").is_file():
             raise RigInputError(f"{run_dir}: no frames.csv (simulate it with `rig simulate ... --out {run_dir}`)")
-        t_first = _first_frame_time(run_dir / "frames.csv")
-        frames = iter_run_frames(run_dir, [c.name for c in cameras], FrameSource())
+        from services.service_vision import RunDirFrames
+
+        frames = RunDirFrames(run_dir, [c.name for c in cameras])
+        t_first = frames.rows[0][0] if len(frames) else 0.0
     elif settings.source == "video":
         frames = iter_video_frames([Path(v) for v in settings.videos], settings.fps, FrameSource())
     ref = settings.reference_euler_deg
@@ -522,16 +528,6 @@ def vision_inputs(rigfile: RigFile, settings: Any) -> tuple[Any, Any]:
     vs = VisionSettings(reference_euler_deg=ref or (0.0, 0.0, 0.0), reference_position_m=ref_pos)
     estimator = make_estimator(settings.method or DEFAULT_METHOD, cameras, model, vs)
     return estimator, frames
-
-
-def _first_frame_time(frames_csv: Path) -> float:
-    import csv
-
-    with frames_csv.open(newline="") as fh:
-        lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
-    for row in csv.DictReader(lines):
-        return float(row["t_s"])
-    return 0.0
 
 
 def rig_parts(rig_path: Path) -> tuple[Any, Any, Any]:

@@ -63,8 +63,14 @@ class DemoSettings:
     imu_rate_hz: float = 1000.0
     imu_preset: str = "mpu6050"
     seed: int = 1
-    width: int | None = None
-    height: int | None = None
+    width: int | None = 640
+    height: int | None = 512
+    """Camera images: 640×512 by default (1280×1024 takes ~3× longer to pre-render, ~620 MB on disk, and its
+    PNG decoding plus vision processing at 25 Hz needs more than the one core this 2-core machine can spare
+    next to the IMU, fusion and router; vision error at 640×512 is still < 0.1°)."""
+    vision_nice: int = 10
+    """The vision process runs at this niceness: it yields the CPU to the IMU → fusion path (whose latency
+    matters at 1 kHz) and absorbs any shortfall by skipping frames."""
     method: str | None = None
     run_dir: Path = Path("runs/demo")
     fresh: bool = False
@@ -82,6 +88,9 @@ class DemoSettings:
             raise RigInputError(f"demo camera rate {self.camera_rate_hz!r} Hz: expected 1..200 Hz")
         if not 50.0 <= self.imu_rate_hz <= 4000.0:
             raise RigInputError(f"demo IMU rate {self.imu_rate_hz!r} Hz: expected 50..4000 Hz")
+        for name, v in (("width", self.width), ("height", self.height)):
+            if v is not None and not 64 <= v <= 4096:
+                raise RigInputError(f"demo image {name} {v!r} px: expected 64..4096")
         if not 1 <= self.port <= 65535:
             raise RigInputError(f"demo port {self.port!r}: expected 1..65535")
         topics(self.rig)
@@ -102,7 +111,8 @@ class DemoSettings:
 
 
 # ----------------------------------------------------------------------------------------------- run dir
-def _prepare_run_dir(s: DemoSettings, log: Any) -> Path:
+def _prepare_run_dir(s: DemoSettings, log: Any) -> tuple[Path, float | None]:
+    """The pre-rendered run directory and the time it took to render it now (None: reused)."""
     run = s.run_dir
     stamp_path = run / "demo-simulate.json"
     stamp = s.simulate_stamp()
@@ -110,7 +120,7 @@ def _prepare_run_dir(s: DemoSettings, log: Any) -> Path:
         try:
             if json.loads(stamp_path.read_text()) == stamp:
                 log(f"rig demo: reusing the pre-rendered run in {run} (--fresh to render again)")
-                return run
+                return run, None
         except (OSError, json.JSONDecodeError):
             pass
     run.mkdir(parents=True, exist_ok=True)
@@ -122,16 +132,23 @@ def _prepare_run_dir(s: DemoSettings, log: Any) -> Path:
     if s.width is not None and s.height is not None:
         args += ["--width", str(s.width), "--height", str(s.height)]
     args += list(s.extra_simulate_args)
-    log(f"rig demo: pre-rendering the simulated run: rig {' '.join(args)}")
+    log(f"rig demo: pre-rendering the simulated run (first run only): rig {' '.join(args)}")
+    t0 = time.monotonic()
     rc = subprocess.call([*rig_command(), *args])
     if rc != 0:
         raise RigInputError(f"rig simulate failed (exit {rc}); see the messages above")
     stamp_path.write_text(json.dumps(stamp))
-    return run
+    return run, time.monotonic() - t0
 
 
 def _port_free(port: int) -> bool:
+    """Nothing listens on 127.0.0.1:``port`` (a socket of a just-finished run in TIME_WAIT does not count)."""
     with socket.socket() as sock:
+        sock.settimeout(1.0)
+        if sock.connect_ex(("127.0.0.1", port)) == 0:
+            return False
+    with socket.socket() as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             sock.bind(("127.0.0.1", port))
         except OSError:
@@ -366,6 +383,35 @@ def _plot_overview(path: Path, truth: Any, tables: Mapping[str, Any], duration_s
     plt.close(fig)
 
 
+def _total_rms(row: Mapping[str, Any] | None) -> float:
+    """Root-sum-square of the roll, pitch and yaw RMS errors (deg), NaN without data."""
+    if not row or "error" in row:
+        return math.nan
+    a = row["angle_deg"]
+    return float(math.sqrt(sum(float(a[k]["rms"]) ** 2 for k in ("roll", "pitch", "yaw"))))
+
+
+def _verdict(summary: Mapping[str, Any]) -> list[str]:
+    err = summary["errors"]
+    fused, held, capt = (_total_rms(err.get(k)) for k in ("fused", "vision_held", "vision"))
+    if not math.isfinite(fused) or not math.isfinite(held):
+        return ["verdict  not enough data for a comparison"]
+    ratio = held / fused if fused > 0 else math.inf
+    line = (
+        f"verdict  attitude error (RSS of roll/pitch/yaw RMS): fused {fused:.4f}° vs vision-only live {held:.4f}°"
+        f" -> fused error {'BELOW' if fused < held else 'NOT below'} vision-only ({ratio:.0f}x lower)"
+    )
+    out = [line]
+    if math.isfinite(capt):
+        out.append(
+            f"         (vision at its own capture times, known only after its lag: {capt:.4f}°; the fused output"
+            " has that accuracy at every IMU sample, without the lag)"
+            if fused <= 1.5 * capt
+            else f"         (vision at its own capture times, known only after its lag: {capt:.4f}°)"
+        )
+    return out
+
+
 def format_summary(summary: Mapping[str, Any], duration_s: float) -> str:
     """The summary table as text (also written to summary.txt)."""
     lines = []
@@ -399,9 +445,10 @@ def format_summary(summary: Mapping[str, Any], duration_s: float) -> str:
     )
     lag, c = summary["lag"], summary["counts"]
     lines.append("")
+    lines.extend(_verdict(summary))
     fl, vl, pl = lag["fused_ms"], lag["vision_ms"], lag["vision_proc_ms"]
     lines.append(
-        f"lag  fused (IMU sample -> fused received): p50 {fl['p50']:.2f} ms, p99 {fl['p99']:.2f} ms,"
+        f"lag  fused (estimate time -> fused received): p50 {fl['p50']:.2f} ms, p99 {fl['p99']:.2f} ms,"
         f" max {fl['max']:.1f} ms"
     )
     lines.append(
@@ -414,6 +461,13 @@ def format_summary(summary: Mapping[str, Any], duration_s: float) -> str:
         f"vision {c['vision_messages']} measurements ({c['vision_ok']} usable), frames skipped to keep up "
         f"{c['vision_frames_skipped']}; IMU-loss events {c['imu_lost_events']}"
     )
+    tm = summary.get("timing")
+    if tm:
+        pre = "reused" if tm["prerender_s"] is None else f"{tm['prerender_s']:.1f} s (first run)"
+        lines.append(
+            f"time  scenario {tm['scenario_s']:g} s ran live in {tm['live_wall_s']:.1f} s wall"
+            f" (incl. start lead and tail); cameras {tm['camera']}; pre-render {pre}"
+        )
     return "\n".join(lines)
 
 
@@ -433,7 +487,7 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
         raise RigInputError(
             f"demo: tcp/127.0.0.1:{s.port} is in use (a router or another demo running?); use --port N"
         )
-    run = _prepare_run_dir(s, log)
+    run, render_s = _prepare_run_dir(s, log)
     rigfile = load_rig_file(run / "rig.toml")
     scen_table = rigfile.body.get("scenario")
     if not isinstance(scen_table, Mapping):
@@ -451,7 +505,7 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
         ChildSpec("router", ("router", "--listen", endpoint, "--rig", s.rig)),
         ChildSpec("fusion", ("service", "fusion", *common, "--imu-preset", s.imu_preset)),
         ChildSpec("imu", ("service", "imu", *common, "--source", "sim")),
-        ChildSpec("vision", tuple(vision_args), restart=False),
+        ChildSpec("vision", tuple(vision_args), restart=False, env={"RIG_NICE": str(s.vision_nice)}),
         ChildSpec("sim", ("service", "sim", *common), restart=False),
     ]
     logs = open(out / "services.log", "ab")  # noqa: SIM115  (children's stderr; closed below)
@@ -470,6 +524,7 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
     recorder = Recorder(out / "recording.jsonl", f"rig/{s.rig}/**", time.time_ns())
     live = _Live(recorder, t)
     start_ns = 0
+    live_wall_s = math.nan
     try:
         sup.start(["router", "fusion", "imu", "vision"])
         log(f"rig demo: services starting (logs: {out / 'services.log'}) ...")
@@ -494,8 +549,10 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
                 restart=False,
             )
             sup.start(["sim"])
+            live_t0 = time.monotonic()
             log(f"rig demo: scenario {scenario.name} for {s.duration_s:g} s, live (fused vs truth vs vision):")
             killed = False
+            last_line_mono = 0.0
             end_mono = time.monotonic() + CLOCK_LEAD_S + s.duration_s + TAIL_S + 0.5
             while not stop.is_set() and time.monotonic() < end_mono:
                 time.sleep(LIVE_PERIOD_S)
@@ -504,10 +561,13 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
                 if s.kill_imu_at_s is not None and not killed and now_s >= s.kill_imu_at_s:
                     sup.kill_child("imu")
                     killed = True
-                if s.live:
+                tty = sys.stderr.isatty()
+                if s.live and (tty or time.monotonic() - last_line_mono >= 1.0):  # 10 Hz in place, else 1 Hz
+                    last_line_mono = time.monotonic()
                     line = _live_line(live, scenario, start_ns, s.duration_s)
-                    sys.stderr.write("\r\x1b[2K" + line[:240] if sys.stderr.isatty() else line + "\n")
+                    sys.stderr.write("\r\x1b[2K" + line[:240] if tty else line + "\n")
                     sys.stderr.flush()
+            live_wall_s = time.monotonic() - live_t0
             if s.live and sys.stderr.isatty():
                 sys.stderr.write("\n")
             time.sleep(0.3)
@@ -525,6 +585,12 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
     export_csv(samples, out, t0_ns=start_ns)
     summary = _summary(live, scenario, start_ns, s.duration_s, out)
     summary["run_dir"] = str(run)
+    summary["timing"] = {
+        "prerender_s": render_s,
+        "scenario_s": s.duration_s,
+        "live_wall_s": live_wall_s,
+        "camera": f"{s.width or 1280}x{s.height or 1024} at {s.camera_rate_hz:g} Hz",
+    }
     summary["out_dir"] = str(out)
     summary["settings"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))

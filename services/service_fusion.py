@@ -4,11 +4,15 @@
   (``t_ns``), so late vision (capture time in the past) and out-of-order messages are handled by the filter's
   history; an IMU sample older than the newest one is counted (``imu_out_of_order``) and skipped.
 * Publishes one :class:`~services.messages.FusedAttitude` per IMU sample (or every ``decimate``-th),
-  stamped with that IMU sample's ``t_ns``: ``mode`` = ``fused`` / ``imu_only`` (no recent vision).
+  stamped with the time the estimate refers to: that IMU sample's ``t_ns`` minus the IMU's signal delay when
+  the filter compensates one (``imu_delay_s``, set from the IMU preset's low-pass group delay).
+  ``mode`` = ``fused`` / ``imu_only`` (no recent vision).
 * IMU loss: no IMU for ``imu_timeout_ms`` of wall-clock time → ``imu_lost = true``, ``mode = vision_only``,
   one message per usable vision measurement (attitude from vision, rates by finite differences). When IMU
-  samples come back the filter is reset and re-initialised from them and the next vision measurement; until it
-  is, output stays vision_only (flag ``recovering``).
+  samples come back after a short loss (≤ ``imu_resume_max_gap_s`` of sensor time, e.g. a starved process or
+  a cable glitch) the filter simply continues across the gap (it inflates its covariance for the hole); after a
+  longer loss, or if the IMU clock went backwards (a restarted source), it is reset and re-initialised from
+  the IMU and the next vision measurement; until it is, output stays vision_only (flag ``recovering``).
 * Queryable ``rig/<rig>/fusion/state`` (JSON: mode, counters, settings, filter snapshot; with parameter
   ``reset=true`` it resets first) and ``rig/<rig>/fusion/reset`` (resets the filter, replies the counters).
 """
@@ -47,6 +51,8 @@ class FusionServiceSettings:
     """No IMU sample for this long (wall clock) → IMU lost, publish vision-only attitude."""
     filter: Mapping[str, Any] = field(default_factory=dict)
     """``[services.fusion.filter]``: fields of :class:`fusion.filter_settings.FilterSettings`."""
+    imu_resume_max_gap_s: float = 1.0
+    """IMU back within this much sensor time of its last sample → continue the filter across the gap; else reset."""
     imu_preset: str | None = None
     """Tie the filter noise model to this IMU preset (default: the rig file's ``[imu] preset``)."""
     dispatch: str = "callback"
@@ -57,6 +63,10 @@ class FusionServiceSettings:
             raise RigInputError(f"[services.fusion] decimate = {self.decimate!r}: expected an integer >= 1")
         if not (isinstance(self.imu_timeout_ms, int | float) and 5 <= self.imu_timeout_ms <= 60_000):
             raise RigInputError(f"[services.fusion] imu_timeout_ms = {self.imu_timeout_ms!r}: expected 5..60000 ms")
+        if not (isinstance(self.imu_resume_max_gap_s, int | float) and 0 <= self.imu_resume_max_gap_s <= 60):
+            raise RigInputError(
+                f"[services.fusion] imu_resume_max_gap_s = {self.imu_resume_max_gap_s!r}: expected 0..60 s"
+            )
         if not isinstance(self.filter, Mapping):
             raise RigInputError("[services.fusion] filter must be a table")
 
@@ -123,6 +133,7 @@ class FusionService:
             "fused_published": 0,
             "vision_only_published": 0,
             "imu_lost_events": 0,
+            "imu_resumed": 0,
             "resets": 0,
         }
         self.last_vision: VisionAttitude | None = None
@@ -141,9 +152,15 @@ class FusionService:
         now = time.monotonic()
         if self.imu_lost:
             self.imu_lost = False
-            self.recovering = True
-            self._reset_filter("imu_recovered")
-            self.node.log.info("imu_recovered", t_ns=msg.t_ns)
+            last = self.last_imu_t_ns
+            gap_s = None if last is None else (msg.t_ns - last) / 1e9
+            if gap_s is not None and 0 < gap_s <= self.settings.imu_resume_max_gap_s and self.filter.initialised:
+                self.counters["imu_resumed"] += 1
+                self.node.log.info("imu_recovered", t_ns=msg.t_ns, gap_s=round(gap_s, 4), action="continue")
+            else:
+                self.recovering = True
+                self._reset_filter("imu_recovered")
+                self.node.log.info("imu_recovered", t_ns=msg.t_ns, gap_s=gap_s, action="reset")
         self.last_imu_arrival_mono = now
         if self.last_imu_t_ns is not None and msg.t_ns <= self.last_imu_t_ns:
             self.counters["imu_out_of_order"] += 1
@@ -162,7 +179,10 @@ class FusionService:
         self.n_imu += 1
         if self.n_imu % self.settings.decimate:
             return
-        self._publish_estimate(est, msg.t_ns)
+        # the estimate's own time: the IMU sample time minus the IMU's signal delay when the filter compensates
+        # it (FilterSettings.imu_delay_s, e.g. the MPU-6050's low-pass group delay)
+        assert self.t_ref_ns is not None
+        self._publish_estimate(est, self.t_ref_ns + round(float(est.t_s) * 1e9))
 
     def on_vision(self, msg: VisionAttitude, _arrival_ns: int) -> None:
         if not msg.ok:

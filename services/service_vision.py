@@ -11,13 +11,20 @@ Each frame pair is processed by :func:`vision.pipeline.make_estimator` ``.proces
 :class:`~services.messages.VisionAttitude` stamped at *capture* time (``t_ns``), with ``proc_ms`` (delivery to
 publish). When processing falls behind by more than ``max_lag_ms``, older frames are skipped to catch up
 (counted as ``frames_skipped``); a frame that cannot be read is counted and skipped.
+
+Run-dir frames are decoded ahead of their capture time by a background thread (:class:`RunDirFrames`; a
+camera delivers decoded frames, so PNG decoding must not sit on the live path), and a frame skipped to catch
+up is never decoded.
 """
 
 from __future__ import annotations
 
+import csv
+import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
@@ -27,12 +34,119 @@ from fusion.errors import RigInputError
 from services.messages import VisionAttitude
 from services.node import Node, NodeSettings, OutputPort, Pacer, settings_from_table
 
-__all__ = ["SOURCES", "VisionServiceSettings", "measurement_message", "run_vision_service"]
+__all__ = ["SOURCES", "RunDirFrames", "VisionServiceSettings", "measurement_message", "run_vision_service"]
 
 SOURCES: Final = ("run-dir", "video", "camera")
 CLOCKS: Final = ("sim", "local")
 
-Frame = tuple[float, Sequence[NDArray[np.uint8] | None]]
+Images = Sequence[NDArray[np.uint8] | None]
+Frame = tuple[float, Images | Callable[[], Images]]
+"""``(t_s, images)``, or ``(t_s, loader)`` whose ``loader()`` returns the images (decoded only when used)."""
+PREFETCH_FRAMES: Final = 12
+"""Run-dir frames decoded ahead of the one due (bounded memory: 12 pairs at 1280×1024 ≈ 30 MB)."""
+
+
+class RunDirFrames:
+    """The frames of a run directory (``frames.csv``: ``index, t_s, <camera>...``), decoded ahead by a thread.
+
+    Iterating yields ``(t_s, loader)``; the thread keeps the next :data:`PREFETCH_FRAMES` frames after the
+    iteration position decoded (``cv2.imread`` releases the GIL), so ``loader()`` normally returns at once.
+    A missing or unreadable image comes back as ``None`` (counted in :attr:`unreadable`)."""
+
+    def __init__(self, run_dir: Path, camera_names: Sequence[str], *, ahead: int = PREFETCH_FRAMES) -> None:
+        frames_csv = run_dir / "frames.csv"
+        if not frames_csv.is_file():
+            raise RigInputError(f"{frames_csv}: no frames.csv in the run directory (simulated with --no-images?)")
+        with frames_csv.open(newline="") as fh:
+            lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
+        reader = csv.DictReader(lines)
+        header = reader.fieldnames or []
+        lacking = [c for c in ("t_s", *camera_names) if c not in header]
+        if lacking:
+            raise RigInputError(f"{frames_csv}: missing column(s) {', '.join(lacking)} (header: {', '.join(header)})")
+        self.rows: list[tuple[float, tuple[Path, ...]]] = []
+        last = -np.inf
+        for lineno, row in enumerate(reader, start=2):
+            try:
+                t = float(row["t_s"])
+            except (TypeError, ValueError):
+                raise RigInputError(f"{frames_csv}:{lineno}: t_s: not a number: {row['t_s']!r}") from None
+            if not np.isfinite(t) or t <= last:
+                raise RigInputError(f"{frames_csv}:{lineno}: t_s must be finite and increasing, got {row['t_s']!r}")
+            last = t
+            self.rows.append((t, tuple(run_dir / (row[name] or "") for name in camera_names)))
+        self.ahead = max(1, ahead)
+        self.unreadable = 0
+        self._cache: dict[int, Images] = {}
+        self._pos = 0  # index of the frame the consumer is at
+        self._cond = threading.Condition()
+        self._closed = False
+        self._thread: threading.Thread | None = None
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def _decode(self, i: int) -> Images:
+        import cv2
+
+        out: list[NDArray[np.uint8] | None] = []
+        for path in self.rows[i][1]:
+            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
+            out.append(None if img is None else np.asarray(img, dtype=np.uint8))
+        return out
+
+    def _worker(self) -> None:
+        nxt = 0
+        while True:
+            with self._cond:
+                while True:
+                    if self._closed:
+                        return
+                    nxt = max(nxt, self._pos)  # the consumer skipped ahead: never decode stale frames
+                    if nxt < len(self.rows) and nxt < self._pos + self.ahead:
+                        break
+                    self._cond.wait(0.1)
+            images = self._decode(nxt)
+            with self._cond:
+                if nxt >= self._pos:
+                    self._cache[nxt] = images
+                self._cond.notify_all()
+            nxt += 1
+
+    def start(self) -> None:
+        """Start decoding ahead (also done by the first iteration)."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._worker, name="frame-prefetch", daemon=True)
+            self._thread.start()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def _get(self, i: int) -> Images:
+        with self._cond:
+            while i not in self._cache and not self._closed:
+                self._cond.wait(0.05)
+            images = self._cache.pop(i, None)
+        if images is None:  # closed meanwhile
+            images = self._decode(i)
+        if any(img is None for img in images):
+            self.unreadable += 1
+        return images
+
+    def __iter__(self) -> Iterator[Frame]:
+        self.start()
+        try:
+            for i, (t, _) in enumerate(self.rows):
+                with self._cond:
+                    self._pos = i
+                    for k in [k for k in self._cache if k < i]:
+                        del self._cache[k]
+                    self._cond.notify_all()
+                yield t, (lambda i=i: self._get(i))  # type: ignore[misc]
+        finally:
+            self.close()
 
 
 @dataclass(frozen=True)
@@ -54,8 +168,9 @@ class VisionServiceSettings:
     start_ns: int | None = None
     start_delay_s: float = 0.5
     clock_timeout_s: float = 60.0
-    max_lag_ms: float = 500.0
-    """Skip to the newest frame when the one due is older than this (ms)."""
+    max_lag_ms: float = 150.0
+    """Skip to the newest frame when the one due is older than this (ms): a late measurement is worth less
+    than a fresh one (the fusion filter keeps 0.5 s of history)."""
     reference_euler_deg: tuple[float, float, float] | None = None
     """Model attitude in the first frame (deg); default: the scenario's at the first frame time (run-dir)."""
 
@@ -131,6 +246,8 @@ def _process_and_publish(
     node: Node, pub: OutputPort, estimator: Any, t_s: float, t_ns: int, images: Sequence[Any], c: _Counters
 ) -> None:
     t0 = time.monotonic()
+    if any(img is None for img in images):
+        c.unreadable += 1
     m = estimator.process(t_s, images)
     proc_ms = (time.monotonic() - t0) * 1e3
     msg = measurement_message(m, t_ns, pub.seq, proc_ms)
@@ -173,12 +290,14 @@ def _run_timed(
         pacer.wait_until(t_s)
         if not node.running:
             return
-        if any(img is None for img in images):
-            c.unreadable += 1
-        _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), images, c)
+        _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), _images(images), c)
     if pending is not None and node.running:
         t_s, images = pending
-        _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), images, c)
+        _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), _images(images), c)
+
+
+def _images(item: Images | Callable[[], Images]) -> Images:
+    return item() if callable(item) else item
 
 
 def _run_camera(node: Node, pub: OutputPort, estimator: Any, settings: VisionServiceSettings) -> None:

@@ -83,6 +83,8 @@ class ChildSpec:
     name: str
     args: tuple[str, ...]
     restart: bool = True
+    env: Mapping[str, str] | None = None
+    """Extra environment of this child (e.g. ``RIG_NICE``), over the supervisor's."""
 
 
 @dataclass(frozen=True)
@@ -157,6 +159,7 @@ class Supervisor:
         argv = [*rig_command(), *child.spec.args]
         env = dict(os.environ if self.env is None else self.env)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env.update(child.spec.env or {})
         child.proc = subprocess.Popen(argv, env=env, stdout=self._stdout, stderr=self._stderr)
         child.started_mono = time.monotonic()
         self.log.info("spawned", child=child.spec.name, pid=child.proc.pid, restarts=child.restarts)
