@@ -92,10 +92,12 @@ class FilterSettings:
     """Live use: the filter state runs this far behind the newest IMU sample, so that vision measurements
     up to this late are applied in time order without rewinding; the outputs are predicted forward to the
     newest sample with the corrected gyro (as PX4's EKF2 output predictor). Later ones rewind the history."""
-    covariance_interval_s: float = 0.02
-    """The covariance is propagated in blocks of IMU intervals up to this long (and always up to each
-    measurement); the nominal attitude still follows every IMU sample. 0 = every IMU interval. Speed: the
-    24×24 propagation is the largest per-sample cost."""
+    covariance_interval_s: float = 0.01
+    """The covariance is propagated in blocks of IMU intervals up to this long (and always up to the start of
+    each measurement's interval); the nominal attitude still follows every IMU sample. 0 = every IMU
+    interval. Speed: the 24×24 propagation is the largest per-sample cost. The 1σ outputs between two
+    propagations are those of the block start (live: plus gyro noise over the lag) — measured ≤ 3 % low at
+    rig-3dof rates with 0.01 s."""
     history_s: float = 0.5
     """Length of the state/IMU history for late (delayed) measurements."""
     max_future_s: float = 1.0

@@ -353,3 +353,185 @@ def test_rts_smoother_improves_accuracy_and_sigma() -> None:
     # recorded forward pass carries what the smoother needs
     _, rec = run_forward(imu, vis.table(), smoother=True)
     assert sum(ep.Phi is not None for ep in rec.epochs) > len(imu)
+
+
+# --- measured behaviour on a low-cost MEMS IMU (imu.simulator), vision 0.05° with 30 ms latency -------------------
+
+ACCURACY_RATIO = 0.3
+"""Fused per-axis RMS / vision sigma (issue 6 target; measured ≈ 0.13–0.2)."""
+EULER_RATE_RMS_RAD_S = 0.003
+"""Euler-rate RMS (issue 6 target; measured ≈ 0.0013)."""
+BIAS_RMS_DEG_S = 0.01
+"""Effective gyro bias error RMS over the last 5 s of a 30 s run, from a 0.5 °/s turn-on bias."""
+NEES_EPOCHS_INSIDE = 0.9
+"""Fraction of epochs whose N-seed average NEES lies in the 95 % chi-square(3N)/N bounds (ideal 0.95)."""
+NIS_MEAN_TOL = 0.15
+"""|mean NIS − 3| over all vision updates (5 %: R dominates S, so NIS checks the vision noise model)."""
+DROPOUT_MAX_DEG = 0.2
+"""Total attitude error while coasting through a 5 s vision dropout (issue 6 target)."""
+RECOVERY_DEG = 0.02
+"""1–3 s after vision returns, max error exceeds the steady-state max by at most this (issue 6 target)."""
+OUTLIER_RMS_CHANGE = 0.10
+"""5 % of vision replaced by 5° outliers changes the fused RMS by less than this fraction (issue 6 target)."""
+BLOCK_ATTITUDE_TOL_DEG = 1e-3
+"""Covariance in ≤ 20 ms blocks vs every IMU interval: attitude estimates agree this closely (a tenth of the
+fused RMS error, ≈ 0.01°; measured ≤ 0.0005°) ..."""
+BLOCK_SIGMA_TOL = 0.04
+"""... and the 1σ outputs within this fraction after 3 s (between propagations they are the block start's;
+measured ≤ 3 %; up to 4 % in the first seconds, while the bias and calibration are still uncertain)."""
+
+
+def _low_cost_mems(*, bias_instability: bool = True):  # type: ignore[no-untyped-def]
+    """The mpu6050 preset with issue 6's error levels: turn-on bias 0.5 °/s, scale/misalignment 0.3 % (1σ)."""
+    import dataclasses
+
+    from imu.presets import get_preset
+
+    m = get_preset("mpu6050")
+    g = dataclasses.replace(m.gyro, turn_on_bias_rad_s=0.5 * DEG, scale_factor_ppm=3000.0, misalignment_rad=0.003)
+    if not bias_instability:
+        g = dataclasses.replace(g, bias_instability_rad_s=0.0, bias_correlation_times_s=())
+    return dataclasses.replace(m, gyro=g)
+
+
+def _mems_run(  # type: ignore[no-untyped-def]
+    name: str, seed: int, duration_s: float, *, bias_instability: bool = True, **vision_kw: object
+):
+    """(scenario, imu table, true effective gyro bias (N, 3), vision, filter settings) for a seeded run."""
+    from imu.simulator import ImuSimulator
+    from services.cli_fuse import settings_for_imu_model
+
+    sc = make_scenario(name)
+    model = _low_cost_mems(bias_instability=bias_instability)
+    sim = ImuSimulator(sc, model, IMU_RATE_HZ, (0.0, 0.0, 0.0), seed, ())
+    chunk = sim.next_chunk(duration_s)
+    f_true = sc.sample(chunk.table.t_s).specific_force_b()
+    true_bias = chunk.gyro_bias_rad_s + f_true @ sim.device.gyro_g_matrix_rad_s_per_m_s2.T
+    vis = simulate_vision(
+        sc,
+        rate_hz=100.0 if name == "paper-pitch" else 50.0,
+        duration_s=duration_s,
+        sigma_rad=VISION_SIGMA_RAD,
+        seed=500 + seed,
+        t0_s=0.0021,
+        latency_s=LATENCY_S,
+        **vision_kw,  # type: ignore[arg-type]
+    )
+    return sc, chunk.table, true_bias, vis, settings_for_imu_model(model, IMU_RATE_HZ)
+
+
+def _live(settings: FilterSettings, imu: ImuTable, vis) -> dict[str, np.ndarray]:  # type: ignore[no-untyped-def]
+    """Feed IMU samples and vision in arrival order (as live); the predicted outputs at every sample."""
+    filt = AttitudeFilter(settings)
+    filt.nis_log = {}
+    order = np.argsort(vis.arrival_s, kind="stable")
+    arr, tv, qv = vis.arrival_s[order].tolist(), vis.t_s[order].tolist(), vis.q_eb[order].tolist()
+    rows = []
+    j = 0
+    for t, g, a in zip(imu.t_s.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist(), strict=True):
+        while j < len(arr) and arr[j] <= t:
+            filt.add_vision(tv[j], qv[j])
+            j += 1
+        if filt.advance_imu(t, g, a):
+            rows.append(filt.raw_state())
+    return {
+        "t": np.array([r[0] for r in rows]),
+        "q": np.array([r[1] for r in rows]),
+        "w": np.array([r[2] for r in rows]),
+        "P": np.array([r[3] for r in rows]),
+        "b": np.array([r[4] for r in rows]),
+        "nis_t": np.array(list(filt.nis_log.keys())),
+        "nis": np.array(list(filt.nis_log.values())),
+    }
+
+
+def _errors(sc, out: dict[str, np.ndarray], t_from: float):  # type: ignore[no-untyped-def]
+    """Per-sample Euler errors (deg), Euler-rate errors (rad/s), total error (deg), NEES, from t_from."""
+    from fusion.conventions import euler_from_quaternion, wrap_angle_rad
+    from fusion.ekf import euler_rate_matrix
+
+    k = out["t"] >= t_from
+    tr = truth_table(sc, out["t"][k])
+    e = euler_from_quaternion(out["q"][k])
+    ang = np.rad2deg(wrap_angle_rad(e - tr.euler_rad))
+    rates = np.einsum("nij,nj->ni", euler_rate_matrix(e), out["w"][k]) - tr.euler_rate_rad_s
+    d = attitude_error_rotvec(tr.q_eb, out["q"][k])
+    nees = np.einsum("ni,ni->n", d, np.linalg.solve(out["P"][k], d[..., None])[..., 0])
+    return ang, rates, np.rad2deg(np.linalg.norm(d, axis=1)), nees
+
+
+@pytest.mark.parametrize("name", ["paper-pitch", "rig-3dof"])
+def test_fused_accuracy_beats_vision_noise_and_euler_rates(name: str) -> None:
+    sc, imu, _, vis, s = _mems_run(name, seed=1, duration_s=15.0)
+    ang, rates, _, _ = _errors(sc, _live(s, imu, vis), t_from=5.0)
+    ratio = np.sqrt(np.mean(ang**2, axis=0)) / np.rad2deg(VISION_SIGMA_RAD)
+    assert np.all(ratio <= ACCURACY_RATIO), ratio
+    assert np.all(np.sqrt(np.mean(rates**2, axis=0)) <= EULER_RATE_RMS_RAD_S)
+
+
+def test_consistency_nees_and_nis_over_seeds() -> None:
+    from scipy.stats import chi2
+
+    seeds = (0, 1, 2, 3)
+    nees_runs, nis_all = [], []
+    runs = [_mems_run("rig-3dof", seed=k, duration_s=14.0) for k in seeds]
+    for sc, imu, _, vis, s in runs:
+        out = _live(s, imu, vis)
+        nees_runs.append(_errors(sc, out, t_from=4.0)[3])
+        nis_all.append(out["nis"][out["nis_t"] >= 4.0])
+    m = min(x.size for x in nees_runs)
+    avg = np.mean([x[:m] for x in nees_runs], axis=0)
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * len(seeds)) / len(seeds)
+    assert lo <= avg.mean() <= hi
+    assert np.mean((avg >= lo) & (avg <= hi)) >= NEES_EPOCHS_INSIDE
+    assert abs(np.concatenate(nis_all).mean() - 3.0) <= NIS_MEAN_TOL
+    # The check has teeth: a filter that ignores the gyro's scale/misalignment and bias drift is overconfident.
+    sc, imu, _, vis, s = runs[0]
+    bad = s.replace(calibration="none", g_sensitivity_states=False, gyro_bias_rw_rad_s2_rthz=1e-7)
+    assert _errors(sc, _live(bad, imu, vis), t_from=4.0)[3].mean() > hi
+
+
+def test_gyro_bias_converges_from_turn_on_bias() -> None:
+    # Without the preset's 15 °/h bias instability: its fastest Gauss–Markov part (3.3 s, ≈ 0.005 °/s) is a
+    # floor no filter reaches from 0.05° vision (bench/fusion.py measures it: bias RMS ≈ 0.006–0.009 °/s);
+    # here the filter's own convergence from a 0.5 °/s turn-on bias (plus warm-up drift, g-sensitivity).
+    _, imu, true_bias, vis, s = _mems_run("paper-pitch", seed=2, duration_s=30.0, bias_instability=False)
+    out = _live(s, imu, vis)
+    idx = np.clip(np.searchsorted(imu.t_s, out["t"] + s.imu_delay_s - 1e-9), 0, len(imu) - 1)
+    err = np.rad2deg(out["b"] - true_bias[idx])
+    assert np.max(np.abs(np.rad2deg(true_bias[0]))) > 0.2  # there was a bias to find
+    late = out["t"] >= 25.0
+    assert np.all(np.sqrt(np.mean(err[late] ** 2, axis=0)) <= BIAS_RMS_DEG_S)
+
+
+def test_dropout_coasts_within_bound_and_recovers() -> None:
+    a, b = 10.0, 15.0
+    sc, imu, _, vis, s = _mems_run("rig-3dof", seed=3, duration_s=19.0, dropouts_s=((a, b),))
+    out = _live(s, imu, vis)
+    _, _, total, _ = _errors(sc, out, t_from=0.0)
+    t = out["t"]
+    steady = total[(t >= 5.0) & (t < a)]
+    assert np.max(total[(t >= a) & (t < b + 0.05)]) <= DROPOUT_MAX_DEG
+    assert np.max(total[(t >= b + 1.0) & (t < b + 3.0)]) <= np.max(steady) + RECOVERY_DEG
+
+
+def test_outliers_change_rms_by_less_than_target() -> None:
+    sc, imu, _, clean, s = _mems_run("paper-pitch", seed=4, duration_s=12.0)
+    _, _, _, dirty, _ = _mems_run("paper-pitch", seed=4, duration_s=12.0, outlier_fraction=0.05)
+    assert np.count_nonzero(dirty.outlier) > 30
+    r_clean = np.sqrt(np.mean(_errors(sc, _live(s, imu, clean), 4.0)[0] ** 2, axis=0))
+    r_dirty = np.sqrt(np.mean(_errors(sc, _live(s, imu, dirty), 4.0)[0] ** 2, axis=0))
+    assert np.all(np.abs(r_dirty / r_clean - 1.0) < OUTLIER_RMS_CHANGE)
+
+
+def test_covariance_blocks_match_per_interval_propagation() -> None:
+    assert FilterSettings().covariance_interval_s > 0.0
+    _, imu, _, vis, s = _mems_run("rig-3dof", seed=5, duration_s=8.0)
+    fast = fuse_offline(imu, vis.table(), s)
+    ref = fuse_offline(imu, vis.table(), s.replace(covariance_interval_s=0.0))
+    assert np.array_equal(fast.t_s, ref.t_s)
+    k = fast.t_s > 3.0
+    d = np.rad2deg(np.linalg.norm(attitude_error_rotvec(ref.q_eb[k], fast.q_eb[k]), axis=1))
+    assert np.max(d) < BLOCK_ATTITUDE_TOL_DEG
+    assert fast.sigma_rad is not None and ref.sigma_rad is not None
+    assert np.max(np.abs(fast.sigma_rad[k] / ref.sigma_rad[k] - 1.0)) < BLOCK_SIGMA_TOL
