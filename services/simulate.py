@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from fusion.errors import RigInputError
-from fusion.formats import AttitudeTable, write_attitude_csv, write_imu_csv
+from fusion.formats import AttitudeTable, ImuTable, write_attitude_csv, write_imu_csv
 from fusion.motion import CsvProfile, Scenario, make_scenario, scenario_from_csv
 from services.rigfile import (
     CAMERA_NAMES,
@@ -192,10 +192,6 @@ def simulate_run(
 
     ``cfg.scenario`` must be set. A CSV-profile scenario is copied into the run directory as ``profile.csv``.
     """
-    from imu.faults import faults_from_sequence
-    from imu.presets import get_preset
-    from imu.simulator import simulate_imu
-
     t_start = time.perf_counter()
     if cfg.scenario is None:
         raise RigInputError("simulate: the rig has no [scenario]")
@@ -217,17 +213,10 @@ def simulate_run(
                f"({run.camera_rate_hz:g} Hz)")
     write_attitude_csv(out / "truth.csv", _truth_table(scenario, t_frames), comments=(comment,))
 
-    if progress:
-        progress("imu", 0, 1)
-    imu_table = simulate_imu(
-        scenario, rate_hz=cfg.imu.rate_hz, duration_s=run.duration_s, model=get_preset(cfg.imu.preset),
-        lever_arm_b_m=cfg.imu.lever_arm_b_m, seed=cfg.imu.seed, faults=faults_from_sequence(cfg.imu.faults),
-    )
+    imu_table = _simulate_imu(cfg, scenario, progress)
     write_imu_csv(out / "imu.csv", imu_table, comments=(
         f"rig simulate: preset {cfg.imu.preset}, {cfg.imu.rate_hz:g} Hz, lever arm {list(cfg.imu.lever_arm_b_m)} m, "
         f"seed {cfg.imu.seed}",))
-    if progress:
-        progress("imu", 1, 1)
 
     render_s = render_cpu_s = 0.0
     if run.images:
@@ -236,6 +225,36 @@ def simulate_run(
     return SimulateResult(out_dir=out, n_frames=len(t_frames) if run.images else 0, n_imu=len(imu_table),
                           images=run.images, wall_s=time.perf_counter() - t_start, render_s=render_s,
                           render_cpu_s=render_cpu_s)
+
+
+IMU_CHUNK_S = 20.0
+"""Sensor time simulated per progress step (the stream is identical to one call over the whole run)."""
+
+
+def _simulate_imu(cfg: RigConfig, scenario: Scenario, progress: Progress | None) -> ImuTable:
+    from imu.faults import faults_from_sequence
+    from imu.presets import get_preset
+    from imu.simulator import ImuSimulator
+
+    imu = cfg.imu
+    sim = ImuSimulator(scenario, get_preset(imu.preset), imu.rate_hz, imu.lever_arm_b_m, imu.seed,
+                       faults_from_sequence(imu.faults))
+    duration = cfg.run.duration_s
+    steps = max(1, math.ceil(duration / IMU_CHUNK_S))
+    parts = []
+    for k in range(steps):
+        if progress:
+            progress("imu", k, steps)
+        parts.append(sim.next_samples(duration if k == steps - 1 else (k + 1) * IMU_CHUNK_S))
+    if progress:
+        progress("imu", steps, steps)
+    temps = [p.temp_c for p in parts]
+    return ImuTable(
+        t_s=np.concatenate([p.t_s for p in parts]),
+        gyro_rad_s=np.concatenate([p.gyro_rad_s for p in parts]),
+        accel_m_s2=np.concatenate([p.accel_m_s2 for p in parts]),
+        temp_c=None if any(t is None for t in temps) else np.concatenate(temps),  # type: ignore[arg-type]
+    )
 
 
 def _replace_scenario(cfg: RigConfig, scenario: Scenario) -> RigConfig:

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 import vision.aircraft
 from fusion.conventions import matrix_from_quaternion
 from fusion.errors import RigInputError
-from fusion.formats import read_attitude_csv, read_imu_csv
+from fusion.formats import read_attitude_csv, read_imu_csv, write_imu_csv
 from fusion.motion import make_scenario
 from services.cli import app
 from services.rigfile import dump_rig, load_rig, rig_toml_text
@@ -180,15 +180,26 @@ def test_same_seed_same_bytes_other_seed_other_noise(tmp_path: Path) -> None:
 
 
 def test_no_images_writes_truth_and_imu_only(tmp_path: Path) -> None:
+    from imu.presets import get_preset
+    from imu.simulator import simulate_imu
+
     out = tmp_path / "long"
-    _simulate("--scenario", "heave", "--duration", "5", "--out", str(out), "--no-images", "--imu", "bmi088",
-              "--imu-rate", "200", "--lever-arm", "0.1,0,-0.05")
+    _simulate("--scenario", "heave", "--duration", "45", "--out", str(out), "--no-images", "--imu", "bmi088",
+              "--imu-rate", "200", "--lever-arm", "0.1,0,-0.05", "--seed", "9")
     assert sorted(p.name for p in out.iterdir()) == ["imu.csv", "rig.toml", "truth.csv"]
     cfg = load_rig(out / "rig.toml")
     assert cfg.run.images is False and cfg.imu.lever_arm_b_m == (0.1, 0.0, -0.05)
     truth = read_attitude_csv(out / "truth.csv")
-    assert len(truth) == 500 and truth.extra["z_m"].min() < -0.5  # heave is in the truth
-    assert len(read_imu_csv(out / "imu.csv")) == 1000
+    assert len(truth) == 4500 and truth.extra["z_m"].min() < -0.7  # heave is in the truth
+    # the chunked (progress) IMU stream is the imu simulator's one-shot stream
+    got = read_imu_csv(out / "imu.csv")
+    want = simulate_imu(make_scenario("heave"), rate_hz=200.0, duration_s=45.0, model=get_preset("bmi088"),
+                        lever_arm_b_m=(0.1, 0.0, -0.05), seed=9)
+    write_imu_csv(tmp_path / "want.csv", want)
+    ref = read_imu_csv(tmp_path / "want.csv")
+    assert len(got) == 9000
+    np.testing.assert_array_equal(got.gyro_rad_s, ref.gyro_rad_s)
+    np.testing.assert_array_equal(got.accel_m_s2, ref.accel_m_s2)
 
 
 def test_user_mesh_and_skeleton(tmp_path: Path) -> None:
