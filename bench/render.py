@@ -128,7 +128,8 @@ def main() -> None:
         f"{cores} cores / (CPU s per frame), i.e. what the machine gives with nothing else running (llvmpipe "
         "and the PNG threads use both cores).",
         "",
-        "| measurement | frames/s per view (wall) | CPU ms per frame (pair) | frames/s per view, CPU-bound |",
+        "| measurement | frames/s per view (wall) | CPU ms per render call (1 or 2 images) "
+        "| frames/s per view, CPU-bound |",
         "|---|---:|---:|---:|",
         *[f"| {a} | {w[0]:.1f} | {cpu:.1f} | {cores * 1e3 / cpu:.1f} |" for a, w, cpu, _ in rows],
         "",
