@@ -65,6 +65,7 @@ class VisionSettings:
         min_points: fewer accepted observations than this → measurement withheld (ok False).
         max_rms_px: reprojection RMS above this → ok False.
         max_sigma_deg: any 1σ above this → ok False.
+        workers: threads for the per-camera work of "surface" (1 = all in the caller's thread).
         rate_method: one of :data:`RATE_METHODS`.
         savgol_window: Savitzky–Golay window (samples, odd); savgol_order: its polynomial order.
     """
@@ -87,6 +88,7 @@ class VisionSettings:
     min_points: int = 8
     max_rms_px: float = 2.0
     max_sigma_deg: float = 1.0
+    workers: int = 2
     rate_method: str = "auto"
     savgol_window: int = 15
     savgol_order: int = 3
@@ -125,6 +127,8 @@ class VisionSettings:
                                 f"{self.redetect_fraction!r}")
         if self.min_points < 3:
             raise RigInputError(f"VisionSettings.min_points: expected >= 3, got {self.min_points!r}")
+        if not 1 <= self.workers <= 16:
+            raise RigInputError(f"VisionSettings.workers: expected 1..16, got {self.workers!r}")
         if self.rate_method not in RATE_METHODS:
             raise RigInputError(f"VisionSettings.rate_method: expected one of {', '.join(RATE_METHODS)}, got "
                                 f"{self.rate_method!r}")

@@ -40,12 +40,14 @@ def rotation_exp(rotvec: FloatArray) -> FloatArray:
 @dataclass(frozen=True)
 class PoseObservations:
     """What one camera saw: ideal pixels ``uv_px`` (N, 2) of body points ``points_b_m`` (N, 3) FRD metres,
-    with prior weights ``weights`` (N,) (1 = nominal pixel noise)."""
+    with prior weights ``weights`` (N,) (1 = nominal pixel noise) and optional ``clusters`` (N,) int: points
+    whose errors may be correlated (one surface region) share a cluster id (ids are per camera)."""
 
     camera: Camera
     uv_px: FloatArray
     points_b_m: FloatArray
     weights: FloatArray
+    clusters: NDArray[np.int64] | None = None
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,12 @@ class PoseFit:
         n_points: number of observations used; n_inliers: those within the Huber threshold.
         iterations: LM iterations; converged: the step fell below tolerance.
         residual_px: (N_total,) per-observation residual norms at the solution (cameras concatenated).
+        cov_cluster: (k, k) cluster-robust ("sandwich") covariance ``H⁻¹ (Σ_c s_c s_cᵀ) H⁻¹ · G/(G−1)`` with
+            ``s_c`` the summed score ``Jᵀ W r`` of cluster c (G clusters): honest when the errors of points of
+            one cluster are correlated (shading, curvature, silhouettes), None if no clusters were given.
+        n_clusters: G (0 without clusters).
+        jacobian: (2 N_total, k) residual Jacobian at the solution; weights: (2 N_total,) its IRLS × prior weights
+            (so that callers can split the information ``Jᵀ W J`` by groups of points).
     """
 
     R_eb: FloatArray
@@ -71,6 +79,30 @@ class PoseFit:
     iterations: int
     converged: bool
     residual_px: FloatArray
+    cov_cluster: FloatArray | None = None
+    n_clusters: int = 0
+    jacobian: FloatArray | None = None
+    weights: FloatArray | None = None
+
+
+def _cluster_covariance(obs: Sequence[PoseObservations], J: FloatArray, w: FloatArray, r: FloatArray,
+                        H_inv: FloatArray) -> tuple[FloatArray | None, int]:
+    """The sandwich covariance over the observations' clusters (see :class:`PoseFit`)."""
+    if not obs or any(o.clusters is None for o in obs):
+        return None, 0
+    ids: list[NDArray[np.int64]] = []
+    for i, o in enumerate(obs):
+        assert o.clusters is not None
+        ids.append(np.asarray(o.clusters, dtype=np.int64) * len(obs) + i)
+    _, cl = np.unique(np.concatenate(ids), return_inverse=True)
+    g = int(cl.max()) + 1 if len(cl) else 0
+    if g < 2:
+        return None, g
+    score = (J * (w * r)[:, None]).reshape(-1, 2, J.shape[1]).sum(axis=1)  # (N, k) per point
+    S = np.zeros((g, J.shape[1]))
+    np.add.at(S, cl, score)
+    meat = S.T @ S
+    return np.asarray(H_inv @ meat @ H_inv * (g / (g - 1.0)), dtype=np.float64), g
 
 
 def _residuals_and_jacobian(
@@ -176,8 +208,12 @@ def fit_pose(
     H = JtW @ J
     dof = max(2 * n_pts - k, 1)
     sigma2 = float(np.sum(w * r * r) / dof)
+    cov_cl: FloatArray | None = None
+    n_cl = 0
     try:
-        cov = sigma2 * np.linalg.inv(H)
+        H_inv = np.asarray(np.linalg.inv(H), dtype=np.float64)
+        cov = sigma2 * H_inv
+        cov_cl, n_cl = _cluster_covariance(obs, J, w, r, H_inv)
     except np.linalg.LinAlgError:
         cov = np.full((k, k), np.inf)
     norms = np.sqrt(r[0::2] ** 2 + r[1::2] ** 2)
@@ -193,6 +229,10 @@ def fit_pose(
         iterations=it,
         converged=converged,
         residual_px=np.asarray(norms, dtype=np.float64),
+        cov_cluster=cov_cl,
+        n_clusters=n_cl,
+        jacobian=np.asarray(J, dtype=np.float64),
+        weights=np.asarray(w, dtype=np.float64),
     )
 
 

@@ -23,8 +23,11 @@ Per camera:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import weakref
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -38,21 +41,28 @@ from fusion.conventions import (
     wrap_angle_rad,
 )
 from fusion.errors import RigInputError
-from vision.camera import Camera
+from vision.camera import Camera, distort_normalized
 from vision.estimators.base import ModelLike, VisionMeasurement, VisionSettings
 from vision.estimators.geometry import project_pinhole, undistort_to_ideal_pixels
-from vision.estimators.posefit import PoseObservations, euler_covariance, fit_pose, rotation_exp
+from vision.estimators.posefit import PoseFit, PoseObservations, euler_covariance, fit_pose, rotation_exp
 from vision.features import crop_box, detect_harris, track_lk
 
 __all__ = ["SurfaceEstimator", "align_templates", "cast_pixels", "mesh_mask"]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+_T = TypeVar("_T")
+_R = TypeVar("_R")
 
-_TANGENT_STEP_M = 2e-3
-"""Step along the surface tangents for the local affine map (metres)."""
-_NEIGHBOUR_PLANARITY = 0.15
-"""Neighbour hits may leave the centre's tangent plane by this fraction of their distance from it."""
+_CAST_CELL_PX = 8.0
+"""Grid cell (pixels) of the face binning of the ray caster."""
+_SUBGRID = 5
+"""The patch sub-grid ray-cast at detection is _SUBGRID × _SUBGRID pixels."""
+_SMOOTH_FRACTION = 0.03
+"""A patch whose sub-grid hits leave the quadratic through them by more than this fraction of the patch's extent
+on the surface straddles an edge or an occlusion boundary: rejected."""
+_SUB_FACING_MIN_COS = 0.1
+"""Every sub-grid hit must face the camera at least this much (no patch half on a surface seen edge-on)."""
 _OUTLIER_PX = 3.0
 """Observations with a reprojection residual above this after the fit are dropped and refitted."""
 _MAX_MISSES = 8
@@ -63,8 +73,36 @@ _DETECT_SPACING_PX = 9.0
 """Minimum spacing of surface features (pixels)."""
 _REDETECT_MIN_GAP = 10
 """Frames between re-detection attempts in one view (detection costs tens of milliseconds)."""
+_CLUSTER_CELL_M = 0.05
+"""Points within one body-frame cube of this side share a cluster: their errors (shading, curvature, outline)
+are taken as correlated by the cluster-robust covariance of the pose fit."""
 _KLT_FALLBACK_FRACTION = 0.5
 """If fewer than this fraction of a view's points align from the predicted pose, KLT tracks them first."""
+
+
+def _cluster_ids(X_b: FloatArray) -> NDArray[np.int64]:
+    """Surface-region ids (N,) of body points (N, 3): the body-frame cube of side ``_CLUSTER_CELL_M`` they lie in."""
+    q = np.floor(X_b / _CLUSTER_CELL_M).astype(np.int64) + 512
+    return np.asarray((q[:, 0] * 1024 + q[:, 1]) * 1024 + q[:, 2], dtype=np.int64)
+
+
+def _distortion_jacobian(xy: FloatArray, dist: FloatArray) -> FloatArray:
+    """∂(distorted)/∂(ideal) normalised coordinates (N, 2, 2) of OpenCV's (k1, k2, p1, p2, k3) model at xy (N, 2)."""
+    k1, k2, p1, p2, k3 = (float(v) for v in dist)
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    g = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)
+    j11 = radial + g * x * x + 2.0 * p1 * y + 6.0 * p2 * x
+    j12 = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+    j22 = radial + g * y * y + 6.0 * p1 * y + 2.0 * p2 * x
+    return np.stack([np.stack([j11, j12], axis=1), np.stack([j12, j22], axis=1)], axis=1)
+
+
+def _quad_design(off: FloatArray, half: int) -> FloatArray:
+    """Quadratic design matrix (n, 6) ``[1, x, y, x², xy, y²]`` of offsets (n, 2) scaled by ``half``."""
+    x, y = off[:, 0] / half, off[:, 1] / half
+    return np.column_stack([np.ones(len(off)), x, y, x * x, x * y, y * y])
 
 
 def _unit(v: FloatArray) -> FloatArray:
@@ -81,6 +119,48 @@ def mesh_mask(camera: Camera, triangles_e_m: FloatArray) -> NDArray[np.uint8]:
     for tri in pts:
         cv2.fillConvexPoly(mask, tri, 255, lineType=cv2.LINE_8, shift=2)
     return mask
+
+
+def _candidate_pairs(uv_px: FloatArray, lo: FloatArray, hi: FloatArray) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(ray, face) index pairs (K,), (K,) whose face bounding box [lo, hi] (F, 2) contains the ray's pixel (N, 2).
+
+    Faces are binned into a grid of ``_CAST_CELL_PX`` cells over the rays' extent; each ray is tested only
+    against the faces of its cell (cost ~ rays × faces per cell instead of rays × faces).
+    """
+    n = len(uv_px)
+    empty = np.zeros(0, dtype=np.int64)
+    if n == 0 or len(lo) == 0:
+        return empty, empty
+    u_lo, u_hi = uv_px.min(axis=0), uv_px.max(axis=0)
+    near = np.all(hi >= u_lo, axis=1) & np.all(lo <= u_hi, axis=1) & np.all(np.isfinite(lo), axis=1) \
+        & np.all(np.isfinite(hi), axis=1)
+    fidx = np.nonzero(near)[0]
+    if len(fidx) == 0:
+        return empty, empty
+    cell = _CAST_CELL_PX
+    gw = int((u_hi[0] - u_lo[0]) // cell) + 1
+    gh = int((u_hi[1] - u_lo[1]) // cell) + 1
+    c0 = np.clip(((lo[fidx] - u_lo) // cell).astype(np.int64), 0, [gw - 1, gh - 1])
+    c1 = np.clip(((hi[fidx] - u_lo) // cell).astype(np.int64), 0, [gw - 1, gh - 1])
+    nx = c1[:, 0] - c0[:, 0] + 1
+    ny = c1[:, 1] - c0[:, 1] + 1
+    cnt = nx * ny
+    f_rep = np.repeat(np.arange(len(fidx)), cnt)
+    k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    key = (c0[f_rep, 1] + k // nx[f_rep]) * gw + c0[f_rep, 0] + k % nx[f_rep]
+    order = np.argsort(key, kind="stable")
+    key_s, face_s = key[order], fidx[f_rep[order]]
+    rc = ((uv_px - u_lo) // cell).astype(np.int64)
+    rkey = rc[:, 1] * gw + rc[:, 0]
+    a = np.searchsorted(key_s, rkey, side="left")
+    b = np.searchsorted(key_s, rkey, side="right")
+    m = b - a
+    ri = np.repeat(np.arange(n), m)
+    j = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m) + np.repeat(a, m)
+    fi = face_s[j]
+    u = uv_px[ri]
+    inside = (u[:, 0] >= lo[fi, 0]) & (u[:, 0] <= hi[fi, 0]) & (u[:, 1] >= lo[fi, 1]) & (u[:, 1] <= hi[fi, 1])
+    return ri[inside].astype(np.int64), fi[inside].astype(np.int64)
 
 
 def cast_pixels(
@@ -109,42 +189,34 @@ def cast_pixels(
     xy = (uv_px - camera.K[:2, 2]) @ np.linalg.inv(camera.K[:2, :2]).T
     d_c = np.column_stack([xy, np.ones(n)])
     dirs = _unit(d_c @ camera.R_ce)
-    v0 = triangles_e_m[:, 0]
-    e1 = triangles_e_m[:, 1] - v0
-    e2 = triangles_e_m[:, 2] - v0
+    ri, fi = _candidate_pairs(uv_px, lo, hi)
+    if len(ri) == 0:
+        return pts, faces
+    v0 = triangles_e_m[fi, 0]
+    e1 = triangles_e_m[fi, 1] - v0
+    e2 = triangles_e_m[fi, 2] - v0
+    d = dirs[ri]
+    p = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", p, e1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        tv = origin - v0
+        bu = np.einsum("ij,ij->i", tv, p) * inv
+        q = np.cross(tv, e1)
+        bv = np.einsum("ij,ij->i", q, d) * inv
+        t = np.einsum("ij,ij->i", q, e2) * inv
+    hit = (np.abs(det) > 1e-15) & (bu >= 0) & (bv >= 0) & (bu + bv <= 1) & (t > 1e-6)
+    if not np.any(hit):
+        return pts, faces
+    ri, fi, t = ri[hit], fi[hit], t[hit]
+    order = np.lexsort((t, ri))
+    ri, fi, t = ri[order], fi[order], t[order]
+    first = np.ones(len(ri), dtype=bool)
+    first[1:] = ri[1:] != ri[:-1]
+    ri, fi, t = ri[first], fi[first], t[first]
     t_best = np.full(n, np.inf)
-    chunk = max(1, 4_000_000 // max(len(triangles_e_m), 1))
-    for s in range(0, n, chunk):
-        u = uv_px[s : s + chunk]
-        inside = (
-            (u[:, None, 0] >= lo[None, :, 0]) & (u[:, None, 0] <= hi[None, :, 0])
-            & (u[:, None, 1] >= lo[None, :, 1]) & (u[:, None, 1] <= hi[None, :, 1])
-        )
-        ri, fi = np.nonzero(inside)
-        if len(ri) == 0:
-            continue
-        d = dirs[s + ri]
-        p = np.cross(d, e2[fi])
-        det = np.einsum("ij,ij->i", p, e1[fi])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / det
-            tv = origin - v0[fi]
-            bu = np.einsum("ij,ij->i", tv, p) * inv
-            q = np.cross(tv, e1[fi])
-            bv = np.einsum("ij,ij->i", q, d) * inv
-            t = np.einsum("ij,ij->i", q, e2[fi]) * inv
-        hit = (np.abs(det) > 1e-15) & (bu >= 0) & (bv >= 0) & (bu + bv <= 1) & (t > 1e-6)
-        if not np.any(hit):
-            continue
-        ri, fi, t = ri[hit] + s, fi[hit], t[hit]
-        order = np.lexsort((t, ri))
-        ri, fi, t = ri[order], fi[order], t[order]
-        first = np.ones(len(ri), dtype=bool)
-        first[1:] = ri[1:] != ri[:-1]
-        ri, fi, t = ri[first], fi[first], t[first]
-        better = t < t_best[ri]
-        t_best[ri[better]] = t[better]
-        faces[ri[better]] = fi[better]
+    t_best[ri] = t
+    faces[ri] = fi
     hit_any = np.isfinite(t_best)
     pts[hit_any] = origin + dirs[hit_any] * t_best[hit_any, None]
     return pts, faces
@@ -165,7 +237,8 @@ def _remap(img_f32: NDArray[np.float32], pos: FloatArray) -> NDArray[np.float32]
     return np.asarray(out, dtype=np.float32).reshape(-1)[:n].reshape(shape)
 
 
-def _remap_xy(img_f32: NDArray[np.float32], x: FloatArray, y: FloatArray) -> NDArray[np.float32]:
+def _remap_xy(img_f32: NDArray[np.float32], x: NDArray[np.floating[Any]],
+              y: NDArray[np.floating[Any]]) -> NDArray[np.float32]:
     """Bilinear samples (N, P) float32 at pixel coordinates x, y (N, P), P <= 32767."""
     mx = np.ascontiguousarray(x, dtype=np.float32)
     my = np.ascontiguousarray(y, dtype=np.float32)
@@ -193,6 +266,18 @@ def sample_templates(img_f32: NDArray[np.float32], px: FloatArray, half: int) ->
     return tmpl, grad
 
 
+def _photometric_basis(half: int) -> NDArray[np.float32]:
+    """Orthonormal rows (3, P) spanning constant, x and y ramps over a (2 half + 1)² patch."""
+    off = _patch_offsets(half)
+    b = np.stack([np.ones(len(off)), off[:, 0], off[:, 1]])
+    return np.asarray(b / np.linalg.norm(b, axis=1, keepdims=True), dtype=np.float32)
+
+
+def _project_out(x: NDArray[np.float32], basis: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Rows of ``x`` (N, P) minus their projection on the orthonormal ``basis`` (3, P)."""
+    return np.asarray(x - (x @ basis.T) @ basis, dtype=np.float32)
+
+
 def align_templates(
     img_f32: NDArray[np.float32],
     start_px: FloatArray,
@@ -201,18 +286,23 @@ def align_templates(
     tmpl_grad: NDArray[np.float32],
     half: int,
     iterations: int,
+    warp_off: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """Align reference patches to an image: find p (N, 2) with ``α (I(p + A δ) − Ī) ≈ T(δ) − T̄``.
+    """Align reference patches to an image: find p (N, 2) with ``α (I(p + w(δ)) − Ī) ≈ T(δ) − T̄`` (plus a
+    photometric ramp), where ``w(δ) = A δ`` or, if given, the warp field ``warp_off`` (N, P, 2).
 
     Args:
         img_f32: current image (H, W) float32.
         start_px: (N, 2) initial positions; A: (N, 2, 2) reference-patch → image affine maps.
         tmpl: (N, P) reference patches; tmpl_grad: (N, P, 2) their gradients (reference pixels).
         half: patch half-size; iterations: Gauss–Newton iterations.
+        warp_off: (N, P, 2) image offsets (pixels) of each reference-patch pixel from the patch centre (the
+            surface-induced warp); None = the affine ``A δ``. ``A`` is its derivative at the centre either way.
     Returns: ``(positions (N, 2), ncc (N,))``. Inverse-compositional: the Jacobian is the template gradient
     carried to image axes by ``A⁻¹`` (fixed per frame), so each iteration is a single ``cv2.remap``.
     """
-    off = _patch_offsets(half)
+    f32 = np.float32
+    off = _patch_offsets(half).astype(f32)
     p = start_px.astype(np.float64).copy()
     n = len(p)
     if n == 0:
@@ -220,40 +310,58 @@ def align_templates(
     det_a = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
     with np.errstate(all="ignore"):
         ia = 1.0 / det_a
-    # G = ∇T · A⁻¹ (N, P, 2), written out: einsum is slow for these tiny inner dimensions.
+    # G = ∇T · A⁻¹ (N, P, 2), written out: einsum is slow for these tiny inner dimensions. float32 throughout
+    # (1e-4 px resolution at 1280 px; cv2.remap interpolates at 1/32 px anyway).
     gx, gy = tmpl_grad[..., 0], tmpl_grad[..., 1]
-    a00, a01 = (A[:, 1, 1] * ia)[:, None], (-A[:, 0, 1] * ia)[:, None]
-    a10, a11 = (-A[:, 1, 0] * ia)[:, None], (A[:, 0, 0] * ia)[:, None]
-    f32 = np.float32
-    G0 = (gx * a00 + gy * a10).astype(f32)
-    G1 = (gx * a01 + gy * a11).astype(f32)
-    h00 = np.einsum("np,np->n", G0, G0)
-    h01 = np.einsum("np,np->n", G0, G1)
-    h11 = np.einsum("np,np->n", G1, G1)
+    a00, a01 = (A[:, 1, 1] * ia)[:, None].astype(f32), (-A[:, 0, 1] * ia)[:, None].astype(f32)
+    a10, a11 = (-A[:, 1, 0] * ia)[:, None].astype(f32), (A[:, 0, 0] * ia)[:, None].astype(f32)
+    # Photometric model: gain, offset and a linear intensity ramp (shading across a curved patch changes with
+    # the attitude; a ramp left in would pull the position). Both patches are projected onto the complement
+    # of span{1, x, y}; the Hessian uses the projected gradient images (Gᵀ P r = (PG)ᵀ r for projected r).
+    basis = _photometric_basis(half)
+    G0 = _project_out(gx * a00 + gy * a10, basis)
+    G1 = _project_out(gx * a01 + gy * a11, basis)
+    h00 = np.einsum("np,np->n", G0, G0).astype(np.float64)
+    h01 = np.einsum("np,np->n", G0, G1).astype(np.float64)
+    h11 = np.einsum("np,np->n", G1, G1).astype(np.float64)
     det = h00 * h11 - h01 * h01
     good = np.isfinite(det) & (det > 1e-9)
     safe = np.where(good, det, 1.0)
     i00, i01, i11 = h11 / safe, -h01 / safe, h00 / safe
-    st = (tmpl - tmpl.mean(axis=1, keepdims=True)).astype(f32)
-    st_norm = np.sqrt(np.einsum("np,np->n", st, st))
-    wx = A[:, 0, 0][:, None] * off[None, :, 0] + A[:, 0, 1][:, None] * off[None, :, 1]
-    wy = A[:, 1, 0][:, None] * off[None, :, 0] + A[:, 1, 1][:, None] * off[None, :, 1]
+    st = _project_out(tmpl, basis)
+    st_norm = np.sqrt(np.einsum("np,np->n", st, st).astype(np.float64))
+    if warp_off is None:
+        Af = A.astype(f32)
+        wx = Af[:, 0, 0][:, None] * off[None, :, 0] + Af[:, 0, 1][:, None] * off[None, :, 1]
+        wy = Af[:, 1, 0][:, None] * off[None, :, 0] + Af[:, 1, 1][:, None] * off[None, :, 1]
+    else:
+        wx = np.ascontiguousarray(warp_off[..., 0], dtype=f32)
+        wy = np.ascontiguousarray(warp_off[..., 1], dtype=f32)
+    G0st = np.einsum("np,np->n", G0, st).astype(np.float64)
+    G1st = np.einsum("np,np->n", G1, st).astype(np.float64)
     ncc = np.zeros(n)
+    active = np.arange(n)
     for _ in range(iterations):
-        samp = _remap_xy(img_f32, p[:, 0:1] + wx, p[:, 1:2] + wy)
-        sc = samp - samp.mean(axis=1, keepdims=True)
-        sc_norm2 = np.einsum("np,np->n", sc, sc)
-        cross = np.einsum("np,np->n", sc, st)
+        pa = p[active].astype(f32)
+        samp = _remap_xy(img_f32, pa[:, 0:1] + wx[active], pa[:, 1:2] + wy[active])
+        sc = _project_out(samp, basis)
+        sc_norm2 = np.einsum("np,np->n", sc, sc).astype(np.float64)
+        cross = np.einsum("np,np->n", sc, st[active]).astype(np.float64)
         alpha = np.where(sc_norm2 > 1e-9, cross / np.maximum(sc_norm2, 1e-9), 0.0)
         # r = α sc − st; g = Gᵀ r, expanded to avoid forming r.
-        g0 = alpha * np.einsum("np,np->n", G0, sc) - np.einsum("np,np->n", G0, st)
-        g1 = alpha * np.einsum("np,np->n", G1, sc) - np.einsum("np,np->n", G1, st)
-        dp = -np.stack([i00 * g0 + i01 * g1, i01 * g0 + i11 * g1], axis=1)
-        dp = np.clip(np.where(good[:, None], dp, 0.0), -2.0, 2.0)
-        p += dp
-        ncc = cross / np.maximum(np.sqrt(sc_norm2) * st_norm, 1e-9)
-        if float(np.max(np.abs(dp), initial=0.0)) < 1e-3:
+        g0 = alpha * np.einsum("np,np->n", G0[active], sc) - G0st[active]
+        g1 = alpha * np.einsum("np,np->n", G1[active], sc) - G1st[active]
+        ga = good[active]
+        dp = -np.stack([i00[active] * g0 + i01[active] * g1, i01[active] * g0 + i11[active] * g1], axis=1)
+        dp = np.clip(np.where(ga[:, None], dp, 0.0), -2.0, 2.0)
+        p[active] += dp
+        ncc[active] = cross / np.maximum(np.sqrt(sc_norm2) * st_norm[active], 1e-9)
+        # Points that moved less than 1e-3 px are done (their NCC is of the previous position: 1e-3 px apart).
+        moving = np.max(np.abs(dp), axis=1) >= 1e-3
+        if not np.any(moving):
             break
+        if np.mean(moving) < 0.7:
+            active = active[moving]
     ncc = np.where(good, ncc, -1.0)
     return p, ncc
 
@@ -264,28 +372,29 @@ class _ViewState:
 
     X_b: FloatArray  # (M, 3) body points
     n_b: FloatArray  # (M, 3) outward (camera-side) normals at detection, body
-    t1_b: FloatArray  # (M, 3) tangents
-    t2_b: FloatArray
+    X_sub_b: FloatArray  # (M, S, 3) body points under the reference patch's sub-grid pixels (mesh ray casts)
     tmpl: NDArray[np.float32]  # (M, P) reference appearance
     tmpl_grad: NDArray[np.float32]  # (M, P, 2)
-    J_ref_inv: FloatArray  # (M, 2, 2) inverse of the reference tangent → pixel Jacobian
     last_px: FloatArray  # (M, 2)
     tracked: BoolArray  # (M,) position in the previous frame was measured
     alive: BoolArray  # (M,)
     occluded: BoolArray  # (M,)
     misses: NDArray[np.int64]  # (M,) consecutive failures while facing
+    cluster: NDArray[np.int64]  # (M,) surface-region id (body-frame cell) for the cluster-robust covariance
+    batch: NDArray[np.int64]  # (M,) detection batch (body coordinates inherit the pose error of that moment)
     prev_image: NDArray[np.uint8] | None = None
 
     @classmethod
-    def empty(cls, p: int) -> _ViewState:
+    def empty(cls, p: int, n_sub: int) -> _ViewState:
         z3 = np.zeros((0, 3))
-        return cls(z3, z3.copy(), z3.copy(), z3.copy(), np.zeros((0, p), np.float32), np.zeros((0, p, 2), np.float32),
-                   np.zeros((0, 2, 2)), np.zeros((0, 2)), np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
-                   np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64))
+        return cls(z3, z3.copy(), np.zeros((0, n_sub, 3)), np.zeros((0, p), np.float32),
+                   np.zeros((0, p, 2), np.float32), np.zeros((0, 2)), np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
+                   np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
+                   np.zeros(0, dtype=np.int64))
 
     def keep(self, sel: BoolArray) -> None:
-        for name in ("X_b", "n_b", "t1_b", "t2_b", "tmpl", "tmpl_grad", "J_ref_inv", "last_px", "tracked",
-                     "alive", "occluded", "misses"):
+        for name in ("X_b", "n_b", "X_sub_b", "tmpl", "tmpl_grad", "last_px", "tracked",
+                     "alive", "occluded", "misses", "cluster", "batch"):
             setattr(self, name, getattr(self, name)[sel])
 
 
@@ -309,8 +418,17 @@ class SurfaceEstimator:
         self.face_n_b = _unit(np.cross(self.tri_b[:, 1] - self.tri_b[:, 0], self.tri_b[:, 2] - self.tri_b[:, 0]))
         self.half = settings.template_half_px
         P = (2 * self.half + 1) ** 2
-        self.views = [_ViewState.empty(P) for _ in cameras]
-        self._cur_view = self.views[0]
+        # Sub-grid of the patch whose pixels are ray-cast onto the mesh at detection; the warp of the whole patch
+        # into a later image is the quadratic through their projections (the surface under a patch is curved:
+        # an affine, tangent-plane warp biases oblique, curved patches by a tenth of a pixel).
+        r = np.linspace(-self.half, self.half, _SUBGRID)
+        gx, gy = np.meshgrid(r, r)
+        self._sub_off = np.column_stack([gx.ravel(), gy.ravel()])
+        self._sub_centre = int(np.argmin(np.linalg.norm(self._sub_off, axis=1)))
+        q_sub = _quad_design(self._sub_off, self.half)
+        self._q_sub_pinv = np.linalg.pinv(q_sub)  # (6, S)
+        self._q_full = _quad_design(_patch_offsets(self.half), self.half)  # (P, 6)
+        self.views = [_ViewState.empty(P, len(self._sub_off)) for _ in cameras]
         self._last_detect = [0 for _ in cameras]
         self._after_detect = [settings.surface_points_per_view for _ in cameras]
         self.R = np.asarray(np.eye(3))
@@ -325,6 +443,10 @@ class SurfaceEstimator:
         self.frame = 0
         self.last_euler: FloatArray | None = None
         self.last_euler_t: float | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self._k = 6 if settings.fit_position else 3
+        self._batch_cov_b: dict[int, FloatArray] = {}
+        self._next_batch = 0
 
     @property
     def method(self) -> str:
@@ -344,17 +466,39 @@ class SurfaceEstimator:
         v = (self.c - self.c_prev) / dt_prev
         return rotation_exp(w * dt) @ self.R, self.c + v * dt
 
-    def _jacobians(self, cam: Camera, X_b: FloatArray, t1: FloatArray, t2: FloatArray, R: FloatArray,
-                   c: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Pixels (M, 2) and tangent → pixel Jacobians (M, 2, 2) at pose (R, c)."""
-        eps = _TANGENT_STEP_M
-        pts = np.concatenate([X_b, X_b + eps * t1, X_b + eps * t2]) @ R.T + c
-        uv = cam.project(pts).reshape(3, -1, 2)
-        J = np.stack([(uv[1] - uv[0]) / eps, (uv[2] - uv[0]) / eps], axis=-1)  # (M, 2, 2)
-        return uv[0], J
+    def _warp(self, cam: Camera, X_sub_b: FloatArray, R: FloatArray,
+              c: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Surface-induced warp of K reference patches into ``cam`` at pose (R, c), from their sub-grid body
+        points (K, S, 3): centre derivative A (K, 2, 2), offsets of every patch pixel from the centre (K, P, 2),
+        and the centre pixels (K, 2).
 
-    def _detect(self, v: int, image: NDArray[np.uint8], R: FloatArray, c: FloatArray, want: int) -> int:
-        """Add up to ``want`` new surface points in view v at pose (R, c); returns how many were added."""
+        The quadratic through the sub-grid is fitted in ideal normalised coordinates and carried to pixels by
+        the lens's Jacobian at the centre (the distortion changes by ~1e-4 over a patch); the centre itself is
+        projected exactly.
+        """
+        k, ns = X_sub_b.shape[:2]
+        X_c = (X_sub_b.reshape(-1, 3) @ R.T + c) @ cam.R_ce.T + cam.t_ce_m
+        xn = (X_c[:, :2] / X_c[:, 2:3]).reshape(k, ns, 2)
+        cx = xn[..., 0] @ self._q_sub_pinv.T  # (K, 6) quadratic coefficients of x
+        cy = xn[..., 1] @ self._q_sub_pinv.T
+        centre = xn[:, self._sub_centre]
+        D = cam.K[:2, :2] @ _distortion_jacobian(centre, cam.dist) if cam.has_distortion else \
+            np.broadcast_to(cam.K[:2, :2], (k, 2, 2))
+        wx = cx[:, 1:] @ self._q_full[:, 1:].T  # (K, P) offsets from the fitted centre, normalised units
+        wy = cy[:, 1:] @ self._q_full[:, 1:].T
+        warp_off = np.stack([D[:, 0, 0, None] * wx + D[:, 0, 1, None] * wy,
+                             D[:, 1, 0, None] * wx + D[:, 1, 1, None] * wy], axis=2)
+        A_n = np.stack([np.column_stack([cx[:, 1], cy[:, 1]]), np.column_stack([cx[:, 2], cy[:, 2]])],
+                       axis=2) / self.half  # (K, 2, 2) d(normalised)/d(reference pixel)
+        A = D @ A_n
+        uv_c = (distort_normalized(centre, cam.dist) if cam.has_distortion else centre) @ cam.K[:2, :2].T \
+            + cam.K[:2, 2]
+        return A, warp_off, np.asarray(uv_c, dtype=np.float64)
+
+    def _detect(self, v: int, image: NDArray[np.uint8], R: FloatArray, c: FloatArray, want: int,
+                batch: int) -> int:
+        """Add up to ``want`` new surface points (detection ``batch``) in view v at pose (R, c); returns how many
+        were added."""
         cam = self.cameras[v]
         st = self.views[v]
         s = self.settings
@@ -376,53 +520,53 @@ class SurfaceEstimator:
         px = detect_harris(image, mask, det_settings, use_harris=False)
         if len(px) == 0:
             return 0
-        # Centre and four neighbour rays: the patch must lie on one smooth surface.
-        h = float(self.half)
-        nb = np.array([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
-        allpx = np.concatenate([px, (px[:, None, :] + nb[None]).reshape(-1, 2)])
-        hits, fidx = cast_pixels(cam, allpx, tri_e, tri_uv)
+        # The patch's sub-grid rays: the patch must lie on one smooth surface facing the camera.
         m = len(px)
-        X_e, f0 = hits[:m], fidx[:m]
-        X_nb = hits[m:].reshape(m, 4, 3)
-        ok = f0 >= 0
-        ok &= np.all(np.isfinite(X_nb), axis=(1, 2))
-        n_e = self.face_n_b[np.maximum(f0, 0)] @ R.T
+        ns = len(self._sub_off)
+        sub_px = (px[:, None, :] + self._sub_off[None]).reshape(-1, 2)
+        hits_f, fidx_f = cast_pixels(cam, sub_px, tri_e, tri_uv)
+        hits, fidx = hits_f.reshape(m, ns, 3), fidx_f.reshape(m, ns)
+        ok = np.all(fidx >= 0, axis=1)
+        hits = np.where(ok[:, None, None], hits, 0.0)
+        X_e, f0 = hits[:, self._sub_centre], fidx[:, self._sub_centre]
         view = _unit(cam.center_e_m - X_e)
+        n_all = self.face_n_b[np.maximum(fidx, 0)] @ R.T  # (m, S, 3)
+        view_all = _unit(cam.center_e_m - hits)
+        cos_all = np.sum(n_all * view_all, axis=2)
+        n_e = self.face_n_b[np.maximum(f0, 0)] @ R.T
         flip = np.sum(n_e * view, axis=1) < 0
         n_e[flip] *= -1
+        cos_all[flip] *= -1
         ok &= np.sum(n_e * view, axis=1) >= s.facing_min_cos
-        d = X_nb - X_e[:, None, :]
-        off_plane = np.abs(np.einsum("mkj,mj->mk", d, n_e))
-        dist = np.linalg.norm(d, axis=2)
-        ok &= np.all(off_plane <= _NEIGHBOUR_PLANARITY * np.maximum(dist, 1e-9), axis=1)
+        ok &= np.all(cos_all >= _SUB_FACING_MIN_COS, axis=1)
+        coef = np.einsum("ks,msd->mkd", self._q_sub_pinv, hits)
+        resid = np.linalg.norm(hits - np.einsum("sk,mkd->msd", _quad_design(self._sub_off, self.half), coef), axis=2)
+        extent = np.max(np.linalg.norm(hits - X_e[:, None, :], axis=2), axis=1)
+        ok &= np.max(resid, axis=1) <= _SMOOTH_FRACTION * np.maximum(extent, 1e-9)
         if not np.any(ok):
             return 0
-        px, X_e, n_e = px[ok][:want], X_e[ok][:want], n_e[ok][:want]
+        sel = np.nonzero(ok)[0][:want]
+        px, X_e, n_e, hits = px[sel], X_e[sel], n_e[sel], hits[sel]
         X_b = (X_e - c) @ R
         n_b = n_e @ R
-        a = np.where(np.abs(n_b[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-        t1 = _unit(np.cross(n_b, a))
-        t2 = np.cross(n_b, t1)
+        X_sub_b = (hits - c) @ R
         img_f = image.astype(np.float32)
         tmpl, grad = sample_templates(img_f, px, self.half)
         tmpl, grad = tmpl.astype(np.float32), grad.astype(np.float32)
-        _, J = self._jacobians(cam, X_b, t1, t2, R, c)
-        with np.errstate(all="ignore"):
-            J_inv = np.linalg.inv(J)
-        good = np.all(np.isfinite(J_inv), axis=(1, 2))
+        good = np.all(np.isfinite(tmpl), axis=1) & np.all(np.isfinite(grad), axis=(1, 2))
         cnt = int(np.sum(good))
         st.X_b = np.concatenate([st.X_b, X_b[good]])
         st.n_b = np.concatenate([st.n_b, n_b[good]])
-        st.t1_b = np.concatenate([st.t1_b, t1[good]])
-        st.t2_b = np.concatenate([st.t2_b, t2[good]])
+        st.X_sub_b = np.concatenate([st.X_sub_b, X_sub_b[good]])
         st.tmpl = np.concatenate([st.tmpl, tmpl[good]])
         st.tmpl_grad = np.concatenate([st.tmpl_grad, grad[good]])
-        st.J_ref_inv = np.concatenate([st.J_ref_inv, J_inv[good]])
         st.last_px = np.concatenate([st.last_px, px[good]])
         st.tracked = np.concatenate([st.tracked, np.ones(cnt, dtype=bool)])
         st.alive = np.concatenate([st.alive, np.ones(cnt, dtype=bool)])
         st.occluded = np.concatenate([st.occluded, np.zeros(cnt, dtype=bool)])
         st.misses = np.concatenate([st.misses, np.zeros(cnt, dtype=np.int64)])
+        st.cluster = np.concatenate([st.cluster, _cluster_ids(X_b[good])])
+        st.batch = np.concatenate([st.batch, np.full(cnt, batch, dtype=np.int64)])
         return cnt
 
     def _occlusion(self, v: int, R: FloatArray, c: FloatArray, sel: BoolArray) -> None:
@@ -443,17 +587,19 @@ class SurfaceEstimator:
         d_hit = np.linalg.norm(hits - cam.center_e_m, axis=1)
         st.occluded[idx] = np.isfinite(d_hit) & (d_hit < d_pt - 2e-3)
 
-    def _align(self, image: NDArray[np.uint8], start: FloatArray, A: FloatArray,
-               idx: NDArray[np.int64]) -> tuple[FloatArray, BoolArray]:
-        """Reference-patch alignment of view points ``idx`` from ``start`` (K, 2): positions and acceptance."""
-        st_tmpl = self._cur_view.tmpl[idx]
-        st_grad = self._cur_view.tmpl_grad[idx]
+    def _align(self, st: _ViewState, image: NDArray[np.uint8], start: FloatArray, A: FloatArray,
+               warp_off: FloatArray, idx: NDArray[np.int64]) -> tuple[FloatArray, BoolArray]:
+        """Reference-patch alignment of view points ``idx`` from ``start`` (K, 2) with the warp (K, P, 2) and its
+        centre derivative A (K, 2, 2): positions and acceptance."""
+        st_tmpl = st.tmpl[idx]
+        st_grad = st.tmpl_grad[idx]
         s = self.settings
-        reach = int(np.ceil(np.max(np.abs(A).sum(axis=2)) * self.half)) + 10
+        reach = int(np.ceil(np.max(np.abs(warp_off), initial=0.0))) + 10
         x0, y0, x1, y1 = crop_box(start, image.shape[:2], reach)
         crop = image[y0:y1, x0:x1].astype(np.float32)
         off = np.array([x0, y0])
-        pos, ncc = align_templates(crop, start - off, A, st_tmpl, st_grad, self.half, s.template_iterations)
+        pos, ncc = align_templates(crop, start - off, A, st_tmpl, st_grad, self.half, s.template_iterations,
+                                   warp_off)
         pos += off
         shift = np.linalg.norm(pos - start, axis=1)
         good = (ncc >= s.min_ncc) & (shift <= s.max_patch_shift_px) & np.all(np.isfinite(pos), axis=1)
@@ -464,7 +610,6 @@ class SurfaceEstimator:
         """Measure view v's points in ``image``: (indices, pixels (K, 2), number of candidates)."""
         cam = self.cameras[v]
         st = self.views[v]
-        self._cur_view = st
         s = self.settings
         m = len(st.X_b)
         if m == 0:
@@ -475,7 +620,7 @@ class SurfaceEstimator:
         X_e = st.X_b @ R_p.T + c_p
         n_e = st.n_b @ R_p.T
         facing = np.sum(n_e * _unit(cam.center_e_m - X_e), axis=1) >= s.facing_min_cos
-        uv_pred, J_cur = self._jacobians(cam, st.X_b, st.t1_b, st.t2_b, R_p, c_p)
+        uv_pred = cam.project(X_e)
         margin = 2 * self.half + 4
         inside = ((uv_pred[:, 0] >= margin) & (uv_pred[:, 0] <= cam.width - 1 - margin)
                   & (uv_pred[:, 1] >= margin) & (uv_pred[:, 1] <= cam.height - 1 - margin))
@@ -486,9 +631,9 @@ class SurfaceEstimator:
         idx = np.nonzero(cand)[0]
         if len(idx) == 0:
             return idx, np.zeros((0, 2)), 0
-        A = np.einsum("nij,njk->nik", J_cur[idx], st.J_ref_inv[idx])
-        start = uv_pred[idx].copy()
-        pos, good = self._align(image, start, A, idx)
+        A, warp_off, uv_c = self._warp(cam, st.X_sub_b[idx], R_p, c_p)
+        start = uv_c
+        pos, good = self._align(st, image, start, A, warp_off, idx)
         use_klt = self.use_klt
         if not use_klt and st.prev_image is not None and np.mean(good) < _KLT_FALLBACK_FRACTION:
             use_klt = True
@@ -500,7 +645,7 @@ class SurfaceEstimator:
                 sub = start[tr]
                 sub[lk.ok] = lk.points_px[lk.ok]
                 start[tr] = sub
-                pos, good = self._align(image, start, A, idx)
+                pos, good = self._align(st, image, start, A, warp_off, idx)
         miss = idx[~good]
         st.misses[miss] += 1
         st.tracked[miss] = False
@@ -512,6 +657,18 @@ class SurfaceEstimator:
         st.tracked[not_cand] = False
         st.last_px[not_cand] = uv_pred[not_cand]
         return idx[good], pos[good], len(idx)
+
+    def _map(self, fn: Callable[[_T], _R], items: Iterable[_T]) -> list[_R]:
+        """``[fn(x) for x in items]``, the cameras' work on the thread pool when there is more than one item
+        (OpenCV and numpy release the GIL in their inner loops; each call touches only its own view state)."""
+        seq = list(items)
+        if len(seq) < 2 or self.settings.workers < 2:
+            return [fn(x) for x in seq]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=min(self.settings.workers, len(self.cameras)),
+                                            thread_name_prefix="vision-surface")
+            weakref.finalize(self, self._pool.shutdown, wait=False)
+        return list(self._pool.map(fn, seq))
 
     # --- streaming --------------------------------------------------------------------------------------
 
@@ -530,22 +687,26 @@ class SurfaceEstimator:
         s = self.settings
         first = self.frame == 0
         self._klt_fallback = False
+        views = range(len(self.cameras))
         if first:
             R_p, c_p = self.R.copy(), self.c.copy()
-            for v in range(len(self.cameras)):
-                self._after_detect[v] = max(self._detect(v, imgs[v], R_p, c_p, s.surface_points_per_view), 1)
+            # The reference pose is given: the first batch has no anchoring error.
+            self._batch_cov_b[0] = np.zeros((self._k, self._k))
+            n_new = self._map(lambda v: self._detect(v, imgs[v], R_p, c_p, s.surface_points_per_view, 0), views)
+            self._after_detect = [max(a, 1) for a in n_new]
         else:
             R_p, c_p = self._predict(t_s)
         obs: list[PoseObservations] = []
         per_view: list[tuple[NDArray[np.int64], FloatArray]] = []
         n_cand = 0
+        observed = self._map(lambda v: self._observe(v, imgs[v], R_p, c_p, first), views)
         for v, cam in enumerate(self.cameras):
-            idx, px, nc = self._observe(v, imgs[v], R_p, c_p, first)
+            idx, px, nc = observed[v]
             n_cand += nc
             per_view.append((idx, px))
             if len(idx):
                 obs.append(PoseObservations(cam, undistort_to_ideal_pixels(cam, px), self.views[v].X_b[idx],
-                                            np.ones(len(idx))))
+                                            np.ones(len(idx)), self.views[v].cluster[idx]))
         n_obs = sum(len(o.uv_px) for o in obs)
         flags: list[str] = ["klt_fallback"] if self._klt_fallback else []
         fit = None
@@ -571,7 +732,8 @@ class SurfaceEstimator:
                     st.misses[bad] += 1
                     new_views.append((idx[kk], px[kk]))
                     if np.any(kk):
-                        new_obs.append(PoseObservations(o.camera, o.uv_px[kk], o.points_b_m[kk], o.weights[kk]))
+                        new_obs.append(PoseObservations(o.camera, o.uv_px[kk], o.points_b_m[kk], o.weights[kk],
+                                                        None if o.clusters is None else o.clusters[kk]))
                 per_view = new_views
                 obs = new_obs
                 n_obs = sum(len(o.uv_px) for o in obs)
@@ -590,8 +752,13 @@ class SurfaceEstimator:
             flags.append("few_points")
             self._advance(t_s, R_p, c_p)
             return self._finish(t_s, self._withheld(t_s, tuple(flags)))
-        cov_e = euler_covariance(fit.R_eb, fit.cov[:3, :3])
-        sigma = np.sqrt(np.maximum(np.diag(cov_e), 0.0))
+        # Errors of neighbouring points are correlated: the cluster-robust covariance where it is the larger;
+        # plus what the points inherited from the pose at their detection.
+        cov_meas = fit.cov
+        if fit.cov_cluster is not None and np.trace(fit.cov_cluster[:3, :3]) > np.trace(fit.cov[:3, :3]):
+            cov_meas = fit.cov_cluster
+        cov_pose = cov_meas + self._anchor_covariance(fit, per_view)
+        sigma = np.sqrt(np.maximum(np.diag(euler_covariance(fit.R_eb, cov_pose[:3, :3])), 0.0))
         ok = True
         if fit.rms_px > s.max_rms_px:
             flags.append("high_residual")
@@ -604,25 +771,79 @@ class SurfaceEstimator:
         self._advance(t_s, fit.R_eb if ok else R_p, fit.position_e_m if ok else c_p)
         # Keep enough points: re-detect at the fitted pose where too few survive.
         if ok:
-            for v in range(len(self.cameras)):
+            due_views: list[tuple[int, int, int]] = []
+            for v in views:
                 n_here = len(per_view[v][0])
                 due = self.frame - self._last_detect[v] >= _REDETECT_MIN_GAP
                 floor = s.redetect_fraction * min(s.surface_points_per_view, self._after_detect[v])
                 if due and n_here < floor:
                     self._last_detect[v] = self.frame
-                    added = self._detect(v, imgs[v], fit.R_eb, fit.position_e_m,
-                                         s.surface_points_per_view - n_here)
-                    self._after_detect[v] = max(n_here + added, 1)
-                    if added:
-                        flags.append(f"redetect_{self.cameras[v].name}")
-                st = self.views[v]
+                    self._next_batch += 1
+                    self._batch_cov_b[self._next_batch] = self._to_body(cov_pose, fit.R_eb)
+                    due_views.append((v, n_here, self._next_batch))
+            R_f, c_f = fit.R_eb, fit.position_e_m
+            added_v = self._map(lambda vn: self._detect(vn[0], imgs[vn[0]], R_f, c_f,
+                                                        s.surface_points_per_view - vn[1], vn[2]), due_views)
+            for (v, n_here, _), added in zip(due_views, added_v, strict=True):
+                self._after_detect[v] = max(n_here + added, 1)
+                if added:
+                    flags.append(f"redetect_{self.cameras[v].name}")
+            for st in self.views:
                 if len(st.alive) > _POOL_FACTOR * s.surface_points_per_view:
                     st.keep(st.alive)
+            live = {int(b) for st in self.views for b in np.unique(st.batch)}
+            for b in [b for b in self._batch_cov_b if b not in live]:
+                del self._batch_cov_b[b]
         euler = euler_from_matrix(fit.R_eb)
         quality = float((n_obs / max(n_cand, 1)) * np.exp(-0.5 * (fit.rms_px / s.max_rms_px) ** 2))
         meas = VisionMeasurement(t_s, quaternion_from_euler(euler), euler, sigma, ok, quality, n_obs, tuple(flags),
                                  position_e_m=fit.position_e_m, rms_px=fit.rms_px)
         return self._finish(t_s, meas)
+
+    def _rot_blocks(self, R: FloatArray) -> FloatArray:
+        """blockdiag(R, R) (or R when the position is held): the pose-perturbation axes map of an attitude."""
+        if self._k == 3:
+            return R
+        B = np.zeros((6, 6))
+        B[:3, :3] = R
+        B[3:, 3:] = R
+        return B
+
+    def _to_body(self, cov: FloatArray, R: FloatArray) -> FloatArray:
+        """Pose covariance (earth-axes perturbations) at attitude R → body axes (a batch's anchoring error)."""
+        B = self._rot_blocks(R.T)
+        return np.asarray(B @ cov @ B.T, dtype=np.float64)
+
+    def _anchor_covariance(self, fit: PoseFit, per_view: Sequence[tuple[NDArray[np.int64], FloatArray]]) -> FloatArray:
+        """Covariance of the pose error that the observed points inherited from the pose estimates at their
+        detection: a batch b detected with pose error ε_b (body axes) acts as a rigid error of its points, which
+        the fit passes on as ``H⁻¹ H_b ε_b`` (H_b = the batch's share of the information JᵀWJ).
+
+        Batches are taken as independent (they are not quite: later ones inherit earlier ones' errors through
+        the pose they were detected at, which this recursion includes, but not their correlation)."""
+        k = self._k
+        out = np.zeros((k, k))
+        J, w = fit.jacobian, fit.weights
+        if J is None or w is None or not self._batch_cov_b:
+            return out
+        ids = np.concatenate([self.views[v].batch[idx] for v, (idx, _) in enumerate(per_view) if len(idx)])
+        rows = np.repeat(ids, 2)
+        if len(rows) != len(J):
+            return out
+        Jw = J * w[:, None]
+        try:
+            H_inv = np.linalg.inv(Jw.T @ J)
+        except np.linalg.LinAlgError:
+            return out
+        B = self._rot_blocks(fit.R_eb)
+        for b in np.unique(ids):
+            cov_b = self._batch_cov_b.get(int(b))
+            if cov_b is None or not np.any(cov_b):
+                continue
+            sel = rows == b
+            M = H_inv @ (Jw[sel].T @ J[sel])
+            out += M @ (B @ cov_b @ B.T) @ M.T
+        return out
 
     def _advance(self, t_s: float, R: FloatArray, c: FloatArray) -> None:
         self.R_prev, self.c_prev, self.t_prev = self.R, self.c, self.t_last
