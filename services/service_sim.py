@@ -12,6 +12,7 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -21,7 +22,7 @@ from fusion.motion import MotionState, Scenario, make_scenario, scenario_from_di
 from services.messages import Truth
 from services.node import Node, NodeSettings, Pacer, settings_from_table
 
-__all__ = ["SimServiceSettings", "run_sim_service", "scenario_for", "truth_messages"]
+__all__ = ["SimServiceSettings", "run_sim_service", "scenario_for", "truth_messages", "wait_for_services"]
 
 CHUNK_S = 0.1
 """Scenario samples are computed in vectorised chunks of this length (s)."""
@@ -35,6 +36,11 @@ class SimServiceSettings:
     duration_s: float | None = None
     start_ns: int | None = None
     start_delay_s: float = 0.5
+    wait_for: tuple[str, ...] = ()
+    """Services whose liveliness token (``rig/<rig>/alive/<name>``) must exist before the clock starts
+    (``rig up`` sets the others it starts: a late-starting vision service would otherwise miss the first
+    frames). Ignored when ``start_ns`` is given."""
+    wait_timeout_s: float = 120.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.rate_hz, int | float) and 0 < self.rate_hz <= 10_000):
@@ -46,14 +52,21 @@ class SimServiceSettings:
         if not (isinstance(self.start_delay_s, int | float) and 0 <= self.start_delay_s <= 3600):
             raise RigInputError(f"[services.sim] start_delay_s = {self.start_delay_s!r}: expected 0..3600 s")
 
+        if not all(isinstance(n, str) and n and "/" not in n for n in self.wait_for):
+            raise RigInputError(f"[services.sim] wait_for = {self.wait_for!r}: expected service names")
+        if not (isinstance(self.wait_timeout_s, int | float) and self.wait_timeout_s > 0):
+            raise RigInputError(f"[services.sim] wait_timeout_s = {self.wait_timeout_s!r}: expected > 0 s")
+
     @classmethod
     def from_table(cls, table: Mapping[str, Any], **overrides: Any) -> SimServiceSettings:
         given = {k: v for k, v in overrides.items() if v is not None}
         return settings_from_table(cls, table, "[services.sim]", **given)
 
 
-def scenario_for(body: Mapping[str, Any], name: str | None) -> Scenario:
-    """The scenario of a rig file body (``[scenario]`` table), or the built-in ``name`` (default paper-pitch)."""
+def scenario_for(body: Mapping[str, Any], name: str | None, base_dir: Path | None = None) -> Scenario:
+    """The scenario of a rig file body (``[scenario]`` table), or the built-in ``name`` (default paper-pitch).
+
+    A csv profile's relative ``path`` is read relative to ``base_dir`` (the rig file's directory)."""
     if name is not None:
         return make_scenario(name)
     table = body.get("scenario")
@@ -61,6 +74,9 @@ def scenario_for(body: Mapping[str, Any], name: str | None) -> Scenario:
         return make_scenario("paper-pitch")
     if not isinstance(table, Mapping):
         raise RigInputError("[scenario] must be a table")
+    path = table.get("path")
+    if base_dir is not None and table.get("kind") == "csv" and isinstance(path, str) and not Path(path).is_absolute():
+        table = {**table, "path": str(base_dir / path)}
     return scenario_from_dict(table)
 
 
@@ -100,14 +116,35 @@ def truth_messages(state: MotionState, pacer: Pacer, seq0: int, scenario: str) -
     return out
 
 
+def wait_for_services(node: Node, names: tuple[str, ...], timeout_s: float) -> bool:
+    """Wait until every service of ``names`` has its liveliness token; False if stopped meanwhile."""
+    assert node.session is not None
+    missing = set(names)
+    deadline = time.monotonic() + timeout_s
+    node.status = "waiting_services"
+    node.log.info("waiting_for_services", services=sorted(missing))
+    while missing and node.running:
+        if time.monotonic() > deadline:
+            raise RigInputError(f"sim: service(s) {', '.join(sorted(missing))} not alive within {timeout_s:g} s")
+        for reply in node.session.liveliness().get(node.topics.alive("*"), timeout=1.0):
+            if reply.ok is not None:
+                missing.discard(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        if missing:
+            node.poll(0.2)
+    node.status = "ok"
+    return node.running
+
+
 def run_sim_service(node_settings: NodeSettings, settings: SimServiceSettings, scenario: Scenario) -> None:
     """Run the sim service until stopped (or ``duration_s`` of scenario time has been published)."""
-    start_ns = settings.start_ns
-    if start_ns is None:
-        start_ns = time.time_ns() + round(settings.start_delay_s * 1e9)
     dt = 1.0 / settings.rate_hz
     n_total = math.inf if settings.duration_s is None else math.floor(settings.duration_s * settings.rate_hz) + 1
     with Node(node_settings) as node:
+        start_ns = settings.start_ns
+        if start_ns is None:
+            if settings.wait_for and not wait_for_services(node, settings.wait_for, settings.wait_timeout_s):
+                return
+            start_ns = time.time_ns() + round(settings.start_delay_s * 1e9)
         pub = node.publish(node.topics.truth)
         pacer = Pacer(node, start_ns)
         node.notes.update(scenario=scenario.name, start_ns=start_ns, rate_hz=settings.rate_hz)
