@@ -31,7 +31,19 @@ for _module in (cli_net, cli_simulate, cli_vision, cli_fuse, cli_evaluate, cli_i
 def main() -> None:
     """Console entry point `rig`."""
     try:
-        app()
+        rc = app(standalone_mode=False)
+    except typer.TyperException as exc:  # bad option / missing argument (typer's click usage errors)
+        message = exc.format_message()
+        if not message.strip() or "\n" in message:  # `rig`, or a group without a command: typer shows the help
+            if message.strip():
+                print(message, file=sys.stderr)
+        else:  # one line, like every other input error
+            ctx = getattr(exc, "ctx", None)
+            where = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+            print(f"rig: error: {message}{where}", file=sys.stderr)
+        sys.exit(2)
+    except typer.Abort:
+        sys.exit(130)
     except RigInputError as exc:
         print(f"rig: error: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -40,3 +52,4 @@ def main() -> None:
         sys.exit(2)
     except KeyboardInterrupt:
         sys.exit(130)
+    sys.exit(rc if isinstance(rc, int) else 0)

@@ -80,3 +80,25 @@ def test_help() -> None:
     assert _run("--help").returncode == 0
     res = _run("evaluate", "--help")
     assert res.returncode == 0 and "--truth" in res.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (("evaluate", "--truth", "a.csv", "--estimate"), "--estimate"),
+        (("evaluate", "--bogus"), "--bogus"),
+        (("nosuch",), "nosuch"),
+    ],
+)
+def test_usage_errors_are_one_line(args: tuple[str, ...], needle: str) -> None:
+    res = _run(*args)
+    assert res.returncode == 2
+    assert "Traceback" not in res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("rig: error:") and needle in lines[0]
+
+
+def test_no_command_shows_help() -> None:
+    res = _run()
+    out = res.stdout + res.stderr
+    assert res.returncode == 2 and "evaluate" in out and "Traceback" not in out and "error" not in out
