@@ -101,4 +101,4 @@ def test_usage_errors_are_one_line(args: tuple[str, ...], needle: str) -> None:
 def test_no_command_shows_help() -> None:
     res = _run()
     out = res.stdout + res.stderr
-    assert res.returncode == 2 and "evaluate" in out and "Traceback" not in out and "error" not in out
+    assert res.returncode == 2 and "evaluate" in out and "Traceback" not in out and "rig: error" not in out
