@@ -11,8 +11,9 @@ is computed by :func:`allantools.oadev` (frequency data). From the log-log curve
 * **bias instability B** (unit): the minimum σ_min divided by 0.664 (flicker floor factor), at τ_min,
   searched up to ``MIN_SEARCH_FRACTION`` of the record length.
 * **random walk K** (RRW, unit/√s): a slope +½ line σ = K·√(τ/3) fitted to the longest run of points right of
-  the minimum with local slope within the tolerance of +½; K is its value at τ = 3 s. None when no such region exists
-  (run too short).
+  the minimum whose local slope (least squares over ±``RW_SLOPE_HALF_WIDTH`` points: the curve is noisy at
+  long τ) is within the tolerance of +½, each point weighted by 1/τ (∝ its number of independent averages);
+  K is its value at τ = 3 s. None when no such region exists (run too short).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from fusion.errors import RigInputError
 from fusion.formats import ImuTable
-from imu.model import FLICKER_FLOOR_FACTOR
+from imu.model import FLICKER_FLOOR_FACTOR, ImuModel, flicker_weights, gauss_markov_avar
 
 __all__ = [
     "FLICKER_FLOOR_FACTOR",
@@ -35,7 +36,12 @@ __all__ = [
     "allan_deviation",
     "analyse_imu",
     "fit_allan",
+    "fit_axes",
+    "model_adev",
     "plot_allan",
+    "sensor_terms",
+    "static_bench_model",
+    "static_run_plan",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -44,6 +50,8 @@ SLOPE_TOLERANCE = 0.12
 """Points whose local log-log slope is within this of ∓½ are used for the white-noise / random-walk lines."""
 TAUS_PER_DECADE = 12
 """Averaging-time grid density."""
+RW_SLOPE_HALF_WIDTH = 3
+"""The random-walk region's local slope is fitted over ±this many grid points (±¼ decade)."""
 MAX_TAU_FRACTION = 1.0 / 9.0
 """Largest τ as a fraction of the record length (the estimate gets too few averages beyond)."""
 MIN_SEARCH_FRACTION = 1.0 / 20.0
@@ -51,6 +59,18 @@ MIN_SEARCH_FRACTION = 1.0 / 20.0
 too few independent averages and its downward fluctuations would bias B low."""
 MIN_SAMPLES = 100
 """Fewer samples than this cannot give a useful Allan curve."""
+PLAN_MAX_SAMPLES = 4_000_000
+"""Default sample budget of :func:`static_run_plan`."""
+PLAN_FLOOR_SPAN = 30_000.0
+"""Run length, in white/floor crossing times τc, of a run that identifies N and B: the minimum (near 32·τc
+for the presets' floors) then has ~1000 independent averages, and its scatter over seeds and axes is ±5 %
+(at 3000·τc it is −20 … +10 %: the minimum of a noisy curve)."""
+PLAN_RW_SPAN = 100_000.0
+"""Run length, in multiples of the τ where the random walk takes over, of a run that identifies K. A random
+walk's Allan deviation at long τ rests on few independent averages: at 10 000× one axis in ~50 fits lands
+−21 % (slope never reaching +½ over a decade), at 100 000× every fit of 48 is within +0.2 … +5 %."""
+PLAN_WHITE_ONLY_S = 100.0
+"""Run length, s, of a white-noise-only (or noiseless) sensor."""
 
 
 @dataclass(frozen=True)
@@ -112,10 +132,27 @@ def allan_deviation(y: ArrayLike, rate_hz: float, taus_s: ArrayLike | None = Non
     return t_arr[good], ad_arr[good]
 
 
-def _line_fit(taus: FloatArray, adev: FloatArray, sel: NDArray[np.bool_], slope: float, tau_ref: float) -> float:
-    """Value at ``tau_ref`` of the fixed-slope log-log line through the selected points."""
-    log_b = np.mean(np.log(adev[sel]) - slope * np.log(taus[sel]))
+def _line_fit(taus: FloatArray, adev: FloatArray, sel: NDArray[np.bool_], slope: float, tau_ref: float,
+              weights: FloatArray | None = None) -> float:
+    """Value at ``tau_ref`` of the fixed-slope log-log line through the selected points (optionally weighted)."""
+    log_b = np.average(np.log(adev[sel]) - slope * np.log(taus[sel]), weights=None if weights is None else weights[sel])
     return float(np.exp(log_b + slope * math.log(tau_ref)))
+
+
+def _window_slope(log_t: FloatArray, log_a: FloatArray, half_width: int) -> FloatArray:
+    """Local log-log slope at each point: least-squares slope over the ±``half_width`` neighbouring points
+    (fewer at the ends) — steadier than a centred difference where the curve is noisy (long τ)."""
+    n = log_t.size
+    out = np.empty(n)
+    for i in range(n):
+        a, b = max(0, i - half_width), min(n, i + half_width + 1)
+        if b - a < 2:
+            out[i] = 0.0
+            continue
+        t, y = log_t[a:b], log_a[a:b]
+        tc = t - t.mean()
+        out[i] = float(np.sum(tc * (y - y.mean())) / np.sum(tc * tc))
+    return out
 
 
 def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -178,11 +215,14 @@ def fit_allan(taus_s: ArrayLike, adev: ArrayLike, max_tau_for_min_s: float | Non
         white = float(ad[j] * math.sqrt(taus[j]))
         white_range = (float(taus[j]), float(taus[j]))
 
-    rw_sel = _longest_run((idx >= i_min) & (np.abs(slope - 0.5) < SLOPE_TOLERANCE))
+    rw_slope = _window_slope(log_t, log_a, RW_SLOPE_HALF_WIDTH)
+    rw_sel = _longest_run((idx >= i_min) & (np.abs(rw_slope - 0.5) < SLOPE_TOLERANCE))
     rw: float | None = None
     rw_range = None
     if rw_sel.any():
-        rw = _line_fit(taus, ad, rw_sel, 0.5, 3.0)
+        # Weights ∝ 1/τ: the number of independent averages, so the few-average points at the longest τ
+        # (the noisiest of the curve) do not pull the line.
+        rw = _line_fit(taus, ad, rw_sel, 0.5, 3.0, weights=1.0 / taus)
         rw_range = (float(taus[rw_sel].min()), float(taus[rw_sel].max()))
     return AllanFit(
         taus_s=taus,
@@ -212,21 +252,104 @@ def analyse_imu(table: ImuTable, rate_hz: float | None = None) -> AllanReport:
     notes: list[str] = []
     if n_gaps:
         notes.append(f"{n_gaps} gaps longer than 1.5 sample periods: data treated as uniformly sampled")
-    tau_cap = MIN_SEARCH_FRACTION * t.size / rate
-    fits_g = tuple(fit_allan(*allan_deviation(table.gyro_rad_s[:, i], rate), tau_cap) for i in range(3))
-    fits_a = tuple(fit_allan(*allan_deviation(table.accel_m_s2[:, i], rate), tau_cap) for i in range(3))
     return AllanReport(
         rate_hz=rate,
         duration_s=float(t[-1] - t[0]),
-        gyro=(fits_g[0], fits_g[1], fits_g[2]),
-        accel=(fits_a[0], fits_a[1], fits_a[2]),
+        gyro=fit_axes(table.gyro_rad_s, rate),
+        accel=fit_axes(table.accel_m_s2, rate),
         n_gaps=n_gaps,
         notes=tuple(notes),
     )
 
 
-def plot_allan(report: AllanReport, path: str, title: str = "") -> None:
-    """Write a two-panel log-log Allan plot (gyro, accel) with the fitted −½ / +½ lines and the B floor."""
+def fit_axes(data: ArrayLike, rate_hz: float) -> tuple[AllanFit, AllanFit, AllanFit]:
+    """Allan fits of the three columns of ``data`` (N, 3), uniformly sampled at ``rate_hz``; the minimum is
+    searched up to ``MIN_SEARCH_FRACTION`` of the record."""
+    d = np.asarray(data, dtype=np.float64)
+    if d.ndim != 2 or d.shape[1] != 3:
+        raise RigInputError(f"Allan fit_axes needs an (N, 3) array, got shape {d.shape}")
+    cap = MIN_SEARCH_FRACTION * d.shape[0] / rate_hz
+    x, y, z = (fit_allan(*allan_deviation(d[:, i], rate_hz), cap) for i in range(3))
+    return x, y, z
+
+
+def sensor_terms(model: ImuModel, sensor: str) -> tuple[float, float, tuple[float, ...], float]:
+    """(white noise N, bias instability B, Gauss–Markov times (s), random walk K) of ``model``'s ``sensor``
+    (``"gyro"`` or ``"accel"``), in that sensor's units."""
+    if sensor == "gyro":
+        g = model.gyro
+        return (g.noise_density_rad_s_rthz, g.bias_instability_rad_s, g.bias_correlation_times_s,
+                g.rate_random_walk_rad_s2_rthz)
+    if sensor == "accel":
+        a = model.accel
+        return (a.noise_density_m_s2_rthz, a.bias_instability_m_s2, a.bias_correlation_times_s,
+                a.bias_random_walk_m_s3_rthz)
+    raise RigInputError(f"sensor must be 'gyro' or 'accel', got {sensor!r}")
+
+
+def static_bench_model(model: ImuModel) -> ImuModel:
+    """``model`` as an Allan bench sees it: constant 25 °C (no warm-up drift) and no LSB — runs planned by
+    :func:`static_run_plan` are decimated, and quantisation, dithered away by the white noise at the native
+    rate (LSB²/12 is < 1 % of the per-sample white variance for every preset), would not be at low rates."""
+    import dataclasses
+
+    from imu.model import TemperatureProfile
+
+    return dataclasses.replace(
+        model,
+        temperature=TemperatureProfile(),
+        gyro=dataclasses.replace(model.gyro, lsb_rad_s=0.0),
+        accel=dataclasses.replace(model.accel, lsb_m_s2=0.0),
+    )
+
+
+def model_adev(taus_s: ArrayLike, model: ImuModel, sensor: str) -> FloatArray:
+    """The Allan deviation (M,) the simulator's noise terms imply for ``sensor`` at ``taus_s`` (M,) s:
+    σ² = N²/τ + Σ Gauss–Markov σ²(τ) (:func:`imu.model.gauss_markov_avar`) + K²τ/3 (white noise, flicker-like
+    floor and random walk; constant errors do not show in an Allan deviation)."""
+    taus = np.asarray(taus_s, dtype=np.float64)
+    n, b, times, k = sensor_terms(model, sensor)
+    avar = n**2 / taus + k**2 * taus / 3.0
+    for t, var in zip(times, flicker_weights(times, b), strict=True):
+        if var > 0:
+            avar = avar + gauss_markov_avar(taus, t, float(var))
+    return np.asarray(np.sqrt(avar))
+
+
+def static_run_plan(model: ImuModel, sensor: str, *, target: str = "floor",
+                    max_samples: int = PLAN_MAX_SAMPLES) -> tuple[float, float]:
+    """(duration s, rate Hz) of a static run that lets :func:`fit_allan` identify ``sensor``'s terms.
+
+    ``target="floor"``: white noise N and bias instability B. With a floor (B > 0), τc = (N / 0.664·B)² is
+    where white noise meets it and the run is ``PLAN_FLOOR_SPAN``·τc. ``target="random_walk"``: K, over
+    ``PLAN_RW_SPAN`` × the τ where K·√(τ/3) meets the floor. N and K are decades apart in τ (the presets'
+    random walk takes over at 1000·τc), so one run within a sample budget cannot resolve both: the bench
+    makes one run of each. Without a floor (Kalibr-style white + random walk) the white/random-walk crossing
+    τx = √3·N/K plays both roles (floor run 300·τx). The rate is the model's nominal rate, lowered to fit
+    ``max_samples``: white noise keeps its density at any rate, so the Allan curve at τ ≥ one sample does not
+    depend on it (the low-pass, at or above 0.45·rate, is then not applied)."""
+    if target not in ("floor", "random_walk"):
+        raise RigInputError(f"static_run_plan: target must be 'floor' or 'random_walk', got {target!r}")
+    n, b, _times, k = sensor_terms(model, sensor)
+    floor = FLICKER_FLOOR_FACTOR * b
+    if floor > 0 and n > 0:
+        duration = PLAN_FLOOR_SPAN * (n / floor) ** 2
+        if target == "random_walk" and k > 0:
+            duration = PLAN_RW_SPAN * 3.0 * (floor / k) ** 2
+    elif n > 0 and k > 0:
+        tau_x = math.sqrt(3.0) * n / k
+        duration = (PLAN_RW_SPAN if target == "random_walk" else PLAN_FLOOR_SPAN / 10.0) * tau_x
+    else:
+        duration = PLAN_WHITE_ONLY_S
+    rate = min(model.nominal_rate_hz, max_samples / duration)
+    return duration, rate
+
+
+def plot_allan(report: AllanReport, path: str, title: str = "", model: ImuModel | None = None,
+               join_tau_s: dict[str, float] | None = None) -> None:
+    """Write a two-panel log-log Allan plot (gyro, accel) with the fitted −½ / +½ lines and the B floor; with
+    ``model``, also the Allan deviation its noise terms imply (:func:`model_adev`, thick grey). ``join_tau_s``
+    (per sensor name): τ where a curve stitched from two runs changes run (marked by a vertical line)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -237,22 +360,45 @@ def plot_allan(report: AllanReport, path: str, title: str = "") -> None:
         (axes[0], report.gyro, "rad/s", "gyro"),
         (axes[1], report.accel, "m/s²", "accel"),
     ):
+        if model is not None:
+            spans = [f.taus_s for f in fits if f.taus_s.size]
+            if spans:
+                t_all = np.geomspace(min(float(t[0]) for t in spans), max(float(t[-1]) for t in spans), 200)
+                expected = model_adev(t_all, model, name)
+                if np.any(expected > 0):
+                    ax.loglog(t_all, expected, color="0.6", lw=4, alpha=0.5, label="model (preset)", zorder=0)
+        plotted: list[FloatArray] = []
         for axis_name, fit, colour in zip("xyz", fits, ("C0", "C1", "C2"), strict=True):
             if not np.any(fit.adev > 0):
                 continue
-            ax.loglog(fit.taus_s, fit.adev, color=colour, label=f"{name} {axis_name}")
+            plotted.append(fit.adev)
+            terms = [f"N={fit.white_noise:.3g}" if fit.white_noise is not None else "N=—",
+                     f"B={fit.bias_instability:.3g}",
+                     f"K={fit.random_walk:.3g}" if fit.random_walk is not None else "K=—"]
+            ax.loglog(fit.taus_s, fit.adev, color=colour, lw=1.4, label=f"{axis_name}: {', '.join(terms)}")
             t = fit.taus_s
             if fit.white_noise is not None:
                 ax.loglog(t, fit.white_noise / np.sqrt(t), "--", color=colour, lw=0.8)
             if fit.random_walk is not None:
-                ax.loglog(t, fit.random_walk * np.sqrt(t / 3.0), ":", color=colour, lw=0.8)
+                ax.loglog(t, fit.random_walk * np.sqrt(t / 3.0), ":", color=colour, lw=1.0)
             ax.axhline(FLICKER_FLOOR_FACTOR * fit.bias_instability, color=colour, lw=0.5, alpha=0.6)
             ax.plot([fit.tau_min_s], [FLICKER_FLOOR_FACTOR * fit.bias_instability], "o", color=colour, ms=4)
+        if plotted:
+            lo = min(float(np.min(a)) for a in plotted)
+            hi = max(float(np.max(a)) for a in plotted)
+            ax.set_ylim(lo / 3.0, hi * 3.0)
+            ax.legend(fontsize=8, title=f"fitted: N {unit}/√Hz, B {unit}, K {unit}/√s", title_fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "no noise: Allan deviation is 0 at every τ", transform=ax.transAxes, ha="center")
+        if join_tau_s and name in join_tau_s:
+            ax.axvline(join_tau_s[name], color="0.3", lw=0.6, ls="-.")
+            ax.annotate("floor run | random-walk run", (join_tau_s[name], 0.02), xycoords=("data", "axes fraction"),
+                        ha="center", fontsize=7, color="0.3")
         ax.set_xlabel("averaging time τ (s)")
         ax.set_ylabel(f"Allan deviation ({unit})")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-        ax.set_title(f"{name}: -- slope −½ (N at τ=1 s), ·· slope +½ (K at τ=3 s), — 0.664·B")
+        ax.set_title(f"{name}: -- slope −½ (N at τ=1 s), ·· slope +½ (K at τ=3 s), — 0.664·B, ● minimum",
+                     fontsize=10)
     if title:
         fig.suptitle(title)
     fig.savefig(path, dpi=110)

@@ -10,15 +10,32 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fusion.errors import RigInputError
 from fusion.formats import write_imu_csv
 from fusion.motion import make_scenario
-from imu.allan import allan_deviation, analyse_imu, fit_allan
+from imu.allan import (
+    FLICKER_FLOOR_FACTOR,
+    AllanFit,
+    allan_deviation,
+    analyse_imu,
+    fit_allan,
+    fit_axes,
+    model_adev,
+    sensor_terms,
+    static_bench_model,
+    static_run_plan,
+)
 from imu.model import AccelModel, GyroModel, ImuModel
-from imu.presets import floor_design
+from imu.presets import PRESET_NAMES, floor_design, get_preset
 from imu.simulator import simulate_imu
 
 RECOVERY_REL_TOL = 0.15
 """The issue's target: Allan fits within 15 % of the simulated parameters."""
+MODEL_CURVE_REL_TOL = 0.12
+"""Measured vs implied Allan deviation at τ with ≥ 200 averages (chi-square scatter of one curve, 3σ)."""
+PRESET_RUN_SAMPLES = 150_000
+"""Samples per planned run in the per-preset test (bench/allan.py uses 4 M; the fits' scatter is set by the run
+length in units of the noise terms' time scales, which the plans fix, not by the sample count)."""
 STATIC = make_scenario("static")
 RIG = [str(Path(sys.executable).with_name("rig"))]
 
@@ -93,3 +110,48 @@ def test_cli_allan_prints_fits_and_writes_plot(tmp_path: Path) -> None:
     res = subprocess.run([*RIG, "imu", "allan", str(tmp_path / "missing.csv")], capture_output=True, text=True,
                          check=False)
     assert res.returncode == 2 and res.stderr.startswith("rig: error:") and "Traceback" not in res.stderr
+
+
+def _planned_fits(model: ImuModel, sensor: str, target: str, seed: int) -> tuple[AllanFit, AllanFit, AllanFit]:
+    duration, rate = static_run_plan(model, sensor, target=target, max_samples=PRESET_RUN_SAMPLES)
+    table = simulate_imu(STATIC, rate_hz=rate, duration_s=duration, model=model, seed=seed)
+    assert len(table) <= PRESET_RUN_SAMPLES + 1
+    return fit_axes(table.gyro_rad_s if sensor == "gyro" else table.accel_m_s2, rate)
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_every_preset_static_run_recovers_its_noise_terms(name: str) -> None:
+    # Static, constant temperature (an Allan bench). N and B from a "floor" run, K from a "random-walk" run.
+    model = static_bench_model(get_preset(name))
+    for k, sensor in enumerate(("gyro", "accel")):
+        n, b, _times, rw = sensor_terms(model, sensor)
+        fits = _planned_fits(model, sensor, "floor", seed=100 + 2 * PRESET_NAMES.index(name) + k)
+        if n == 0 and b == 0 and rw == 0:  # the ideal IMU: a constant output, exactly no noise
+            assert all(f.white_noise == 0 and f.bias_instability == 0 for f in fits)
+            continue
+        if b > 0:
+            b_ref = b
+        else:  # Kalibr-style model, no flicker term: the minimum is the white / random-walk crossing
+            taus = np.geomspace(1e-2, 1e5, 4000)
+            b_ref = float(np.min(model_adev(taus, model, sensor))) / FLICKER_FLOOR_FACTOR
+        for fit in fits:
+            assert fit.white_noise == pytest.approx(n, rel=RECOVERY_REL_TOL), f"{name} {sensor} N"
+            assert fit.bias_instability == pytest.approx(b_ref, rel=RECOVERY_REL_TOL), f"{name} {sensor} B"
+        if rw > 0:
+            for fit in _planned_fits(model, sensor, "random_walk", seed=200 + 2 * PRESET_NAMES.index(name) + k):
+                assert fit.random_walk is not None, f"{name} {sensor}: no random-walk region"
+                assert fit.random_walk == pytest.approx(rw, rel=RECOVERY_REL_TOL), f"{name} {sensor} K"
+
+
+def test_model_adev_matches_a_simulated_curve_and_the_plan_rejects_bad_targets() -> None:
+    model = static_bench_model(get_preset("bmi088"))
+    duration, rate = static_run_plan(model, "accel", max_samples=PRESET_RUN_SAMPLES)
+    table = simulate_imu(STATIC, rate_hz=rate, duration_s=duration, model=model, seed=8)
+    taus, ad = allan_deviation(table.accel_m_s2[:, 0], rate)
+    short = taus < duration / 200  # ≥ 200 averages: the estimate is within a few % of its expectation
+    ratio = ad[short] / model_adev(taus[short], model, "accel")
+    assert np.all(np.abs(ratio - 1.0) < MODEL_CURVE_REL_TOL)
+    with pytest.raises(RigInputError, match="target"):
+        static_run_plan(model, "gyro", target="everything")
+    with pytest.raises(RigInputError, match="sensor"):
+        sensor_terms(model, "magnetometer")
