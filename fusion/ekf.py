@@ -373,6 +373,7 @@ class AttitudeFilter:
         self._last_vision_t: float | None = None
         self._rej_since_t: float | None = None
         self._rej_count = 0
+        self._accepted_since_init = 0
         self._nis = math.nan
         self._last_gravity_t: float | None = None
         self._yaw_unobserved = False
@@ -648,6 +649,7 @@ class AttitudeFilter:
             self._last_vision_t,
             self._rej_since_t,
             self._rej_count,
+            self._accepted_since_init,
             self._nis,
             self._last_gravity_t,
             self._yaw_unobserved,
@@ -682,6 +684,7 @@ class AttitudeFilter:
             self._last_vision_t,
             self._rej_since_t,
             self._rej_count,
+            self._accepted_since_init,
             self._nis,
             self._last_gravity_t,
             self._yaw_unobserved,
@@ -1109,6 +1112,7 @@ class AttitudeFilter:
         if self.nis_log is not None:
             self.nis_log[m.t] = nis
         if ok:
+            self._accepted_since_init += 1
             self._set_status(m, "accepted")
             self._last_vision_t = m.t
             self._rej_since_t = None
@@ -1118,9 +1122,19 @@ class AttitudeFilter:
         if self._rej_since_t is None:
             self._rej_since_t = m.t
         self._rej_count += 1
+        if self._accepted_since_init < s.init_confirm_updates and self._rej_count >= s.init_confirm_rejections:
+            # The attitude came from one measurement that the next ones contradict (an outlier, most
+            # likely): start again from the latest one instead of waiting reinit_after_s.
+            self._init_attitude(m.t, m.q, m.R, keep_calibration=True)
+            self._set_status(m, "reinitialised")
+            self._last_vision_t = m.t
+            self._rej_since_t = None
+            self._rej_count = 0
+            self._bits |= _REINIT
+            return
         if self._rej_count >= s.reinit_min_rejections and m.t - self._rej_since_t >= s.reinit_after_s:
             # Vision has disagreed for too long: trust it again (the IMU-propagated attitude has diverged).
-            self._init_attitude(m.t, m.q, m.R, keep_calibration=True)
+            self._init_attitude(m.t, m.q, m.R, keep_calibration=True, reopen=True)
             self._set_status(m, "reinitialised")
             self._last_vision_t = m.t
             self._rej_since_t = None
@@ -1186,10 +1200,23 @@ class AttitudeFilter:
         P[:3, :3] = P_att
         return P
 
-    def _init_attitude(self, t: float, q: Quat, P_att: FloatArray, *, keep_calibration: bool) -> None:
+    def _init_attitude(
+        self, t: float, q: Quat, P_att: FloatArray, *, keep_calibration: bool, reopen: bool = False
+    ) -> None:
+        """Attitude from a measurement; calibration estimates kept (``keep_calibration``) or reset to the prior.
+
+        ``reopen`` (re-initialisation after persistent rejection, whose usual cause is a gyro error far
+        outside the prior — e.g. a raw MEMS part's ±20 °/s turn-on bias with default settings): the
+        estimates are kept as the starting point but their covariance is re-opened to the prior, the bias's
+        inflated by ``settings.reinit_bias_inflation``, so that the filter can re-learn them.
+        """
         self._flush_cov()
         self._q = q
-        if keep_calibration:
+        if keep_calibration and reopen:
+            P = self._prior_cov(P_att)
+            k = self.settings.reinit_bias_inflation**2
+            P[3:6, 3:6] *= k
+        elif keep_calibration:
             P = self._kf.P.copy()
             P[:3, :] = 0.0
             P[:, :3] = 0.0
@@ -1203,6 +1230,7 @@ class AttitudeFilter:
         self._kf.x = np.zeros((self._n, 1))
         self._initialised = True
         self._yaw_unobserved = False
+        self._accepted_since_init = 0
         rec = self._recorder
         if rec is not None:
             if rec.epochs and rec.epochs[-1].t == t:

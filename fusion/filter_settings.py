@@ -87,6 +87,14 @@ class FilterSettings:
     """Vision rejected continuously for this long ...."""
     reinit_min_rejections: int = 10
     """... and at least this many times → re-initialise the attitude from vision."""
+    init_confirm_updates: int = 5
+    """Until this many vision updates are accepted after an initialisation, the attitude is unconfirmed ...."""
+    init_confirm_rejections: int = 3
+    """... and this many consecutive rejections re-initialise it from the latest measurement at once (the
+    first measurement may have been an outlier)."""
+    reinit_bias_inflation: float = 10.0
+    """On such a re-initialisation the calibration covariance is re-opened to its prior, the gyro bias's to
+    this many times its prior 1σ (persistent rejection usually means a gyro error outside the prior)."""
     # --- timing -----------------------------------------------------------------------------------------------
     delay_horizon_s: float = 0.05
     """Live use: the filter state runs this far behind the newest IMU sample, so that vision measurements
@@ -139,6 +147,7 @@ class FilterSettings:
             "vision_sigma_floor_rad",
             "vision_timeout_s",
             "reinit_after_s",
+            "reinit_bias_inflation",
             "history_s",
             "max_future_s",
             "max_imu_gap_s",
@@ -173,14 +182,10 @@ class FilterSettings:
             p = getattr(self, name)
             if isinstance(p, bool) or not isinstance(p, int | float) or not 0.0 < p < 1.0:
                 raise RigInputError(f"FilterSettings.{name} must be in (0, 1), got {p!r}")
-        if (
-            isinstance(self.reinit_min_rejections, bool)
-            or not isinstance(self.reinit_min_rejections, int)
-            or (self.reinit_min_rejections < 1)
-        ):
-            raise RigInputError(
-                f"FilterSettings.reinit_min_rejections must be an integer >= 1, got {self.reinit_min_rejections!r}"
-            )
+        for name in ("reinit_min_rejections", "init_confirm_updates", "init_confirm_rejections"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise RigInputError(f"FilterSettings.{name} must be an integer >= 1, got {v!r}")
         for name in ("gravity_enabled", "gravity_with_vision", "g_sensitivity_states"):
             if not isinstance(getattr(self, name), bool):
                 raise RigInputError(f"FilterSettings.{name} must be true or false, got {getattr(self, name)!r}")

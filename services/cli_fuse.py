@@ -110,7 +110,11 @@ def register(app: typer.Typer) -> None:
         ] = None,
         imu_preset: Annotated[
             str | None,
-            typer.Option(help="Tie the noise settings to an IMU preset (mpu6050, icm20948, bmi088, ...)."),
+            typer.Option(
+                help="Tie the noise settings to an IMU preset (mpu6050, icm20948, bmi088, ...). Default: the"
+                " [imu] preset and lever arm of a rig.toml beside the IMU file (a `rig simulate` run), else"
+                " the FilterSettings defaults."
+            ),
         ] = None,
     ) -> None:
         """Offline fusion: gyro-propagated multiplicative EKF with vision and gravity updates.
@@ -123,11 +127,7 @@ def register(app: typer.Typer) -> None:
         imu_table = read_imu_csv(imu)
         vision_table = read_attitude_csv(vision) if vision is not None else None
         rate_hz = 1.0 / float(np.median(np.diff(imu_table.t_s))) if len(imu_table) > 1 else 200.0
-        settings = FilterSettings()
-        if imu_preset is not None:
-            from imu.presets import get_preset
-
-            settings = settings_for_imu_model(get_preset(imu_preset), rate_hz)
+        settings, source = _base_settings(imu, imu_preset, rate_hz)
         if config is not None:
             settings = load_filter_config(config, settings)
         n = len(imu_table)
@@ -149,13 +149,19 @@ def register(app: typer.Typer) -> None:
                 imu_table, vision_table, settings, smooth=smooth, progress=progress, counters_out=counters
             )
         comments = [
-            f"rig fuse --imu {imu}" + (f" --vision {vision}" if vision else "") + (" --smooth" if smooth else ""),
+            f"rig fuse --imu {imu}"
+            + (f" --vision {vision}" if vision else "")
+            + (" --smooth" if smooth else "")
+            + (f" --config {config}" if config else "")
+            + (f" --imu-preset {imu_preset}" if imu_preset else ""),
             "flags bits: " + ", ".join(f"{k}={v}" for k, v in FLAG_BITS.items()),
             f"filter settings: {settings.to_dict()}",
         ]
         write_attitude_csv(out, table, comments=comments)
         flags = table.extra["flags"].astype(np.int64)
         coasting = int(np.count_nonzero(flags & FLAG_BITS["coasting"]))
+        if source:
+            typer.echo(f"filter noise model: {source}", err=True)
         typer.echo(
             f"fused {len(table)} of {n} IMU samples -> {out}"
             f" ({'smoothed' if smooth else 'forward filter'}; {coasting} samples coasting on IMU only)",
@@ -167,6 +173,25 @@ def register(app: typer.Typer) -> None:
             " accepted, {gravity_rejected} rejected".format(**counters),
             err=True,
         )
+
+
+def _base_settings(imu: Path, imu_preset: str | None, rate_hz: float) -> tuple[FilterSettings, str]:
+    """Settings before ``--config``: from ``--imu-preset``, else from the ``rig.toml`` of a run directory
+    holding the IMU file (its ``[imu]`` preset and lever arm), else the defaults. Also says which."""
+    from imu.presets import get_preset
+
+    if imu_preset is not None:
+        return settings_for_imu_model(get_preset(imu_preset), rate_hz), f"--imu-preset {imu_preset}"
+    rig_toml = imu.parent / "rig.toml"
+    if rig_toml.is_file():
+        from services.rigfile import load_rig
+
+        cfg = load_rig(rig_toml).imu
+        arm = cfg.lever_arm_b_m
+        base = FilterSettings(lever_arm_b_m=(float(arm[0]), float(arm[1]), float(arm[2])))
+        note = f"{rig_toml} ([imu] preset {cfg.preset}, lever arm {list(cfg.lever_arm_b_m)} m)"
+        return settings_for_imu_model(get_preset(cfg.preset), rate_hz, base=base), note
+    return FilterSettings(), ""
 
 
 def _stderr_console() -> Any:

@@ -1,0 +1,135 @@
+"""`rig fuse` as a user runs it: IMU CSV from imu.simulator, synthetic vision CSV, forward / smoothed, TOML config,
+bad input → exit 2 with one line."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fusion.conventions import attitude_error_rotvec
+from fusion.filter_sim import simulate_vision, truth_table
+from fusion.formats import read_attitude_csv, write_attitude_csv, write_imu_csv
+from fusion.motion import make_scenario
+from fusion.offline import EXTRA_COLUMNS
+from imu.presets import get_preset
+from imu.simulator import simulate_imu
+
+RIG = [sys.executable, "-c", "from services.cli import main; main()"]
+DEG = math.pi / 180.0
+VISION_SIGMA_DEG = 0.05
+DURATION_S = 10.0
+
+FORWARD_RATIO = 0.4
+"""Fused per-axis RMS / vision sigma after 3 s, CSV round trip, raw mpu6050 preset (±20 °/s turn-on bias, ±3 %
+scale): still converging at 10 s (the issue's 0.3 target set-up is tested in test_fusion_filter.py)."""
+SMOOTH_GAIN = 0.85
+"""The RTS smoother's RMS is below this fraction of the forward filter's."""
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*RIG, *args], capture_output=True, text=True, timeout=120, check=False)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("fuse")
+    sc = make_scenario("rig-3dof")
+    imu = simulate_imu(sc, rate_hz=200.0, duration_s=DURATION_S, model=get_preset("mpu6050"), seed=7)
+    write_imu_csv(d / "imu.csv", imu, comments=["imu.simulator mpu6050 seed 7, rig-3dof"])
+    vis = simulate_vision(sc, rate_hz=50.0, duration_s=DURATION_S, sigma_rad=VISION_SIGMA_DEG * DEG, seed=8)
+    write_attitude_csv(d / "vision.csv", vis.table(sigma_rad=VISION_SIGMA_DEG * DEG))
+    # As `rig simulate` leaves it: rig fuse takes the IMU noise model (and lever arm) from the run's rig.toml.
+    (d / "rig.toml").write_text('[imu]\npreset = "mpu6050"\nrate_hz = 200.0\nlever_arm_b_m = [0.0, 0.0, 0.0]\n')
+    return d
+
+
+def _rms_deg(path: Path, t_from: float) -> np.ndarray:
+    est = read_attitude_csv(path)
+    assert est.q_eb is not None
+    k = est.t_s >= t_from
+    tr = truth_table(make_scenario("rig-3dof"), est.t_s[k])
+    d = np.rad2deg(attitude_error_rotvec(tr.q_eb, est.q_eb[k]))
+    return np.sqrt(np.mean(d**2, axis=0))
+
+
+def test_fuse_forward_and_smoothed(run_dir: Path) -> None:
+    fwd, smo = run_dir / "fused.csv", run_dir / "smoothed.csv"
+    res = _run("fuse", "--imu", str(run_dir / "imu.csv"), "--vision", str(run_dir / "vision.csv"), "--out", str(fwd))
+    assert res.returncode == 0, res.stderr
+    assert "accepted" in res.stderr and "Traceback" not in res.stderr
+    assert "rig.toml ([imu] preset mpu6050" in res.stderr
+    out = read_attitude_csv(fwd)
+    for name in EXTRA_COLUMNS:
+        assert name in out.extra
+    assert out.sigma_rad is not None and out.euler_rate_rad_s is not None and out.body_rate_rad_s is not None
+    flags = out.extra["flags"].astype(int)
+    assert np.all(flags & 1)  # rows start at initialisation
+    assert np.all(flags[out.t_s > 1.0] & 2)  # vision_ok
+    assert np.all(_rms_deg(fwd, 3.0) <= FORWARD_RATIO * VISION_SIGMA_DEG)
+    vis = str(run_dir / "vision.csv")
+    res = _run("fuse", "--imu", str(run_dir / "imu.csv"), "--vision", vis, "--out", str(smo), "--smooth")
+    assert res.returncode == 0, res.stderr
+    assert "smoothed" in res.stderr
+    assert np.linalg.norm(_rms_deg(smo, 3.0)) < SMOOTH_GAIN * np.linalg.norm(_rms_deg(fwd, 3.0))
+
+
+def test_fuse_config_toml_applies_and_rejects_unknown_keys(run_dir: Path) -> None:
+    cfg = run_dir / "tight.toml"
+    # By default gravity (accelerometer tilt) updates are used only without vision; this config turns them on.
+    cfg.write_text('[fusion]\ngravity_with_vision = true\ngravity_interval_s = 0.1\ncalibration = "scale"\n')
+    out = run_dir / "tight.csv"
+    res = _run(
+        "fuse", "--imu", str(run_dir / "imu.csv"), "--vision", str(run_dir / "vision.csv"), "--out", str(out),
+        "--config", str(cfg), "--imu-preset", "mpu6050",
+    )  # fmt: skip
+    assert "--imu-preset mpu6050" in res.stderr
+    assert res.returncode == 0, res.stderr
+    gravity_accepted = int(res.stderr.split("gravity: ")[1].split(" accepted")[0])
+    assert gravity_accepted >= 20  # of ≤ 100 (samples far from 1 g are skipped)
+    assert "'calibration': 'scale'" in out.read_text().splitlines()[2]
+    plain = run_dir / "plain.csv"
+    res = _run("fuse", "--imu", str(run_dir / "imu.csv"), "--vision", str(run_dir / "vision.csv"), "--out", str(plain))
+    assert res.returncode == 0, res.stderr
+    assert int(res.stderr.split("gravity: ")[1].split(" accepted")[0]) == 0
+    bad = run_dir / "bad.toml"
+    bad.write_text("vision_gate_probabilty = 0.9\n")
+    res = _run("fuse", "--imu", str(run_dir / "imu.csv"), "--out", str(out), "--config", str(bad))
+    assert res.returncode == 2
+    assert res.stderr.strip().count("\n") == 0 and "vision_gate_probabilty" in res.stderr
+
+
+@pytest.mark.parametrize("case", ["missing_column", "no_such_file", "nan", "bad_toml_value"])
+def test_fuse_bad_input_exits_2_with_one_line(run_dir: Path, case: str) -> None:
+    imu = run_dir / "imu.csv"
+    args = ["fuse", "--imu", str(imu), "--vision", str(run_dir / "vision.csv"), "--out", str(run_dir / "x.csv")]
+    if case == "missing_column":
+        bad = run_dir / "imu_missing.csv"
+        lines = [ln for ln in imu.read_text().splitlines() if not ln.startswith("#")]
+        bad.write_text("\n".join(",".join(ln.split(",")[:6]) for ln in lines) + "\n")
+        args[2] = str(bad)
+        expect = "az_m_s2"
+    elif case == "no_such_file":
+        args[4] = str(run_dir / "nope.csv")
+        expect = "nope.csv"
+    elif case == "nan":
+        bad = run_dir / "imu_nan.csv"
+        lines = imu.read_text().splitlines()
+        lines[50] = ",".join(["nan" if k == 2 else v for k, v in enumerate(lines[50].split(","))])
+        bad.write_text("\n".join(lines) + "\n")
+        args[2] = str(bad)
+        expect = "imu_nan.csv"
+    else:
+        cfg = run_dir / "neg.toml"
+        cfg.write_text("gyro_noise_density_rad_s_rthz = -1.0\n")
+        args += ["--config", str(cfg)]
+        expect = "gyro_noise_density_rad_s_rthz"
+    res = _run(*args)
+    assert res.returncode == 2, res.stderr
+    assert "Traceback" not in res.stderr
+    assert res.stderr.strip().count("\n") == 0
+    assert expect in res.stderr
