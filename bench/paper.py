@@ -49,6 +49,7 @@ from vision.pipeline import (
     METHODS,
     VisionMeasurement,
     VisionSettings,
+    euler_rates,
     make_estimator,
     measurements_to_table,
 )
@@ -160,6 +161,8 @@ class MethodResult:
     wall_s: float
     cpu_s: float
     flags: dict[str, int] = field(default_factory=dict)
+    err_all_deg: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    rate_err_all: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @property
     def ok_fraction(self) -> float:
@@ -230,10 +233,16 @@ def run_method(method: str, run: RunData, cameras: Sequence[Camera], model: Airc
             flags[base] = flags.get(base, 0) + 1
     ok = np.array([m.ok for m in ms])
     n_ok = int(np.sum(ok))
+    # Every frame's estimate, withheld ones included (what the method computed, flagged or not): the paper
+    # reports its whole run.
+    e_all = np.array([m.euler_rad for m in ms])
+    err_all = np.degrees(wrap_angle_rad(e_all - run.truth.euler_rad))
+    rate_all = euler_rates(run.t_s, e_all, "backward" if method in ("paper", "dlt") else "savgol")
+    rate_err_all = rate_all - run.truth.euler_rate_rad_s
     if n_ok == 0:
         z = np.zeros((0, 3))
         return MethodResult(method, run.scenario, run.seed, len(ms), 0, np.zeros(0), z, z, z, z, z, z, z, wall, cpu,
-                            flags)
+                            flags, err_all, rate_err_all)
     table = measurements_to_table(ms, method, settings)
     sel = np.nonzero(ok)[0]
     truth_e = run.truth.euler_rad[sel]
@@ -245,7 +254,7 @@ def run_method(method: str, run: RunData, cameras: Sequence[Camera], model: Airc
     rate_truth = run.truth.euler_rate_rad_s[sel]
     return MethodResult(method, run.scenario, run.seed, len(ms), n_ok, table.t_s, est_deg, tr_deg, err,
                         np.degrees(table.sigma_rad), table.euler_rate_rad_s, rate_truth,
-                        table.euler_rate_rad_s - rate_truth, wall, cpu, flags)
+                        table.euler_rate_rad_s - rate_truth, wall, cpu, flags, err_all, rate_err_all)
 
 
 # --- sensitivity (§III.H) ----------------------------------------------------------------------------------
@@ -436,6 +445,10 @@ def report(results: list[MethodResult], sens: tuple[SensitivityResult, float] | 
             for r in rs:
                 add(f"| `{r.method}` | {100 * r.ok_fraction:.1f}% | " + " | ".join(_rng(r.err_deg, k) for k in range(3))
                     + " | " + " | ".join(_rng(r.rate_err, k) for k in range(3)) + " |")
+                if r.n_ok < r.n_frames:
+                    add(f"| `{r.method}`, all frames incl. withheld | 100% | "
+                        + " | ".join(_rng(r.err_all_deg, k) for k in range(3)) + " | "
+                        + " | ".join(_rng(r.rate_err_all, k) for k in range(3)) + " |")
                 if sc == "paper-pitch" and r.method in PAPER_TABLES:
                     pt = PAPER_TABLES[r.method]
                     add(f"| *paper's {pt['table']}* (`{r.method}`, Simscape) | — | "
@@ -445,15 +458,17 @@ def report(results: list[MethodResult], sens: tuple[SensitivityResult, float] | 
             add("### Accuracy, 1σ honesty, speed")
             add("")
             add("| method | angle RMS φ/θ/ψ (°) | max abs err φ/θ/ψ (°) | rate RMS φ̇/θ̇/ψ̇ (rad/s) | × better than "
-                "`paper` (RMS) | mean σ φ/θ/ψ (°) | within 3σ | RMS(err/σ) | frame pairs/s (wall, CPU) | flags |")
-            add("|---|---|---|---|---|---|---|---|---|---|")
+                "`paper` (RMS) | RMS, all frames (°) | mean σ φ/θ/ψ (°) | within 3σ | RMS(err/σ) | frame pairs/s "
+                "(wall, CPU) | flags |")
+            add("|---|---|---|---|---|---|---|---|---|---|---|")
             p = next((r for r in rs if r.method == "paper"), None)
             for r in rs:
                 fac = (_total_rms(p) / max(_total_rms(r), 1e-12)) if p is not None else float("nan")
                 sig = np.mean(r.sigma_deg, axis=0) if len(r.sigma_deg) else np.full(3, np.nan)
                 flags = ", ".join(f"{k} {v}" for k, v in sorted(r.flags.items())) or "—"
                 add(f"| `{r.method}` | {_fmt3(r.rms())} | {_fmt3(r.max_abs())} | {_fmt3(r.rate_rms())} | {fac:.1f} | "
-                    f"{_fmt3(sig)} | {_fmt3(r.coverage(), '{:.2f}')} | {_fmt3(r.nees(), '{:.2f}')} | "
+                    f"{_fmt3(_rms(r.err_all_deg), '{:.3f}')} | {_fmt3(sig)} | {_fmt3(r.coverage(), '{:.2f}')} | "
+                    f"{_fmt3(r.nees(), '{:.2f}')} | "
                     f"{r.fps:.0f}, {r.cpu_fps:.0f} | {flags} |")
             add("")
     # Targets.

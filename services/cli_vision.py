@@ -4,6 +4,7 @@ video files plus a rig file."""
 from __future__ import annotations
 
 import csv
+import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -162,6 +163,7 @@ def run_vision(
     fps: float | None,
     limit: int | None,
     quiet: bool,
+    strict: bool = False,
 ) -> tuple[Path, FrameSource, int]:
     """Implementation of `rig vision` (also usable from scripts). Returns (out path, counters, rows written)."""
     from rich.console import Console
@@ -199,6 +201,8 @@ def run_vision(
         total = _count_frames(run_dir / "frames.csv")
         if limit is not None:
             total = min(total, limit)
+    if strict:
+        frames = _strict(frames, source)
     ref_e = reference_euler_deg
     ref_p = reference_position_m
     if reference_from_rig:
@@ -239,15 +243,26 @@ def run_vision(
     out_path.parent.mkdir(parents=True, exist_ok=True)
     write_attitude_csv(out_path, table, comments)
     if not quiet:
+        # Plain lines (not the rich console): one message per line, never wrapped or cropped.
         for label, items in (("missing", source.missing), ("unreadable", source.unreadable)):
             for item in items[:5]:
-                console.print(f"rig vision: {label} frame skipped: {item}")
+                print(f"rig vision: {label} frame skipped: {item}", file=sys.stderr)
             if len(items) > 5:
-                console.print(f"rig vision: ... and {len(items) - 5} more {label} frame(s)")
-        console.print(f"rig vision: {len(table.t_s)} attitude rows → {out_path} "
-                      f"({counts['withheld']} withheld, {len(source.missing)} missing, "
-                      f"{len(source.unreadable)} unreadable)")
+                print(f"rig vision: ... and {len(items) - 5} more {label} frame(s)", file=sys.stderr)
+        print(f"rig vision: {len(table.t_s)} attitude rows → {out_path} ({counts['withheld']} withheld, "
+              f"{len(source.missing)} missing, {len(source.unreadable)} unreadable)", file=sys.stderr)
     return out_path, source, len(table.t_s)
+
+
+def _strict(frames: Iterator[tuple[float, list[NDArray[np.uint8] | None]]],
+            source: FrameSource) -> Iterator[tuple[float, list[NDArray[np.uint8] | None]]]:
+    """Pass frames through; the first missing or unreadable one is an error (``--strict``)."""
+    for t, imgs in frames:
+        if source.missing:
+            raise RigInputError(f"missing frame file {source.missing[0]}")
+        if source.unreadable:
+            raise RigInputError(f"unreadable frame {source.unreadable[0]} (not a PNG/image cv2 can decode)")
+        yield t, imgs
 
 
 def _count_frames(frames_csv: Path) -> int:
@@ -286,10 +301,14 @@ def register(app: typer.Typer) -> None:
         fps: Annotated[float | None, typer.Option(help="Video frame rate (Hz) if the files do not say.")] = None,
         limit: Annotated[int | None, typer.Option(help="Process at most this many frame pairs.")] = None,
         quiet: Annotated[bool, typer.Option(help="No progress bar or summary.")] = False,
+        strict: Annotated[bool, typer.Option(
+            help="A missing or unreadable frame file is an error (exit 2) instead of a skipped, reported frame.")]
+            = False,
     ) -> None:
         """Vision attitude (Euler angles in degrees, Euler rates in deg/s, 1σ in degrees, quaternion) of a
         simulated or recorded run: writes SPEC §4 attitude CSV with sigma columns. Missing or unreadable
-        frames are reported, counted and skipped; withheld (poor) fits are left out of the file."""
+        frames are reported (file named), counted and skipped (``--strict``: exit 2); withheld (poor) fits are
+        left out of the file."""
         if limit is not None and limit < 1:
             raise RigInputError(f"--limit: expected >= 1, got {limit}")
         run_vision(
@@ -297,5 +316,5 @@ def register(app: typer.Typer) -> None:
             reference_euler_deg=_parse_triplet(reference_euler_deg, "--reference-euler-deg"),
             reference_position_m=_parse_triplet(reference_position_m, "--reference-position-m"),
             reference_from_rig=reference_from_rig, rig=rig, top_video=top_video, side_video=side_video,
-            fps=fps, limit=limit, quiet=quiet,
+            fps=fps, limit=limit, quiet=quiet, strict=strict,
         )

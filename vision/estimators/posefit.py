@@ -148,11 +148,14 @@ def fit_pose(
     huber_px: float = 1.0,
     max_iterations: int = 15,
     tol_step: float = 1e-8,
+    min_residual_px: float = 0.0,
 ) -> PoseFit:
     """Robust joint fit of attitude (and position) to all cameras' observations, warm-started at
     ``(R0_eb (3, 3), c0_e_m (3,))``.
 
     Levenberg–Marquardt with Huber IRLS weights on each point's 2D residual norm (``huber_px``).
+    ``min_residual_px`` floors the residual scale σ̂ of the covariance (a fit to points measured at the very pose
+    they were defined at has no residual, but is not exact).
     """
     R = np.asarray(R0_eb, dtype=np.float64).copy()
     c = np.asarray(c0_e_m, dtype=np.float64).copy()
@@ -207,7 +210,7 @@ def fit_pose(
     JtW = J.T * w
     H = JtW @ J
     dof = max(2 * n_pts - k, 1)
-    sigma2 = float(np.sum(w * r * r) / dof)
+    sigma2 = max(float(np.sum(w * r * r) / dof), min_residual_px**2)
     cov_cl: FloatArray | None = None
     n_cl = 0
     try:

@@ -54,6 +54,8 @@ BoolArray = NDArray[np.bool_]
 _T = TypeVar("_T")
 _R = TypeVar("_R")
 
+_MIN_RESIDUAL_PX = 0.03
+"""Floor of the fit's residual scale (pixels): the patch alignment's own precision on the rendered frames."""
 _CAST_CELL_PX = 8.0
 """Grid cell (pixels) of the face binning of the ray caster."""
 _SUBGRID = 5
@@ -711,7 +713,8 @@ class SurfaceEstimator:
         flags: list[str] = ["klt_fallback"] if self._klt_fallback else []
         fit = None
         if n_obs >= max(s.min_points, 4):
-            fit = fit_pose(obs, R_p, c_p, fit_position=s.fit_position, huber_px=s.huber_px)
+            fit = fit_pose(obs, R_p, c_p, fit_position=s.fit_position, huber_px=s.huber_px,
+                           min_residual_px=_MIN_RESIDUAL_PX)
             # Drop gross outliers and refit once.
             if np.any(fit.residual_px > _OUTLIER_PX):
                 keep_all = fit.residual_px <= _OUTLIER_PX
@@ -738,7 +741,8 @@ class SurfaceEstimator:
                 obs = new_obs
                 n_obs = sum(len(o.uv_px) for o in obs)
                 if n_obs >= max(s.min_points, 4):
-                    fit = fit_pose(obs, fit.R_eb, fit.position_e_m, fit_position=s.fit_position, huber_px=s.huber_px)
+                    fit = fit_pose(obs, fit.R_eb, fit.position_e_m, fit_position=s.fit_position,
+                                   huber_px=s.huber_px, min_residual_px=_MIN_RESIDUAL_PX)
                 else:
                     fit = None
         for v, (idx, px) in enumerate(per_view):

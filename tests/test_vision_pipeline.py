@@ -1,0 +1,236 @@
+"""Vision methods on seeded rendered frames (640×512: the physics of the full-size rig at half the pixels), and
+`rig vision` on a `rig simulate` run directory.
+
+bench/paper.py measures the same at 1280×1024 over 10–20 s; these tests keep each case to a couple of seconds.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import vision.aircraft
+from fusion.conventions import wrap_angle_rad
+from fusion.formats import read_attitude_csv
+from fusion.motion import MotionState, make_scenario
+from vision.aircraft import AircraftModel
+from vision.camera import Camera, default_cameras
+from vision.pipeline import (
+    DEFAULT_METHOD,
+    METHODS,
+    VisionSettings,
+    estimate_run,
+    make_estimator,
+    measurements_to_table,
+)
+from vision.render import Renderer, frame_seed
+
+ROOT = Path(__file__).resolve().parents[1]
+RIG = ROOT / ".venv" / "bin" / "rig"
+W, H = 640, 512
+RATE_HZ = 100.0
+
+# paper-pitch, 1 s, default method (SPEC targets at 1280×1024: 0.05° RMS, 0.2° max, 0.01 rad/s rate RMS; the
+# same bounds hold at half the resolution).
+DEFAULT_RMS_DEG = 0.05
+DEFAULT_MAX_DEG = 0.2
+DEFAULT_RATE_RMS_RAD_S = 0.01
+MIN_FACTOR_OVER_PAPER = 10.0
+"""The default method's angle RMS must beat the paper's pipeline on the same frames by at least this factor."""
+# rig-3dof, 1.5 s from t = 2 s: the reported 1σ must be honest.
+MIN_WITHIN_3_SIGMA = 0.9
+"""Fraction of measurements with |error| ≤ 3σ, per axis (a Gaussian gives 0.997)."""
+NEES_RANGE = (0.3, 2.0)
+"""RMS of error/σ per axis: 1 for an honest σ; below the range σ is inflated, above it is overconfident."""
+RIG3DOF_RMS_DEG = 0.15
+"""rig-3dof accuracy at this reduced resolution (the target 0.1° is for 1280×1024; bench/paper.py)."""
+CLI_RMS_DEG = 0.1
+"""`rig vision` on a short simulated run: per-axis RMS against truth.csv."""
+
+
+def _render(model: AircraftModel, cameras: tuple[Camera, Camera], scenario: str, t_s: np.ndarray,
+            seed: int) -> tuple[MotionState, list[list[np.ndarray]]]:
+    truth = make_scenario(scenario).sample(t_s)
+    with Renderer(model, cameras) as r:
+        frames = [r.render(truth.q_eb[i], truth.position_e_m[i], seed=frame_seed(seed, i, 0))
+                  for i in range(len(t_s))]
+    return truth, frames
+
+
+def _settings(truth: MotionState) -> VisionSettings:
+    e0 = np.degrees(truth.euler_rad[0])
+    p0 = truth.position_e_m[0]
+    return VisionSettings(reference_euler_deg=(float(e0[0]), float(e0[1]), float(e0[2])),
+                          reference_position_m=(float(p0[0]), float(p0[1]), float(p0[2])))
+
+
+@pytest.fixture(scope="module")
+def model() -> AircraftModel:
+    return vision.aircraft.default_aircraft()
+
+
+@pytest.fixture(scope="module")
+def cameras() -> tuple[Camera, Camera]:
+    return default_cameras(W, H)
+
+
+@pytest.fixture(scope="module")
+def pitch_run(model: AircraftModel, cameras: tuple[Camera, Camera]) -> tuple[np.ndarray, MotionState, list]:
+    t = np.arange(round(1.0 * RATE_HZ)) / RATE_HZ
+    truth, frames = _render(model, cameras, "paper-pitch", t, seed=3)
+    return t, truth, frames
+
+
+def _errors(method: str, t: np.ndarray, truth: MotionState, frames: list, model: AircraftModel,
+            cameras: tuple[Camera, Camera]) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(angle errors deg (K, 3), 1σ deg (K, 3), Euler-rate errors rad/s (K, 3), fraction ok)."""
+    s = _settings(truth)
+    est = make_estimator(method, cameras, model, s)
+    ms = [est.process(float(t[i]), frames[i]) for i in range(len(t))]
+    ok = np.array([m.ok for m in ms])
+    table = measurements_to_table(ms, method, s)
+    assert table.sigma_rad is not None
+    assert table.euler_rate_rad_s is not None
+    err = np.degrees(wrap_angle_rad(table.euler_rad - truth.euler_rad[ok]))
+    rate_err = table.euler_rate_rad_s - truth.euler_rate_rad_s[ok]
+    return err, np.degrees(table.sigma_rad), rate_err, float(np.mean(ok))
+
+
+def test_default_method_accuracy_on_paper_pitch(pitch_run, model, cameras) -> None:
+    t, truth, frames = pitch_run
+    err, _, rate_err, ok = _errors(DEFAULT_METHOD, t, truth, frames, model, cameras)
+    assert ok == 1.0
+    rms = np.sqrt(np.mean(err**2, axis=0))
+    assert np.all(rms <= DEFAULT_RMS_DEG), rms
+    assert np.all(np.max(np.abs(err), axis=0) <= DEFAULT_MAX_DEG), np.max(np.abs(err), axis=0)
+    rate_rms = np.sqrt(np.mean(rate_err**2, axis=0))
+    assert np.all(rate_rms <= DEFAULT_RATE_RMS_RAD_S), rate_rms
+
+
+def test_default_method_beats_the_papers_pipeline(pitch_run, model, cameras) -> None:
+    t, truth, frames = pitch_run
+    err_d, *_ = _errors(DEFAULT_METHOD, t, truth, frames, model, cameras)
+    err_p, *_ = _errors("paper", t, truth, frames, model, cameras)
+    factor = np.sqrt(np.mean(err_p**2)) / np.sqrt(np.mean(err_d**2))
+    assert factor >= MIN_FACTOR_OVER_PAPER, factor
+
+
+def test_sigma_is_honest_on_rig_3dof(model, cameras) -> None:
+    t = 2.0 + np.arange(round(1.5 * RATE_HZ)) / RATE_HZ
+    truth, frames = _render(model, cameras, "rig-3dof", t, seed=5)
+    err, sigma, _, ok = _errors(DEFAULT_METHOD, t, truth, frames, model, cameras)
+    assert ok > 0.95
+    assert np.all(np.sqrt(np.mean(err**2, axis=0)) <= RIG3DOF_RMS_DEG)
+    within = np.mean(np.abs(err) <= 3.0 * sigma, axis=0)
+    assert np.all(within >= MIN_WITHIN_3_SIGMA), within
+    nees = np.sqrt(np.mean((err / sigma) ** 2, axis=0))
+    assert np.all(nees >= NEES_RANGE[0]), nees
+    assert np.all(nees <= NEES_RANGE[1]), nees
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_missing_frames_are_flagged_not_fatal(pitch_run, model, cameras, method: str) -> None:
+    t, truth, frames = pitch_run
+    n = 30
+    missing = {5: (0,), 6: (0, 1), 7: (1,), 8: (0, 1)}
+    s = _settings(truth)
+    est = make_estimator(method, cameras, model, s)
+    ms = []
+    for i in range(n):
+        imgs: list[np.ndarray | None] = list(frames[i])
+        for v in missing.get(i, ()):
+            imgs[v] = None
+        ms.append(est.process(float(t[i]), imgs))
+    for i in missing:
+        assert not ms[i].ok
+        assert "missing_frame" in ms[i].flags
+        assert np.all(np.isinf(ms[i].sigma_rad))
+    after = [m for i, m in enumerate(ms) if i > max(missing)]
+    if method == DEFAULT_METHOD:  # the skeleton methods may lose corners on their own (flagged, tested below)
+        assert np.mean([m.ok for m in after]) >= 0.9
+    # The offline run leaves them out of the table (and never crashes on them).
+    pairs = [(float(t[i]), [None if v in missing.get(i, ()) else frames[i][v] for v in range(2)]) for i in range(n)]
+    table = estimate_run(cameras, model, pairs, method, s)
+    assert len(table.t_s) <= n - len(missing)
+    assert not np.any(np.isin(np.round(table.t_s, 6), np.round(t[list(missing)], 6)))
+
+
+# --- rig vision on a rig simulate run directory ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory, model: AircraftModel) -> Iterator[Path]:
+    from services.simulate import build_rig, simulate_run
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(vision.aircraft, "default_aircraft", lambda **_: model)
+    out = tmp_path_factory.mktemp("vision") / "run"
+    cfg = build_rig(scenario="paper-pitch", duration_s=0.4, seed=2, width=W, height=H, camera_rate_hz=RATE_HZ)
+    simulate_run(cfg, out)
+    yield out
+    mp.undo()
+
+
+def _rig(*args: str) -> tuple[int, str]:
+    from services.cli import app
+
+    res = CliRunner().invoke(app, list(args))
+    return res.exit_code, res.output
+
+
+def _rig_process(*args: str) -> tuple[int, str]:
+    """The installed `rig` (its error handling: one line on stderr, exit 2)."""
+    res = subprocess.run([str(RIG), *args], capture_output=True, text=True, timeout=120, check=False)
+    return res.returncode, res.stderr
+
+
+def test_rig_vision_on_a_simulated_run(run_dir: Path) -> None:
+    code, out = _rig("vision", str(run_dir), "--quiet")
+    assert code == 0, out
+    vis = read_attitude_csv(run_dir / "vision.csv")
+    truth = read_attitude_csv(run_dir / "truth.csv")
+    assert len(vis.t_s) == len(truth.t_s)
+    np.testing.assert_allclose(vis.t_s, truth.t_s)
+    err = np.degrees(wrap_angle_rad(vis.euler_rad - truth.euler_rad))
+    assert np.all(np.sqrt(np.mean(err**2, axis=0)) <= CLI_RMS_DEG)
+    assert vis.sigma_rad is not None
+    assert vis.euler_rate_rad_s is not None
+    assert vis.q_eb is not None
+    assert np.all(vis.sigma_rad > 0)
+    assert {"quality", "n_points", "rms_px", "pitch_rate_bwd_deg_s"} <= set(vis.extra)
+    text = (run_dir / "vision.csv").read_text()
+    assert text.startswith("# rig vision --method surface")
+
+
+def test_rig_vision_missing_and_unreadable_frames(run_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    bad = tmp_path / "run"
+    shutil.copytree(run_dir, bad)
+    (bad / "side" / "000003.png").unlink()
+    (bad / "top" / "000007.png").write_bytes(b"this is not a png")
+    code, out = _rig("vision", str(bad), "--out", str(bad / "v.csv"))
+    assert code == 0, out
+    assert "missing frame skipped" in out and "000003.png" in out
+    assert "unreadable frame skipped" in out and "000007.png" in out
+    vis = read_attitude_csv(bad / "v.csv")
+    assert len(vis.t_s) == 40 - 2
+    code, err = _rig_process("vision", str(bad), "--strict", "--quiet", "--out", str(bad / "v2.csv"))
+    assert code == 2
+    assert "missing frame file" in err and "000003.png" in err
+    assert len(err.strip().splitlines()) == 1, err
+    (bad / "side" / "000003.png").write_bytes((run_dir / "side" / "000003.png").read_bytes())
+    code, err = _rig_process("vision", str(bad), "--strict", "--quiet", "--out", str(bad / "v2.csv"))
+    assert code == 2
+    assert "unreadable frame" in err and "000007.png" in err
+    assert len(err.strip().splitlines()) == 1, err
+    (bad / "frames.csv").unlink()
+    code, err = _rig_process("vision", str(bad), "--quiet")
+    assert code == 2
+    assert "frames.csv" in err
+    assert len(err.strip().splitlines()) == 1, err
