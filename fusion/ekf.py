@@ -15,6 +15,11 @@ time stamp with a linearly interpolated rate)::
     δθ⁺ = R(ω dt)ᵀ δθ − C dt δb + U(u) dt δc + noise        (closed-form error transition Φ)
     P⁺  = Φ P Φᵀ + diag(σ_g², σ_bw², σ_c²) dt
 
+The nominal attitude follows every sample; the covariance is propagated in blocks of IMU intervals (up to
+``covariance_interval_s`` and always up to each measurement, one step with the block's mean u, f and its
+rotation — what a 100 Hz IMU would give; exact per interval when recording for the smoother or across an
+IMU gap). Φ only differs from I in its attitude rows, so Φ P Φᵀ is one 3×n product.
+
 Updates (filterpy ``KalmanFilter.update``: Joseph form; NIS from its Mahalanobis distance; chi-square gate):
 
 - vision: ``z = log(q⁻¹ ⊗ q_vision) ≈ δθ + v``, ``H = [I 0]``, ``R`` from the measurement's Euler sigma
@@ -25,6 +30,10 @@ Updates (filterpy ``KalmanFilter.update``: Joseph form; NIS from its Mahalanobis
 After each update the error is injected (``q ← q ⊗ exp(δθ)``, ``b ← b + δb``, ``C ← C + δC``) and reset
 to zero with the reset Jacobian ``G = blockdiag(I − [δθ/2]×, I)``: ``P ← G P Gᵀ``. filterpy has no hook
 for this multiplicative reset, so it is done explicitly here after every ``update`` call.
+
+Initialisation and recovery: from the first vision attitude (confirmed: 3 rejections before 5 accepted
+updates restart from the latest one) or, without vision, from accelerometer tilt; vision rejected for
+``reinit_after_s`` re-initialises from vision with the bias/calibration covariance re-opened.
 
 Delays: every IMU sample leaves a record (state, covariance, raw sample) in a ring of ``history_s``; a
 measurement stamped in the past rewinds to the record before its stamp and re-propagates the stored IMU
