@@ -7,6 +7,12 @@ Sources
     ``serial``  — a real IMU on a serial port (``--port URL --protocol NAME``), stamped at reception
                   (``services.serial_imu``).
 
+Calibration (every source): ``[services.imu] calibration = "calib.toml"`` — a file written by ``rig imu
+calibrate`` (``[imu_calibration]``, :mod:`imu.calibration`); its gyro and accelerometer biases are subtracted
+from every sample before it is published (the health notes show the file and the biases). A relative path is
+taken from the current directory, as ``path``. ``mounting`` (serial source): the sensor's axes → body FRD
+(:mod:`imu.mounting`; default: the protocol's usual axes).
+
 Clock (simulated sources): ``sim`` takes the scenario epoch from the first ``rig/<rig>/truth`` message (so
 the IMU is on the sim service's clock, also after a restart); ``local`` starts the scenario now (+ delay);
 ``start_ns`` pins it. A restarted simulated IMU resumes at the current scenario time.
@@ -19,7 +25,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
@@ -28,6 +34,9 @@ from fusion.formats import ImuTable, read_imu_csv
 from fusion.motion import Scenario
 from services.messages import ImuSample, Truth
 from services.node import Node, NodeSettings, OutputPort, Pacer, settings_from_table
+
+if TYPE_CHECKING:
+    from imu.calibration import ImuCalibration
 
 __all__ = [
     "SOURCES",
@@ -56,6 +65,10 @@ class ImuServiceSettings:
     """``serial`` source: a pyserial URL (``/dev/ttyUSB0``, ``loop://``, ``socket://host:port``)."""
     protocol: str = "csvline"
     baud: int = 115_200
+    mounting: str | None = None
+    """``serial`` source: sensor axes → body FRD (``frd``, ``flu``, ``rfu``, ``euler:R,P,Y``, ``matrix:...``)."""
+    calibration: str | None = None
+    """IMU calibration TOML (``rig imu calibrate``); its biases are subtracted from every sample."""
     clock: str = "sim"
     start_ns: int | None = None
     start_delay_s: float = 0.5
@@ -75,6 +88,15 @@ class ImuServiceSettings:
             raise RigInputError(f"[services.imu] start_delay_s = {self.start_delay_s!r}: expected 0..3600 s")
         if not (isinstance(self.clock_timeout_s, int | float) and self.clock_timeout_s > 0):
             raise RigInputError(f"[services.imu] clock_timeout_s = {self.clock_timeout_s!r}: expected > 0 s")
+        if self.mounting is not None:
+            from imu.mounting import mounting_matrix
+
+            try:
+                mounting_matrix(self.mounting)
+            except RigInputError as exc:
+                raise RigInputError(f"[services.imu] {exc}") from None
+        if self.calibration is not None and not (isinstance(self.calibration, str) and self.calibration):
+            raise RigInputError(f"[services.imu] calibration = {self.calibration!r}: expected a file path")
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], **overrides: Any) -> ImuServiceSettings:
@@ -169,7 +191,16 @@ def _publish_paced(node: Node, pub: OutputPort, pacer: Pacer, msgs: list[ImuSamp
         pub.put(msg)
 
 
-def _run_sim(node: Node, pub: OutputPort, settings: ImuServiceSettings, spec: SimImuSpec) -> None:
+def _calibrated(table: ImuTable, cal: ImuCalibration | None) -> ImuTable:
+    if cal is None:
+        return table
+    from imu.calibration import apply_calibration
+
+    return apply_calibration(table, cal)
+
+
+def _run_sim(node: Node, pub: OutputPort, settings: ImuServiceSettings, spec: SimImuSpec,
+             cal: ImuCalibration | None) -> None:
     from imu.presets import get_preset
     from imu.simulator import ImuSimulator
 
@@ -186,15 +217,16 @@ def _run_sim(node: Node, pub: OutputPort, settings: ImuServiceSettings, spec: Si
     node.notes.update(source="sim", preset=spec.preset, rate_hz=spec.rate_hz, start_ns=start_ns, t0_s=t0)
     node.log.info("imu_sim", preset=spec.preset, rate_hz=spec.rate_hz, t0_s=t0, start_ns=start_ns)
     while node.running:
-        table = sim.next_samples(max(pacer.now_s(), sim.next_t_s) + SIM_LOOKAHEAD_S)
+        table = _calibrated(sim.next_samples(max(pacer.now_s(), sim.next_t_s) + SIM_LOOKAHEAD_S), cal)
         if len(table) == 0:
             pacer.wait_until(sim.next_t_s)
             continue
         _publish_paced(node, pub, pacer, imu_messages(table, pacer, pub.seq), table.t_s.tolist())
 
 
-def _run_csv(node: Node, pub: OutputPort, settings: ImuServiceSettings, path: Path) -> None:
-    table = read_imu_csv(path)
+def _run_csv(node: Node, pub: OutputPort, settings: ImuServiceSettings, path: Path,
+             cal: ImuCalibration | None) -> None:
+    table = _calibrated(read_imu_csv(path), cal)
     start_ns = _start_ns(node, settings)
     if start_ns is None:
         return
@@ -217,11 +249,13 @@ def _run_csv(node: Node, pub: OutputPort, settings: ImuServiceSettings, path: Pa
     node.stop("end of file")
 
 
-def _run_serial(node: Node, pub: OutputPort, settings: ImuServiceSettings) -> None:
+def _run_serial(node: Node, pub: OutputPort, settings: ImuServiceSettings, cal: ImuCalibration | None) -> None:
     from services.serial_imu import open_serial_imu
 
     assert settings.port is not None
-    source = open_serial_imu(settings.port, protocol=settings.protocol, baud=settings.baud)
+    source = open_serial_imu(settings.port, protocol=settings.protocol, baud=settings.baud, mounting=settings.mounting)
+    bg = cal.gyro_bias_rad_s if cal is not None else (0.0, 0.0, 0.0)
+    ba = cal.accel_bias_m_s2 if cal is not None else (0.0, 0.0, 0.0)
     node.notes.update(source="serial", port=str(settings.port), protocol=settings.protocol)
     try:
         while node.running:
@@ -230,12 +264,12 @@ def _run_serial(node: Node, pub: OutputPort, settings: ImuServiceSettings) -> No
                     ImuSample(
                         t_ns=sample.t_ns,
                         seq=pub.seq,
-                        gx_rad_s=sample.gyro_rad_s[0],
-                        gy_rad_s=sample.gyro_rad_s[1],
-                        gz_rad_s=sample.gyro_rad_s[2],
-                        ax_m_s2=sample.accel_m_s2[0],
-                        ay_m_s2=sample.accel_m_s2[1],
-                        az_m_s2=sample.accel_m_s2[2],
+                        gx_rad_s=sample.gyro_rad_s[0] - bg[0],
+                        gy_rad_s=sample.gyro_rad_s[1] - bg[1],
+                        gz_rad_s=sample.gyro_rad_s[2] - bg[2],
+                        ax_m_s2=sample.accel_m_s2[0] - ba[0],
+                        ay_m_s2=sample.accel_m_s2[1] - ba[1],
+                        az_m_s2=sample.accel_m_s2[2] - ba[2],
                         temp_c=sample.temp_c,
                     )
                 )
@@ -259,13 +293,26 @@ def run_imu_service(
         raise RigInputError("imu --source sim needs a scenario and [imu] settings")
     if settings.source == "csv" and (csv_path is None or not csv_path.is_file()):
         raise RigInputError(f"imu --source csv: IMU CSV {str(csv_path)!r} does not exist")
+    cal = None
+    if settings.calibration is not None:
+        from imu.calibration import load_calibration
+
+        if not Path(settings.calibration).is_file():
+            raise RigInputError(f"[services.imu] calibration {settings.calibration!r} does not exist")
+        cal = load_calibration(settings.calibration)
     with Node(node_settings) as node:
         pub = node.publish(node.topics.imu, express=True)
+        if cal is not None:
+            node.notes.update(calibration=str(settings.calibration),
+                              gyro_bias_rad_s=",".join(f"{v:.6g}" for v in cal.gyro_bias_rad_s),
+                              accel_bias_m_s2=",".join(f"{v:.6g}" for v in cal.accel_bias_m_s2))
+            node.log.info("imu_calibration", path=str(settings.calibration), gyro_bias_rad_s=cal.gyro_bias_rad_s,
+                          accel_bias_m_s2=cal.accel_bias_m_s2)
         if settings.source == "sim":
             assert sim_spec is not None
-            _run_sim(node, pub, settings, sim_spec)
+            _run_sim(node, pub, settings, sim_spec, cal)
         elif settings.source == "csv":
             assert csv_path is not None
-            _run_csv(node, pub, settings, csv_path)
+            _run_csv(node, pub, settings, csv_path, cal)
         else:
-            _run_serial(node, pub, settings)
+            _run_serial(node, pub, settings, cal)
