@@ -110,7 +110,8 @@ class SimImuSpec:
 
     scenario: Scenario
     preset: str = "mpu6050"
-    rate_hz: float = 1000.0
+    rate_hz: float = 400.0
+    """Sample rate, Hz, when [imu] has no rate_hz: the same default as `rig simulate` (services.rigfile)."""
     lever_arm_b_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seed: int = 1
     faults: tuple[Any, ...] = field(default=())

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,6 +25,12 @@ EXACT_ATOL = 1e-12
 LOWPASS_GAIN_AT_CUTOFF = 1.0 / math.sqrt(2.0)
 LOWPASS_GAIN_TOL = 0.03
 DROP_FRACTION_SIGMAS = 4.0
+FAULT_STEP_ATOL_RAD_S = 2e-3
+"""A 0.1 rad/s bias step read from 1 s means either side (bmi088 white noise and LSB average to < 1e-3)."""
+LOWPASS_SETTLE_SAMPLES = 5
+"""Samples for the bmi088 accel low-pass (145 Hz at 400 Hz) to follow a step to within an LSB of the range."""
+CSV_ROUND_TRIP_ATOL = 1e-9
+"""imu.csv keeps 10+ significant digits."""
 
 STATIC = make_scenario("static")
 MOVING = make_scenario("rig-3dof")
@@ -245,3 +252,47 @@ def test_presets_are_complete_and_validated() -> None:
         ImuModel(drop_probability=1.0)
     with pytest.raises(RigInputError, match="rate_hz"):
         ImuSimulator(STATIC, get_preset("ideal"), 0.0)
+
+
+def test_rig_toml_imu_faults_reach_rig_simulate_and_the_imu_service_alike(tmp_path: Path) -> None:
+    # A rig.toml as a user writes it: [imu] with an array of fault tables (short keys t/start/end accepted).
+    # `rig simulate`'s core (services.simulate) and the imu service's sim source must both apply them, and
+    # produce the same samples from the same file (rate, seed and preset defaults included).
+    from fusion.formats import read_imu_csv
+    from services.node import load_rig_file
+    from services.rigfile import load_rig
+    from services.service_imu import sim_spec_from_body
+    from services.simulate import simulate_run
+
+    rig = tmp_path / "rig.toml"
+    rig.write_text(
+        '[scenario]\nname = "static"\n\n[run]\nduration_s = 8.0\nimages = false\n\n'
+        '[imu]\npreset = "bmi088"\n\n'
+        '[[imu.faults]]\nkind = "bias-step"\nt = 2.0\nsensor = "gyro"\naxis = 0\nstep = 0.1\n\n'
+        '[[imu.faults]]\nkind = "saturation"\nstart = 3.0\nend = 3.5\nsensor = "accel"\naxis = 2\n\n'
+        '[[imu.faults]]\nkind = "stuck"\nstart = 4.0\nend = 5.0\nsensor = "gyro"\naxis = 1\n\n'
+        '[[imu.faults]]\nkind = "dropout"\nstart = 6.0\nend = 6.5\n'
+    )
+    cfg = load_rig(rig)
+    simulate_run(cfg, tmp_path / "run")
+    table = read_imu_csv(tmp_path / "run" / "imu.csv")
+    t = table.t_s
+    rate = cfg.imu.rate_hz
+    model = get_preset("bmi088")
+    g_step = np.mean(table.gyro_rad_s[(t > 2.0) & (t < 3.0), 0]) - np.mean(table.gyro_rad_s[t < 2.0, 0])
+    assert g_step == pytest.approx(0.1, abs=FAULT_STEP_ATOL_RAD_S)
+    burst = (t >= 3.0 + LOWPASS_SETTLE_SAMPLES / rate) & (t < 3.5)  # the knock passes the sensor's low-pass
+    assert np.allclose(table.accel_m_s2[burst, 2], model.accel.range_m_s2, atol=model.accel.lsb_m_s2)
+    outside = (t < 3.0) | (t > 3.5 + LOWPASS_SETTLE_SAMPLES / rate)
+    assert np.all(np.abs(table.accel_m_s2[outside, 2]) < 0.5 * model.accel.range_m_s2)
+    stuck = (t >= 4.0) & (t < 5.0)
+    assert np.ptp(table.gyro_rad_s[stuck, 1]) == 0.0 and np.ptp(table.gyro_rad_s[(t > 5.0) & (t < 6.0), 1]) > 0
+    gap = (t >= 6.0 - 0.5 / rate) & (t < 6.5)
+    assert not gap.any() and len(table) == round(8.0 * rate) - round(0.5 * rate)
+
+    spec = sim_spec_from_body(load_rig_file(rig).body, cfg.scenario)  # type: ignore[arg-type]
+    assert (spec.preset, spec.rate_hz, spec.seed) == (cfg.imu.preset, rate, cfg.imu.seed)
+    service = ImuSimulator(spec.scenario, get_preset(spec.preset), spec.rate_hz, spec.lever_arm_b_m, spec.seed,
+                           spec.faults).next_samples(8.0)
+    assert np.allclose(service.gyro_rad_s, table.gyro_rad_s, atol=CSV_ROUND_TRIP_ATOL)
+    assert np.allclose(service.accel_m_s2, table.accel_m_s2, atol=CSV_ROUND_TRIP_ATOL)
