@@ -260,17 +260,25 @@ def run_method(method: str, run: RunData, cameras: Sequence[Camera], model: Airc
 # --- sensitivity (§III.H) ----------------------------------------------------------------------------------
 
 
-def sensitivity_from_paper_run(est: SkeletonEstimator, perturbation_m: float,
-                               seed: int) -> tuple[SensitivityResult, FloatArray, FloatArray]:
-    """The paper's Jacobians at the last frame of a ``paper`` run: P_i = the initial skeleton, P_f = the one
-    assembled from the last tracked corners (both (3, N) earth metres, only points usable in both)."""
+def sensitivity_from_paper_run(run: RunData, cameras: Sequence[Camera], model: AircraftModel, frame: int,
+                               perturbation_m: float, seed: int) -> tuple[SensitivityResult, int, float]:
+    """The paper's Jacobians (§III.H) from a ``paper`` run over frames 0..``frame``: P_i = the initial skeleton,
+    P_f = the skeleton assembled from the corners tracked to ``frame`` (both (3, N) earth metres, the points
+    usable in both). Returns (result, number of points, t of the frame)."""
+    e0 = np.degrees(run.truth.euler_rad[0])
+    p0 = run.truth.position_e_m[0]
+    settings = VisionSettings(reference_euler_deg=(float(e0[0]), float(e0[1]), float(e0[2])),
+                              reference_position_m=(float(p0[0]), float(p0[1]), float(p0[2])))
+    est = SkeletonEstimator("paper", cameras, model, settings)
+    for i in range(frame + 1):
+        est.process(float(run.t_s[i]), [np.asarray(run.frames[i, 0]), np.asarray(run.frames[i, 1])])
     assert est.P_i is not None
     assert est.pixels is not None
     assert est.valid is not None
     P_f, usable = est._points_3d(est.pixels, est.valid)
     use = usable & np.all(np.isfinite(est.P_i), axis=1)
-    Pi, Pf = est.P_i[use].T, P_f[use].T
-    return skeleton_sensitivity(Pf, Pi, R_ref=est.R_ref, perturbation_m=perturbation_m, seed=seed), Pf, Pi
+    res = skeleton_sensitivity(P_f[use].T, est.P_i[use].T, R_ref=est.R_ref, perturbation_m=perturbation_m, seed=seed)
+    return res, int(np.sum(use)), float(run.t_s[frame])
 
 
 def sensitivity_sigma(res_J_f: FloatArray, res_J_i: FloatArray, perturbation_m: float) -> FloatArray:
@@ -400,8 +408,8 @@ def _total_rms(r: MethodResult) -> float:
     return float(np.sqrt(np.mean(r.err_deg**2))) if len(r.err_deg) else float("nan")
 
 
-def report(results: list[MethodResult], sens: tuple[SensitivityResult, float] | None, args: argparse.Namespace,
-           render_info: list[str], figures: list[str]) -> str:
+def report(results: list[MethodResult], sens: tuple[SensitivityResult, float, int, float] | None,
+           args: argparse.Namespace, render_info: list[str], figures: list[str]) -> str:
     """The markdown report."""
     lines: list[str] = []
     add = lines.append
@@ -504,13 +512,14 @@ def report(results: list[MethodResult], sens: tuple[SensitivityResult, float] | 
         + "; ".join(f"{sc} seed {sd}: `{m}`" for (sc, sd), m in best.items()) + ".")
     add("")
     if sens is not None:
-        res, pert_m = sens
+        res, pert_m, n_pts, t_f = sens
         add("## Sensitivity analysis (paper §III.H, Table 5, Figs. 17–19)")
         add("")
-        add(f"Jacobians of φ, θ, ψ of `R = P_f P_i†` (eq. 40) with respect to the {res.J_f.shape[1]} skeleton points' "
-            "world coordinates, at the last frame of the `paper` run on paper-pitch (P_i initial, P_f final skeleton). "
-            f"Perturbation: every coordinate uniform in ±1 (units of {pert_m * 1e3:g} mm), first order (eqs. 44–46) "
-            "vs exact.")
+        add(f"Jacobians of φ, θ, ψ of `R = P_f P_i†` (eq. 40) with respect to the {n_pts} skeleton points' world "
+            f"coordinates (X, Y, Z), from the `paper` run on paper-pitch: P_i = initial skeleton, P_f = skeleton at "
+            f"t = {t_f:.2f} s (θ = 20°). Perturbation: every coordinate uniform in ±1 (unit: {pert_m * 1e3:g} mm; the "
+            "paper does not state its unit), first order (eqs. 44–46) vs exact; the 1σ column is the spread of the "
+            "first-order change over such random perturbations.")
         add("")
         mc = sensitivity_sigma(res.J_f, res.J_i, pert_m)
         add("| angle | change, first order (°) | change, exact (°) | paper Table 5 (°) | 1σ of the change over "
@@ -528,6 +537,31 @@ def report(results: list[MethodResult], sens: tuple[SensitivityResult, float] | 
             add(f"- `{f}`")
         add("")
     return "\n".join(lines)
+
+
+def write_bare_mesh(out_dir: Path) -> tuple[Path, Path]:
+    """A "user mesh" for the benchmark: the Hawk's geometry without its paint, as an STL in millimetres with
+    forward-left-up axes and a centre of rotation offset from the mesh origin, plus its skeleton TOML. Loaded
+    by :func:`vision.aircraft.load_aircraft`, it gets the generic painted-panel texture (fewer, other features)."""
+    import trimesh
+
+    model = default_aircraft()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    flu = np.array([1.0, -1.0, -1.0])
+    origin_mm = np.array([120.0, 0.0, 35.0])
+    verts_mm = model.vertices_b_m * flu * 1e3 + origin_mm
+    # FRD → FLU is a rotation (180° about x): the winding, and so the outward normals, are kept
+    mesh = trimesh.Trimesh(verts_mm, np.asarray(model.faces), process=False)
+    stl = out_dir / "hawk_bare.stl"
+    mesh.export(stl)
+    lines = ['units = "mm"', 'axes = ["x", "-y", "-z"]', f"origin = [{origin_mm[0]}, {origin_mm[1]}, {origin_mm[2]}]",
+             "[skeleton]"]
+    for name, p_b in model.skeleton_b_m.items():
+        q = p_b * flu * 1e3 + origin_mm
+        lines.append(f"{name} = [{q[0]:.3f}, {q[1]:.3f}, {q[2]:.3f}]")
+    toml = out_dir / "hawk_bare.toml"
+    toml.write_text("\n".join(lines) + "\n")
+    return stl, toml
 
 
 def _rel(p: Path) -> str:
@@ -550,6 +584,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=1024)
     ap.add_argument("--mesh", type=Path, default=None, help="user mesh (with --skeleton)")
     ap.add_argument("--skeleton", type=Path, default=None)
+    ap.add_argument("--bare-mesh", action="store_true",
+                    help="use a user mesh: the Hawk geometry as a bare STL (generic texture), see write_bare_mesh")
     ap.add_argument("--cache", type=Path, default=OUT_DIR / "cache")
     ap.add_argument("--no-cache", action="store_true")
     ap.add_argument("--no-figures", action="store_true")
@@ -573,6 +609,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             ap.error(f"unknown method {m!r}")
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    if args.bare_mesh:
+        args.mesh, args.skeleton = write_bare_mesh(OUT_DIR / "usermesh")
+        args.tag = args.tag or "usermesh"
     if (args.mesh is None) != (args.skeleton is None):
         ap.error("--mesh and --skeleton go together")
     if args.mesh is not None:
@@ -586,7 +625,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     results: list[MethodResult] = []
     render_info: list[str] = []
     figures: list[str] = []
-    sens: tuple[SensitivityResult, float] | None = None
+    sens: tuple[SensitivityResult, float, int, float] | None = None
     args.figdir.mkdir(parents=True, exist_ok=True)
     tag = f"_{args.tag}" if args.tag else ""
     for sc in scenarios:
@@ -598,16 +637,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                                f"{run.render_s / max(len(run.t_s), 1) * 1e3:.0f} ms/pair (excluded from throughput)")
             this: list[MethodResult] = []
             for m in methods:
-                keep: list[Any] = []
-                r = run_method(m, run, cameras, model, keep, overrides)
+                r = run_method(m, run, cameras, model, None, overrides)
                 this.append(r)
                 print(f"  {m:13s} ok {100 * r.ok_fraction:5.1f}%  RMS {_fmt3(r.rms())}°  max {_fmt3(r.max_abs())}°  "
                       f"rate RMS {_fmt3(r.rate_rms())} rad/s  3σ {_fmt3(r.coverage(), '{:.2f}')}  "
                       f"{r.fps:.0f} pairs/s ({r.cpu_fps:.0f} CPU)", flush=True)
-                if (m == "paper" and sc == "paper-pitch" and sens is None and not args.no_sensitivity
-                        and isinstance(keep[0], SkeletonEstimator)):
-                    sres, _, _ = sensitivity_from_paper_run(keep[0], 1e-3, seed)
-                    sens = (sres, 1e-3)
+                if m == "paper" and sc == "paper-pitch" and sens is None and not args.no_sensitivity:
+                    # At the first pitch maximum (t = 0.5 s, θ = 20°), all six corners still tracked.
+                    frame = min(int(np.argmax(run.truth.euler_rad[: int(args.rate), 1])), len(run.t_s) - 1)
+                    sres, n_pts, t_f = sensitivity_from_paper_run(run, cameras, model, frame, 1e-3, seed)
+                    sens = (sres, 1e-3, n_pts, t_f)
                     if not args.no_figures:
                         for k in range(3):
                             p = args.figdir / f"paper_fig{17 + k}_sensitivity_{AXES[k]}{tag}.png"
