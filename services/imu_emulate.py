@@ -190,6 +190,8 @@ class _SerialTarget:
             self.port.write(data)
         except serial.SerialTimeoutException:
             self.dropped += len(data)
+        except (serial.SerialException, OSError) as exc:  # the other end went away: one clear line, exit 2
+            raise RigInputError(f"--port {self.path!r}: write failed: {exc}") from None
 
     def close(self) -> None:
         with contextlib.suppress(Exception):

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import select
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 import tty
 from collections.abc import Iterator
@@ -36,6 +39,9 @@ EMULATE_READ_S = 1.5
 RATE_REL_TOL = 0.35
 """Samples per second received vs emulated (2 shared cores: start-up and scheduling jitter)."""
 WIT_ACCEL_LSB = 16 * GRAVITY_M_S2 / 32768
+EMULATE_URL_SAMPLES = 100
+EMULATE_URL_DEADLINE_S = 15.0
+"""Emulator start-up (a Python process with numpy/scipy on 2 shared cores) plus half a second of samples."""
 
 
 def _frames(protocol: str, n: int, t0_us: int = 0) -> tuple[bytes, list[tuple[float, float, float]]]:
@@ -235,3 +241,72 @@ def test_rig_imu_emulate_end_to_end_through_a_pty(protocol: str, extra: list[str
         assert np.allclose(gyro, 0.0, atol=1e-6)
     if protocol == "witmotion":
         assert c["checksum_errors"] > 0 and c["garbage_bytes"] > 0  # --corrupt at work, and survived
+
+
+class _NullModem:
+    """A software null-modem between two TCP listeners: bytes from the first client (the emulator, through
+    pyserial's ``socket://`` URL) go to the second (the reader, also ``socket://``)."""
+
+    def __init__(self) -> None:
+        self.listeners = [socket.create_server(("127.0.0.1", 0)) for _ in range(2)]
+        self.urls = [f"socket://127.0.0.1:{sock.getsockname()[1]}" for sock in self.listeners]
+        self.relayed = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        conns: list[socket.socket | None] = [None, None]
+        pending = bytearray()
+        try:
+            while not self._stop.is_set():
+                waiting = [s for s, c in zip(self.listeners, conns, strict=True) if c is None]
+                readable = waiting + ([conns[0]] if conns[0] is not None else [])
+                ready, _, _ = select.select(readable, [], [], 0.05)
+                for sock in ready:
+                    if sock in self.listeners:
+                        conns[self.listeners.index(sock)] = sock.accept()[0]
+                    else:
+                        data = sock.recv(65536)
+                        if not data:
+                            return
+                        pending += data
+                if conns[1] is not None and pending:
+                    conns[1].sendall(pending)
+                    self.relayed += len(pending)
+                    pending.clear()
+        finally:
+            for c in conns:
+                if c is not None:
+                    c.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        for sock in self.listeners:
+            sock.close()
+
+
+@pytest.mark.parametrize("protocol", PROTOCOL_NAMES)
+def test_rig_imu_emulate_into_a_serial_url(protocol: str) -> None:
+    # Emulator process → pyserial socket:// URL → null-modem → SerialImuSource on another socket:// URL.
+    modem = _NullModem()
+    try:
+        with SerialImuSource(modem.urls[1], protocol) as src:
+            proc, path = _emulate(["--protocol", protocol, "--port", modem.urls[0], "--preset", "ideal",
+                                   "--rate", str(EMULATE_RATE_HZ), "--duration", "30"])
+            try:
+                assert path == modem.urls[0]
+                got = _read_n(src, EMULATE_URL_SAMPLES, deadline_s=EMULATE_URL_DEADLINE_S)
+            finally:
+                proc.send_signal(signal.SIGTERM)
+                _, err = proc.communicate(timeout=10)
+            c = src.counters()
+    finally:
+        modem.close()
+    assert proc.returncode == 0, err
+    assert len(got) >= EMULATE_URL_SAMPLES, c
+    accel = np.array([s.accel_m_s2 for s in got])
+    assert np.allclose(accel, [0, 0, -GRAVITY_M_S2], atol=WIT_ACCEL_LSB)  # ideal IMU at rest, body FRD
+    assert np.allclose([s.gyro_rad_s for s in got], 0.0, atol=1e-6)
+    assert c["checksum_errors"] == 0 and modem.relayed > 0
