@@ -154,3 +154,37 @@ def test_ray_casting_hits_the_mesh_where_it_projects(cams):
     d = np.linalg.norm(pts[hit] - cam.center_e_m, axis=1)
     assert np.allclose(t_bf, d, atol=1e-9)
     assert np.all(f_bf == faces[hit])
+
+
+WARP_TOL_PX = 0.01
+"""The surface-induced (quadratic, mesh sub-grid) patch warp vs exact projection of every patch pixel."""
+AFFINE_BIAS_MIN_PX = 0.02
+"""...where the tangent-plane affine warp is off by more than this at 640×512 (the bias the quadratic warp
+removes; twice that at 1280×1024)."""
+WARP_GAIN = 10.0
+"""The quadratic warp is at least this many times closer than the affine one."""
+
+
+def test_surface_patch_warp_follows_a_curved_surface(cams):
+    from vision.estimators.surface import SurfaceEstimator
+    from vision.pipeline import VisionSettings
+
+    est = SurfaceEstimator(cams, default_aircraft(), VisionSettings())
+    h = est.half
+    full = np.array([[x, y] for y in range(-h, h + 1) for x in range(-h, h + 1)], dtype=float)
+
+    def cylinder(o: np.ndarray) -> np.ndarray:  # a 5 cm radius fuselage side, 0.8 mm per reference pixel
+        a = o[:, 0] * 0.0008 / 0.05
+        return np.column_stack([o[:, 1] * 0.0008, 0.05 * np.sin(a), -0.05 * np.cos(a)]) + np.array([0.1, 0.0, 0.0])
+
+    R = matrix_from_euler(np.radians([10.0, 20.0, 30.0]))
+    c = np.array([0.01, 0.0, 0.0])
+    for cam in cams:
+        A, warp, centre = est._warp(cam, cylinder(est._sub_off)[None], R, c)
+        exact = cam.project(cylinder(full) @ R.T + c) - cam.project(cylinder(np.zeros((1, 2))) @ R.T + c)
+        assert np.max(np.abs(centre - cam.project(cylinder(np.zeros((1, 2))) @ R.T + c))) < 1e-9
+        quad_err = np.max(np.abs(warp[0] - exact))
+        affine_err = np.max(np.abs(full @ A[0].T - exact))
+        assert quad_err < WARP_TOL_PX
+        assert affine_err > AFFINE_BIAS_MIN_PX
+        assert affine_err > WARP_GAIN * quad_err

@@ -4,21 +4,28 @@ fitted jointly in both cameras.
 Per camera:
 
 1. **Detection** (first frame, and later whenever too few points survive): Shi–Tomasi corners inside the
-   model's silhouette (mesh rasterised at the current pose, eroded away from the outline), sub-pixel refined;
-   each pixel's ray is cast onto the mesh at the current pose (Möller–Trumbore) to get its **body
-   coordinates** and surface normal. Corners whose neighbourhood is not one smooth surface patch (the
-   outline of a wing seen over the fuselage, a crease) are rejected by casting four neighbour rays. The
-   patch around the corner is stored as the point's **reference appearance** (with its gradients).
-2. **Tracking**, every frame: the pose is predicted (constant angular and linear velocity); points whose
-   normal faces away (or that the mesh occludes, checked every few frames) are dropped; pyramidal KLT with a
-   forward–backward check moves each point from the previous frame, started at its predicted position.
-3. **Re-anchoring**: each KLT track is refined by aligning the point's *reference* patch, warped by the
-   local affine map the surface plane induces between the reference and the predicted pose, to the current
-   image (inverse-compositional Gauss–Newton on translation, with gain/offset). The track therefore cannot
-   drift away from the reference appearance; a patch that no longer matches (low NCC, large correction)
-   is not used.
+   model's silhouette (mesh rasterised at the current pose, eroded away from the outline), sub-pixel refined.
+   The rays of a 5 × 5 sub-grid of each corner's patch are cast onto the mesh at the current pose
+   (Möller–Trumbore, faces binned in an 8-px grid): the centre hit gives the point's **body coordinates**,
+   all 25 hits the surface under the patch. Patches that are not on one smooth surface facing the camera
+   (a miss, a hit seen edge-on, hits off the quadratic through them: an outline or a crease) are rejected.
+   The patch is stored as the point's **reference appearance** (with its gradients).
+2. **Prediction**, every frame: constant angular and linear velocity. Points whose normal faces away, that
+   leave the image, or that the mesh occludes (checked every ``occlusion_check_every`` frames) sit out.
+3. **Re-anchoring**: each point is found by aligning its *reference* patch to the current image, warped by
+   the surface itself — the projections of its 25 body points at the predicted pose, fitted by a quadratic
+   warp and carried through the lens (a tangent-plane affine warp biases oblique, curved patches by ~0.1 px)
+   — inverse-compositional Gauss–Newton on translation with gain, offset and a linear intensity ramp
+   (shading across a curved patch changes with attitude). The track cannot drift from the reference
+   appearance; a patch that no longer matches (low NCC, large correction) is not used. KLT (pyramidal, with
+   a forward–backward check) moves the points first only when too few align from the prediction.
 4. **Pose**: robust joint reprojection fit over both cameras (:func:`vision.estimators.posefit.fit_pose`),
-   warm-started at the prediction; 1σ from the fit covariance; poor fits are flagged ``ok=False``.
+   warm-started at the prediction; gross outliers dropped and refitted.
+5. **1σ**: the larger of the fit covariance and its cluster-robust (sandwich) version over 5-cm surface
+   regions (neighbouring points share shading/curvature errors), plus the **anchoring covariance**: points
+   detected after the first frame inherit the pose error of the moment they were detected (their body
+   coordinates came from that pose); each detection batch carries that covariance (in body axes) and passes
+   on its share of the fit's information. Poor fits (high residual, high σ, too few points) are ``ok=False``.
 """
 
 from __future__ import annotations
