@@ -116,15 +116,20 @@ def allan(
     plot: Annotated[Path | None, typer.Option(help="Log-log plot PNG (default: FILE's name + _allan.png).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the fitted figures as JSON.")] = False,
     rate: Annotated[float | None, typer.Option(help="Sample rate, Hz (default: from the median time step).")] = None,
+    preset: Annotated[str | None, typer.Option(
+        help="Compare with this IMU preset: print its N, B, K and draw the Allan curve its terms imply.")] = None,
 ) -> None:
     """Overlapping Allan deviation per axis: angle / velocity random walk (slope −½ at τ = 1 s), bias
     instability (minimum / 0.664) and rate / bias random walk (slope +½ at τ = 3 s); writes the plot."""
-    from imu.allan import analyse_imu, plot_allan
+    from imu.allan import analyse_imu, plot_allan, sensor_terms
+    from imu.presets import get_preset
 
+    model = get_preset(preset) if preset is not None else None
     table = read_imu_csv(file)
     report = analyse_imu(table, rate_hz=rate)
     plot_path = plot if plot is not None else file.with_name(file.stem + "_allan.png")
-    plot_allan(report, str(plot_path), title=f"{file.name}: {report.duration_s:.0f} s at {report.rate_hz:.4g} Hz")
+    plot_allan(report, str(plot_path), title=f"{file.name}: {report.duration_s:.0f} s at {report.rate_hz:.4g} Hz"
+               + (f" (grey: preset {preset})" if preset else ""), model=model)
     if as_json:
         def fits(fs: Any) -> list[dict[str, Any]]:
             return [{"axis": ax, "white_noise": f.white_noise, "bias_instability": f.bias_instability,
@@ -135,7 +140,12 @@ def allan(
                                "accel_units": {"white_noise": "m/s²/√Hz", "bias_instability": "m/s²",
                                                "random_walk": "m/s³/√Hz"},
                                "gyro": fits(report.gyro), "accel": fits(report.accel), "plot": str(plot_path),
-                               "notes": list(report.notes)}, indent=2))
+                               "notes": list(report.notes),
+                               "preset": None if model is None else {
+                                   sensor: {"name": preset, "white_noise": terms[0], "bias_instability": terms[1],
+                                            "random_walk": terms[3]}
+                                   for sensor in ("gyro", "accel") if (terms := sensor_terms(model, sensor))},
+                               }, indent=2))
         return
     typer.echo(f"{file}: {len(table)} samples, {report.duration_s:.1f} s at {report.rate_hz:.4g} Hz")
     for note in report.notes:
@@ -154,6 +164,10 @@ def allan(
             f"      {f.bias_instability:.3e} ({f.bias_instability / 9.80665e-3:.4f}) @{f.tau_min_s:.3g} s"
             f"    {_fmt_opt(f.random_walk, 1, '.3e')}"
         )
+    if model is not None:
+        for sensor in ("gyro", "accel"):
+            n, b, _times, k = sensor_terms(model, sensor)
+            typer.echo(f"preset {preset} {sensor}: N {n:.3e}, B {b:.3e}, K {k:.3e} (units as above)")
     typer.echo(f"plot written to {plot_path}")
 
 

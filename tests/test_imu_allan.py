@@ -15,6 +15,7 @@ from fusion.formats import write_imu_csv
 from fusion.motion import make_scenario
 from imu.allan import (
     FLICKER_FLOOR_FACTOR,
+    PLAN_MIN_SEARCH_FRACTION,
     AllanFit,
     allan_deviation,
     analyse_imu,
@@ -100,12 +101,14 @@ def test_cli_allan_prints_fits_and_writes_plot(tmp_path: Path) -> None:
     table = simulate_imu(STATIC, rate_hz=50.0, duration_s=600.0, model=model, seed=2)
     path = tmp_path / "imu.csv"
     write_imu_csv(path, table)
-    res = subprocess.run([*RIG, "imu", "allan", str(path), "--json"], capture_output=True, text=True, check=False)
+    res = subprocess.run([*RIG, "imu", "allan", str(path), "--json", "--preset", "bmi088"], capture_output=True,
+                         text=True, check=False)
     assert res.returncode == 0, res.stderr
     import json
 
     out = json.loads(res.stdout)
     assert out["gyro"][0]["white_noise"] == pytest.approx(1e-4, rel=RECOVERY_REL_TOL)
+    assert out["preset"]["accel"]["white_noise"] == get_preset("bmi088").accel.noise_density_m_s2_rthz
     assert Path(out["plot"]).stat().st_size > 10_000
     res = subprocess.run([*RIG, "imu", "allan", str(tmp_path / "missing.csv")], capture_output=True, text=True,
                          check=False)
@@ -116,7 +119,7 @@ def _planned_fits(model: ImuModel, sensor: str, target: str, seed: int) -> tuple
     duration, rate = static_run_plan(model, sensor, target=target, max_samples=PRESET_RUN_SAMPLES)
     table = simulate_imu(STATIC, rate_hz=rate, duration_s=duration, model=model, seed=seed)
     assert len(table) <= PRESET_RUN_SAMPLES + 1
-    return fit_axes(table.gyro_rad_s if sensor == "gyro" else table.accel_m_s2, rate)
+    return fit_axes(table.gyro_rad_s if sensor == "gyro" else table.accel_m_s2, rate, PLAN_MIN_SEARCH_FRACTION)
 
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
