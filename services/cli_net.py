@@ -124,6 +124,8 @@ def run_listen(
     in_place = not as_json and stream.isatty() and message_type_for_key(key) is not Health
 
     def on_raw(k: str, payload: bytes, arrival_ns: int) -> None:
+        if count is not None and state["n"] >= count:
+            return  # samples already in flight when the count was reached
         if as_json:
             try:
                 obj = json.loads(payload)
@@ -179,13 +181,20 @@ def register(app: typer.Typer) -> None:
     @app.command("router")
     def router_cmd(
         listen: ListenOpt = None,
+        connect: Annotated[
+            list[str] | None,
+            typer.Option("--connect", help="Another router to link to (repeatable): one network over several sites."),
+        ] = None,
         zenoh_config: ZenohConfigOpt = None,
         rig: Annotated[str, typer.Option("--rig", help="Rig name for the router's liveliness token.")] = "demo",
     ) -> None:
         """Run a zenoh router (default listening on tcp/127.0.0.1:7447; use --listen tcp/0.0.0.0:7447 for a LAN)."""
         from services.supervisor import run_router
 
-        run_router(router_settings(tuple(listen) if listen else None, zenoh_config), rig=rig)
+        settings = router_settings(tuple(listen) if listen else None, zenoh_config)
+        if connect:
+            settings = settings.merged(ZenohSettings(connect=tuple(connect)))
+        run_router(settings, rig=rig)
 
     @service_app.command("sim")
     def service_sim(
@@ -203,15 +212,23 @@ def register(app: typer.Typer) -> None:
         start_ns: Annotated[
             int | None, typer.Option(help="Rig-clock time of scenario t=0 (UNIX ns); default now + start delay.")
         ] = None,
+        wait_for: Annotated[
+            list[str] | None,
+            typer.Option(help="Start the clock only once this service is alive (repeatable; rig up sets it)."),
+        ] = None,
     ) -> None:
         """Publish ground truth of the scenario on rig/<rig>/truth (owns the scenario clock)."""
         from services.service_sim import SimServiceSettings, run_sim_service, scenario_for
 
         rigfile, ns = node_setup("sim", config, rig, connect, listen, mode, zenoh_config)
         settings = SimServiceSettings.from_table(
-            rigfile.service_table("sim"), rate_hz=rate, duration_s=duration, start_ns=start_ns
+            rigfile.service_table("sim"),
+            rate_hz=rate,
+            duration_s=duration,
+            start_ns=start_ns,
+            wait_for=tuple(wait_for) if wait_for else None,
         )
-        run_sim_service(ns, settings, scenario_for(rigfile.body, scenario))
+        run_sim_service(ns, settings, scenario_for(rigfile.body, scenario, rigfile.run_dir))
 
     @app.command("listen")
     def listen_cmd(
@@ -325,7 +342,11 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         csv_path = None
         if settings.source == "sim":
             sim_spec = sim_spec_from_body(
-                rigfile.body, scenario_for(rigfile.body, scenario), preset=preset, rate_hz=rate, seed=seed
+                rigfile.body,
+                scenario_for(rigfile.body, scenario, rigfile.run_dir),
+                preset=preset,
+                rate_hz=rate,
+                seed=seed,
             )
         elif settings.source == "csv":
             csv_path = Path(settings.path) if settings.path else (rigfile.run_dir or Path()) / "imu.csv"

@@ -173,6 +173,8 @@ class _Live:
         self.fused_count = 0
         self.vision_count = 0
         self.imu_lost_seen = False
+        self.imu_rate_hz = 1000.0
+        self.camera_rate_hz = 25.0
 
     def on_sample(self, sample: Any) -> None:
         arrival = time.time_ns()
@@ -326,7 +328,7 @@ def _summary(live: _Live, scenario: Any, start_ns: int, duration_s: float, out: 
     fusion_h = live.health.get("fusion")
     imu_in = next((i for i in fusion_h.inputs if i.key.endswith("/imu/raw")), None) if fusion_h else None
     vis_h = live.health.get("vision")
-    expected_fused = duration_s * 1000.0
+    expected_fused = duration_s * float(live.imu_rate_hz)
     lags = {
         "fused_ms": {"p50": _pct(fused_lag, 50), "p99": _pct(fused_lag, 99), "max": _pct(fused_lag, 100)},
         "vision_ms": {"p50": _pct(vision_lag, 50), "p99": _pct(vision_lag, 99), "max": _pct(vision_lag, 100)},
@@ -342,7 +344,11 @@ def _summary(live: _Live, scenario: Any, start_ns: int, duration_s: float, out: 
         "imu_lost_events": (fusion_h.notes.get("imu_lost_events") if fusion_h else None),
         "fused_expected_approx": expected_fused,
     }
-    return {"errors": rows, "lag": lags, "counts": counts, "plots": plots, "health": health, "paper": PAPER_TABLE2}
+    rates = {"camera_hz": live.camera_rate_hz, "imu_hz": live.imu_rate_hz}
+    return {
+        "errors": rows, "lag": lags, "counts": counts, "plots": plots, "health": health, "paper": PAPER_TABLE2,
+        "rates": rates,
+    }
 
 
 def asdict_health(h: Health) -> dict[str, Any]:
@@ -415,9 +421,10 @@ def _verdict(summary: Mapping[str, Any]) -> list[str]:
 def format_summary(summary: Mapping[str, Any], duration_s: float) -> str:
     """The summary table as text (also written to summary.txt)."""
     lines = []
+    rates = summary.get("rates", {"camera_hz": 25.0, "imu_hz": 1000.0})
     names = {
-        "vision": "vision only, at capture times (25 Hz)",
-        "vision_held": "vision only, live (newest received, at 1 kHz)",
+        "vision": f"vision only, at capture times ({rates['camera_hz']:g} Hz)",
+        "vision_held": f"vision only, live (newest received, at {rates['imu_hz']:g} Hz)",
         "fused": "fused EKF, live (every IMU sample)",
     }
     head = f"{'estimate':<47}{'roll RMS':>9}{'pitch RMS':>10}{'pitch max':>10}{'pitch range [min, max]':>26}"
@@ -523,6 +530,7 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
     summary: dict[str, Any] = {}
     recorder = Recorder(out / "recording.jsonl", f"rig/{s.rig}/**", time.time_ns())
     live = _Live(recorder, t)
+    live.imu_rate_hz, live.camera_rate_hz = s.imu_rate_hz, s.camera_rate_hz
     start_ns = 0
     live_wall_s = math.nan
     try:

@@ -126,10 +126,11 @@ class RunDirFrames:
 
     def _get(self, i: int) -> Images:
         with self._cond:
-            while i not in self._cache and not self._closed:
+            # wait for the worker unless it will never decode this frame (closed, or already moved past it)
+            while i not in self._cache and not self._closed and i >= self._pos:
                 self._cond.wait(0.05)
             images = self._cache.pop(i, None)
-        if images is None:  # closed meanwhile
+        if images is None:  # closed meanwhile, or a frame behind the iteration position
             images = self._decode(i)
         if any(img is None for img in images):
             self.unreadable += 1
@@ -168,9 +169,11 @@ class VisionServiceSettings:
     start_ns: int | None = None
     start_delay_s: float = 0.5
     clock_timeout_s: float = 60.0
-    max_lag_ms: float = 150.0
-    """Skip to the newest frame when the one due is older than this (ms): a late measurement is worth less
-    than a fresh one (the fusion filter keeps 0.5 s of history)."""
+    max_lag_ms: float = 500.0
+    """Skip to the newest frame when the one due is older than this (ms). Frame-to-frame trackers lose lock
+    across skipped frames, and tracking is several times faster than the frame interval, so a backlog (e.g.
+    the ~0.25 s initial detection on the first frame) is worked off rather than skipped; beyond this lag the
+    measurement would be useless (the fusion filter keeps 0.5 s of history)."""
     reference_euler_deg: tuple[float, float, float] | None = None
     """Model attitude in the first frame (deg); default: the scenario's at the first frame time (run-dir)."""
 
@@ -357,6 +360,8 @@ def run_vision_service(
             _run_camera(node, pub, estimator, settings)
             return
         assert frames is not None
+        if isinstance(frames, RunDirFrames):
+            frames.start()  # decode the first frames while waiting for the clock
         if settings.start_ns is not None:
             start_ns: int | None = settings.start_ns
         elif settings.clock == "sim" and settings.source == "run-dir":

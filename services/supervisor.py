@@ -1,9 +1,9 @@
 """``rig router`` and ``rig up``: the zenoh router process and a supervisor of service child processes.
 
-The supervisor never opens zenoh itself: it only spawns ``rig service NAME ...``
-children (fresh interpreters, never a fork of a process with an open session), restarts a child that exits
-unexpectedly with exponential backoff, and on SIGINT/SIGTERM sends SIGTERM to every child, waits, and
-kills what is left.
+The supervisor never opens zenoh itself: it only spawns ``rig service NAME ...`` children (fresh
+interpreters, never a fork of a process with an open session), restarts a child that crashes (non-zero exit,
+killed) with exponential backoff — one that exits 0 has finished its job (end of a file) and stays down —
+and on SIGINT/SIGTERM sends SIGTERM to every child, waits, and kills what is left.
 """
 
 from __future__ import annotations
@@ -184,9 +184,10 @@ class Supervisor:
                 if c.backoff_s and now - c.started_mono > 30.0:
                     c.backoff_s = 0.0  # it has run well for a while: forget earlier crashes
                 continue
-            self.log.warning("child_exited", child=c.spec.name, rc=rc, restart=c.spec.restart)
+            restart = c.spec.restart and rc != 0  # exit code 0 is a finished job (end of a file), not a crash
+            self.log.log("info" if rc == 0 else "warning", "child_exited", child=c.spec.name, rc=rc, restart=restart)
             c.proc = None
-            if not c.spec.restart:
+            if not restart:
                 continue
             c.backoff_s = self.backoff_s if c.backoff_s == 0 else min(c.backoff_s * 2, self.backoff_max_s)
             c.next_start_mono = now + c.backoff_s
@@ -266,5 +267,10 @@ def up_specs(
         args = ["service", name, *common]
         if name == "sim" and start_ns is not None:
             args += ["--start-ns", str(start_ns)]
+        elif name == "sim":
+            # the clock starts once the other services are up (a late vision would miss the first frames)
+            for other in settings.run:
+                if other != "sim":
+                    args += ["--wait-for", other]
         specs.append(ChildSpec(name, tuple(args)))
     return specs
