@@ -40,6 +40,7 @@ from fusion.motion import make_scenario
 from imu.allan import (
     FLICKER_FLOOR_FACTOR,
     PLAN_MAX_SAMPLES,
+    PLAN_MIN_SEARCH_FRACTION,
     AllanFit,
     AllanReport,
     fit_axes,
@@ -64,7 +65,7 @@ def run_sensor(model: ImuModel, sensor: str, target: str, max_samples: int, seed
     duration, rate = static_run_plan(model, sensor, target=target, max_samples=max_samples)
     t0 = time.perf_counter()
     table = simulate_imu(make_scenario("static"), rate_hz=rate, duration_s=duration, model=model, seed=seed)
-    fits = fit_axes(table.gyro_rad_s if sensor == "gyro" else table.accel_m_s2, rate)
+    fits = fit_axes(table.gyro_rad_s if sensor == "gyro" else table.accel_m_s2, rate, PLAN_MIN_SEARCH_FRACTION)
     wall = time.perf_counter() - t0
     return fits, f"{_span(duration)} @ {rate:.3g} Hz", wall
 
@@ -78,14 +79,14 @@ def _span(duration_s: float) -> str:
     return f"{duration_s / 3600.0:.3g} h" if duration_s >= 3600.0 else f"{duration_s:.0f} s"
 
 
-def stitch(floor: AllanFit, rw: AllanFit) -> AllanFit:
-    """One curve for the plot: the floor run up to its longest τ, the random-walk run beyond; N and B from the
-    floor run, K from the random-walk run."""
-    beyond = rw.taus_s > floor.taus_s[-1] if floor.taus_s.size else np.ones(rw.taus_s.size, dtype=bool)
+def stitch(floor: AllanFit, rw: AllanFit, join_tau_s: float) -> AllanFit:
+    """One curve for the plot: the floor run up to ``join_tau_s``, the random-walk run beyond (the floor run's
+    longest τ rest on few averages; the random-walk run has thousands there); N and B from the floor run, K from
+    the random-walk run."""
     return dataclasses.replace(
         floor,
-        taus_s=np.concatenate([floor.taus_s, rw.taus_s[beyond]]),
-        adev=np.concatenate([floor.adev, rw.adev[beyond]]),
+        taus_s=np.concatenate([floor.taus_s[floor.taus_s <= join_tau_s], rw.taus_s[rw.taus_s > join_tau_s]]),
+        adev=np.concatenate([floor.adev[floor.taus_s <= join_tau_s], rw.adev[rw.taus_s > join_tau_s]]),
         random_walk=rw.random_walk,
         random_walk_tau_range_s=rw.random_walk_tau_range_s,
     )
@@ -153,8 +154,9 @@ def main() -> None:
             fits = floor_fits
             if sensor_terms(model, sensor)[3] > 0:  # a random walk to identify: its own long run
                 rw_fits, rw_run, rw_wall = run_sensor(model, sensor, "random_walk", max_samples, seed + 1)
-                fits = tuple(stitch(f, r) for f, r in zip(floor_fits, rw_fits, strict=True))
-                joins[sensor] = float(floor_fits[0].taus_s[-1])
+                join = PLAN_MIN_SEARCH_FRACTION * static_run_plan(model, sensor, max_samples=max_samples)[0]
+                fits = tuple(stitch(f, r, join) for f, r in zip(floor_fits, rw_fits, strict=True))
+                joins[sensor] = join
                 run, wall = f"{run}; K: {rw_run}", wall + rw_wall
             per_sensor[sensor], runs[sensor] = fits, run
             n_ref, _b, _t, k_ref = sensor_terms(model, sensor)

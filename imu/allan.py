@@ -30,6 +30,8 @@ from imu.model import FLICKER_FLOOR_FACTOR, ImuModel, flicker_weights, gauss_mar
 
 __all__ = [
     "FLICKER_FLOOR_FACTOR",
+    "PLAN_MAX_SAMPLES",
+    "PLAN_MIN_SEARCH_FRACTION",
     "SLOPE_TOLERANCE",
     "AllanFit",
     "AllanReport",
@@ -59,6 +61,11 @@ MIN_SEARCH_FRACTION = 1.0 / 20.0
 too few independent averages and its downward fluctuations would bias B low."""
 MIN_SAMPLES = 100
 """Fewer samples than this cannot give a useful Allan curve."""
+PLAN_MIN_SEARCH_FRACTION = 1.0 / 100.0
+"""Minimum search limit for runs of :func:`static_run_plan` (≥ 100 averages at every τ searched). Those runs
+reach far past the τ where the random walk takes over, and there one realisation's curve scatters by tens of
+% (a random walk has few independent long-term degrees of freedom): with the default 1/20 one bench axis read
+B 15 % low from a dip at τ ≈ 1300·τc, with 1/100 the search stops at 300·τc, past the floor minimum (~32·τc)."""
 PLAN_MAX_SAMPLES = 4_000_000
 """Default sample budget of :func:`static_run_plan`."""
 PLAN_FLOOR_SPAN = 30_000.0
@@ -262,13 +269,15 @@ def analyse_imu(table: ImuTable, rate_hz: float | None = None) -> AllanReport:
     )
 
 
-def fit_axes(data: ArrayLike, rate_hz: float) -> tuple[AllanFit, AllanFit, AllanFit]:
+def fit_axes(data: ArrayLike, rate_hz: float, min_search_fraction: float = MIN_SEARCH_FRACTION,
+             ) -> tuple[AllanFit, AllanFit, AllanFit]:
     """Allan fits of the three columns of ``data`` (N, 3), uniformly sampled at ``rate_hz``; the minimum is
-    searched up to ``MIN_SEARCH_FRACTION`` of the record."""
+    searched up to ``min_search_fraction`` of the record (runs of :func:`static_run_plan`:
+    ``PLAN_MIN_SEARCH_FRACTION``)."""
     d = np.asarray(data, dtype=np.float64)
     if d.ndim != 2 or d.shape[1] != 3:
         raise RigInputError(f"Allan fit_axes needs an (N, 3) array, got shape {d.shape}")
-    cap = MIN_SEARCH_FRACTION * d.shape[0] / rate_hz
+    cap = min_search_fraction * d.shape[0] / rate_hz
     x, y, z = (fit_allan(*allan_deviation(d[:, i], rate_hz), cap) for i in range(3))
     return x, y, z
 
@@ -397,8 +406,7 @@ def plot_allan(report: AllanReport, path: str, title: str = "", model: ImuModel 
         ax.set_xlabel("averaging time τ (s)")
         ax.set_ylabel(f"Allan deviation ({unit})")
         ax.grid(True, which="both", alpha=0.3)
-        ax.set_title(f"{name}: -- slope −½ (N at τ=1 s), ·· slope +½ (K at τ=3 s), — 0.664·B, ● minimum",
-                     fontsize=10)
+        ax.set_title(f"{name}: -- slope −½ (N at 1 s), ·· slope +½ (K at 3 s), — 0.664·B, ● minimum", fontsize=9)
     if title:
         fig.suptitle(title)
     fig.savefig(path, dpi=110)
