@@ -215,7 +215,10 @@ class SkeletonEstimator:
             n = sum(len(o.uv_px) for o in obs)
             if n < 4:
                 return self._withheld(t_s, ("few_points",))
-            fit = fit_pose(obs, self.R_last, self.c_last, fit_position=s.fit_position, huber_px=s.huber_px)
+            # A corner's position error is not below the assumed corner noise, whatever the residuals say (the
+            # first frame fits its own corners exactly).
+            fit = fit_pose(obs, self.R_last, self.c_last, fit_position=s.fit_position, huber_px=s.huber_px,
+                           min_residual_px=s.pixel_sigma_px)
             # Corners that slid off their point (silhouettes, edges) are lost for good: drop the worst.
             worst = int(np.argmax(fit.residual_px))
             if fit.residual_px[worst] <= _SKELETON_OUTLIER_PX or n <= 6:
