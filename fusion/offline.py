@@ -12,6 +12,7 @@ rates, bias and sigma by their smoothed values (``nis``/``flags`` stay those of 
 
 from __future__ import annotations
 
+import gc
 from collections.abc import Callable
 
 import numpy as np
@@ -66,14 +67,22 @@ def run_forward(
     j, nv = 0, tv.size
     tvl, qvl = tv.tolist(), qv.tolist()
     add_v, adv = filt.add_vision, filt.advance_imu
-    for i in range(n):
-        ti = t_imu[i]
-        while j < nv and tvl[j] <= ti:
-            add_v(tvl[j], qvl[j], None if sv is None else sv[j])
-            j += 1
-        adv(ti, gyro[i], accel[i])
-        if progress is not None and (i % _PROGRESS_EVERY == 0 or i == n - 1):
-            progress(i + 1, n)
+    # The record grows by a few small objects per sample (none in reference cycles): Python's cyclic garbage
+    # collector re-scanning them would cost ~30 % of the run, so it is paused for the loop.
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for i in range(n):
+            ti = t_imu[i]
+            while j < nv and tvl[j] <= ti:
+                add_v(tvl[j], qvl[j], None if sv is None else sv[j])
+                j += 1
+            adv(ti, gyro[i], accel[i])
+            if progress is not None and (i % _PROGRESS_EVERY == 0 or i == n - 1):
+                progress(i + 1, n)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     while j < nv:  # measurements after the last IMU sample: still pending → counted, never applied
         add_v(tvl[j], qvl[j], None if sv is None else sv[j])
         j += 1
