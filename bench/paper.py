@@ -27,6 +27,7 @@ import argparse
 import hashlib
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -416,6 +417,9 @@ def report(results: list[MethodResult], sens: tuple[SensitivityResult, float, in
     add("# Paper benchmark: vision attitude on rendered frames (bench/paper.py)")
     add("")
     add(f"Command: `{' '.join(['.venv/bin/python', 'bench/paper.py', *sys.argv[1:]])}`  ")
+    load = os.getloadavg()
+    add(f"Machine: {os.cpu_count()} cores, load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} "
+        "(1/5/15 min) when the report was written — shared with other jobs, so wall-clock rates are pessimistic.  ")
     add(f"Rig: default top/side cameras {args.width}×{args.height}, {args.rate:g} Hz, model "
         f"{'procedural Hawk' if args.mesh is None else args.mesh}; default method `{DEFAULT_METHOD}`.  ")
     for s in render_info:
@@ -593,6 +597,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=OUT_DIR / "paper.md")
     ap.add_argument("--figdir", type=Path, default=OUT_DIR)
     ap.add_argument("--tag", default="", help="suffix for figure names (e.g. a mesh name)")
+    ap.add_argument("--throughput", type=int, default=0, metavar="N",
+                    help="only measure throughput: the default method on the first N frames of each scenario, "
+                         "--repeats times (median and best)")
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a VisionSettings field (experiments), e.g. --set template_half_px=5")
     args = ap.parse_args(argv)
@@ -628,6 +636,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     sens: tuple[SensitivityResult, float, int, float] | None = None
     args.figdir.mkdir(parents=True, exist_ok=True)
     tag = f"_{args.tag}" if args.tag else ""
+    if args.throughput:
+        for sc in scenarios:
+            dur = args.duration_pitch if sc == "paper-pitch" else args.duration_3dof
+            run = make_run(sc, dur, seeds[0], args.rate, model, model_key, cameras, cache)
+            n = min(args.throughput, len(run.t_s))
+            sub = RunData(run.scenario, run.seed, run.t_s[:n], make_scenario(sc).sample(run.t_s[:n]), run.frames[:n],
+                          run.render_s)
+            fps, cpu = [], []
+            for _ in range(args.repeats):
+                r = run_method(DEFAULT_METHOD, sub, cameras, model, None, overrides)
+                fps.append(r.fps)
+                cpu.append(r.cpu_fps)
+            load = os.getloadavg()
+            print(f"throughput {DEFAULT_METHOD} {sc} {n} frame pairs {args.width}x{args.height}: wall median "
+                  f"{np.median(fps):.0f} best {max(fps):.0f} pairs/s; CPU {np.median(cpu):.0f} pairs per CPU-s; "
+                  f"load {load[0]:.1f}", flush=True)
+        return 0
     for sc in scenarios:
         dur = args.duration_pitch if sc == "paper-pitch" else args.duration_3dof
         for seed in seeds:

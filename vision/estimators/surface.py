@@ -52,7 +52,7 @@ from vision.camera import Camera, distort_normalized
 from vision.estimators.base import ModelLike, VisionMeasurement, VisionSettings
 from vision.estimators.geometry import project_pinhole, undistort_to_ideal_pixels
 from vision.estimators.posefit import PoseFit, PoseObservations, euler_covariance, fit_pose, rotation_exp
-from vision.features import crop_box, detect_harris, track_lk
+from vision.features import detect_harris, track_lk
 
 __all__ = ["SurfaceEstimator", "align_templates", "cast_pixels", "mesh_mask"]
 
@@ -246,14 +246,15 @@ def _remap(img_f32: NDArray[np.float32], pos: FloatArray) -> NDArray[np.float32]
     return np.asarray(out, dtype=np.float32).reshape(-1)[:n].reshape(shape)
 
 
-def _remap_xy(img_f32: NDArray[np.float32], x: NDArray[np.floating[Any]],
-              y: NDArray[np.floating[Any]]) -> NDArray[np.float32]:
-    """Bilinear samples (N, P) float32 at pixel coordinates x, y (N, P), P <= 32767."""
+def _remap_xy(img: NDArray[Any], x: NDArray[np.floating[Any]], y: NDArray[np.floating[Any]]) -> NDArray[np.float32]:
+    """Bilinear samples (N, P) float32 at pixel coordinates x, y (N, P), P <= 32767, of an 8-bit or float32
+    image. (8-bit: OpenCV rounds each sample to an integer DN — ±0.5 DN uniform, far below the sensor noise —
+    and saves converting the image to float every frame.)"""
     mx = np.ascontiguousarray(x, dtype=np.float32)
     my = np.ascontiguousarray(y, dtype=np.float32)
     if mx.shape[0] >= 32767:
-        return _remap(img_f32, np.stack([x, y], axis=-1))
-    out = cv2.remap(img_f32, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return _remap(np.asarray(img, dtype=np.float32), np.stack([x, y], axis=-1))
+    out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return np.asarray(out, dtype=np.float32)
 
 
@@ -288,7 +289,7 @@ def _project_out(x: NDArray[np.float32], basis: NDArray[np.float32]) -> NDArray[
 
 
 def align_templates(
-    img_f32: NDArray[np.float32],
+    img: NDArray[Any],
     start_px: FloatArray,
     A: FloatArray,
     tmpl: NDArray[np.float32],
@@ -301,7 +302,7 @@ def align_templates(
     photometric ramp), where ``w(δ) = A δ`` or, if given, the warp field ``warp_off`` (N, P, 2).
 
     Args:
-        img_f32: current image (H, W) float32.
+        img: current image (H, W), uint8 or float32.
         start_px: (N, 2) initial positions; A: (N, 2, 2) reference-patch → image affine maps.
         tmpl: (N, P) reference patches; tmpl_grad: (N, P, 2) their gradients (reference pixels).
         half: patch half-size; iterations: Gauss–Newton iterations.
@@ -352,7 +353,7 @@ def align_templates(
     active = np.arange(n)
     for _ in range(iterations):
         pa = p[active].astype(f32)
-        samp = _remap_xy(img_f32, pa[:, 0:1] + wx[active], pa[:, 1:2] + wy[active])
+        samp = _remap_xy(img, pa[:, 0:1] + wx[active], pa[:, 1:2] + wy[active])
         sc = _project_out(samp, basis)
         sc_norm2 = np.einsum("np,np->n", sc, sc).astype(np.float64)
         cross = np.einsum("np,np->n", sc, st[active]).astype(np.float64)
@@ -603,13 +604,7 @@ class SurfaceEstimator:
         st_tmpl = st.tmpl[idx]
         st_grad = st.tmpl_grad[idx]
         s = self.settings
-        reach = int(np.ceil(np.max(np.abs(warp_off), initial=0.0))) + 10
-        x0, y0, x1, y1 = crop_box(start, image.shape[:2], reach)
-        crop = image[y0:y1, x0:x1].astype(np.float32)
-        off = np.array([x0, y0])
-        pos, ncc = align_templates(crop, start - off, A, st_tmpl, st_grad, self.half, s.template_iterations,
-                                   warp_off)
-        pos += off
+        pos, ncc = align_templates(image, start, A, st_tmpl, st_grad, self.half, s.template_iterations, warp_off)
         shift = np.linalg.norm(pos - start, axis=1)
         good = (ncc >= s.min_ncc) & (shift <= s.max_patch_shift_px) & np.all(np.isfinite(pos), axis=1)
         return pos, good
