@@ -351,7 +351,7 @@ class AttitudeFilter:
         self._gate_vision = s.vision_gate_nis
         self._gate_gravity = s.gravity_gate_nis
         self._R_grav = np.eye(3) * s.gravity_sigma_m_s2**2
-        self._R_vision_default = np.eye(3) * s.vision_sigma_rad**2
+        self._R_vision_default = np.eye(3) * (s.vision_sigma_rad * s.vision_sigma_scale) ** 2
         self._arm = s.lever_arm_b_m
         self._use_arm = any(v != 0.0 for v in self._arm)
         self._imu_delay_s = s.imu_delay_s
@@ -536,7 +536,7 @@ class AttitudeFilter:
             sig = np.asarray(sigma_rad, dtype=np.float64).reshape(-1)
             if sig.shape != (3,) or not np.all(np.isfinite(sig)) or np.any(sig < 0.0):
                 raise RigInputError(f"vision sigma_rad must be 3 finite numbers >= 0, got {sigma_rad!r}")
-            sig = np.maximum(sig, self.settings.vision_sigma_floor_rad)
+            sig = np.maximum(sig * self.settings.vision_sigma_scale, self.settings.vision_sigma_floor_rad)
             Winv = _body_from_euler_matrix(euler_from_quaternion(np.array(q)))
             R = Winv @ np.diag(sig**2) @ Winv.T
         key = round(t / _DUPLICATE_TOL_S)

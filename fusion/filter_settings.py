@@ -74,6 +74,11 @@ class FilterSettings:
     # --- vision update ----------------------------------------------------------------------------------------
     vision_sigma_rad: float = 0.05 * _DEG
     """1σ per axis of a vision attitude when the measurement carries no sigma."""
+    vision_sigma_scale: float = 1.0
+    """Multiplies every vision sigma (the measurement's or ``vision_sigma_rad``). The filter treats vision errors
+    as independent from frame to frame; where they are correlated (``rig simulate`` + ``rig vision`` on
+    rig-3dof: 0.8 frame-to-frame, ~0.3 s) it averages them as if they were not and its 1σ is optimistic:
+    3–5 there makes the 1σ honest at about the same RMS."""
     vision_sigma_floor_rad: float = 1.0e-5
     """Lower bound on any vision sigma (guards against a zero sigma column)."""
     # --- gates, recovery --------------------------------------------------------------------------------------
@@ -145,6 +150,7 @@ class FilterSettings:
             "gravity_max_rate_rad_s",
             "vision_sigma_rad",
             "vision_sigma_floor_rad",
+            "vision_sigma_scale",
             "vision_timeout_s",
             "reinit_after_s",
             "reinit_bias_inflation",

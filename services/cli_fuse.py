@@ -106,23 +106,23 @@ def register(app: typer.Typer) -> None:
         ] = False,
         config: Annotated[
             Path | None,
-            typer.Option(help="TOML of filter settings (FilterSettings fields, top level or [fusion]).", exists=False),
+            typer.Option(help="TOML of filter settings (FilterSettings fields, top level or in a \\[fusion] table)."),
         ] = None,
         imu_preset: Annotated[
             str | None,
             typer.Option(
                 help="Tie the noise settings to an IMU preset (mpu6050, icm20948, bmi088, ...). Default: the"
-                " [imu] preset and lever arm of a rig.toml beside the IMU file (a `rig simulate` run), else"
+                " \\[imu] preset and lever arm of a rig.toml beside the IMU file (a `rig simulate` run), else"
                 " the FilterSettings defaults."
             ),
         ] = None,
     ) -> None:
         """Offline fusion: gyro-propagated multiplicative EKF with vision and gravity updates.
 
-        Output rows at every IMU sample from initialisation on: roll/pitch/yaw (deg), Euler rates (deg/s),
-        1σ (deg), quaternion, body rates p/q/r (rad/s, bias/scale corrected), plus gyro_bias_[xyz]_rad_s,
-        nis (latest vision NIS) and flags (bit mask: initialised=1, vision_ok=2, coasting=4,
-        gravity_used=8, vision_rejected=16, reinitialised=32, imu_gap=64, yaw_unobserved=128).
+        Output rows at every IMU sample from initialisation on: roll/pitch/yaw (deg), Euler rates (deg/s), 1σ
+        (deg), quaternion, body rates p/q/r (rad/s, bias/scale corrected), plus gyro_bias_x/y/z_rad_s, nis
+        (latest vision NIS) and flags (bit mask: initialised=1, vision_ok=2, coasting=4, gravity_used=8,
+        vision_rejected=16, reinitialised=32, imu_gap=64, yaw_unobserved=128).
         """
         imu_table = read_imu_csv(imu)
         vision_table = read_attitude_csv(vision) if vision is not None else None

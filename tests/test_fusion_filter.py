@@ -103,6 +103,8 @@ def test_scalar_quaternion_helpers_match_conventions() -> None:
         ("lever_arm_b_m", (0.0, 1.0)),
         ("reinit_min_rejections", 0),
         ("gravity_enabled", "yes"),
+        ("vision_sigma_scale", 0.0),
+        ("init_confirm_rejections", 0),
     ],
 )
 def test_settings_reject_bad_values_naming_them(field: str, value: object) -> None:
@@ -535,3 +537,15 @@ def test_covariance_blocks_match_per_interval_propagation() -> None:
     assert np.max(d) < BLOCK_ATTITUDE_TOL_DEG
     assert fast.sigma_rad is not None and ref.sigma_rad is not None
     assert np.max(np.abs(fast.sigma_rad[k] / ref.sigma_rad[k] - 1.0)) < BLOCK_SIGMA_TOL
+
+
+def test_vision_sigma_scale_widens_the_vision_noise() -> None:
+    _, imu, _, vis = _data(duration_s=4.0)
+    one = fuse_offline(imu, vis.table(sigma_rad=VISION_SIGMA_RAD))
+    four = fuse_offline(imu, vis.table(sigma_rad=VISION_SIGMA_RAD), FilterSettings(vision_sigma_scale=4.0))
+    wide = fuse_offline(imu, vis.table(sigma_rad=4.0 * VISION_SIGMA_RAD))
+    assert one.sigma_rad is not None and four.sigma_rad is not None and wide.sigma_rad is not None
+    k = one.t_s > 2.0
+    # 4× the measurement sigma: the fused 1σ grows (by about √4 at these rates, not 4×: the IMU carries more)
+    assert np.all(four.sigma_rad[k] > 1.5 * one.sigma_rad[k])
+    assert np.allclose(four.sigma_rad[k], wide.sigma_rad[k], rtol=1e-9)
