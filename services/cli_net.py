@@ -30,10 +30,12 @@ __all__ = ["register"]
 # ----------------------------------------------------------------------------- shared options
 ConfigOpt = Annotated[
     Path | None,
-    typer.Option("--config", help="Rig file (TOML): [rig], [scenario], [imu], [cameras.*], [zenoh], [services.*]."),
+    typer.Option(
+        "--config", help="Rig file (TOML): \\[rig], \\[scenario], \\[imu], \\[cameras.*], \\[zenoh], \\[services.*]."
+    ),
 ]
 RigOpt = Annotated[
-    str | None, typer.Option("--rig", help="Rig name: keys are rig/<rig>/... (default: [rig] name or 'demo').")
+    str | None, typer.Option("--rig", help="Rig name: keys are rig/<rig>/... (default: \\[rig] name or 'demo').")
 ]
 ConnectOpt = Annotated[
     list[str] | None,
@@ -205,7 +207,7 @@ def register(app: typer.Typer) -> None:
         mode: ModeOpt = None,
         zenoh_config: ZenohConfigOpt = None,
         scenario: Annotated[
-            str | None, typer.Option(help="Built-in scenario (default: the rig file's [scenario], else paper-pitch).")
+            str | None, typer.Option(help="Built-in scenario (default: the rig file's \\[scenario], else paper-pitch).")
         ] = None,
         rate: Annotated[float | None, typer.Option("--rate", help="Truth publication rate, Hz (default 100).")] = None,
         duration: Annotated[float | None, typer.Option(help="Stop after this much scenario time, s.")] = None,
@@ -319,7 +321,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         ] = None,
         start_ns: Annotated[int | None, typer.Option(help="Rig-clock time of scenario t=0, UNIX ns.")] = None,
         scenario: Annotated[str | None, typer.Option(help="sim source: built-in scenario (default: rig file).")] = None,
-        preset: Annotated[str | None, typer.Option(help="sim source: IMU preset (default [imu] preset).")] = None,
+        preset: Annotated[str | None, typer.Option(help="sim source: IMU preset (default \\[imu] preset).")] = None,
         rate: Annotated[float | None, typer.Option("--rate", help="sim source: sample rate, Hz.")] = None,
         seed: Annotated[int | None, typer.Option(help="sim source: noise seed.")] = None,
     ) -> None:
@@ -365,7 +367,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             float | None, typer.Option(help="No IMU for this long → IMU lost, vision-only output (ms, default 100).")
         ] = None,
         imu_preset: Annotated[
-            str | None, typer.Option(help="Filter noise model from this IMU preset (default [imu] preset).")
+            str | None, typer.Option(help="Filter noise model from this IMU preset (default \\[imu] preset).")
         ] = None,
         dispatch: Annotated[
             str | None, typer.Option(help="'callback' (lowest latency, default) or 'queue' (bounded inbox).")
@@ -440,7 +442,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         mode: ModeOpt = None,
         zenoh_config: ZenohConfigOpt = None,
         only: Annotated[
-            list[str] | None, typer.Option(help="Start only these services (repeatable; default [services] run).")
+            list[str] | None, typer.Option(help="Start only these services (repeatable; default \\[services] run).")
         ] = None,
         router: Annotated[
             bool | None, typer.Option("--router/--no-router", help="Also run the zenoh router (default yes).")
@@ -492,6 +494,10 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             float | None, typer.Option(help="Kill the imu process at this scenario time, s (shows IMU-loss handling).")
         ] = None,
         no_live: Annotated[bool, typer.Option("--no-live", help="No live line (summary only).")] = False,
+        realtime: Annotated[
+            bool,
+            typer.Option(help="Router, imu and fusion at SCHED_FIFO 10 when permitted (root / CAP_SYS_NICE)."),
+        ] = True,
     ) -> None:
         """Everything simulated on this machine over zenoh, in real time: live fused vs truth, then a summary
         (vision-only vs fused vs the paper, lags), plots and recordings under RUN_DIR/live-<time>/."""
@@ -514,13 +520,13 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
                 rig=rig,
                 kill_imu_at_s=kill_imu_at,
                 live=not no_live,
+                rt_priority=10 if realtime else None,
             )
         )
 
 
 def vision_inputs(rigfile: RigFile, settings: Any) -> tuple[Any, Any]:
     """(estimator, frame iterator or None) for the vision service from the rig file (cameras, model, scenario)."""
-    import numpy as np
 
     from services.cli_vision import FrameSource, iter_video_frames
     from vision.pipeline import DEFAULT_METHOD, VisionSettings, make_estimator
@@ -529,7 +535,6 @@ def vision_inputs(rigfile: RigFile, settings: Any) -> tuple[Any, Any]:
         raise RigInputError("rig service vision needs --config RIG.toml (cameras and model)")
     cameras, model, scenario = rig_parts(rigfile.path)
     frames: Any = None
-    t_first = 0.0
     if settings.source == "run-dir":
         run_dir = Path(settings.path) if settings.path else rigfile.path.parent
         if not (run_dir / "frames.csv").is_file():
@@ -537,18 +542,43 @@ def vision_inputs(rigfile: RigFile, settings: Any) -> tuple[Any, Any]:
         from services.service_vision import RunDirFrames
 
         frames = RunDirFrames(run_dir, [c.name for c in cameras])
-        t_first = frames.rows[0][0] if len(frames) else 0.0
     elif settings.source == "video":
         frames = iter_video_frames([Path(v) for v in settings.videos], settings.fps, FrameSource())
     ref = settings.reference_euler_deg
-    ref_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    method = settings.method or DEFAULT_METHOD
     if ref is None and scenario is not None and settings.source == "run-dir":
-        st = scenario.sample(np.array([t_first]))
-        ref = tuple(float(x) for x in np.degrees(st.euler_rad[0]))
-        ref_pos = (float(st.position_e_m[0, 0]), float(st.position_e_m[0, 1]), float(st.position_e_m[0, 2]))
-    vs = VisionSettings(reference_euler_deg=ref or (0.0, 0.0, 0.0), reference_position_m=ref_pos)
-    estimator = make_estimator(settings.method or DEFAULT_METHOD, cameras, model, vs)
+        # the reference pose is the scenario's at the first frame actually processed (the service may start
+        # late, or be restarted, and then begins at the current frame, not at the run's first)
+        return _ReferencedAtFirstFrame(method, cameras, model, scenario), frames
+    vs = VisionSettings(reference_euler_deg=ref or (0.0, 0.0, 0.0))
+    estimator = make_estimator(method, cameras, model, vs)
     return estimator, frames
+
+
+class _ReferencedAtFirstFrame:
+    """A vision estimator built at its first frame, with the scenario's attitude and position at that frame's
+    time as the reference pose (every method reports attitude relative to the first frame it processes)."""
+
+    def __init__(self, method: str, cameras: Any, model: Any, scenario: Any) -> None:
+        self.method = method
+        self._args = (cameras, model, scenario)
+        self._estimator: Any = None
+
+    def process(self, t_s: float, images: Any) -> Any:
+        if self._estimator is None:
+            import numpy as np
+
+            from vision.pipeline import VisionSettings, make_estimator
+
+            cameras, model, scenario = self._args
+            st = scenario.sample(np.array([t_s]))
+            e = np.degrees(st.euler_rad[0])
+            ref = (float(e[0]), float(e[1]), float(e[2]))
+            p = st.position_e_m[0]
+            pos = (float(p[0]), float(p[1]), float(p[2]))
+            vs = VisionSettings(reference_euler_deg=ref, reference_position_m=pos)
+            self._estimator = make_estimator(self.method, cameras, model, vs)
+        return self._estimator.process(t_s, images)
 
 
 def rig_parts(rig_path: Path) -> tuple[Any, Any, Any]:

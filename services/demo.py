@@ -68,9 +68,10 @@ class DemoSettings:
     """Camera images: 640×512 by default (1280×1024 takes ~3× longer to pre-render, ~620 MB on disk, and its
     PNG decoding plus vision processing at 25 Hz needs more than the one core this 2-core machine can spare
     next to the IMU, fusion and router; vision error at 640×512 is still < 0.1°)."""
-    vision_nice: int = 10
-    """The vision process runs at this niceness: it yields the CPU to the IMU → fusion path (whose latency
-    matters at 1 kHz) and absorbs any shortfall by skipping frames."""
+    vision_nice: int = 5
+    """Without real-time priority for the IMU → fusion path (see ``rt_priority``), the vision process runs at
+    this niceness: it yields the CPU to that path (whose latency matters at 1 kHz) and absorbs a shortfall by
+    skipping frames. With real-time priority available it runs at normal priority."""
     method: str | None = None
     run_dir: Path = Path("runs/demo")
     fresh: bool = False
@@ -79,6 +80,10 @@ class DemoSettings:
     kill_imu_at_s: float | None = None
     """Kill the imu process at this scenario time (the supervisor restarts it): shows IMU-loss handling."""
     live: bool = True
+    rt_priority: int | None = 10
+    """Router, imu and fusion run SCHED_FIFO at this priority when the user may (root or
+    CAP_SYS_NICE; otherwise they run at normal priority): the 1 kHz IMU → fusion path then keeps its
+    millisecond latency even when other work loads the machine. None: normal priority."""
     extra_simulate_args: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
@@ -139,6 +144,19 @@ def _prepare_run_dir(s: DemoSettings, log: Any) -> tuple[Path, float | None]:
         raise RigInputError(f"rig simulate failed (exit {rc}); see the messages above")
     stamp_path.write_text(json.dumps(stamp))
     return run, time.monotonic() - t0
+
+
+def _may_raise_priority() -> bool:
+    """Whether this process may use real-time scheduling (probed on a short-lived child, not on ourselves)."""
+    try:
+        rc = subprocess.call(
+            [sys.executable, "-c", "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"],
+            stderr=subprocess.DEVNULL,
+            timeout=10,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return rc == 0
 
 
 def _port_free(port: int) -> bool:
@@ -508,11 +526,14 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
     vision_args = ["service", "vision", *common, "--source", "run-dir", "--path", str(run)]
     if s.method:
         vision_args += ["--method", s.method]
+    rt_ok = s.rt_priority is not None and _may_raise_priority()
+    rt_env = {"RIG_RT_PRIORITY": str(s.rt_priority)} if rt_ok else None
+    vision_env = {"RIG_NICE": "0" if rt_ok else str(s.vision_nice)}
     specs = [
-        ChildSpec("router", ("router", "--listen", endpoint, "--rig", s.rig)),
-        ChildSpec("fusion", ("service", "fusion", *common, "--imu-preset", s.imu_preset)),
-        ChildSpec("imu", ("service", "imu", *common, "--source", "sim")),
-        ChildSpec("vision", tuple(vision_args), restart=False, env={"RIG_NICE": str(s.vision_nice)}),
+        ChildSpec("router", ("router", "--listen", endpoint, "--rig", s.rig), env=rt_env),
+        ChildSpec("fusion", ("service", "fusion", *common, "--imu-preset", s.imu_preset), env=rt_env),
+        ChildSpec("imu", ("service", "imu", *common, "--source", "sim"), env=rt_env),
+        ChildSpec("vision", tuple(vision_args), restart=False, env=vision_env),
         ChildSpec("sim", ("service", "sim", *common), restart=False),
     ]
     logs = open(out / "services.log", "ab")  # noqa: SIM115  (children's stderr; closed below)

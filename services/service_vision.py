@@ -120,9 +120,13 @@ class RunDirFrames:
             self._thread.start()
 
     def close(self) -> None:
+        """Stop the decoding thread (waits for a decode in progress: a thread killed inside OpenCV at
+        interpreter exit aborts the process)."""
         with self._cond:
             self._closed = True
             self._cond.notify_all()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
 
     def _get(self, i: int) -> Images:
         with self._cond:
@@ -174,6 +178,11 @@ class VisionServiceSettings:
     across skipped frames, and tracking is several times faster than the frame interval, so a backlog (e.g.
     the ~0.25 s initial detection on the first frame) is worked off rather than skipped; beyond this lag the
     measurement would be useless (the fusion filter keeps 0.5 s of history)."""
+    acquire_frames: int = 25
+    """No frame is skipped while the first this-many frames are processed (tracker acquisition)."""
+    cv_threads: int = 1
+    """OpenCV worker threads (``cv2.setNumThreads``): 1 keeps the vision process on one core, leaving the
+    other to the IMU → fusion path on a 2-core machine (0 = OpenCV's default, all cores)."""
     reference_euler_deg: tuple[float, float, float] | None = None
     """Model attitude in the first frame (deg); default: the scenario's at the first frame time (run-dir)."""
 
@@ -190,6 +199,10 @@ class VisionServiceSettings:
             raise RigInputError(f"[services.vision] fps = {self.fps!r}: expected > 0 Hz")
         if not (isinstance(self.max_lag_ms, int | float) and self.max_lag_ms > 0):
             raise RigInputError(f"[services.vision] max_lag_ms = {self.max_lag_ms!r}: expected > 0 ms")
+        if not (isinstance(self.acquire_frames, int) and self.acquire_frames >= 0):
+            raise RigInputError(f"[services.vision] acquire_frames = {self.acquire_frames!r}: expected >= 0")
+        if not (isinstance(self.cv_threads, int) and 0 <= self.cv_threads <= 64):
+            raise RigInputError(f"[services.vision] cv_threads = {self.cv_threads!r}: expected 0..64")
         if self.reference_euler_deg is not None and len(self.reference_euler_deg) != 3:
             raise RigInputError(f"[services.vision] reference_euler_deg = {self.reference_euler_deg!r}: expected 3")
 
@@ -281,7 +294,10 @@ def _run_timed(
         if not node.running:
             return
         t_s, images = frame
-        if pacer.now_s() - t_s > max_lag_s:
+        # The first processed frame is a full detection (~0.2 s, more on a loaded machine) and the tracker
+        # needs the frames after it: during acquisition the backlog is worked off, never skipped.
+        acquiring = 0 < c.frames < settings.acquire_frames
+        if pacer.now_s() - t_s > max_lag_s and not acquiring:
             # behind: this frame is stale; keep it only as the newest candidate
             if pending is not None:
                 c.skipped += 1
@@ -351,8 +367,12 @@ def run_vision_service(
 ) -> None:
     """Run the vision service until stopped / end of the frames. ``frames`` (run-dir, video) yields
     ``(t_s, [top, side])`` with ``t_s`` in scenario seconds (run-dir) or from the first frame (video)."""
+    import cv2
+
     from services.service_imu import wait_for_sim_clock
 
+    if settings.cv_threads > 0:
+        cv2.setNumThreads(settings.cv_threads)
     with Node(node_settings) as node:
         pub = node.publish(node.topics.vision)
         node.notes.update(source=settings.source, method=str(getattr(estimator, "method", settings.method)))
@@ -360,16 +380,20 @@ def run_vision_service(
             _run_camera(node, pub, estimator, settings)
             return
         assert frames is not None
-        if isinstance(frames, RunDirFrames):
-            frames.start()  # decode the first frames while waiting for the clock
-        if settings.start_ns is not None:
-            start_ns: int | None = settings.start_ns
-        elif settings.clock == "sim" and settings.source == "run-dir":
-            start_ns = wait_for_sim_clock(node, settings.clock_timeout_s)
-        else:
-            start_ns = time.time_ns() + round(settings.start_delay_s * 1e9)
-        if start_ns is None:
-            return
-        _run_timed(node, pub, estimator, frames, Pacer(node, start_ns), settings)
+        try:
+            if isinstance(frames, RunDirFrames):
+                frames.start()  # decode the first frames while waiting for the clock
+            if settings.start_ns is not None:
+                start_ns: int | None = settings.start_ns
+            elif settings.clock == "sim" and settings.source == "run-dir":
+                start_ns = wait_for_sim_clock(node, settings.clock_timeout_s)
+            else:
+                start_ns = time.time_ns() + round(settings.start_delay_s * 1e9)
+            if start_ns is None:
+                return
+            _run_timed(node, pub, estimator, frames, Pacer(node, start_ns), settings)
+        finally:
+            if isinstance(frames, RunDirFrames):
+                frames.close()
         if node.running:
             node.stop("end of frames")
