@@ -55,14 +55,22 @@ from numpy.typing import ArrayLike, NDArray
 
 from fusion.conventions import (
     GRAVITY_M_S2,
-    GimbalLockError,
     body_rates_from_euler_rates,
     euler_from_quaternion,
     euler_rates_from_body_rates,
     quaternion_from_euler,
 )
 from fusion.errors import RigInputError
-from fusion.filter_math import Quat, quat_exp, quat_log, quat_mul, quat_normalize, rot_matrix_rows
+from fusion.filter_math import (
+    Quat,
+    euler_from_quat,
+    euler_rate_rows,
+    quat_exp,
+    quat_log,
+    quat_mul,
+    quat_normalize,
+    rot_matrix_rows,
+)
 from fusion.filter_settings import CALIBRATION_MODES, FilterSettings
 
 __all__ = [
@@ -582,20 +590,39 @@ class AttitudeFilter:
         if not self._initialised or self._t is None:
             return None
         t, qt, wt, P = self._predicted()
-        q = np.array(qt)
-        e = euler_from_quaternion(q)
-        w = np.array(wt)
-        try:
-            rates = euler_rates_from_body_rates(e, w)
-        except GimbalLockError:
-            rates = np.full(3, np.nan)
+        # Scalar forms of fusion.conventions' Euler angles / rates (pinned by tests): numpy's per-call
+        # overhead on one sample would cost more than the filter step.
+        e = euler_from_quat(qt)
+        W = euler_rate_rows(e)
+        rates: tuple[float, ...]
+        sigma: tuple[float, ...]
+        if W is None:
+            rates = (math.nan, math.nan, math.nan)
+            sigma = (math.nan, math.nan, math.nan)
+        else:
+            wx, wy, wz = wt
+            rates = (
+                W[0] * wx + W[1] * wy + W[2] * wz,
+                W[3] * wx + W[4] * wy + W[5] * wz,
+                W[6] * wx + W[7] * wy + W[8] * wz,
+            )
+            p = P.ravel().tolist()
+            var = []
+            for i in (0, 3, 6):
+                a, b, c = W[i], W[i + 1], W[i + 2]
+                var.append(
+                    a * (a * p[0] + b * p[1] + c * p[2])
+                    + b * (a * p[3] + b * p[4] + c * p[5])
+                    + c * (a * p[6] + b * p[7] + c * p[8])
+                )
+            sigma = tuple(math.sqrt(max(v, 0.0)) for v in var)
         return FusedEstimate(
             t_s=t,
-            q_eb=q,
-            euler_rad=e,
-            euler_rate_rad_s=rates,
-            body_rate_rad_s=w,
-            sigma_rad=euler_sigma_rad(e, P),
+            q_eb=np.array(qt),
+            euler_rad=np.array(e),
+            euler_rate_rad_s=np.array(rates),
+            body_rate_rad_s=np.array(wt),
+            sigma_rad=np.array(sigma),
             gyro_bias_rad_s=np.array(self._effective_bias(self._newest_a)),
             nis=self._nis,
             flags=FusionFlags.from_bits(self._output_bits()),

@@ -11,7 +11,19 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["Quat", "quat_exp", "quat_log", "quat_mul", "quat_normalize", "rot_matrix_rows"]
+__all__ = [
+    "Quat",
+    "euler_from_quat",
+    "euler_rate_rows",
+    "quat_exp",
+    "quat_log",
+    "quat_mul",
+    "quat_normalize",
+    "rot_matrix_rows",
+]
+
+_GIMBAL_MIN_COS = 1e-6
+"""As :data:`fusion.conventions.GIMBAL_LOCK_MIN_COS_PITCH`."""
 
 Quat = tuple[float, float, float, float]
 
@@ -74,3 +86,24 @@ def rot_matrix_rows(q: Quat) -> tuple[float, float, float, float, float, float, 
         2.0 * (y * z + w * x),
         1.0 - 2.0 * (x * x + y * y),
     )
+
+
+def euler_from_quat(q: Quat) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad) of ``q_eb`` — :func:`fusion.conventions.euler_from_quaternion` for one sample."""
+    r = rot_matrix_rows(q)
+    # The paper's DCM is R_ebᵀ: dcm[0][0] = r[0], dcm[0][1] = r[3], dcm[0][2] = r[6], dcm[1][2] = r[7], ...
+    cos_theta = math.hypot(r[0], r[3])
+    theta = math.atan2(-r[6], cos_theta)
+    if cos_theta < _GIMBAL_MIN_COS:
+        return (0.0, theta, math.atan2(-r[1], r[4]))
+    return (math.atan2(r[7], r[8]), theta, math.atan2(r[3], r[0]))
+
+
+def euler_rate_rows(e: tuple[float, float, float]) -> tuple[float, ...] | None:
+    """Row-major ``W`` with ``ė = W ω`` (paper eq. 39, z-y-x Euler angles) at ``e``; None at gimbal lock."""
+    sf, cf = math.sin(e[0]), math.cos(e[0])
+    ct = math.cos(e[1])
+    if abs(ct) < _GIMBAL_MIN_COS:
+        return None
+    tt = math.sin(e[1]) / ct
+    return (1.0, sf * tt, cf * tt, 0.0, cf, -sf, 0.0, sf / ct, cf / ct)

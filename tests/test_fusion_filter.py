@@ -12,15 +12,16 @@ import pytest
 
 from fusion.conventions import (
     attitude_error_rotvec,
+    euler_from_quaternion,
     euler_rates_from_body_rates,
     matrix_from_quaternion,
     quaternion_from_rotvec,
     quaternion_multiply,
     rotvec_from_quaternion,
 )
-from fusion.ekf import FLAG_BITS, AttitudeFilter, FilterSettings, FusedEstimate, FusionFlags
+from fusion.ekf import FLAG_BITS, AttitudeFilter, FilterSettings, FusedEstimate, FusionFlags, _inv3
 from fusion.errors import RigInputError
-from fusion.filter_math import quat_exp, quat_log, quat_mul, rot_matrix_rows
+from fusion.filter_math import euler_from_quat, euler_rate_rows, quat_exp, quat_log, quat_mul, rot_matrix_rows
 from fusion.filter_sim import SimpleImuErrors, simulate_gyro_accel, simulate_vision, truth_table
 from fusion.formats import ImuTable
 from fusion.motion import make_scenario
@@ -87,6 +88,17 @@ def test_scalar_quaternion_helpers_match_conventions() -> None:
         assert np.allclose(quat_mul(tuple(qa), tuple(qb)), quaternion_multiply(qa, qb), atol=1e-12)
         assert np.allclose(quat_log(tuple(qa)), rotvec_from_quaternion(qa), atol=1e-9)
         assert np.allclose(np.array(rot_matrix_rows(tuple(qa))).reshape(3, 3), matrix_from_quaternion(qa), atol=1e-12)
+        e = euler_from_quaternion(qa)
+        assert np.allclose(euler_from_quat(tuple(qa)), e, atol=1e-12)
+        W = euler_rate_rows(tuple(e))
+        w = rng.standard_normal(3)
+        assert W is not None and np.allclose(np.array(W).reshape(3, 3) @ w, euler_rates_from_body_rates(e, w))
+    S = rng.standard_normal((3, 3)) + 3.0 * np.eye(3)
+    assert np.allclose(_inv3(S), np.linalg.inv(S), atol=1e-12)
+    assert np.all(np.isnan(_inv3(np.ones((3, 3)))))  # singular: NaN, which every gate rejects
+    locked = quaternion_from_rotvec(np.array([0.0, math.pi / 2, 0.0]))
+    assert euler_rate_rows(euler_from_quat(tuple(locked))) is None
+    assert np.allclose(euler_from_quat(tuple(locked)), euler_from_quaternion(locked), atol=1e-6)
 
 
 # --- settings ----------------------------------------------------------------------------------------------
