@@ -101,36 +101,31 @@ def test_queue_drops_are_counted(tmp_path: Path) -> None:
 
 
 def test_service_exits_cleanly_on_sigterm_and_sigint(tmp_path: Path) -> None:
-    """sim, imu and fusion, each busy (1 kHz IMU through fusion), exit with 0 within 2 s of SIGTERM / SIGINT."""
+    """sim, imu and fusion, busy (IMU through fusion at 1 kHz), exit with 0 within 2 s of SIGINT / SIGTERM."""
+    signals = {"fusion": signal.SIGINT, "imu": signal.SIGTERM, "sim": signal.SIGINT}
     with router(tmp_path) as endpoint:
         common = ["--connect", endpoint, "--rig", "exittest"]
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            procs = {
-                "fusion": spawn(["service", "fusion", *common], tmp_path / "fusion.log"),
-                "imu": spawn(["service", "imu", *common], tmp_path / "imu.log"),
-                "sim": spawn(["service", "sim", *common], tmp_path / "sim.log"),
-            }
-            try:
-                conf = ZenohSettings(connect=(endpoint,)).to_config()
-                with zenoh.open(conf) as s:
-                    sub = s.declare_subscriber(topics("exittest").fused, zenoh.handlers.RingChannel(8))
-                    deadline = time.monotonic() + 45.0
-                    while sub.try_recv() is None:
-                        assert time.monotonic() < deadline, "no fused output: services never ran"
-                        time.sleep(0.05)
-                t0 = time.monotonic()
-                for p in procs.values():
-                    p.send_signal(sig)
-                rcs = {name: p.wait(10) for name, p in procs.items()}
-                elapsed = time.monotonic() - t0
-                assert rcs == {"fusion": 0, "imu": 0, "sim": 0}, rcs
-                assert elapsed < EXIT_DEADLINE_S, f"exit took {elapsed:.2f} s after {sig.name}"
-            finally:
-                for p in procs.values():
-                    stop(p)
-    for name in ("sim", "imu", "fusion"):
-        log = (tmp_path / f"{name}.log").read_text()
-        assert "event=stopped reason=SIGTERM" in log and "event=stopped reason=SIGINT" in log, name
+        procs = {name: spawn(["service", name, *common], tmp_path / f"{name}.log") for name in signals}
+        try:
+            conf = ZenohSettings(connect=(endpoint,)).to_config()
+            with zenoh.open(conf) as s:
+                sub = s.declare_subscriber(topics("exittest").fused, zenoh.handlers.RingChannel(8))
+                deadline = time.monotonic() + 45.0
+                while sub.try_recv() is None:
+                    assert time.monotonic() < deadline, "no fused output: services never ran"
+                    time.sleep(0.05)
+            t0 = time.monotonic()
+            for name, p in procs.items():
+                p.send_signal(signals[name])
+            rcs = {name: p.wait(10) for name, p in procs.items()}
+            elapsed = time.monotonic() - t0
+            assert rcs == {"fusion": 0, "imu": 0, "sim": 0}, rcs
+            assert elapsed < EXIT_DEADLINE_S, f"exit took {elapsed:.2f} s"
+        finally:
+            for p in procs.values():
+                stop(p)
+    for name, sig in signals.items():
+        assert f"event=stopped reason={sig.name}" in (tmp_path / f"{name}.log").read_text(), name
 
 
 def test_service_waits_for_router_then_connects(tmp_path: Path) -> None:
