@@ -33,6 +33,7 @@ import numpy as np
 
 from fusion.errors import RigInputError
 from services.messages import FusedAttitude, Health, PayloadError, VisionAttitude, decode, topics
+from services.node import Logger
 from services.record import RecordedSample, Recorder, export_csv, fused_table, read_recording, vision_table
 from services.supervisor import ChildSpec, Supervisor, rig_command
 from services.zenoh_config import ZenohSettings
@@ -538,7 +539,10 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
     ]
     logs = open(out / "services.log", "ab")  # noqa: SIM115  (children's stderr; closed below)
     env = dict(os.environ, RIG_LOG_FORMAT="kv")
-    sup = Supervisor(specs, backoff_s=0.5, backoff_max_s=2.0, env=env, stderr=logs, stdout=subprocess.DEVNULL)
+    sup = Supervisor(
+        specs, backoff_s=0.5, backoff_max_s=2.0, env=env, stderr=logs, stdout=subprocess.DEVNULL,
+        log=Logger("demo", quiet=True),  # warnings only (a crashed child); the rest is in services.log
+    )
     stop = threading.Event()
     old = {}
     if threading.current_thread() is threading.main_thread():

@@ -1,0 +1,90 @@
+"""The fusion service's IMU-loss state machine without zenoh: a short loss continues the filter across the gap,
+a long one (or an IMU clock that went backwards) resets it; vision-only output while lost."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+from services.messages import FusedAttitude, ImuSample, VisionAttitude
+from services.service_fusion import FusionService, FusionServiceSettings, filter_settings_for
+
+IMU_TIMEOUT_MS = 20.0
+T0_NS = 1_800_000_000_000_000_000
+G = 9.80665
+
+
+class _Log:
+    def info(self, *_a: Any, **_k: Any) -> None: ...
+
+    def warning(self, *_a: Any, **_k: Any) -> None: ...
+
+
+class _Node:
+    def __init__(self) -> None:
+        self.log = _Log()
+        self.notes: dict[str, Any] = {}
+        self.service = "fusion"
+        self.status = "ok"
+        self.message = ""
+
+
+class _Pub:
+    def __init__(self) -> None:
+        self.seq = 0
+        self.msgs: list[FusedAttitude] = []
+
+    def put(self, msg: FusedAttitude) -> None:
+        self.msgs.append(msg)
+        self.seq += 1
+
+
+def _imu(k: int, t_ns: int) -> ImuSample:
+    return ImuSample(t_ns=t_ns, seq=k, gx_rad_s=0.0, gy_rad_s=0.0, gz_rad_s=0.0, ax_m_s2=0.0, ay_m_s2=0.0, az_m_s2=-G)
+
+
+def _vision(k: int, t_ns: int) -> VisionAttitude:
+    return VisionAttitude(t_ns=t_ns, seq=k, roll_deg=0.0, pitch_deg=0.0, yaw_deg=0.0, roll_sigma_deg=0.1,
+                          pitch_sigma_deg=0.1, yaw_sigma_deg=0.1, qw=1.0, qx=0.0, qy=0.0, qz=0.0)  # fmt: skip
+
+
+def _feed(svc: FusionService, k0: int, t0_ns: int, n: int) -> int:
+    """n IMU samples at 1 kHz from t0_ns, vision at 25 Hz; returns the next sample time."""
+    for i in range(n):
+        t = t0_ns + i * 1_000_000
+        svc.on_imu(_imu(k0 + i, t), t)
+        if i % 40 == 0:
+            svc.on_vision(_vision((k0 + i) // 40, t), t)
+    return t0_ns + n * 1_000_000
+
+
+def _lose(svc: FusionService) -> None:
+    time.sleep(2 * IMU_TIMEOUT_MS / 1e3)
+    svc.check_imu()
+    assert svc.imu_lost and svc.mode == "vision_only"
+
+
+def test_short_imu_loss_continues_long_loss_resets() -> None:
+    settings = FusionServiceSettings(imu_timeout_ms=IMU_TIMEOUT_MS, imu_resume_max_gap_s=1.0)
+    pub = _Pub()
+    svc = FusionService(_Node(), pub, settings, filter_settings_for(settings, {}))  # type: ignore[arg-type]
+    t = _feed(svc, 0, T0_NS, 500)
+    assert pub.msgs and pub.msgs[-1].mode == "fused"
+
+    # short loss (0.2 s of sensor time): vision-only output while lost, then the filter simply continues
+    _lose(svc)
+    n_before = len(pub.msgs)
+    svc.on_vision(_vision(100, t + 100_000_000), t + 100_000_000)
+    assert pub.msgs[-1].mode == "vision_only" and pub.msgs[-1].imu_lost
+    t = _feed(svc, 500, t + 200_000_000, 200)
+    assert svc.counters["imu_resumed"] == 1 and svc.counters["resets"] == 0
+    fused_after = [m for m in pub.msgs[n_before:] if m.mode != "vision_only"]
+    assert fused_after and not fused_after[0].imu_lost, "no IMU-rate output right after a short loss"
+    assert all(math.isfinite(m.pitch_deg) and abs(m.pitch_deg) < 1.0 for m in fused_after)
+
+    # long loss (5 s): reset and re-initialise
+    _lose(svc)
+    _feed(svc, 700, t + 5_000_000_000, 800)
+    assert svc.counters["resets"] == 1 and svc.counters["imu_resumed"] == 1
+    assert pub.msgs[-1].mode in ("fused", "imu_only") and not pub.msgs[-1].imu_lost
