@@ -1099,8 +1099,11 @@ class AttitudeFilter:
         hx, hy, hz = 0.5 * dth[0], 0.5 * dth[1], 0.5 * dth[2]
         G3 = np.array([[1.0, hz, -hy], [-hz, 1.0, hx], [hy, -hx, 1.0]])
         P = self._kf.P
-        P[:3, :] = G3 @ P[:3, :]
-        P[:, :3] = P[:, :3] @ G3.T  # G P Gᵀ with G = blockdiag(G3, I): symmetric as P was
+        top = G3 @ P[:3, :]  # G P Gᵀ with G = blockdiag(G3, I): rows G3 P[:3], then the columns by symmetry
+        Pb = top[:, 3:]
+        P[:3, 3:] = Pb
+        P[3:, :3] = Pb.T
+        P[:3, :3] = top[:, :3] @ G3.T
         self._kf.x = self._x0
         rec = self._recorder
         if rec is not None and rec.smoother and rec.epochs:

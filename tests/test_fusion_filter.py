@@ -506,9 +506,8 @@ def test_consistency_nees_and_nis_over_seeds() -> None:
 
 
 def test_gyro_bias_converges_from_turn_on_bias() -> None:
-    # Without the preset's 15 °/h bias instability: its fastest Gauss–Markov part (3.3 s, ≈ 0.005 °/s) is a
-    # floor no filter reaches from 0.05° vision (bench/fusion.py measures it: bias RMS ≈ 0.006–0.009 °/s);
-    # here the filter's own convergence from a 0.5 °/s turn-on bias (plus warm-up drift, g-sensitivity).
+    # Without the preset's 15 °/h bias instability (bench/fusion.py measures the full preset: ≈ 0.006 °/s RMS,
+    # worst seed ≈ 0.01): the convergence from a 0.5 °/s turn-on bias with warm-up drift and g-sensitivity.
     _, imu, true_bias, vis, s = _mems_run("paper-pitch", seed=2, duration_s=30.0, bias_instability=False)
     out = _live(s, imu, vis)
     idx = np.clip(np.searchsorted(imu.t_s, out["t"] + s.imu_delay_s - 1e-9), 0, len(imu) - 1)
