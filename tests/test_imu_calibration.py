@@ -44,6 +44,9 @@ ideal-accel check is tight and the MEMS one is within bias/g."""
 ACCEL_BIAS_ATOL_M_S2 = 0.03
 """Six-position accel bias vs the device's turn-on bias (scale factor ±1 % and misalignment ±0.7 % of g leak
 into it: ~0.1 m/s² worst case; the bmi088 preset used here has ±0.17 % / ±0.17 %)."""
+LIVE_RATE_HZ = 100.0
+LIVE_DURATION_S = 7.0
+"""Live calibration record: ≥ 5 s must be still (the default --min-still), in whole 1 s windows."""
 SERVICE_SAMPLES = 200
 RECEIVE_TIMEOUT_S = 30.0
 
@@ -190,3 +193,27 @@ def test_imu_service_rejects_a_missing_or_bad_calibration_setting(tmp_path: Path
         run_imu_service(NodeSettings(service="imu", rig="x", install_signal_handlers=False), settings, csv_path=csv)
     with pytest.raises(RigInputError, match="mounting"):
         ImuServiceSettings.from_table({"source": "serial", "port": "loop://", "mounting": "sideways"})
+
+
+def test_rig_imu_calibrate_live_from_an_emulated_serial_imu(tmp_path: Path) -> None:
+    # `rig imu emulate` (a still mpu6050 on a pty) → `rig imu calibrate --port PTY`: the file holds the emulated
+    # device's gyro offset (turn-on bias + g-sensitivity response).
+    emu = subprocess.Popen([*RIG, "imu", "emulate", "--protocol", "csvline", "--preset", "mpu6050", "--rate",
+                            str(LIVE_RATE_HZ), "--seed", "4", "--duration", "60"], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        assert emu.stdout is not None
+        pty = emu.stdout.readline().strip()
+        out = tmp_path / "live.toml"
+        res = subprocess.run([*RIG, "imu", "calibrate", "--port", pty, "--protocol", "csvline", "--duration",
+                              str(LIVE_DURATION_S), "--out", str(out)], capture_output=True, text=True, check=False,
+                             timeout=120)
+    finally:
+        emu.terminate()
+        emu.communicate(timeout=10)
+    assert res.returncode == 0, res.stderr
+    cal = load_calibration(out)
+    assert cal.still_duration_s >= LIVE_DURATION_S - 2.0 and cal.source.startswith(pty)
+    sim = ImuSimulator(make_scenario("static"), get_preset("mpu6050"), LIVE_RATE_HZ, seed=4)
+    chunk = sim.next_chunk(LIVE_DURATION_S)
+    assert np.allclose(cal.gyro_bias_rad_s, _static_gyro_offset(sim, chunk), atol=GYRO_BIAS_ATOL_RAD_S)
