@@ -347,9 +347,7 @@ class AttitudeFilter:
         q_diag = [s.gyro_noise_density_rad_s_rthz**2] * 3 + [s.gyro_bias_rw_rad_s2_rthz**2] * 3
         q_diag += [s.calibration_rw_rthz**2] * self._nc
         q_diag += [(0.1 * s.calibration_rw_rthz * s.g_sensitivity_sigma_rad_s_per_m_s2) ** 2] * self._ng
-        self._Q_rate = np.diag(q_diag)
         self._q_diag_rate = np.array(q_diag)
-        self._diag = np.arange(self._n)
         self._eye3 = np.eye(3)
         self._cov_interval_s = s.covariance_interval_s
         self._T = np.zeros((3, self._n))  # scratch: the attitude rows of the error transition
