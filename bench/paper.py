@@ -409,6 +409,12 @@ def _total_rms(r: MethodResult) -> float:
     return float(np.sqrt(np.mean(r.err_deg**2))) if len(r.err_deg) else float("nan")
 
 
+def _baseline_rms(p: MethodResult) -> float:
+    """The `paper` method's angle RMS over *every* frame (the paper reports its whole run; most of its frames
+    are withheld here once corners are lost, and the few passed-on ones are no fair baseline)."""
+    return float(np.sqrt(np.mean(p.err_all_deg**2))) if len(p.err_all_deg) else float("nan")
+
+
 def report(results: list[MethodResult], sens: tuple[SensitivityResult, float, int, float] | None,
            args: argparse.Namespace, render_info: list[str], figures: list[str]) -> str:
     """The markdown report."""
@@ -435,11 +441,13 @@ def report(results: list[MethodResult], sens: tuple[SensitivityResult, float, in
             rs = {r.method: r for r in results if r.scenario == sc and r.seed == seed}
             if DEFAULT_METHOD in rs and "paper" in rs:
                 d, p = rs[DEFAULT_METHOD], rs["paper"]
-                f_rms = _total_rms(p) / max(_total_rms(d), 1e-12)
-                f_max = float(np.max(p.max_abs())) / max(float(np.max(d.max_abs())), 1e-12)
+                f_rms = _baseline_rms(p) / max(_total_rms(d), 1e-12)
+                p_max = float(np.max(_maxabs(p.err_all_deg)))
+                f_max = p_max / max(float(np.max(d.max_abs())), 1e-12)
                 add(f"- **{sc}, seed {seed}: `{DEFAULT_METHOD}` is {f_rms:.0f}× more accurate than the paper's "
-                    f"method** (angle RMS {_total_rms(d):.4f}° vs {_total_rms(p):.4f}°; worst |error| "
-                    f"{float(np.max(d.max_abs())):.4f}° vs {float(np.max(p.max_abs())):.4f}°, {f_max:.0f}×).")
+                    f"method** (angle RMS {_total_rms(d):.4f}° vs {_baseline_rms(p):.4f}° over all frames; worst "
+                    f"|error| {float(np.max(d.max_abs())):.4f}° vs {p_max:.4f}°, {f_max:.0f}×; the paper's "
+                    f"method passes on {100 * p.ok_fraction:.0f}% of the frames, the rest flagged).")
     add("")
     for sc in scenarios:
         for seed in seeds:
@@ -470,12 +478,12 @@ def report(results: list[MethodResult], sens: tuple[SensitivityResult, float, in
             add("### Accuracy, 1σ honesty, speed")
             add("")
             add("| method | angle RMS φ/θ/ψ (°) | max abs err φ/θ/ψ (°) | rate RMS φ̇/θ̇/ψ̇ (rad/s) | × better than "
-                "`paper` (RMS) | RMS, all frames (°) | mean σ φ/θ/ψ (°) | within 3σ | RMS(err/σ) | frame pairs/s "
-                "(wall, CPU) | flags |")
+                "`paper` (RMS; paper over all frames) | RMS, all frames (°) | mean σ φ/θ/ψ (°) | within 3σ | "
+                "RMS(err/σ) | frame pairs/s (wall, CPU) | flags |")
             add("|---|---|---|---|---|---|---|---|---|---|---|")
             p = next((r for r in rs if r.method == "paper"), None)
             for r in rs:
-                fac = (_total_rms(p) / max(_total_rms(r), 1e-12)) if p is not None else float("nan")
+                fac = (_baseline_rms(p) / max(_total_rms(r), 1e-12)) if p is not None else float("nan")
                 sig = np.mean(r.sigma_deg, axis=0) if len(r.sigma_deg) else np.full(3, np.nan)
                 flags = ", ".join(f"{k} {v}" for k, v in sorted(r.flags.items())) or "—"
                 add(f"| `{r.method}` | {_fmt3(r.rms())} | {_fmt3(r.max_abs())} | {_fmt3(r.rate_rms())} | {fac:.1f} | "
@@ -695,6 +703,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             p = args.figdir / f"paper_{sc}_errors_all{tag}.png"
             figure_all_errors([r for r in this if r.n_ok], p)
             figures.append(_rel(p))
+    import pickle
+
+    with (args.out.with_suffix(".pkl")).open("wb") as fh:
+        pickle.dump((results, sens, render_info, figures), fh)
     md = report(results, sens, args, render_info, figures)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(md + "\n")
