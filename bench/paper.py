@@ -301,8 +301,19 @@ def _plt() -> Any:
     return plt
 
 
-def figure_angles(res: MethodResult, path: Path, *, rates: bool = False) -> None:
-    """Figs. 11/13 (angles) or 12/14 (rates) layout: estimate vs truth per axis, error below."""
+def _all_frames(res: MethodResult, rate_hz: float, rates: bool) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(t (N,), truth (N, 3), estimate (N, 3)) over every frame, withheld ones included (angles deg / rad/s)."""
+    t = _start_time(res.seed) + np.arange(res.n_frames) / rate_hz
+    st = make_scenario(res.scenario).sample(t)
+    if rates:
+        return t, st.euler_rate_rad_s, st.euler_rate_rad_s + res.rate_err_all
+    tru = np.degrees(st.euler_rad)
+    return t, tru, tru + res.err_all_deg
+
+
+def figure_angles(res: MethodResult, path: Path, *, rates: bool = False, rate_hz: float = 100.0) -> None:
+    """Figs. 11/13 (angles) or 12/14 (rates) layout: estimate vs truth per axis, error below. Where the method
+    withheld frames, its estimate over every frame is drawn too (the paper plots its whole run)."""
     plt = _plt()
     fig, axs = plt.subplots(2, 3, figsize=(13, 6), sharex=True)
     unit = "rad/s" if rates else "°"
@@ -310,15 +321,23 @@ def figure_angles(res: MethodResult, path: Path, *, rates: bool = False) -> None
     tru = res.rate_truth if rates else res.truth_deg
     err = res.rate_err if rates else res.err_deg
     names = ("roll rate φ̇", "pitch rate θ̇", "yaw rate ψ̇") if rates else ("roll φ", "pitch θ", "yaw ψ")
+    partial = res.n_ok < res.n_frames and len(res.err_all_deg) == res.n_frames
+    if partial:
+        t_all, tru_all, est_all = _all_frames(res, rate_hz, rates)
     for k in range(3):
         ax = axs[0, k]
-        ax.plot(res.t_s, tru[:, k], "k-", lw=1.0, label="truth")
-        ax.plot(res.t_s, est[:, k], "r--", lw=0.9, label=f"vision ({res.method})")
+        ax2 = axs[1, k]
+        if partial:
+            ax.plot(t_all, tru_all[:, k], "k-", lw=1.0, label="truth")
+            ax.plot(t_all, est_all[:, k], "-", color="orange", lw=0.8, label="every frame (withheld incl.)")
+            ax2.plot(t_all, est_all[:, k] - tru_all[:, k], "-", color="orange", lw=0.6)
+        else:
+            ax.plot(res.t_s, tru[:, k], "k-", lw=1.0, label="truth")
+        ax.plot(res.t_s, est[:, k], "r--", lw=0.9, label=f"vision ({res.method}), passed on")
         ax.set_title(names[k])
         ax.set_ylabel(unit)
         ax.grid(alpha=0.3)
-        ax2 = axs[1, k]
-        ax2.plot(res.t_s, err[:, k], "b-", lw=0.7)
+        ax2.plot(res.t_s, err[:, k], "b.", ms=1.5) if partial else ax2.plot(res.t_s, err[:, k], "b-", lw=0.7)
         if not rates:
             ax2.fill_between(res.t_s, -3 * res.sigma_deg[:, k], 3 * res.sigma_deg[:, k], color="0.8", alpha=0.6,
                              label="±3σ (reported)")
@@ -446,8 +465,9 @@ def report(results: list[MethodResult], sens: tuple[SensitivityResult, float, in
                 f_max = p_max / max(float(np.max(d.max_abs())), 1e-12)
                 add(f"- **{sc}, seed {seed}: `{DEFAULT_METHOD}` is {f_rms:.0f}× more accurate than the paper's "
                     f"method** (angle RMS {_total_rms(d):.4f}° vs {_baseline_rms(p):.4f}° over all frames; worst "
-                    f"|error| {float(np.max(d.max_abs())):.4f}° vs {p_max:.4f}°, {f_max:.0f}×; the paper's "
-                    f"method passes on {100 * p.ok_fraction:.0f}% of the frames, the rest flagged).")
+                    f"|error| {float(np.max(d.max_abs())):.4f}° vs {p_max:.4f}°, {f_max:.0f}×"
+                    + (f"; the paper's method passes on {100 * p.ok_fraction:.0f}% of the frames, flags the rest)."
+                       if p.n_ok < p.n_frames else ")."))
     add("")
     for sc in scenarios:
         for seed in seeds:
@@ -576,6 +596,42 @@ def write_bare_mesh(out_dir: Path) -> tuple[Path, Path]:
     return stl, toml
 
 
+def replot(results: Sequence[MethodResult], sens: tuple[SensitivityResult, float, int, float] | None,
+           args: argparse.Namespace, tag: str) -> list[str]:
+    """All figures of a run from its results (first seed of each scenario)."""
+    figures: list[str] = []
+    if sens is not None:
+        for k in range(3):
+            p = args.figdir / f"paper_fig{17 + k}_sensitivity_{AXES[k]}{tag}.png"
+            figure_sensitivity(sens[0], k, p)
+            figures.append(_rel(p))
+    for sc in dict.fromkeys(r.scenario for r in results):
+        seed = min(r.seed for r in results if r.scenario == sc)
+        this = [r for r in results if r.scenario == sc and r.seed == seed]
+        figures.extend(_scenario_figures(this, sc, args, tag))
+    return figures
+
+
+def _scenario_figures(this: Sequence[MethodResult], sc: str, args: argparse.Namespace, tag: str) -> list[str]:
+    figures: list[str] = []
+    for r in this:
+        if r.n_ok == 0:
+            continue
+        for rates in (False, True):
+            p = args.figdir / f"paper_{sc}_{r.method}_{'rates' if rates else 'angles'}{tag}.png"
+            figure_angles(r, p, rates=rates, rate_hz=args.rate)
+            figures.append(_rel(p))
+    byname = {r.method: r for r in this}
+    if "dlt" in byname and "paper" in byname and byname["dlt"].n_ok and byname["paper"].n_ok:
+        p = args.figdir / f"paper_{sc}_dlt_vs_paper{tag}.png"
+        figure_method_vs_method(byname["dlt"], byname["paper"], p)
+        figures.append(_rel(p))
+    p = args.figdir / f"paper_{sc}_errors_all{tag}.png"
+    figure_all_errors([r for r in this if r.n_ok], p)
+    figures.append(_rel(p))
+    return figures
+
+
 def _rel(p: Path) -> str:
     root = OUT_DIR.parent.parent
     return str(p.relative_to(root)) if p.is_relative_to(root) else str(p)
@@ -609,6 +665,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="only measure throughput: the default method on the first N frames of each scenario, "
                          "--repeats times (median and best)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--replot", action="store_true", help="figures and report again from the results of the "
+                                                           "last run (the .pkl next to --out)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a VisionSettings field (experiments), e.g. --set template_half_px=5")
     args = ap.parse_args(argv)
@@ -644,6 +702,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     sens: tuple[SensitivityResult, float, int, float] | None = None
     args.figdir.mkdir(parents=True, exist_ok=True)
     tag = f"_{args.tag}" if args.tag else ""
+    if args.replot:
+        import pickle
+
+        with args.out.with_suffix(".pkl").open("rb") as fh:
+            results, sens, render_info, _ = pickle.load(fh)
+        figures = replot(results, sens, args, tag)
+        md = report(results, sens, args, render_info, figures)
+        args.out.write_text(md + "\n")
+        print(md)
+        return 0
     if args.throughput:
         for sc in scenarios:
             dur = args.duration_pitch if sc == "paper-pitch" else args.duration_3dof
@@ -688,21 +756,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             results.extend(this)
             if args.no_figures or seed != seeds[0]:
                 continue
-            for r in this:
-                if r.n_ok == 0:
-                    continue
-                for rates in (False, True):
-                    p = args.figdir / f"paper_{sc}_{r.method}_{'rates' if rates else 'angles'}{tag}.png"
-                    figure_angles(r, p, rates=rates)
-                    figures.append(_rel(p))
-            byname = {r.method: r for r in this}
-            if "dlt" in byname and "paper" in byname and byname["dlt"].n_ok and byname["paper"].n_ok:
-                p = args.figdir / f"paper_{sc}_dlt_vs_paper{tag}.png"
-                figure_method_vs_method(byname["dlt"], byname["paper"], p)
-                figures.append(_rel(p))
-            p = args.figdir / f"paper_{sc}_errors_all{tag}.png"
-            figure_all_errors([r for r in this if r.n_ok], p)
-            figures.append(_rel(p))
+            figures.extend(_scenario_figures(this, sc, args, tag))
     import pickle
 
     with (args.out.with_suffix(".pkl")).open("wb") as fh:
