@@ -14,6 +14,7 @@ Every number comes from the messages the real services published; nothing is com
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -33,7 +34,7 @@ import numpy as np
 
 from fusion.errors import RigInputError
 from services.messages import FusedAttitude, Health, PayloadError, VisionAttitude, decode, topics
-from services.node import Logger
+from services.node import Logger, apply_process_priority
 from services.record import RecordedSample, Recorder, export_csv, fused_table, read_recording, vision_table
 from services.supervisor import ChildSpec, Supervisor, rig_command
 from services.zenoh_config import ZenohSettings
@@ -82,9 +83,10 @@ class DemoSettings:
     """Kill the imu process at this scenario time (the supervisor restarts it): shows IMU-loss handling."""
     live: bool = True
     rt_priority: int | None = 10
-    """Router, imu and fusion run SCHED_FIFO at this priority when the user may (root or
-    CAP_SYS_NICE; otherwise they run at normal priority): the 1 kHz IMU → fusion path then keeps its
-    millisecond latency even when other work loads the machine. None: normal priority."""
+    """Router, imu and fusion run SCHED_FIFO at this priority, vision 5 below it, when the user may (root or
+    CAP_SYS_NICE; otherwise all run at normal priority, vision at ``vision_nice``): the 1 kHz IMU → fusion path
+    then keeps its millisecond latency and vision its frame rate even when other work loads the machine.
+    None: normal priority."""
     extra_simulate_args: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
@@ -200,7 +202,6 @@ class _Live:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
         with self.lock:
-            self.recorder.write(key, payload, arrival)
             self.samples.append(RecordedSample(key, arrival, payload))
             try:
                 if key == self.t.fused:
@@ -529,7 +530,11 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
         vision_args += ["--method", s.method]
     rt_ok = s.rt_priority is not None and _may_raise_priority()
     rt_env = {"RIG_RT_PRIORITY": str(s.rt_priority)} if rt_ok else None
-    vision_env = {"RIG_NICE": "0" if rt_ok else str(s.vision_nice)}
+    # vision: real-time too, below the IMU → fusion path (a frame-to-frame tracker loses lock when frames are
+    # skipped, so vision must not be starved by other work either); nice 5 without real-time scheduling
+    vision_env = {"RIG_NICE": str(s.vision_nice)}
+    if rt_ok and s.rt_priority is not None:
+        vision_env = {"RIG_RT_PRIORITY": str(max(1, s.rt_priority - 5))}
     specs = [
         ChildSpec("router", ("router", "--listen", endpoint, "--rig", s.rig), env=rt_env),
         ChildSpec("fusion", ("service", "fusion", *common, "--imu-preset", s.imu_preset), env=rt_env),
@@ -565,6 +570,9 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
         deadline = time.monotonic() + 30.0
         while session is None and not stop.is_set():
             try:
+                if rt_ok and s.rt_priority is not None:
+                    # this process measures the lags: it must not be starved either (by vision, say)
+                    apply_process_priority(Logger("demo", quiet=True), rt_priority=s.rt_priority)
                 session = zenoh.open(ZenohSettings(connect=(endpoint,)).to_config())
             except zenoh.ZError:
                 if time.monotonic() > deadline:
@@ -601,11 +609,19 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
                     sys.stderr.write("\r\x1b[2K" + line[:240] if tty else line + "\n")
                     sys.stderr.flush()
             live_wall_s = time.monotonic() - live_t0
+            if rt_ok:  # the analysis below is not real-time work
+                with contextlib.suppress(OSError):
+                    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
             if s.live and sys.stderr.isatty():
                 sys.stderr.write("\n")
             time.sleep(0.3)
     finally:
         sup.stop()
+        # written after the run: no file I/O on the receiving thread (a write stalled by the kernel's dirty-page
+        # throttling would delay every later sample and show up as lag)
+        with live.lock:
+            for smp in live.samples:
+                recorder.write(smp.key, smp.payload, smp.arrival_ns)
         recorder.close()
         logs.close()
         for sig, handler in old.items():
