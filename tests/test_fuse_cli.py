@@ -63,6 +63,7 @@ def test_fuse_forward_and_smoothed(run_dir: Path) -> None:
     assert res.returncode == 0, res.stderr
     assert "accepted" in res.stderr and "Traceback" not in res.stderr
     assert "rig.toml ([imu] preset mpu6050" in res.stderr
+    assert int(res.stderr.split("gravity: ")[1].split(" accepted")[0]) == 0  # default: not while vision is OK
     out = read_attitude_csv(fwd)
     for name in EXTRA_COLUMNS:
         assert name in out.extra
@@ -81,7 +82,7 @@ def test_fuse_forward_and_smoothed(run_dir: Path) -> None:
 def test_fuse_config_toml_applies_and_rejects_unknown_keys(run_dir: Path) -> None:
     cfg = run_dir / "tight.toml"
     # By default gravity (accelerometer tilt) updates are used only without vision; this config turns them on.
-    cfg.write_text('[fusion]\ngravity_with_vision = true\ngravity_interval_s = 0.1\ncalibration = "scale"\n')
+    cfg.write_text("[fusion]\ngravity_with_vision = true\ngravity_interval_s = 0.1\nhistory_s = 0.4\n")
     out = run_dir / "tight.csv"
     res = _run(
         "fuse", "--imu", str(run_dir / "imu.csv"), "--vision", str(run_dir / "vision.csv"), "--out", str(out),
@@ -91,11 +92,8 @@ def test_fuse_config_toml_applies_and_rejects_unknown_keys(run_dir: Path) -> Non
     assert res.returncode == 0, res.stderr
     gravity_accepted = int(res.stderr.split("gravity: ")[1].split(" accepted")[0])
     assert gravity_accepted >= 20  # of ≤ 100 (samples far from 1 g are skipped)
-    assert "'calibration': 'scale'" in out.read_text().splitlines()[2]
-    plain = run_dir / "plain.csv"
-    res = _run("fuse", "--imu", str(run_dir / "imu.csv"), "--vision", str(run_dir / "vision.csv"), "--out", str(plain))
-    assert res.returncode == 0, res.stderr
-    assert int(res.stderr.split("gravity: ")[1].split(" accepted")[0]) == 0
+    assert "'history_s': 0.4" in out.read_text().splitlines()[2]
+    assert "0 re-initialisations" in res.stderr
     bad = run_dir / "bad.toml"
     bad.write_text("vision_gate_probabilty = 0.9\n")
     res = _run("fuse", "--imu", str(run_dir / "imu.csv"), "--out", str(out), "--config", str(bad))
