@@ -6,7 +6,8 @@ temperature drift — with its turn-on bias set to 0.5 °/s 1σ and scale factor
 at 200 Hz through :func:`imu.simulator.simulate_imu`; vision = truth ⊗ a random rotation of 0.05° 1σ per
 axis at 100 Hz (paper-pitch) / 50 Hz (rig-3dof), stamped at capture, delivered 30 ms late.
 
-Methods: ours IMU only; ours IMU + vision live (online, latency compensated by rewinding); ours offline
+Methods: ours IMU only; ours IMU + vision live (online, in arrival order: the state runs 50 ms behind the newest
+IMU sample so the 30 ms-late vision is applied in time order, outputs predicted to the newest sample); ours offline
 (``fuse_offline``) and smoothed (RTS); vision alone; imufusion AHRS; ahrs EKF; ahrs Madgwick (IMU only —
 they have no attitude-measurement input). Errors from t ≥ ``--warmup`` s. Peers' quaternion conventions are
 calibrated once on an ideal-IMU run (printed). Peers' Euler rates: their attitude with the raw gyro through
