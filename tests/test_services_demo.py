@@ -1,13 +1,19 @@
 """`rig demo` end to end, shortened: pre-render (rig simulate), router + fusion + imu + vision + sim as real
-processes, live recording, summary with vision-only vs fused errors, plots and CSVs in the run directory."""
+processes, live recording, summary with vision-only vs fused errors, plots and CSVs in the run directory; then
+`rig up --config <run>/rig.toml` on the same simulated run (vision from the run directory)."""
 
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
+import threading
+import time
 from pathlib import Path
+from typing import Any
 
-from test_services_helpers import RIG, ROOT, free_port
+import zenoh
+from test_services_helpers import RIG, ROOT, free_port, spawn, stop
 
 DURATION_S = 3.0
 CAMERA_RATE_HZ = 20.0
@@ -17,6 +23,7 @@ FUSED_MAX_TOTAL_RMS_DEG = 0.5
 FUSED_LAG_P50_MAX_MS = 100.0
 """Median age of the fused attitude at the subscriber (loose: the test machine is shared)."""
 DEMO_TIMEOUT_S = 150.0
+UP_TIMEOUT_S = 60.0
 
 
 def _total_rms(row: dict) -> float:
@@ -24,7 +31,7 @@ def _total_rms(row: dict) -> float:
     return float(sum(a[k]["rms"] ** 2 for k in ("roll", "pitch", "yaw")) ** 0.5)
 
 
-def test_demo_runs_end_to_end_and_fused_beats_vision_only(tmp_path: Path) -> None:
+def test_demo_end_to_end_then_rig_up_on_its_run(tmp_path: Path) -> None:
     run_dir = tmp_path / "demo"
     args = [
         "demo", "--duration", f"{DURATION_S:g}", "--camera-rate", f"{CAMERA_RATE_HZ:g}", "--imu-rate",
@@ -51,3 +58,51 @@ def test_demo_runs_end_to_end_and_fused_beats_vision_only(tmp_path: Path) -> Non
     # the recording replays: every line is one sample with key, arrival time and payload
     first = json.loads((out / "recording.jsonl").read_text().splitlines()[1])
     assert first["key"].startswith("rig/demo/")
+
+    _rig_up_on_run(run_dir, tmp_path)
+
+
+def _rig_up_on_run(run_dir: Path, tmp_path: Path) -> None:
+    """`rig up --config RUN/rig.toml`: sim, imu, vision (the run's frames) and fusion; fused uses vision."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    up = spawn(["up", "--config", str(run_dir / "rig.toml"), "--connect", endpoint], tmp_path / "up.log")
+    got: dict[str, list[dict[str, Any]]] = {"fused": [], "vision": []}
+    lock = threading.Lock()
+    try:
+        deadline = time.monotonic() + UP_TIMEOUT_S
+        while True:
+            try:
+                conf = zenoh.Config()
+                conf.insert_json5("mode", '"client"')
+                conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+                conf.insert_json5("scouting/multicast/enabled", "false")
+                session = zenoh.open(conf)
+                break
+            except zenoh.ZError:
+                assert time.monotonic() < deadline, "router of `rig up` never came up"
+                time.sleep(0.2)
+        with session:
+
+            def collector(kind: str) -> Any:
+                def on_sample(sample: zenoh.Sample) -> None:
+                    with lock:
+                        got[kind].append(json.loads(sample.payload.to_bytes()))
+
+                return on_sample
+
+            session.declare_subscriber("rig/demo/attitude/fused", collector("fused"))
+            session.declare_subscriber("rig/demo/vision/attitude", collector("vision"))
+            while True:
+                with lock:
+                    fused_with_vision = [m for m in got["fused"] if m["mode"] == "fused"]
+                    n_vision_ok = sum(1 for m in got["vision"] if m["ok"])
+                if fused_with_vision and n_vision_ok >= 10:
+                    break
+                assert up.poll() is None, (tmp_path / "up.log").read_text()[-3000:]
+                assert time.monotonic() < deadline, f"rig up: {len(got['fused'])} fused, {n_vision_ok} vision ok"
+                time.sleep(0.1)
+        up.send_signal(signal.SIGINT)
+        assert up.wait(10) == 0
+    finally:
+        stop(up)
