@@ -3,6 +3,7 @@ config validation, clean exit on SIGTERM."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import threading
@@ -42,9 +43,11 @@ def _settings(service: str, endpoint: str, rig: str) -> NodeSettings:
 def test_counters_health_and_liveliness(tmp_path: Path) -> None:
     rig = "nodetest"
     t = topics(rig)
-    with router(tmp_path) as endpoint, Node(_settings("sub", endpoint, rig)) as sub, Node(
-        _settings("pub", endpoint, rig)
-    ) as pub:
+    # the subscriber's own health window must span the whole exchange (its lag figures are checked below)
+    sub_settings = dataclasses.replace(_settings("sub", "tcp/127.0.0.1:1", rig), health_period_s=60.0)
+    with router(tmp_path) as endpoint, Node(
+        dataclasses.replace(sub_settings, zenoh=ZenohSettings(connect=(endpoint,)))
+    ) as sub, Node(_settings("pub", endpoint, rig)) as pub:
         got: list[ImuSample] = []
         port_in = sub.subscribe(t.imu, ImuSample, lambda m, _a: got.append(m))
         out = pub.publish(t.imu)
