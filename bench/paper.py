@@ -428,6 +428,20 @@ def _total_rms(r: MethodResult) -> float:
     return float(np.sqrt(np.mean(r.err_deg**2))) if len(r.err_deg) else float("nan")
 
 
+MIN_COMMON_FRAMES = 50
+"""An improvement factor over `paper` needs at least this many frames that both methods pass on."""
+
+
+def _common_factor(p: MethodResult, r: MethodResult) -> tuple[float, float, float, int]:
+    """(factor, paper RMS, method RMS, frames) of angle RMS on the frames both pass on (NaN if too few)."""
+    _, ip, ir = np.intersect1d(np.round(p.t_s, 6), np.round(r.t_s, 6), return_indices=True)
+    if len(ip) < MIN_COMMON_FRAMES:
+        return float("nan"), float("nan"), float("nan"), len(ip)
+    a = float(np.sqrt(np.mean(p.err_deg[ip] ** 2)))
+    b = float(np.sqrt(np.mean(r.err_deg[ir] ** 2)))
+    return a / max(b, 1e-12), a, b, len(ip)
+
+
 def _baseline_rms(p: MethodResult) -> float:
     """The `paper` method's angle RMS over *every* frame (the paper reports its whole run; most of its frames
     are withheld here once corners are lost, and the few passed-on ones are no fair baseline)."""
@@ -441,7 +455,9 @@ def report(results: list[MethodResult], sens: tuple[SensitivityResult, float, in
     add = lines.append
     add("# Paper benchmark: vision attitude on rendered frames (bench/paper.py)")
     add("")
-    add(f"Command: `{' '.join(['.venv/bin/python', 'bench/paper.py', *sys.argv[1:]])}`  ")
+    argv = [a for a in sys.argv[1:] if a != "--replot"]
+    add(f"Command: `{' '.join(['.venv/bin/python', 'bench/paper.py', *argv])}`"
+        + (" (figures and this report redrawn by `--replot`)  " if args.replot else "  "))
     load = os.getloadavg()
     add(f"Machine: {os.cpu_count()} cores, load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} "
         "(1/5/15 min) when the report was written — shared with other jobs, so wall-clock rates are pessimistic.  ")
@@ -460,14 +476,19 @@ def report(results: list[MethodResult], sens: tuple[SensitivityResult, float, in
             rs = {r.method: r for r in results if r.scenario == sc and r.seed == seed}
             if DEFAULT_METHOD in rs and "paper" in rs:
                 d, p = rs[DEFAULT_METHOD], rs["paper"]
-                f_rms = _baseline_rms(p) / max(_total_rms(d), 1e-12)
+                fac, a, b, n_c = _common_factor(p, d)
                 p_max = float(np.max(_maxabs(p.err_all_deg)))
-                f_max = p_max / max(float(np.max(d.max_abs())), 1e-12)
-                add(f"- **{sc}, seed {seed}: `{DEFAULT_METHOD}` is {f_rms:.0f}× more accurate than the paper's "
-                    f"method** (angle RMS {_total_rms(d):.4f}° vs {_baseline_rms(p):.4f}° over all frames; worst "
-                    f"|error| {float(np.max(d.max_abs())):.4f}° vs {p_max:.4f}°, {f_max:.0f}×"
-                    + (f"; the paper's method passes on {100 * p.ok_fraction:.0f}% of the frames, flags the rest)."
-                       if p.n_ok < p.n_frames else ")."))
+                if np.isfinite(fac):
+                    add(f"- **{sc}, seed {seed}: `{DEFAULT_METHOD}` is {fac:.0f}× more accurate than the paper's "
+                        f"method** on the {n_c} frames the paper's method passes on (angle RMS {b:.4f}° vs {a:.4f}°). "
+                        f"The paper's method keeps its six corners for {100 * p.ok_fraction:.0f}% of the run and "
+                        f"flags the rest; over every frame its RMS is {_baseline_rms(p):.2f}° (worst {p_max:.1f}°) vs "
+                        f"{_total_rms(d):.4f}° (worst {float(np.max(d.max_abs())):.4f}°).")
+                else:
+                    add(f"- **{sc}, seed {seed}: the paper's method loses its corners within {p.n_ok} frames** "
+                        f"(flagged from then on; over every frame its RMS is {_baseline_rms(p):.1f}°, worst "
+                        f"{p_max:.1f}°); `{DEFAULT_METHOD}`: RMS {_total_rms(d):.4f}°, worst "
+                        f"{float(np.max(d.max_abs())):.4f}°, {100 * d.ok_fraction:.0f}% of frames passed on.")
     add("")
     for sc in scenarios:
         for seed in seeds:
@@ -498,15 +519,16 @@ def report(results: list[MethodResult], sens: tuple[SensitivityResult, float, in
             add("### Accuracy, 1σ honesty, speed")
             add("")
             add("| method | angle RMS φ/θ/ψ (°) | max abs err φ/θ/ψ (°) | rate RMS φ̇/θ̇/ψ̇ (rad/s) | × better than "
-                "`paper` (RMS; paper over all frames) | RMS, all frames (°) | mean σ φ/θ/ψ (°) | within 3σ | "
+                "`paper` (RMS on common passed-on frames) | RMS, all frames (°) | mean σ φ/θ/ψ (°) | within 3σ | "
                 "RMS(err/σ) | frame pairs/s (wall, CPU) | flags |")
             add("|---|---|---|---|---|---|---|---|---|---|---|")
             p = next((r for r in rs if r.method == "paper"), None)
             for r in rs:
-                fac = (_baseline_rms(p) / max(_total_rms(r), 1e-12)) if p is not None else float("nan")
+                fac = _common_factor(p, r)[0] if p is not None else float("nan")
+                fac_s = f"{fac:.1f}" if np.isfinite(fac) else "n/a"
                 sig = np.mean(r.sigma_deg, axis=0) if len(r.sigma_deg) else np.full(3, np.nan)
                 flags = ", ".join(f"{k} {v}" for k, v in sorted(r.flags.items())) or "—"
-                add(f"| `{r.method}` | {_fmt3(r.rms())} | {_fmt3(r.max_abs())} | {_fmt3(r.rate_rms())} | {fac:.1f} | "
+                add(f"| `{r.method}` | {_fmt3(r.rms())} | {_fmt3(r.max_abs())} | {_fmt3(r.rate_rms())} | {fac_s} | "
                     f"{_fmt3(_rms(r.err_all_deg), '{:.3f}')} | {_fmt3(sig)} | {_fmt3(r.coverage(), '{:.2f}')} | "
                     f"{_fmt3(r.nees(), '{:.2f}')} | "
                     f"{r.fps:.0f}, {r.cpu_fps:.0f} | {flags} |")
@@ -665,6 +687,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="only measure throughput: the default method on the first N frames of each scenario, "
                          "--repeats times (median and best)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--update", action="store_true",
+                    help="run only --methods and replace their results in the last run's .pkl, then report")
     ap.add_argument("--replot", action="store_true", help="figures and report again from the results of the "
                                                            "last run (the .pkl next to --out)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -759,6 +783,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             figures.extend(_scenario_figures(this, sc, args, tag))
     import pickle
 
+    if args.update:
+        with args.out.with_suffix(".pkl").open("rb") as fh:
+            old, old_sens, old_info, _ = pickle.load(fh)
+        new_keys = {(r.method, r.scenario, r.seed) for r in results}
+        results = [r if (r.method, r.scenario, r.seed) not in new_keys
+                   else next(n for n in results if (n.method, n.scenario, n.seed) == (r.method, r.scenario, r.seed))
+                   for r in old] + [r for r in results if (r.method, r.scenario, r.seed)
+                                    not in {(o.method, o.scenario, o.seed) for o in old}]
+        sens = sens if sens is not None else old_sens
+        render_info = old_info
+        figures = replot(results, sens, args, tag) if not args.no_figures else figures
     with (args.out.with_suffix(".pkl")).open("wb") as fh:
         pickle.dump((results, sens, render_info, figures), fh)
     md = report(results, sens, args, render_info, figures)

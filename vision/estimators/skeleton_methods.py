@@ -39,6 +39,12 @@ SKELETON_METHODS = ("paper", "dlt", "kabsch", "reprojection")
 
 _SKELETON_OUTLIER_PX = 3.0
 """A skeleton corner whose reprojection residual exceeds this is considered lost ("reprojection")."""
+_MIN_CHECKABLE_POINTS = 4
+"""paper/dlt/kabsch pass a frame on only with at least this many skeleton points (3 fit any motion exactly)."""
+_MAX_ORTHO_ERROR = 0.5
+"""``‖RᵀR − I‖_F`` of eq. 40's matrix above which the skeleton is not a rigid motion (good frames: < 0.2)."""
+_MAX_RIGID_RMS_M = 0.02
+"""Kabsch residual of the skeleton (m) above which it is not a rigid motion (good frames: < 0.01)."""
 _SIGMA_STEP_PX = 0.05
 """Pixel step of the numerical Jacobian used to propagate corner noise to Euler-angle 1σ."""
 
@@ -101,6 +107,22 @@ class SkeletonEstimator:
         else:
             R_rel = paper_rotation(P_f[use].T, self.P_i[use].T)
         return R_rel @ self.R_ref, n
+
+    def _not_rigid(self, R_eb: FloatArray) -> bool:
+        """The measured skeleton is no rigid motion of the initial one: eq. 40's matrix far from a rotation
+        (``paper``/``dlt``), or the Kabsch residual of the skeleton too large (``kabsch``) — corners that slid
+        off their points."""
+        assert self.P_i is not None
+        assert self.pixels is not None
+        assert self.valid is not None
+        R_rel = R_eb @ self.R_ref.T
+        if self._method != "kabsch":
+            return bool(np.linalg.norm(R_rel.T @ R_rel - np.eye(3)) > _MAX_ORTHO_ERROR)
+        P_f, usable = self._points_3d(self.pixels, self.valid)
+        use = usable & np.all(np.isfinite(self.P_i), axis=1)
+        Pi, Pf = self.P_i[use], P_f[use]
+        res = (Pf - Pf.mean(axis=0)) - (Pi - Pi.mean(axis=0)) @ R_rel.T
+        return bool(np.sqrt(np.mean(np.sum(res**2, axis=1))) > _MAX_RIGID_RMS_M)
 
     def _euler(self, pixels: FloatArray, valid: NDArray[np.bool_]) -> FloatArray:
         R, _ = self._rotation(pixels, valid)
@@ -169,7 +191,14 @@ class SkeletonEstimator:
             else:
                 U, _, Vt = np.linalg.svd(R)
                 self.R_last = U @ Vt
-            ok = n_used >= 3 and bool(np.all(np.isfinite(sigma)))
+            ok = bool(np.all(np.isfinite(sigma)))
+            if n_used < _MIN_CHECKABLE_POINTS:
+                # Three points determine eq. 40 exactly: nothing left to tell a good fit from a bad one.
+                flags.append("few_points")
+                ok = False
+            elif self._not_rigid(R):
+                flags.append("not_rigid")
+                ok = False
             if np.any(sigma > np.radians(s.max_sigma_deg)):
                 flags.append("high_sigma")
                 ok = False
