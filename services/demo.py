@@ -393,9 +393,11 @@ def _plot_overview(path: Path, truth: Any, tables: Mapping[str, Any], duration_s
             continue
         tab = tables[name]
         ms = 2 if style == "o" else None
-        axes[0].plot(tab.t_s, np.degrees(tab.euler_rad[:, 1]), style, color=color, ms=ms, lw=0.8, label=label)
-        tr = np.interp(tab.t_s, truth.t_s, np.unwrap(truth.euler_rad[:, 1]))
-        axes[1].plot(tab.t_s, np.degrees(tab.euler_rad[:, 1] - tr), style, color=color, ms=ms, lw=0.8, label=label)
+        sel = tab.t_s <= duration_s  # the scenario; the recording's tail (after the last frame) is not plotted
+        t_s, pitch = tab.t_s[sel], tab.euler_rad[sel, 1]
+        axes[0].plot(t_s, np.degrees(pitch), style, color=color, ms=ms, lw=0.8, label=label)
+        tr = np.interp(t_s, truth.t_s, np.unwrap(truth.euler_rad[:, 1]))
+        axes[1].plot(t_s, np.degrees(pitch - tr), style, color=color, ms=ms, lw=0.8, label=label)
     axes[0].set_ylabel("pitch (deg)")
     axes[1].set_ylabel("pitch error (deg)")
     axes[1].set_xlabel("scenario time (s)")
