@@ -30,6 +30,7 @@ Per camera:
 
 from __future__ import annotations
 
+import functools
 import weakref
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -258,10 +259,14 @@ def _remap_xy(img: NDArray[Any], x: NDArray[np.floating[Any]], y: NDArray[np.flo
     return np.asarray(out, dtype=np.float32)
 
 
+@functools.lru_cache(maxsize=8)
 def _patch_offsets(half: int) -> FloatArray:
+    """Pixel offsets (P, 2) of a (2 half + 1)² patch, row by row (read-only, cached)."""
     r = np.arange(-half, half + 1)
     gx, gy = np.meshgrid(r, r)
-    return np.column_stack([gx.ravel(), gy.ravel()])
+    off = np.column_stack([gx.ravel(), gy.ravel()]).astype(np.float64)
+    off.flags.writeable = False
+    return off
 
 
 def sample_templates(img_f32: NDArray[np.float32], px: FloatArray, half: int) -> tuple[FloatArray, FloatArray]:
@@ -276,11 +281,14 @@ def sample_templates(img_f32: NDArray[np.float32], px: FloatArray, half: int) ->
     return tmpl, grad
 
 
+@functools.lru_cache(maxsize=8)
 def _photometric_basis(half: int) -> NDArray[np.float32]:
-    """Orthonormal rows (3, P) spanning constant, x and y ramps over a (2 half + 1)² patch."""
+    """Orthonormal rows (3, P) spanning constant, x and y ramps over a (2 half + 1)² patch (read-only, cached)."""
     off = _patch_offsets(half)
     b = np.stack([np.ones(len(off)), off[:, 0], off[:, 1]])
-    return np.asarray(b / np.linalg.norm(b, axis=1, keepdims=True), dtype=np.float32)
+    basis = np.asarray(b / np.linalg.norm(b, axis=1, keepdims=True), dtype=np.float32)
+    basis.flags.writeable = False
+    return basis
 
 
 def _project_out(x: NDArray[np.float32], basis: NDArray[np.float32]) -> NDArray[np.float32]:
