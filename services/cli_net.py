@@ -529,6 +529,7 @@ def vision_inputs(rigfile: RigFile, settings: Any) -> tuple[Any, Any]:
     """(estimator, frame iterator or None) for the vision service from the rig file (cameras, model, scenario)."""
 
     from services.cli_vision import FrameSource, iter_video_frames
+    from services.rigfile import rig_parts
     from vision.pipeline import DEFAULT_METHOD, VisionSettings, make_estimator
 
     if rigfile.path is None:
@@ -579,36 +580,3 @@ class _ReferencedAtFirstFrame:
             vs = VisionSettings(reference_euler_deg=ref, reference_position_m=pos)
             self._estimator = make_estimator(self.method, cameras, model, vs)
         return self._estimator.process(t_s, images)
-
-
-def rig_parts(rig_path: Path) -> tuple[Any, Any, Any]:
-    """(cameras, model, scenario or None) of a rig file, through ``services.rigfile`` (the file's owner).
-
-    The services' own tables ([zenoh], [services]) are removed first, so that the rig-file parser (which
-    rejects unknown keys) sees only its sections."""
-    import tempfile
-    import tomllib
-
-    import tomli_w
-
-    from services.rigfile import load_rig
-
-    with rig_path.open("rb") as fh:
-        data = tomllib.load(fh)
-    if "zenoh" in data or "services" in data:
-        body = {k: v for k, v in data.items() if k not in ("zenoh", "services")}
-        with tempfile.NamedTemporaryFile("wb", suffix=".toml", dir=rig_path.parent, delete=False) as tmp:
-            tomli_w.dump(body, tmp)
-        try:
-            cfg = load_rig(Path(tmp.name))
-        finally:
-            Path(tmp.name).unlink(missing_ok=True)
-    else:
-        cfg = load_rig(rig_path)
-    cams = cfg.cameras
-    if isinstance(cams, dict):
-        cams = tuple(cams.values())
-    model = cfg.model
-    if hasattr(model, "load"):
-        model = model.load()
-    return tuple(cams), model, getattr(cfg, "scenario", None)

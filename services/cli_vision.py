@@ -8,7 +8,7 @@ import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import numpy as np
 import typer
@@ -135,20 +135,6 @@ def iter_video_frames(
             cap.release()
 
 
-def _rig_parts(rig_path: Path) -> tuple[Any, Any, Any]:
-    """(cameras, model, scenario or None) of a rig.toml."""
-    from services.rigfile import load_rig
-
-    cfg = load_rig(rig_path)
-    cams = cfg.cameras
-    if isinstance(cams, dict):
-        cams = tuple(cams.values())
-    model = cfg.model
-    if hasattr(model, "load"):
-        model = model.load()
-    return tuple(cams), model, getattr(cfg, "scenario", None)
-
-
 def run_vision(
     *,
     run_dir: Path | None,
@@ -188,7 +174,9 @@ def run_vision(
         raise RigInputError("--rig: a rig file is needed with video files")
     if not rig_path.is_file():
         raise RigInputError(f"{rig_path}: rig file not found")
-    cameras, model, scenario = _rig_parts(rig_path)
+    from services.rigfile import rig_parts
+
+    cameras, model, scenario = rig_parts(rig_path)
     if len(cameras) != 2:
         raise RigInputError(f"{rig_path}: expected two cameras (top, side), got {len(cameras)}")
     source = FrameSource()

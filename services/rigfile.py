@@ -48,6 +48,7 @@ __all__ = [
     "default_rig",
     "dump_rig",
     "load_rig",
+    "rig_parts",
     "rig_to_dict",
     "rig_toml_text",
 ]
@@ -496,3 +497,9 @@ def default_rig(**run: Any) -> RigConfig:
     """The default rig (paper-pitch, default cameras and model) with ``[run]`` values from ``run``."""
     rc = RunConfig(**run)
     return RigConfig(scenario=make_scenario("paper-pitch"), cameras=default_cameras(rc.width, rc.height), run=rc)
+
+
+def rig_parts(path: str | Path) -> tuple[tuple[Camera, ...], AircraftModel, Scenario | None]:
+    """(cameras top then side, aircraft model, scenario or None) of the rig file ``path``."""
+    cfg = load_rig(path)
+    return cfg.cameras, cfg.model, cfg.scenario
