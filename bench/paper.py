@@ -607,14 +607,18 @@ def write_bare_mesh(out_dir: Path) -> tuple[Path, Path]:
     # FRD → FLU is a rotation (180° about x): the winding, and so the outward normals, are kept
     mesh = trimesh.Trimesh(verts_mm, np.asarray(model.faces), process=False)
     stl = out_dir / "hawk_bare.stl"
-    mesh.export(stl)
+    data = mesh.export(file_type="stl")
+    if not stl.is_file() or stl.read_bytes() != data:  # unchanged files keep the frame cache valid
+        stl.write_bytes(data)
     lines = ['units = "mm"', 'axes = ["x", "-y", "-z"]', f"origin = [{origin_mm[0]}, {origin_mm[1]}, {origin_mm[2]}]",
              "[skeleton]"]
     for name, p_b in model.skeleton_b_m.items():
         q = p_b * flu * 1e3 + origin_mm
         lines.append(f"{name} = [{q[0]:.3f}, {q[1]:.3f}, {q[2]:.3f}]")
     toml = out_dir / "hawk_bare.toml"
-    toml.write_text("\n".join(lines) + "\n")
+    text = "\n".join(lines) + "\n"
+    if not toml.is_file() or toml.read_text() != text:
+        toml.write_text(text)
     return stl, toml
 
 
@@ -714,7 +718,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error("--mesh and --skeleton go together")
     if args.mesh is not None:
         model = load_aircraft(args.mesh, args.skeleton)
-        model_key = f"{args.mesh.resolve()}:{args.mesh.stat().st_mtime}:{args.skeleton.resolve()}"
+        model_key = hashlib.sha1(args.mesh.read_bytes() + args.skeleton.read_bytes()).hexdigest()
     else:
         model = default_aircraft()
         model_key = "default"

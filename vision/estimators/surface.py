@@ -83,7 +83,7 @@ _DETECT_SPACING_PX = 9.0
 """Minimum spacing of surface features (pixels)."""
 _REDETECT_MIN_GAP = 10
 """Frames between re-detection attempts in one view (detection costs tens of milliseconds)."""
-_CLUSTER_CELL_M = 0.05
+_CLUSTER_CELL_M = 0.10
 """Points within one body-frame cube of this side share a cluster: their errors (shading, curvature, outline)
 are taken as correlated by the cluster-robust covariance of the pose fit."""
 _KLT_FALLBACK_FRACTION = 0.5
