@@ -21,7 +21,7 @@ Per camera:
    a forward–backward check) moves the points first only when too few align from the prediction.
 4. **Pose**: robust joint reprojection fit over both cameras (:func:`vision.estimators.posefit.fit_pose`),
    warm-started at the prediction; gross outliers dropped and refitted.
-5. **1σ**: the larger of the fit covariance and its cluster-robust (sandwich) version over 5-cm surface
+5. **1σ**: the larger of the fit covariance and its cluster-robust (sandwich) version over 10-cm surface
    regions (neighbouring points share shading/curvature errors), plus the **anchoring covariance**: points
    detected after the first frame inherit the pose error of the moment they were detected (their body
    coordinates came from that pose); each detection batch carries that covariance (in body axes) and passes
