@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/render.py
 	$(BIN)/python bench/paper.py
 	$(BIN)/python bench/fusion.py
+	$(BIN)/python bench/allan.py
 	$(BIN)/python bench/latency.py
 
 clean:
