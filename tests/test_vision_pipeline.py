@@ -234,3 +234,61 @@ def test_rig_vision_missing_and_unreadable_frames(run_dir: Path, tmp_path: Path)
     assert code == 2
     assert "frames.csv" in err
     assert len(err.strip().splitlines()) == 1, err
+
+
+# --- loss of lock and re-acquisition (default method) ------------------------------------------------------
+
+REACQUIRE_WITHIN_FRAMES = 3
+"""After a loss of lock the default method must be ok again within this many processed frames."""
+
+
+def _process(est, t: np.ndarray, frames: list, plan: dict[int, str]) -> dict:
+    """Feed frames by ``plan`` (index → "none": both images missing, "skip": not fed, default: fed)."""
+    out = {}
+    for i in range(len(t)):
+        what = plan.get(i, "img")
+        if what == "skip":
+            continue
+        out[i] = est.process(float(t[i]), [None, None] if what == "none" else frames[i])
+    return out
+
+
+def test_reacquires_after_a_gap_in_fast_pitch(pitch_run, model, cameras) -> None:
+    # paper-pitch at its fastest (63°/s): 20 frame pairs missing, the model pitches 11° meanwhile.
+    t, truth, frames = pitch_run
+    n, gap = 60, range(5, 25)
+    est = make_estimator(DEFAULT_METHOD, cameras, model, _settings(truth))
+    ms = _process(est, t[:n], frames, dict.fromkeys(gap, "none"))
+    after = list(range(gap.stop, n))
+    first_ok = next(i for i in after if ms[i].ok)
+    assert first_ok - gap.stop < REACQUIRE_WITHIN_FRAMES, first_ok
+    assert "reacquired" in ms[first_ok].flags
+    settled = [i for i in after if i >= first_ok]
+    assert all(ms[i].ok for i in settled)
+    err = np.degrees(np.array([wrap_angle_rad(ms[i].euler_rad - truth.euler_rad[i]) for i in settled]))
+    sigma = np.degrees(np.array([ms[i].sigma_rad for i in settled]))
+    assert np.all(np.sqrt(np.mean(err**2, axis=0)) <= DEFAULT_RMS_DEG), err
+    assert np.all(np.abs(err) <= DEFAULT_MAX_DEG), err
+    assert np.mean(np.abs(err) <= 3.0 * sigma) >= MIN_WITHIN_3_SIGMA
+    assert not any("reacquired" in ms[i].flags for i in settled[10:])  # the flag ends once tracking settled
+
+
+def test_reacquires_when_frames_are_skipped_on_rig_3dof(model, cameras) -> None:
+    # A live service that keeps up by processing every 20th frame for 2.6 s (the model turns up to ~8° between
+    # processed frames: constant-velocity prediction and KLT alone lose lock here), then every frame again.
+    t_all = 2.0 + np.arange(320) / 100.0
+    fed = [i for i in range(len(t_all)) if not 40 <= i < 300 or i % 20 == 0]
+    truth_all = make_scenario("rig-3dof").sample(t_all)
+    _, frames_fed = _render(model, cameras, "rig-3dof", t_all[fed], seed=7)
+    frames: list = [None] * len(t_all)
+    for i, f in zip(fed, frames_fed, strict=True):
+        frames[i] = f
+    est = make_estimator(DEFAULT_METHOD, cameras, model, _settings(truth_all))
+    ms = _process(est, t_all, frames, {i: "skip" for i in range(len(t_all)) if i not in fed})
+    stretch = [i for i in fed if 40 <= i < 300]
+    assert np.mean([ms[i].ok for i in stretch]) >= 0.8
+    tail = [i for i in fed if i >= 300 + REACQUIRE_WITHIN_FRAMES]
+    assert all(ms[i].ok for i in tail)
+    ok_i = [i for i in fed if ms[i].ok]
+    err = np.degrees(np.array([wrap_angle_rad(ms[i].euler_rad - truth_all.euler_rad[i]) for i in ok_i]))
+    assert np.all(np.sqrt(np.mean(err**2, axis=0)) <= RIG3DOF_RMS_DEG), np.sqrt(np.mean(err**2, axis=0))

@@ -30,11 +30,12 @@ Per camera:
 
 from __future__ import annotations
 
+import copy
 import functools
 import weakref
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, TypeVar
 
 import cv2
@@ -88,6 +89,30 @@ _CLUSTER_CELL_M = 0.10
 are taken as correlated by the cluster-robust covariance of the pose fit."""
 _KLT_FALLBACK_FRACTION = 0.5
 """If fewer than this fraction of a view's points align from the predicted pose, KLT tracks them first."""
+_GAP_FRAMES = 3
+"""A run of at least this many missing frame pairs makes the next frame suspect (the prediction is stale)."""
+_GAP_DT_FACTOR = 2.5
+"""A frame more than this many shortest frame intervals after the previous one is suspect (frames skipped)."""
+_SETTLE_FRAMES = 5
+"""Measurements of this many ok frames from a re-acquisition on carry the flag ``reacquired``..."""
+_REACQ_SIGMA_FACTOR = 2.0
+"""...and their 1σ scaled by this factor (the velocity of the prediction and the KLT tracks start afresh)."""
+_KEYFRAME_DEG = 20.0
+"""A well-tracked frame more than this rotation away from every keyframe becomes a keyframe."""
+_MAX_KEYFRAMES = 40
+"""At most this many keyframes (the reference frame is the first)."""
+_KEYFRAME_FEATURES = 600
+"""SIFT features per view of a keyframe (on the model) and of a frame being re-acquired (anywhere: 2×)."""
+_FEATURE_MAX_PX = 800
+"""SIFT works on the image reduced by an integer factor to at most about this many pixels on its longer side."""
+_RATIO = 0.75
+"""Lowe's ratio test of the descriptor matches."""
+_REACQ_PNP_PX = 3.0
+"""RANSAC inlier threshold of the per-view PnP (pixels)."""
+_REACQ_GATE_PX = 4.0
+"""Matches of every view within this reprojection error of the best view's PnP pose enter the joint fit."""
+_REACQ_MIN_INLIERS = 12
+"""A re-acquisition needs at least this many matches in the joint fit."""
 
 
 def _cluster_ids(X_b: FloatArray) -> NDArray[np.int64]:
@@ -465,6 +490,13 @@ class SurfaceEstimator:
         self._k = 6 if settings.fit_position else 3
         self._batch_cov_b: dict[int, FloatArray] = {}
         self._next_batch = 0
+        # Re-acquisition (loss of lock): keyframes of SIFT descriptors with their body points, per view.
+        self._keyframes: list[tuple[FloatArray, list[tuple[NDArray[np.float32], FloatArray]]]] = []
+        self._missing_run = 0
+        self._n_bad = 0
+        self._settle = 0
+        self._dt_min = float("inf")
+        self._force_occlusion = False
 
     @property
     def method(self) -> str:
@@ -637,7 +669,7 @@ class SurfaceEstimator:
         inside = ((uv_pred[:, 0] >= margin) & (uv_pred[:, 0] <= cam.width - 1 - margin)
                   & (uv_pred[:, 1] >= margin) & (uv_pred[:, 1] <= cam.height - 1 - margin))
         cand = st.alive & facing & inside
-        if s.occlusion_check_every and self.frame % s.occlusion_check_every == 0:
+        if s.occlusion_check_every and (self.frame % s.occlusion_check_every == 0 or self._force_occlusion):
             self._occlusion(v, R_p, c_p, cand)
         cand &= ~st.occluded
         idx = np.nonzero(cand)[0]
@@ -689,15 +721,225 @@ class SurfaceEstimator:
         return VisionMeasurement(t_s, quaternion_from_euler(e), e, np.full(3, np.inf), False, 0.0, 0, flags,
                                  position_e_m=self.c.copy())
 
+    # --- loss of lock ----------------------------------------------------------------------------------
+
+    def _suspect(self, t_s: float) -> bool:
+        """Tracking may have lost lock before this frame: a not-ok frame, a run of missing frames or a time gap."""
+        if self._n_bad > 0 or self._missing_run >= _GAP_FRAMES:
+            return True
+        gap = _GAP_DT_FACTOR * self._dt_min
+        return self.t_last is not None and np.isfinite(gap) and t_s - self.t_last > gap
+
+    def _snapshot(self) -> dict[str, Any]:
+        """Copy of the state :meth:`_track` changes (to track a frame again from another pose)."""
+        views = []
+        for st in self.views:
+            c = copy.copy(st)
+            for name in ("last_px", "tracked", "alive", "occluded", "misses"):
+                setattr(c, name, getattr(st, name).copy())
+            views.append(c)
+        keys = ("frame", "R", "c", "R_prev", "c_prev", "t_last", "t_prev", "_next_batch")
+        out: dict[str, Any] = {k: getattr(self, k) for k in keys}
+        out["views"] = views
+        out["_last_detect"] = list(self._last_detect)
+        out["_after_detect"] = list(self._after_detect)
+        out["_batch_cov_b"] = dict(self._batch_cov_b)
+        return out
+
+    def _restore(self, snap: dict[str, Any]) -> None:
+        for k, v in snap.items():
+            setattr(self, k, v)
+
+    def _reset_to(self, R: FloatArray, c: FloatArray) -> None:
+        """Restart tracking at a re-acquired pose: no velocity, every point a candidate again (re-anchored to
+        its reference appearance), no KLT from the images before the loss, an occlusion check now."""
+        self.R, self.c = R.copy(), c.copy()
+        self.R_prev = self.c_prev = None
+        self.t_prev = None
+        self.last_euler = self.last_euler_t = None
+        self._force_occlusion = True
+        for st in self.views:
+            st.alive[:] = True
+            st.misses[:] = 0
+            st.tracked[:] = False
+            st.occluded[:] = False
+            st.prev_image = None
+
+    def _features(self, v: int, image: NDArray[np.uint8], mask: NDArray[np.uint8] | None,
+                  n: int) -> tuple[FloatArray, NDArray[np.float32]]:
+        """SIFT keypoints (N, 2) pixels and descriptors (N, 128) of view v's image (inside ``mask``)."""
+        f = max(1, round(max(image.shape[:2]) / _FEATURE_MAX_PX))
+        if f > 1:  # SIFT costs ~0.9 s CPU on a 1280 × 1024 image: found on a reduced image (the tracking refines)
+            size = (image.shape[1] // f, image.shape[0] // f)
+            image = np.asarray(cv2.resize(image, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+            if mask is not None:
+                mask = np.asarray(cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST), dtype=np.uint8)
+        sift = cv2.SIFT_create(nfeatures=n)  # type: ignore[attr-defined]
+        kps, desc = sift.detectAndCompute(image, mask)
+        if desc is None or len(kps) == 0:
+            return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+        px = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) * f - 0.5
+        return px, np.asarray(desc, dtype=np.float32)
+
+    def _keyframe_view(self, v: int, image: NDArray[np.uint8], R: FloatArray,
+                       c: FloatArray) -> tuple[NDArray[np.float32], FloatArray]:
+        """Descriptors (N, 128) of view v's features on the model at pose (R, c) and their body points (N, 3)
+        (mesh ray cast of the keypoint; points seen near edge-on dropped)."""
+        cam = self.cameras[v]
+        tri_e = self.tri_b @ R.T + c
+        mask = mesh_mask(cam, tri_e)
+        k = 2 * self.half + 1
+        mask = np.asarray(cv2.erode(mask, np.ones((k, k), dtype=np.uint8)), dtype=np.uint8)
+        px, desc = self._features(v, image, mask, _KEYFRAME_FEATURES)
+        if len(px) == 0:
+            return desc, np.zeros((0, 3))
+        hits, face = cast_pixels(cam, px, tri_e)
+        ok = face >= 0
+        n_e = self.face_n_b[np.maximum(face, 0)] @ R.T
+        cos = np.abs(np.sum(n_e * _unit(cam.center_e_m - np.where(ok[:, None], hits, 0.0)), axis=1))
+        ok &= cos >= self.settings.facing_min_cos
+        return desc[ok], (hits[ok] - c) @ R
+
+    def _maybe_keyframe(self, imgs: Sequence[NDArray[np.uint8]]) -> None:
+        """Store the current frame (pose ``self.R``, ``self.c``) as a keyframe if it is far from all the others."""
+        if len(self._keyframes) >= _MAX_KEYFRAMES:
+            return
+        R, c = self.R.copy(), self.c.copy()
+        for R_k, _ in self._keyframes:
+            cos = np.clip((np.trace(R_k.T @ R) - 1.0) / 2.0, -1.0, 1.0)
+            if np.degrees(np.arccos(cos)) < _KEYFRAME_DEG:
+                return
+        per_view = self._map(lambda v: self._keyframe_view(v, imgs[v], R, c), range(len(self.cameras)))
+        self._keyframes.append((R, per_view))
+
+    def _matches(self, v: int, image: NDArray[np.uint8]) -> tuple[FloatArray, FloatArray]:
+        """Pixels (N, 2) of view v's image matched (ratio test, per keyframe) to keyframe body points (N, 3)."""
+        px, desc = self._features(v, image, None, 2 * _KEYFRAME_FEATURES)
+        uv: list[FloatArray] = []
+        X: list[FloatArray] = []
+        if len(desc) < 2:
+            return np.zeros((0, 2)), np.zeros((0, 3))
+        matcher = cv2.BFMatcher(cv2.NORM_L2)
+        for _, per_view in self._keyframes:
+            d_k, X_k = per_view[v]
+            if len(d_k) < 2:
+                continue
+            pairs = matcher.knnMatch(desc, d_k, k=2)
+            q = [p[0].queryIdx for p in pairs if len(p) == 2 and p[0].distance < _RATIO * p[1].distance]
+            t = [p[0].trainIdx for p in pairs if len(p) == 2 and p[0].distance < _RATIO * p[1].distance]
+            if q:
+                uv.append(px[q])
+                X.append(X_k[t])
+        if not uv:
+            return np.zeros((0, 2)), np.zeros((0, 3))
+        return np.concatenate(uv), np.concatenate(X)
+
+    def _reacquire(self, imgs: Sequence[NDArray[np.uint8]]) -> tuple[FloatArray, FloatArray] | None:
+        """Absolute pose from this frame pair alone: descriptor matches to the keyframes in each view, RANSAC PnP
+        per view, then the joint robust fit of all views' matches consistent with the best view's PnP pose."""
+        if not self._keyframes:
+            return None
+        s = self.settings
+        views = range(len(self.cameras))
+        matched = self._map(lambda v: self._matches(v, imgs[v]), views)
+        best: tuple[int, FloatArray, FloatArray] | None = None
+        for v, cam in enumerate(self.cameras):
+            uv, X = matched[v]
+            if len(uv) < _REACQ_MIN_INLIERS:
+                continue
+            uv_i = undistort_to_ideal_pixels(cam, uv)
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(X, uv_i, cam.K, None, iterationsCount=500,
+                                                     reprojectionError=_REACQ_PNP_PX, confidence=0.999,
+                                                     flags=cv2.SOLVEPNP_EPNP)
+            if not ok or inl is None or len(inl) < _REACQ_MIN_INLIERS // 2:
+                continue
+            if best is None or len(inl) > best[0]:
+                R_cb = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
+                R_eb = cam.R_ce.T @ R_cb
+                c_e = cam.R_ce.T @ (np.asarray(tvec, dtype=np.float64).ravel() - cam.t_ce_m)
+                best = (len(inl), R_eb, c_e)
+        if best is None:
+            return None
+        _, R0, c0 = best
+        if not s.fit_position:
+            c0 = self.c.copy()
+        obs: list[PoseObservations] = []
+        for v, cam in enumerate(self.cameras):
+            uv, X = matched[v]
+            if len(uv) == 0:
+                continue
+            res = np.linalg.norm(cam.project(X @ R0.T + c0) - uv, axis=1)
+            sel = np.isfinite(res) & (res <= _REACQ_GATE_PX)
+            if np.any(sel):
+                obs.append(PoseObservations(cam, undistort_to_ideal_pixels(cam, uv[sel]), X[sel],
+                                            np.ones(int(sel.sum()))))
+        if sum(len(o.uv_px) for o in obs) < _REACQ_MIN_INLIERS:
+            return None
+        fit = fit_pose(obs, R0, c0, fit_position=s.fit_position, huber_px=s.huber_px)
+        keep = fit.residual_px <= _OUTLIER_PX
+        if not np.all(keep):
+            new_obs, k0 = [], 0
+            for o in obs:
+                kk = keep[k0 : k0 + len(o.uv_px)]
+                k0 += len(o.uv_px)
+                if np.any(kk):
+                    new_obs.append(PoseObservations(o.camera, o.uv_px[kk], o.points_b_m[kk], o.weights[kk]))
+            obs = new_obs
+            if sum(len(o.uv_px) for o in obs) < _REACQ_MIN_INLIERS:
+                return None
+            fit = fit_pose(obs, fit.R_eb, fit.position_e_m, fit_position=s.fit_position, huber_px=s.huber_px)
+        if fit.rms_px > s.max_rms_px:
+            return None
+        return fit.R_eb, fit.position_e_m
+
     def process(self, t_s: float, images: Sequence[NDArray[np.uint8] | None]) -> VisionMeasurement:
-        """Attitude of one frame pair (see :class:`vision.estimators.base.AttitudeEstimator`)."""
+        """Attitude of one frame pair (see :class:`vision.estimators.base.AttitudeEstimator`).
+
+        Loss of lock (a not-ok frame, a run of missing frames, a jump in time) makes the frame *suspect*: if
+        tracking from the prediction fails there (or needs the KLT fallback), the pose is re-acquired from
+        descriptor matches against the keyframes (:meth:`_reacquire`) and the frame is tracked again from it."""
         if len(images) != len(self.cameras):
             raise RigInputError(f"vision: expected {len(self.cameras)} images per frame, got {len(images)}")
         if any(im is None for im in images):
+            self._missing_run += 1
             return self._withheld(t_s, ("missing_frame",))
         imgs = [np.asarray(im) for im in images if im is not None]
-        s = self.settings
         first = self.frame == 0
+        suspect = not first and self._suspect(t_s)
+        self._missing_run = 0
+        if self.t_last is not None and t_s > self.t_last:
+            self._dt_min = min(self._dt_min, t_s - self.t_last)
+        snap = self._snapshot() if suspect else None
+        meas = self._track(t_s, imgs, first)
+        self._force_occlusion = False
+        reacquired = False
+        if snap is not None and (not meas.ok or "klt_fallback" in meas.flags):
+            pose = self._reacquire(imgs)
+            if pose is not None:
+                self._restore(snap)
+                self._reset_to(pose[0], pose[1])
+                meas = self._track(t_s, imgs, False, pose)
+                self._force_occlusion = False
+                reacquired = True
+        if meas.ok and not first and self._settle == 0 and not reacquired and "klt_fallback" not in meas.flags:
+            self._maybe_keyframe(imgs)
+        if first:
+            self._maybe_keyframe(imgs)
+        self._n_bad = 0 if meas.ok else self._n_bad + 1
+        if reacquired and meas.ok:
+            self._settle = _SETTLE_FRAMES
+        if self._settle > 0 and meas.ok:
+            self._settle -= 1
+            meas = replace(meas, flags=(*meas.flags, "reacquired"), sigma_rad=meas.sigma_rad * _REACQ_SIGMA_FACTOR)
+        elif reacquired:
+            meas = replace(meas, flags=(*meas.flags, "reacquire_failed"))
+        return self._finish(t_s, meas)
+
+    def _track(self, t_s: float, imgs: Sequence[NDArray[np.uint8]], first: bool,
+               pose: tuple[FloatArray, FloatArray] | None = None) -> VisionMeasurement:
+        """Track one frame pair from the prediction (or from ``pose``), fit, re-detect: the measurement (its
+        Euler rate not yet set)."""
+        s = self.settings
         self._klt_fallback = False
         views = range(len(self.cameras))
         if first:
@@ -706,6 +948,8 @@ class SurfaceEstimator:
             self._batch_cov_b[0] = np.zeros((self._k, self._k))
             n_new = self._map(lambda v: self._detect(v, imgs[v], R_p, c_p, s.surface_points_per_view, 0), views)
             self._after_detect = [max(a, 1) for a in n_new]
+        elif pose is not None:
+            R_p, c_p = pose[0].copy(), pose[1].copy()
         else:
             R_p, c_p = self._predict(t_s)
         obs: list[PoseObservations] = []
@@ -765,7 +1009,7 @@ class SurfaceEstimator:
         if fit is None:
             flags.append("few_points")
             self._advance(t_s, R_p, c_p)
-            return self._finish(t_s, self._withheld(t_s, tuple(flags)))
+            return self._withheld(t_s, tuple(flags))
         # Errors of neighbouring points are correlated: the cluster-robust covariance where it is the larger;
         # plus what the points inherited from the pose at their detection.
         cov_meas = fit.cov
@@ -810,9 +1054,8 @@ class SurfaceEstimator:
                 del self._batch_cov_b[b]
         euler = euler_from_matrix(fit.R_eb)
         quality = float((n_obs / max(n_cand, 1)) * np.exp(-0.5 * (fit.rms_px / s.max_rms_px) ** 2))
-        meas = VisionMeasurement(t_s, quaternion_from_euler(euler), euler, sigma, ok, quality, n_obs, tuple(flags),
+        return VisionMeasurement(t_s, quaternion_from_euler(euler), euler, sigma, ok, quality, n_obs, tuple(flags),
                                  position_e_m=fit.position_e_m, rms_px=fit.rms_px)
-        return self._finish(t_s, meas)
 
     def _rot_blocks(self, R: FloatArray) -> FloatArray:
         """blockdiag(R, R) (or R when the position is held): the pose-perturbation axes map of an attitude."""
