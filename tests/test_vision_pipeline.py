@@ -292,3 +292,19 @@ def test_reacquires_when_frames_are_skipped_on_rig_3dof(model, cameras) -> None:
     ok_i = [i for i in fed if ms[i].ok]
     err = np.degrees(np.array([wrap_angle_rad(ms[i].euler_rad - truth_all.euler_rad[i]) for i in ok_i]))
     assert np.all(np.sqrt(np.mean(err**2, axis=0)) <= RIG3DOF_RMS_DEG), np.sqrt(np.mean(err**2, axis=0))
+
+
+def test_reacquires_half_a_turn_from_the_reference(model, cameras) -> None:
+    # rig-3dof: tracking starts at t = 2 s, then the stream jumps to t = 11.5 s (yaw 180° further round).
+    t = np.concatenate([2.0 + np.arange(5) / RATE_HZ, 11.5 + np.arange(10) / RATE_HZ])
+    truth, frames = _render(model, cameras, "rig-3dof", t, seed=11)
+    assert abs(np.degrees(wrap_angle_rad(truth.euler_rad[5, 2] - truth.euler_rad[0, 2]))) > 160.0
+    est = make_estimator(DEFAULT_METHOD, cameras, model, _settings(truth))
+    ms = [est.process(float(t[i]), frames[i]) for i in range(len(t))]
+    assert all(m.ok for m in ms[:5])
+    first_ok = next(i for i in range(5, len(t)) if ms[i].ok)
+    assert first_ok - 5 < REACQUIRE_WITHIN_FRAMES, first_ok
+    assert all(m.ok for m in ms[first_ok:])
+    err = np.degrees(np.array([wrap_angle_rad(m.euler_rad - truth.euler_rad[i])
+                               for i, m in enumerate(ms) if i >= first_ok]))
+    assert np.all(np.sqrt(np.mean(err**2, axis=0)) <= RIG3DOF_RMS_DEG), err

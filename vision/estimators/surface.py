@@ -26,6 +26,14 @@ Per camera:
    detected after the first frame inherit the pose error of the moment they were detected (their body
    coordinates came from that pose); each detection batch carries that covariance (in body axes) and passes
    on its share of the fit's information. Poor fits (high residual, high σ, too few points) are ``ok=False``.
+6. **Re-acquisition** (loss of lock): a frame after a not-ok frame, a run of missing frames or a jump in time
+   is *suspect*; if tracking from the prediction fails there (or needs the KLT fallback), the pose is found from
+   that frame pair alone — SIFT descriptors matched (ratio test) to **keyframes** (the reference frame, and
+   every well-tracked frame ≥ 20° from all others, each with its features' body points from a mesh ray cast at
+   its pose), RANSAC PnP per view, the joint robust fit of every view's matches consistent with the best view's
+   PnP pose — and the frame is tracked again from that pose: all points re-anchored to their reference
+   appearance, no velocity, no KLT from before the loss. The next ``_SETTLE_FRAMES`` ok measurements carry the
+   flag ``reacquired`` and a doubled 1σ; a failed attempt is flagged ``reacquire_failed``.
 """
 
 from __future__ import annotations
