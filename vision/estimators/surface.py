@@ -505,6 +505,7 @@ class SurfaceEstimator:
         self._settle = 0
         self._dt_min = float("inf")
         self._force_occlusion = False
+        self._anchor_scale = 1.0
 
     @property
     def method(self) -> str:
@@ -926,6 +927,7 @@ class SurfaceEstimator:
             if pose is not None:
                 self._restore(snap)
                 self._reset_to(pose[0], pose[1])
+                self._anchor_scale = _REACQ_SIGMA_FACTOR**2
                 meas = self._track(t_s, imgs, False, pose)
                 self._force_occlusion = False
                 reacquired = True
@@ -938,6 +940,8 @@ class SurfaceEstimator:
             self._settle = _SETTLE_FRAMES
         if self._settle > 0 and meas.ok:
             self._settle -= 1
+            # Points detected while settling inherit the larger error of the pose then.
+            self._anchor_scale = _REACQ_SIGMA_FACTOR**2 if self._settle > 0 else 1.0
             meas = replace(meas, flags=(*meas.flags, "reacquired"), sigma_rad=meas.sigma_rad * _REACQ_SIGMA_FACTOR)
         elif reacquired:
             meas = replace(meas, flags=(*meas.flags, "reacquire_failed"))
@@ -1045,7 +1049,7 @@ class SurfaceEstimator:
                 if due and n_here < floor:
                     self._last_detect[v] = self.frame
                     self._next_batch += 1
-                    self._batch_cov_b[self._next_batch] = self._to_body(cov_pose, fit.R_eb)
+                    self._batch_cov_b[self._next_batch] = self._to_body(cov_pose * self._anchor_scale, fit.R_eb)
                     due_views.append((v, n_here, self._next_batch))
             R_f, c_f = fit.R_eb, fit.position_e_m
             added_v = self._map(lambda vn: self._detect(vn[0], imgs[vn[0]], R_f, c_f,
