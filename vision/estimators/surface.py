@@ -29,7 +29,7 @@ Per camera:
 6. **Re-acquisition** (loss of lock): a frame after a not-ok frame, a run of missing frames or a jump in time
    is *suspect*; if tracking from the prediction fails there (or needs the KLT fallback), the pose is found from
    that frame pair alone — SIFT descriptors matched (ratio test) to **keyframes** (the reference frame, and
-   every well-tracked frame ≥ 20° from all others, each with its features' body points from a mesh ray cast at
+   every well-tracked frame ≥ 30° from all others, each with its features' body points from a mesh ray cast at
    its pose), RANSAC PnP per view, the joint robust fit of every view's matches consistent with the best view's
    PnP pose — and the frame is tracked again from that pose: all points re-anchored to their reference
    appearance, no velocity, no KLT from before the loss. The next ``_SETTLE_FRAMES`` ok measurements carry the
@@ -105,7 +105,7 @@ _SETTLE_FRAMES = 5
 """Measurements of this many ok frames from a re-acquisition on carry the flag ``reacquired``..."""
 _REACQ_SIGMA_FACTOR = 2.0
 """...and their 1σ scaled by this factor (the velocity of the prediction and the KLT tracks start afresh)."""
-_KEYFRAME_DEG = 20.0
+_KEYFRAME_DEG = 30.0
 """A well-tracked frame more than this rotation away from every keyframe becomes a keyframe."""
 _MAX_KEYFRAMES = 40
 """At most this many keyframes (the reference frame is the first)."""
@@ -783,11 +783,21 @@ class SurfaceEstimator:
             image = np.asarray(cv2.resize(image, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
             if mask is not None:
                 mask = np.asarray(cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST), dtype=np.uint8)
+        x0 = y0 = 0
+        if mask is not None:  # only the model's bounding box (the scale space is most of the cost)
+            ys, xs = np.nonzero(mask)
+            if len(xs) == 0:
+                return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+            pad = 16
+            x0, y0 = max(int(xs.min()) - pad, 0), max(int(ys.min()) - pad, 0)
+            x1, y1 = int(xs.max()) + pad + 1, int(ys.max()) + pad + 1
+            image, mask = image[y0:y1, x0:x1], mask[y0:y1, x0:x1]
         sift = cv2.SIFT_create(nfeatures=n)  # type: ignore[attr-defined]
-        kps, desc = sift.detectAndCompute(image, mask)
+        kps, desc = sift.detectAndCompute(np.ascontiguousarray(image), None if mask is None else
+                                          np.ascontiguousarray(mask))
         if desc is None or len(kps) == 0:
             return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
-        px = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) * f - 0.5
+        px = (np.array([k.pt for k in kps], dtype=np.float64) + [x0, y0] + 0.5) * f - 0.5
         return px, np.asarray(desc, dtype=np.float32)
 
     def _keyframe_view(self, v: int, image: NDArray[np.uint8], R: FloatArray,
