@@ -91,12 +91,9 @@ def simulate(
     model = get_preset(preset)
     if constant_temperature:
         model = dataclasses.replace(model, temperature=TemperatureProfile())
-    try:
-        arm = tuple(float(v) for v in lever_arm.split(","))
-    except ValueError:
-        raise RigInputError(f"--lever-arm {lever_arm!r}: expected 'x,y,z' in metres") from None
-    if len(arm) != 3:
-        raise RigInputError(f"--lever-arm {lever_arm!r}: expected 3 numbers")
+    from services.cli_simulate import parse_lever_arm
+
+    arm = parse_lever_arm(lever_arm)
     faults = tuple(parse_fault(f) for f in fault or ())
     r = rate if rate is not None else model.nominal_rate_hz
     table = simulate_imu(make_scenario(scenario), rate_hz=r, duration_s=duration, model=model, lever_arm_b_m=arm,

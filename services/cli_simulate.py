@@ -20,7 +20,8 @@ _FLAGS = {
 """Rig-file keys → the option that set them, for error messages."""
 
 
-def _lever_arm(text: str) -> tuple[float, float, float]:
+def parse_lever_arm(text: str) -> tuple[float, float, float]:
+    """``--lever-arm 'x,y,z'`` (body FRD, m) → a 3-tuple; one clear error otherwise."""
     try:
         arm = tuple(float(v) for v in text.split(","))
     except ValueError:
@@ -77,7 +78,7 @@ def run_simulate(
     try:
         cfg = build_rig(
             scenario=scen, duration_s=duration, seed=seed, imu_preset=imu, imu_rate_hz=imu_rate,
-            lever_arm_b_m=_lever_arm(lever_arm), imu_faults=faults, camera_rate_hz=camera_rate, width=width,
+            lever_arm_b_m=parse_lever_arm(lever_arm), imu_faults=faults, camera_rate_hz=camera_rate, width=width,
             height=height, mesh=mesh, skeleton=skeleton, images=not no_images, render=render,
         )
     except RigInputError as exc:
