@@ -43,7 +43,7 @@ import functools
 import weakref
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
 
 import cv2
@@ -449,6 +449,17 @@ class _ViewState:
             setattr(self, name, getattr(self, name)[sel])
 
 
+@dataclass
+class _Keyframe:
+    """A well-tracked frame kept for re-acquisition: pose (R_eb, centre c_e m), the frame's images until they are
+    described, then per view (SIFT descriptors (N, 128), body points (N, 3) m)."""
+
+    R: FloatArray
+    c: FloatArray
+    images: list[NDArray[np.uint8]] | None
+    views: list[tuple[NDArray[np.float32], FloatArray]] = field(default_factory=list)
+
+
 class SurfaceEstimator:
     """Streaming many-point surface estimator (method ``"surface"``); see the module docstring."""
 
@@ -498,8 +509,9 @@ class SurfaceEstimator:
         self._k = 6 if settings.fit_position else 3
         self._batch_cov_b: dict[int, FloatArray] = {}
         self._next_batch = 0
-        # Re-acquisition (loss of lock): keyframes of SIFT descriptors with their body points, per view.
-        self._keyframes: list[tuple[FloatArray, list[tuple[NDArray[np.float32], FloatArray]]]] = []
+        # Re-acquisition (loss of lock): keyframes (pose R, c; the frame's images until their SIFT descriptors and
+        # body points per view are computed — lazily, at the first re-acquisition, so that tracking never pays).
+        self._keyframes: list[_Keyframe] = []
         self._missing_run = 0
         self._n_bad = 0
         self._settle = 0
@@ -824,12 +836,22 @@ class SurfaceEstimator:
         if len(self._keyframes) >= _MAX_KEYFRAMES:
             return
         R, c = self.R.copy(), self.c.copy()
-        for R_k, _ in self._keyframes:
-            cos = np.clip((np.trace(R_k.T @ R) - 1.0) / 2.0, -1.0, 1.0)
+        for kf in self._keyframes:
+            cos = np.clip((np.trace(kf.R.T @ R) - 1.0) / 2.0, -1.0, 1.0)
             if np.degrees(np.arccos(cos)) < _KEYFRAME_DEG:
                 return
-        per_view = self._map(lambda v: self._keyframe_view(v, imgs[v], R, c), range(len(self.cameras)))
-        self._keyframes.append((R, per_view))
+        self._keyframes.append(_Keyframe(R, c, [np.array(im, dtype=np.uint8) for im in imgs]))
+
+    def _describe_keyframes(self) -> None:
+        """SIFT descriptors and body points of every keyframe not described yet (its images are then dropped)."""
+        for kf in self._keyframes:
+            if kf.images is not None:
+                kf.views = self._describe_keyframe(kf, kf.images)
+                kf.images = None
+
+    def _describe_keyframe(self, kf: _Keyframe,
+                           imgs: list[NDArray[np.uint8]]) -> list[tuple[NDArray[np.float32], FloatArray]]:
+        return self._map(lambda v: self._keyframe_view(v, imgs[v], kf.R, kf.c), range(len(self.cameras)))
 
     def _matches(self, v: int, image: NDArray[np.uint8]) -> tuple[FloatArray, FloatArray]:
         """Pixels (N, 2) of view v's image matched (ratio test, per keyframe) to keyframe body points (N, 3)."""
@@ -839,8 +861,8 @@ class SurfaceEstimator:
         if len(desc) < 2:
             return np.zeros((0, 2)), np.zeros((0, 3))
         matcher = cv2.BFMatcher(cv2.NORM_L2)
-        for _, per_view in self._keyframes:
-            d_k, X_k = per_view[v]
+        for kf in self._keyframes:
+            d_k, X_k = kf.views[v]
             if len(d_k) < 2:
                 continue
             pairs = matcher.knnMatch(desc, d_k, k=2)
@@ -858,6 +880,7 @@ class SurfaceEstimator:
         per view, then the joint robust fit of all views' matches consistent with the best view's PnP pose."""
         if not self._keyframes:
             return None
+        self._describe_keyframes()
         s = self.settings
         views = range(len(self.cameras))
         matched = self._map(lambda v: self._matches(v, imgs[v]), views)
