@@ -3,7 +3,6 @@ video files plus a rig file."""
 
 from __future__ import annotations
 
-import csv
 import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -57,36 +56,19 @@ def _read_image(path: Path, source: FrameSource, where: str) -> NDArray[np.uint8
 
 
 def iter_run_frames(
-    run_dir: Path, camera_names: Sequence[str], source: FrameSource, limit: int | None = None
+    rows: Sequence[tuple[int, float, Sequence[Path]]], camera_names: Sequence[str], source: FrameSource,
+    limit: int | None = None,
 ) -> Iterator[tuple[float, list[NDArray[np.uint8] | None]]]:
-    """Frame pairs ``(t_s, [image per camera])`` from ``run_dir/frames.csv`` (``index, t_s, top, side``).
+    """Frame pairs ``(t_s, [image per camera])`` of a run directory's frames.csv ``rows``
+    (:func:`services.simulate.read_frames_csv`).
 
     A frame whose file is missing or unreadable comes back as ``None`` and is counted in ``source``.
     """
-    frames_csv = run_dir / "frames.csv"
-    if not frames_csv.is_file():
-        raise RigInputError(f"{frames_csv}: no frames.csv in the run directory (was it simulated with --no-images?)")
-    with frames_csv.open(newline="") as fh:
-        lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
-    reader = csv.DictReader(lines)
-    header = reader.fieldnames or []
-    need = ["t_s", *camera_names]
-    lacking = [c for c in need if c not in header]
-    if lacking:
-        raise RigInputError(f"{frames_csv}: missing column(s) {', '.join(lacking)} (header: {', '.join(header)})")
-    last_t = -np.inf
-    for lineno, row in enumerate(reader, start=2):
+    for lineno, t, paths in rows:
         if limit is not None and source.total >= limit:
             return
-        try:
-            t = float(row["t_s"])
-        except (TypeError, ValueError) as exc:
-            raise RigInputError(f"{frames_csv}:{lineno}: t_s: not a number: {row['t_s']!r}") from exc
-        if not np.isfinite(t) or t <= last_t:
-            raise RigInputError(f"{frames_csv}:{lineno}: t_s: must be finite and increasing, got {row['t_s']!r}")
-        last_t = t
-        imgs = [_read_image(run_dir / (row[name] or ""), source, f"{frames_csv.name}:{lineno} {name}")
-                for name in camera_names]
+        imgs = [_read_image(path, source, f"frames.csv:{lineno} {name}") for name, path in zip(camera_names, paths,
+                                                                                              strict=True)]
         source.total += 1
         yield t, imgs
 
@@ -175,18 +157,22 @@ def run_vision(
     if not rig_path.is_file():
         raise RigInputError(f"{rig_path}: rig file not found")
     from services.rigfile import rig_parts
+    from services.simulate import read_frames_csv
 
     cameras, model, scenario = rig_parts(rig_path)
     if len(cameras) != 2:
         raise RigInputError(f"{rig_path}: expected two cameras (top, side), got {len(cameras)}")
     source = FrameSource()
+    rows: list[tuple[int, float, tuple[Path, ...]]] = []  # frames.csv of a run directory (none for videos)
     if videos is not None:
         frames = iter_video_frames(videos, fps, source, limit)
         total = None
     else:
         assert run_dir is not None
-        frames = iter_run_frames(run_dir, [c.name for c in cameras], source, limit)
-        total = _count_frames(run_dir / "frames.csv")
+        names = [c.name for c in cameras]
+        rows = read_frames_csv(run_dir, names)
+        frames = iter_run_frames(rows, names, source, limit)
+        total = len(rows)
         if limit is not None:
             total = min(total, limit)
     if strict:
@@ -196,7 +182,7 @@ def run_vision(
     if reference_from_rig:
         if scenario is None:
             raise RigInputError(f"{rig_path}: --reference-from-rig needs a [scenario] in the rig file")
-        t0 = _first_time(run_dir) if run_dir is not None else 0.0
+        t0 = rows[0][1] if rows else 0.0
         st = scenario.sample(np.array([t0]))
         e0 = np.degrees(st.euler_rad[0])
         p0 = st.position_e_m[0]
@@ -251,19 +237,6 @@ def _strict(frames: Iterator[tuple[float, list[NDArray[np.uint8] | None]]],
         if source.unreadable:
             raise RigInputError(f"unreadable frame {source.unreadable[0]} (not a PNG/image cv2 can decode)")
         yield t, imgs
-
-
-def _count_frames(frames_csv: Path) -> int:
-    with frames_csv.open() as fh:
-        return max(0, sum(1 for ln in fh if ln.strip() and not ln.lstrip().startswith("#")) - 1)
-
-
-def _first_time(run_dir: Path) -> float:
-    with (run_dir / "frames.csv").open(newline="") as fh:
-        lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
-    for row in csv.DictReader(lines):
-        return float(row["t_s"])
-    return 0.0
 
 
 def register(app: typer.Typer) -> None:

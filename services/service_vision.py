@@ -19,7 +19,6 @@ up is never decoded.
 
 from __future__ import annotations
 
-import csv
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -54,27 +53,10 @@ class RunDirFrames:
     A missing or unreadable image comes back as ``None`` (counted in :attr:`unreadable`)."""
 
     def __init__(self, run_dir: Path, camera_names: Sequence[str], *, ahead: int = PREFETCH_FRAMES) -> None:
-        frames_csv = run_dir / "frames.csv"
-        if not frames_csv.is_file():
-            raise RigInputError(f"{frames_csv}: no frames.csv in the run directory (simulated with --no-images?)")
-        with frames_csv.open(newline="") as fh:
-            lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
-        reader = csv.DictReader(lines)
-        header = reader.fieldnames or []
-        lacking = [c for c in ("t_s", *camera_names) if c not in header]
-        if lacking:
-            raise RigInputError(f"{frames_csv}: missing column(s) {', '.join(lacking)} (header: {', '.join(header)})")
-        self.rows: list[tuple[float, tuple[Path, ...]]] = []
-        last = -np.inf
-        for lineno, row in enumerate(reader, start=2):
-            try:
-                t = float(row["t_s"])
-            except (TypeError, ValueError):
-                raise RigInputError(f"{frames_csv}:{lineno}: t_s: not a number: {row['t_s']!r}") from None
-            if not np.isfinite(t) or t <= last:
-                raise RigInputError(f"{frames_csv}:{lineno}: t_s must be finite and increasing, got {row['t_s']!r}")
-            last = t
-            self.rows.append((t, tuple(run_dir / (row[name] or "") for name in camera_names)))
+        from services.simulate import read_frames_csv
+
+        self.rows: list[tuple[float, tuple[Path, ...]]] = [(t, paths) for _, t, paths in read_frames_csv(
+            run_dir, camera_names)]
         self.ahead = max(1, ahead)
         self.unreadable = 0
         self._cache: dict[int, Images] = {}

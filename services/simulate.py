@@ -50,7 +50,7 @@ from vision.camera import default_cameras
 from vision.render import RenderSettings
 
 __all__ = ["PNG_COMPRESSION", "Progress", "SimulateResult", "build_rig", "frame_paths", "frame_times_s", "png_params",
-           "simulate_run"]
+           "read_frames_csv", "simulate_run"]
 
 PNG_COMPRESSION = 1
 """zlib level of the PNGs. With Huffman-only coding and the AVG row filter (:func:`png_params`) a noisy
@@ -269,6 +269,36 @@ def _replace_scenario(cfg: RigConfig, scenario: Scenario) -> RigConfig:
 def frame_paths(index: int) -> tuple[str, str]:
     """Relative image paths of frame ``index`` (top, side)."""
     return f"top/{index:06d}.png", f"side/{index:06d}.png"
+
+
+def read_frames_csv(run_dir: Path, camera_names: Sequence[str]) -> list[tuple[int, float, tuple[Path, ...]]]:
+    """Rows of ``run_dir/frames.csv`` (``index, t_s, top, side``): (line number, t_s, image path per camera,
+    resolved against ``run_dir``). A missing file or column, or a t_s that is not a finite increasing number,
+    is a :class:`RigInputError` naming the file and line."""
+    import csv
+
+    frames_csv = run_dir / "frames.csv"
+    if not frames_csv.is_file():
+        raise RigInputError(f"{frames_csv}: no frames.csv in the run directory (was it simulated with --no-images?)")
+    with frames_csv.open(newline="") as fh:
+        lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
+    reader = csv.DictReader(lines)
+    header = reader.fieldnames or []
+    lacking = [c for c in ("t_s", *camera_names) if c not in header]
+    if lacking:
+        raise RigInputError(f"{frames_csv}: missing column(s) {', '.join(lacking)} (header: {', '.join(header)})")
+    rows: list[tuple[int, float, tuple[Path, ...]]] = []
+    last = -math.inf
+    for lineno, row in enumerate(reader, start=2):
+        try:
+            t = float(row["t_s"])
+        except (TypeError, ValueError):
+            raise RigInputError(f"{frames_csv}:{lineno}: t_s: not a number: {row['t_s']!r}") from None
+        if not math.isfinite(t) or t <= last:
+            raise RigInputError(f"{frames_csv}:{lineno}: t_s: must be finite and increasing, got {row['t_s']!r}")
+        last = t
+        rows.append((lineno, t, tuple(run_dir / (row[name] or "") for name in camera_names)))
+    return rows
 
 
 def _write_frames_csv(path: Path, t_frames: np.ndarray) -> None:
