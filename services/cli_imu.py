@@ -6,7 +6,6 @@ import json
 import math
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -287,6 +286,7 @@ def emulate(
     """Stream a simulated IMU in a protocol's real framing into a pty (path printed) or a serial URL."""
     from imu.mounting import mounting_matrix
     from services.imu_emulate import EmulatorSettings, open_target, run_emulator
+    from services.stopflag import StopFlag
 
     settings = EmulatorSettings(protocol=protocol, preset=preset, rate_hz=rate, scenario=scenario, seed=seed,
                                 duration_s=duration, mounting=mounting, vn_message=message, checksum=checksum,
@@ -299,7 +299,7 @@ def emulate(
     get_preset(preset)
     make_scenario(scenario)
     target = open_target(port, baud)
-    stop = threading.Event()
+    stop = StopFlag()  # not threading.Event: set() from a signal handler could deadlock
 
     def _on_signal(signum: int, frame: object) -> None:
         del signum, frame

@@ -36,6 +36,7 @@ from fusion.errors import RigInputError
 from services.messages import FusedAttitude, Health, PayloadError, VisionAttitude, decode, topics
 from services.node import Logger, apply_process_priority
 from services.record import RecordedSample, Recorder, export_csv, fused_table, read_recording, vision_table
+from services.stopflag import StopFlag
 from services.supervisor import ChildSpec, Supervisor, rig_command
 from services.zenoh_config import ZenohSettings
 
@@ -250,7 +251,7 @@ def _live_line(live: _Live, scenario: Any, start_ns: int, duration_s: float) -> 
     return " | ".join(parts)
 
 
-def _wait_alive(session: Any, t: Any, names: list[str], timeout_s: float, stop: threading.Event) -> None:
+def _wait_alive(session: Any, t: Any, names: list[str], timeout_s: float, stop: StopFlag) -> None:
     deadline = time.monotonic() + timeout_s
     missing = set(names)
     while missing and not stop.is_set():
@@ -550,7 +551,7 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
         specs, backoff_s=0.5, backoff_max_s=2.0, env=env, stderr=logs, stdout=subprocess.DEVNULL,
         log=Logger("demo", quiet=True),  # warnings only (a crashed child); the rest is in services.log
     )
-    stop = threading.Event()
+    stop = StopFlag()
     old = {}
     if threading.current_thread() is threading.main_thread():
 

@@ -44,6 +44,7 @@ from imu.protocols.csvline import encode_csvline
 from imu.protocols.vectornav import encode_vnimu, encode_vnymr
 from imu.protocols.witmotion import encode_accel, encode_angle, encode_gyro, encode_time
 from imu.simulator import ImuSimulator
+from services.stopflag import StopFlag
 
 __all__ = ["EARTH_FIELD_E_GAUSS", "EmulatorSettings", "encode_table", "open_target", "run_emulator"]
 
@@ -206,7 +207,7 @@ def open_target(port: str | None, baudrate: int = 115_200) -> _PtyTarget | _Seri
 def run_emulator(
     settings: EmulatorSettings,
     target: _PtyTarget | _SerialTarget,
-    stop: threading.Event | None = None,
+    stop: StopFlag | threading.Event | None = None,
     on_progress: Callable[[float, int], None] | None = None,
 ) -> dict[str, Any]:
     """Stream simulated samples to ``target`` until ``duration_s`` (simulated) or ``stop``; returns counters."""

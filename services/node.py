@@ -45,6 +45,7 @@ from services.messages import (
     encode,
     topics,
 )
+from services.stopflag import StopFlag
 from services.zenoh_config import ZenohSettings, zenoh_settings_from_table
 
 __all__ = [
@@ -331,7 +332,7 @@ class Node:
         self.message = ""
         self.notes: dict[str, float | int | str | bool | None] = {}
         self.session: zenoh.Session | None = None
-        self._stop = threading.Event()
+        self._stop = StopFlag()
         self._cond = threading.Condition()
         self.lock = threading.RLock()
         """Serialises handlers, queries and health (hold it when touching handler state from the loop)."""

@@ -25,6 +25,7 @@ import zenoh
 from fusion.errors import RigInputError
 from services.messages import topics
 from services.node import SERVICE_NAMES, Logger, RigFile, apply_process_priority, settings_from_table
+from services.stopflag import StopFlag
 from services.zenoh_config import ZenohSettings
 
 __all__ = [
@@ -45,10 +46,10 @@ def rig_command() -> list[str]:
     return [sys.executable, "-c", "from services.cli import main; main()"]
 
 
-def run_router(settings: ZenohSettings, stop: threading.Event | None = None, *, rig: str = "demo") -> None:
+def run_router(settings: ZenohSettings, stop: StopFlag | threading.Event | None = None, *, rig: str = "demo") -> None:
     """Run a zenoh router (mode router) until SIGINT/SIGTERM or ``stop`` is set."""
     log = Logger("router")
-    stop = stop or threading.Event()
+    stop = stop or StopFlag()
     old: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
 
@@ -145,7 +146,7 @@ class Supervisor:
         self.backoff_max_s = backoff_max_s
         self.env = dict(env) if env is not None else None
         self.log = log or Logger("supervisor")
-        self.stop_event = threading.Event()
+        self.stop_event = StopFlag()
         self._stdout = stdout
         self._stderr = stderr
 

@@ -36,6 +36,8 @@ EPOCH_FLOAT_RESOLUTION_S = 5e-7
 """Two float64 ulps of a Unix-epoch time in seconds (2.4e-7 s near 1.8e9 s)."""
 EMULATE_RATE_HZ = 200.0
 EMULATE_READ_S = 1.5
+SIGTERM_EXIT_S = 10.0
+"""The emulator must exit this soon after SIGTERM (it takes ≈ 0.2 s)."""
 RATE_REL_TOL = 0.35
 """Samples per second received vs emulated (2 shared cores: start-up and scheduling jitter)."""
 WIT_ACCEL_LSB = 16 * GRAVITY_M_S2 / 32768
@@ -195,7 +197,10 @@ def test_bad_url_and_protocol_are_input_errors() -> None:
 
 
 def _emulate(args: list[str]) -> tuple[subprocess.Popen[str], str]:
-    proc = subprocess.Popen([RIG, "imu", "emulate", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # PYTHONFAULTHANDLER: if it ever ignores SIGTERM, SIGABRT makes it print where it is stuck (_terminate).
+    env = {**os.environ, "PYTHONFAULTHANDLER": "1"}
+    proc = subprocess.Popen([RIG, "imu", "emulate", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
     assert proc.stdout is not None
     path = proc.stdout.readline().strip()
     if not path:
@@ -203,6 +208,17 @@ def _emulate(args: list[str]) -> tuple[subprocess.Popen[str], str]:
         _, err = proc.communicate()
         pytest.fail(f"rig imu emulate printed no path: {err}")
     return proc, path
+
+
+def _terminate(proc: subprocess.Popen[str]) -> str:
+    """SIGTERM the emulator, as Ctrl-C would; its stderr. Failing to exit within 10 s fails with its stacks."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.communicate(timeout=SIGTERM_EXIT_S)[1]
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        err = proc.communicate()[1]
+        pytest.fail(f"rig imu emulate ignored SIGTERM for {SIGTERM_EXIT_S} s; its stacks on SIGABRT:\n{err}")
 
 
 @pytest.mark.parametrize(
@@ -226,8 +242,7 @@ def test_rig_imu_emulate_end_to_end_through_a_pty(protocol: str, extra: list[str
             elapsed = time.monotonic() - t0
             c = src.counters()
     finally:
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=10)
+        err = _terminate(proc)
     assert proc.returncode == 0, err
     assert "sent" in err
     assert len(got) / elapsed == pytest.approx(EMULATE_RATE_HZ, rel=RATE_REL_TOL)
@@ -299,8 +314,7 @@ def test_rig_imu_emulate_into_a_serial_url(protocol: str) -> None:
                 assert path == modem.urls[0]
                 got = _read_n(src, EMULATE_URL_SAMPLES, deadline_s=EMULATE_URL_DEADLINE_S)
             finally:
-                proc.send_signal(signal.SIGTERM)
-                _, err = proc.communicate(timeout=10)
+                err = _terminate(proc)
             c = src.counters()
     finally:
         modem.close()
