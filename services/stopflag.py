@@ -2,11 +2,12 @@
 
 ``threading.Event.set()`` takes the event's internal, non-reentrant lock. A Python signal handler runs in the
 main thread between two bytecodes, so when the main thread is inside ``Event.wait()`` holding that lock (on
-entry, or re-acquiring it after a timeout), ``set()`` from the handler would wait for itself. One CI run saw
-``rig imu emulate`` ignore SIGTERM for 10 s; this is the only known way its loop could, though 2000 signals
-aimed at a waiting Event did not reproduce it here (tests/test_imu_serial.py now dumps the stacks if it
-recurs). :class:`StopFlag` has the same ``set``/``is_set``/``wait`` interface without the risk: ``set()`` only
-assigns a bool (atomic under the GIL) and ``wait()`` polls in short sleeps.
+entry, or re-acquiring it after a timeout), ``set()`` from the handler would wait for itself. This is
+reproduced here: with the main thread spinning on ``Event.wait(0)``, the first signal whose handler calls
+``set()`` hangs the process (tests/test_stopflag.py, with Event in place of StopFlag). One CI run saw ``rig
+imu emulate`` ignore SIGTERM for 10 s, most likely this. :class:`StopFlag` has the same
+``set``/``is_set``/``wait`` interface without the risk: ``set()`` only assigns a bool (atomic under the GIL)
+and ``wait()`` polls in short sleeps.
 """
 
 from __future__ import annotations

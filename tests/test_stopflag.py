@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import os
 import signal
+import threading
 import time
+from typing import Any
 
-from services.stopflag import POLL_S, StopFlag
+from services.stopflag import StopFlag
 
-SIGNAL_STORM_S = 1.0
-"""How long SIGALRM fires every 200 µs at the waiting main thread."""
+SIGNALS = 300
+"""Signals sent at the waiting main thread."""
+HANDLER_DEADLINE_S = 2.0
+"""A handler not done this long after its signal is stuck."""
 
 
 def test_wait_times_out_and_returns_promptly_once_set() -> None:
@@ -21,30 +26,44 @@ def test_wait_times_out_and_returns_promptly_once_set() -> None:
 
 
 def test_set_from_a_signal_handler_never_deadlocks_a_waiter() -> None:
-    """Every alarm sets the flag the main thread is waiting on, at whatever bytecode it happens to be.
+    """Signals sent to the process while the main thread spins on ``wait(0)`` must each be handled.
 
-    set() takes no lock, so a handler landing anywhere in wait() cannot block on it: every wait must end,
-    each within the poll period of its set()."""
-    current: list[StopFlag] = [StopFlag()]
-    fired = [0]
+    Each SIGUSR1's handler sets the flag the main thread is waiting on. With ``threading.Event`` in place of
+    StopFlag the first one deadlocks (the handler's set() waits for the lock the interrupted wait() holds);
+    the watchdog then sends SIGUSR2, whose handler raises out of the stuck set(), and the test fails."""
+    current: list[Any] = [StopFlag()]
+    handled = [0]
+    stuck: list[int] = []
 
-    def on_alarm(_sig: int, _frame: object) -> None:
-        fired[0] += 1
+    def on_usr1(_sig: int, _frame: object) -> None:
         current[0].set()
+        handled[0] += 1
 
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, 0.0002, 0.0002)
-    ended = 0
+    def on_usr2(_sig: int, _frame: object) -> None:
+        raise TimeoutError("a signal handler's set() is stuck")
+
+    def sender() -> None:
+        for i in range(SIGNALS):
+            before = handled[0]
+            os.kill(os.getpid(), signal.SIGUSR1)
+            t0 = time.monotonic()
+            while handled[0] == before:
+                if time.monotonic() - t0 > HANDLER_DEADLINE_S:
+                    stuck.append(i)
+                    os.kill(os.getpid(), signal.SIGUSR2)
+                    return
+                time.sleep(0.0005)
+
+    old = {sig: signal.signal(sig, h) for sig, h in ((signal.SIGUSR1, on_usr1), (signal.SIGUSR2, on_usr2))}
+    thread = threading.Thread(target=sender, daemon=True)
     try:
-        t_end = time.monotonic() + SIGNAL_STORM_S
-        while time.monotonic() < t_end:
+        thread.start()
+        while thread.is_alive():
             flag = StopFlag()
             current[0] = flag
-            t0 = time.monotonic()
-            flag.wait(1.0)
-            assert time.monotonic() - t0 < 1.0 - POLL_S  # ended by a set(), not by the timeout
-            ended += 1
+            flag.wait(0)
     finally:
-        signal.setitimer(signal.ITIMER_REAL, 0, 0)
-        signal.signal(signal.SIGALRM, old)
-    assert fired[0] > 100 and ended > 0.5 * SIGNAL_STORM_S / POLL_S  # each wait sees its set() within POLL_S
+        thread.join(5)
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    assert not stuck and handled[0] == SIGNALS
