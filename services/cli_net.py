@@ -316,6 +316,12 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         port: Annotated[str | None, typer.Option(help="serial source: port or pyserial URL (loop://).")] = None,
         protocol: Annotated[str | None, typer.Option(help="serial source: csvline | vectornav | witmotion.")] = None,
         baud: Annotated[int | None, typer.Option(help="serial source: baud rate, bit/s.")] = None,
+        mounting: Annotated[str | None, typer.Option(
+            help="serial source: sensor axes → body FRD (frd, flu, rfu, euler:R,P,Y, matrix:...; default: the "
+            "protocol's usual axes).")] = None,
+        calibration: Annotated[Path | None, typer.Option(
+            help="IMU calibration TOML from 'rig imu calibrate'; its biases are subtracted from every sample.")]
+        = None,
         clock: Annotated[
             str | None, typer.Option(help="Simulated sources: 'sim' (epoch from rig/<rig>/truth) or 'local'.")
         ] = None,
@@ -337,6 +343,8 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             port=port,
             protocol=protocol,
             baud=baud,
+            mounting=mounting,
+            calibration=str(calibration) if calibration else None,
             clock=clock,
             start_ns=start_ns,
         )

@@ -137,9 +137,10 @@ def test_rig_imu_calibrate_writes_the_file_and_refuses_motion(tmp_path: Path) ->
     assert not (tmp_path / "no.toml").exists()
 
 
-def test_imu_service_applies_the_calibration_file(tmp_path: Path) -> None:
+@pytest.mark.parametrize("given_by", ["rig-file", "flag"])
+def test_imu_service_applies_the_calibration_file(tmp_path: Path, given_by: str) -> None:
     # A still MEMS record, calibrated from itself; the service replays it (csv source) with the file set in
-    # [services.imu]: what it publishes has the gyro bias removed, the raw record does not.
+    # [services.imu] or by `--calibration`: what it publishes has the gyro bias removed, the raw record not.
     _, chunk = _still("mpu6050", seed=7)
     table = chunk.table  # type: ignore[attr-defined]
     imu_csv = tmp_path / "imu.csv"
@@ -153,12 +154,13 @@ def test_imu_service_applies_the_calibration_file(tmp_path: Path) -> None:
         rig_toml.write_text(
             f'[rig]\nname = "{rig_name}"\n\n[zenoh]\nconnect = ["{endpoint}"]\n\n'
             f'[services.imu]\nsource = "csv"\npath = "{imu_csv}"\nclock = "local"\nstart_delay_s = 1.0\n'
-            f'calibration = "{calib}"\n'
+            + (f'calibration = "{calib}"\n' if given_by == "rig-file" else "")
         )
+        flag = ["--calibration", str(calib)] if given_by == "flag" else []
         got: list[ImuSample] = []
         with zenoh.open(ZenohSettings(connect=(endpoint,)).to_config()) as session:
             sub = session.declare_subscriber(topics(rig_name).imu, zenoh.handlers.FifoChannel(4096))
-            proc = spawn(["service", "imu", "--config", str(rig_toml)], tmp_path / "imu.log")
+            proc = spawn(["service", "imu", "--config", str(rig_toml), *flag], tmp_path / "imu.log")
             try:
                 deadline = time.monotonic() + RECEIVE_TIMEOUT_S
                 while len(got) < SERVICE_SAMPLES and time.monotonic() < deadline:
