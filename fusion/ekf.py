@@ -440,6 +440,11 @@ class AttitudeFilter:
         """True once the attitude has been initialised."""
         return self._initialised
 
+    @property
+    def last_vision_t_s(self) -> float | None:
+        """Time (s, filter clock) of the latest vision measurement applied and accepted (or initialising)."""
+        return self._last_vision_t
+
     def add_imu(self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike) -> FusedEstimate | None:
         """Add an IMU sample and return the fused estimate at it (None until initialised).
 

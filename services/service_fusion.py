@@ -37,6 +37,11 @@ from services.node import Node, NodeSettings, OutputPort, settings_from_table
 
 __all__ = ["FusionService", "FusionServiceSettings", "filter_settings_for", "run_fusion_service"]
 
+FILTER_COUNTERS: Final = (
+    "vision_accepted", "vision_rejected", "vision_too_old", "vision_future", "vision_duplicate",
+    "initialisations", "reinitialisations", "gravity_accepted", "gravity_rejected", "imu_gaps",
+)
+"""The filter's outcome counters (fusion.ekf) that health and the state query report, summed over resets."""
 DEFAULT_VISION_SIGMA_DEG: Final = 0.5
 """1σ reported for a vision-only attitude whose measurement carried no sigma (deg)."""
 
@@ -126,9 +131,6 @@ class FusionService:
             "imu_used": 0,
             "imu_out_of_order": 0,
             "vision_used": 0,
-            "vision_accepted": 0,
-            "vision_rejected": 0,
-            "vision_pending": 0,
             "vision_withheld": 0,
             "fused_published": 0,
             "vision_only_published": 0,
@@ -137,7 +139,8 @@ class FusionService:
             "resets": 0,
         }
         self.last_vision: VisionAttitude | None = None
-        self.last_vision_accept_t_ns: int | None = None
+        self._filter_totals = dict.fromkeys(FILTER_COUNTERS, 0)
+        """The filter's outcome counters summed over the filters before the last reset."""
         self.last_nis: float | None = None
         self.mode = "initialising"
 
@@ -199,18 +202,11 @@ class FusionService:
         sigma_rad = None if any(s is None for s in sig) else np.radians(np.array(sig, dtype=np.float64))
         q = np.array([msg.qw, msg.qx, msg.qy, msg.qz])
         result = self.filter.add_vision(self._t_s(msg.t_ns), q, sigma_rad)
-        status = str(result.status)
         nis = float(result.nis)
         if math.isfinite(nis):
             self.last_nis = nis
-        if status in ("accepted", "initialised", "reinitialised"):
-            self.counters["vision_accepted"] += 1
-            self.last_vision_accept_t_ns = msg.t_ns
-        elif status == "pending":
-            self.counters["vision_pending"] += 1
-        else:
-            self.counters["vision_rejected"] += 1
-            self.counters[f"vision_{status}"] = self.counters.get(f"vision_{status}", 0) + 1
+        # Outcomes are counted from the filter (filter_counters): a measurement stamped after the filter's
+        # state time is only "pending" here and is accepted or rejected when the IMU reaches its time.
 
     # ------------------------------------------------------------------ outputs
     def _publish_estimate(self, est: Any, t_ns: int) -> None:
@@ -229,7 +225,8 @@ class FusionService:
         self.mode = "imu_only" if coasting else "fused"
         nis = getattr(est, "nis", None)
         nis_f = float(nis) if nis is not None and math.isfinite(float(nis)) else self.last_nis
-        age = None if self.last_vision_accept_t_ns is None else (t_ns - self.last_vision_accept_t_ns) / 1e6
+        t_vis = self.filter.last_vision_t_s
+        age = None if t_vis is None or self.t_ref_ns is None else (t_ns - self.t_ref_ns) / 1e6 - t_vis * 1e3
         self.pub.put(
             FusedAttitude(
                 t_ns=t_ns,
@@ -323,17 +320,25 @@ class FusionService:
             self.node.log.warning("imu_lost", timeout_ms=self.settings.imu_timeout_ms, last_t_ns=self.last_imu_t_ns)
 
     def _reset_filter(self, reason: str) -> None:
+        for key in FILTER_COUNTERS:
+            self._filter_totals[key] += self.filter.counters[key]
         self.filter.reset()
         self.t_ref_ns = None
         self.last_imu_t_ns = None
-        self.last_vision_accept_t_ns = None
         self.last_nis = None
         self.n_imu = 0
         self.counters["resets"] += 1
         self.node.log.info("filter_reset", reason=reason)
 
+    def filter_counters(self) -> dict[str, int]:
+        """Measurement outcomes as the filter decided them, over the service's life, and the pending gauge."""
+        out = {key: self._filter_totals[key] + self.filter.counters[key] for key in FILTER_COUNTERS}
+        out["vision_pending"] = int(self.filter.snapshot()["pending_vision"])
+        return out
+
     def update_notes(self) -> None:
         self.node.notes.update(self.counters)
+        self.node.notes.update(self.filter_counters())
         self.node.notes.update(mode=self.mode, imu_lost=self.imu_lost, last_nis=self.last_nis)
         self.node.status = "degraded" if self.imu_lost else ("ok" if self.mode in ("fused",) else "degraded")
         self.node.message = {
@@ -357,7 +362,7 @@ class FusionService:
                 "imu_lost": self.imu_lost,
                 "last_imu_t_ns": self.last_imu_t_ns,
                 "t_ref_ns": self.t_ref_ns,
-                "counters": dict(self.counters),
+                "counters": {**self.counters, **self.filter_counters()},
                 "settings": {
                     "decimate": self.settings.decimate,
                     "imu_timeout_ms": self.settings.imu_timeout_ms,

@@ -88,3 +88,32 @@ def test_short_imu_loss_continues_long_loss_resets() -> None:
     _feed(svc, 700, t + 5_000_000_000, 800)
     assert svc.counters["resets"] == 1 and svc.counters["imu_resumed"] == 1
     assert pub.msgs[-1].mode in ("fused", "imu_only") and not pub.msgs[-1].imu_lost
+
+
+VISION_LATENCY_NS = 30_000_000
+"""Vision delivered 30 ms after capture (as bench/fusion.py): most measurements arrive before the filter's
+state reaches their time, so they are pending when added and applied later."""
+
+
+def test_late_vision_is_counted_when_applied_and_its_age_is_reported() -> None:
+    settings = FusionServiceSettings(imu_timeout_ms=60_000.0)
+    pub = _Pub()
+    node = _Node()
+    svc = FusionService(node, pub, settings, filter_settings_for(settings, {}))  # type: ignore[arg-type]
+    n_vision = 0
+    for i in range(3000):  # 3 s of 1 kHz IMU, 25 Hz vision captured 30 ms before it is delivered
+        t = T0_NS + i * 1_000_000
+        svc.on_imu(_imu(i, t), t)
+        if i % 40 == 0 and i * 1_000_000 >= VISION_LATENCY_NS:
+            svc.on_vision(_vision(n_vision, t - VISION_LATENCY_NS), t)
+            n_vision += 1
+    svc.update_notes()
+    notes = node.notes
+    assert notes["vision_used"] == n_vision
+    applied = notes["vision_accepted"] + notes["initialisations"]
+    assert applied + notes["vision_pending"] == n_vision and notes["vision_pending"] <= 2
+    assert notes["vision_rejected"] == 0
+    ages = [m.vision_age_ms for m in pub.msgs[-200:]]
+    assert all(a is not None for a in ages)
+    # capture → output: at least the delivery latency, at most latency + one vision period + the output lag
+    assert min(ages) >= VISION_LATENCY_NS / 1e6 - 1.0 and max(ages) <= 150.0  # type: ignore[type-var]
