@@ -4,6 +4,11 @@ Scenario time ``t_s = 0`` is rig-clock time ``start_ns`` (UNIX epoch ns, default
 each :class:`~services.messages.Truth` carries both ``t_ns = start_ns + t_s·1e9`` and ``t_s``, so the other
 simulated sources (``imu --source sim``, ``vision --source run-dir``) take the epoch from the first truth
 message they receive (``--clock sim``) and stay on the same clock.
+
+A sim service started without ``start_ns`` first listens to the other services' health for
+``resume_wait_s``: if one of them already follows a clock (its ``start_ns`` note), the sim continues that clock
+from the current scenario time instead of starting a new one — so a crashed sim that ``rig up`` restarts does
+not put truth on a different clock from the IMU and vision already running.
 """
 
 from __future__ import annotations
@@ -19,10 +24,13 @@ import numpy as np
 
 from fusion.errors import RigInputError
 from fusion.motion import MotionState, Scenario, make_scenario, scenario_from_dict
-from services.messages import Truth
+from services.messages import Health, Truth
 from services.node import Node, NodeSettings, Pacer, settings_from_table
 
-__all__ = ["SimServiceSettings", "run_sim_service", "scenario_for", "truth_messages", "wait_for_services"]
+__all__ = [
+    "SimServiceSettings", "find_running_clock", "run_sim_service", "scenario_for", "truth_messages",
+    "wait_for_services",
+]
 
 CHUNK_S = 0.1
 """Scenario samples are computed in vectorised chunks of this length (s)."""
@@ -41,6 +49,10 @@ class SimServiceSettings:
     (``rig up`` sets the others it starts: a late-starting vision service would otherwise miss the first
     frames). Ignored when ``start_ns`` is given."""
     wait_timeout_s: float = 120.0
+    resume_clock: bool = True
+    """Without ``start_ns``: continue the clock that running services follow (their health's ``start_ns``)."""
+    resume_wait_s: float = 1.5
+    """How long to listen for that health (s; health is published at 1 Hz)."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.rate_hz, int | float) and 0 < self.rate_hz <= 10_000):
@@ -56,6 +68,10 @@ class SimServiceSettings:
             raise RigInputError(f"[services.sim] wait_for = {self.wait_for!r}: expected service names")
         if not (isinstance(self.wait_timeout_s, int | float) and self.wait_timeout_s > 0):
             raise RigInputError(f"[services.sim] wait_timeout_s = {self.wait_timeout_s!r}: expected > 0 s")
+        if not isinstance(self.resume_clock, bool):
+            raise RigInputError(f"[services.sim] resume_clock = {self.resume_clock!r}: expected true or false")
+        if not (isinstance(self.resume_wait_s, int | float) and 0 <= self.resume_wait_s <= 60):
+            raise RigInputError(f"[services.sim] resume_wait_s = {self.resume_wait_s!r}: expected 0..60 s")
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], **overrides: Any) -> SimServiceSettings:
@@ -135,21 +151,44 @@ def wait_for_services(node: Node, names: tuple[str, ...], timeout_s: float) -> b
     return node.running
 
 
+def find_running_clock(node: Node, wait_s: float) -> int | None:
+    """The ``start_ns`` that another service of this rig reports in its health within ``wait_s``, else None."""
+    found: list[int] = []
+
+    def on_health(msg: Health, _arrival_ns: int) -> None:
+        start = msg.notes.get("start_ns")
+        if msg.service != node.service and isinstance(start, int) and not isinstance(start, bool) and start > 0:
+            found.append(start)
+
+    port = node.subscribe(node.topics.health("*"), Health, on_health, check_seq=False)
+    deadline = time.monotonic() + wait_s
+    while node.running and not found and time.monotonic() < deadline:
+        node.poll(min(0.1, max(0.0, deadline - time.monotonic())))
+    node.unsubscribe(port)
+    return found[0] if found else None
+
+
 def run_sim_service(node_settings: NodeSettings, settings: SimServiceSettings, scenario: Scenario) -> None:
     """Run the sim service until stopped (or ``duration_s`` of scenario time has been published)."""
     dt = 1.0 / settings.rate_hz
     n_total = math.inf if settings.duration_s is None else math.floor(settings.duration_s * settings.rate_hz) + 1
     with Node(node_settings) as node:
         start_ns = settings.start_ns
+        resumed = False
+        if start_ns is None and settings.resume_clock:
+            start_ns = find_running_clock(node, settings.resume_wait_s)
+            resumed = start_ns is not None
         if start_ns is None:
             if settings.wait_for and not wait_for_services(node, settings.wait_for, settings.wait_timeout_s):
                 return
             start_ns = time.time_ns() + round(settings.start_delay_s * 1e9)
         pub = node.publish(node.topics.truth)
         pacer = Pacer(node, start_ns)
+        # A resumed clock continues at the current scenario time (no burst of the truth already past).
+        k = max(0, math.ceil((time.time_ns() - start_ns) / 1e9 * settings.rate_hz)) if resumed else 0
         node.notes.update(scenario=scenario.name, start_ns=start_ns, rate_hz=settings.rate_hz)
-        node.log.info("clock", start_ns=start_ns, scenario=scenario.name, rate_hz=settings.rate_hz)
-        k = 0
+        node.log.info("clock", start_ns=start_ns, scenario=scenario.name, rate_hz=settings.rate_hz,
+                      resumed=resumed, t0_s=round(k / settings.rate_hz, 3))
         chunk = max(1, round(CHUNK_S * settings.rate_hz))
         while node.running and k < n_total:
             n = int(min(chunk, n_total - k))

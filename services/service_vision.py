@@ -373,6 +373,7 @@ def run_vision_service(
                 start_ns = time.time_ns() + round(settings.start_delay_s * 1e9)
             if start_ns is None:
                 return
+            node.notes["start_ns"] = start_ns
             _run_timed(node, pub, estimator, frames, Pacer(node, start_ns), settings)
         finally:
             if isinstance(frames, RunDirFrames):
