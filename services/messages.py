@@ -92,15 +92,31 @@ class VisionAttitude(_Msg, frozen=True, kw_only=True):
     roll_sigma_deg: float | None = None
     pitch_sigma_deg: float | None = None
     yaw_sigma_deg: float | None = None
-    qw: float
-    qx: float
-    qy: float
-    qz: float
+    qw: float | None = None
+    qx: float | None = None
+    qy: float | None = None
+    qz: float | None = None
+    """The same attitude as a unit quaternion (body → earth); optional as in SPEC §4: all four or none."""
     ok: bool = True
     quality: float = 1.0
     n_points: int = 0
     flags: list[str] = msgspec.field(default_factory=list)
     proc_ms: float | None = None
+
+    def q_eb(self) -> tuple[float, float, float, float]:
+        """Unit quaternion body → earth: the message's own (normalised), else from the Euler angles."""
+        if self.qw is None or self.qx is None or self.qy is None or self.qz is None:
+            from fusion.conventions import quaternion_from_euler
+
+            q = quaternion_from_euler([math.radians(self.roll_deg), math.radians(self.pitch_deg),
+                                       math.radians(self.yaw_deg)])
+            return float(q[0]), float(q[1]), float(q[2]), float(q[3])
+        n = math.sqrt(self.qw**2 + self.qx**2 + self.qy**2 + self.qz**2)
+        return self.qw / n, self.qx / n, self.qy / n, self.qz / n
+
+
+QUATERNION_NORM_TOL: Final = 0.01
+"""A message's quaternion must have |‖q‖ − 1| within this (it is then normalised)."""
 
 
 class FusedAttitude(_Msg, frozen=True, kw_only=True):
@@ -220,6 +236,13 @@ def _check_finite(msg: msgspec.Struct) -> None:
     if isinstance(msg, Health):
         for item in (*msg.inputs, *msg.outputs):
             _check_finite(item)
+    if isinstance(msg, VisionAttitude):
+        q = (msg.qw, msg.qx, msg.qy, msg.qz)
+        given = [c for c in q if c is not None]
+        if given and len(given) != 4:
+            raise PayloadError("VisionAttitude: give all of qw, qx, qy, qz or none (Euler angles are then used)")
+        if given and abs(math.sqrt(sum(c * c for c in given)) - 1.0) > QUATERNION_NORM_TOL:
+            raise PayloadError(f"VisionAttitude: quaternion {q} is not a unit quaternion")
 
 
 def encode(msg: Message) -> bytes:

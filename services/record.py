@@ -256,7 +256,7 @@ def vision_table(msgs: Sequence[VisionAttitude], t0_ns: int, *, ok_only: bool = 
         t_s=t,
         euler_rad=np.radians(_cols(keep, ("roll_deg", "pitch_deg", "yaw_deg"))),
         sigma_rad=None if np.isnan(sig).any() else np.radians(sig),
-        q_eb=_cols(keep, ("qw", "qx", "qy", "qz")),
+        q_eb=np.array([m.q_eb() for m in keep], dtype=np.float64).reshape(len(keep), 4),
         extra={"quality": np.array([m.quality for m in keep]), "n_points": np.array([float(m.n_points) for m in keep])},
     )
 

@@ -200,7 +200,7 @@ class FusionService:
             return  # the filter is reset when the IMU comes back; nothing to propagate against now
         sig = [msg.roll_sigma_deg, msg.pitch_sigma_deg, msg.yaw_sigma_deg]
         sigma_rad = None if any(s is None for s in sig) else np.radians(np.array(sig, dtype=np.float64))
-        q = np.array([msg.qw, msg.qx, msg.qy, msg.qz])
+        q = np.array(msg.q_eb())
         result = self.filter.add_vision(self._t_s(msg.t_ns), q, sigma_rad)
         nis = float(result.nis)
         if math.isfinite(nis):
@@ -276,8 +276,7 @@ class FusionService:
             pqr = np.zeros(3)
         sig = [msg.roll_sigma_deg, msg.pitch_sigma_deg, msg.yaw_sigma_deg]
         sig_f = [DEFAULT_VISION_SIGMA_DEG if s is None else float(s) for s in sig]
-        q = np.array([msg.qw, msg.qx, msg.qy, msg.qz])
-        q = q / np.linalg.norm(q)
+        q = np.array(msg.q_eb())
         self.mode = "vision_only"
         self.pub.put(
             FusedAttitude(

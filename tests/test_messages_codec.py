@@ -7,10 +7,12 @@ import json
 import math
 
 import msgspec
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from fusion.conventions import quaternion_from_euler
 from fusion.errors import RigInputError
 from services.messages import (
     SCHEMA_VERSION,
@@ -274,3 +276,24 @@ def test_deep_nesting_is_payload_error() -> None:
         decode(b"[" * 100_000, Health)
     with pytest.raises(PayloadError):
         decode(b'{"notes":' + b"[" * 100_000, Health)
+
+
+def test_vision_quaternion_is_optional_and_checked() -> None:
+    # A client written from the README may send Euler angles only (SPEC §4: the quaternion columns are optional).
+    euler_only = b'{"t_ns": 5, "seq": 0, "roll_deg": 10.0, "pitch_deg": -20.0, "yaw_deg": 170.0}'
+    msg = decode(euler_only, VisionAttitude)
+    assert msg.v == SCHEMA_VERSION and msg.ok and msg.qw is None
+    q = np.array(msg.q_eb())
+    assert np.allclose(q, quaternion_from_euler(np.radians([10.0, -20.0, 170.0])), atol=1e-12)
+    with_q = VisionAttitude(t_ns=5, seq=0, roll_deg=10.0, pitch_deg=-20.0, yaw_deg=170.0,
+                            qw=float(q[0]) * 1.005, qx=float(q[1]) * 1.005, qy=float(q[2]) * 1.005,
+                            qz=float(q[3]) * 1.005)  # fmt: skip
+    assert np.allclose(decode(encode(with_q), VisionAttitude).q_eb(), q, atol=1e-12)  # normalised
+    for bad, match in (
+        (b'{"t_ns": 5, "seq": 0, "roll_deg": 0, "pitch_deg": 0, "yaw_deg": 0, "qw": 1.0}', "all of qw"),
+        (b'{"t_ns": 5, "seq": 0, "roll_deg": 0, "pitch_deg": 0, "yaw_deg": 0, "qw": 0, "qx": 0, "qy": 0, "qz": 0}',
+         "not a unit quaternion"),
+        (b'{"t_ns": 5, "roll_deg": 0, "pitch_deg": 0, "yaw_deg": 0}', "seq"),
+    ):
+        with pytest.raises(PayloadError, match=match):
+            decode(bad, VisionAttitude)
