@@ -9,7 +9,7 @@ from pathlib import Path
 import zenoh
 from test_services_helpers import router, spawn, stop
 
-from services.messages import Truth, decode, topics
+from services.messages import Health, Truth, decode, topics
 from services.zenoh_config import ZenohSettings
 
 RIG_NAME = "clocktest"
@@ -29,6 +29,21 @@ def _next_truth(sub: zenoh.Subscriber[zenoh.handlers.FifoChannel[zenoh.Sample]],
     raise AssertionError(f"no truth {what} within {TRUTH_TIMEOUT_S} s")
 
 
+def _wait_imu_clock(session: zenoh.Session, epoch: int) -> None:
+    sub = session.declare_subscriber(topics(RIG_NAME).health("imu"), zenoh.handlers.FifoChannel(100))
+    deadline = time.monotonic() + TRUTH_TIMEOUT_S
+    try:
+        while time.monotonic() < deadline:
+            sample = sub.try_recv()
+            if sample is None:
+                time.sleep(0.05)
+            elif decode(bytes(sample.payload.to_bytes()), Health).notes.get("start_ns") == epoch:
+                return
+        raise AssertionError(f"the imu did not report the sim clock within {TRUTH_TIMEOUT_S} s")
+    finally:
+        sub.undeclare()
+
+
 def test_restarted_sim_keeps_the_clock_of_the_running_imu(tmp_path: Path) -> None:
     with router(tmp_path) as endpoint:
         common = ["--connect", endpoint, "--rig", RIG_NAME]
@@ -40,7 +55,7 @@ def test_restarted_sim_keeps_the_clock_of_the_running_imu(tmp_path: Path) -> Non
                 sub = session.declare_subscriber(topics(RIG_NAME).truth, zenoh.handlers.FifoChannel(100_000))
                 first = _next_truth(sub, "from the first sim")
                 epoch = first.t_ns - round(first.t_s * 1e9)
-                time.sleep(2.5)  # the imu has taken the clock and reported it in its 1 Hz health
+                _wait_imu_clock(session, epoch)  # the imu follows that clock and says so in its health
                 sim.send_signal(signal.SIGKILL)  # a crash: no goodbye
                 sim.wait(10)
                 while sub.try_recv() is not None:  # what the first sim sent
