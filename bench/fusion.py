@@ -142,6 +142,7 @@ def ours_online(run: Run, settings: FilterSettings, *, use_vision: bool = True, 
     collected (tens of thousands of kept tuples make Python's cyclic GC the largest cost of the loop)."""
     imu = run.imu
     tl, gl, al = imu.t_s.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
+    temps: list[float | None] = imu.temp_c.tolist() if imu.temp_c is not None else [None] * len(tl)
     vis = run.vision
     order = np.argsort(vis.arrival_s, kind="stable")
     arr = vis.arrival_s[order].tolist() if use_vision else []
@@ -156,7 +157,7 @@ def ours_online(run: Run, settings: FilterSettings, *, use_vision: bool = True, 
         while j < len(arr) and arr[j] <= ti:
             filt.add_vision(tv[j], qv[j])
             j += 1
-        if filt.advance_imu(ti, gl[i], al[i]):
+        if filt.advance_imu(ti, gl[i], al[i], temps[i]):
             r = filt.raw_state()
             if keep:
                 rows.append(r)

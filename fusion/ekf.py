@@ -3,16 +3,19 @@
 State
     Nominal: attitude ``q_eb`` (unit quaternion, body → earth), gyro bias ``b`` (rad/s, body) and the gyro
     correction matrix ``C`` (3×3, ``ω = C (ω_meas − b)``; ``C ≈ (I + S + M)⁻¹`` undoes scale-factor errors
-    S (diagonal) and misalignment M (off-diagonal)).
+    S (diagonal) and misalignment M (off-diagonal)); optionally the g-sensitivity matrix ``G`` (rad/s per
+    m/s²) and the bias temperature coefficients ``K`` (rad/s/°C): ``ω = C (ω_meas − b − G f − K dT)``,
+    ``dT`` the sample temperature (``temp_c``) minus the first one seen (held where a sample has none).
     Error state (filterpy ``KalmanFilter.x``, always zero between updates): ``δθ`` (3, rad, body axes of
     the estimate, ``q_true = q ⊗ exp(δθ)``), ``δb`` (3) and ``δc`` (9 for ``calibration="full"``, row-major
-    ``δC``; 3 for ``"scale"`` — the diagonal; 0 for ``"none"``).
+    ``δC``; 3 for ``"scale"`` — the diagonal; 0 for ``"none"``), then ``δG`` (9, row-major) and ``δK`` (3) when
+    enabled.
 
 Propagation (every gyro sample, its own dt, trapezoidal rate between samples; sub-sample to a measurement's
 time stamp with a linearly interpolated rate)::
 
     u = (g_a + g_b)/2 − b ;  ω = C u ;  q ← q ⊗ exp(ω dt)
-    δθ⁺ = R(ω dt)ᵀ δθ − C dt δb + U(u) dt δc + noise        (closed-form error transition Φ)
+    δθ⁺ = R(ω dt)ᵀ δθ − C dt δb + U(u) dt δc − C F(f) dt δG − C dT dt δK + noise   (closed-form Φ)
     P⁺  = Φ P Φᵀ + diag(σ_g², σ_bw², σ_c²) dt
 
 The nominal attitude follows every sample; the covariance is propagated in blocks of IMU intervals (up to
@@ -20,7 +23,8 @@ The nominal attitude follows every sample; the covariance is propagated in block
 rotation — what a 100 Hz IMU would give; exact per interval when recording for the smoother or across an
 IMU gap). Φ only differs from I in its attitude rows, so Φ P Φᵀ is one 3×n product.
 
-Updates (filterpy ``KalmanFilter.update``: Joseph form; NIS from its Mahalanobis distance; chi-square gate):
+Updates (Joseph form — filterpy's ``KalmanFilter.update`` evaluated for ``H = [H3 0]``, see
+:func:`_joseph_update_att`; NIS ``zᵀ S⁻¹ z``; chi-square gate):
 
 - vision: ``z = log(q⁻¹ ⊗ q_vision) ≈ δθ + v``, ``H = [I 0]``, ``R`` from the measurement's Euler sigma
   mapped to body axes (or ``settings.vision_sigma_rad``);
@@ -176,7 +180,8 @@ class FusedEstimate:
     sigma_rad: FloatArray
     """(3,) 1σ of roll, pitch, yaw (filter covariance mapped to Euler angles)."""
     gyro_bias_rad_s: FloatArray
-    """(3,) estimated gyro bias, body axes."""
+    """(3,) estimated gyro offset at this sample, body axes: ``b + G f + K dT`` (g-sensitivity and
+    temperature terms included)."""
     nis: float
     """NIS of the latest vision measurement (NaN before any)."""
     flags: FusionFlags
@@ -218,7 +223,10 @@ class Epoch:
     Kept by :class:`ForwardRecord` for offline outputs and the RTS smoother.
     """
 
-    __slots__ = ("C", "G", "P", "P_pred", "Phi", "accel", "b", "bits", "brk", "dx", "gyro", "nis", "q", "sample", "t")
+    __slots__ = (
+        "C", "G", "K", "P", "P_pred", "Phi", "accel", "b", "bits", "brk", "dT", "dx", "gyro", "m", "nis", "q",
+        "sample", "t",
+    )
 
     def __init__(self, t: float) -> None:
         self.t = t
@@ -230,6 +238,12 @@ class Epoch:
         self.b: tuple[float, float, float] = (math.nan, math.nan, math.nan)
         self.C: tuple[float, ...] = ()
         self.G: tuple[float, ...] = ()
+        self.K: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        """Gyro bias temperature coefficients, (rad/s)/°C (zeros unless estimated)."""
+        self.m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        """Gauss–Markov part of the gyro bias, rad/s (zeros unless estimated)."""
+        self.dT = 0.0
+        """Temperature minus the filter's reference temperature, °C (the bias term is K·dT)."""
         self.P: FloatArray | None = None
         """Posterior covariance (after any update and reset at this epoch)."""
         self.P_pred: FloatArray | None = None
@@ -249,12 +263,18 @@ class Epoch:
 class ForwardRecord:
     """Epochs of a forward pass, in time order (a rewind truncates and re-records)."""
 
-    def __init__(self, *, smoother: bool, n_calibration: int = 9, n_g_sensitivity: int = 0) -> None:
+    def __init__(
+        self, *, smoother: bool, n_calibration: int = 9, n_g_sensitivity: int = 0, n_temp: int = 0, n_gm: int = 0
+    ) -> None:
         self.smoother = smoother
         self.n_calibration = n_calibration
         """Calibration error states of the filter (9, 3 or 0)."""
         self.n_g_sensitivity = n_g_sensitivity
         """g-sensitivity error states (9 or 0)."""
+        self.n_temp = n_temp
+        """Temperature-coefficient error states (3 or 0)."""
+        self.n_gm = n_gm
+        """Gauss–Markov bias error states (3 or 0)."""
         self.epochs: list[Epoch] = []
 
     def truncate_after(self, t_s: float) -> None:
@@ -318,6 +338,37 @@ def _inv3(S: FloatArray) -> FloatArray:
     )
 
 
+def _joseph_update_att(
+    P: FloatArray, z: FloatArray, R: FloatArray, H3: FloatArray | None
+) -> tuple[FloatArray, FloatArray | None, float]:
+    """Kalman update of a zero error state with covariance ``P`` (n, n) by ``z`` (3,) = ``H x + v``,
+    ``H = [H3 0]`` (3, n) — only the attitude-error columns; ``H3`` (3, 3), None for the identity — and
+    ``v ~ N(0, R)``. Returns ``(δx (n,), P⁺ (n, n), NIS)``; ``P⁺`` None when ``S`` is singular.
+
+    The Joseph form of filterpy's ``KalmanFilter.update``, ``P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ`` (kept
+    positive semi-definite for any gain), evaluated without n×n×n products: with ``HP = H P`` (3, n),
+    ``S = HP[:, :3] H3ᵀ + R``, ``K = HPᵀ S⁻¹``, ``A = P − K HP`` (= (I − K H) P) and
+    ``A (I − K H)ᵀ = A − (A[:, :3] H3ᵀ) Kᵀ``; NIS = ``zᵀ S⁻¹ z``.
+    """
+    P3 = P[:3]
+    if H3 is None:
+        HP = P3
+        S = P3[:, :3] + R
+    else:
+        HP = H3 @ P3
+        S = HP[:, :3] @ H3.T + R
+    SI = _inv3(S)
+    y = SI @ z
+    nis = float(z @ y)
+    if not math.isfinite(nis):
+        return np.zeros(P.shape[0]), None, math.nan
+    K = HP.T @ SI
+    A = P - K @ HP
+    AH = A[:, :3] if H3 is None else A[:, :3] @ H3.T
+    P_post = A - AH @ K.T + (K @ R) @ K.T
+    return HP.T @ y, P_post, nis
+
+
 def _as3(v: Any, what: str) -> tuple[float, float, float]:
     """Three finite floats from a (3,) array or sequence (fast path for the per-sample inner loop)."""
     try:
@@ -343,17 +394,29 @@ class AttitudeFilter:
         self._n = s.n_states
         self._nc = s.n_calibration_states
         self._ng = s.n_g_sensitivity_states
+        self._nk = s.n_temp_states
+        self._nm = s.n_gm_states
+        self._om = 6 + self._nc + self._ng + self._nk  # first Gauss–Markov bias state
+        self._gm_tau_s = s.gyro_bias_gm_time_s
         self._eye = np.eye(self._n)
         q_diag = [s.gyro_noise_density_rad_s_rthz**2] * 3 + [s.gyro_bias_rw_rad_s2_rthz**2] * 3
         q_diag += [s.calibration_rw_rthz**2] * self._nc
         q_diag += [(0.1 * s.calibration_rw_rthz * s.g_sensitivity_sigma_rad_s_per_m_s2) ** 2] * self._ng
+        q_diag += [(0.1 * s.calibration_rw_rthz * s.gyro_temp_coeff_sigma_rad_s_per_c) ** 2] * self._nk
+        # Gauss–Markov: ṁ = −m/τ + w, E[w²] = 2σ²/τ (stationary variance σ²; added as (1 − φ²)σ² per step).
+        q_diag += [0.0] * self._nm
         self._q_diag_rate = np.array(q_diag)
+        """Process noise density per error state when the temperature is modelled for the interval."""
+        self._q_diag_rate_hold = self._q_diag_rate.copy()
+        """... and where it is not (no temperature states, or a sample without temp_c): the bias random walk
+        includes the temperature drift's random-walk equivalent."""
+        self._q_diag_rate_hold[3:6] += s.gyro_temp_drift_rw_rad_s2_rthz**2
+        if not self._nk:
+            self._q_diag_rate = self._q_diag_rate_hold
         self._eye3 = np.eye(3)
         self._cov_interval_s = s.covariance_interval_s
         self._T = np.zeros((3, self._n))  # scratch: the attitude rows of the error transition
         self._x0 = np.zeros((self._n, 1))  # the (always zero) error state handed to filterpy
-        self._H_att = np.zeros((3, self._n))
-        self._H_att[:, :3] = np.eye(3)
         self._gate_vision = s.vision_gate_nis
         self._gate_gravity = s.gravity_gate_nis
         self._R_grav = np.eye(3) * s.gravity_sigma_m_s2**2
@@ -362,8 +425,10 @@ class AttitudeFilter:
         self._use_arm = any(v != 0.0 for v in self._arm)
         self._imu_delay_s = s.imu_delay_s
         self._horizon_s = s.delay_horizon_s
+        # filterpy's KalmanFilter holds x and P; its update is replaced by the equivalent structured Joseph
+        # update (_joseph_update_att: every measurement here sees only the attitude error, so no n×n×n
+        # products are needed — at 30 states filterpy's update was the largest cost per vision update).
         self._kf = KalmanFilter(dim_x=self._n, dim_z=3)
-        self._kf.inv = _inv3  # filterpy's hook for S⁻¹; S is 3×3 here (np.linalg.inv's overhead dominates)
         self._recorder: ForwardRecord | None = None
         self.nis_log: dict[float, float] | None = None
         """Set to a dict to collect {capture time: NIS} of every gated vision measurement (evaluation)."""
@@ -383,6 +448,12 @@ class AttitudeFilter:
         self._b: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._C: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
         self._G: tuple[float, ...] = (0.0,) * 9
+        self._K: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._temp_ref_c: float | None = None  # T_ref: the first sample temperature seen (temperature states)
+        self._dT = 0.0  # sample temperature − T_ref, °C (held over samples without a temperature)
+        self._temp_hold = True  # the current interval has no temperature: bias noise includes the drift
+        self._temp_in: float | None = None  # temperature of the latest processed sample as given (history)
         self._kf.x = np.zeros((self._n, 1))
         self._kf.P = self._prior_cov(np.eye(3) * s.vision_sigma_rad**2)
         self._last_vision_t: float | None = None
@@ -397,7 +468,9 @@ class AttitudeFilter:
         self._acc: tuple[float, float, float, float, float, float, float, Quat] = _EMPTY_BLOCK
         self._history: deque[tuple[Any, ...]] = deque()
         # output predictor: IMU samples not yet in the state, and the product of their increments
-        self._queue: deque[tuple[float, tuple[float, float, float], tuple[float, float, float], Quat]] = deque()
+        self._queue: deque[
+            tuple[float, tuple[float, float, float], tuple[float, float, float], Quat, float | None]
+        ] = deque()
         self._dq_window: Quat = (1.0, 0.0, 0.0, 0.0)
         self._newest_t: float | None = None
         self._newest_g: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -432,7 +505,9 @@ class AttitudeFilter:
 
     def record(self, *, smoother: bool = False) -> ForwardRecord:
         """Start keeping every epoch (for batch outputs; with ``smoother`` also Φ and predicted P)."""
-        self._recorder = ForwardRecord(smoother=smoother, n_calibration=self._nc, n_g_sensitivity=self._ng)
+        self._recorder = ForwardRecord(
+            smoother=smoother, n_calibration=self._nc, n_g_sensitivity=self._ng, n_temp=self._nk, n_gm=self._nm
+        )
         return self._recorder
 
     @property
@@ -445,19 +520,24 @@ class AttitudeFilter:
         """Time (s, filter clock) of the latest vision measurement applied and accepted (or initialising)."""
         return self._last_vision_t
 
-    def add_imu(self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike) -> FusedEstimate | None:
+    def add_imu(
+        self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike, temp_c: float | None = None
+    ) -> FusedEstimate | None:
         """Add an IMU sample and return the fused estimate at it (None until initialised).
 
-        ``gyro_rad_s`` (3,) body rates as measured (rad/s, FRD); ``accel_m_s2`` (3,) specific force (m/s²).
-        A sample not later than the previous one is counted (``imu_out_of_order``) and ignored (None). The
-        estimate is stamped ``t_s − settings.imu_delay_s``.
+        ``gyro_rad_s`` (3,) body rates as measured (rad/s, FRD); ``accel_m_s2`` (3,) specific force (m/s²);
+        ``temp_c`` the sensor temperature (°C; None or NaN: unknown, the last one is held), used by the
+        temperature states (``settings.gyro_temp_states``). A sample not later than the previous one is
+        counted (``imu_out_of_order``) and ignored (None). The estimate is stamped ``t_s − settings.imu_delay_s``.
         """
         newest = self._newest_t
-        if not self.advance_imu(t_s, gyro_rad_s, accel_m_s2) or self._newest_t == newest:
+        if not self.advance_imu(t_s, gyro_rad_s, accel_m_s2, temp_c) or self._newest_t == newest:
             return None
         return self.estimate()
 
-    def advance_imu(self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike) -> bool:
+    def advance_imu(
+        self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike, temp_c: float | None = None
+    ) -> bool:
         """As :meth:`add_imu` without building the output (batch fast path); returns ``initialised``.
 
         The sample joins the queue of the output predictor; queued samples older than the newest by more
@@ -474,7 +554,7 @@ class AttitudeFilter:
             return self._initialised
         if self._horizon_s == 0.0:  # no output predictor: the state is at the newest sample
             self._newest_t, self._newest_g, self._newest_a = t1, g1, a1
-            self._process_imu(t1, g1, a1)
+            self._process_imu(t1, g1, a1, temp_c)
             return self._initialised
         # Output predictor: q_newest = q_state ⊗ Δq, Δq the product of the queued samples' increments.
         if newest is None:
@@ -486,30 +566,34 @@ class AttitudeFilter:
             dt = t1 - newest
             dq = quat_exp(wx * dt, wy * dt, wz * dt)
             self._dq_window = quat_mul(self._dq_window, dq)
-        self._queue.append((t1, g1, a1, dq))
+        self._queue.append((t1, g1, a1, dq, temp_c))
         self._newest_t, self._newest_g, self._newest_a = t1, g1, a1
         limit = t1 - self._horizon_s
         queue = self._queue
         while queue and queue[0][0] <= limit:
-            tq, gq, aq, dq0 = queue.popleft()
+            tq, gq, aq, dq0, temp = queue.popleft()
             self._dq_window = quat_normalize(quat_mul((dq0[0], -dq0[1], -dq0[2], -dq0[3]), self._dq_window))
-            self._process_imu(tq, gq, aq)
+            self._process_imu(tq, gq, aq, temp)
         return self._initialised
 
     def flush(self) -> None:
         """Integrate every queued IMU sample into the filter state (end of a batch run)."""
         while self._queue:
-            tq, gq, aq, _ = self._queue.popleft()
-            self._process_imu(tq, gq, aq)
+            tq, gq, aq, _, temp = self._queue.popleft()
+            self._process_imu(tq, gq, aq, temp)
         self._dq_window = (1.0, 0.0, 0.0, 0.0)
         if self._initialised:
             self._flush_cov()
 
-    def _process_imu(self, t1: float, g1: tuple[float, float, float], a1: tuple[float, float, float]) -> None:
+    def _process_imu(
+        self, t1: float, g1: tuple[float, float, float], a1: tuple[float, float, float], temp_c: float | None
+    ) -> None:
         """Advance the filter state to one IMU sample (with the measurements stamped up to it)."""
         if self._t is None:
             self._t = self._t_first = t1
             self._g, self._a = g1, a1
+            self._temp_in = temp_c
+            self._set_temperature(temp_c)
             self.counters["imu_samples"] += 1
             self._drop_too_old_pending()
             self._push_record()
@@ -521,7 +605,19 @@ class AttitudeFilter:
             m = pend.pop(0)
             meas.append(m)
             self._applied.append(m)
-        self._advance(t1, g1, a1, meas)
+        self._advance(t1, g1, a1, meas, temp_c)
+
+    def _set_temperature(self, temp_c: float | None) -> None:
+        """Sample temperature → ``_dT`` (T − T_ref; T_ref = the first one) or hold the last (None / NaN)."""
+        if not self._nk:
+            return
+        if temp_c is None or not math.isfinite(temp_c):
+            self._temp_hold = True
+            return
+        if self._temp_ref_c is None:
+            self._temp_ref_c = float(temp_c)
+        self._dT = float(temp_c) - self._temp_ref_c
+        self._temp_hold = False
 
     def add_vision(self, t_s: float, q_eb: ArrayLike, sigma_rad: ArrayLike | None = None) -> UpdateResult:
         """Fuse a vision attitude stamped at its capture time ``t_s`` (s).
@@ -645,11 +741,11 @@ class AttitudeFilter:
     def _effective_bias(self, f: tuple[float, float, float]) -> tuple[float, float, float]:
         """Gyro offset at specific force ``f``: ``b + G f`` (the g-sensitivity is not separable from the bias
         at a constant attitude, so this is the meaningful "bias" output)."""
-        b, G = self._b, self._G
+        b, G, K, d, m = self._b, self._G, self._K, self._dT, self._m
         return (
-            b[0] + G[0] * f[0] + G[1] * f[1] + G[2] * f[2],
-            b[1] + G[3] * f[0] + G[4] * f[1] + G[5] * f[2],
-            b[2] + G[6] * f[0] + G[7] * f[1] + G[8] * f[2],
+            b[0] + m[0] + G[0] * f[0] + G[1] * f[1] + G[2] * f[2] + K[0] * d,
+            b[1] + m[1] + G[3] * f[0] + G[4] * f[1] + G[5] * f[2] + K[1] * d,
+            b[2] + m[2] + G[6] * f[0] + G[7] * f[1] + G[8] * f[2] + K[2] * d,
         )
 
     def snapshot(self) -> dict[str, Any]:
@@ -666,6 +762,8 @@ class AttitudeFilter:
             "gyro_bias_rad_s": list(self._b),
             "gyro_bias_sigma_rad_s": np.sqrt(np.diag(P)[3:6]).tolist(),
             "gyro_correction": self._c_matrix().tolist(),
+            "gyro_temp_coeff_rad_s_per_c": list(self._K) if self._nk else None,
+            "temp_ref_c": self._temp_ref_c,
             "nis": None if math.isnan(self._nis) else self._nis,
             "flags": None if est is None else {f.name: getattr(est.flags, f.name) for f in fields(est.flags)},
             "pending_vision": len(self._pending),
@@ -684,6 +782,10 @@ class AttitudeFilter:
             self._b,
             self._C,
             self._G,
+            self._K,
+            self._m,
+            self._dT,
+            self._temp_hold,
             self._kf.P,
             self._last_vision_t,
             self._rej_since_t,
@@ -698,7 +800,7 @@ class AttitudeFilter:
     def _push_record(self) -> None:
         assert self._t is not None
         hist = self._history
-        hist.append((self._t, self._g, self._a, self._state_tuple()))
+        hist.append((self._t, self._g, self._a, self._state_tuple(), self._temp_in))
         limit = self._t - self.settings.history_s
         while len(hist) > 2 and hist[0][0] < limit:
             hist.popleft()
@@ -712,13 +814,17 @@ class AttitudeFilter:
             del applied[:i]
 
     def _restore(self, rec: tuple[Any, ...]) -> None:
-        self._t, self._g, self._a, st = rec
+        self._t, self._g, self._a, st, _ = rec
         (
             self._initialised,
             self._q,
             self._b,
             self._C,
             self._G,
+            self._K,
+            self._m,
+            self._dT,
+            self._temp_hold,
             P,
             self._last_vision_t,
             self._rej_since_t,
@@ -747,12 +853,12 @@ class AttitudeFilter:
             i = 0
             while i < len(applied) and applied[i].t <= hist[k][0]:
                 i += 1
-            for t1, g1, a1, _ in later:
+            for t1, g1, a1, _, temp in later:
                 meas: list[_Meas] = []
                 while i < len(applied) and applied[i].t <= t1:
                     meas.append(applied[i])
                     i += 1
-                self._advance(t1, g1, a1, meas)
+                self._advance(t1, g1, a1, meas, temp)
         finally:
             self._replaying = False
 
@@ -777,10 +883,21 @@ class AttitudeFilter:
     # --- internals: one IMU interval -------------------------------------------------------------------------
 
     def _advance(
-        self, t1: float, g1: tuple[float, float, float], a1: tuple[float, float, float], meas: list[_Meas]
+        self,
+        t1: float,
+        g1: tuple[float, float, float],
+        a1: tuple[float, float, float],
+        meas: list[_Meas],
+        temp_c: float | None,
     ) -> None:
-        """Integrate the interval (t0, t1] with the measurements stamped inside it, then record sample t1."""
+        """Integrate the interval (t0, t1] with the measurements stamped inside it, then record sample t1.
+
+        The interval uses the temperature of its end sample ``temp_c`` (°C; None: the last one held).
+        """
         assert self._t is not None
+        self._temp_in = temp_c
+        if self._nk:
+            self._set_temperature(temp_c)
         t0, g0, a0 = self._t, self._g, self._a
         span = t1 - t0
         # Mean specific force over the interval, for the g-sensitivity term G f.
@@ -858,6 +975,7 @@ class AttitudeFilter:
             ep.sample = True
             ep.gyro = g1
             ep.accel = a1
+            ep.dT = self._dT
             ep.nis = self._nis
             ep.bits = self._output_bits()
 
@@ -882,10 +1000,9 @@ class AttitudeFilter:
 
     def _body_rate(self, g: tuple[float, float, float], f: tuple[float, float, float]) -> tuple[float, float, float]:
         """Corrected body rate ``C (g − b − G f)`` of a raw gyro ``g`` and accelerometer ``f`` sample."""
-        b, C, G = self._b, self._C, self._G
-        ux = g[0] - b[0] - (G[0] * f[0] + G[1] * f[1] + G[2] * f[2])
-        uy = g[1] - b[1] - (G[3] * f[0] + G[4] * f[1] + G[5] * f[2])
-        uz = g[2] - b[2] - (G[6] * f[0] + G[7] * f[1] + G[8] * f[2])
+        C = self._C
+        b = self._effective_bias(f)
+        ux, uy, uz = g[0] - b[0], g[1] - b[1], g[2] - b[2]
         return (
             C[0] * ux + C[1] * uy + C[2] * uz,
             C[3] * ux + C[4] * uy + C[5] * uz,
@@ -898,7 +1015,7 @@ class AttitudeFilter:
     def _rate_terms(
         self, ga: tuple[float, float, float], gb: tuple[float, float, float], fm: tuple[float, float, float]
     ) -> tuple[float, float, float, float, float, float]:
-        """``u = (g_a + g_b)/2 − b − G f`` and ``ω = C u`` for one propagation step."""
+        """``u = (g_a + g_b)/2 − b − m − G f − K dT`` and ``ω = C u`` for one propagation step."""
         b, C = self._b, self._C
         ux = 0.5 * (ga[0] + gb[0]) - b[0]
         uy = 0.5 * (ga[1] + gb[1]) - b[1]
@@ -908,6 +1025,16 @@ class AttitudeFilter:
             ux -= G[0] * fm[0] + G[1] * fm[1] + G[2] * fm[2]
             uy -= G[3] * fm[0] + G[4] * fm[1] + G[5] * fm[2]
             uz -= G[6] * fm[0] + G[7] * fm[1] + G[8] * fm[2]
+        if self._nk:
+            K, d = self._K, self._dT
+            ux -= K[0] * d
+            uy -= K[1] * d
+            uz -= K[2] * d
+        if self._nm:
+            m = self._m
+            ux -= m[0]
+            uy -= m[1]
+            uz -= m[2]
         wx = C[0] * ux + C[1] * uy + C[2] * uz
         wy = C[3] * ux + C[4] * uy + C[5] * uz
         wz = C[6] * ux + C[7] * uy + C[8] * uz
@@ -942,6 +1069,9 @@ class AttitudeFilter:
         if rec is not None and rec.smoother:
             Phi = self._eye.copy()
             Phi[:3] = self._T
+            if self._nm:
+                o = self._om
+                Phi[o:, o:] *= math.exp(-dt / self._gm_tau_s)
             ep = Epoch(tb)
             ep.Phi = Phi
             ep.P_pred = self._kf.P
@@ -1034,6 +1164,17 @@ class AttitudeFilter:
             row0 += [c0 * fx, c0 * fy, c0 * fz, c1 * fx, c1 * fy, c1 * fz, c2 * fx, c2 * fy, c2 * fz]
             row1 += [c3 * fx, c3 * fy, c3 * fz, c4 * fx, c4 * fy, c4 * fz, c5 * fx, c5 * fy, c5 * fz]
             row2 += [c6 * fx, c6 * fy, c6 * fz, c7 * fx, c7 * fy, c7 * fz, c8 * fx, c8 * fy, c8 * fz]
+        if self._nk:
+            # ∂ω/∂δk_k = −C[:, k] dT  →  row i: −dt C_ik dT.
+            d = self._dT
+            row0 += [c0 * d, c1 * d, c2 * d]
+            row1 += [c3 * d, c4 * d, c5 * d]
+            row2 += [c6 * d, c7 * d, c8 * d]
+        if self._nm:
+            # ∂ω/∂δm = −C (as the bias).
+            row0 += [c0, c1, c2]
+            row1 += [c3, c4, c5]
+            row2 += [c6, c7, c8]
         T = self._T
         T.flat[:] = row0 + row1 + row2
         # Φ = [[T], [0 I]] (only the attitude rows differ from I), so Φ P Φᵀ needs one 3×n product:
@@ -1047,32 +1188,41 @@ class AttitudeFilter:
         P[:3, 3:] = Mb
         P[3:, :3] = Mb.T
         diag = P.reshape(-1)[:: self._n + 1]  # a view of P's diagonal
-        diag += self._q_diag_rate * dt
+        diag += (self._q_diag_rate_hold if self._temp_hold else self._q_diag_rate) * dt
         if gap_var_rate:
             diag[:3] += gap_var_rate * dt
+        if self._nm:
+            # Gauss–Markov block of Φ: φ = exp(−dt/τ) on the diagonal (rows and columns scaled; the attitude
+            # rows already hold T's −C dt columns for it), noise (1 − φ²)σ²; the estimate decays alike.
+            o = self._om
+            phi = math.exp(-dt / self._gm_tau_s)
+            P[o:, :] *= phi
+            P[:, o:] *= phi
+            diag[o:] += (1.0 - phi * phi) * self.settings.gyro_bias_gm_sigma_rad_s**2
+            m = self._m
+            self._m = (m[0] * phi, m[1] * phi, m[2] * phi)
         self._kf.P = P
 
     def _fill_epoch(self, ep: Epoch) -> None:
-        ep.q, ep.b, ep.C, ep.G, ep.P = self._q, self._b, self._C, self._G, self._kf.P
+        ep.q, ep.b, ep.C, ep.G, ep.K, ep.m, ep.P = self._q, self._b, self._C, self._G, self._K, self._m, self._kf.P
 
     # --- internals: updates ----------------------------------------------------------------------------------
 
-    def _kalman_update(self, z: FloatArray, R: FloatArray, H: FloatArray, gate: float) -> tuple[bool, float]:
-        """filterpy's Joseph-form update of the (zero) error state; NIS from its Mahalanobis distance.
+    def _kalman_update(
+        self, z: FloatArray, R: FloatArray, H3: FloatArray | None, gate: float
+    ) -> tuple[bool, float]:
+        """Joseph-form update of the (zero) error state with ``H = [H3 0]`` (``H3`` None: identity).
 
-        Rejected (NIS > gate) → the prior covariance is kept. Accepted → the error is injected into the
-        nominal state and reset (explicitly: filterpy has no hook for the multiplicative reset).
+        :func:`_joseph_update_att` — filterpy's ``KalmanFilter.update`` restricted to measurements of the
+        attitude error only (tests pin the two to round-off). Rejected (NIS > gate) → the prior covariance
+        is kept. Accepted → the error is injected into the nominal state and reset (explicitly: filterpy
+        has no hook for the multiplicative reset).
         """
         kf = self._kf
-        P_prior = kf.P
-        kf.x = self._x0  # filterpy rebinds x (x + K y), never writes into it
-        kf.update(z.reshape(3, 1), R=R, H=H)
-        nis = float(kf.mahalanobis) ** 2
-        if not nis <= gate:  # also rejects NaN
-            kf.P = P_prior
-            kf.x = self._x0
+        dx, P_post, nis = _joseph_update_att(kf.P, z, R, H3)
+        if not nis <= gate or P_post is None:  # also rejects NaN
             return False, nis
-        dx = kf.x[:, 0].copy()
+        kf.P = P_post
         self._inject(dx)
         return True, nis
 
@@ -1095,6 +1245,14 @@ class AttitudeFilter:
         if self._ng:
             o = 6 + nc
             self._G = tuple(g + dg for g, dg in zip(self._G, d[o : o + 9], strict=True))
+        if self._nk:
+            o = 6 + nc + self._ng
+            K = self._K
+            self._K = (K[0] + d[o], K[1] + d[o + 1], K[2] + d[o + 2])
+        if self._nm:
+            o = self._om
+            m = self._m
+            self._m = (m[0] + d[o], m[1] + d[o + 1], m[2] + d[o + 2])
         # Reset: the error is now expressed about the corrected attitude; G = I − [δθ/2]× on the attitude
         # block (first order), P ← G P Gᵀ (two 3×n products: G = blockdiag(G3, I)).
         # Only the attitude rows/columns change; kf.P is the fresh array filterpy's update just made (the
@@ -1148,7 +1306,7 @@ class AttitudeFilter:
             return
         qe = quat_mul((self._q[0], -self._q[1], -self._q[2], -self._q[3]), m.q)
         z = np.array(quat_log(qe))
-        ok, nis = self._kalman_update(z, m.R, self._H_att, self._gate_vision)
+        ok, nis = self._kalman_update(z, m.R, None, self._gate_vision)
         m.nis = nis
         self._nis = nis
         if self.nis_log is not None:
@@ -1218,9 +1376,8 @@ class AttitudeFilter:
         # f̂ = R(q)ᵀ (−g_e): minus g times the third row of R.
         px, py, pz = -GRAVITY_M_S2 * r9[6], -GRAVITY_M_S2 * r9[7], -GRAVITY_M_S2 * r9[8]
         z = np.array([fx - px, fy - py, fz - pz])
-        H = np.zeros((3, self._n))
-        H[:, :3] = [[0.0, -pz, py], [pz, 0.0, -px], [-py, px, 0.0]]
-        ok, _nis = self._kalman_update(z, self._R_grav, H, self._gate_gravity)
+        H3 = np.array([[0.0, -pz, py], [pz, 0.0, -px], [-py, px, 0.0]])
+        ok, _nis = self._kalman_update(z, self._R_grav, H3, self._gate_gravity)
         if ok:
             self._last_gravity_t = t1
         if not self._replaying:
@@ -1238,6 +1395,8 @@ class AttitudeFilter:
         elif self._nc == 3:
             d += [s.scale_sigma**2] * 3
         d += [s.g_sensitivity_sigma_rad_s_per_m_s2**2] * self._ng
+        d += [s.gyro_temp_coeff_sigma_rad_s_per_c**2] * self._nk
+        d += [s.gyro_bias_gm_sigma_rad_s**2] * self._nm
         P = np.diag(d)
         P[:3, :3] = P_att
         return P
@@ -1267,6 +1426,8 @@ class AttitudeFilter:
             self._b = (0.0, 0.0, 0.0)
             self._C = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
             self._G = (0.0,) * 9
+            self._K = (0.0, 0.0, 0.0)
+            self._m = (0.0, 0.0, 0.0)
             P = self._prior_cov(P_att)
         self._kf.P = P
         self._kf.x = np.zeros((self._n, 1))

@@ -55,6 +55,25 @@ class FilterSettings:
     """Prior 1σ of each element of G ((rad/s)/(m/s²); 0.1 °/s/g ≈ 1.8e-4)."""
     calibration_rw_rthz: float = 1.0e-6
     """Random walk density of the calibration terms (1/√s); keeps them adaptable."""
+    gyro_bias_gm_states: bool = False
+    """Also estimate a first-order Gauss–Markov part of the gyro bias (3 states, rad/s; the bias is then
+    ``b + m``): the fastest component of the bias instability, which varies within seconds but does not grow
+    as a random walk would. ``gyro_bias_rw_rad_s2_rthz`` then covers only the slower components."""
+    gyro_bias_gm_sigma_rad_s: float = 1.0e-4
+    """Stationary 1σ per axis of that Gauss–Markov part (rad/s)."""
+    gyro_bias_gm_time_s: float = 3.0
+    """Its correlation time (s)."""
+    gyro_temp_states: bool = False
+    """Also estimate the gyro bias temperature coefficient k (3 states, rad/s/°C): the bias is
+    ``b + k (T − T_ref)`` with T the IMU sample's ``temp_c`` and T_ref the first temperature the filter sees
+    (b is the bias at T_ref). Samples without a temperature hold the last one (and add
+    ``gyro_temp_drift_rw_rad_s2_rthz`` to the bias random walk)."""
+    gyro_temp_coeff_sigma_rad_s_per_c: float = 1.0e-3
+    """Prior 1σ of each gyro bias temperature coefficient ((rad/s)/°C; 0.05 °/s/°C ≈ 8.7e-4)."""
+    gyro_temp_drift_rw_rad_s2_rthz: float = 0.0
+    """Random-walk equivalent (rad/s/√s) of the temperature-driven bias drift, added to
+    ``gyro_bias_rw_rad_s2_rthz`` wherever the temperature is not modelled: every interval when
+    ``gyro_temp_states`` is off, intervals without ``temp_c`` when it is on."""
     # --- accelerometer / gravity update -----------------------------------------------------------------------
     gravity_enabled: bool = True
     """Use the accelerometer's gravity direction to correct roll and pitch."""
@@ -144,6 +163,9 @@ class FilterSettings:
             "scale_sigma",
             "misalignment_sigma_rad",
             "g_sensitivity_sigma_rad_s_per_m_s2",
+            "gyro_temp_coeff_sigma_rad_s_per_c",
+            "gyro_bias_gm_sigma_rad_s",
+            "gyro_bias_gm_time_s",
             "gravity_sigma_m_s2",
             "gravity_interval_s",
             "gravity_gate_m_s2",
@@ -168,6 +190,7 @@ class FilterSettings:
         non_negative = (
             "gyro_bias_rw_rad_s2_rthz",
             "calibration_rw_rthz",
+            "gyro_temp_drift_rw_rad_s2_rthz",
             "accel_init_wait_s",
             "accel_init_window_s",
             "imu_delay_s",
@@ -192,7 +215,13 @@ class FilterSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise RigInputError(f"FilterSettings.{name} must be an integer >= 1, got {v!r}")
-        for name in ("gravity_enabled", "gravity_with_vision", "g_sensitivity_states"):
+        for name in (
+            "gravity_enabled",
+            "gravity_with_vision",
+            "g_sensitivity_states",
+            "gyro_temp_states",
+            "gyro_bias_gm_states",
+        ):
             if not isinstance(getattr(self, name), bool):
                 raise RigInputError(f"FilterSettings.{name} must be true or false, got {getattr(self, name)!r}")
         arm = self.lever_arm_b_m
@@ -226,9 +255,19 @@ class FilterSettings:
         return 9 if self.g_sensitivity_states else 0
 
     @property
+    def n_temp_states(self) -> int:
+        """Number of gyro temperature-coefficient error states (3 or 0)."""
+        return 3 if self.gyro_temp_states else 0
+
+    @property
+    def n_gm_states(self) -> int:
+        """Number of Gauss–Markov gyro-bias error states (3 or 0)."""
+        return 3 if self.gyro_bias_gm_states else 0
+
+    @property
     def n_states(self) -> int:
-        """Error-state dimension: δθ (3) + gyro bias (3) + calibration terms + g-sensitivity terms."""
-        return 6 + self.n_calibration_states + self.n_g_sensitivity_states
+        """Error-state dimension: δθ (3) + gyro bias (3) + calibration + g-sensitivity + temperature + GM bias."""
+        return 6 + self.n_calibration_states + self.n_g_sensitivity_states + self.n_temp_states + self.n_gm_states
 
     def replace(self, **changes: Any) -> FilterSettings:
         """A validated copy with some fields changed."""
@@ -276,6 +315,10 @@ class FilterSettings:
         misalignment_rad: float = 0.003,
         imu_delay_s: float = 0.0,
         g_sensitivity_rad_s_per_m_s2: float = 0.0,
+        temp_coeff_rad_s_per_c: float = 0.0,
+        temp_drift_rw_rad_s2_rthz: float = 0.0,
+        bias_gm_sigma_rad_s: float = 0.0,
+        bias_gm_time_s: float = 3.0,
         base: FilterSettings | None = None,
     ) -> FilterSettings:
         """Settings tied to an IMU's datasheet / preset figures.
@@ -284,8 +327,13 @@ class FilterSettings:
         the unknown errors; the priors are set somewhat wider (×1.5) so that the filter is not overconfident.
         The gravity-measurement sigma combines the per-sample accelerometer noise at ``rate_hz`` with the
         uncompensated accelerometer bias; ``imu_delay_s`` is the IMU's signal delay (low-pass group delay);
-        a non-zero ``g_sensitivity_rad_s_per_m_s2`` (1σ per element) turns on the g-sensitivity states.
-        Other fields come from ``base`` (default: the defaults).
+        a non-zero ``g_sensitivity_rad_s_per_m_s2`` (1σ per element) turns on the g-sensitivity states, a
+        non-zero ``temp_coeff_rad_s_per_c`` (bias temperature coefficient, 1σ per axis) the temperature states;
+        ``temp_drift_rw_rad_s2_rthz`` is the random-walk equivalent of the temperature drift for intervals
+        without a temperature (``bias_rw`` must not include it); a non-zero ``bias_gm_sigma_rad_s`` (stationary
+        1σ of a Gauss–Markov bias part with correlation time ``bias_gm_time_s``) the Gauss–Markov states
+        (``bias_rw`` must not include that part either). Other fields come from ``base`` (default:
+        the defaults).
         """
         b = base or cls()
         per_sample = accel_noise_density_m_s2_rthz * math.sqrt(max(rate_hz, 1e-9) / 2.0)
@@ -301,4 +349,10 @@ class FilterSettings:
             imu_delay_s=float(imu_delay_s),
             g_sensitivity_states=b.g_sensitivity_states or g_sensitivity_rad_s_per_m_s2 > 0.0,
             g_sensitivity_sigma_rad_s_per_m_s2=max(1.5 * float(g_sensitivity_rad_s_per_m_s2), 1e-6),
+            gyro_temp_states=b.gyro_temp_states or temp_coeff_rad_s_per_c > 0.0,
+            gyro_temp_coeff_sigma_rad_s_per_c=max(1.5 * float(temp_coeff_rad_s_per_c), 1e-7),
+            gyro_temp_drift_rw_rad_s2_rthz=float(temp_drift_rw_rad_s2_rthz),
+            gyro_bias_gm_states=b.gyro_bias_gm_states or bias_gm_sigma_rad_s > 0.0,
+            gyro_bias_gm_sigma_rad_s=max(float(bias_gm_sigma_rad_s), 1e-7),
+            gyro_bias_gm_time_s=float(bias_gm_time_s),
         )

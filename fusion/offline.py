@@ -63,6 +63,7 @@ def run_forward(
         tv, qv, sv = np.zeros(0), np.zeros((0, 4)), None
     # Plain lists: per-element numpy indexing would dominate the per-sample cost.
     t_imu, gyro, accel = imu.t_s.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
+    temp: list[float | None] = imu.temp_c.tolist() if imu.temp_c is not None else [None] * len(t_imu)
     n = len(t_imu)
     j, nv = 0, tv.size
     tvl, qvl = tv.tolist(), qv.tolist()
@@ -77,7 +78,7 @@ def run_forward(
             while j < nv and tvl[j] <= ti:
                 add_v(tvl[j], qvl[j], None if sv is None else sv[j])
                 j += 1
-            adv(ti, gyro[i], accel[i])
+            adv(ti, gyro[i], accel[i], temp[i])
             if progress is not None and (i % _PROGRESS_EVERY == 0 or i == n - 1):
                 progress(i + 1, n)
     finally:
@@ -118,22 +119,24 @@ def fuse_offline(
     t = np.array([ep.t for ep in samples])
     gyro = np.array([ep.gyro for ep in samples], dtype=np.float64)
     accel = np.array([ep.accel for ep in samples], dtype=np.float64)
+    dT = np.array([ep.dT for ep in samples], dtype=np.float64)  # temperature − the filter's reference, °C
     if smooth:
         sm = rts_smooth(rec)
         idx = sm.index
         q = sm.q_eb
         b = sm.gyro_bias_rad_s
-        u = gyro[idx] - b - np.einsum("nij,nj->ni", sm.g_sensitivity, accel[idx])
+        u = gyro[idx] - b - np.einsum("nij,nj->ni", sm.g_sensitivity, accel[idx]) - sm.temp_coeff * dT[idx, None]
         w = np.einsum("nij,nj->ni", sm.gyro_correction, u)
         P_att = sm.P_att
     else:
         idx = np.nonzero(good)[0]
         sel = [samples[k] for k in idx]
         q = np.array([ep.q for ep in sel], dtype=np.float64)
-        b = np.array([ep.b for ep in sel], dtype=np.float64)
+        b = np.array([ep.b for ep in sel], dtype=np.float64) + np.array([ep.m for ep in sel], dtype=np.float64)
         C = np.array([ep.C for ep in sel], dtype=np.float64).reshape(-1, 3, 3)
         G = np.array([ep.G for ep in sel], dtype=np.float64).reshape(-1, 3, 3)
-        u = gyro[idx] - b - np.einsum("nij,nj->ni", G, accel[idx])
+        K = np.array([ep.K for ep in sel], dtype=np.float64).reshape(-1, 3)
+        u = gyro[idx] - b - np.einsum("nij,nj->ni", G, accel[idx]) - K * dT[idx, None]
         w = np.einsum("nij,nj->ni", C, u)
         P_att = np.array([ep.P[:3, :3] for ep in sel if ep.P is not None]).reshape(-1, 3, 3)
     euler = euler_from_quaternion(q)
@@ -141,7 +144,7 @@ def fuse_offline(
     rates = np.einsum("nij,nj->ni", W, w)
     sigma = euler_sigma_rad(euler, P_att)
     nis = np.array([samples[k].nis for k in idx], dtype=np.float64)
-    b_eff = gyro[idx] - u  # = b + G f: the gyro offset at the current specific force
+    b_eff = gyro[idx] - u  # = b + G f + K dT: the gyro offset at the current specific force and temperature
     extra = {
         EXTRA_COLUMNS[0]: b_eff[:, 0].copy(),
         EXTRA_COLUMNS[1]: b_eff[:, 1].copy(),

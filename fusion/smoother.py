@@ -11,7 +11,8 @@ smoothed state relative to the forward nominal state (``s_i = n_i ⊕ e_i``)::
     e_i  = G_i (e_{i+1} + δ_{i+1})            (s_{i+1} relative to the *predicted* nominal n⁻_{i+1}, first order)
     Pˢ_i = P_i + G_i (Pˢ_{i+1} − P⁻_{i+1}) G_iᵀ
 
-and the smoothed attitude is ``q_i ⊗ exp(e_i[δθ])`` (bias and gyro correction additive). Epochs where the
+and the smoothed attitude is ``q_i ⊗ exp(e_i[δθ])`` (bias, gyro correction, g-sensitivity and temperature
+coefficients additive). Epochs where the
 filter (re-)initialised break the chain: each segment is smoothed on its own.
 """
 
@@ -40,29 +41,37 @@ class SmoothedStates:
     q_eb: FloatArray
     """(M, 4) smoothed attitude."""
     gyro_bias_rad_s: FloatArray
-    """(M, 3) smoothed gyro bias."""
+    """(M, 3) smoothed gyro bias ``b + m`` (its Gauss–Markov part included when estimated)."""
     gyro_correction: FloatArray
     """(M, 3, 3) smoothed gyro correction matrix C."""
     g_sensitivity: FloatArray
     """(M, 3, 3) smoothed gyro g-sensitivity matrix G ((rad/s)/(m/s²); zeros unless estimated)."""
+    temp_coeff: FloatArray
+    """(M, 3) smoothed gyro bias temperature coefficients K ((rad/s)/°C; zeros unless estimated)."""
     P_att: FloatArray
     """(M, 3, 3) smoothed attitude-error covariance, body axes, rad²."""
 
 
 def _apply(
-    ep: Epoch, e: FloatArray, nc: int
-) -> tuple[tuple[float, float, float, float], FloatArray, FloatArray, FloatArray]:
+    ep: Epoch, e: FloatArray, nc: int, ng: int, nk: int, nm: int
+) -> tuple[tuple[float, float, float, float], FloatArray, FloatArray, FloatArray, FloatArray]:
     q = quat_normalize(quat_mul(ep.q, quat_exp(float(e[0]), float(e[1]), float(e[2]))))
     b = np.array(ep.b) + e[3:6]
+    if nm:
+        o = 6 + nc + ng + nk
+        b = b + np.array(ep.m) + e[o : o + 3]
     C = np.array(ep.C, dtype=np.float64).reshape(3, 3)
     if nc == 9:
         C = C + e[6:15].reshape(3, 3)
     elif nc == 3:
         C = C + np.diag(e[6:9])
     G = np.array(ep.G, dtype=np.float64).reshape(3, 3)
-    if e.size > 6 + nc:
+    if ng:
         G = G + e[6 + nc : 6 + nc + 9].reshape(3, 3)
-    return q, b, C, G
+    K = np.array(ep.K, dtype=np.float64)
+    if nk:
+        K = K + e[6 + nc + ng : 6 + nc + ng + 3]
+    return q, b, C, G, K
 
 
 def rts_smooth(record: ForwardRecord) -> SmoothedStates:
@@ -78,15 +87,18 @@ def rts_smooth(record: ForwardRecord) -> SmoothedStates:
     out_b: dict[int, FloatArray] = {}
     out_C: dict[int, FloatArray] = {}
     out_G: dict[int, FloatArray] = {}
+    out_K: dict[int, FloatArray] = {}
     out_P: dict[int, FloatArray] = {}
     if first_init is None or not valid:
         empty = np.zeros((0,), dtype=np.int64)
         z33 = np.zeros((0, 3, 3))
-        return SmoothedStates(empty, np.zeros((0, 4)), np.zeros((0, 3)), z33, z33, z33)
+        return SmoothedStates(empty, np.zeros((0, 4)), np.zeros((0, 3)), z33, z33, np.zeros((0, 3)), z33)
     P0 = eps[first_init].P
     assert P0 is not None
     n = P0.shape[0]
     nc = record.n_calibration
+    ng = record.n_g_sensitivity
+    nk, nm = record.n_temp, record.n_gm
     e = np.zeros(n)
     Ps: FloatArray | None = None
     for i in range(n_ep - 1, first_init - 1, -1):
@@ -110,9 +122,10 @@ def rts_smooth(record: ForwardRecord) -> SmoothedStates:
             Ps = P + G @ (Ps - Pp) @ GT
             Ps = 0.5 * (Ps + Ps.T)
         if ep.sample:
-            q, b, C, G = _apply(ep, e, nc)
+            q, b, C, G, K = _apply(ep, e, nc, ng, nk, nm)
             k = int(sample_idx[i])
-            out_q[k], out_b[k], out_C[k], out_G[k], out_P[k] = q, b, C, G, Ps[:3, :3].copy()
+            out_q[k], out_b[k], out_C[k], out_G[k], out_K[k] = q, b, C, G, K
+            out_P[k] = Ps[:3, :3].copy()
     keys = sorted(out_q)
     return SmoothedStates(
         index=np.array(keys, dtype=np.int64),
@@ -120,5 +133,6 @@ def rts_smooth(record: ForwardRecord) -> SmoothedStates:
         gyro_bias_rad_s=np.array([out_b[k] for k in keys], dtype=np.float64).reshape(-1, 3),
         gyro_correction=np.array([out_C[k] for k in keys], dtype=np.float64).reshape(-1, 3, 3),
         g_sensitivity=np.array([out_G[k] for k in keys], dtype=np.float64).reshape(-1, 3, 3),
+        temp_coeff=np.array([out_K[k] for k in keys], dtype=np.float64).reshape(-1, 3),
         P_att=np.array([out_P[k] for k in keys], dtype=np.float64).reshape(-1, 3, 3),
     )

@@ -5,6 +5,7 @@ Seeded simulated data from :mod:`fusion.filter_sim` (small stand-alone IMU model
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -442,11 +443,12 @@ def _live(settings: FilterSettings, imu: ImuTable, vis) -> dict[str, np.ndarray]
     arr, tv, qv = vis.arrival_s[order].tolist(), vis.t_s[order].tolist(), vis.q_eb[order].tolist()
     rows = []
     j = 0
-    for t, g, a in zip(imu.t_s.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist(), strict=True):
+    temps = imu.temp_c.tolist() if imu.temp_c is not None else [None] * len(imu)
+    for t, g, a, temp in zip(imu.t_s.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist(), temps, strict=True):
         while j < len(arr) and arr[j] <= t:
             filt.add_vision(tv[j], qv[j])
             j += 1
-        if filt.advance_imu(t, g, a):
+        if filt.advance_imu(t, g, a, temp):
             rows.append(filt.raw_state())
     return {
         "t": np.array([r[0] for r in rows]),
@@ -486,7 +488,9 @@ def test_fused_accuracy_beats_vision_noise_and_euler_rates(name: str) -> None:
 def test_consistency_nees_and_nis_over_seeds() -> None:
     from scipy.stats import chi2
 
-    seeds = (0, 1, 2, 3)
+    # 8 seeds: the fraction of epochs inside the bounds is a noisy statistic (NEES is correlated over
+    # seconds); with 4 seeds it moved by ±0.03 between equally consistent filter variants.
+    seeds = tuple(range(8))
     nees_runs, nis_all = [], []
     runs = [_mems_run("rig-3dof", seed=k, duration_s=14.0) for k in seeds]
     for sc, imu, _, vis, s in runs:
@@ -560,3 +564,160 @@ def test_vision_sigma_scale_widens_the_vision_noise() -> None:
     # 4× the measurement sigma: the fused 1σ grows (by about √4 at these rates, not 4×: the IMU carries more)
     assert np.all(four.sigma_rad[k] > 1.5 * one.sigma_rad[k])
     assert np.allclose(four.sigma_rad[k], wide.sigma_rad[k], rtol=1e-9)
+
+
+# --- structured update, Gauss–Markov and temperature states ---------------------------------------------------
+
+JOSEPH_TOL = 1e-12
+"""Structured Joseph update vs filterpy's KalmanFilter.update (relative, round-off)."""
+TEMP_COEFF_TOL_DEG_S_PER_C = 0.002
+"""Estimated gyro bias temperature coefficient vs the simulated device's, after a 30 °C warm-up in 30 s
+(measured ≤ 3.5e-4 °/s/°C over seeds 0–2; the preset's 1σ is 0.053 °/s/°C)."""
+TEMP_BIAS_RMS_DEG_S = 0.006
+"""Effective gyro bias error RMS after 20 s in that warm-up with the temperature states (measured ≤ 0.0032)."""
+NO_TEMP_BIAS_FACTOR = 3.0
+"""Without temp_c the filter follows the same warm-up drift as a random walk: at least this much worse
+(measured ≈ 10×), but still converged."""
+NO_TEMP_BIAS_RMS_DEG_S = 0.06
+"""... and within this (measured ≈ 0.03 °/s)."""
+NO_TEMP_ATTITUDE_RMS_DEG = 0.05
+"""... with the fused attitude still better than the 0.05° vision alone (measured ≈ 0.018°: the unmodelled
+1.5 °/s drift over the run costs accuracy)."""
+
+
+def test_joseph_update_matches_filterpy() -> None:
+    from filterpy.kalman import KalmanFilter
+
+    from fusion.ekf import _joseph_update_att
+
+    rng = np.random.default_rng(3)
+    n = 30
+    A = rng.standard_normal((n, n))
+    P = A @ A.T * 1e-4 + np.eye(n) * 1e-6
+    R = np.diag([1e-6, 2e-6, 3e-6])
+    z = rng.standard_normal(3) * 1e-3
+    for H3 in (None, rng.standard_normal((3, 3))):
+        H = np.zeros((3, n))
+        H[:, :3] = np.eye(3) if H3 is None else H3
+        kf = KalmanFilter(dim_x=n, dim_z=3)
+        kf.x = np.zeros((n, 1))
+        kf.P = P.copy()
+        kf.update(z.reshape(3, 1), R=R, H=H)
+        dx, P_post, nis = _joseph_update_att(P, z, R, H3)
+        assert P_post is not None
+        assert np.max(np.abs(P_post - kf.P)) <= JOSEPH_TOL * np.max(np.abs(kf.P))
+        assert np.max(np.abs(dx - kf.x[:, 0])) <= JOSEPH_TOL * np.max(np.abs(kf.x))
+        assert nis == pytest.approx(float(kf.mahalanobis) ** 2, rel=1e-9)
+
+
+def test_settings_for_mems_preset_model_gauss_markov_and_temperature() -> None:
+    from imu.model import flicker_weights
+    from imu.presets import get_preset
+    from services.cli_fuse import BIAS_TRACKING_TIME_S, settings_for_imu_model
+
+    m = _low_cost_mems()
+    g = m.gyro
+    s = settings_for_imu_model(m, IMU_RATE_HZ)
+    assert s.gyro_bias_gm_states and s.gyro_temp_states and s.g_sensitivity_states
+    assert s.n_states == 30
+    var = flicker_weights(g.bias_correlation_times_s, g.bias_instability_rad_s)
+    # The fastest Gauss–Markov part of the bias instability → states; the slower ones → 2σ²/T random walk.
+    assert s.gyro_bias_gm_time_s == g.bias_correlation_times_s[0]
+    assert s.gyro_bias_gm_sigma_rad_s == pytest.approx(math.sqrt(var[0]))
+    q_slow = sum(2.0 * v / t for v, t in zip(var[1:], g.bias_correlation_times_s[1:], strict=True))
+    assert s.gyro_bias_rw_rad_s2_rthz == pytest.approx(math.sqrt(g.rate_random_walk_rad_s2_rthz**2 + q_slow))
+    tp = m.temperature
+    ramp = g.temp_coeff_rad_s_per_c * abs(tp.final_c - tp.start_c) / tp.time_constant_s
+    assert s.gyro_temp_drift_rw_rad_s2_rthz == pytest.approx(ramp * math.sqrt(BIAS_TRACKING_TIME_S))
+    assert s.gyro_temp_coeff_sigma_rad_s_per_c == pytest.approx(1.5 * g.temp_coeff_rad_s_per_c)
+    # A part without bias instability or temperature coefficient: neither state.
+    bare = get_preset("mpu6050")
+    bare_g = dataclasses.replace(
+        bare.gyro, bias_instability_rad_s=0.0, bias_correlation_times_s=(), temp_coeff_rad_s_per_c=0.0
+    )
+    s0 = settings_for_imu_model(dataclasses.replace(bare, gyro=bare_g), IMU_RATE_HZ)
+    assert not s0.gyro_bias_gm_states and not s0.gyro_temp_states and s0.n_states == 24
+
+
+def _warm_up_run(seed: int):  # type: ignore[no-untyped-def]
+    """A 30 °C warm-up in 30 s (τ 30 s) on the low-cost MEMS model without bias instability / g-sensitivity:
+    (scenario, imu, true bias (N, 3), true temperature coefficients (3,), vision, settings)."""
+    from imu.model import TemperatureProfile
+    from imu.simulator import ImuSimulator
+    from services.cli_fuse import settings_for_imu_model
+
+    m = _low_cost_mems(bias_instability=False)
+    g = dataclasses.replace(m.gyro, g_sensitivity_rad_s_per_m_s2=0.0)
+    m = dataclasses.replace(
+        m, gyro=g, temperature=TemperatureProfile(start_c=20.0, final_c=50.0, time_constant_s=30.0, ref_c=25.0)
+    )
+    sc = make_scenario("paper-pitch")
+    sim = ImuSimulator(sc, m, IMU_RATE_HZ, (0.0, 0.0, 0.0), seed, ())
+    chunk = sim.next_chunk(30.0)
+    vis = simulate_vision(sc, rate_hz=50.0, duration_s=30.0, sigma_rad=VISION_SIGMA_RAD, seed=77 + seed, t0_s=0.0021)
+    s = settings_for_imu_model(m, IMU_RATE_HZ)
+    return sc, chunk.table, chunk.gyro_bias_rad_s, sim.device.gyro_temp_coeff_rad_s_per_c, vis, s
+
+
+def _bias_rms_deg_s(imu: ImuTable, true_bias: np.ndarray, out: dict[str, np.ndarray], s: FilterSettings) -> np.ndarray:
+    k = out["t"] >= 20.0
+    idx = np.searchsorted(imu.t_s, out["t"][k] + s.imu_delay_s - 1e-9)
+    return np.asarray(np.rad2deg(np.sqrt(np.mean((out["b"][k] - true_bias[idx]) ** 2, axis=0))))
+
+
+def test_temperature_states_recover_the_coefficient_and_work_without_temp_c() -> None:
+    sc, imu, true_bias, k_true, vis, s = _warm_up_run(seed=0)
+    assert s.gyro_temp_states and imu.temp_c is not None
+    filt = AttitudeFilter(s)
+    temps = imu.temp_c.tolist()
+    j = 0
+    for i, t in enumerate(imu.t_s.tolist()):
+        while j < vis.t_s.size and vis.t_s[j] <= t:
+            filt.add_vision(float(vis.t_s[j]), vis.q_eb[j])
+            j += 1
+        filt.advance_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i], temps[i])
+    snap = filt.snapshot()
+    assert snap["temp_ref_c"] == pytest.approx(temps[0])
+    k_est = np.array(snap["gyro_temp_coeff_rad_s_per_c"])
+    assert np.all(np.abs(np.rad2deg(k_est - k_true)) <= TEMP_COEFF_TOL_DEG_S_PER_C)
+
+    no_temp = dataclasses.replace(imu, temp_c=None)
+    with_t, without_t = _live(s, imu, vis), _live(s, no_temp, vis)
+    rms_with = _bias_rms_deg_s(imu, true_bias, with_t, s)
+    rms_without = _bias_rms_deg_s(imu, true_bias, without_t, s)
+    assert np.all(rms_with <= TEMP_BIAS_RMS_DEG_S), rms_with
+    assert np.all(rms_without >= NO_TEMP_BIAS_FACTOR * rms_with), (rms_without, rms_with)
+    assert np.all(rms_without <= NO_TEMP_BIAS_RMS_DEG_S), rms_without
+    ang, _, _, _ = _errors(sc, without_t, t_from=5.0)
+    assert np.all(np.sqrt(np.mean(ang**2, axis=0)) <= NO_TEMP_ATTITUDE_RMS_DEG)
+
+    # Offline (and smoothed) with the temperature column: the bias columns include the K·dT term.
+    for smooth in (False, True):
+        out = fuse_offline(imu, vis.table(), s, smooth=smooth)
+        b = np.stack([out.extra[f"gyro_bias_{a}_rad_s"] for a in "xyz"], axis=1)
+        k = out.t_s >= 20.0
+        idx = np.searchsorted(imu.t_s, out.t_s[k] + s.imu_delay_s - 1e-9)
+        rms = np.rad2deg(np.sqrt(np.mean((b[k] - true_bias[idx]) ** 2, axis=0)))
+        assert np.all(rms <= TEMP_BIAS_RMS_DEG_S), (smooth, rms)
+
+
+def test_missing_temperature_samples_hold_the_last_one() -> None:
+    _, imu, _, _, vis, s = _warm_up_run(seed=1)
+    assert imu.temp_c is not None
+    filt = AttitudeFilter(s)
+    temps: list[float | None] = imu.temp_c.tolist()
+    for i in range(len(temps)):
+        if 1000 <= i < 2000:
+            temps[i] = None if i % 2 else math.nan
+    j = 0
+    for i, t in enumerate(imu.t_s.tolist()):
+        while j < vis.t_s.size and vis.t_s[j] <= t:
+            filt.add_vision(float(vis.t_s[j]), vis.q_eb[j])
+            j += 1
+        filt.advance_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i], temps[i])
+        if i == 1500:
+            assert filt._dT == pytest.approx(float(imu.temp_c[999]) - float(imu.temp_c[0]))
+            assert filt._temp_hold
+    assert not filt._temp_hold
+    est = filt.estimate()
+    assert est is not None and np.all(np.isfinite(est.gyro_bias_rad_s))
