@@ -229,6 +229,32 @@ def test_user_mesh_and_skeleton(tmp_path: Path) -> None:
         assert inside > GENERIC_PAINT_TO_BACKGROUND_TEXTURE * outside, (cam.name, inside, outside)
 
 
+@pytest.mark.parametrize(("edit", "needle"), [
+    (('units = "mm"', 'units = "m"'), "model is 800 m across with units = 'm' — wrong units?"),
+    (('units = "mm"', 'units = "in"'), "model is 20.32 m across"),
+    (("fin_tip = [-350.0, 0.0, 60.0]", "fin_tip = [-350.0, 0.0, -260.0]"), "skeleton.fin_tip = [-350.0, 0.0, -260.0]"
+     " is off the mesh"),
+])
+def test_user_mesh_in_wrong_units_or_skeleton_off_the_mesh_is_refused_at_once(
+        tmp_path: Path, edit: tuple[str, str], needle: str) -> None:
+    """A mesh in mm read as metres used to build a 1 km generic texture (hours); now one line, at once."""
+    import time
+
+    import trimesh
+
+    trimesh.creation.box(extents=(800.0, 500.0, 120.0)).export(tmp_path / "slab.stl")
+    text = ('units = "mm"\naxes = ["x", "-y", "-z"]\n[skeleton]\n'
+            "nose = [400.0, 0.0, 0.0]\nleft_wing_tip = [0.0, 250.0, 0.0]\nright_wing_tip = [0.0, -250.0, 0.0]\n"
+            "hs_mid = [-350.0, 0.0, 0.0]\nfin_tip = [-350.0, 0.0, 60.0]\ntail = [-400.0, 0.0, 0.0]\n")
+    assert edit[0] in text
+    (tmp_path / "slab.toml").write_text(text.replace(*edit))
+    t0 = time.perf_counter()
+    with pytest.raises(RigInputError) as err:
+        vision.aircraft.load_aircraft(tmp_path / "slab.stl", tmp_path / "slab.toml")
+    assert time.perf_counter() - t0 < 5.0
+    assert needle in str(err.value) and "slab" in str(err.value), str(err.value)
+
+
 def test_full_resolution_frames(tmp_path: Path, _cached_hawk: AircraftModel) -> None:  # noqa: PT019
     out = tmp_path / "full"
     calls: list[tuple[str, int, int]] = []

@@ -56,6 +56,9 @@ UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 _AXES = {"x": 0, "y": 1, "z": 2}
 _SKELETON_KEYS = ("units", "axes", "origin", "skeleton")
 _MAX_MODEL_SIZE_M = 20.0
+"""Largest model extent accepted (m): beyond it the skeleton file's ``units`` are almost surely wrong."""
+_MIN_MODEL_SIZE_M = 0.01
+"""Smallest model extent accepted (m): a 1 m model read as ``mm`` is 1 mm across."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -93,10 +96,7 @@ class AircraftModel:
             raise RigInputError(f"aircraft {self.name}: vertices must be a finite (V, 3) array, got {v.shape}")
         if f.ndim != 2 or f.shape[1] != 3 or len(f) < 1 or f.min() < 0 or f.max() >= len(v):
             raise RigInputError(f"aircraft {self.name}: faces must be (F, 3) indices into {len(v)} vertices")
-        size = float(np.ptp(v, axis=0).max())
-        if size > _MAX_MODEL_SIZE_M:
-            raise RigInputError(f"aircraft {self.name}: model is {size:.1f} m across — wrong units? "
-                                f"(expected metres; set units = \"mm\" in the skeleton file)")
+        _check_size(v, f"aircraft {self.name}")
         if self.uv is not None and np.shape(self.uv) != (len(v), 2):
             raise RigInputError(f"aircraft {self.name}: uv must be (V, 2), got {np.shape(self.uv)}")
         if self.texture is not None and (np.ndim(self.texture) != 2 or np.asarray(self.texture).dtype != np.uint8):
@@ -168,6 +168,39 @@ def _axes_matrix(axes: Any, where: str) -> FloatArray:
     return M
 
 
+def _check_size(vertices_b_m: FloatArray, where: str, units: str | None = None) -> None:
+    """Reject a model whose largest extent is outside [_MIN_MODEL_SIZE_M, _MAX_MODEL_SIZE_M] (wrong units)."""
+    size = float(np.ptp(vertices_b_m, axis=0).max())
+    if not _MIN_MODEL_SIZE_M <= size <= _MAX_MODEL_SIZE_M:
+        read_as = "" if units is None else f" with units = {units!r}"
+        raise RigInputError(
+            f"{where}: model is {size:.4g} m across{read_as} — wrong units? (a rig model is "
+            f"{_MIN_MODEL_SIZE_M:g}–{_MAX_MODEL_SIZE_M:g} m; set units = \"m\", \"cm\", \"mm\" or \"in\" "
+            "in the skeleton file)"
+        )
+
+
+_SKELETON_MARGIN = 0.1
+"""How far (fraction of the model's largest extent) a skeleton point may lie outside the mesh's bounding box."""
+
+
+def _check_skeleton_on_mesh(vertices_b_m: FloatArray, skeleton_b_m: dict[str, FloatArray], where: str,
+                            origin: FloatArray, scale: float, M: FloatArray) -> None:
+    """Reject skeleton points that are not on the model (another unit or frame than the mesh)."""
+    lo, hi = vertices_b_m.min(axis=0), vertices_b_m.max(axis=0)
+    margin = _SKELETON_MARGIN * float(np.ptp(vertices_b_m, axis=0).max())
+    for name, p in skeleton_b_m.items():
+        if np.any(p < lo - margin) or np.any(p > hi + margin):
+            lo_mesh = (lo / scale) @ M + origin
+            hi_mesh = (hi / scale) @ M + origin
+            box = ", ".join(f"{min(a, b):.4g}…{max(a, b):.4g}" for a, b in zip(lo_mesh, hi_mesh, strict=True))
+            mesh_p = (p / scale) @ M + origin
+            raise RigInputError(
+                f"{where}: skeleton.{name} = {[round(float(c), 6) for c in mesh_p]} is off the mesh (mesh "
+                f"coordinates x, y, z span {box}); skeleton points are in the mesh's own coordinates and units"
+            )
+
+
 def _vec3(value: Any, where: str) -> FloatArray:
     if not isinstance(value, list) or len(value) != 3 or not all(
             isinstance(c, int | float) and not isinstance(c, bool) and math.isfinite(c) for c in value):
@@ -224,8 +257,12 @@ def load_aircraft(mesh_path: str | Path, skeleton_path: str | Path) -> AircraftM
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise RigInputError(f"{mp}: no triangles in the mesh")
     v = _to_body(loaded.vertices, scale, M, origin)
+    # before texturing: the generic atlas of a model read in the wrong units (1 km) would take hours
+    units = next(k for k, m in UNITS_M.items() if m == scale)
+    _check_size(v, f"{mp} (skeleton {Path(skeleton_path)})", units)
     f = np.asarray(loaded.faces, dtype=np.int32)
     skel = {k: _to_body(p, scale, M, origin) for k, p in skel_mesh.items()}
+    _check_skeleton_on_mesh(v, skel, f"{Path(skeleton_path)}", origin, scale, M)
     uv, tex, albedo = _appearance(loaded)
     if uv is not None and tex is not None:
         n = smooth_normals(v, f)
