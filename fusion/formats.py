@@ -1,7 +1,8 @@
 """CSV files of attitude-rig (SPEC §4): attitude (truth, vision, fused) and IMU.
 
 Format: comma separated, one header row, ``#`` comment lines (and blank lines) allowed before and between
-data rows. Degrees and seconds in files, radians inside (:class:`AttitudeTable`).
+data rows; LF or CRLF line ends, an optional UTF-8 byte-order mark, RFC 4180 double quotes around fields.
+Degrees and seconds in files, radians inside (:class:`AttitudeTable`).
 
 Attitude columns: ``t_s, roll_deg, pitch_deg, yaw_deg`` required; optional ``roll_rate_deg_s, pitch_rate_deg_s,
 yaw_rate_deg_s`` (Euler rates), ``roll_sigma_deg, pitch_sigma_deg, yaw_sigma_deg`` (1σ), ``qw, qx, qy, qz``,
@@ -15,6 +16,7 @@ non-increasing time.
 
 from __future__ import annotations
 
+import csv as csv_module
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -138,7 +140,8 @@ class _Csv:
 def _load(path: str | Path) -> _Csv:
     p = str(path)
     try:
-        with open(p, encoding="utf-8", newline="") as fh:
+        # utf-8-sig: a byte-order mark (spreadsheets, Windows tools) is not part of the first column's name
+        with open(p, encoding="utf-8-sig", newline="") as fh:
             text = fh.read()
     except UnicodeDecodeError as exc:
         raise FormatError(f"{p}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from exc
@@ -150,7 +153,9 @@ def _load(path: str | Path) -> _Csv:
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
-        cells = [c.strip() for c in line.split(",")]
+        # RFC 4180 quoting ("t_s","roll_deg",... as csv.writer(quoting=QUOTE_ALL) writes it); one record per line
+        cells = [c.strip() for c in next(csv_module.reader([line]))] if '"' in line else [
+            c.strip() for c in line.split(",")]
         if header is None:
             header = cells
             header_line = lineno

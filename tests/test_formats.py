@@ -103,3 +103,23 @@ def test_extra_columns_ignored_comments_allowed(tmp_path: Path) -> None:
     assert len(table) == 2
     assert "note" not in table.extra
     np.testing.assert_allclose(table.extra["z_m"], [0.5, 0.25])
+
+
+def test_files_of_other_tools_bom_crlf_quoted_header(tmp_path: Path) -> None:
+    """What spreadsheets and csv.writer(quoting=QUOTE_ALL) write: a UTF-8 byte-order mark, CRLF line ends and a
+    quoted header (and quoted fields) read the same as the plain file."""
+    plain = tmp_path / "plain.csv"
+    plain.write_text("t_s,gx_rad_s,gy_rad_s,gz_rad_s,ax_m_s2,ay_m_s2,az_m_s2,status\n"
+                     "0.0,0.1,0.2,0.3,0.0,0.0,-9.8,ok\n0.004,0.1,0.2,0.3,0.0,0.0,-9.8,\"ok, late\"\n")
+    other = tmp_path / "other.csv"
+    other.write_bytes(b"\xef\xbb\xbf# logger v2\r\n"
+                      b'"t_s","gx_rad_s","gy_rad_s","gz_rad_s","ax_m_s2","ay_m_s2","az_m_s2","status"\r\n'
+                      b'"0.0","0.1","0.2","0.3","0.0","0.0","-9.8","ok"\r\n'
+                      b'0.004,0.1,0.2,0.3,0.0,0.0,-9.8,"ok, late"\r\n')
+    a, b = read_imu_csv(plain), read_imu_csv(other)
+    np.testing.assert_array_equal(a.t_s, b.t_s)
+    np.testing.assert_array_equal(a.gyro_rad_s, b.gyro_rad_s)
+    np.testing.assert_array_equal(a.accel_m_s2, b.accel_m_s2)
+    att = tmp_path / "att.csv"
+    att.write_bytes(b"\xef\xbb\xbft_s,roll_deg,pitch_deg,yaw_deg\r\n0,1,2,3\r\n0.5,1,2,3\r\n")
+    np.testing.assert_allclose(read_attitude_csv(att).euler_deg[1], [1.0, 2.0, 3.0])
