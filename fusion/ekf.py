@@ -49,6 +49,7 @@ IMU sample wait until the IMU reaches them; older than the history → rejected 
 from __future__ import annotations
 
 import math
+import operator
 from collections import deque
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -365,7 +366,7 @@ def _joseph_update_att(
     K = HP.T @ SI
     A = P - K @ HP
     AH = A[:, :3] if H3 is None else A[:, :3] @ H3.T
-    P_post = A - AH @ K.T + (K @ R) @ K.T
+    P_post = A + (K @ R - AH) @ K.T  # = A − A Hᵀ Kᵀ + K R Kᵀ in one product
     return HP.T @ y, P_post, nis
 
 
@@ -425,6 +426,13 @@ class AttitudeFilter:
         self._use_arm = any(v != 0.0 for v in self._arm)
         self._imu_delay_s = s.imu_delay_s
         self._horizon_s = s.delay_horizon_s
+        # Settings read at every IMU sample, as plain attributes (a frozen dataclass's are slower to reach).
+        self._history_s = s.history_s
+        self._max_gap_s = s.max_imu_gap_s
+        self._grav_on = s.gravity_enabled
+        self._grav_ivl_s = s.gravity_interval_s
+        self._grav_with_vision = s.gravity_with_vision
+        self._vision_timeout_s = s.vision_timeout_s
         # filterpy's KalmanFilter holds x and P; its update is replaced by the equivalent structured Joseph
         # update (_joseph_update_att: every measurement here sees only the attitude error, so no n×n×n
         # products are needed — at 30 states filterpy's update was the largest cost per vision update).
@@ -801,7 +809,7 @@ class AttitudeFilter:
         assert self._t is not None
         hist = self._history
         hist.append((self._t, self._g, self._a, self._state_tuple(), self._temp_in))
-        limit = self._t - self.settings.history_s
+        limit = self._t - self._history_s
         while len(hist) > 2 and hist[0][0] < limit:
             hist.popleft()
         applied = self._applied
@@ -903,7 +911,7 @@ class AttitudeFilter:
         # Mean specific force over the interval, for the g-sensitivity term G f.
         fm = (0.5 * (a0[0] + a1[0]), 0.5 * (a0[1] + a1[1]), 0.5 * (a0[2] + a1[2]))
         self._bits = 0
-        gap = span > self.settings.max_imu_gap_s
+        gap = span > self._max_gap_s
         exact = gap or (self._recorder is not None and self._recorder.smoother)
         if exact and self._acc[0] > 0.0:
             self._flush_cov()
@@ -953,10 +961,10 @@ class AttitudeFilter:
                     self._propagate_cov(tcov, gcov, t1, g1, fm)
                 else:
                     self._accumulate_cov(tcov, gcov, t1, g1, fm)
-            ivl = self.settings.gravity_interval_s
-            grav_due = self.settings.gravity_enabled and math.floor(t1 / ivl) != math.floor(t0 / ivl)
-            if grav_due and not self.settings.gravity_with_vision and self._last_vision_t is not None:
-                grav_due = t1 - self._last_vision_t > self.settings.vision_timeout_s
+            ivl = self._grav_ivl_s
+            grav_due = self._grav_on and math.floor(t1 / ivl) != math.floor(t0 / ivl)
+            if grav_due and not self._grav_with_vision and self._last_vision_t is not None:
+                grav_due = t1 - self._last_vision_t > self._vision_timeout_s
         self._t, self._g, self._a = t1, g1, a1
         if self._initialised:
             if grav_due:
@@ -1141,7 +1149,7 @@ class AttitudeFilter:
         # δθ⁺ = R(ω dt)ᵀ δθ − C dt δb + C U(u) dt δc − C F(f) dt δg  (Φ's top rows; the other states are
         # random walks). C U ≈ U and is used as U: C − I is a fraction of a percent, a second-order term.
         r = rot_matrix_rows(q_rot)
-        c0, c1, c2, c3, c4, c5, c6, c7, c8 = (-c * dt for c in C)
+        c0, c1, c2, c3, c4, c5, c6, c7, c8 = [-c * dt for c in C]
         nc = self._nc
         # Rows of T, concatenated (row-major 3 × n): attitude, bias, calibration, g-sensitivity columns.
         if nc == 9:
@@ -1235,7 +1243,7 @@ class AttitudeFilter:
         self._b = (b[0] + d[3], b[1] + d[4], b[2] + d[5])
         nc = self._nc
         if nc == 9:
-            self._C = tuple(c + dc for c, dc in zip(self._C, d[6:15], strict=True))
+            self._C = tuple(map(operator.add, self._C, d[6:15]))
         elif nc == 3:
             Cl = list(self._C)
             Cl[0] += d[6]
@@ -1244,7 +1252,7 @@ class AttitudeFilter:
             self._C = tuple(Cl)
         if self._ng:
             o = 6 + nc
-            self._G = tuple(g + dg for g, dg in zip(self._G, d[o : o + 9], strict=True))
+            self._G = tuple(map(operator.add, self._G, d[o : o + 9]))
         if self._nk:
             o = 6 + nc + self._ng
             K = self._K
