@@ -179,10 +179,14 @@ def run_vision(
         frames = _strict(frames, source)
     ref_e = reference_euler_deg
     ref_p = reference_position_m
-    if reference_from_rig:
-        if scenario is None:
-            raise RigInputError(f"{rig_path}: --reference-from-rig needs a [scenario] in the rig file")
-        t0 = rows[0][1] if rows else 0.0
+    if reference_from_rig and scenario is None:
+        raise RigInputError(f"{rig_path}: --reference-from-rig needs a [scenario] in the rig file")
+    if reference_from_rig or (scenario is not None and ref_e is None and ref_p is None):
+        # a simulated run: the model's pose in the first frame is known (as the vision service does); without
+        # it a run that does not start level would be reported relative to its first frame
+        assert scenario is not None
+        # the reference is the first frame processed: the first pair whose files are there
+        t0 = next((t for _, t, paths in rows if all(p.is_file() for p in paths)), rows[0][1] if rows else 0.0)
         st = scenario.sample(np.array([t0]))
         e0 = np.degrees(st.euler_rad[0])
         p0 = st.position_e_m[0]
@@ -251,11 +255,14 @@ def register(app: typer.Typer) -> None:
                                                  "the most accurate).")] = "surface",
         out: Annotated[Path | None, typer.Option(help="Output attitude CSV (default DIR/vision.csv).")] = None,
         reference_euler_deg: Annotated[str | None, typer.Option(
-            help="Attitude of the model in the first frame: 'roll,pitch,yaw' in degrees (default 0,0,0).")] = None,
+            help="Attitude of the model in the first frame: 'roll,pitch,yaw' in degrees (default: the rig file's"
+                 " [scenario] at the first frame, else 0,0,0).")] = None,
         reference_position_m: Annotated[str | None, typer.Option(
-            help="Centre of rotation in the first frame: 'x,y,z' earth NED metres (default 0,0,0).")] = None,
+            help="Centre of rotation in the first frame: 'x,y,z' earth NED metres (default: as the attitude).")]
+            = None,
         reference_from_rig: Annotated[bool, typer.Option(
-            help="Take the first-frame attitude from the rig file's scenario (simulated runs).")] = False,
+            help="Take the first-frame pose from the rig file's [scenario] (the default when it has one and no"
+                 " --reference-euler-deg/--reference-position-m is given).")] = False,
         rig: Annotated[Path | None, typer.Option(help="Rig file (default DIR/rig.toml); required with videos.")] = None,
         top_video: Annotated[Path | None, typer.Option(help="Top-camera video file (instead of a run dir).")] = None,
         side_video: Annotated[Path | None, typer.Option(help="Side-camera video file (with --top-video).")] = None,

@@ -236,6 +236,29 @@ def test_rig_vision_missing_and_unreadable_frames(run_dir: Path, tmp_path: Path)
     assert len(err.strip().splitlines()) == 1, err
 
 
+def test_rig_vision_run_that_does_not_start_level(run_dir: Path, tmp_path: Path) -> None:
+    """frames.csv starting at t = 0.25 s (pitch 14°): the reference is the rig's scenario at the first frame
+    (as the vision service does), not a silent 0, 0, 0; --reference-euler-deg overrides it."""
+    lines = (run_dir / "frames.csv").read_text().splitlines()
+    late = tmp_path / "late"
+    late.mkdir()
+    (late / "rig.toml").write_text((run_dir / "rig.toml").read_text())
+    (late / "frames.csv").write_text("\n".join([lines[0], *(
+        ",".join([c if k < 2 else str(run_dir / c) for k, c in enumerate(ln.split(","))]) for ln in lines[26:36])]))
+    code, out = _rig("vision", str(late), "--quiet")
+    assert code == 0, out
+    vis = read_attitude_csv(late / "vision.csv")
+    truth = read_attitude_csv(run_dir / "truth.csv")
+    np.testing.assert_allclose(vis.t_s, truth.t_s[25:35])
+    assert np.degrees(truth.euler_rad[25, 1]) > 10.0
+    err = np.degrees(wrap_angle_rad(vis.euler_rad - truth.euler_rad[25:35]))
+    assert np.all(np.sqrt(np.mean(err**2, axis=0)) <= CLI_RMS_DEG), err
+    code, out = _rig("vision", str(late), "--quiet", "--reference-euler-deg", "0,0,0", "--out", str(late / "z.csv"))
+    assert code == 0, out
+    rel = read_attitude_csv(late / "z.csv")
+    assert abs(np.degrees(rel.euler_rad[0, 1])) < CLI_RMS_DEG
+
+
 # --- loss of lock and re-acquisition (default method) ------------------------------------------------------
 
 REACQUIRE_WITHIN_FRAMES = 3
