@@ -34,6 +34,7 @@ __all__ = [
     "FormatError",
     "ImuTable",
     "read_attitude_csv",
+    "read_csv_rows",
     "read_imu_csv",
     "write_attitude_csv",
     "write_imu_csv",
@@ -168,6 +169,16 @@ def _load(path: str | Path) -> _Csv:
     if header is None:
         raise FormatError(f"{p}: no header row (file is empty or only comments)")
     return _Csv(p, header, header_line, rows, row_lines)
+
+
+def read_csv_rows(path: str | Path) -> tuple[list[str], int, list[tuple[int, list[str]]]]:
+    """Any SPEC §4 CSV (e.g. a run directory's ``frames.csv``), read as the attitude and IMU readers read theirs:
+    (column names, header line number, [(line number, cells)] of the data rows). Comments, blank lines, a
+    byte-order mark, CRLF and quotes are handled; a row whose number of fields differs from the header's, or no
+    data row, is a :class:`FormatError` naming the file and line."""
+    csv = _load(path)
+    _check_rows(csv)
+    return csv.header, csv.header_line, list(zip(csv.row_lines, csv.rows, strict=True))
 
 
 def _require(csv: _Csv, names: Sequence[str]) -> None:

@@ -209,7 +209,14 @@ def run_vision(
             counts["ok" if m.ok else "withheld"] += 1
             bar.update(task, advance=1, withheld=counts["withheld"])
 
-        table = estimate_run(cameras, model, frames, method, settings, progress)
+        try:
+            table = estimate_run(cameras, model, frames, method, settings, progress)
+        except RigInputError as exc:
+            bad = [f"{len(items)} {label} (first: {items[0]})"
+                   for label, items in (("missing", source.missing), ("unreadable", source.unreadable)) if items]
+            if not bad:
+                raise
+            raise RigInputError(f"{exc}; frame files {', '.join(bad)}") from None
     if source.total == 0:
         raise RigInputError("no frames to process")
     comments = [

@@ -272,32 +272,33 @@ def frame_paths(index: int) -> tuple[str, str]:
 
 
 def read_frames_csv(run_dir: Path, camera_names: Sequence[str]) -> list[tuple[int, float, tuple[Path, ...]]]:
-    """Rows of ``run_dir/frames.csv`` (``index, t_s, top, side``): (line number, t_s, image path per camera,
-    resolved against ``run_dir``). A missing file or column, or a t_s that is not a finite increasing number,
-    is a :class:`RigInputError` naming the file and line."""
-    import csv
+    """Rows of ``run_dir/frames.csv`` (``index, t_s, top, side``; SPEC §4 CSV: comments, CRLF, extra columns,
+    columns in any order): (line number, t_s, image path per camera, resolved against ``run_dir``). A missing
+    file or column, a row with the wrong number of fields, or a t_s that is not a finite increasing number, is a
+    :class:`RigInputError` naming the file and line. An empty path cell is a missing frame (reported later)."""
+    from fusion.formats import read_csv_rows
 
     frames_csv = run_dir / "frames.csv"
     if not frames_csv.is_file():
         raise RigInputError(f"{frames_csv}: no frames.csv in the run directory (was it simulated with --no-images?)")
-    with frames_csv.open(newline="") as fh:
-        lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
-    reader = csv.DictReader(lines)
-    header = reader.fieldnames or []
+    header, header_line, data = read_csv_rows(frames_csv)
     lacking = [c for c in ("t_s", *camera_names) if c not in header]
     if lacking:
-        raise RigInputError(f"{frames_csv}: missing column(s) {', '.join(lacking)} (header: {', '.join(header)})")
+        raise RigInputError(f"{frames_csv}:{header_line}: missing column(s) {', '.join(lacking)} "
+                            f"(header: {', '.join(header)})")
+    j_t = header.index("t_s")
+    j_cams = [header.index(name) for name in camera_names]
     rows: list[tuple[int, float, tuple[Path, ...]]] = []
     last = -math.inf
-    for lineno, row in enumerate(reader, start=2):
+    for lineno, cells in data:
         try:
-            t = float(row["t_s"])
-        except (TypeError, ValueError):
-            raise RigInputError(f"{frames_csv}:{lineno}: t_s: not a number: {row['t_s']!r}") from None
+            t = float(cells[j_t])
+        except ValueError:
+            raise RigInputError(f"{frames_csv}:{lineno}: t_s: not a number: {cells[j_t]!r}") from None
         if not math.isfinite(t) or t <= last:
-            raise RigInputError(f"{frames_csv}:{lineno}: t_s: must be finite and increasing, got {row['t_s']!r}")
+            raise RigInputError(f"{frames_csv}:{lineno}: t_s: must be finite and increasing, got {cells[j_t]!r}")
         last = t
-        rows.append((lineno, t, tuple(run_dir / (row[name] or "") for name in camera_names)))
+        rows.append((lineno, t, tuple(run_dir / cells[j] for j in j_cams)))
     return rows
 
 

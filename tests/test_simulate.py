@@ -354,3 +354,27 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path: Path, args: list[str], nee
     assert len(lines) == 1 and lines[0].startswith("rig: error:") and needle in lines[0], proc.stderr
     assert "Traceback" not in proc.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_frames_csv_of_another_simulator(tmp_path: Path) -> None:
+    """frames.csv as SPEC §4 allows it: a comment, CRLF, spaces after commas, columns reordered, an extra column;
+    errors name the file's real line (comment lines counted)."""
+    from services.simulate import read_frames_csv
+
+    f = tmp_path / "frames.csv"
+    f.write_bytes(b"# other simulator\r\nindex, t_s, side, top, exposure_ms\r\n"
+                  b"1, 0.0, cam_side/a.png, cam_top/a.png, 2\r\n\r\n# pause\r\n"
+                  b"2, 0.04, cam_side/b.png, cam_top/b.png, 2\r\n")
+    rows = read_frames_csv(tmp_path, ["top", "side"])
+    assert rows == [(3, 0.0, (tmp_path / "cam_top/a.png", tmp_path / "cam_side/a.png")),
+                    (6, 0.04, (tmp_path / "cam_top/b.png", tmp_path / "cam_side/b.png"))]
+    for body, needle in (
+        (b"# c\r\nindex,t_s,top,side\r\n0,0.0,a,b\r\n1,abc,a,b\r\n", "frames.csv:4: t_s: not a number: 'abc'"),
+        (b"# c\r\nindex,t_s,top,side\r\n0,0.0,a,b\r\n1,0.0,a,b\r\n", "frames.csv:4: t_s: must be finite and"),
+        (b"# c\r\nindex,t_s,top,side\r\n0,0.0,a,b\r\n1,0.1,a\r\n", "frames.csv:4: 3 fields, header has 4"),
+        (b"index,t_s,top\r\n0,0.0,a\r\n", "frames.csv:1: missing column(s) side"),
+    ):
+        f.write_bytes(body)
+        with pytest.raises(RigInputError) as err:
+            read_frames_csv(tmp_path, ["top", "side"])
+        assert needle in str(err.value), str(err.value)

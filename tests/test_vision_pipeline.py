@@ -259,6 +259,17 @@ def test_rig_vision_run_that_does_not_start_level(run_dir: Path, tmp_path: Path)
     assert abs(np.degrees(rel.euler_rad[0, 1])) < CLI_RMS_DEG
 
 
+def test_rig_vision_all_frames_missing_says_so(run_dir: Path, tmp_path: Path) -> None:
+    elsewhere = tmp_path / "moved"
+    elsewhere.mkdir()
+    (elsewhere / "rig.toml").write_text((run_dir / "rig.toml").read_text())
+    (elsewhere / "frames.csv").write_text((run_dir / "frames.csv").read_text())  # relative paths, no images here
+    code, err = _rig_process("vision", str(elsewhere), "--quiet", "--limit", "3")
+    assert code == 2
+    assert "no usable measurement" in err and "6 missing" in err and "top/000000.png" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+
+
 # --- loss of lock and re-acquisition (default method) ------------------------------------------------------
 
 REACQUIRE_WITHIN_FRAMES = 3
