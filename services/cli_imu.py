@@ -220,7 +220,7 @@ def calibrate(
     files: Annotated[list[Path] | None, typer.Argument(
         help="Still IMU CSV record(s). One file: gyro bias + level. ≥ 4 files in different attitudes "
         "(e.g. 6 faces): also the accelerometer bias vector.")] = None,
-    out: Annotated[Path, typer.Option(help="Calibration TOML to write ([imu_calibration]).")] = Path("calib.toml"),
+    out: Annotated[Path, typer.Option(help="Calibration TOML to write (\\[imu_calibration]).")] = Path("calib.toml"),
     port: Annotated[str | None, typer.Option(help="Calibrate live from this serial URL instead of files.")] = None,
     protocol: Annotated[str, typer.Option(help="Live: csvline, vectornav or witmotion.")] = "csvline",
     duration: Annotated[float, typer.Option(help="Live: how long to record the still IMU, s.")] = 30.0,

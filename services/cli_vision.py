@@ -263,12 +263,12 @@ def register(app: typer.Typer) -> None:
         out: Annotated[Path | None, typer.Option(help="Output attitude CSV (default DIR/vision.csv).")] = None,
         reference_euler_deg: Annotated[str | None, typer.Option(
             help="Attitude of the model in the first frame: 'roll,pitch,yaw' in degrees (default: the rig file's"
-                 " [scenario] at the first frame, else 0,0,0).")] = None,
+                 " \\[scenario] at the first frame, else 0,0,0).")] = None,
         reference_position_m: Annotated[str | None, typer.Option(
             help="Centre of rotation in the first frame: 'x,y,z' earth NED metres (default: as the attitude).")]
             = None,
         reference_from_rig: Annotated[bool, typer.Option(
-            help="Take the first-frame pose from the rig file's [scenario] (the default when it has one and no"
+            help="Take the first-frame pose from the rig file's \\[scenario] (the default when it has one and no"
                  " --reference-euler-deg/--reference-position-m is given).")] = False,
         rig: Annotated[Path | None, typer.Option(help="Rig file (default DIR/rig.toml); required with videos.")] = None,
         top_video: Annotated[Path | None, typer.Option(help="Top-camera video file (instead of a run dir).")] = None,
