@@ -125,6 +125,8 @@ class _Child:
         self.backoff_s = 0.0
         self.next_start_mono = 0.0
         self.started_mono = 0.0
+        self.finished = False
+        """Exited 0 (or not restartable): stays down."""
 
 
 class Supervisor:
@@ -157,6 +159,7 @@ class Supervisor:
         raise KeyError(name)
 
     def _spawn(self, child: _Child) -> None:
+        child.finished = False
         argv = [*rig_command(), *child.spec.args]
         env = dict(os.environ if self.env is None else self.env)
         env.setdefault("PYTHONUNBUFFERED", "1")
@@ -176,6 +179,8 @@ class Supervisor:
         now = time.monotonic()
         for c in self.children:
             if c.proc is None:
+                if c.finished:
+                    continue
                 if c.spec.restart and now >= c.next_start_mono and not self.stop_event.is_set():
                     c.restarts += 1
                     self._spawn(c)
@@ -189,6 +194,7 @@ class Supervisor:
             self.log.log("info" if rc == 0 else "warning", "child_exited", child=c.spec.name, rc=rc, restart=restart)
             c.proc = None
             if not restart:
+                c.finished = True  # was respawned by the next check() all the same (proc None, restart set)
                 continue
             c.backoff_s = self.backoff_s if c.backoff_s == 0 else min(c.backoff_s * 2, self.backoff_max_s)
             c.next_start_mono = now + c.backoff_s

@@ -72,3 +72,28 @@ def test_up_restarts_crashed_child_and_stops_all(tmp_path: Path) -> None:
         stop(up)
     log = (tmp_path / "up.log").read_text()
     assert "event=child_exited child=sim" in log
+
+
+def test_child_that_exits_0_stays_down_a_crashed_one_is_restarted() -> None:
+    """Exit 0 is a finished job (the end of a run's frames): the next check() respawned it all the same, so
+    `rig up --config RUN/rig.toml` restarted vision every 5 s after its frames ended."""
+    import subprocess
+
+    from services.supervisor import ChildSpec, Supervisor
+
+    sup = Supervisor([ChildSpec("done", ("--help",)), ChildSpec("crash", ("evaluate",))], backoff_s=0.05,
+                     backoff_max_s=0.05, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sup.start()
+    done, crash = sup.child("done"), sup.child("crash")
+    deadline = time.monotonic() + RESTART_TIMEOUT_S
+    try:
+        while crash.restarts < 2 or done.proc is not None:
+            assert time.monotonic() < deadline, (crash.restarts, done.proc)
+            sup.check()
+            time.sleep(0.05)
+        for _ in range(5):
+            sup.check()
+            time.sleep(0.05)
+        assert done.restarts == 0 and done.proc is None and done.finished
+    finally:
+        sup.stop()
