@@ -127,9 +127,9 @@ class FilterSettings:
     covariance_interval_s: float = 0.01
     """The covariance is propagated in blocks of IMU intervals up to this long (and always up to the start of
     each measurement's interval); the nominal attitude still follows every IMU sample. 0 = every IMU
-    interval. Speed: the n×n propagation (30×30 for a MEMS preset) is the largest per-sample cost. The 1σ outputs between two
-    propagations are those of the block start (live: plus gyro noise over the lag) — measured ≤ 3 % low at
-    rig-3dof rates with 0.01 s."""
+    interval. Speed: the n×n propagation (30×30 for a MEMS preset) is the largest per-sample cost. The 1σ
+    outputs between two propagations are those of the block start (live: plus gyro noise over the lag) —
+    measured ≤ 3 % low at rig-3dof rates with 0.01 s."""
     history_s: float = 0.5
     """Length of the state/IMU history for late (delayed) measurements."""
     max_future_s: float = 1.0
