@@ -10,7 +10,9 @@ Sources
 Each frame pair is processed by :func:`vision.pipeline.make_estimator` ``.process`` and published as a
 :class:`~services.messages.VisionAttitude` stamped at *capture* time (``t_ns``), with ``proc_ms`` (delivery to
 publish). When processing falls behind by more than ``max_lag_ms``, older frames are skipped to catch up
-(counted as ``frames_skipped``); a frame that cannot be read is counted and skipped.
+(counted as ``frames_skipped``); when processing a frame pair takes longer than the frame interval (a
+backlog could only grow), due frames are skipped in strides that keep the gap between processed frames within
+``catch_up_gap_ms`` (short enough to track across); a frame that cannot be read is counted and skipped.
 
 Run-dir frames are decoded ahead of their capture time by a background thread (:class:`RunDirFrames`; a
 camera delivers decoded frames, so PNG decoding must not sit on the live path), and a frame skipped to catch
@@ -19,6 +21,7 @@ up is never decoded.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -41,6 +44,8 @@ CLOCKS: Final = ("sim", "local")
 Images = Sequence[NDArray[np.uint8] | None]
 Frame = tuple[float, Images | Callable[[], Images]]
 """``(t_s, images)``, or ``(t_s, loader)`` whose ``loader()`` returns the images (decoded only when used)."""
+_PROC_MEAN_WEIGHT: Final = 0.2
+"""Weight of the newest frame in the running mean processing time (≈ the last 5 frames)."""
 PREFETCH_FRAMES: Final = 12
 """Run-dir frames decoded ahead of the one due (bounded memory: 12 pairs at 1280×1024 ≈ 30 MB)."""
 
@@ -160,6 +165,10 @@ class VisionServiceSettings:
     across skipped frames, and tracking is several times faster than the frame interval, so a backlog (e.g.
     the ~0.25 s initial detection on the first frame) is worked off rather than skipped; beyond this lag the
     measurement would be useless (the fusion filter keeps 0.5 s of history)."""
+    catch_up_gap_ms: float = 40.0
+    """When processing is slower than the camera, frames are skipped to catch up, but never so many that the
+    gap between two processed frames exceeds this (ms; 40 ms: the tracker holds lock at 1280×1024 on
+    paper-pitch). A camera slower than this (25 Hz) is not strided; ``max_lag_ms`` still applies."""
     acquire_frames: int = 25
     """No frame is skipped while the first this-many frames are processed (tracker acquisition)."""
     cv_threads: int = 1
@@ -181,6 +190,8 @@ class VisionServiceSettings:
             raise RigInputError(f"[services.vision] fps = {self.fps!r}: expected > 0 Hz")
         if not (isinstance(self.max_lag_ms, int | float) and self.max_lag_ms > 0):
             raise RigInputError(f"[services.vision] max_lag_ms = {self.max_lag_ms!r}: expected > 0 ms")
+        if not (isinstance(self.catch_up_gap_ms, int | float) and self.catch_up_gap_ms > 0):
+            raise RigInputError(f"[services.vision] catch_up_gap_ms = {self.catch_up_gap_ms!r}: expected > 0 ms")
         if not (isinstance(self.acquire_frames, int) and self.acquire_frames >= 0):
             raise RigInputError(f"[services.vision] acquire_frames = {self.acquire_frames!r}: expected >= 0")
         if not (isinstance(self.cv_threads, int) and 0 <= self.cv_threads <= 64):
@@ -272,14 +283,32 @@ def _run_timed(
     c = _Counters()
     max_lag_s = settings.max_lag_ms / 1e3
     pending: Frame | None = None
+    max_gap_s = settings.catch_up_gap_ms / 1e3
+    proc_s = 0.0  # running mean processing time of a frame pair (pacer clock, s)
+    t_prev: float | None = None
+    t_done: float | None = None  # capture time of the last frame processed
+    jumping = False  # more than max_lag behind: skipping to the newest due frame
     for frame in frames:
         if not node.running:
             return
         t_s, images = frame
+        dt_s = math.inf if t_prev is None else t_s - t_prev
+        t_prev = t_s
         # The first processed frame is a full detection (~0.2 s, more on a loaded machine) and the tracker
         # needs the frames after it: during acquisition the backlog is worked off, never skipped.
         acquiring = 0 < c.frames < settings.acquire_frames
-        if pacer.now_s() - t_s > max_lag_s and not acquiring:
+        lag_s = pacer.now_s() - t_s
+        # Processing slower than the camera (1280×1024 at 100 Hz on two cores): working off every frame, the
+        # backlog can only grow to max_lag and then jump max_lag of motion, which the tracker cannot bridge
+        # (every frame then needs a re-acquisition, slower still, and arrives too late for fusion). Catch up
+        # by striding instead: skip a due frame while the next one still keeps the gap since the last
+        # processed frame within catch_up_gap_ms.
+        striding = (c.frames >= settings.acquire_frames and proc_s > dt_s and lag_s > dt_s and t_done is not None
+                    and t_s + dt_s - t_done <= max_gap_s)
+        # Beyond max_lag the measurement is useless: jump to the newest due frame (skipping only back under
+        # max_lag kept every measurement max_lag old, i.e. at the edge of the fusion filter's 0.5 s history).
+        jumping = not acquiring and (lag_s > max_lag_s or (jumping and lag_s > dt_s))
+        if not acquiring and (jumping or striding):
             # behind: this frame is stale; keep it only as the newest candidate
             if pending is not None:
                 c.skipped += 1
@@ -291,7 +320,10 @@ def _run_timed(
         pacer.wait_until(t_s)
         if not node.running:
             return
+        t0_s = pacer.now_s()
         _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), _images(images), c)
+        proc_s += _PROC_MEAN_WEIGHT * (pacer.now_s() - t0_s - proc_s)
+        t_done = t_s
     if pending is not None and node.running:
         t_s, images = pending
         _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), _images(images), c)
