@@ -185,6 +185,14 @@ def register(app: typer.Typer) -> None:
             " accepted, {gravity_rejected} rejected".format(**counters),
             err=True,
         )
+        if source == _DEFAULTS_NOTE and counters["vision_rejected"] > counters["vision_accepted"]:
+            # the defaults' gyro priors (turn-on bias 1σ 0.6 °/s, no low-pass delay) do not fit a MEMS part
+            # such as the MPU-6050 (several °/s of turn-on bias): the filter then rejects correct vision
+            typer.echo(
+                "rig fuse: most vision was rejected with the FilterSettings defaults: give the IMU's --imu-preset"
+                " (rig imu presets) or its noise, bias and delay in --config",
+                err=True,
+            )
 
 
 def _base_settings(imu: Path, imu_preset: str | None, rate_hz: float) -> tuple[FilterSettings, str]:
@@ -203,7 +211,10 @@ def _base_settings(imu: Path, imu_preset: str | None, rate_hz: float) -> tuple[F
         base = FilterSettings(lever_arm_b_m=(float(arm[0]), float(arm[1]), float(arm[2])))
         note = f"{rig_toml} ([imu] preset {cfg.preset}, lever arm {list(cfg.lever_arm_b_m)} m)"
         return settings_for_imu_model(get_preset(cfg.preset), rate_hz, base=base), note
-    return FilterSettings(), ""
+    return FilterSettings(), _DEFAULTS_NOTE
+
+
+_DEFAULTS_NOTE = "FilterSettings defaults (no --imu-preset, no rig.toml beside the IMU file)"
 
 
 def _stderr_console() -> Any:

@@ -131,3 +131,19 @@ def test_fuse_bad_input_exits_2_with_one_line(run_dir: Path, case: str) -> None:
     assert "Traceback" not in res.stderr
     assert res.stderr.strip().count("\n") == 0
     assert expect in res.stderr
+
+
+def test_fuse_imu_file_from_elsewhere_says_which_settings_and_what_to_give(run_dir: Path, tmp_path: Path) -> None:
+    """An MPU-6050 record without a rig.toml beside it: the defaults' gyro priors reject most vision, silently
+    before (fused 0.07° on a 0.005° vision); now the source of the settings is named and --imu-preset advised."""
+    (tmp_path / "imu.csv").write_text((run_dir / "imu.csv").read_text())
+    out = tmp_path / "fused.csv"
+    res = _run("fuse", "--imu", str(tmp_path / "imu.csv"), "--vision", str(run_dir / "vision.csv"), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "filter noise model: FilterSettings defaults" in res.stderr, res.stderr
+    accepted = int(res.stderr.split("vision: ")[1].split(" accepted")[0])
+    rejected = int(res.stderr.split("accepted, ")[1].split(" rejected")[0])
+    assert (rejected > accepted) == ("--imu-preset (rig imu presets)" in res.stderr), res.stderr
+    res = _run("fuse", "--imu", str(tmp_path / "imu.csv"), "--vision", str(run_dir / "vision.csv"), "--out", str(out),
+               "--imu-preset", "mpu6050")
+    assert res.returncode == 0 and "--imu-preset mpu6050" in res.stderr and "rig fuse: most vision" not in res.stderr
