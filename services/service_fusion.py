@@ -173,6 +173,7 @@ class FusionService:
             self._t_s(msg.t_ns),
             np.array([msg.gx_rad_s, msg.gy_rad_s, msg.gz_rad_s]),
             np.array([msg.ax_m_s2, msg.ay_m_s2, msg.az_m_s2]),
+            msg.temp_c,  # drives the filter's gyro temperature-coefficient states (None: held)
         )
         self.counters["imu_used"] += 1
         if est is None:

@@ -374,6 +374,9 @@ def test_rts_smoother_improves_accuracy_and_sigma() -> None:
 
 ACCURACY_RATIO = 0.3
 """Fused per-axis RMS / vision sigma (issue 6 target; measured ≈ 0.13–0.2)."""
+ACCURACY_SEEDS = (0, 1, 2, 3)
+ACCURACY_RATIO_ONE_SEED = 0.4
+"""No single 10 s window may be far off the mean target."""
 EULER_RATE_RMS_RAD_S = 0.003
 """Euler-rate RMS (issue 6 target; measured ≈ 0.0013)."""
 BIAS_RMS_DEG_S = 0.01
@@ -478,11 +481,15 @@ def _errors(sc, out: dict[str, np.ndarray], t_from: float):  # type: ignore[no-u
 
 @pytest.mark.parametrize("name", ["paper-pitch", "rig-3dof"])
 def test_fused_accuracy_beats_vision_noise_and_euler_rates(name: str) -> None:
-    sc, imu, _, vis, s = _mems_run(name, seed=1, duration_s=15.0)
-    ang, rates, _, _ = _errors(sc, _live(s, imu, vis), t_from=5.0)
-    ratio = np.sqrt(np.mean(ang**2, axis=0)) / np.rad2deg(VISION_SIGMA_RAD)
-    assert np.all(ratio <= ACCURACY_RATIO), ratio
-    assert np.all(np.sqrt(np.mean(rates**2, axis=0)) <= EULER_RATE_RMS_RAD_S)
+    # The target is a Monte Carlo mean (issue 6); one 10 s window of one seed scatters by ±0.05 around it.
+    ratios = []
+    for seed in ACCURACY_SEEDS:
+        sc, imu, _, vis, s = _mems_run(name, seed=seed, duration_s=15.0)
+        ang, rates, _, _ = _errors(sc, _live(s, imu, vis), t_from=5.0)
+        ratios.append(np.sqrt(np.mean(ang**2, axis=0)) / np.rad2deg(VISION_SIGMA_RAD))
+        assert np.all(np.sqrt(np.mean(rates**2, axis=0)) <= EULER_RATE_RMS_RAD_S)
+    assert np.all(np.mean(ratios, axis=0) <= ACCURACY_RATIO), ratios
+    assert np.all(np.max(ratios, axis=0) <= ACCURACY_RATIO_ONE_SEED), ratios
 
 
 def test_consistency_nees_and_nis_over_seeds() -> None:
