@@ -524,6 +524,23 @@ class AttitudeFilter:
         return self._initialised
 
     @property
+    def delay_horizon_s(self) -> float:
+        """How far the filter state runs behind the newest IMU sample (s): ``FilterSettings.delay_horizon_s``,
+        or what a live caller set to follow the measured vision latency."""
+        return self._horizon_s
+
+    @delay_horizon_s.setter
+    def delay_horizon_s(self, value: float) -> None:
+        # Safe at any time: a longer horizon lets the queue grow, a shorter one integrates the samples now
+        # older than it at the next IMU sample. Clamped below the history (a rewind must still find its start).
+        if self.settings.delay_horizon_s == 0.0:
+            raise RigInputError("delay_horizon_s: this filter runs without an output predictor (0 in settings)")
+        v = float(value)
+        if not math.isfinite(v):
+            raise RigInputError(f"delay_horizon_s must be finite, got {value!r}")
+        self._horizon_s = min(max(v, 1e-3), 0.9 * self._history_s)
+
+    @property
     def last_vision_t_s(self) -> float | None:
         """Time (s, filter clock) of the latest vision measurement applied and accepted (or initialising)."""
         return self._last_vision_t

@@ -23,6 +23,7 @@ import dataclasses
 import json
 import math
 import time
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final
@@ -42,6 +43,13 @@ FILTER_COUNTERS: Final = (
     "initialisations", "reinitialisations", "gravity_accepted", "gravity_rejected", "imu_gaps",
 )
 """The filter's outcome counters (fusion.ekf) that health and the state query report, summed over resets."""
+SERVICE_HISTORY_S: Final = 2.0
+"""The live service keeps 2 s of filter history (FilterSettings' default 0.5 s is for files): vision from a
+loaded machine or over a network can be that late and is still applied, not dropped as too old."""
+LATENCY_WINDOW: Final = 50
+"""Vision latencies (newest IMU time − capture time at arrival) kept for the delay horizon."""
+LATENCY_QUANTILE: Final = 0.9
+LATENCY_MARGIN_S: Final = 0.02
 DEFAULT_VISION_SIGMA_DEG: Final = 0.5
 """1σ reported for a vision-only attitude whose measurement carried no sigma (deg)."""
 
@@ -62,6 +70,11 @@ class FusionServiceSettings:
     """Tie the filter noise model to this IMU preset (default: the rig file's ``[imu] preset``)."""
     dispatch: str = "callback"
     """Node dispatch mode (:class:`services.node.NodeSettings`): ``callback`` = lowest latency."""
+    follow_vision_latency: bool = True
+    """Hold the filter state as far behind the newest IMU sample as vision arrives late (90th percentile of
+    the last 50, + 20 ms; never below the filter's ``delay_horizon_s``, at most 0.9 × ``history_s``), so late
+    vision is applied in time order instead of by rewinding the history at every measurement; the output
+    stays at the newest IMU sample (predicted with the corrected gyro)."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.decimate, int) and self.decimate >= 1):
@@ -74,6 +87,10 @@ class FusionServiceSettings:
             )
         if not isinstance(self.filter, Mapping):
             raise RigInputError("[services.fusion] filter must be a table")
+        if not isinstance(self.follow_vision_latency, bool):
+            raise RigInputError(
+                f"[services.fusion] follow_vision_latency = {self.follow_vision_latency!r}: expected true or false"
+            )
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], **overrides: Any) -> FusionServiceSettings:
@@ -121,6 +138,7 @@ class FusionService:
         self.settings = settings
         self.filter_settings = filter_settings
         self.filter = AttitudeFilter(filter_settings)
+        self.vision_latency_s: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.t_ref_ns: int | None = None
         self.last_imu_t_ns: int | None = None
         self.last_imu_arrival_mono: float | None = None
@@ -199,6 +217,8 @@ class FusionService:
             self._publish_vision_only(msg, previous)
         if self.imu_lost:
             return  # the filter is reset when the IMU comes back; nothing to propagate against now
+        if self.last_imu_t_ns is not None:
+            self._follow_latency((self.last_imu_t_ns - msg.t_ns) / 1e9)
         sig = [msg.roll_sigma_deg, msg.pitch_sigma_deg, msg.yaw_sigma_deg]
         sigma_rad = None if any(s is None for s in sig) else np.radians(np.array(sig, dtype=np.float64))
         q = np.array(msg.q_eb())
@@ -208,6 +228,16 @@ class FusionService:
             self.last_nis = nis
         # Outcomes are counted from the filter (filter_counters): a measurement stamped after the filter's
         # state time is only "pending" here and is accepted or rejected when the IMU reaches its time.
+
+    def _follow_latency(self, late_s: float) -> None:
+        """Set the filter's delay horizon from the recent vision latencies (FusionServiceSettings)."""
+        if not self.settings.follow_vision_latency or self.filter_settings.delay_horizon_s == 0.0:
+            return
+        self.vision_latency_s.append(late_s)
+        want = max(self.filter_settings.delay_horizon_s,
+                   float(np.quantile(self.vision_latency_s, LATENCY_QUANTILE)) + LATENCY_MARGIN_S)
+        if abs(want - self.filter.delay_horizon_s) > 0.25 * LATENCY_MARGIN_S:
+            self.filter.delay_horizon_s = want
 
     # ------------------------------------------------------------------ outputs
     def _publish_estimate(self, est: Any, t_ns: int) -> None:
@@ -339,7 +369,8 @@ class FusionService:
     def update_notes(self) -> None:
         self.node.notes.update(self.counters)
         self.node.notes.update(self.filter_counters())
-        self.node.notes.update(mode=self.mode, imu_lost=self.imu_lost, last_nis=self.last_nis)
+        self.node.notes.update(mode=self.mode, imu_lost=self.imu_lost, last_nis=self.last_nis,
+                               delay_horizon_ms=round(self.filter.delay_horizon_s * 1e3, 1))
         self.node.status = "degraded" if self.imu_lost else ("ok" if self.mode in ("fused",) else "degraded")
         self.node.message = {
             "fused": "",
@@ -407,6 +438,8 @@ def filter_settings_for(
         tuned = settings_for_imu_model(model, float(imu_table.get("rate_hz", 1000.0)), base=base)
         # fields the user set explicitly win over the preset-derived ones
         base = tuned.replace(**{k: getattr(base, k) for k in table}) if table else tuned
+    if "history_s" not in table:
+        base = base.replace(history_s=max(base.history_s, SERVICE_HISTORY_S))
     if "lever_arm_b_m" not in table and "lever_arm_b_m" in imu_table:
         base = base.replace(lever_arm_b_m=tuple(float(v) for v in imu_table["lever_arm_b_m"]))
     return base

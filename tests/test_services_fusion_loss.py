@@ -117,3 +117,31 @@ def test_late_vision_is_counted_when_applied_and_its_age_is_reported() -> None:
     assert all(a is not None for a in ages)
     # capture → output: at least the delivery latency, at most latency + one vision period + the output lag
     assert min(ages) >= VISION_LATENCY_NS / 1e6 - 1.0 and max(ages) <= 150.0  # type: ignore[type-var]
+
+
+def test_the_delay_horizon_follows_vision_latency_so_late_vision_is_applied_in_order() -> None:
+    # Vision 0.8 s late (a loaded machine): beyond FilterSettings' 0.5 s default history, within the service's.
+    # The state then runs that far behind the newest IMU sample: once the horizon has grown (0.8 s), the
+    # measurements are applied in time order without rewinds; the output stays at the newest IMU sample.
+    late_ns = 800_000_000
+    settings = FusionServiceSettings(imu_timeout_ms=60_000.0)
+    pub = _Pub()
+    node = _Node()
+    svc = FusionService(node, pub, settings, filter_settings_for(settings, {}))  # type: ignore[arg-type]
+    n_vision = 0
+    n_imu = 6000
+    for i in range(n_imu):
+        t = T0_NS + i * 1_000_000
+        svc.on_imu(_imu(i, t), t)
+        if i % 40 == 0 and i * 1_000_000 > late_ns:  # captured after the first IMU sample
+            svc.on_vision(_vision(n_vision, t - late_ns), t)
+            n_vision += 1
+        if i == n_imu // 2:
+            rewinds_half = svc.filter.counters["rewinds"]
+    svc.update_notes()
+    notes = node.notes
+    assert notes["vision_too_old"] == 0 and notes["vision_rejected"] == 0
+    assert notes["vision_accepted"] >= n_vision - 2  # the first one initialises (after the accelerometer's tilt)
+    assert abs(notes["delay_horizon_ms"] - (late_ns / 1e6 + 20.0)) < 2.0
+    assert svc.filter.counters["rewinds"] == rewinds_half  # none in the second half
+    assert pub.msgs[-1].t_ns == T0_NS + (n_imu - 1) * 1_000_000 and pub.msgs[-1].mode == "fused"
