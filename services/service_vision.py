@@ -164,7 +164,7 @@ class VisionServiceSettings:
     """Skip to the newest frame when the one due is older than this (ms). Frame-to-frame trackers lose lock
     across skipped frames, and tracking is several times faster than the frame interval, so a backlog (e.g.
     the ~0.25 s initial detection on the first frame) is worked off rather than skipped; beyond this lag the
-    measurement would be useless (the fusion filter keeps 0.5 s of history)."""
+    measurement would be of little use (the fusion service keeps 2 s of history, offline fusion 0.5 s)."""
     catch_up_gap_ms: float = 40.0
     """When processing is slower than the camera, frames are skipped to catch up, but never so many that the
     gap between two processed frames exceeds this (ms; 40 ms: the tracker holds lock at 1280×1024 on
@@ -305,8 +305,8 @@ def _run_timed(
         # processed frame within catch_up_gap_ms.
         striding = (c.frames >= settings.acquire_frames and proc_s > dt_s and lag_s > dt_s and t_done is not None
                     and t_s + dt_s - t_done <= max_gap_s)
-        # Beyond max_lag the measurement is useless: jump to the newest due frame (skipping only back under
-        # max_lag kept every measurement max_lag old, i.e. at the edge of the fusion filter's 0.5 s history).
+        # Beyond max_lag the measurement is of little use: jump to the newest due frame (skipping only back
+        # under max_lag kept every measurement max_lag old, and the fused state that far behind).
         jumping = not acquiring and (lag_s > max_lag_s or (jumping and lag_s > dt_s))
         if not acquiring and (jumping or striding):
             # behind: this frame is stale; keep it only as the newest candidate

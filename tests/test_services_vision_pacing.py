@@ -21,8 +21,8 @@ REACQUIRE_S = 0.35
 FIRST_S = 0.25
 """Initial detection."""
 MAX_AGE_S = 0.2
-"""Capture → publish, p99 after the start: well inside the fusion filter's 0.5 s history (older vision is
-dropped)."""
+"""Capture → publish, p99 after the start (the fused state runs this far behind to use it; offline fusion keeps
+0.5 s of history)."""
 
 
 class _Clock:
@@ -74,8 +74,9 @@ class _Pub:
 
 def test_vision_slower_than_the_camera_keeps_gaps_trackable() -> None:
     """It used to work off the backlog up to max_lag_ms (500 ms) and then stay there: every measurement reached
-    fusion > 0.5 s late and was dropped (`rig up --config RUN/rig.toml` on a default 1280×1024, 100 Hz run stayed
-    imu_only; with the longer jumps of a loaded machine every frame also needed a re-acquisition)."""
+    fusion > 0.5 s late (`rig up --config RUN/rig.toml` on a default 1280×1024, 100 Hz run stayed imu_only while
+    the fusion service kept 0.5 s of history; with the longer jumps of a loaded machine every frame also needed
+    a re-acquisition)."""
     clock = _Clock()
     est = _Estimator(clock)
     frames = [(i / CAMERA_RATE_HZ, [None, None]) for i in range(N_FRAMES)]
