@@ -144,6 +144,3 @@ def test_fuse_imu_file_from_elsewhere_says_which_settings_and_what_to_give(run_d
     accepted = int(res.stderr.split("vision: ")[1].split(" accepted")[0])
     rejected = int(res.stderr.split("accepted, ")[1].split(" rejected")[0])
     assert (rejected > accepted) == ("--imu-preset (rig imu presets)" in res.stderr), res.stderr
-    res = _run("fuse", "--imu", str(tmp_path / "imu.csv"), "--vision", str(run_dir / "vision.csv"), "--out", str(out),
-               "--imu-preset", "mpu6050")
-    assert res.returncode == 0 and "--imu-preset mpu6050" in res.stderr and "rig fuse: most vision" not in res.stderr

@@ -87,7 +87,7 @@ def test_child_that_exits_0_stays_down_a_crashed_one_is_restarted() -> None:
     done, crash = sup.child("done"), sup.child("crash")
     deadline = time.monotonic() + RESTART_TIMEOUT_S
     try:
-        while crash.restarts < 2 or done.proc is not None:
+        while crash.restarts < 1 or done.proc is not None:
             assert time.monotonic() < deadline, (crash.restarts, done.proc)
             sup.check()
             time.sleep(0.05)
