@@ -46,9 +46,11 @@ FILTER_COUNTERS: Final = (
 SERVICE_HISTORY_S: Final = 2.0
 """The live service keeps 2 s of filter history (FilterSettings' default 0.5 s is for files): vision from a
 loaded machine or over a network can be that late and is still applied, not dropped as too old."""
-LATENCY_WINDOW: Final = 50
+LATENCY_WINDOW: Final = 25
 """Vision latencies (newest IMU time − capture time at arrival) kept for the delay horizon."""
-LATENCY_QUANTILE: Final = 0.9
+LATENCY_QUANTILE: Final = 0.5
+"""The horizon follows the median latency of a full window: a start-up backlog or a few slow frames do not
+stretch it (those are applied by rewinding the history, as before), a sustained latency does."""
 LATENCY_MARGIN_S: Final = 0.02
 DEFAULT_VISION_SIGMA_DEG: Final = 0.5
 """1σ reported for a vision-only attitude whose measurement carried no sigma (deg)."""
@@ -71,8 +73,8 @@ class FusionServiceSettings:
     dispatch: str = "callback"
     """Node dispatch mode (:class:`services.node.NodeSettings`): ``callback`` = lowest latency."""
     follow_vision_latency: bool = True
-    """Hold the filter state as far behind the newest IMU sample as vision arrives late (90th percentile of
-    the last 50, + 20 ms; never below the filter's ``delay_horizon_s``, at most 0.9 × ``history_s``), so late
+    """Hold the filter state as far behind the newest IMU sample as vision arrives late (median of the last
+    25, + 20 ms; never below the filter's ``delay_horizon_s``, at most 0.9 × ``history_s``), so late
     vision is applied in time order instead of by rewinding the history at every measurement; the output
     stays at the newest IMU sample (predicted with the corrected gyro)."""
 
@@ -234,6 +236,8 @@ class FusionService:
         if not self.settings.follow_vision_latency or self.filter_settings.delay_horizon_s == 0.0:
             return
         self.vision_latency_s.append(late_s)
+        if len(self.vision_latency_s) < LATENCY_WINDOW:  # not on the start-up backlog
+            return
         want = max(self.filter_settings.delay_horizon_s,
                    float(np.quantile(self.vision_latency_s, LATENCY_QUANTILE)) + LATENCY_MARGIN_S)
         if abs(want - self.filter.delay_horizon_s) > 0.25 * LATENCY_MARGIN_S:
