@@ -270,6 +270,21 @@ def test_rig_vision_all_frames_missing_says_so(run_dir: Path, tmp_path: Path) ->
     assert len(err.strip().splitlines()) == 1, err
 
 
+def test_no_usable_measurement_says_why() -> None:
+    """Every frame withheld (a 320×256 run: the surface patches find no room on the model): the error names the
+    withheld reasons instead of only 'no usable measurement'."""
+    from fusion.errors import RigInputError
+    from vision.estimators.base import VisionMeasurement
+
+    nan3 = np.full(3, np.nan)
+    ms = [VisionMeasurement(i * 0.01, np.array([1.0, 0, 0, 0]), nan3, nan3, False, 0.0, 0,
+                            ("few_points",) if i else ("few_points", "reacquire_failed")) for i in range(4)]
+    with pytest.raises(RigInputError) as err:
+        measurements_to_table(ms, "surface", VisionSettings())
+    assert "no usable measurement in 4 frame(s) (withheld: few_points ×4, reacquire_failed ×1)" in str(err.value)
+    assert "large enough" in str(err.value)
+
+
 # --- loss of lock and re-acquisition (default method) ------------------------------------------------------
 
 REACQUIRE_WITHIN_FRAMES = 3

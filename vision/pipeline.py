@@ -130,7 +130,15 @@ def measurements_to_table(
     """
     ms = [m for m in measurements if m.ok] if only_ok else list(measurements)
     if not ms:
-        raise RigInputError(f"vision method {method!r}: no usable measurement in {len(measurements)} frame(s)")
+        from collections import Counter
+
+        reasons = Counter(f for m in measurements for f in m.flags).most_common(3)
+        why = f" (withheld: {', '.join(f'{f} ×{n}' for f, n in reasons)})" if reasons else ""
+        hint = ("; few_points: is the model in view and large enough in the images? (at the default cameras "
+                "the surface method needs ≥ 480×384: 320×256 leaves its patches no room)"
+                if any(f == "few_points" for f, _ in reasons) else "")
+        raise RigInputError(
+            f"vision method {method!r}: no usable measurement in {len(measurements)} frame(s){why}{hint}")
     t = np.array([m.t_s for m in ms])
     e = np.array([m.euler_rad for m in ms])
     rate_method = settings.rate_method
