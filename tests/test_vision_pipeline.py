@@ -285,6 +285,21 @@ def test_no_usable_measurement_says_why() -> None:
     assert "large enough" in str(err.value)
 
 
+@pytest.mark.parametrize("method", ["surface", "paper"])
+def test_images_of_another_size_than_the_rig_cameras_are_an_error(model, cameras, method: str) -> None:
+    """A run directory whose rig.toml has no [cameras] (defaults 1280×1024) with 640×512 frames gave garbage
+    (every frame but the first withheld, no error); now one clear line."""
+    from fusion.errors import RigInputError
+
+    est = make_estimator(method, cameras, model, VisionSettings())
+    small = np.zeros((H // 2, W // 2), np.uint8)
+    with pytest.raises(RigInputError, match=rf"camera 'top' image is {W // 2}×{H // 2}, but the rig file's camera"
+                                            rf" is {W}×{H}"):
+        est.process(0.0, [small, np.zeros((H, W), np.uint8)])
+    with pytest.raises(RigInputError, match=r"camera 'side' image is .*\(not grayscale\)"):
+        est.process(0.0, [np.zeros((H, W), np.uint8), np.zeros((H, W, 3), np.uint8)])
+
+
 # --- loss of lock and re-acquisition (default method) ------------------------------------------------------
 
 REACQUIRE_WITHIN_FRAMES = 3

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from fusion.conventions import quaternion_from_euler
 from fusion.errors import RigInputError
+from vision.camera import Camera
 from vision.features import FeatureSettings
 
 __all__ = [
@@ -19,6 +20,7 @@ __all__ = [
     "ModelLike",
     "VisionMeasurement",
     "VisionSettings",
+    "check_frame_images",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -187,3 +189,20 @@ class AttitudeEstimator(Protocol):
     def process(self, t_s: float, images: Sequence[NDArray[np.uint8] | None]) -> VisionMeasurement:
         """Attitude of one frame pair; ``images`` in camera order, ``None`` for a missing frame."""
         ...
+
+
+def check_frame_images(cameras: Sequence[Camera], images: Sequence[NDArray[np.uint8] | None]) -> None:
+    """One image per camera, each of the camera's size (``width`` × ``height`` of the rig file): an image of
+    another size would be measured against the wrong intrinsics and give garbage, not an error."""
+    if len(images) != len(cameras):
+        raise RigInputError(f"vision: expected {len(cameras)} images per frame, got {len(images)}")
+    for cam, im in zip(cameras, images, strict=True):
+        if im is None:
+            continue
+        w, h = int(cam.width), int(cam.height)
+        if np.ndim(im) != 2 or np.shape(im) != (h, w):
+            shape = np.shape(im)
+            got = f"{shape[1]}×{shape[0]}" if len(shape) >= 2 else str(shape)
+            raise RigInputError(f"vision: camera {cam.name!r} image is {got}"
+                                f"{' (not grayscale)' if np.ndim(im) != 2 else ''}, but the rig file's camera is "
+                                f"{w}×{h} (its [cameras] width/height and K must be those of the images)")

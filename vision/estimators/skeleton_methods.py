@@ -20,7 +20,7 @@ from fusion.conventions import (
 )
 from fusion.errors import RigInputError
 from vision.camera import Camera
-from vision.estimators.base import ModelLike, VisionMeasurement, VisionSettings
+from vision.estimators.base import ModelLike, VisionMeasurement, VisionSettings, check_frame_images
 from vision.estimators.geometry import (
     kabsch_rotation,
     paper_rotation,
@@ -151,8 +151,7 @@ class SkeletonEstimator:
 
     def process(self, t_s: float, images: Sequence[NDArray[np.uint8] | None]) -> VisionMeasurement:
         """Attitude of one frame pair (see :class:`vision.estimators.base.AttitudeEstimator`)."""
-        if len(images) != len(self.cameras):
-            raise RigInputError(f"vision: expected {len(self.cameras)} images per frame, got {len(images)}")
+        check_frame_images(self.cameras, images)
         if any(im is None for im in images):
             return self._withheld(t_s, ("missing_frame",))
         imgs = [np.asarray(im) for im in images if im is not None]

@@ -59,7 +59,7 @@ from fusion.conventions import (
 )
 from fusion.errors import RigInputError
 from vision.camera import Camera, distort_normalized
-from vision.estimators.base import ModelLike, VisionMeasurement, VisionSettings
+from vision.estimators.base import ModelLike, VisionMeasurement, VisionSettings, check_frame_images
 from vision.estimators.geometry import project_pinhole, undistort_to_ideal_pixels
 from vision.estimators.posefit import PoseFit, PoseObservations, euler_covariance, fit_pose, rotation_exp
 from vision.features import detect_harris, track_lk
@@ -940,8 +940,7 @@ class SurfaceEstimator:
         Loss of lock (a not-ok frame, a run of missing frames, a jump in time) makes the frame *suspect*: if
         tracking from the prediction fails there (or needs the KLT fallback), the pose is re-acquired from
         descriptor matches against the keyframes (:meth:`_reacquire`) and the frame is tracked again from it."""
-        if len(images) != len(self.cameras):
-            raise RigInputError(f"vision: expected {len(self.cameras)} images per frame, got {len(images)}")
+        check_frame_images(self.cameras, images)
         if any(im is None for im in images):
             self._missing_run += 1
             return self._withheld(t_s, ("missing_frame",))
