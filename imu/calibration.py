@@ -68,6 +68,9 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 CALIBRATION_VERSION = 1
 
+_G_UNIT_TOLERANCE = 0.1
+"""A still record whose mean specific force is within this of 1 is taken to be in g (a hint in the error)."""
+
 
 @dataclass(frozen=True)
 class CalibrationSettings:
@@ -179,11 +182,15 @@ def find_still_segment(table: ImuTable, settings: CalibrationSettings | None = N
     duration = (stop - start) / rate
     if duration < s.min_still_s:
         k = int(np.argmin(g_std / s.gyro_std_max_rad_s + a_std / s.accel_std_max_m_s2))
+        f_norm = float(np.linalg.norm(a[k].mean(axis=0)))
+        # |f| ≈ 1 at rest: the accelerometer columns hold g, not m/s² (a logger's raw unit)
+        units = (f"; |f| = {f_norm:.3f} at rest: the accelerometer columns look like g, SPEC §4 wants m/s²"
+                 if abs(f_norm - 1.0) < _G_UNIT_TOLERANCE else "")
         raise RigInputError(
             f"IMU is not still: longest still period {duration:.1f} s < {s.min_still_s:.1f} s required; stillest "
             f"{s.window_s:g} s window (t = {t[k * w]:.1f} s) has gyro std {g_std[k]:.4f} rad/s (limit "
             f"{s.gyro_std_max_rad_s}), accel std {a_std[k]:.3f} m/s² (limit {s.accel_std_max_m_s2}), "
-            f"| |f| − g | = {norm_err[k]:.2f} m/s² (limit {s.accel_norm_tolerance_m_s2})"
+            f"| |f| − g | = {norm_err[k]:.2f} m/s² (limit {s.accel_norm_tolerance_m_s2}){units}"
         )
     return StillSegment(start=start, stop=stop, duration_s=duration)
 

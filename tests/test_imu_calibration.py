@@ -100,6 +100,21 @@ def test_moving_record_is_refused_with_the_numbers() -> None:
         calibrate_static(sim.next_samples(20.0))
 
 
+def test_still_record_in_g_is_refused_with_the_unit_named() -> None:
+    """An accelerometer logged in g (|f| = 1 at rest): refused as before, but the error now says why."""
+    from fusion.formats import ImuTable
+
+    _, chunk = _still("mpu6050")
+    t = chunk.table  # type: ignore[attr-defined]
+    in_g = ImuTable(t_s=t.t_s, gyro_rad_s=t.gyro_rad_s, accel_m_s2=t.accel_m_s2 / GRAVITY_M_S2)
+    with pytest.raises(RigInputError, match=r"not still.*accelerometer columns look like g, SPEC §4 wants m/s²"):
+        calibrate_static(in_g)
+    sim = ImuSimulator(make_scenario("rig-3dof"), get_preset("mpu6050"), RATE_HZ, seed=1)
+    with pytest.raises(RigInputError) as err:
+        calibrate_static(sim.next_samples(20.0))
+    assert "look like g" not in str(err.value)
+
+
 def test_calibration_file_round_trip_and_errors(tmp_path: Path) -> None:
     cal = ImuCalibration(gyro_bias_rad_s=(0.01, -0.02, 0.003), accel_bias_m_s2=(0.1, 0.0, -0.05),
                          accel_bias_estimated=True, level_roll_deg=1.5, temp_c=31.0, source="x.csv")
