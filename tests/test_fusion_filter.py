@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -672,17 +674,24 @@ def _bias_rms_deg_s(imu: ImuTable, true_bias: np.ndarray, out: dict[str, np.ndar
     return np.asarray(np.rad2deg(np.sqrt(np.mean((out["b"][k] - true_bias[idx]) ** 2, axis=0))))
 
 
-def test_temperature_states_recover_the_coefficient_and_work_without_temp_c() -> None:
-    sc, imu, true_bias, k_true, vis, s = _warm_up_run(seed=0)
-    assert s.gyro_temp_states and imu.temp_c is not None
-    filt = AttitudeFilter(s)
-    temps = imu.temp_c.tolist()
+def _feed_with_temperatures(filt: AttitudeFilter, imu: Any, vis: Any, temps: list[Any]) -> Iterator[int]:
+    """Each IMU sample with its temperature, the vision measurements due before it first; yields its index."""
     j = 0
     for i, t in enumerate(imu.t_s.tolist()):
         while j < vis.t_s.size and vis.t_s[j] <= t:
             filt.add_vision(float(vis.t_s[j]), vis.q_eb[j])
             j += 1
         filt.advance_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i], temps[i])
+        yield i
+
+
+def test_temperature_states_recover_the_coefficient_and_work_without_temp_c() -> None:
+    sc, imu, true_bias, k_true, vis, s = _warm_up_run(seed=0)
+    assert s.gyro_temp_states and imu.temp_c is not None
+    filt = AttitudeFilter(s)
+    temps = imu.temp_c.tolist()
+    for _ in _feed_with_temperatures(filt, imu, vis, temps):
+        pass
     snap = filt.snapshot()
     assert snap["temp_ref_c"] == pytest.approx(temps[0])
     k_est = np.array(snap["gyro_temp_coeff_rad_s_per_c"])
@@ -716,12 +725,7 @@ def test_missing_temperature_samples_hold_the_last_one() -> None:
     for i in range(len(temps)):
         if 1000 <= i < 2000:
             temps[i] = None if i % 2 else math.nan
-    j = 0
-    for i, t in enumerate(imu.t_s.tolist()):
-        while j < vis.t_s.size and vis.t_s[j] <= t:
-            filt.add_vision(float(vis.t_s[j]), vis.q_eb[j])
-            j += 1
-        filt.advance_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i], temps[i])
+    for i in _feed_with_temperatures(filt, imu, vis, temps):
         if i == 1500:
             assert filt._dT == pytest.approx(float(imu.temp_c[999]) - float(imu.temp_c[0]))
             assert filt._temp_hold
