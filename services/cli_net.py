@@ -490,7 +490,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         ),
         fresh: Annotated[bool, typer.Option(help="Render the simulated run again even if cached.")] = False,
         camera_rate: Annotated[float, typer.Option(help="Camera frame rate, Hz.")] = 25.0,
-        imu_rate: Annotated[float, typer.Option(help="IMU sample rate, Hz.")] = 1000.0,
+        imu_rate: Annotated[float, typer.Option(help="IMU sample rate, Hz.")] = 400.0,
         width: Annotated[int, typer.Option(help="Camera image width, px (1280 = full sensor; see README).")] = 640,
         height: Annotated[int, typer.Option(help="Camera image height, px.")] = 512,
         imu: Annotated[str, typer.Option(help="IMU preset of the simulated IMU (and filter noise model).")] = "mpu6050",

@@ -3,7 +3,7 @@
 1. Pre-render a simulated run directory with ``rig simulate`` (scenario ``paper-pitch``, 20 s, two cameras;
    cached in ``runs/demo`` and reused while the settings match).
 2. Start a zenoh router (``tcp/127.0.0.1:7447``) and the services as child processes: ``fusion``, ``imu``
-   (the live IMU simulator, paced at 1 kHz), ``vision`` (the run's frames delivered at their capture times
+   (the live IMU simulator, paced at 400 Hz), ``vision`` (the run's frames delivered at their capture times
    and processed live by the vision pipeline) and, once they are up, ``sim`` (the scenario clock and truth).
 3. Subscribe to everything: a live line (fused vs truth vs vision, rates and lags), and a recording.
 4. At the end: the recording, CSVs (SPEC §4), plots and a summary table (vision-only vs fused vs the paper's
@@ -63,7 +63,10 @@ class DemoSettings:
     scenario: str = "paper-pitch"
     duration_s: float = 20.0
     camera_rate_hz: float = 25.0
-    imu_rate_hz: float = 1000.0
+    imu_rate_hz: float = 400.0
+    """The simulated IMU's rate (Hz): 400, as ``rig simulate``'s default. At 1 kHz the IMU → fusion → recorder path
+    takes so much of a slow 2-core machine that vision (25 Hz at 640×512) falls behind: measured on the
+    2026-12-17 machine, 444 of 500 frames skipped at 1 kHz against 13 at 400 Hz."""
     imu_preset: str = "mpu6050"
     seed: int = 1
     width: int | None = 640
@@ -73,7 +76,7 @@ class DemoSettings:
     next to the IMU, fusion and router; vision error at 640×512 is still < 0.1°)."""
     vision_nice: int = 5
     """Without real-time priority for the IMU → fusion path (see ``rt_priority``), the vision process runs at
-    this niceness: it yields the CPU to that path (whose latency matters at 1 kHz) and absorbs a shortfall by
+    this niceness: it yields the CPU to that path (whose latency matters at the IMU rate) and absorbs a shortfall by
     skipping frames. With real-time priority available it runs at normal priority."""
     method: str | None = None
     run_dir: Path = Path("runs/demo")
@@ -85,7 +88,7 @@ class DemoSettings:
     live: bool = True
     rt_priority: int | None = 10
     """Router, imu and fusion run SCHED_FIFO at this priority, vision 5 below it, when the user may (root or
-    CAP_SYS_NICE; otherwise all run at normal priority, vision at ``vision_nice``): the 1 kHz IMU → fusion path
+    CAP_SYS_NICE; otherwise all run at normal priority, vision at ``vision_nice``): the IMU → fusion path
     then keeps its millisecond latency and vision its frame rate even when other work loads the machine.
     None: normal priority."""
     extra_simulate_args: tuple[str, ...] = field(default=())
@@ -195,7 +198,7 @@ class _Live:
         self.fused_count = 0
         self.vision_count = 0
         self.imu_lost_seen = False
-        self.imu_rate_hz = 1000.0
+        self.imu_rate_hz = DemoSettings.imu_rate_hz
         self.camera_rate_hz = 25.0
 
     def on_sample(self, sample: Any) -> None:
@@ -444,7 +447,7 @@ def _verdict(summary: Mapping[str, Any]) -> list[str]:
 def format_summary(summary: Mapping[str, Any], duration_s: float) -> str:
     """The summary table as text (also written to summary.txt)."""
     lines = []
-    rates = summary.get("rates", {"camera_hz": 25.0, "imu_hz": 1000.0})
+    rates = summary.get("rates", {"camera_hz": DemoSettings.camera_rate_hz, "imu_hz": DemoSettings.imu_rate_hz})
     names = {
         "vision": f"vision only, at capture times ({rates['camera_hz']:g} Hz)",
         "vision_held": f"vision only, live (newest received, at {rates['imu_hz']:g} Hz)",
