@@ -541,6 +541,11 @@ class AttitudeFilter:
         self._horizon_s = min(max(v, 1e-3), 0.9 * self._history_s)
 
     @property
+    def pending_vision(self) -> int:
+        """Vision measurements received but stamped after the filter state's time (applied when it gets there)."""
+        return len(self._pending)
+
+    @property
     def last_vision_t_s(self) -> float | None:
         """Time (s, filter clock) of the latest vision measurement applied and accepted (or initialising)."""
         return self._last_vision_t
@@ -791,7 +796,7 @@ class AttitudeFilter:
             "temp_ref_c": self._temp_ref_c,
             "nis": None if math.isnan(self._nis) else self._nis,
             "flags": None if est is None else {f.name: getattr(est.flags, f.name) for f in fields(est.flags)},
-            "pending_vision": len(self._pending),
+            "pending_vision": self.pending_vision,
             "history_samples": len(self._history),
             "queued_imu_samples": len(self._queue),
             "counters": dict(self.counters),

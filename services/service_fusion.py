@@ -367,7 +367,7 @@ class FusionService:
     def filter_counters(self) -> dict[str, int]:
         """Measurement outcomes as the filter decided them, over the service's life, and the pending gauge."""
         out = {key: self._filter_totals[key] + self.filter.counters[key] for key in FILTER_COUNTERS}
-        out["vision_pending"] = int(self.filter.snapshot()["pending_vision"])
+        out["vision_pending"] = self.filter.pending_vision
         return out
 
     def update_notes(self) -> None:
