@@ -47,7 +47,8 @@ from fusion.conventions import (
     quaternion_multiply,
     wrap_angle_rad,
 )
-from fusion.ekf import AttitudeFilter, FilterSettings, euler_rate_matrix
+from fusion.ekf import AttitudeFilter, FilterSettings
+from fusion.filter_math import euler_rate_matrix
 from fusion.filter_sim import SimulatedVision, simulate_vision, truth_table
 from fusion.formats import ImuTable
 from fusion.motion import Scenario, make_scenario

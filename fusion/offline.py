@@ -19,8 +19,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion.conventions import euler_from_quaternion, quaternion_from_euler
-from fusion.ekf import AttitudeFilter, Epoch, FilterSettings, ForwardRecord, euler_rate_matrix, euler_sigma_rad
+from fusion.ekf import AttitudeFilter
 from fusion.errors import RigInputError
+from fusion.filter_math import euler_rate_matrix, euler_sigma_rad
+from fusion.filter_records import Epoch, ForwardRecord
+from fusion.filter_settings import FilterSettings
 from fusion.formats import AttitudeTable, ImuTable
 from fusion.smoother import rts_smooth
 

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion.ekf import Epoch, ForwardRecord
 from fusion.errors import RigInputError
 from fusion.filter_math import quat_exp, quat_mul, quat_normalize
+from fusion.filter_records import Epoch, ForwardRecord
 
 __all__ = ["SmoothedStates", "rts_smooth"]
 

@@ -22,9 +22,9 @@ from fusion.conventions import (
     quaternion_multiply,
     rotvec_from_quaternion,
 )
-from fusion.ekf import FLAG_BITS, AttitudeFilter, FilterSettings, FusedEstimate, FusionFlags, _inv3
+from fusion.ekf import FLAG_BITS, AttitudeFilter, FilterSettings, FusedEstimate, FusionFlags
 from fusion.errors import RigInputError
-from fusion.filter_math import euler_from_quat, euler_rate_rows, quat_exp, quat_log, quat_mul, rot_matrix_rows
+from fusion.filter_math import euler_from_quat, euler_rate_rows, inv3, quat_exp, quat_log, quat_mul, rot_matrix_rows
 from fusion.filter_sim import SimpleImuErrors, simulate_gyro_accel, simulate_vision, truth_table
 from fusion.formats import ImuTable
 from fusion.motion import make_scenario
@@ -97,8 +97,8 @@ def test_scalar_quaternion_helpers_match_conventions() -> None:
         w = rng.standard_normal(3)
         assert W is not None and np.allclose(np.array(W).reshape(3, 3) @ w, euler_rates_from_body_rates(e, w))
     S = rng.standard_normal((3, 3)) + 3.0 * np.eye(3)
-    assert np.allclose(_inv3(S), np.linalg.inv(S), atol=1e-12)
-    assert np.all(np.isnan(_inv3(np.ones((3, 3)))))  # singular: NaN, which every gate rejects
+    assert np.allclose(inv3(S), np.linalg.inv(S), atol=1e-12)
+    assert np.all(np.isnan(inv3(np.ones((3, 3)))))  # singular: NaN, which every gate rejects
     locked = quaternion_from_rotvec(np.array([0.0, math.pi / 2, 0.0]))
     assert euler_rate_rows(euler_from_quat(tuple(locked))) is None
     assert np.allclose(euler_from_quat(tuple(locked)), euler_from_quaternion(locked), atol=1e-6)
@@ -236,12 +236,13 @@ def test_late_out_of_order_and_duplicated_vision_give_the_in_order_result() -> N
     for other in (f_b, f_c, f_d, f_e):
         assert other.counters["vision_accepted"] == f_a.counters["vision_accepted"]
         # the whole retained history (0.5 s of states) is the in-order one
-        assert len(other._history) == len(f_a._history)
-        for ra, ro in zip(f_a._history, other._history, strict=True):
-            qa, qo = np.array(ra[3][1]), np.array(ro[3][1])
+        assert len(other.history) == len(f_a.history)
+        for ra, ro in zip(f_a.history, other.history, strict=True):
+            assert ra.t_s == ro.t_s
+            qa, qo = np.array(ra.state.q), np.array(ro.state.q)
             assert np.max(np.abs(attitude_error_rotvec(qo, qa))) < SAME_STATE_TOL_RAD
-            assert np.allclose(ra[3][2], ro[3][2], atol=1e-12)  # bias
-            assert np.allclose(ra[3][5], ro[3][5], atol=1e-15)  # covariance
+            assert np.allclose(ra.state.b, ro.state.b, atol=1e-12)  # bias
+            assert np.allclose(ra.state.P, ro.state.P, rtol=1e-9, atol=1e-15)  # covariance
 
 
 def test_too_old_and_future_measurements_are_rejected_and_counted() -> None:
@@ -469,7 +470,7 @@ def _live(settings: FilterSettings, imu: ImuTable, vis) -> dict[str, np.ndarray]
 def _errors(sc, out: dict[str, np.ndarray], t_from: float):  # type: ignore[no-untyped-def]
     """Per-sample Euler errors (deg), Euler-rate errors (rad/s), total error (deg), NEES, from t_from."""
     from fusion.conventions import euler_from_quaternion, wrap_angle_rad
-    from fusion.ekf import euler_rate_matrix
+    from fusion.filter_math import euler_rate_matrix
 
     k = out["t"] >= t_from
     tr = truth_table(sc, out["t"][k])
@@ -597,7 +598,7 @@ NO_TEMP_ATTITUDE_RMS_DEG = 0.05
 def test_joseph_update_matches_filterpy() -> None:
     from filterpy.kalman import KalmanFilter
 
-    from fusion.ekf import _joseph_update_att
+    from fusion.filter_math import joseph_update_att
 
     rng = np.random.default_rng(3)
     n = 30
@@ -612,7 +613,7 @@ def test_joseph_update_matches_filterpy() -> None:
         kf.x = np.zeros((n, 1))
         kf.P = P.copy()
         kf.update(z.reshape(3, 1), R=R, H=H)
-        dx, P_post, nis = _joseph_update_att(P, z, R, H3)
+        dx, P_post, nis = joseph_update_att(P, z, R, H3)
         assert P_post is not None
         assert np.max(np.abs(P_post - kf.P)) <= JOSEPH_TOL * np.max(np.abs(kf.P))
         assert np.max(np.abs(dx - kf.x[:, 0])) <= JOSEPH_TOL * np.max(np.abs(kf.x))
@@ -727,8 +728,8 @@ def test_missing_temperature_samples_hold_the_last_one() -> None:
             temps[i] = None if i % 2 else math.nan
     for i in _feed_with_temperatures(filt, imu, vis, temps):
         if i == 1500:
-            assert filt._dT == pytest.approx(float(imu.temp_c[999]) - float(imu.temp_c[0]))
-            assert filt._temp_hold
-    assert not filt._temp_hold
+            assert filt.state.temp_offset_c == pytest.approx(float(imu.temp_c[999]) - float(imu.temp_c[0]))
+            assert filt.state.temp_hold
+    assert not filt.state.temp_hold
     est = filt.estimate()
     assert est is not None and np.all(np.isfinite(est.gyro_bias_rad_s))
