@@ -53,6 +53,25 @@ def test_crc16_matches_the_xmodem_check_value() -> None:
     assert crc16_ccitt(b"123456789") == 0x31C3  # CRC-16/XMODEM (= VectorNav CRC16-CCITT) check value
 
 
+def _crc16_vectornav_reference(body: bytes) -> int:
+    """The byte-wise CRC of the VectorNav user manual (shift/xor form of poly 0x1021, init 0)."""
+    crc = 0
+    for b in body:
+        crc = ((crc >> 8) | (crc << 8)) & 0xFFFF
+        crc ^= b
+        crc ^= (crc & 0xFF) >> 4
+        crc ^= (crc << 12) & 0xFFFF
+        crc ^= ((crc & 0xFF) << 5) & 0xFFFF
+    return crc
+
+
+def test_crc16_matches_the_vectornav_reference_on_random_bodies() -> None:
+    rng = np.random.default_rng(5)
+    for n in [0, 1, 2, *rng.integers(3, 300, 500).tolist()]:
+        body = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert crc16_ccitt(body) == _crc16_vectornav_reference(body)
+
+
 def test_csvline_round_trip_and_checksum() -> None:
     line = encode_csvline(123456, (0.1, -0.2, 0.003), (0.5, 0.0, -9.80665), 31.5)
     body, ck = line.rstrip(b"\n").split(b"*")

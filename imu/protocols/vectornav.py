@@ -18,6 +18,7 @@ starts at the last ``$`` before its line end; everything else is garbage.
 
 from __future__ import annotations
 
+import binascii
 import re
 from collections.abc import Sequence
 
@@ -47,15 +48,8 @@ SKIPPED_HEADERS = frozenset({b"VNERR", b"VNRRG", b"VNWRG", b"VNWNV", b"VNRFS", b
 
 
 def crc16_ccitt(body: bytes) -> int:
-    """VectorNav's 16-bit CRC-CCITT (XMODEM: poly 0x1021, init 0) of ``body``."""
-    crc = 0
-    for b in body:
-        crc = ((crc >> 8) | (crc << 8)) & 0xFFFF
-        crc ^= b
-        crc ^= (crc & 0xFF) >> 4
-        crc ^= (crc << 12) & 0xFFFF
-        crc ^= ((crc & 0xFF) << 5) & 0xFFFF
-    return crc
+    """VectorNav's 16-bit CRC-CCITT (XMODEM: poly 0x1021, init 0) of ``body``: :func:`binascii.crc_hqx`."""
+    return binascii.crc_hqx(body, 0)
 
 
 def frame_message(body: bytes, checksum: str = "xor") -> bytes:
