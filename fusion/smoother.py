@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from fusion.conventions import quaternion_from_rotvec, quaternion_multiply, quaternion_normalize
 from fusion.errors import RigInputError
-from fusion.filter_math import quat_exp, quat_mul, quat_normalize
 from fusion.filter_records import Epoch, ForwardRecord
 
 __all__ = ["SmoothedStates", "rts_smooth"]
@@ -54,8 +54,8 @@ class SmoothedStates:
 
 def _apply(
     ep: Epoch, e: FloatArray, nc: int, ng: int, nk: int, nm: int
-) -> tuple[tuple[float, float, float, float], FloatArray, FloatArray, FloatArray, FloatArray]:
-    q = quat_normalize(quat_mul(ep.q, quat_exp(float(e[0]), float(e[1]), float(e[2]))))
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Smoothed bias, C, G and K of epoch ``ep`` corrected by the error ``e`` (the attitude: in :func:`rts_smooth`)."""
     b = np.array(ep.b) + e[3:6]
     if nm:
         o = 6 + nc + ng + nk
@@ -71,7 +71,7 @@ def _apply(
     K = np.array(ep.K, dtype=np.float64)
     if nk:
         K = K + e[6 + nc + ng : 6 + nc + ng + 3]
-    return q, b, C, G, K
+    return b, C, G, K
 
 
 def rts_smooth(record: ForwardRecord) -> SmoothedStates:
@@ -83,7 +83,8 @@ def rts_smooth(record: ForwardRecord) -> SmoothedStates:
     sample_idx = np.cumsum([1 if ep.sample else 0 for ep in eps]) - 1
     valid = [i for i, ep in enumerate(eps) if ep.P is not None and not np.isnan(ep.q[0])]
     first_init = next((i for i, ep in enumerate(eps) if ep.brk), None)
-    out_q: dict[int, tuple[float, float, float, float]] = {}
+    out_q: dict[int, tuple[float, float, float, float]] = {}  # forward attitude ...
+    out_dth: dict[int, FloatArray] = {}  # ... and its smoothed error δθ (rad, body)
     out_b: dict[int, FloatArray] = {}
     out_C: dict[int, FloatArray] = {}
     out_G: dict[int, FloatArray] = {}
@@ -122,14 +123,19 @@ def rts_smooth(record: ForwardRecord) -> SmoothedStates:
             Ps = P + G @ (Ps - Pp) @ GT
             Ps = 0.5 * (Ps + Ps.T)
         if ep.sample:
-            q, b, C, G, K = _apply(ep, e, nc, ng, nk, nm)
+            b, C, G, K = _apply(ep, e, nc, ng, nk, nm)
             k = int(sample_idx[i])
-            out_q[k], out_b[k], out_C[k], out_G[k], out_K[k] = q, b, C, G, K
+            out_q[k], out_dth[k] = ep.q, e[:3].copy()
+            out_b[k], out_C[k], out_G[k], out_K[k] = b, C, G, K
             out_P[k] = Ps[:3, :3].copy()
     keys = sorted(out_q)
+    # q ⊗ exp(δθ), all samples at once
+    q_fwd = np.array([out_q[k] for k in keys], dtype=np.float64).reshape(-1, 4)
+    dth = np.array([out_dth[k] for k in keys], dtype=np.float64).reshape(-1, 3)
+    q_smooth = quaternion_normalize(quaternion_multiply(q_fwd, quaternion_from_rotvec(dth)))
     return SmoothedStates(
         index=np.array(keys, dtype=np.int64),
-        q_eb=np.array([out_q[k] for k in keys], dtype=np.float64).reshape(-1, 4),
+        q_eb=q_smooth,
         gyro_bias_rad_s=np.array([out_b[k] for k in keys], dtype=np.float64).reshape(-1, 3),
         gyro_correction=np.array([out_C[k] for k in keys], dtype=np.float64).reshape(-1, 3, 3),
         g_sensitivity=np.array([out_G[k] for k in keys], dtype=np.float64).reshape(-1, 3, 3),
