@@ -1,4 +1,4 @@
-"""CSV files of attitude-rig (SPEC §4): attitude (truth, vision, fused) and IMU.
+"""CSV files of attitude-rig (the formats of README, "File formats"): attitude (truth, vision, fused) and IMU.
 
 Format: comma separated, one header row, ``#`` comment lines (and blank lines) allowed before and between
 data rows; LF or CRLF line ends, an optional UTF-8 byte-order mark, RFC 4180 double quotes around fields.
@@ -51,7 +51,7 @@ IMU_COLUMNS = ("t_s", "gx_rad_s", "gy_rad_s", "gz_rad_s", "ax_m_s2", "ay_m_s2", 
 
 
 class FormatError(RigInputError):
-    """A CSV file that does not follow SPEC §4; the message names file, line and column."""
+    """A CSV file that does not follow the file formats (README, "File formats"); names file, line and column."""
 
 
 @dataclass(frozen=True)
@@ -172,7 +172,7 @@ def _load(path: str | Path) -> _Csv:
 
 
 def read_csv_rows(path: str | Path) -> tuple[list[str], int, list[tuple[int, list[str]]]]:
-    """Any SPEC §4 CSV (e.g. a run directory's ``frames.csv``), read as the attitude and IMU readers read theirs:
+    """Any attitude-rig CSV (e.g. a run directory's ``frames.csv``), read as the attitude and IMU readers read theirs:
     (column names, header line number, [(line number, cells)] of the data rows). Comments, blank lines, a
     byte-order mark, CRLF and quotes are handled; a row whose number of fields differs from the header's, or no
     data row, is a :class:`FormatError` naming the file and line."""
@@ -260,7 +260,7 @@ def _extra(csv: _Csv, used: Iterable[str]) -> dict[str, FloatArray]:
 
 
 def read_attitude_csv(path: str | Path) -> AttitudeTable:
-    """Read an attitude CSV (SPEC §4) into an :class:`AttitudeTable` (radians)."""
+    """Read an attitude CSV into an :class:`AttitudeTable` (radians)."""
     csv = _load(path)
     _require(csv, ATTITUDE_COLUMNS)
     _check_rows(csv)
@@ -292,7 +292,7 @@ def read_attitude_csv(path: str | Path) -> AttitudeTable:
 
 
 def read_imu_csv(path: str | Path) -> ImuTable:
-    """Read an IMU CSV (SPEC §4) into an :class:`ImuTable`."""
+    """Read an IMU CSV into an :class:`ImuTable`."""
     csv = _load(path)
     _require(csv, IMU_COLUMNS)
     _check_rows(csv)
@@ -323,7 +323,7 @@ def _write(
 
 
 def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterable[str] = ()) -> None:
-    """Write an :class:`AttitudeTable` as SPEC §4 attitude CSV (degrees); ``extra`` columns appended."""
+    """Write an :class:`AttitudeTable` as an attitude CSV (degrees); ``extra`` columns appended."""
     names = list(ATTITUDE_COLUMNS)
     cols: list[FloatArray] = [table.t_s, *np.rad2deg(table.euler_rad).T]
     fmts = ["%.6f"] + ["%.6f"] * 3
@@ -345,7 +345,7 @@ def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterabl
 
 
 def write_imu_csv(path: str | Path, table: ImuTable, comments: Iterable[str] = ()) -> None:
-    """Write an :class:`ImuTable` as SPEC §4 IMU CSV."""
+    """Write an :class:`ImuTable` as an IMU CSV."""
     names = list(IMU_COLUMNS)
     cols: list[FloatArray] = [table.t_s, *table.gyro_rad_s.T, *table.accel_m_s2.T]
     fmts = ["%.6f"] + ["%.9g"] * 6

@@ -19,7 +19,7 @@ Built-in scenarios (every one starts at the rig zero: level, nose north, at t = 
     At rest, level (optionally at a fixed ``offset_deg`` attitude).
 
 Each axis angle is ``offset + rate·t + Σ A_k sin(2π f_k t + φ_k)``, so derivatives are analytic. A user profile
-from an attitude CSV (SPEC §4) is interpolated with cubic splines (:func:`scenario_from_csv`).
+from an attitude CSV (README, "File formats") is interpolated with cubic splines (:func:`scenario_from_csv`).
 """
 
 from __future__ import annotations
@@ -360,7 +360,7 @@ def make_scenario(name: str, **overrides: Any) -> Scenario:
 
 @dataclass(frozen=True)
 class CsvProfile:
-    """A user-defined motion: an attitude CSV (SPEC §4) interpolated by cubic splines (unwrapped angles).
+    """A user-defined motion: an attitude CSV (README, "File formats") interpolated by cubic splines (unwrapped angles).
 
     Outside the file's time span the profile holds its end values (rates zero). An optional ``z_m`` column
     gives heave of the centre of rotation (NED, m).

@@ -3,7 +3,7 @@
 Vision measurements are fed to the filter in capture-time order just before the IMU sample that passes
 them, so the run needs no rewinds (the filter would handle late ones the same way). Output: one row per
 IMU sample from initialisation on (earlier samples have no valid attitude and are left out), with the
-SPEC §4 attitude columns plus ``extra`` columns ``gyro_bias_x_rad_s``, ``gyro_bias_y_rad_s``,
+attitude columns (README, "File formats") plus ``extra`` columns ``gyro_bias_x_rad_s``, ``gyro_bias_y_rad_s``,
 ``gyro_bias_z_rad_s`` (effective gyro offset ``b + G f``, rad/s), ``nis`` (latest vision NIS; NaN before any)
 and ``flags`` (bit mask,
 :data:`fusion.ekf.FLAG_BITS`). With ``smooth=True`` a fixed-interval RTS smoother replaces the attitude,

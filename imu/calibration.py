@@ -184,7 +184,7 @@ def find_still_segment(table: ImuTable, settings: CalibrationSettings | None = N
         k = int(np.argmin(g_std / s.gyro_std_max_rad_s + a_std / s.accel_std_max_m_s2))
         f_norm = float(np.linalg.norm(a[k].mean(axis=0)))
         # |f| ≈ 1 at rest: the accelerometer columns hold g, not m/s² (a logger's raw unit)
-        units = (f"; |f| = {f_norm:.3f} at rest: the accelerometer columns look like g, SPEC §4 wants m/s²"
+        units = (f"; |f| = {f_norm:.3f} at rest: the accelerometer columns look like g, IMU CSV files hold m/s²"
                  if abs(f_norm - 1.0) < _G_UNIT_TOLERANCE else "")
         raise RigInputError(
             f"IMU is not still: longest still period {duration:.1f} s < {s.min_still_s:.1f} s required; stillest "

@@ -107,7 +107,7 @@ def test_still_record_in_g_is_refused_with_the_unit_named() -> None:
     _, chunk = _still("mpu6050")
     t = chunk.table  # type: ignore[attr-defined]
     in_g = ImuTable(t_s=t.t_s, gyro_rad_s=t.gyro_rad_s, accel_m_s2=t.accel_m_s2 / GRAVITY_M_S2)
-    with pytest.raises(RigInputError, match=r"not still.*accelerometer columns look like g, SPEC §4 wants m/s²"):
+    with pytest.raises(RigInputError, match=r"not still.*accelerometer columns look like g, IMU CSV files hold m/s²"):
         calibrate_static(in_g)
     sim = ImuSimulator(make_scenario("rig-3dof"), get_preset("mpu6050"), RATE_HZ, seed=1)
     with pytest.raises(RigInputError) as err:

@@ -30,7 +30,7 @@ without a checksum; backward jumps of the sensor clock (reset)."""
 
 @dataclass(frozen=True)
 class ImuSample:
-    """One decoded IMU sample, body FRD (after the mounting rotation), SPEC units.
+    """One decoded IMU sample, body FRD (after the mounting rotation): s, rad/s, m/s², °C.
 
     Iterating yields ``(t_s, gyro_rad_s, accel_m_s2, temp_c)``."""
 

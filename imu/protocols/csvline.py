@@ -48,7 +48,7 @@ def xor_checksum(body: bytes) -> int:
 
 def encode_csvline(t_us: int, gyro_rad_s: Sequence[float], accel_m_s2: Sequence[float], temp_c: float | None = None,
                    checksum: bool = True) -> bytes:
-    """One protocol line (sensor axes, SPEC units) with ``\\n``; ``t_us`` is taken modulo 2³²."""
+    """One protocol line (sensor axes; rad/s, m/s², °C) with ``\\n``; ``t_us`` is taken modulo 2³²."""
     fields = [str(int(t_us) % WRAP_US)]
     fields += [f"{float(v):.7g}" for v in gyro_rad_s]
     fields += [f"{float(v):.7g}" for v in accel_m_s2]
