@@ -105,9 +105,11 @@ class DelayBuffer:
 
     def _push_record(self) -> None:
         hist = self.history
-        rec = self.core.history_record()
-        hist.append(rec)
-        limit = rec.t_s - self._history_s
+        core = self.core
+        t = core.t
+        assert t is not None
+        hist.append(HistoryRecord(t, core.g, core.a, core.st.copy(), core.temp_in))
+        limit = t - self._history_s
         while len(hist) > 2 and hist[0].t_s < limit:
             hist.popleft()
         applied = self._applied

@@ -155,6 +155,7 @@ class AttitudeFilter:
         self._buffer = DelayBuffer(self._core, s.history_s)
         self._eye3 = np.eye(3)
         self._R_vision_default = np.eye(3) * (s.vision_sigma_rad * s.vision_sigma_scale) ** 2
+        self._gyro_var_rate = s.gyro_noise_density_rad_s_rthz**2  # attitude variance growth of the output, rad²/s
         self._imu_delay_s = s.imu_delay_s
         self._horizon_s = s.delay_horizon_s
         self._history_s = s.history_s
@@ -344,26 +345,28 @@ class AttitudeFilter:
 
     # --- outputs --------------------------------------------------------------------------------------------
 
-    def _predicted(self) -> tuple[float, Quat, Vec3, FloatArray]:
-        """Newest-sample time, attitude, corrected body rate and attitude covariance (output predictor)."""
+    def _predicted(self) -> tuple[float, Quat, Vec3, FloatArray, Vec3]:
+        """Newest-sample time, attitude, corrected body rate, attitude covariance and effective gyro bias
+        (output predictor)."""
         core = self._core
         st = core.st
         assert self._newest_t is not None
         assert core.t is not None
         q = quat_normalize(quat_mul(st.q, self._dq_window))
-        rate = core.body_rate(self._newest_g, self._newest_a)
+        bias = core.effective_bias(self._newest_a)
+        rate = core.corrected_rate(self._newest_g, bias)
         P = st.P[:3, :3]
         lag = self._newest_t - (core.t - st.acc[0])  # P is at the start of the pending block
         if lag > 0.0:
-            P = P + self._eye3 * (self.settings.gyro_noise_density_rad_s_rthz**2 * lag)
-        return self._newest_t, q, rate, P
+            P = P + self._eye3 * (self._gyro_var_rate * lag)
+        return self._newest_t, q, rate, P, bias
 
     def estimate(self) -> FusedEstimate | None:
         """The fused estimate at the newest IMU sample (None until initialised)."""
         core = self._core
         if not core.st.initialised or core.t is None:
             return None
-        t, qt, wt, P = self._predicted()
+        t, qt, wt, P, bias = self._predicted()
         # Scalar forms of fusion.conventions' Euler angles / rates (pinned by tests): numpy's per-call
         # overhead on one sample would cost more than the filter step.
         e = euler_from_quat(qt)
@@ -397,7 +400,7 @@ class AttitudeFilter:
             euler_rate_rad_s=np.array(rates),
             body_rate_rad_s=np.array(wt),
             sigma_rad=np.array(sigma),
-            gyro_bias_rad_s=np.array(core.effective_bias(self._newest_a)),
+            gyro_bias_rad_s=np.array(bias),
             nis=core.st.nis,
             flags=FusionFlags.from_bits(core.output_bits()),
             gyro_correction=core.c_matrix(),
@@ -410,8 +413,8 @@ class AttitudeFilter:
         st = core.st
         if not st.initialised or core.t is None:
             return None, st.q, (math.nan,) * 3, np.full((3, 3), math.nan), st.b, core.output_bits()
-        t, q, rate, P = self._predicted()
-        return t, q, rate, P, core.effective_bias(self._newest_a), core.output_bits()
+        t, q, rate, P, bias = self._predicted()
+        return t, q, rate, P, bias, core.output_bits()
 
     def snapshot(self) -> dict[str, Any]:
         """State, settings and counters as plain data (for a queryable / health message)."""

@@ -136,11 +136,6 @@ class ErrorStateCore:
         self.temp_in = temp_c
         self.set_temperature(temp_c)
 
-    def history_record(self) -> HistoryRecord:
-        """The state at :attr:`t` as a history entry."""
-        assert self.t is not None
-        return HistoryRecord(self.t, self.g, self.a, self.st.copy(), self.temp_in)
-
     def restore(self, rec: HistoryRecord) -> None:
         """Back to a history entry (the entry itself stays valid)."""
         self.t, self.g, self.a = rec.t_s, rec.gyro_rad_s, rec.accel_m_s2
@@ -296,8 +291,12 @@ class ErrorStateCore:
 
     def body_rate(self, g: Vec3, f: Vec3) -> Vec3:
         """Corrected body rate ``C (g − b − G f)`` of a raw gyro ``g`` and accelerometer ``f`` sample."""
+        return self.corrected_rate(g, self.effective_bias(f))
+
+    def corrected_rate(self, g: Vec3, b: Vec3) -> Vec3:
+        """Corrected body rate ``C (g − b)`` of a raw gyro sample ``g`` and an effective bias ``b``
+        (:meth:`effective_bias`)."""
         C = self.st.C
-        b = self.effective_bias(f)
         ux, uy, uz = g[0] - b[0], g[1] - b[1], g[2] - b[2]
         return (
             C[0] * ux + C[1] * uy + C[2] * uz,

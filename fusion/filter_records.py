@@ -65,8 +65,17 @@ class FusionFlags:
 
     @classmethod
     def from_bits(cls, bits: int) -> FusionFlags:
-        """Flags from an integer bit mask."""
-        return cls(**{name: bool(int(bits) & bit) for name, bit in FLAG_BITS.items()})
+        """Flags from an integer bit mask (instances are immutable, so one per mask is shared)."""
+        key = int(bits)
+        flags = _FLAGS_BY_BITS.get(key) if cls is FusionFlags else None
+        if flags is None:
+            flags = cls(**{name: bool(key & bit) for name, bit in FLAG_BITS.items()})
+            if cls is FusionFlags and 0 <= key < 1 << len(FLAG_BITS):
+                _FLAGS_BY_BITS[key] = flags
+        return flags
+
+
+_FLAGS_BY_BITS: dict[int, FusionFlags] = {}
 
 
 @dataclass(frozen=True)
