@@ -620,6 +620,59 @@ def test_joseph_update_matches_filterpy() -> None:
         assert nis == pytest.approx(float(kf.mahalanobis) ** 2, rel=1e-9)
 
 
+def test_covariance_kernels_match_the_dense_products() -> None:
+    """propagate_cov = Φ P Φᵀ + Q dt with Φ = [[T], [0 φ-scaled I]]; reset_attitude_cov = G P Gᵀ."""
+    from fusion.filter_math import propagate_cov, reset_attitude_cov, transition_rows
+
+    rng = np.random.default_rng(4)
+    nc, ng, nk, nm = 9, 9, 3, 3
+    n = 6 + nc + ng + nk + nm
+    A = rng.standard_normal((n, n))
+    P = A @ A.T * 1e-4 + np.eye(n) * 1e-6
+    P_before = P.copy()
+    T = np.zeros((3, n))
+    r = tuple(rot_matrix_rows(quat_exp(0.01, -0.02, 0.005)))
+    C = tuple((np.eye(3) + rng.standard_normal((3, 3)) * 1e-3).ravel().tolist())
+    dt, phi, gm_var = 0.01, 0.99, 1e-8
+    transition_rows(T, r, C, (0.1, -0.2, 0.3), (0.5, -0.1, -9.8), 2.5, dt, nc, ng, nk, nm)
+    q = rng.uniform(1e-9, 1e-7, n)
+    o = n - nm
+    q[o:] = 0.0  # the Gauss–Markov noise is (1 − φ²)σ², not a density
+    got = propagate_cov(P, T, q, dt, 1e-6, o, phi, gm_var)
+    assert np.array_equal(P, P_before)  # a new array: the history keeps the old one
+    Phi = np.eye(n)
+    Phi[:3] = T  # the attitude rows hold the bias, calibration and Gauss–Markov columns
+    Phi[o:, o:] *= phi
+    want = Phi @ P @ Phi.T + np.diag(q * dt)
+    want[np.arange(3), np.arange(3)] += 1e-6 * dt
+    want[np.arange(o, n), np.arange(o, n)] += (1.0 - phi * phi) * gm_var
+    assert np.allclose(got, want, rtol=1e-12, atol=1e-18)
+    assert np.allclose(got, got.T, rtol=0.0, atol=1e-18)
+
+    dth = (0.003, -0.001, 0.002)
+    G = np.eye(n)
+    hx, hy, hz = 0.5 * dth[0], 0.5 * dth[1], 0.5 * dth[2]
+    G[:3, :3] = [[1.0, hz, -hy], [-hz, 1.0, hx], [hy, -hx, 1.0]]
+    P2 = got.copy()
+    reset_attitude_cov(P2, dth)
+    assert np.allclose(P2, G @ got @ G.T, rtol=1e-12, atol=1e-18)
+
+
+def test_history_records_are_snapshots() -> None:
+    _, imu, _, vis = _data(duration_s=2.0)
+    filt = AttitudeFilter(FilterSettings(delay_horizon_s=0.0))
+    _feed(filt, imu, [(float(t), j) for j, t in enumerate(vis.t_s)], vis)
+    hist = filt.history
+    assert len(hist) > 10
+    ts = [rec.t_s for rec in hist]
+    assert ts == sorted(ts)
+    assert all(a.state is not b.state for a, b in zip(hist, list(hist)[1:], strict=False))
+    assert hist[-1].state is not filt.state  # the live state moves on, the record stays
+    q_last = hist[-1].state.q
+    filt.advance_imu(float(imu.t_s[-1]) + 0.005, imu.gyro_rad_s[-1], imu.accel_m_s2[-1])
+    assert filt.history[-2].state.q == q_last
+
+
 def test_settings_for_mems_preset_model_gauss_markov_and_temperature() -> None:
     from imu.model import flicker_weights
     from imu.presets import get_preset
