@@ -19,7 +19,7 @@ Targets of issue 6 are checked at the end (mean over seeds and worst seed) and t
 
 Run: ``.venv/bin/python bench/fusion.py [--seeds N] [--duration S] [--quick] [--no-peers] [--ablation]``
 (20 seeds × 40 s: about 10 min on 2 cores; ``--quick``: 3 seeds × 32 s, about a minute).
-Timings are process CPU time, best of ``--repeat`` runs (the machine is shared).
+Timings are process CPU time, best of ``--repeat`` runs (robust to other processes running alongside).
 """
 
 from __future__ import annotations
@@ -382,7 +382,7 @@ class ScenarioResult:
 
 
 def _best_of(fn: Callable[[], object], repeat: int) -> float:
-    """Minimum process CPU time of ``repeat`` calls (robust to other processes on a shared machine)."""
+    """Minimum process CPU time of ``repeat`` calls (robust to other processes running alongside)."""
     best = math.inf
     for _ in range(repeat):
         t0 = time.process_time()
@@ -649,7 +649,7 @@ def main(argv: list[str] | None = None) -> int:
         + f", stamped at capture, delivered {LATENCY_S * 1e3:.0f} ms late (live filter: arrival order)",
         f"- {seeds} seeds × {duration:.0f} s per scenario; errors from t = {args.warmup:.0f} s; dropout"
         f" {DROPOUT_S[0]:.0f}–{DROPOUT_S[1]:.0f} s; filter: {settings.n_states} error states",
-        "- µs/sample: process CPU time, best of the timing runs (seed 0), shared 2-core machine",
+        "- µs/sample: process CPU time, best of the timing runs (seed 0)",
     ]
     for line in header:
         print(line)
