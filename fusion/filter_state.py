@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from fusion.filter_math import Quat
 
-__all__ = ["EMPTY_BLOCK", "CovBlock", "FilterState", "HistoryRecord", "Vec3"]
+__all__ = ["EMPTY_BLOCK", "IDENTITY_C", "CovBlock", "FilterState", "HistoryRecord", "Vec3"]
 
 FloatArray = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -27,6 +27,7 @@ CovBlock = tuple[float, float, float, float, float, float, float, Quat]
 EMPTY_BLOCK: CovBlock = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (1.0, 0.0, 0.0, 0.0))
 
 IDENTITY_C: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+"""The identity gyro correction matrix, row-major."""
 
 
 @dataclass(slots=True, eq=False)
