@@ -4,8 +4,8 @@ side with the paper's published numbers; the sensitivity analysis of §III.H (Ta
 throughput of tracking + pose (rendering excluded).
 
 Data: the default rig (top and side camera, 1280×1024), the procedural Hawk (or ``--mesh/--skeleton``), rendered
-in memory by :class:`vision.render.Renderer` at ``--rate`` Hz (default 100) from :func:`fusion.motion.make_scenario`
-truth; noise seeded per frame (:func:`vision.render.frame_seed`). Frames are cached as ``.npy`` memory maps under
+in memory by :class:`vision.sim.render.Renderer` at ``--rate`` Hz (default 100) from :func:`fusion.motion.make_scenario`
+truth; noise seeded per frame (:func:`vision.sim.render.frame_seed`). Frames are cached as ``.npy`` memory maps under
 ``--cache`` (default ``bench/out/cache``) so that a re-run costs no rendering. Seed 1 starts the scenario at
 t = 0 (paper-pitch then starts level, as the paper's initial frame); any other seed also starts it at a seeded
 random time in [0, 20) s (another stretch of the motion, another first-frame attitude). Every method is told
@@ -54,8 +54,8 @@ from vision.pipeline import (
     make_estimator,
     measurements_to_table,
 )
-from vision.render import Renderer, RenderSettings, frame_seed
 from vision.sensitivity import SensitivityResult, skeleton_sensitivity
+from vision.sim.render import Renderer, RenderSettings, frame_seed
 
 FloatArray = NDArray[np.float64]
 OUT_DIR = Path(__file__).resolve().parent / "out"

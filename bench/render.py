@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 from fusion.motion import make_scenario  # noqa: E402
 from vision.aircraft import default_aircraft  # noqa: E402
 from vision.camera import default_cameras  # noqa: E402
-from vision.render import Renderer, RenderSettings, frame_seed  # noqa: E402
+from vision.sim.render import Renderer, RenderSettings, frame_seed  # noqa: E402
 
 WARMUP_FRAMES = 5
 """Frames rendered before timing (shader compilation, first-touch of buffers)."""

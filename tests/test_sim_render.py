@@ -9,7 +9,7 @@ from fusion.conventions import matrix_from_quaternion, quaternion_from_euler
 from fusion.errors import RigInputError
 from vision.aircraft import SKELETON_NAMES, AircraftModel, default_aircraft
 from vision.camera import default_cameras
-from vision.render import Renderer, RenderSettings
+from vision.sim.render import Renderer, RenderSettings
 
 FIDELITY_TOL_PX = 0.1
 """A rendered feature's centroid must be within this of where cv2.projectPoints puts it."""

@@ -148,7 +148,7 @@ def test_images_show_a_textured_jet_in_both_views(run_dir: Path, _cached_hawk: A
     rows = _frames(run_dir)
     cfg = load_rig(run_dir / "rig.toml")
     assert truth.q_eb is not None
-    from vision.render import Renderer
+    from vision.sim.render import Renderer
 
     with Renderer(_cached_hawk, cfg.cameras, cfg.render) as r:  # the tunnel alone: the model 100 m up
         empty = r.render(np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, 0.0, -100.0]), seed=12345)

@@ -28,7 +28,7 @@ from vision.pipeline import (
     make_estimator,
     measurements_to_table,
 )
-from vision.render import Renderer, frame_seed
+from vision.sim.render import Renderer, frame_seed
 
 ROOT = Path(__file__).resolve().parents[1]
 RIG = ROOT / ".venv" / "bin" / "rig"

@@ -31,9 +31,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusion.errors import RigInputError
-from vision.hawk import ATLAS_CENTER_M, ATLAS_HALF_SIZE_M, hawk_mesh, hawk_skeleton, paint_hawk
-from vision.mesh_build import box_project, smooth_normals
-from vision.texture import generic_atlas
+from vision.sim.hawk import ATLAS_CENTER_M, ATLAS_HALF_SIZE_M, hawk_mesh, hawk_skeleton, paint_hawk
+from vision.sim.mesh_build import box_project, smooth_normals
+from vision.sim.texture import generic_atlas
 
 __all__ = [
     "SKELETON_NAMES",
@@ -134,7 +134,7 @@ class AircraftModel:
 
 
 def default_aircraft(*, detail: int = 1, texture_px: int = 1024) -> AircraftModel:
-    """The procedural 1/12-scale Hawk-like jet (see :mod:`vision.hawk`), painted, with its skeleton.
+    """The procedural 1/12-scale Hawk-like jet (see :mod:`vision.sim.hawk`), painted, with its skeleton.
 
     ``detail`` scales the mesh resolution; ``texture_px`` is the size of each of the six atlas tiles.
     """

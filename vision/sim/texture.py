@@ -1,6 +1,6 @@
 """Procedural texture helpers: fractal noise and a painter that draws in body metres onto an atlas tile.
 
-The atlas is the box-projection layout of :mod:`vision.mesh_build`: six square tiles (top, bottom, right,
+The atlas is the box-projection layout of :mod:`vision.sim.mesh_build`: six square tiles (top, bottom, right,
 left, front, rear) in a 3 × 2 grid; each tile maps two body axes (metres) onto its texels. Albedo is
 8-bit grey (0 = black paint, 255 = white).
 """
@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vision.mesh_build import TILE_AXES, TILE_GRID, TILE_PAD
+from vision.sim.mesh_build import TILE_AXES, TILE_GRID, TILE_PAD
 
 __all__ = ["TilePainter", "apply_grime", "atlas_tiles", "fractal_noise", "generic_atlas"]
 
@@ -46,7 +46,7 @@ class TilePainter:
 
     Args:
         tile: (T, T) uint8 view of the tile.
-        name: tile name (key of :data:`vision.mesh_build.TILE_AXES`).
+        name: tile name (key of :data:`vision.sim.mesh_build.TILE_AXES`).
         center_m: (3,) body point at the tile centre; half_size_m: half of the mapped square (m).
     """
 

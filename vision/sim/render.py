@@ -35,7 +35,7 @@ from fusion.conventions import matrix_from_quaternion
 from fusion.errors import RigInputError
 from vision.aircraft import AircraftModel
 from vision.camera import Camera, distort_normalized, undistort_normalized
-from vision.texture import fractal_noise
+from vision.sim.texture import fractal_noise
 
 __all__ = ["BACKGROUNDS", "RenderError", "RenderSettings", "Renderer", "frame_seed"]
 
@@ -392,7 +392,7 @@ class Renderer:
                      tex: U8Array | None, albedo: ArrayLike | None) -> tuple[Any, Any]:
         import moderngl
 
-        from vision.mesh_build import smooth_normals
+        from vision.sim.mesh_build import smooth_normals
 
         ctx = self.ctx
         normals = n if n is not None else smooth_normals(v, f)

@@ -16,8 +16,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import PchipInterpolator
 
-from vision.mesh_build import Mesh, loft, merge, mirror_y, surface
-from vision.texture import TilePainter, apply_grime, atlas_tiles
+from vision.sim.mesh_build import Mesh, loft, merge, mirror_y, surface
+from vision.sim.texture import TilePainter, apply_grime, atlas_tiles
 
 __all__ = ["ATLAS_CENTER_M", "ATLAS_HALF_SIZE_M", "NOSE_X_M", "TAIL_X_M", "hawk_mesh", "hawk_skeleton", "paint_hawk"]
 
@@ -251,7 +251,7 @@ def _paint_surface_plan(p: TilePainter, rng: np.random.Generator, *, underside: 
 
 def paint_hawk(tile_px: int = 1024, seed: int = 12) -> NDArray[np.uint8]:
     """The jet's albedo atlas (2·tile_px, 3·tile_px) uint8 for the box projection of :func:`hawk_mesh`."""
-    from vision.mesh_build import TILE_GRID
+    from vision.sim.mesh_build import TILE_GRID
 
     cols, rows = TILE_GRID
     rng = np.random.default_rng(seed)
