@@ -21,11 +21,22 @@ from numpy.typing import NDArray
 from fusion.conventions import euler_from_matrix, skew
 from vision.camera import Camera
 
-__all__ = ["PoseFit", "PoseObservations", "euler_covariance", "fit_pose", "rotation_exp"]
+__all__ = [
+    "OUTLIER_PX",
+    "PoseFit",
+    "PoseObservations",
+    "euler_covariance",
+    "fit_pose",
+    "refit_without_outliers",
+    "rotation_exp",
+]
 
 FloatArray = NDArray[np.float64]
 
 _EULER_JAC_STEP_RAD = 1e-6
+OUTLIER_PX = 3.0
+"""Observations with a reprojection residual above this (pixels) after a fit are gross outliers: dropped and
+refitted (:func:`refit_without_outliers`)."""
 
 
 def rotation_exp(rotvec: FloatArray) -> FloatArray:
@@ -237,6 +248,44 @@ def fit_pose(
         jacobian=np.asarray(J, dtype=np.float64),
         weights=np.asarray(w, dtype=np.float64),
     )
+
+
+def refit_without_outliers(
+    obs: Sequence[PoseObservations],
+    fit: PoseFit,
+    *,
+    min_points: int,
+    fit_position: bool = True,
+    huber_px: float = 1.0,
+    min_residual_px: float = 0.0,
+    outlier_px: float = OUTLIER_PX,
+) -> tuple[PoseFit | None, list[PoseObservations], list[NDArray[np.bool_]]]:
+    """Drop the gross outliers of ``fit`` (residual above ``outlier_px``, or not finite) and refit once from it.
+
+    Args:
+        obs: the observations ``fit`` was fitted to (cameras in order; ``fit.residual_px`` concatenates them).
+        fit: the fit of ``obs``; the refit starts at its pose and uses the same settings (:func:`fit_pose`).
+        min_points: fewest observations the refit needs.
+    Returns: ``(fit, kept observations, keep masks (N_i,) per observation of obs)``: ``fit`` unchanged when
+    nothing is dropped; None when fewer than ``min_points`` remain. Cameras left with no observation are left
+    out of the kept observations (their masks stay, all False).
+    """
+    keep_all = fit.residual_px <= outlier_px
+    keeps: list[NDArray[np.bool_]] = []
+    k0 = 0
+    for o in obs:
+        keeps.append(np.asarray(keep_all[k0 : k0 + len(o.uv_px)], dtype=np.bool_))
+        k0 += len(o.uv_px)
+    if np.all(keep_all):
+        return fit, list(obs), keeps
+    kept = [PoseObservations(o.camera, o.uv_px[kk], o.points_b_m[kk], o.weights[kk],
+                             None if o.clusters is None else o.clusters[kk])
+            for o, kk in zip(obs, keeps, strict=True) if np.any(kk)]
+    if sum(len(o.uv_px) for o in kept) < min_points:
+        return None, kept, keeps
+    refit = fit_pose(kept, fit.R_eb, fit.position_e_m, fit_position=fit_position, huber_px=huber_px,
+                     min_residual_px=min_residual_px)
+    return refit, kept, keeps
 
 
 def euler_covariance(R_eb: FloatArray, cov_rot: FloatArray) -> FloatArray:

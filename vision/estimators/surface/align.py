@@ -1,0 +1,190 @@
+"""Template alignment: reference patches found again in a later image, warped by the surface under them.
+
+A patch is the (2 half + 1)² pixels around a point, row by row (P = (2 half + 1)²); its warp into a later image is
+either an affine map A (2, 2) or a per-pixel offset field (P, 2) (the projections of the surface under it). The
+alignment is inverse-compositional Gauss–Newton on translation with gain, offset and a linear intensity ramp.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["align_templates", "distortion_jacobian", "patch_offsets", "quad_design", "sample_templates"]
+
+FloatArray = NDArray[np.float64]
+
+
+def distortion_jacobian(xy: FloatArray, dist: FloatArray) -> FloatArray:
+    """∂(distorted)/∂(ideal) normalised coordinates (N, 2, 2) of OpenCV's (k1, k2, p1, p2, k3) model at xy (N, 2)."""
+    k1, k2, p1, p2, k3 = (float(v) for v in dist)
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    g = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)
+    j11 = radial + g * x * x + 2.0 * p1 * y + 6.0 * p2 * x
+    j12 = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+    j22 = radial + g * y * y + 6.0 * p1 * y + 2.0 * p2 * x
+    return np.stack([np.stack([j11, j12], axis=1), np.stack([j12, j22], axis=1)], axis=1)
+
+
+def quad_design(off: FloatArray, half: int) -> FloatArray:
+    """Quadratic design matrix (n, 6) ``[1, x, y, x², xy, y²]`` of offsets (n, 2) scaled by ``half``."""
+    x, y = off[:, 0] / half, off[:, 1] / half
+    return np.column_stack([np.ones(len(off)), x, y, x * x, x * y, y * y])
+
+
+def _remap(img_f32: NDArray[np.float32], pos: FloatArray) -> NDArray[np.float32]:
+    """Bilinear samples of an image at positions (..., 2) (pixels)."""
+    shape = pos.shape[:-1]
+    flat = pos.reshape(-1, 2)
+    n = len(flat)
+    cols = 1024
+    rows = -(-n // cols)
+    buf = np.zeros((rows * cols, 2), dtype=np.float32)  # cv2.remap needs maps under 32767 rows/cols
+    buf[:n] = flat
+    mx = np.ascontiguousarray(buf[:, 0].reshape(rows, cols))
+    my = np.ascontiguousarray(buf[:, 1].reshape(rows, cols))
+    out = cv2.remap(img_f32, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(out, dtype=np.float32).reshape(-1)[:n].reshape(shape)
+
+
+def _remap_xy(img: NDArray[Any], x: NDArray[np.floating[Any]], y: NDArray[np.floating[Any]]) -> NDArray[np.float32]:
+    """Bilinear samples (N, P) float32 at pixel coordinates x, y (N, P), P <= 32767, of an 8-bit or float32
+    image. (8-bit: OpenCV rounds each sample to an integer DN — ±0.5 DN uniform, far below the sensor noise —
+    and saves converting the image to float every frame.)"""
+    mx = np.ascontiguousarray(x, dtype=np.float32)
+    my = np.ascontiguousarray(y, dtype=np.float32)
+    if mx.shape[0] >= 32767:
+        return _remap(np.asarray(img, dtype=np.float32), np.stack([x, y], axis=-1))
+    out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(out, dtype=np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def patch_offsets(half: int) -> FloatArray:
+    """Pixel offsets (P, 2) of a (2 half + 1)² patch, row by row (read-only, cached)."""
+    r = np.arange(-half, half + 1)
+    gx, gy = np.meshgrid(r, r)
+    off = np.column_stack([gx.ravel(), gy.ravel()]).astype(np.float64)
+    off.flags.writeable = False
+    return off
+
+
+def sample_templates(img_f32: NDArray[np.float32], px: FloatArray, half: int) -> tuple[FloatArray, FloatArray]:
+    """Patches (N, P) and their gradients (N, P, 2) (per pixel) around points (N, 2), P = (2 half + 1)²."""
+    off = patch_offsets(half)
+    base = px[:, None, :] + off[None]
+    steps = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    pos = np.concatenate([base[:, None], base[:, None] + steps[None, :, None, :]], axis=1)  # (N, 5, P, 2)
+    s = _remap(img_f32, pos).astype(np.float64)
+    tmpl = s[:, 0]
+    grad = np.stack([(s[:, 1] - s[:, 2]) * 0.5, (s[:, 3] - s[:, 4]) * 0.5], axis=-1)
+    return tmpl, grad
+
+
+@functools.lru_cache(maxsize=8)
+def _photometric_basis(half: int) -> NDArray[np.float32]:
+    """Orthonormal rows (3, P) spanning constant, x and y ramps over a (2 half + 1)² patch (read-only, cached)."""
+    off = patch_offsets(half)
+    b = np.stack([np.ones(len(off)), off[:, 0], off[:, 1]])
+    basis = np.asarray(b / np.linalg.norm(b, axis=1, keepdims=True), dtype=np.float32)
+    basis.flags.writeable = False
+    return basis
+
+
+def _project_out(x: NDArray[np.float32], basis: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Rows of ``x`` (N, P) minus their projection on the orthonormal ``basis`` (3, P)."""
+    return np.asarray(x - (x @ basis.T) @ basis, dtype=np.float32)
+
+
+def align_templates(
+    img: NDArray[Any],
+    start_px: FloatArray,
+    A: FloatArray,
+    tmpl: NDArray[np.float32],
+    tmpl_grad: NDArray[np.float32],
+    half: int,
+    iterations: int,
+    warp_off: FloatArray | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """Align reference patches to an image: find p (N, 2) with ``α (I(p + w(δ)) − Ī) ≈ T(δ) − T̄`` (plus a
+    photometric ramp), where ``w(δ) = A δ`` or, if given, the warp field ``warp_off`` (N, P, 2).
+
+    Args:
+        img: current image (H, W), uint8 or float32.
+        start_px: (N, 2) initial positions; A: (N, 2, 2) reference-patch → image affine maps.
+        tmpl: (N, P) reference patches; tmpl_grad: (N, P, 2) their gradients (reference pixels).
+        half: patch half-size; iterations: Gauss–Newton iterations.
+        warp_off: (N, P, 2) image offsets (pixels) of each reference-patch pixel from the patch centre (the
+            surface-induced warp); None = the affine ``A δ``. ``A`` is its derivative at the centre either way.
+    Returns: ``(positions (N, 2), ncc (N,))``. Inverse-compositional: the Jacobian is the template gradient
+    carried to image axes by ``A⁻¹`` (fixed per frame), so each iteration is a single ``cv2.remap``.
+    """
+    f32 = np.float32
+    off = patch_offsets(half).astype(f32)
+    p = start_px.astype(np.float64).copy()
+    n = len(p)
+    if n == 0:
+        return p, np.zeros(0)
+    det_a = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+    with np.errstate(all="ignore"):
+        ia = 1.0 / det_a
+    # G = ∇T · A⁻¹ (N, P, 2), written out: einsum is slow for these tiny inner dimensions. float32 throughout
+    # (1e-4 px resolution at 1280 px; cv2.remap interpolates at 1/32 px anyway).
+    gx, gy = tmpl_grad[..., 0], tmpl_grad[..., 1]
+    a00, a01 = (A[:, 1, 1] * ia)[:, None].astype(f32), (-A[:, 0, 1] * ia)[:, None].astype(f32)
+    a10, a11 = (-A[:, 1, 0] * ia)[:, None].astype(f32), (A[:, 0, 0] * ia)[:, None].astype(f32)
+    # Photometric model: gain, offset and a linear intensity ramp (shading across a curved patch changes with
+    # the attitude; a ramp left in would pull the position). Both patches are projected onto the complement
+    # of span{1, x, y}; the Hessian uses the projected gradient images (Gᵀ P r = (PG)ᵀ r for projected r).
+    basis = _photometric_basis(half)
+    G0 = _project_out(gx * a00 + gy * a10, basis)
+    G1 = _project_out(gx * a01 + gy * a11, basis)
+    h00 = np.einsum("np,np->n", G0, G0).astype(np.float64)
+    h01 = np.einsum("np,np->n", G0, G1).astype(np.float64)
+    h11 = np.einsum("np,np->n", G1, G1).astype(np.float64)
+    det = h00 * h11 - h01 * h01
+    good = np.isfinite(det) & (det > 1e-9)
+    safe = np.where(good, det, 1.0)
+    i00, i01, i11 = h11 / safe, -h01 / safe, h00 / safe
+    st = _project_out(tmpl, basis)
+    st_norm = np.sqrt(np.einsum("np,np->n", st, st).astype(np.float64))
+    if warp_off is None:
+        Af = A.astype(f32)
+        wx = Af[:, 0, 0][:, None] * off[None, :, 0] + Af[:, 0, 1][:, None] * off[None, :, 1]
+        wy = Af[:, 1, 0][:, None] * off[None, :, 0] + Af[:, 1, 1][:, None] * off[None, :, 1]
+    else:
+        wx = np.ascontiguousarray(warp_off[..., 0], dtype=f32)
+        wy = np.ascontiguousarray(warp_off[..., 1], dtype=f32)
+    G0st = np.einsum("np,np->n", G0, st).astype(np.float64)
+    G1st = np.einsum("np,np->n", G1, st).astype(np.float64)
+    ncc = np.zeros(n)
+    active = np.arange(n)
+    for _ in range(iterations):
+        pa = p[active].astype(f32)
+        samp = _remap_xy(img, pa[:, 0:1] + wx[active], pa[:, 1:2] + wy[active])
+        sc = _project_out(samp, basis)
+        sc_norm2 = np.einsum("np,np->n", sc, sc).astype(np.float64)
+        cross = np.einsum("np,np->n", sc, st[active]).astype(np.float64)
+        alpha = np.where(sc_norm2 > 1e-9, cross / np.maximum(sc_norm2, 1e-9), 0.0)
+        # r = α sc − st; g = Gᵀ r, expanded to avoid forming r.
+        g0 = alpha * np.einsum("np,np->n", G0[active], sc) - G0st[active]
+        g1 = alpha * np.einsum("np,np->n", G1[active], sc) - G1st[active]
+        ga = good[active]
+        dp = -np.stack([i00[active] * g0 + i01[active] * g1, i01[active] * g0 + i11[active] * g1], axis=1)
+        dp = np.clip(np.where(ga[:, None], dp, 0.0), -2.0, 2.0)
+        p[active] += dp
+        ncc[active] = cross / np.maximum(np.sqrt(sc_norm2) * st_norm[active], 1e-9)
+        # Points that moved less than 1e-3 px are done (their NCC is of the previous position: 1e-3 px apart).
+        moving = np.max(np.abs(dp), axis=1) >= 1e-3
+        if not np.any(moving):
+            break
+        if np.mean(moving) < 0.7:
+            active = active[moving]
+    ncc = np.where(good, ncc, -1.0)
+    return p, ncc
