@@ -166,11 +166,11 @@ WARP_GAIN = 10.0
 
 
 def test_surface_patch_warp_follows_a_curved_surface(cams):
-    from vision.estimators.surface import SurfaceEstimator
+    from vision.estimators.surface import SurfaceWarp
     from vision.pipeline import VisionSettings
 
-    est = SurfaceEstimator(cams, default_aircraft(), VisionSettings())
-    h = est.half
+    surface_warp = SurfaceWarp(VisionSettings().template_half_px)
+    h = surface_warp.half
     full = np.array([[x, y] for y in range(-h, h + 1) for x in range(-h, h + 1)], dtype=float)
 
     def cylinder(o: np.ndarray) -> np.ndarray:  # a 5 cm radius fuselage side, 0.8 mm per reference pixel
@@ -180,7 +180,7 @@ def test_surface_patch_warp_follows_a_curved_surface(cams):
     R = matrix_from_euler(np.radians([10.0, 20.0, 30.0]))
     c = np.array([0.01, 0.0, 0.0])
     for cam in cams:
-        A, warp, centre = est._warp(cam, cylinder(est._sub_off)[None], R, c)
+        A, warp, centre = surface_warp.warp(cam, cylinder(surface_warp.sub_offsets_px)[None], R, c)
         exact = cam.project(cylinder(full) @ R.T + c) - cam.project(cylinder(np.zeros((1, 2))) @ R.T + c)
         assert np.max(np.abs(centre - cam.project(cylinder(np.zeros((1, 2))) @ R.T + c))) < 1e-9
         quad_err = np.max(np.abs(warp[0] - exact))

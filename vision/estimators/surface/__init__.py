@@ -38,9 +38,17 @@ Per camera:
 
 from __future__ import annotations
 
-from vision.estimators.surface.align import align_templates, sample_templates
+from vision.estimators.surface.align import SurfaceWarp, align_templates, sample_templates
 from vision.estimators.surface.estimator import SurfaceEstimator
 from vision.estimators.surface.raycast import cast_pixels, mesh_mask
 from vision.estimators.surface.reacquire import KeyframeStore
 
-__all__ = ["KeyframeStore", "SurfaceEstimator", "align_templates", "cast_pixels", "mesh_mask", "sample_templates"]
+__all__ = [
+    "KeyframeStore",
+    "SurfaceEstimator",
+    "SurfaceWarp",
+    "align_templates",
+    "cast_pixels",
+    "mesh_mask",
+    "sample_templates",
+]

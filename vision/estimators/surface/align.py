@@ -14,7 +14,17 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["align_templates", "distortion_jacobian", "patch_offsets", "quad_design", "sample_templates"]
+from vision.camera import Camera, distort_normalized
+
+__all__ = [
+    "SUBGRID",
+    "SurfaceWarp",
+    "align_templates",
+    "distortion_jacobian",
+    "patch_offsets",
+    "quad_design",
+    "sample_templates",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -188,3 +198,64 @@ def align_templates(
             active = active[moving]
     ncc = np.where(good, ncc, -1.0)
     return p, ncc
+
+
+SUBGRID = 5
+"""The patch sub-grid ray-cast onto the mesh at detection is SUBGRID × SUBGRID pixels."""
+
+
+class SurfaceWarp:
+    """The surface-induced warp of reference patches of half-size ``half`` (pixels) into later images.
+
+    A sub-grid (``subgrid`` × ``subgrid``) of each patch's pixels is ray-cast onto the mesh at detection; the warp
+    of the whole patch into a later image is the quadratic through the projections of those body points (the
+    surface under a patch is curved: an affine, tangent-plane warp biases oblique, curved patches by a tenth of
+    a pixel).
+
+    Attributes:
+        half: patch half-size (pixels).
+        sub_offsets_px: (S, 2) the sub-grid's offsets (pixels) from the patch centre, row by row.
+        centre_index: index of the sub-grid point at the patch centre.
+        q_sub: (S, 6) quadratic design matrix of the sub-grid (:func:`quad_design`); q_sub_pinv: (6, S) its
+            pseudo-inverse.
+        q_full: (P, 6) quadratic design matrix of every patch pixel.
+    """
+
+    def __init__(self, half: int, subgrid: int = SUBGRID) -> None:
+        self.half = half
+        r = np.linspace(-half, half, subgrid)
+        gx, gy = np.meshgrid(r, r)
+        self.sub_offsets_px = np.column_stack([gx.ravel(), gy.ravel()])
+        self.centre_index = int(np.argmin(np.linalg.norm(self.sub_offsets_px, axis=1)))
+        self.q_sub = quad_design(self.sub_offsets_px, half)
+        self.q_sub_pinv = np.linalg.pinv(self.q_sub)  # (6, S)
+        self.q_full = quad_design(patch_offsets(half), half)  # (P, 6)
+
+    def warp(self, cam: Camera, X_sub_b: FloatArray, R: FloatArray,
+             c: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Surface-induced warp of K reference patches into ``cam`` at pose (R, c), from their sub-grid body
+        points (K, S, 3): centre derivative A (K, 2, 2), offsets of every patch pixel from the centre (K, P, 2),
+        and the centre pixels (K, 2).
+
+        The quadratic through the sub-grid is fitted in ideal normalised coordinates and carried to pixels by
+        the lens's Jacobian at the centre (the distortion changes by ~1e-4 over a patch); the centre itself is
+        projected exactly.
+        """
+        k, ns = X_sub_b.shape[:2]
+        X_c = (X_sub_b.reshape(-1, 3) @ R.T + c) @ cam.R_ce.T + cam.t_ce_m
+        xn = (X_c[:, :2] / X_c[:, 2:3]).reshape(k, ns, 2)
+        cx = xn[..., 0] @ self.q_sub_pinv.T  # (K, 6) quadratic coefficients of x
+        cy = xn[..., 1] @ self.q_sub_pinv.T
+        centre = xn[:, self.centre_index]
+        D = cam.K[:2, :2] @ distortion_jacobian(centre, cam.dist) if cam.has_distortion else \
+            np.broadcast_to(cam.K[:2, :2], (k, 2, 2))
+        wx = cx[:, 1:] @ self.q_full[:, 1:].T  # (K, P) offsets from the fitted centre, normalised units
+        wy = cy[:, 1:] @ self.q_full[:, 1:].T
+        warp_off = np.stack([D[:, 0, 0, None] * wx + D[:, 0, 1, None] * wy,
+                             D[:, 1, 0, None] * wx + D[:, 1, 1, None] * wy], axis=2)
+        A_n = np.stack([np.column_stack([cx[:, 1], cy[:, 1]]), np.column_stack([cx[:, 2], cy[:, 2]])],
+                       axis=2) / self.half  # (K, 2, 2) d(normalised)/d(reference pixel)
+        A = D @ A_n
+        uv_c = (distort_normalized(centre, cam.dist) if cam.has_distortion else centre) @ cam.K[:2, :2].T \
+            + cam.K[:2, 2]
+        return A, warp_off, np.asarray(uv_c, dtype=np.float64)

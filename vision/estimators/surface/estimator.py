@@ -22,7 +22,7 @@ from fusion.conventions import (
     wrap_angle_rad,
 )
 from fusion.errors import RigInputError
-from vision.camera import Camera, distort_normalized
+from vision.camera import Camera
 from vision.estimators.base import ModelLike, VisionMeasurement, VisionSettings, check_frame_images
 from vision.estimators.geometry import project_pinhole, undistort_to_ideal_pixels
 from vision.estimators.posefit import (
@@ -33,13 +33,7 @@ from vision.estimators.posefit import (
     refit_without_outliers,
     rotation_exp,
 )
-from vision.estimators.surface.align import (
-    align_templates,
-    distortion_jacobian,
-    patch_offsets,
-    quad_design,
-    sample_templates,
-)
+from vision.estimators.surface.align import SurfaceWarp, align_templates, sample_templates
 from vision.estimators.surface.raycast import cast_pixels, mesh_mask, unit_vectors
 from vision.estimators.surface.reacquire import KeyframeStore
 from vision.features import detect_harris, track_lk
@@ -53,8 +47,6 @@ _R = TypeVar("_R")
 
 _MIN_RESIDUAL_PX = 0.03
 """Floor of the fit's residual scale (pixels): the patch alignment's own precision on the rendered frames."""
-_SUBGRID = 5
-"""The patch sub-grid ray-cast at detection is _SUBGRID × _SUBGRID pixels."""
 _SMOOTH_FRACTION = 0.03
 """A patch whose sub-grid hits leave the quadratic through them by more than this fraction of the patch's extent
 on the surface straddles an edge or an occlusion boundary: rejected."""
@@ -141,17 +133,8 @@ class SurfaceEstimator:
         self.face_n_b = unit_vectors(np.cross(self.tri_b[:, 1] - self.tri_b[:, 0], self.tri_b[:, 2] - self.tri_b[:, 0]))
         self.half = settings.template_half_px
         P = (2 * self.half + 1) ** 2
-        # Sub-grid of the patch whose pixels are ray-cast onto the mesh at detection; the warp of the whole patch
-        # into a later image is the quadratic through their projections (the surface under a patch is curved:
-        # an affine, tangent-plane warp biases oblique, curved patches by a tenth of a pixel).
-        r = np.linspace(-self.half, self.half, _SUBGRID)
-        gx, gy = np.meshgrid(r, r)
-        self._sub_off = np.column_stack([gx.ravel(), gy.ravel()])
-        self._sub_centre = int(np.argmin(np.linalg.norm(self._sub_off, axis=1)))
-        q_sub = quad_design(self._sub_off, self.half)
-        self._q_sub_pinv = np.linalg.pinv(q_sub)  # (6, S)
-        self._q_full = quad_design(patch_offsets(self.half), self.half)  # (P, 6)
-        self.views = [_ViewState.empty(P, len(self._sub_off)) for _ in cameras]
+        self._surface_warp = SurfaceWarp(self.half)
+        self.views = [_ViewState.empty(P, len(self._surface_warp.sub_offsets_px)) for _ in cameras]
         self._last_detect = [0 for _ in cameras]
         self._after_detect = [settings.surface_points_per_view for _ in cameras]
         self.R = np.asarray(np.eye(3))
@@ -198,35 +181,6 @@ class SurfaceEstimator:
         v = (self.c - self.c_prev) / dt_prev
         return rotation_exp(w * dt) @ self.R, self.c + v * dt
 
-    def _warp(self, cam: Camera, X_sub_b: FloatArray, R: FloatArray,
-              c: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Surface-induced warp of K reference patches into ``cam`` at pose (R, c), from their sub-grid body
-        points (K, S, 3): centre derivative A (K, 2, 2), offsets of every patch pixel from the centre (K, P, 2),
-        and the centre pixels (K, 2).
-
-        The quadratic through the sub-grid is fitted in ideal normalised coordinates and carried to pixels by
-        the lens's Jacobian at the centre (the distortion changes by ~1e-4 over a patch); the centre itself is
-        projected exactly.
-        """
-        k, ns = X_sub_b.shape[:2]
-        X_c = (X_sub_b.reshape(-1, 3) @ R.T + c) @ cam.R_ce.T + cam.t_ce_m
-        xn = (X_c[:, :2] / X_c[:, 2:3]).reshape(k, ns, 2)
-        cx = xn[..., 0] @ self._q_sub_pinv.T  # (K, 6) quadratic coefficients of x
-        cy = xn[..., 1] @ self._q_sub_pinv.T
-        centre = xn[:, self._sub_centre]
-        D = cam.K[:2, :2] @ distortion_jacobian(centre, cam.dist) if cam.has_distortion else \
-            np.broadcast_to(cam.K[:2, :2], (k, 2, 2))
-        wx = cx[:, 1:] @ self._q_full[:, 1:].T  # (K, P) offsets from the fitted centre, normalised units
-        wy = cy[:, 1:] @ self._q_full[:, 1:].T
-        warp_off = np.stack([D[:, 0, 0, None] * wx + D[:, 0, 1, None] * wy,
-                             D[:, 1, 0, None] * wx + D[:, 1, 1, None] * wy], axis=2)
-        A_n = np.stack([np.column_stack([cx[:, 1], cy[:, 1]]), np.column_stack([cx[:, 2], cy[:, 2]])],
-                       axis=2) / self.half  # (K, 2, 2) d(normalised)/d(reference pixel)
-        A = D @ A_n
-        uv_c = (distort_normalized(centre, cam.dist) if cam.has_distortion else centre) @ cam.K[:2, :2].T \
-            + cam.K[:2, 2]
-        return A, warp_off, np.asarray(uv_c, dtype=np.float64)
-
     def _detect(self, v: int, image: NDArray[np.uint8], R: FloatArray, c: FloatArray, want: int,
                 batch: int) -> int:
         """Add up to ``want`` new surface points (detection ``batch``) in view v at pose (R, c); returns how many
@@ -254,13 +208,14 @@ class SurfaceEstimator:
             return 0
         # The patch's sub-grid rays: the patch must lie on one smooth surface facing the camera.
         m = len(px)
-        ns = len(self._sub_off)
-        sub_px = (px[:, None, :] + self._sub_off[None]).reshape(-1, 2)
+        sw = self._surface_warp
+        ns = len(sw.sub_offsets_px)
+        sub_px = (px[:, None, :] + sw.sub_offsets_px[None]).reshape(-1, 2)
         hits_f, fidx_f = cast_pixels(cam, sub_px, tri_e, tri_uv)
         hits, fidx = hits_f.reshape(m, ns, 3), fidx_f.reshape(m, ns)
         ok = np.all(fidx >= 0, axis=1)
         hits = np.where(ok[:, None, None], hits, 0.0)
-        X_e, f0 = hits[:, self._sub_centre], fidx[:, self._sub_centre]
+        X_e, f0 = hits[:, sw.centre_index], fidx[:, sw.centre_index]
         view = unit_vectors(cam.center_e_m - X_e)
         n_all = self.face_n_b[np.maximum(fidx, 0)] @ R.T  # (m, S, 3)
         view_all = unit_vectors(cam.center_e_m - hits)
@@ -271,8 +226,8 @@ class SurfaceEstimator:
         cos_all[flip] *= -1
         ok &= np.sum(n_e * view, axis=1) >= s.facing_min_cos
         ok &= np.all(cos_all >= _SUB_FACING_MIN_COS, axis=1)
-        coef = np.einsum("ks,msd->mkd", self._q_sub_pinv, hits)
-        resid = np.linalg.norm(hits - np.einsum("sk,mkd->msd", quad_design(self._sub_off, self.half), coef), axis=2)
+        coef = np.einsum("ks,msd->mkd", sw.q_sub_pinv, hits)
+        resid = np.linalg.norm(hits - np.einsum("sk,mkd->msd", sw.q_sub, coef), axis=2)
         extent = np.max(np.linalg.norm(hits - X_e[:, None, :], axis=2), axis=1)
         ok &= np.max(resid, axis=1) <= _SMOOTH_FRACTION * np.maximum(extent, 1e-9)
         if not np.any(ok):
@@ -357,7 +312,7 @@ class SurfaceEstimator:
         idx = np.nonzero(cand)[0]
         if len(idx) == 0:
             return idx, np.zeros((0, 2)), 0
-        A, warp_off, uv_c = self._warp(cam, st.X_sub_b[idx], R_p, c_p)
+        A, warp_off, uv_c = self._surface_warp.warp(cam, st.X_sub_b[idx], R_p, c_p)
         start = uv_c
         pos, good = self._align(st, image, start, A, warp_off, idx)
         use_klt = self.use_klt
