@@ -18,7 +18,8 @@ Euler rates: backward difference (paper eq. 39) for ``paper``/``dlt``, Savitzkyâ
 Run: ``.venv/bin/python bench/paper.py [--duration-pitch 10] [--duration-3dof 20] [--seeds 1,2]
 [--methods paper,dlt,...] [--scenarios paper-pitch,rig-3dof] [--width 1280 --height 1024] [--mesh F --skeleton F]
 [--no-figures] [--no-cache]``. Writes ``bench/out/paper.md`` (``--out``) and PNG figures to ``bench/out/``.
-Timings are wall clock and process CPU time on a shared 2-core machine (pessimistic).
+Timings are wall clock and process CPU time; other processes on the cores make the wall figures pessimistic
+(the report records the cores and the load average).
 """
 
 from __future__ import annotations

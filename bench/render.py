@@ -125,7 +125,7 @@ def main() -> None:
         f"Machine: {cores} cores, {platform.machine()}, GL: {gl}. Model build {t_model:.1f} s, renderer setup "
         f"{t_setup:.1f} s (once per run). Load average {load0:.1f} → {load1:.1f} during the measurement: wall "
         "figures are lower when other processes share the cores; the CPU-bound figure is "
-        f"{cores} cores / (CPU s per frame), i.e. what the machine gives with nothing else running (llvmpipe "
+        f"{cores} cores / (CPU s per frame), i.e. what the cores give with nothing else running (llvmpipe "
         "and the PNG threads use both cores).",
         "",
         "| measurement | frames/s per view (wall) | CPU ms per render call (1 or 2 images) "

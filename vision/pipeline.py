@@ -122,8 +122,9 @@ def euler_rates(t_s: FloatArray, euler_rad: FloatArray, method: str, *, window: 
 def measurements_to_table(
     measurements: Sequence[VisionMeasurement], method: str, settings: VisionSettings, *, only_ok: bool = True
 ) -> AttitudeTable:
-    """Attitude table (SPEC §4 columns incl. sigma, quaternion) of the measurements (only the ``ok`` ones
-    by default), with Euler rates by ``settings.rate_method`` (``auto``: backward for paper/dlt, else savgol).
+    """Attitude table (the attitude CSV columns of README.md's file formats, incl. sigma, quaternion) of the
+    measurements (only the ``ok`` ones by default), with Euler rates by ``settings.rate_method`` (``auto``:
+    backward for paper/dlt, else savgol).
 
     ``extra`` columns: ``quality``, ``n_points``, ``rms_px`` and the backward-difference rates
     ``roll_rate_bwd_deg_s`` etc. (so both rate estimates are on file).

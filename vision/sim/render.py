@@ -686,6 +686,6 @@ def _create_context() -> Any:
         raise RenderError(
             "renderer: cannot create a headless OpenGL 3.3 context through EGL "
             f"({type(exc).__name__}: {exc}). Install Mesa's EGL/GL drivers (Debian: libegl1 libgl1-mesa-dri) "
-            "or run on a machine with a GPU driver that provides EGL."
+            "or use a GPU driver that provides EGL."
         ) from exc
     return ctx
