@@ -1,0 +1,613 @@
+"""The ``surface`` estimator: detection, prediction, re-anchoring, pose and 1σ of many tracked surface points
+(the method is described in :mod:`vision.estimators.surface`)."""
+
+from __future__ import annotations
+
+import copy
+import weakref
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
+from typing import Any, TypeVar
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.conventions import (
+    euler_from_matrix,
+    quaternion_from_euler,
+    quaternion_from_matrix,
+    rotvec_from_quaternion,
+    wrap_angle_rad,
+)
+from fusion.errors import RigInputError
+from vision.camera import Camera
+from vision.estimators.base import ModelLike, VisionMeasurement, VisionSettings, check_frame_images
+from vision.estimators.geometry import project_pinhole, undistort_to_ideal_pixels
+from vision.estimators.posefit import (
+    PoseFit,
+    PoseObservations,
+    euler_covariance,
+    fit_pose,
+    refit_without_outliers,
+    rotation_exp,
+)
+from vision.estimators.surface.align import SurfaceWarp, align_templates, sample_templates
+from vision.estimators.surface.raycast import cast_pixels, mesh_mask, unit_vectors
+from vision.estimators.surface.reacquire import KeyframeStore
+from vision.features import detect_harris, track_lk
+
+__all__ = ["SurfaceEstimator"]
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+_T = TypeVar("_T")
+_R = TypeVar("_R")
+
+_MIN_RESIDUAL_PX = 0.03
+"""Floor of the fit's residual scale (pixels): the patch alignment's own precision on the rendered frames."""
+_SMOOTH_FRACTION = 0.03
+"""A patch whose sub-grid hits leave the quadratic through them by more than this fraction of the patch's extent
+on the surface straddles an edge or an occlusion boundary: rejected."""
+_SUB_FACING_MIN_COS = 0.1
+"""Every sub-grid hit must face the camera at least this much (no patch half on a surface seen edge-on)."""
+_MAX_MISSES = 8
+"""A facing point that fails this many frames in a row is retired."""
+_POOL_FACTOR = 4
+"""Retired points are purged when the pool exceeds this multiple of the per-view target."""
+_DETECT_SPACING_PX = 9.0
+"""Minimum spacing of surface features (pixels)."""
+_REDETECT_MIN_GAP = 10
+"""Frames between re-detection attempts in one view (detection costs tens of milliseconds)."""
+_CLUSTER_CELL_M = 0.10
+"""Points within one body-frame cube of this side share a cluster: their errors (shading, curvature, outline)
+are taken as correlated by the cluster-robust covariance of the pose fit."""
+_KLT_FALLBACK_FRACTION = 0.5
+"""If fewer than this fraction of a view's points align from the predicted pose, KLT tracks them first."""
+_GAP_FRAMES = 3
+"""A run of at least this many missing frame pairs makes the next frame suspect (the prediction is stale)."""
+_GAP_DT_FACTOR = 2.5
+"""A frame more than this many shortest frame intervals after the previous one is suspect (frames skipped)."""
+_SETTLE_FRAMES = 5
+"""Measurements of this many ok frames from a re-acquisition on carry the flag ``reacquired``..."""
+_REACQ_SIGMA_FACTOR = 2.0
+"""...and their 1σ scaled by this factor (the velocity of the prediction and the KLT tracks start afresh)."""
+
+def _cluster_ids(X_b: FloatArray) -> NDArray[np.int64]:
+    """Surface-region ids (N,) of body points (N, 3): the body-frame cube of side ``_CLUSTER_CELL_M`` they lie in."""
+    q = np.floor(X_b / _CLUSTER_CELL_M).astype(np.int64) + 512
+    return np.asarray((q[:, 0] * 1024 + q[:, 1]) * 1024 + q[:, 2], dtype=np.int64)
+
+
+
+@dataclass
+class _ViewState:
+    """Tracked surface points of one camera (arrays grow by detection)."""
+
+    X_b: FloatArray  # (M, 3) body points
+    n_b: FloatArray  # (M, 3) outward (camera-side) normals at detection, body
+    X_sub_b: FloatArray  # (M, S, 3) body points under the reference patch's sub-grid pixels (mesh ray casts)
+    tmpl: NDArray[np.float32]  # (M, P) reference appearance
+    tmpl_grad: NDArray[np.float32]  # (M, P, 2)
+    last_px: FloatArray  # (M, 2)
+    tracked: BoolArray  # (M,) position in the previous frame was measured
+    alive: BoolArray  # (M,)
+    occluded: BoolArray  # (M,)
+    misses: NDArray[np.int64]  # (M,) consecutive failures while facing
+    cluster: NDArray[np.int64]  # (M,) surface-region id (body-frame cell) for the cluster-robust covariance
+    batch: NDArray[np.int64]  # (M,) detection batch (body coordinates inherit the pose error of that moment)
+    prev_image: NDArray[np.uint8] | None = None
+
+    @classmethod
+    def empty(cls, p: int, n_sub: int) -> _ViewState:
+        z3 = np.zeros((0, 3))
+        return cls(z3, z3.copy(), np.zeros((0, n_sub, 3)), np.zeros((0, p), np.float32),
+                   np.zeros((0, p, 2), np.float32), np.zeros((0, 2)), np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
+                   np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
+                   np.zeros(0, dtype=np.int64))
+
+    def keep(self, sel: BoolArray) -> None:
+        for name in ("X_b", "n_b", "X_sub_b", "tmpl", "tmpl_grad", "last_px", "tracked",
+                     "alive", "occluded", "misses", "cluster", "batch"):
+            setattr(self, name, getattr(self, name)[sel])
+
+
+class SurfaceEstimator:
+    """Streaming many-point surface estimator (method ``"surface"``); see the module docstring."""
+
+    def __init__(self, cameras: Sequence[Camera], model: ModelLike, settings: VisionSettings,
+                 *, method: str = "surface") -> None:
+        if len(cameras) < 1:
+            raise RigInputError("vision method 'surface' needs at least one camera")
+        self._method = method
+        self.cameras = tuple(cameras)
+        self.settings = settings
+        self.use_klt = settings.surface_klt
+        self._klt_fallback = False
+        verts = np.asarray(model.vertices_b_m)
+        faces = np.asarray(model.faces, dtype=np.int64)
+        if verts.ndim != 2 or verts.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+            raise RigInputError("vision method 'surface' needs a triangle mesh (vertices (V,3), faces (F,3))")
+        self.tri_b = verts[faces]
+        self.face_n_b = unit_vectors(np.cross(self.tri_b[:, 1] - self.tri_b[:, 0], self.tri_b[:, 2] - self.tri_b[:, 0]))
+        self.half = settings.template_half_px
+        P = (2 * self.half + 1) ** 2
+        self._surface_warp = SurfaceWarp(self.half)
+        self.views = [_ViewState.empty(P, len(self._surface_warp.sub_offsets_px)) for _ in cameras]
+        self._last_detect = [0 for _ in cameras]
+        self._after_detect = [settings.surface_points_per_view for _ in cameras]
+        self.R = np.asarray(np.eye(3))
+        from fusion.conventions import matrix_from_quaternion
+
+        self.R = matrix_from_quaternion(settings.reference_q_eb)
+        self.c = settings.reference_position_e_m.copy()
+        self.R_prev: FloatArray | None = None
+        self.c_prev: FloatArray | None = None
+        self.t_last: float | None = None
+        self.t_prev: float | None = None
+        self.frame = 0
+        self.last_euler: FloatArray | None = None
+        self.last_euler_t: float | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self._k = 6 if settings.fit_position else 3
+        self._batch_cov_b: dict[int, FloatArray] = {}
+        self._next_batch = 0
+        # Re-acquisition (loss of lock): keyframes (pose R, c; the frame's images until their SIFT descriptors and
+        # body points per view are computed — lazily, at the first re-acquisition, so that tracking never pays).
+        self._keyframes = KeyframeStore(self.cameras, self.tri_b, self.face_n_b, self.half, settings)
+        self._missing_run = 0
+        self._n_bad = 0
+        self._settle = 0
+        self._dt_min = float("inf")
+        self._force_occlusion = False
+        self._anchor_scale = 1.0
+
+    @property
+    def method(self) -> str:
+        """Method name."""
+        return self._method
+
+    # --- helpers ---------------------------------------------------------------------------------------
+
+    def _predict(self, t_s: float) -> tuple[FloatArray, FloatArray]:
+        if self.R_prev is None or self.c_prev is None or self.t_last is None or self.t_prev is None:
+            return self.R.copy(), self.c.copy()
+        dt_prev = self.t_last - self.t_prev
+        dt = t_s - self.t_last
+        if dt_prev <= 0 or dt <= 0 or dt > 10 * dt_prev:
+            return self.R.copy(), self.c.copy()
+        w = rotvec_from_quaternion(quaternion_from_matrix(self.R @ self.R_prev.T)) / dt_prev
+        v = (self.c - self.c_prev) / dt_prev
+        return rotation_exp(w * dt) @ self.R, self.c + v * dt
+
+    def _detect(self, v: int, image: NDArray[np.uint8], R: FloatArray, c: FloatArray, want: int,
+                batch: int) -> int:
+        """Add up to ``want`` new surface points (detection ``batch``) in view v at pose (R, c); returns how many
+        were added."""
+        cam = self.cameras[v]
+        st = self.views[v]
+        s = self.settings
+        tri_e = self.tri_b @ R.T + c
+        tri_uv = project_pinhole(cam, tri_e.reshape(-1, 3)).reshape(-1, 3, 2)
+        mask = mesh_mask(cam, tri_e)
+        k = 2 * (self.half + 3) + 1
+        mask = np.asarray(cv2.erode(mask, np.ones((k, k), dtype=np.uint8)), dtype=np.uint8)
+        live = st.alive & st.tracked
+        for u, w in st.last_px[live]:
+            cv2.circle(mask, (round(u), round(w)), int(_DETECT_SPACING_PX), 0, -1)
+        if not np.any(mask):
+            return 0
+        fs = s.features
+        from dataclasses import replace
+
+        det_settings = replace(fs, max_corners=int(want * 2), min_distance_px=_DETECT_SPACING_PX,
+                               quality_level=0.02)
+        px = detect_harris(image, mask, det_settings, use_harris=False)
+        if len(px) == 0:
+            return 0
+        # The patch's sub-grid rays: the patch must lie on one smooth surface facing the camera.
+        m = len(px)
+        sw = self._surface_warp
+        ns = len(sw.sub_offsets_px)
+        sub_px = (px[:, None, :] + sw.sub_offsets_px[None]).reshape(-1, 2)
+        hits_f, fidx_f = cast_pixels(cam, sub_px, tri_e, tri_uv)
+        hits, fidx = hits_f.reshape(m, ns, 3), fidx_f.reshape(m, ns)
+        ok = np.all(fidx >= 0, axis=1)
+        hits = np.where(ok[:, None, None], hits, 0.0)
+        X_e, f0 = hits[:, sw.centre_index], fidx[:, sw.centre_index]
+        view = unit_vectors(cam.center_e_m - X_e)
+        n_all = self.face_n_b[np.maximum(fidx, 0)] @ R.T  # (m, S, 3)
+        view_all = unit_vectors(cam.center_e_m - hits)
+        cos_all = np.sum(n_all * view_all, axis=2)
+        n_e = self.face_n_b[np.maximum(f0, 0)] @ R.T
+        flip = np.sum(n_e * view, axis=1) < 0
+        n_e[flip] *= -1
+        cos_all[flip] *= -1
+        ok &= np.sum(n_e * view, axis=1) >= s.facing_min_cos
+        ok &= np.all(cos_all >= _SUB_FACING_MIN_COS, axis=1)
+        coef = np.einsum("ks,msd->mkd", sw.q_sub_pinv, hits)
+        resid = np.linalg.norm(hits - np.einsum("sk,mkd->msd", sw.q_sub, coef), axis=2)
+        extent = np.max(np.linalg.norm(hits - X_e[:, None, :], axis=2), axis=1)
+        ok &= np.max(resid, axis=1) <= _SMOOTH_FRACTION * np.maximum(extent, 1e-9)
+        if not np.any(ok):
+            return 0
+        sel = np.nonzero(ok)[0][:want]
+        px, X_e, n_e, hits = px[sel], X_e[sel], n_e[sel], hits[sel]
+        X_b = (X_e - c) @ R
+        n_b = n_e @ R
+        X_sub_b = (hits - c) @ R
+        img_f = image.astype(np.float32)
+        tmpl, grad = sample_templates(img_f, px, self.half)
+        tmpl, grad = tmpl.astype(np.float32), grad.astype(np.float32)
+        good = np.all(np.isfinite(tmpl), axis=1) & np.all(np.isfinite(grad), axis=(1, 2))
+        cnt = int(np.sum(good))
+        st.X_b = np.concatenate([st.X_b, X_b[good]])
+        st.n_b = np.concatenate([st.n_b, n_b[good]])
+        st.X_sub_b = np.concatenate([st.X_sub_b, X_sub_b[good]])
+        st.tmpl = np.concatenate([st.tmpl, tmpl[good]])
+        st.tmpl_grad = np.concatenate([st.tmpl_grad, grad[good]])
+        st.last_px = np.concatenate([st.last_px, px[good]])
+        st.tracked = np.concatenate([st.tracked, np.ones(cnt, dtype=bool)])
+        st.alive = np.concatenate([st.alive, np.ones(cnt, dtype=bool)])
+        st.occluded = np.concatenate([st.occluded, np.zeros(cnt, dtype=bool)])
+        st.misses = np.concatenate([st.misses, np.zeros(cnt, dtype=np.int64)])
+        st.cluster = np.concatenate([st.cluster, _cluster_ids(X_b[good])])
+        st.batch = np.concatenate([st.batch, np.full(cnt, batch, dtype=np.int64)])
+        return cnt
+
+    def _occlusion(self, v: int, R: FloatArray, c: FloatArray, sel: BoolArray) -> None:
+        """Mark points of view v (where ``sel``) that the mesh hides at pose (R, c)."""
+        cam = self.cameras[v]
+        st = self.views[v]
+        idx = np.nonzero(sel)[0]
+        st.occluded[:] = False
+        if len(idx) == 0:
+            return
+        tri_e = self.tri_b @ R.T + c
+        # Only faces turned towards the camera can hide a point (the mesh is consistently wound, outwards).
+        front = np.einsum("fj,fj->f", self.face_n_b @ R.T, cam.center_e_m - tri_e[:, 0]) > 0
+        X_e = st.X_b[idx] @ R.T + c
+        uv = cam.project(X_e)
+        hits, _ = cast_pixels(cam, uv, tri_e[front])
+        d_pt = np.linalg.norm(X_e - cam.center_e_m, axis=1)
+        d_hit = np.linalg.norm(hits - cam.center_e_m, axis=1)
+        st.occluded[idx] = np.isfinite(d_hit) & (d_hit < d_pt - 2e-3)
+
+    def _align(self, st: _ViewState, image: NDArray[np.uint8], start: FloatArray, A: FloatArray,
+               warp_off: FloatArray, idx: NDArray[np.int64]) -> tuple[FloatArray, BoolArray]:
+        """Reference-patch alignment of view points ``idx`` from ``start`` (K, 2) with the warp (K, P, 2) and its
+        centre derivative A (K, 2, 2): positions and acceptance."""
+        st_tmpl = st.tmpl[idx]
+        st_grad = st.tmpl_grad[idx]
+        s = self.settings
+        pos, ncc = align_templates(image, start, A, st_tmpl, st_grad, self.half, s.template_iterations, warp_off)
+        shift = np.linalg.norm(pos - start, axis=1)
+        good = (ncc >= s.min_ncc) & (shift <= s.max_patch_shift_px) & np.all(np.isfinite(pos), axis=1)
+        return pos, good
+
+    def _observe(self, v: int, image: NDArray[np.uint8], R_p: FloatArray, c_p: FloatArray,
+                 first: bool) -> tuple[NDArray[np.int64], FloatArray, int]:
+        """Measure view v's points in ``image``: (indices, pixels (K, 2), number of candidates)."""
+        cam = self.cameras[v]
+        st = self.views[v]
+        s = self.settings
+        m = len(st.X_b)
+        if m == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 2)), 0
+        if first:
+            idx = np.nonzero(st.alive)[0]
+            return idx, st.last_px[idx].copy(), len(idx)
+        X_e = st.X_b @ R_p.T + c_p
+        n_e = st.n_b @ R_p.T
+        facing = np.sum(n_e * unit_vectors(cam.center_e_m - X_e), axis=1) >= s.facing_min_cos
+        uv_pred = cam.project(X_e)
+        margin = 2 * self.half + 4
+        inside = ((uv_pred[:, 0] >= margin) & (uv_pred[:, 0] <= cam.width - 1 - margin)
+                  & (uv_pred[:, 1] >= margin) & (uv_pred[:, 1] <= cam.height - 1 - margin))
+        cand = st.alive & facing & inside
+        if s.occlusion_check_every and (self.frame % s.occlusion_check_every == 0 or self._force_occlusion):
+            self._occlusion(v, R_p, c_p, cand)
+        cand &= ~st.occluded
+        idx = np.nonzero(cand)[0]
+        if len(idx) == 0:
+            return idx, np.zeros((0, 2)), 0
+        A, warp_off, uv_c = self._surface_warp.warp(cam, st.X_sub_b[idx], R_p, c_p)
+        start = uv_c
+        pos, good = self._align(st, image, start, A, warp_off, idx)
+        use_klt = self.use_klt
+        if not use_klt and st.prev_image is not None and np.mean(good) < _KLT_FALLBACK_FRACTION:
+            use_klt = True
+            self._klt_fallback = True
+        if use_klt and st.prev_image is not None:
+            tr = st.tracked[idx]
+            if np.any(tr):
+                lk = track_lk(st.prev_image, image, st.last_px[idx[tr]], s.features, initial_px=uv_pred[idx[tr]])
+                sub = start[tr]
+                sub[lk.ok] = lk.points_px[lk.ok]
+                start[tr] = sub
+                pos, good = self._align(st, image, start, A, warp_off, idx)
+        miss = idx[~good]
+        st.misses[miss] += 1
+        st.tracked[miss] = False
+        st.last_px[miss] = uv_pred[miss]
+        st.alive[st.misses > _MAX_MISSES] = False
+        # Points not candidates this frame have no current position.
+        not_cand = np.ones(m, dtype=bool)
+        not_cand[idx] = False
+        st.tracked[not_cand] = False
+        st.last_px[not_cand] = uv_pred[not_cand]
+        return idx[good], pos[good], len(idx)
+
+    def _map(self, fn: Callable[[_T], _R], items: Iterable[_T]) -> list[_R]:
+        """``[fn(x) for x in items]``, the cameras' work on the thread pool when there is more than one item
+        (OpenCV and numpy release the GIL in their inner loops; each call touches only its own view state)."""
+        seq = list(items)
+        if len(seq) < 2 or self.settings.workers < 2:
+            return [fn(x) for x in seq]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=min(self.settings.workers, len(self.cameras)),
+                                            thread_name_prefix="vision-surface")
+            weakref.finalize(self, self._pool.shutdown, wait=False)
+        return list(self._pool.map(fn, seq))
+
+    # --- streaming --------------------------------------------------------------------------------------
+
+    def _withheld(self, t_s: float, flags: tuple[str, ...]) -> VisionMeasurement:
+        e = euler_from_matrix(self.R)
+        return VisionMeasurement(t_s, quaternion_from_euler(e), e, np.full(3, np.inf), False, 0.0, 0, flags,
+                                 position_e_m=self.c.copy())
+
+    # --- loss of lock ----------------------------------------------------------------------------------
+
+    def _suspect(self, t_s: float) -> bool:
+        """Tracking may have lost lock before this frame: a not-ok frame, a run of missing frames or a time gap."""
+        if self._n_bad > 0 or self._missing_run >= _GAP_FRAMES:
+            return True
+        gap = _GAP_DT_FACTOR * self._dt_min
+        return self.t_last is not None and np.isfinite(gap) and t_s - self.t_last > gap
+
+    def _snapshot(self) -> dict[str, Any]:
+        """Copy of the state :meth:`_track` changes (to track a frame again from another pose)."""
+        views = []
+        for st in self.views:
+            c = copy.copy(st)
+            for name in ("last_px", "tracked", "alive", "occluded", "misses"):
+                setattr(c, name, getattr(st, name).copy())
+            views.append(c)
+        keys = ("frame", "R", "c", "R_prev", "c_prev", "t_last", "t_prev", "_next_batch")
+        out: dict[str, Any] = {k: getattr(self, k) for k in keys}
+        out["views"] = views
+        out["_last_detect"] = list(self._last_detect)
+        out["_after_detect"] = list(self._after_detect)
+        out["_batch_cov_b"] = dict(self._batch_cov_b)
+        return out
+
+    def _restore(self, snap: dict[str, Any]) -> None:
+        for k, v in snap.items():
+            setattr(self, k, v)
+
+    def _reset_to(self, R: FloatArray, c: FloatArray) -> None:
+        """Restart tracking at a re-acquired pose: no velocity, every point a candidate again (re-anchored to
+        its reference appearance), no KLT from the images before the loss, an occlusion check now."""
+        self.R, self.c = R.copy(), c.copy()
+        self.R_prev = self.c_prev = None
+        self.t_prev = None
+        self.last_euler = self.last_euler_t = None
+        self._force_occlusion = True
+        for st in self.views:
+            st.alive[:] = True
+            st.misses[:] = 0
+            st.tracked[:] = False
+            st.occluded[:] = False
+            st.prev_image = None
+
+    def process(self, t_s: float, images: Sequence[NDArray[np.uint8] | None]) -> VisionMeasurement:
+        """Attitude of one frame pair (see :class:`vision.estimators.base.AttitudeEstimator`).
+
+        Loss of lock (a not-ok frame, a run of missing frames, a jump in time) makes the frame *suspect*: if
+        tracking from the prediction fails there (or needs the KLT fallback), the pose is re-acquired from
+        descriptor matches against the keyframes (:meth:`KeyframeStore.reacquire`) and the frame is tracked
+        again from it."""
+        check_frame_images(self.cameras, images)
+        if any(im is None for im in images):
+            self._missing_run += 1
+            return self._withheld(t_s, ("missing_frame",))
+        imgs = [np.asarray(im) for im in images if im is not None]
+        first = self.frame == 0
+        suspect = not first and self._suspect(t_s)
+        self._missing_run = 0
+        if self.t_last is not None and t_s > self.t_last:
+            self._dt_min = min(self._dt_min, t_s - self.t_last)
+        snap = self._snapshot() if suspect else None
+        meas = self._track(t_s, imgs, first)
+        self._force_occlusion = False
+        reacquired = False
+        if snap is not None and (not meas.ok or "klt_fallback" in meas.flags):
+            pose = self._keyframes.reacquire(imgs, self.c, self._map)
+            if pose is not None:
+                self._restore(snap)
+                self._reset_to(pose[0], pose[1])
+                self._anchor_scale = _REACQ_SIGMA_FACTOR**2
+                meas = self._track(t_s, imgs, False, pose)
+                self._force_occlusion = False
+                reacquired = True
+        if meas.ok and not first and self._settle == 0 and not reacquired and "klt_fallback" not in meas.flags:
+            self._keyframes.maybe_add(imgs, self.R, self.c)
+        if first:
+            self._keyframes.maybe_add(imgs, self.R, self.c)
+        self._n_bad = 0 if meas.ok else self._n_bad + 1
+        if reacquired and meas.ok:
+            self._settle = _SETTLE_FRAMES
+        if self._settle > 0 and meas.ok:
+            self._settle -= 1
+            # Points detected while settling inherit the larger error of the pose then.
+            self._anchor_scale = _REACQ_SIGMA_FACTOR**2 if self._settle > 0 else 1.0
+            meas = replace(meas, flags=(*meas.flags, "reacquired"), sigma_rad=meas.sigma_rad * _REACQ_SIGMA_FACTOR)
+        elif reacquired:
+            meas = replace(meas, flags=(*meas.flags, "reacquire_failed"))
+        return self._finish(t_s, meas)
+
+    def _track(self, t_s: float, imgs: Sequence[NDArray[np.uint8]], first: bool,
+               pose: tuple[FloatArray, FloatArray] | None = None) -> VisionMeasurement:
+        """Track one frame pair from the prediction (or from ``pose``), fit, re-detect: the measurement (its
+        Euler rate not yet set)."""
+        s = self.settings
+        self._klt_fallback = False
+        views = range(len(self.cameras))
+        if first:
+            R_p, c_p = self.R.copy(), self.c.copy()
+            # The reference pose is given: the first batch has no anchoring error.
+            self._batch_cov_b[0] = np.zeros((self._k, self._k))
+            n_new = self._map(lambda v: self._detect(v, imgs[v], R_p, c_p, s.surface_points_per_view, 0), views)
+            self._after_detect = [max(a, 1) for a in n_new]
+        elif pose is not None:
+            R_p, c_p = pose[0].copy(), pose[1].copy()
+        else:
+            R_p, c_p = self._predict(t_s)
+        obs: list[PoseObservations] = []
+        per_view: list[tuple[NDArray[np.int64], FloatArray]] = []
+        n_cand = 0
+        observed = self._map(lambda v: self._observe(v, imgs[v], R_p, c_p, first), views)
+        for v, cam in enumerate(self.cameras):
+            idx, px, nc = observed[v]
+            n_cand += nc
+            per_view.append((idx, px))
+            if len(idx):
+                obs.append(PoseObservations(cam, undistort_to_ideal_pixels(cam, px), self.views[v].X_b[idx],
+                                            np.ones(len(idx)), self.views[v].cluster[idx]))
+        n_obs = sum(len(o.uv_px) for o in obs)
+        flags: list[str] = ["klt_fallback"] if self._klt_fallback else []
+        fit: PoseFit | None = None
+        if n_obs >= max(s.min_points, 4):
+            fit = fit_pose(obs, R_p, c_p, fit_position=s.fit_position, huber_px=s.huber_px,
+                           min_residual_px=_MIN_RESIDUAL_PX)
+            # Drop gross outliers and refit once.
+            fit, obs, keeps = refit_without_outliers(obs, fit, min_points=max(s.min_points, 4),
+                                                     fit_position=s.fit_position, huber_px=s.huber_px,
+                                                     min_residual_px=_MIN_RESIDUAL_PX)
+            kept_views = iter(keeps)  # obs (and keeps) have one entry per view with points, in view order
+            for v, (idx, px) in enumerate(per_view):
+                if len(idx) == 0:
+                    continue
+                kk = next(kept_views)
+                bad = idx[~kk]
+                self.views[v].tracked[bad] = False
+                self.views[v].misses[bad] += 1
+                per_view[v] = (idx[kk], px[kk])
+            n_obs = sum(len(o.uv_px) for o in obs)
+        for v, (idx, px) in enumerate(per_view):
+            st = self.views[v]
+            st.last_px[idx] = px
+            st.tracked[idx] = True
+            st.misses[idx] = 0
+            st.prev_image = imgs[v]
+        self.frame += 1
+        if fit is None:
+            flags.append("few_points")
+            self._advance(t_s, R_p, c_p)
+            return self._withheld(t_s, tuple(flags))
+        # Errors of neighbouring points are correlated: the cluster-robust covariance where it is the larger;
+        # plus what the points inherited from the pose at their detection.
+        cov_meas = fit.cov
+        if fit.cov_cluster is not None and np.trace(fit.cov_cluster[:3, :3]) > np.trace(fit.cov[:3, :3]):
+            cov_meas = fit.cov_cluster
+        cov_pose = cov_meas + self._anchor_covariance(fit, per_view)
+        sigma = np.sqrt(np.maximum(np.diag(euler_covariance(fit.R_eb, cov_pose[:3, :3])), 0.0))
+        ok = True
+        if fit.rms_px > s.max_rms_px:
+            flags.append("high_residual")
+            ok = False
+        if not np.all(np.isfinite(sigma)) or np.any(sigma > np.radians(s.max_sigma_deg)):
+            flags.append("high_sigma")
+            ok = False
+        if not fit.converged:
+            flags.append("not_converged")
+        self._advance(t_s, fit.R_eb if ok else R_p, fit.position_e_m if ok else c_p)
+        # Keep enough points: re-detect at the fitted pose where too few survive.
+        if ok:
+            due_views: list[tuple[int, int, int]] = []
+            for v in views:
+                n_here = len(per_view[v][0])
+                due = self.frame - self._last_detect[v] >= _REDETECT_MIN_GAP
+                floor = s.redetect_fraction * min(s.surface_points_per_view, self._after_detect[v])
+                if due and n_here < floor:
+                    self._last_detect[v] = self.frame
+                    self._next_batch += 1
+                    self._batch_cov_b[self._next_batch] = self._to_body(cov_pose * self._anchor_scale, fit.R_eb)
+                    due_views.append((v, n_here, self._next_batch))
+            R_f, c_f = fit.R_eb, fit.position_e_m
+            added_v = self._map(lambda vn: self._detect(vn[0], imgs[vn[0]], R_f, c_f,
+                                                        s.surface_points_per_view - vn[1], vn[2]), due_views)
+            for (v, n_here, _), added in zip(due_views, added_v, strict=True):
+                self._after_detect[v] = max(n_here + added, 1)
+                if added:
+                    flags.append(f"redetect_{self.cameras[v].name}")
+            for st in self.views:
+                if len(st.alive) > _POOL_FACTOR * s.surface_points_per_view:
+                    st.keep(st.alive)
+            live = {int(b) for st in self.views for b in np.unique(st.batch)}
+            for b in [b for b in self._batch_cov_b if b not in live]:
+                del self._batch_cov_b[b]
+        euler = euler_from_matrix(fit.R_eb)
+        quality = float((n_obs / max(n_cand, 1)) * np.exp(-0.5 * (fit.rms_px / s.max_rms_px) ** 2))
+        return VisionMeasurement(t_s, quaternion_from_euler(euler), euler, sigma, ok, quality, n_obs, tuple(flags),
+                                 position_e_m=fit.position_e_m, rms_px=fit.rms_px)
+
+    def _rot_blocks(self, R: FloatArray) -> FloatArray:
+        """blockdiag(R, R) (or R when the position is held): the pose-perturbation axes map of an attitude."""
+        if self._k == 3:
+            return R
+        B = np.zeros((6, 6))
+        B[:3, :3] = R
+        B[3:, 3:] = R
+        return B
+
+    def _to_body(self, cov: FloatArray, R: FloatArray) -> FloatArray:
+        """Pose covariance (earth-axes perturbations) at attitude R → body axes (a batch's anchoring error)."""
+        B = self._rot_blocks(R.T)
+        return np.asarray(B @ cov @ B.T, dtype=np.float64)
+
+    def _anchor_covariance(self, fit: PoseFit, per_view: Sequence[tuple[NDArray[np.int64], FloatArray]]) -> FloatArray:
+        """Covariance of the pose error that the observed points inherited from the pose estimates at their
+        detection: a batch b detected with pose error ε_b (body axes) acts as a rigid error of its points, which
+        the fit passes on as ``H⁻¹ H_b ε_b`` (H_b = the batch's share of the information JᵀWJ).
+
+        Batches are taken as independent (they are not quite: later ones inherit earlier ones' errors through
+        the pose they were detected at, which this recursion includes, but not their correlation)."""
+        k = self._k
+        out = np.zeros((k, k))
+        J, w = fit.jacobian, fit.weights
+        if J is None or w is None or not self._batch_cov_b:
+            return out
+        ids = np.concatenate([self.views[v].batch[idx] for v, (idx, _) in enumerate(per_view) if len(idx)])
+        rows = np.repeat(ids, 2)
+        if len(rows) != len(J):
+            return out
+        Jw = J * w[:, None]
+        try:
+            H_inv = np.linalg.inv(Jw.T @ J)
+        except np.linalg.LinAlgError:
+            return out
+        B = self._rot_blocks(fit.R_eb)
+        for b in np.unique(ids):
+            cov_b = self._batch_cov_b.get(int(b))
+            if cov_b is None or not np.any(cov_b):
+                continue
+            sel = rows == b
+            M = H_inv @ (Jw[sel].T @ J[sel])
+            out += M @ (B @ cov_b @ B.T) @ M.T
+        return out
+
+    def _advance(self, t_s: float, R: FloatArray, c: FloatArray) -> None:
+        self.R_prev, self.c_prev, self.t_prev = self.R, self.c, self.t_last
+        self.R, self.c, self.t_last = R, c, t_s
+
+    def _finish(self, t_s: float, meas: VisionMeasurement) -> VisionMeasurement:
+        rate = np.full(3, np.nan)
+        if meas.ok:
+            if self.last_euler is not None and self.last_euler_t is not None and t_s > self.last_euler_t:
+                rate = wrap_angle_rad(meas.euler_rad - self.last_euler) / (t_s - self.last_euler_t)
+            self.last_euler, self.last_euler_t = meas.euler_rad, t_s
+        return VisionMeasurement(meas.t_s, meas.q_eb, meas.euler_rad, meas.sigma_rad, meas.ok, meas.quality,
+                                 meas.n_points, meas.flags, rate, meas.position_e_m, meas.rms_px)
