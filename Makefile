@@ -1,10 +1,12 @@
-# attitude-rig — `make demo` and `make test` build .venv from nothing, then run.
+# attitude-rig — `make demo`, `make check` and `make test` build .venv from nothing, then run.
+# make check: the fast tier (lint, types, tests not marked slow; under 2 minutes).
+# make test:  everything (what CI runs, .ci/run).
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint typecheck pytest bench clean
+.PHONY: demo check test lint typecheck pytest pytest-fast bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,6 +16,8 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/rig demo
+
+check: lint typecheck pytest-fast
 
 test: lint typecheck pytest
 
@@ -25,6 +29,9 @@ typecheck: $(STAMP)
 
 pytest: $(STAMP)
 	$(BIN)/pytest -q
+
+pytest-fast: $(STAMP)
+	$(BIN)/pytest -q -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python bench/render.py

@@ -52,10 +52,10 @@ from fusion.filter_sim import SimulatedVision, simulate_vision, truth_table
 from fusion.formats import ImuTable
 from fusion.motion import Scenario, make_scenario
 from fusion.offline import fuse_offline
+from imu.filter_presets import settings_for_imu_model
 from imu.model import ImuModel
 from imu.presets import get_preset
 from imu.simulator import ImuSimulator
-from services.cli_fuse import settings_for_imu_model
 
 FloatArray = NDArray[np.float64]
 DEG = math.pi / 180.0

@@ -37,10 +37,10 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fusion.conventions import quaternion_from_euler
-from services.messages import FusedAttitude, Health, ImuSample, VisionAttitude, decode, encode, topics
-from services.node import Logger, apply_process_priority
-from services.supervisor import rig_command
-from services.zenoh_config import ZenohSettings
+from services.runtime.messages import FusedAttitude, Health, ImuSample, VisionAttitude, decode, encode, topics
+from services.runtime.node import Logger, apply_process_priority
+from services.runtime.supervisor import rig_command
+from services.runtime.zenoh_config import ZenohSettings
 
 TARGET_MEDIAN_MS = 2.0
 TARGET_P99_MS = 10.0

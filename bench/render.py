@@ -6,7 +6,7 @@ Measures, for the default rig (procedural Hawk, top + side cameras, tunnel backg
 the ``paper-pitch`` scenario:
 
 * **render only**, each view on its own renderer (frames/s per view) and both views together;
-* **render + PNG write** through :func:`services.simulate.simulate_run`'s frame loop (GL thread renders while
+* **render + PNG write** through :func:`services.io.run_dir.simulate_run`'s frame loop (GL thread renders while
   a thread pool encodes the PNGs), frames/s per view;
 
 and prints the figures; writes ``bench/out/render.md``. ``--write-figures`` also writes the README pictures
@@ -56,7 +56,7 @@ def _render_fps(model: object, cameras: tuple, settings: RenderSettings, n: int)
 
 def _simulate_fps(model: object, width: int, height: int, n: int) -> tuple[float, float, float]:
     """(frame pairs/s of simulate_run's frame loop, CPU ms per pair, MB per image)."""
-    from services.simulate import build_rig, simulate_run
+    from services.io.run_dir import build_rig, simulate_run
 
     cfg = build_rig(scenario="paper-pitch", duration_s=n / 100.0, width=width, height=height)
     cfg = cfg.with_model(model)  # type: ignore[arg-type]

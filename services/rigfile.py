@@ -1,37 +1,46 @@
-"""``rig.toml``: the rig, its scenario, IMU, cameras, aircraft model, renderer and run settings.
+"""``rig.toml``: the one reader and writer of the rig file, with one validated schema.
 
 One file describes a (simulated or real) rig run; ``rig simulate`` writes it into every run directory and
-``rig vision`` / the services read it back. Tables (units in the key names; see /work/notes/readme-sim.md)::
+``rig vision``, ``rig fuse`` and the services read it back (docs/simulator.md describes every key). Tables,
+units in the key names::
 
     [rig]        name                                       the zenoh rig name (rig/<name>/...)
     [scenario]   Scenario.to_dict()                         fusion.motion; kind = "multisine" | "csv"
                                                             (csv: path relative to this file)
-    [imu]        preset, rate_hz, lever_arm_b_m, seed, faults   (services.service_imu.sim_spec_from_body)
+    [imu]        preset, rate_hz, lever_arm_b_m, seed, faults   (:class:`ImuConfig`)
     [cameras.top], [cameras.side]   Camera.to_dict()        name, width, height, K, dist, R_ce, t_ce_m
     [model]      kind = "default"  |  mesh = "...", skeleton = "..."   (paths relative to this file)
     [render]     RenderSettings.to_dict()                   vision.render
-    [run]        camera_rate_hz, duration_s, seed, images, width, height
-    [zenoh], [services]   owned by services.node.load_rig_file: accepted and written back untouched.
+    [run]        camera_rate_hz, duration_s, seed, images, width, height   (:class:`RunConfig`)
+    [zenoh]      mode, connect, listen, config, multicast_scouting   (services.runtime.zenoh_config)
+    [services]   run, router, restart_backoff_s, restart_backoff_max_s, and one [services.<name>] table per
+                 service (sim, imu, vision, fusion; each validated by that service's settings)
 
-Every table is optional (defaults: paper-pitch, mpu6050 at 400 Hz, the default 1280×1024 top/side cameras,
-the procedural Hawk, default render settings). Unknown tables or keys raise :class:`RigInputError` naming
-the file and the key.
+The file's shape is :class:`RigFileSchema`: msgspec structs with the types and ranges of every key and
+``forbid_unknown_fields``, so a wrong type, a value out of range or an unknown table or key is one
+:class:`RigInputError` naming the file and the key path (``rig.toml [imu] rate_hz: ...``). Every table is
+optional (defaults: no scenario, mpu6050 at 400 Hz, the default 1280×1024 top/side cameras, the procedural
+Hawk, default render settings). ``[zenoh]`` and ``[services]`` are written back as read.
 """
 
 from __future__ import annotations
 
-import json
-import math
 import os
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgspec
+import tomli_w
 
 from fusion.errors import RigInputError
 from fusion.motion import Scenario, make_scenario, scenario_from_dict
+from services.runtime.messages import topics
+from services.runtime.zenoh_config import ZenohSettings, zenoh_settings_from_table
 from vision.aircraft import AircraftModel
 from vision.camera import Camera, default_cameras
 from vision.render import RenderSettings
@@ -44,13 +53,16 @@ __all__ = [
     "ImuConfig",
     "ModelConfig",
     "RigConfig",
+    "RigFileSchema",
     "RunConfig",
+    "checked",
     "default_rig",
     "dump_rig",
     "load_rig",
     "rig_parts",
     "rig_to_dict",
     "rig_toml_text",
+    "validation_error",
 ]
 
 CAMERA_NAMES = ("top", "side")
@@ -59,54 +71,40 @@ DEFAULT_IMU_PRESET = "mpu6050"
 DEFAULT_IMU_RATE_HZ = 400.0
 DEFAULT_CAMERA_RATE_HZ = 100.0
 
-_TABLES = ("rig", "scenario", "imu", "cameras", "model", "render", "run")
 _PASSTHROUGH = ("zenoh", "services")
-"""Tables owned by services.node; kept verbatim."""
+"""Tables kept as read (and written back untouched); their keys are still checked by the schema."""
+
+_Lever = Annotated[float, msgspec.Meta(ge=-10.0, le=10.0)]
+_Seed = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+_Pixels = Annotated[int, msgspec.Meta(ge=8, le=16384)]
 
 
-def _num(value: Any, where: str, *, lo: float | None = None, hi: float | None = None, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise RigInputError(f"{where}: expected a finite number, got {value!r}")
-    v = float(value)
-    if positive and v <= 0:
-        raise RigInputError(f"{where}: expected > 0, got {value!r}")
-    if lo is not None and v < lo:
-        raise RigInputError(f"{where}: expected >= {lo:g}, got {value!r}")
-    if hi is not None and v > hi:
-        raise RigInputError(f"{where}: expected <= {hi:g}, got {value!r}")
-    return v
+class _Table(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
+    """A TOML table: unknown keys are errors."""
 
 
-def _int(value: Any, where: str, *, lo: int | None = None, hi: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise RigInputError(f"{where}: expected an integer, got {value!r}")
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise RigInputError(f"{where}: expected an integer in {lo}..{hi}, got {value!r}")
-    return int(value)
+# --- [rig] ------------------------------------------------------------------------------------------------
 
 
-def _check_keys(table: Any, allowed: Sequence[str], where: str) -> Mapping[str, Any]:
-    if not isinstance(table, Mapping):
-        raise RigInputError(f"{where}: expected a table, got {type(table).__name__}")
-    unknown = sorted(set(table) - set(allowed))
-    if unknown:
-        raise RigInputError(f"{where}: unknown key(s) {', '.join(unknown)} (allowed: {', '.join(allowed)})")
-    return table
+class RigTable(_Table, frozen=True):
+    """``[rig]``."""
+
+    name: Annotated[str, msgspec.Meta(min_length=1)] = "demo"
+    """The zenoh rig name (topics ``rig/<name>/...``)."""
 
 
 # --- [imu] ------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class ImuConfig:
+class ImuConfig(_Table, frozen=True):
     """``[imu]``: the simulated IMU (preset from :mod:`imu.presets`)."""
 
     preset: str = DEFAULT_IMU_PRESET
-    rate_hz: float = DEFAULT_IMU_RATE_HZ
+    rate_hz: Annotated[float, msgspec.Meta(ge=1.0, le=100_000.0)] = DEFAULT_IMU_RATE_HZ
     """Sample rate, Hz."""
-    lever_arm_b_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    lever_arm_b_m: tuple[_Lever, _Lever, _Lever] = (0.0, 0.0, 0.0)
     """IMU position from the centre of rotation, body FRD, m."""
-    seed: int = 1
+    seed: _Seed = 1
     """Device and noise seed of the IMU simulator."""
     faults: tuple[dict[str, Any], ...] = ()
     """Scripted faults as plain tables (:func:`imu.faults.fault_to_dict` form)."""
@@ -116,49 +114,12 @@ class ImuConfig:
         from imu.presets import get_preset
 
         get_preset(self.preset)  # RigInputError naming the preset
-        _num(self.rate_hz, "imu.rate_hz", lo=1.0, hi=100_000.0)
-        if len(self.lever_arm_b_m) != 3:
-            raise RigInputError(f"imu.lever_arm_b_m: expected [x, y, z] m, got {self.lever_arm_b_m!r}")
-        for i, c in enumerate(self.lever_arm_b_m):
-            _num(c, f"imu.lever_arm_b_m[{i}]", lo=-10.0, hi=10.0)
-        _int(self.seed, "imu.seed", lo=0, hi=2**63 - 1)
         faults_from_sequence(self.faults)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "preset": self.preset,
-            "rate_hz": float(self.rate_hz),
-            "lever_arm_b_m": [float(c) for c in self.lever_arm_b_m],
-            "seed": self.seed,
-            "faults": [dict(f) for f in self.faults],
-        }
-
-    @classmethod
-    def from_dict(cls, d: Any, where: str) -> ImuConfig:
-        t = _check_keys(d, [f.name for f in fields(cls)], where)
-        kw: dict[str, Any] = {}
-        try:
-            if "preset" in t:
-                if not isinstance(t["preset"], str):
-                    raise RigInputError(f"preset: expected a string, got {t['preset']!r}")
-                kw["preset"] = t["preset"]
-            if "rate_hz" in t:
-                kw["rate_hz"] = _num(t["rate_hz"], "rate_hz")
-            if "lever_arm_b_m" in t:
-                arm = t["lever_arm_b_m"]
-                if not isinstance(arm, list) or len(arm) != 3:
-                    raise RigInputError(f"lever_arm_b_m: expected [x, y, z] m, got {arm!r}")
-                kw["lever_arm_b_m"] = tuple(_num(c, "lever_arm_b_m") for c in arm)
-            if "seed" in t:
-                kw["seed"] = _int(t["seed"], "seed", lo=0)
-            if "faults" in t:
-                faults = t["faults"]
-                if not isinstance(faults, list) or not all(isinstance(f, Mapping) for f in faults):
-                    raise RigInputError(f"faults: expected an array of tables, got {faults!r}")
-                kw["faults"] = tuple(dict(f) for f in faults)
-            return cls(**kw)
-        except RigInputError as exc:
-            raise RigInputError(f"{where}: {exc}") from None
+        d: dict[str, Any] = msgspec.to_builtins(self)
+        d["faults"] = [dict(f) for f in self.faults]
+        return d
 
 
 # --- [model] ----------------------------------------------------------------------------------------------
@@ -204,28 +165,6 @@ class ModelConfig:
         assert self.skeleton is not None
         return {"mesh": _rel(self.mesh, base), "skeleton": _rel(self.skeleton, base)}
 
-    @classmethod
-    def from_dict(cls, d: Any, where: str, base: Path) -> ModelConfig:
-        t = _check_keys(d, ("kind", "mesh", "skeleton"), where)
-        for key in ("kind", "mesh", "skeleton"):
-            if key in t and not isinstance(t[key], str):
-                raise RigInputError(f"{where}: {key}: expected a string, got {t[key]!r}")
-        if "mesh" in t or "skeleton" in t:
-            if t.get("kind", "mesh") != "mesh":
-                raise RigInputError(f"{where}: kind = {t['kind']!r} with mesh/skeleton "
-                                    "(use kind = \"mesh\" or omit it)")
-            if "mesh" not in t or "skeleton" not in t:
-                raise RigInputError(f"{where}: a user mesh needs both mesh = \"FILE\" and skeleton = \"FILE.toml\"")
-            mesh, skel = (base / t["mesh"]).resolve(), (base / t["skeleton"]).resolve()
-            for key, p in (("mesh", mesh), ("skeleton", skel)):
-                if not p.is_file():
-                    raise RigInputError(f"{where}: {key} = {t[key]!r}: file {p} not found")
-            return cls("mesh", mesh, skel)
-        try:
-            return cls(str(t.get("kind", "default")))
-        except RigInputError as exc:
-            raise RigInputError(f"{where}: {exc}") from None
-
 
 def _rel(p: Path, base: Path) -> str:
     """``p`` relative to directory ``base`` (POSIX separators), absolute if on another drive."""
@@ -238,65 +177,138 @@ def _rel(p: Path, base: Path) -> str:
 # --- [run] ------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class RunConfig:
+class RunConfig(_Table, frozen=True):
     """``[run]``: what ``rig simulate`` produced (or is to produce)."""
 
-    camera_rate_hz: float = DEFAULT_CAMERA_RATE_HZ
+    camera_rate_hz: Annotated[float, msgspec.Meta(ge=0.1, le=10_000.0)] = DEFAULT_CAMERA_RATE_HZ
     """Frame rate of both cameras, Hz (frames at t = i / camera_rate_hz, i = 0, 1, ...)."""
-    duration_s: float = 2.0
+    duration_s: Annotated[float, msgspec.Meta(gt=0.0, le=7 * 24 * 3600.0)] = 2.0
     """Simulated time, s."""
-    seed: int = 1
+    seed: _Seed = 1
     """Run seed: camera noise seeds are vision.render.frame_seed(seed, frame, camera)."""
     images: bool = True
     """False for a ``--no-images`` run (truth and IMU only; no frames.csv, top/, side/)."""
-    width: int = 1280
+    width: _Pixels = 1280
     """Image width, px (both cameras)."""
-    height: int = 1024
+    height: _Pixels = 1024
     """Image height, px (both cameras)."""
-
-    def __post_init__(self) -> None:
-        _num(self.camera_rate_hz, "run.camera_rate_hz", lo=0.1, hi=10_000.0)
-        _num(self.duration_s, "run.duration_s", positive=True, hi=7 * 24 * 3600.0)
-        _int(self.seed, "run.seed", lo=0, hi=2**63 - 1)
-        if not isinstance(self.images, bool):
-            raise RigInputError(f"run.images: expected true or false, got {self.images!r}")
-        _int(self.width, "run.width", lo=8, hi=16384)
-        _int(self.height, "run.height", lo=8, hi=16384)
 
     @property
     def n_frames(self) -> int:
         """Frames in ``[0, duration_s)``: t_i = i / camera_rate_hz."""
+        import math
+
         return max(1, math.ceil(self.duration_s * self.camera_rate_hz - 1e-9))
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "camera_rate_hz": float(self.camera_rate_hz),
-            "duration_s": float(self.duration_s),
-            "seed": self.seed,
-            "images": self.images,
-            "width": self.width,
-            "height": self.height,
-        }
+        d: dict[str, Any] = msgspec.to_builtins(self)
+        return d
 
-    @classmethod
-    def from_dict(cls, d: Any, where: str) -> RunConfig:
-        t = _check_keys(d, [f.name for f in fields(cls)], where)
-        kw: dict[str, Any] = {}
+
+# --- the file's shape -------------------------------------------------------------------------------------
+
+
+class ModelTable(_Table, frozen=True):
+    """``[model]`` as written: ``kind = "default"``, or a user ``mesh`` and ``skeleton`` (paths relative to the
+    rig file); :class:`ModelConfig` is the resolved form."""
+
+    kind: Literal["default", "mesh"] | None = None
+    mesh: str | None = None
+    skeleton: str | None = None
+
+
+class CamerasTable(_Table, frozen=True):
+    """``[cameras]``: both cameras, each a :meth:`vision.camera.Camera.from_dict` table."""
+
+    top: dict[str, Any]
+    side: dict[str, Any]
+
+
+class ServicesTable(_Table, frozen=True):
+    """``[services]``: what ``rig up`` starts, its restart backoff, and one table per service (validated by that
+    service's settings when it starts: ``services.nodes.*``)."""
+
+    run: tuple[str, ...] | None = None
+    router: bool | None = None
+    restart_backoff_s: Annotated[float, msgspec.Meta(gt=0.0)] | None = None
+    restart_backoff_max_s: Annotated[float, msgspec.Meta(gt=0.0)] | None = None
+    sim: dict[str, Any] = {}
+    imu: dict[str, Any] = {}
+    vision: dict[str, Any] = {}
+    fusion: dict[str, Any] = {}
+
+
+class RigFileSchema(_Table, frozen=True):
+    """The whole ``rig.toml``: every table optional, unknown tables rejected."""
+
+    rig: RigTable = msgspec.field(default_factory=RigTable)
+    scenario: dict[str, Any] | None = None
+    imu: ImuConfig = msgspec.field(default_factory=ImuConfig)
+    cameras: CamerasTable | None = None
+    model: ModelTable = msgspec.field(default_factory=ModelTable)
+    render: dict[str, Any] = {}
+    run: RunConfig = msgspec.field(default_factory=RunConfig)
+    zenoh: dict[str, Any] = {}
+    services: ServicesTable = msgspec.field(default_factory=ServicesTable)
+
+
+_STRUCT_TABLES: dict[str, type[msgspec.Struct]] = {
+    "rig": RigTable, "imu": ImuConfig, "cameras": CamerasTable, "model": ModelTable, "run": RunConfig,
+    "services": ServicesTable,
+}
+_AT = re.compile(r"^(?P<msg>.*?)(?: - at `\$(?P<path>[^`]*)`)?$", re.DOTALL)
+_PATH_PART = re.compile(r"\.([^.\[]+)|\[(\d+)\]")
+_S = TypeVar("_S", bound=msgspec.Struct)
+
+
+def _lookup(data: Any, parts: Sequence[str | int]) -> tuple[bool, Any]:
+    for part in parts:
         try:
-            for key in ("camera_rate_hz", "duration_s"):
-                if key in t:
-                    kw[key] = _num(t[key], key)
-            for key in ("seed", "width", "height"):
-                if key in t:
-                    kw[key] = _int(t[key], key)
-            if "images" in t:
-                if not isinstance(t["images"], bool):
-                    raise RigInputError(f"images: expected true or false, got {t['images']!r}")
-                kw["images"] = t["images"]
-            return cls(**kw)
-        except RigInputError as exc:
-            raise RigInputError(f"{where}: {exc}") from None
+            data = data[part]
+        except (KeyError, IndexError, TypeError):
+            return False, None
+    return True, data
+
+
+def validation_error(exc: msgspec.ValidationError, where: str, data: Any, prefix: Sequence[str] = ()) -> RigInputError:
+    """msgspec's ``Expected `float` >= 1.0 - at `$.imu.rate_hz``` as ``<where> [imu] rate_hz: expected ...``:
+    the table in brackets, then the key (with ``[i]`` for an array element), and the value found."""
+    m = _AT.match(str(exc))
+    msg, path = (m["msg"], m["path"] or "") if m else (str(exc), "")
+    parts: list[str | int] = [*prefix]
+    for name, index in _PATH_PART.findall(path):
+        parts.append(int(index) if index else name)
+    keys = [p for p in parts if isinstance(p, str)]
+    unknown = re.match(r"Object contains unknown field `(.+)`$", msg)
+    missing = re.match(r"Object missing required field `(.+)`$", msg)
+    if unknown or missing:
+        table = ".".join(keys)
+        if missing:
+            return RigInputError(f"{where} [{table}]: missing table [{table}.{missing[1]}]")
+        assert unknown is not None
+        schema = _STRUCT_TABLES.get(table) if table else RigFileSchema
+        allowed = f" (allowed: {', '.join(schema.__struct_fields__)})" if schema is not None else ""
+        if not table:
+            return RigInputError(f"{where}: unknown table(s)/key(s) {unknown[1]}{allowed}")
+        return RigInputError(f"{where} [{table}]: unknown key(s) {unknown[1]}{allowed}")
+    text = msg[:1].lower() + msg[1:]
+    found, value = _lookup(data, parts)
+    if found and ", got" not in text and not isinstance(value, Mapping):
+        text += f", got {value!r}"
+    if not parts:
+        return RigInputError(f"{where}: {text}")
+    table, key = keys[0], "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in parts[1:]).lstrip(".")
+    return RigInputError(f"{where} [{table}]{' ' + key if key else ''}: {text}")
+
+
+def checked(cls: type[_S], values: Mapping[str, Any], where: str) -> _S:
+    """``cls`` (a table of the schema) from plain values, with the schema's type and range checks (building a
+    struct directly does not check them)."""
+    try:
+        return msgspec.convert(dict(values), cls)
+    except msgspec.ValidationError as exc:
+        table = next((k for k, v in _STRUCT_TABLES.items() if v is cls), cls.__name__)
+        raise validation_error(exc, where, {table: dict(values)}, prefix=(table,)) from None
 
 
 # --- the whole file ---------------------------------------------------------------------------------------
@@ -307,6 +319,7 @@ class RigConfig:
     """A parsed ``rig.toml``. ``model`` is built on first access (the procedural Hawk takes a few seconds)."""
 
     name: str = "demo"
+    """The zenoh rig name."""
     scenario: Scenario | None = None
     """Truth motion, or None if the file has no ``[scenario]`` (a real rig)."""
     imu: ImuConfig = field(default_factory=ImuConfig)
@@ -315,6 +328,8 @@ class RigConfig:
     model_config: ModelConfig = field(default_factory=ModelConfig)
     render: RenderSettings = field(default_factory=RenderSettings)
     run: RunConfig = field(default_factory=RunConfig)
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    """``[zenoh]``, parsed."""
     extra_tables: dict[str, Any] = field(default_factory=dict)
     """``[zenoh]`` / ``[services]`` as read (written back untouched)."""
     path: Path | None = None
@@ -341,10 +356,29 @@ class RigConfig:
         cfg.__dict__["model"] = model
         return cfg
 
+    @property
+    def services(self) -> Mapping[str, Any]:
+        """``[services]`` as read (empty if absent)."""
+        table: Mapping[str, Any] = self.extra_tables.get("services", {})
+        return table
+
+    def service_table(self, name: str) -> Mapping[str, Any]:
+        """``[services.<name>]`` (empty if absent)."""
+        table: Mapping[str, Any] = self.services.get(name, {})
+        return table
+
+    @property
+    def where(self) -> str:
+        """The file, for error messages."""
+        return str(self.path) if self.path is not None else "<defaults>"
+
+    @property
+    def run_dir(self) -> Path | None:
+        """The directory of the rig file (a simulated run directory holds its rig.toml)."""
+        return self.path.parent if self.path is not None else None
+
 
 def _scenario_from_table(table: Any, where: str, base: Path) -> Scenario:
-    if not isinstance(table, Mapping):
-        raise RigInputError(f"{where}: expected a table, got {type(table).__name__}")
     data = dict(table)
     if data.get("kind") == "csv":
         _check_keys(data, ("name", "kind", "path"), where)
@@ -361,8 +395,35 @@ def _scenario_from_table(table: Any, where: str, base: Path) -> Scenario:
         raise RigInputError(f"{where}: {exc}") from None
 
 
-def load_rig(path: str | Path) -> RigConfig:
-    """Read and validate a ``rig.toml``. Errors name the file and the table/key."""
+def _check_keys(table: Mapping[str, Any], allowed: Sequence[str], where: str) -> Mapping[str, Any]:
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise RigInputError(f"{where}: unknown key(s) {', '.join(unknown)} (allowed: {', '.join(allowed)})")
+    return table
+
+
+def _model_config(t: ModelTable, where: str, base: Path) -> ModelConfig:
+    if t.mesh is not None or t.skeleton is not None:
+        if t.kind not in (None, "mesh"):
+            raise RigInputError(f"{where}: kind = {t.kind!r} with mesh/skeleton (use kind = \"mesh\" or omit it)")
+        if t.mesh is None or t.skeleton is None:
+            raise RigInputError(f"{where}: a user mesh needs both mesh = \"FILE\" and skeleton = \"FILE.toml\"")
+        mesh, skel = (base / t.mesh).resolve(), (base / t.skeleton).resolve()
+        for key, rel, p in (("mesh", t.mesh, mesh), ("skeleton", t.skeleton, skel)):
+            if not p.is_file():
+                raise RigInputError(f"{where}: {key} = {rel!r}: file {p} not found")
+        return ModelConfig("mesh", mesh, skel)
+    try:
+        return ModelConfig(t.kind or "default")
+    except RigInputError as exc:
+        raise RigInputError(f"{where}: {exc}") from None
+
+
+def load_rig(path: str | Path | None) -> RigConfig:
+    """Read and validate a ``rig.toml`` (None: the defaults, as for a command given no ``--config``).
+    Errors name the file and the table/key."""
+    if path is None:
+        return RigConfig()
     p = Path(path)
     try:
         with p.open("rb") as fh:
@@ -373,51 +434,40 @@ def load_rig(path: str | Path) -> RigConfig:
         raise RigInputError(f"rig file {str(p)!r} is a directory") from None
     except tomllib.TOMLDecodeError as exc:
         raise RigInputError(f"{p}: not valid TOML: {exc}") from None
+    try:
+        doc = msgspec.convert(data, RigFileSchema)
+    except msgspec.ValidationError as exc:
+        raise validation_error(exc, str(p), data) from None
     base = p.resolve().parent
-    unknown = sorted(set(data) - set(_TABLES) - set(_PASSTHROUGH))
-    if unknown:
-        raise RigInputError(f"{p}: unknown table(s)/key(s) {', '.join(unknown)} "
-                            f"(allowed: {', '.join(_TABLES + _PASSTHROUGH)})")
-
-    rig_t = _check_keys(data.get("rig", {}), ("name",), f"{p} [rig]")
-    name = rig_t.get("name", "demo")
-    if not isinstance(name, str) or not name:
-        raise RigInputError(f"{p} [rig]: name: expected a non-empty string, got {name!r}")
-
-    scenario = _scenario_from_table(data["scenario"], f"{p} [scenario]", base) if "scenario" in data else None
-    imu = ImuConfig.from_dict(data.get("imu", {}), f"{p} [imu]")
-    run = RunConfig.from_dict(data.get("run", {}), f"{p} [run]")
-    model = ModelConfig.from_dict(data.get("model", {}), f"{p} [model]", base)
-
-    render_t = _check_keys(data.get("render", {}), list(RenderSettings.__dataclass_fields__), f"{p} [render]")
+    name = doc.rig.name
+    try:
+        topics(name)
+    except RigInputError as exc:
+        raise RigInputError(f"{p} [rig] name: {exc}") from None
+    scenario = _scenario_from_table(doc.scenario, f"{p} [scenario]", base) if doc.scenario is not None else None
+    model = _model_config(doc.model, f"{p} [model]", base)
+    render_t = _check_keys(doc.render, list(RenderSettings.__dataclass_fields__), f"{p} [render]")
     try:
         render = RenderSettings(**render_t)
-    except RigInputError as exc:
+    except (RigInputError, TypeError) as exc:
         raise RigInputError(f"{p} [render]: {exc}") from None
-    except TypeError as exc:  # pragma: no cover - keys are checked above
-        raise RigInputError(f"{p} [render]: {exc}") from None
-
-    cams_t = data.get("cameras")
-    if cams_t is None:
-        cameras = default_cameras(run.width, run.height)
+    if doc.cameras is None:
+        cameras = default_cameras(doc.run.width, doc.run.height)
     else:
-        _check_keys(cams_t, CAMERA_NAMES, f"{p} [cameras]")
-        missing = [c for c in CAMERA_NAMES if c not in cams_t]
-        if missing:
-            raise RigInputError(f"{p} [cameras]: missing table(s) {', '.join(f'[cameras.{m}]' for m in missing)}")
         cams = []
         for cname in CAMERA_NAMES:
             where = f"{p} [cameras.{cname}]"
-            table = cams_t[cname]
-            if isinstance(table, Mapping) and "name" in table and table["name"] != cname:
+            table: Mapping[str, Any] = getattr(doc.cameras, cname)
+            if "name" in table and table["name"] != cname:
                 raise RigInputError(f"{where}: name = {table['name']!r} must be {cname!r}")
-            if isinstance(table, Mapping) and "name" not in table:
+            if "name" not in table:
                 table = {"name": cname, **table}
             cams.append(Camera.from_dict(table, where=where))
         cameras = (cams[0], cams[1])
+    zenoh = zenoh_settings_from_table(doc.zenoh, f"{p} [zenoh]")
     extra = {k: data[k] for k in _PASSTHROUGH if k in data}
-    return RigConfig(name=name, scenario=scenario, imu=imu, cameras=tuple(cameras), model_config=model,
-                     render=render, run=run, extra_tables=extra, path=p)
+    return RigConfig(name=name, scenario=scenario, imu=doc.imu, cameras=tuple(cameras), model_config=model,
+                     render=render, run=doc.run, zenoh=zenoh, extra_tables=extra, path=p)
 
 
 def rig_to_dict(cfg: RigConfig, base: Path) -> dict[str, Any]:
@@ -439,56 +489,21 @@ def rig_to_dict(cfg: RigConfig, base: Path) -> dict[str, Any]:
     return out
 
 
-def _toml_value(v: Any, where: str) -> str:
-    """A TOML value on one line (arrays and inline tables recurse)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x, where) for x in v) + "]"
-    if isinstance(v, Mapping):
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x, where)}" for k, x in v.items()) + "}"
-    raise RigInputError(f"{where}: cannot write {type(v).__name__} value {v!r} to TOML")
-
-
-def _toml_key(k: str) -> str:
-    return k if k and all(c.isalnum() or c in "-_" for c in k) else json.dumps(k)
-
-
-def _toml_table(lines: list[str], header: str, table: Mapping[str, Any]) -> None:
-    """Append ``[header]`` with its plain keys first, then its sub-tables."""
-    plain = {k: v for k, v in table.items() if not isinstance(v, Mapping)}
-    subs = {k: v for k, v in table.items() if isinstance(v, Mapping)}
-    if plain or not subs:
-        lines.append(f"[{header}]")
-        lines.extend(f"{_toml_key(k)} = {_toml_value(v, header)}" for k, v in plain.items())
-        lines.append("")
-    for k, v in subs.items():
-        _toml_table(lines, f"{header}.{_toml_key(k)}", v)
+_HEADER = "# attitude-rig rig file (docs/simulator.md): units in the key names, paths relative to this file\n\n"
 
 
 def rig_toml_text(cfg: RigConfig, base: Path) -> str:
-    """``cfg`` as TOML text (one line per key, arrays inline); paths relative to the directory ``base``."""
-    lines = ["# attitude-rig rig file (services/rigfile.py): units in the key names, paths relative to this file", ""]
-    for name, table in rig_to_dict(cfg, base).items():
-        _toml_table(lines, _toml_key(name), table)
-    return "\n".join(lines)
+    """``cfg`` as TOML text (tomli-w); paths relative to the directory ``base``."""
+    try:
+        return _HEADER + tomli_w.dumps(rig_to_dict(cfg, base))
+    except TypeError as exc:
+        raise RigInputError(f"rig file: cannot write to TOML: {exc}") from None
 
 
 def dump_rig(cfg: RigConfig, path: str | Path) -> None:
     """Write ``cfg`` as TOML to ``path`` (load_rig(path) gives an equal configuration back)."""
     p = Path(path)
     text = rig_toml_text(cfg, p.resolve().parent)
-    tomllib.loads(text)  # our writer's output must parse (guards the hand-written emitter)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(text, encoding="utf-8")
 

@@ -1,4 +1,4 @@
-"""SPEC §4 CSV readers and writers: round trips and clear errors naming file, line and column."""
+"""CSV readers (README: File formats) and writers: round trips and clear errors naming file, line and column."""
 
 from __future__ import annotations
 

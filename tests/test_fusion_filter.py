@@ -418,8 +418,8 @@ def _mems_run(  # type: ignore[no-untyped-def]
     name: str, seed: int, duration_s: float, *, bias_instability: bool = True, **vision_kw: object
 ):
     """(scenario, imu table, true effective gyro bias (N, 3), vision, filter settings) for a seeded run."""
+    from imu.filter_presets import settings_for_imu_model
     from imu.simulator import ImuSimulator
-    from services.cli_fuse import settings_for_imu_model
 
     sc = make_scenario(name)
     model = _low_cost_mems(bias_instability=bias_instability)
@@ -620,9 +620,9 @@ def test_joseph_update_matches_filterpy() -> None:
 
 
 def test_settings_for_mems_preset_model_gauss_markov_and_temperature() -> None:
+    from imu.filter_presets import BIAS_TRACKING_TIME_S, settings_for_imu_model
     from imu.model import flicker_weights
     from imu.presets import get_preset
-    from services.cli_fuse import BIAS_TRACKING_TIME_S, settings_for_imu_model
 
     m = _low_cost_mems()
     g = m.gyro
@@ -651,9 +651,9 @@ def test_settings_for_mems_preset_model_gauss_markov_and_temperature() -> None:
 def _warm_up_run(seed: int):  # type: ignore[no-untyped-def]
     """A 30 °C warm-up in 30 s (τ 30 s) on the low-cost MEMS model without bias instability / g-sensitivity:
     (scenario, imu, true bias (N, 3), true temperature coefficients (3,), vision, settings)."""
+    from imu.filter_presets import settings_for_imu_model
     from imu.model import TemperatureProfile
     from imu.simulator import ImuSimulator
-    from services.cli_fuse import settings_for_imu_model
 
     m = _low_cost_mems(bias_instability=False)
     g = dataclasses.replace(m.gyro, g_sensitivity_rad_s_per_m_s2=0.0)

@@ -29,8 +29,8 @@ from imu.calibration import (
 )
 from imu.presets import get_preset
 from imu.simulator import ImuSimulator
-from services.messages import ImuSample, decode, topics
-from services.zenoh_config import ZenohSettings
+from services.runtime.messages import ImuSample, decode, topics
+from services.runtime.zenoh_config import ZenohSettings
 
 RIG = [str(Path(sys.executable).with_name("rig"))]
 STILL_S = 30.0
@@ -200,8 +200,8 @@ def test_imu_service_applies_the_calibration_file(tmp_path: Path, given_by: str)
 
 
 def test_imu_service_rejects_a_missing_or_bad_calibration_setting(tmp_path: Path) -> None:
-    from services.node import NodeSettings
-    from services.service_imu import ImuServiceSettings, run_imu_service
+    from services.nodes.imu import ImuServiceSettings, run_imu_service
+    from services.runtime.node import NodeSettings
 
     csv = tmp_path / "imu.csv"
     write_imu_csv(csv, _still("ideal")[1].table)  # type: ignore[attr-defined]

@@ -24,7 +24,7 @@ from imu.protocols import PROTOCOL_NAMES
 from imu.protocols.csvline import encode_csvline
 from imu.protocols.vectornav import encode_vnimu, encode_vnymr
 from imu.protocols.witmotion import encode_accel, encode_angle, encode_gyro, encode_time
-from services.serial_imu import SerialImuSource, SerialSample
+from services.io.serial_imu import SerialImuSource, SerialSample
 
 RIG = str(Path(sys.executable).with_name("rig"))
 N_FRAMES = 200

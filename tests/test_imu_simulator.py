@@ -256,13 +256,12 @@ def test_presets_are_complete_and_validated() -> None:
 
 def test_rig_toml_imu_faults_reach_rig_simulate_and_the_imu_service_alike(tmp_path: Path) -> None:
     # A rig.toml as a user writes it: [imu] with an array of fault tables (short keys t/start/end accepted).
-    # `rig simulate`'s core (services.simulate) and the imu service's sim source must both apply them, and
+    # `rig simulate`'s core (services.io.run_dir) and the imu service's sim source must both apply them, and
     # produce the same samples from the same file (rate, seed and preset defaults included).
     from fusion.formats import read_imu_csv
-    from services.node import load_rig_file
+    from services.io.run_dir import simulate_run
+    from services.nodes.imu import sim_spec_from_rig
     from services.rigfile import load_rig
-    from services.service_imu import sim_spec_from_body
-    from services.simulate import simulate_run
 
     rig = tmp_path / "rig.toml"
     rig.write_text(
@@ -290,7 +289,7 @@ def test_rig_toml_imu_faults_reach_rig_simulate_and_the_imu_service_alike(tmp_pa
     gap = (t >= 6.0 - 0.5 / rate) & (t < 6.5)
     assert not gap.any() and len(table) == round(8.0 * rate) - round(0.5 * rate)
 
-    spec = sim_spec_from_body(load_rig_file(rig).body, cfg.scenario)  # type: ignore[arg-type]
+    spec = sim_spec_from_rig(load_rig(rig).imu, cfg.scenario)  # type: ignore[arg-type]
     assert (spec.preset, spec.rate_hz, spec.seed) == (cfg.imu.preset, rate, cfg.imu.seed)
     service = ImuSimulator(spec.scenario, get_preset(spec.preset), spec.rate_hz, spec.lever_arm_b_m, spec.seed,
                            spec.faults).next_samples(8.0)

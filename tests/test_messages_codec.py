@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from fusion.conventions import quaternion_from_euler
 from fusion.errors import RigInputError
-from services.messages import (
+from services.runtime.messages import (
     SCHEMA_VERSION,
     FusedAttitude,
     Health,
@@ -279,7 +279,7 @@ def test_deep_nesting_is_payload_error() -> None:
 
 
 def test_vision_quaternion_is_optional_and_checked() -> None:
-    # A client written from the README may send Euler angles only (SPEC §4: the quaternion columns are optional).
+    # A client written from the README may send Euler angles only (the quaternion columns are optional).
     euler_only = b'{"t_ns": 5, "seq": 0, "roll_deg": 10.0, "pitch_deg": -20.0, "yaw_deg": 170.0}'
     msg = decode(euler_only, VisionAttitude)
     assert msg.v == SCHEMA_VERSION and msg.ok and msg.qw is None

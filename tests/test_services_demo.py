@@ -8,12 +8,14 @@ import json
 import signal
 import subprocess
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
+import pytest
 import zenoh
-from test_services_helpers import RIG, ROOT, free_port, spawn, stop
+from test_services_helpers import RIG, ROOT, free_port, spawn, stop, try_open, wait_until
+
+pytestmark = pytest.mark.slow  # real service processes over zenoh: make test, not make check
 
 DURATION_S = 3.0
 CAMERA_RATE_HZ = 20.0
@@ -70,18 +72,11 @@ def _rig_up_on_run(run_dir: Path, tmp_path: Path) -> None:
     got: dict[str, list[dict[str, Any]]] = {"fused": [], "vision": []}
     lock = threading.Lock()
     try:
-        deadline = time.monotonic() + UP_TIMEOUT_S
-        while True:
-            try:
-                conf = zenoh.Config()
-                conf.insert_json5("mode", '"client"')
-                conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-                conf.insert_json5("scouting/multicast/enabled", "false")
-                session = zenoh.open(conf)
-                break
-            except zenoh.ZError:
-                assert time.monotonic() < deadline, "router of `rig up` never came up"
-                time.sleep(0.2)
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        session: Any = wait_until(lambda: try_open(conf), UP_TIMEOUT_S, "the router of `rig up`")
         with session:
 
             def collector(kind: str) -> Any:
@@ -93,15 +88,14 @@ def _rig_up_on_run(run_dir: Path, tmp_path: Path) -> None:
 
             session.declare_subscriber("rig/demo/attitude/fused", collector("fused"))
             session.declare_subscriber("rig/demo/vision/attitude", collector("vision"))
-            while True:
+            def flowing() -> bool:
+                assert up.poll() is None, (tmp_path / "up.log").read_text()[-3000:]
                 with lock:
                     fused_with_vision = [m for m in got["fused"] if m["mode"] == "fused"]
                     n_vision_ok = sum(1 for m in got["vision"] if m["ok"])
-                if fused_with_vision and n_vision_ok >= 10:
-                    break
-                assert up.poll() is None, (tmp_path / "up.log").read_text()[-3000:]
-                assert time.monotonic() < deadline, f"rig up: {len(got['fused'])} fused, {n_vision_ok} vision ok"
-                time.sleep(0.1)
+                return bool(fused_with_vision) and n_vision_ok >= 10
+
+            wait_until(flowing, UP_TIMEOUT_S, "rig up: fused output with vision and 10 good vision measurements")
         up.send_signal(signal.SIGINT)
         assert up.wait(10) == 0
     finally:

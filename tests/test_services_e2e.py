@@ -21,8 +21,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
 import zenoh
-from test_services_helpers import router, spawn, stop
+from test_services_helpers import router, spawn, stop, wait_until
+
+pytestmark = pytest.mark.slow  # real service processes over zenoh: make test, not make check
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "subscriber.py"
 RIG = "e2e"
@@ -129,15 +132,18 @@ class World:
 
     def wait_for(self, cond: Callable[[dict[str, Any]], bool], start: int, timeout_s: float, what: str) -> int:
         """Index of the first fused message at or after ``start`` satisfying ``cond``."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        scanned = start
+
+        def found() -> int | None:
+            nonlocal scanned
             with self.lock:
-                for i in range(start, len(self.fused)):
+                for i in range(scanned, len(self.fused)):
                     if cond(self.fused[i]):
-                        return i
-                start = len(self.fused)
-            time.sleep(0.02)
-        raise AssertionError(f"timed out waiting for {what}")
+                        return i + 1  # 1-based: index 0 is a hit too
+                scanned = len(self.fused)
+            return None
+
+        return int(wait_until(found, timeout_s, what)) - 1
 
     def pitch_error_deg(self, msgs: list[dict[str, Any]]) -> float:
         """Median |fused pitch − truth pitch| at matching times (truth at 100 Hz: nearest sample)."""
@@ -179,7 +185,7 @@ def test_fusion_imu_loss_recovery_and_malformed_inputs(tmp_path: Path) -> None:
                 i0 = world.wait_for(
                     lambda m: m["mode"] == "fused" and not m["imu_lost"], 0, STARTUP_TIMEOUT_S, "fused output"
                 )
-                time.sleep(2.0)
+                wait_until(lambda: len(world.since(i0)) >= 2 * IMU_RATE_HZ, 20.0, "2 s of fused output")
                 steady = world.since(i0)
                 assert all(set(FUSED_FIELDS) <= m.keys() for m in steady)
                 assert all(m["v"] == 1 for m in steady)
@@ -215,7 +221,11 @@ def test_fusion_imu_loss_recovery_and_malformed_inputs(tmp_path: Path) -> None:
                 procs["imu"].wait(5)
                 mark = world.mark()
                 i_lost = world.wait_for(lambda m: m["imu_lost"], mark, 5.0, "imu_lost flag")
-                time.sleep(1.5)
+                def lost_span_s() -> float:
+                    msgs = world.since(i_lost)
+                    return (msgs[-1]["t_ns"] - msgs[0]["t_ns"]) / 1e9 if msgs else 0.0
+
+                wait_until(lambda: lost_span_s() >= 1.5, 10.0, "1.5 s of vision-only output")
                 lost = world.since(i_lost)
                 t_span_s = (lost[-1]["t_ns"] - lost[0]["t_ns"]) / 1e9
                 assert all(m["imu_lost"] and m["mode"] == "vision_only" for m in lost)
@@ -231,7 +241,7 @@ def test_fusion_imu_loss_recovery_and_malformed_inputs(tmp_path: Path) -> None:
                 i_back = world.wait_for(
                     lambda m: not m["imu_lost"] and m["mode"] == "fused", mark, RECOVERY_TIMEOUT_S, "recovery"
                 )
-                time.sleep(1.0)
+                wait_until(lambda: len(world.since(i_back)) >= IMU_RATE_HZ, 10.0, "1 s of output after recovery")
                 back = world.since(i_back)
                 assert all(not m["imu_lost"] for m in back)
                 assert world.pitch_error_deg(back) < FUSED_TRACK_TOL_DEG
@@ -247,22 +257,22 @@ def test_fusion_imu_loss_recovery_and_malformed_inputs(tmp_path: Path) -> None:
                 for key in ("imu/raw", "vision/attitude", "truth"):
                     for payload in garbage:
                         session.put(f"rig/{RIG}/{key}", payload)
-                deadline = time.monotonic() + 10.0
-                while True:
+                counts: dict[str, int] = {}
+
+                def all_counted() -> bool:
                     with world.lock:
                         fh = world.health.get("fusion", {})
                         ih = world.health.get("imu", {})
-                    counts = {i["key"].split("/", 2)[2]: i["decode_errors"] for i in fh.get("inputs", [])}
+                    counts.update({i["key"].split("/", 2)[2]: i["decode_errors"] for i in fh.get("inputs", [])})
                     for i in ih.get("inputs", []):
                         if i["key"].endswith("/truth"):
                             counts["truth@imu"] = i["decode_errors"]
-                    if all(counts.get(k, 0) >= len(garbage) for k in ("imu/raw", "vision/attitude", "truth@imu")):
-                        break
-                    assert time.monotonic() < deadline, f"decode errors not counted in health: {counts}"
-                    time.sleep(0.1)
+                    return all(counts.get(k, 0) >= len(garbage) for k in ("imu/raw", "vision/attitude", "truth@imu"))
+
+                wait_until(all_counted, 10.0, "decode errors counted in the health of fusion and imu")
                 mark = world.mark()
-                time.sleep(0.5)
-                assert len(world.since(mark)) > IMU_RATE_HZ // 4, "fusion stopped publishing after bad payloads"
+                wait_until(lambda: len(world.since(mark)) > IMU_RATE_HZ // 4, 5.0,
+                           "fusion publishing after the bad payloads")
                 for name, p in procs.items():
                     assert p.poll() is None, f"{name} died"
         finally:

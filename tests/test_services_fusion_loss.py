@@ -4,11 +4,10 @@ a long one (or an IMU clock that went backwards) resets it; vision-only output w
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
-from services.messages import FusedAttitude, ImuSample, VisionAttitude
-from services.service_fusion import FusionService, FusionServiceSettings, filter_settings_for
+from services.nodes.fusion import FusionService, FusionServiceSettings, filter_settings_for
+from services.runtime.messages import FusedAttitude, ImuSample, VisionAttitude
 
 IMU_TIMEOUT_MS = 20.0
 T0_NS = 1_800_000_000_000_000_000
@@ -59,8 +58,21 @@ def _feed(svc: FusionService, k0: int, t0_ns: int, n: int) -> int:
     return t0_ns + n * 1_000_000
 
 
-def _lose(svc: FusionService) -> None:
-    time.sleep(2 * IMU_TIMEOUT_MS / 1e3)
+class _Clock:
+    """The service's monotonic clock, ns, advanced by the test."""
+
+    def __init__(self) -> None:
+        self.now_ns = 0
+
+    def __call__(self) -> int:
+        return self.now_ns
+
+
+def _lose(svc: FusionService, clock: _Clock) -> None:
+    clock.now_ns += int(0.5 * IMU_TIMEOUT_MS * 1e6)
+    svc.check_imu()
+    assert not svc.imu_lost, "lost before the timeout"
+    clock.now_ns += int(IMU_TIMEOUT_MS * 1e6)
     svc.check_imu()
     assert svc.imu_lost and svc.mode == "vision_only"
 
@@ -68,12 +80,13 @@ def _lose(svc: FusionService) -> None:
 def test_short_imu_loss_continues_long_loss_resets() -> None:
     settings = FusionServiceSettings(imu_timeout_ms=IMU_TIMEOUT_MS, imu_resume_max_gap_s=1.0)
     pub = _Pub()
-    svc = FusionService(_Node(), pub, settings, filter_settings_for(settings, {}))  # type: ignore[arg-type]
+    clock = _Clock()
+    svc = FusionService(_Node(), pub, settings, filter_settings_for(settings, None), clock=clock)  # type: ignore[arg-type]
     t = _feed(svc, 0, T0_NS, 500)
     assert pub.msgs and pub.msgs[-1].mode == "fused"
 
     # short loss (0.2 s of sensor time): vision-only output while lost, then the filter simply continues
-    _lose(svc)
+    _lose(svc, clock)
     n_before = len(pub.msgs)
     svc.on_vision(_vision(100, t + 100_000_000), t + 100_000_000)
     assert pub.msgs[-1].mode == "vision_only" and pub.msgs[-1].imu_lost
@@ -84,7 +97,7 @@ def test_short_imu_loss_continues_long_loss_resets() -> None:
     assert all(math.isfinite(m.pitch_deg) and abs(m.pitch_deg) < 1.0 for m in fused_after)
 
     # long loss (5 s): reset and re-initialise
-    _lose(svc)
+    _lose(svc, clock)
     _feed(svc, 700, t + 5_000_000_000, 800)
     assert svc.counters["resets"] == 1 and svc.counters["imu_resumed"] == 1
     assert pub.msgs[-1].mode in ("fused", "imu_only") and not pub.msgs[-1].imu_lost
@@ -99,7 +112,7 @@ def test_late_vision_is_counted_when_applied_and_its_age_is_reported() -> None:
     settings = FusionServiceSettings(imu_timeout_ms=60_000.0)
     pub = _Pub()
     node = _Node()
-    svc = FusionService(node, pub, settings, filter_settings_for(settings, {}))  # type: ignore[arg-type]
+    svc = FusionService(node, pub, settings, filter_settings_for(settings, None))  # type: ignore[arg-type]
     n_vision = 0
     for i in range(3000):  # 3 s of 1 kHz IMU, 25 Hz vision captured 30 ms before it is delivered
         t = T0_NS + i * 1_000_000
@@ -127,7 +140,7 @@ def test_the_delay_horizon_follows_vision_latency_so_late_vision_is_applied_in_o
     settings = FusionServiceSettings(imu_timeout_ms=60_000.0)
     pub = _Pub()
     node = _Node()
-    svc = FusionService(node, pub, settings, filter_settings_for(settings, {}))  # type: ignore[arg-type]
+    svc = FusionService(node, pub, settings, filter_settings_for(settings, None))  # type: ignore[arg-type]
     n_vision = 0
     n_imu = 6000
     for i in range(n_imu):

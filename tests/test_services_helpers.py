@@ -1,4 +1,5 @@
-"""Shared helpers for the services tests: free ports, a real router process, child processes."""
+"""Shared helpers for the services tests: free ports, a real router process, child processes, and
+:func:`wait_until`, the one way these tests wait (on an observable condition, never a fixed sleep)."""
 
 from __future__ import annotations
 
@@ -9,13 +10,38 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TypeVar
 
 ROOT = Path(__file__).resolve().parents[1]
 RIG = [sys.executable, "-c", "from services.cli import main; main()"]
 ROUTER_START_TIMEOUT_S = 20.0
+POLL_S = 0.02
+"""Interval between two looks at a condition in :func:`wait_until` (it does not delay a condition already met)."""
+
+_T = TypeVar("_T")
+
+
+def wait_until(
+    predicate: Callable[[], _T], timeout_s: float, what: str, *, step: Callable[[], object] | None = None
+) -> _T:
+    """Wait until ``predicate()`` is truthy and return its value; fail naming ``what`` after ``timeout_s``.
+
+    ``step`` is what to do between two looks (e.g. ``lambda: node.poll(0.05)``, which itself blocks until a
+    message arrives); by default a short sleep of :data:`POLL_S`."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        if step is not None:
+            step()
+        else:
+            time.sleep(POLL_S)
 
 
 def free_port() -> int:
@@ -31,14 +57,35 @@ def free_port() -> int:
     raise RuntimeError("no free port found")
 
 
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
 def wait_port(port: int, timeout_s: float = ROUTER_START_TIMEOUT_S) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise RuntimeError(f"nothing listening on port {port} after {timeout_s} s")
+    """Wait until something accepts TCP connections on loopback ``port``."""
+    wait_until(lambda: _listening(port), timeout_s, f"a listener on port {port}")
+
+
+def try_open(conf: object) -> object | None:
+    """A zenoh session on ``conf``, or None while its router is not reachable yet (for :func:`wait_until`)."""
+    import zenoh
+
+    try:
+        return zenoh.open(conf)  # type: ignore[arg-type]
+    except zenoh.ZError:
+        return None
+
+
+def wait_matched(publisher: object, timeout_s: float = 10.0, what: str = "a matching subscriber") -> None:
+    """Wait until a zenoh publisher (or an :class:`~services.runtime.node.OutputPort`) has a matching
+    subscriber, so that what is published next is routed."""
+    def matched() -> bool:
+        if hasattr(publisher, "matching_status"):
+            return bool(publisher.matching_status.matching)
+        return bool(publisher.matched)  # type: ignore[attr-defined]
+
+    wait_until(matched, timeout_s, what)
 
 
 def spawn(args: Sequence[str], log: Path | None = None) -> subprocess.Popen[bytes]:

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
+import pytest
 import zenoh
-from test_services_helpers import free_port, spawn, stop, wait_port
+from test_services_helpers import free_port, spawn, stop, wait_port, wait_until
+
+pytestmark = pytest.mark.slow  # real service processes over zenoh: make test, not make check
 
 RIG = "multi"
 FLOW_TIMEOUT_S = 45.0
@@ -59,19 +61,17 @@ def test_services_over_two_linked_routers_peer_and_rigfile_endpoint(tmp_path: Pa
         with zenoh.open(conf) as session:
             session.declare_subscriber(f"rig/{RIG}/attitude/fused", on("fused"))
             session.declare_subscriber(f"rig/{RIG}/truth", on("truth"))
-            deadline = time.monotonic() + FLOW_TIMEOUT_S
-            while True:
-                with lock:
-                    n_fused = len(got["fused"])
-                if n_fused > 0:
-                    break
+            def n_fused() -> int:
                 for name, p in procs.items():
                     assert p.poll() is None, f"{name} exited: {(tmp_path / f'{name}.log').read_text()[-2000:]}"
-                assert time.monotonic() < deadline, "no fused attitude reached the client on the second router"
-                time.sleep(0.1)
-            with lock:
-                n0 = len(got["fused"])
-            time.sleep(1.0)
+                with lock:
+                    return len(got["fused"])
+
+            wait_until(n_fused, FLOW_TIMEOUT_S, "fused attitude at the client on the second router")
+            n0 = n_fused()
+            # the rate at the far router: more than FUSED_MIN_RATE_HZ messages within 1 s
+            wait_until(lambda: n_fused() - n0 > FUSED_MIN_RATE_HZ, 1.0,
+                       f"more than {FUSED_MIN_RATE_HZ} fused messages within 1 s at the far router")
             with lock:
                 fused = got["fused"][n0:]
                 truth = list(got["truth"])

@@ -12,13 +12,14 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from test_services_helpers import router, spawn, stop
+from test_services_helpers import router, spawn, stop, wait_matched, wait_until
 
 from fusion.errors import RigInputError
-from services.messages import Health, ImuSample, encode, topics
-from services.node import Node, NodeSettings, load_rig_file, settings_from_table
-from services.service_sim import SimServiceSettings
-from services.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, zenoh_settings_from_table
+from services.nodes.sim import SimServiceSettings
+from services.rigfile import load_rig
+from services.runtime.messages import Health, ImuSample, encode, topics
+from services.runtime.node import Node, NodeSettings, settings_from_table
+from services.runtime.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, zenoh_settings_from_table
 
 EXIT_DEADLINE_S = 2.0
 DELIVERY_TIMEOUT_S = 10.0
@@ -53,17 +54,19 @@ def test_counters_health_and_liveliness(tmp_path: Path) -> None:
         out = pub.publish(t.imu)
         health_seen: list[Health] = []
         sub.subscribe(t.health("pub"), Health, lambda m, _a: health_seen.append(m), check_seq=True)
-        time.sleep(0.5)  # routes
+        wait_matched(out, DELIVERY_TIMEOUT_S, "the subscriber's route to rig/nodetest/imu/raw")
         for seq in (0, 1, 2, 5, 6):  # 3 and 4 missing: 2 gaps
             out.put_raw(encode(_imu(seq)))
         out.put_raw(b"not json at all")
         out.put_raw(b'{"v": 99, "t_ns": 1, "seq": 7}')
         out.put_raw(json.dumps({"v": 1, "t_ns": 1, "seq": 8, "gx_rad_s": "x"}).encode())
         out.put_raw(encode(_imu(2)))  # a late duplicate: out of order
-        deadline = time.monotonic() + DELIVERY_TIMEOUT_S
-        while (len(got) < 6 or not health_seen) and time.monotonic() < deadline:
+        def pump() -> None:
             sub.poll(0.05)
             pub.poll(0.0)
+
+        wait_until(lambda: len(got) >= 6 and health_seen, DELIVERY_TIMEOUT_S, "6 IMU samples and a health message",
+                   step=pump)
         assert [m.seq for m in got] == [0, 1, 2, 5, 6, 2]
         st = port_in.stats
         assert st.received == 9
@@ -91,18 +94,17 @@ def test_queue_drops_are_counted(tmp_path: Path) -> None:
         with Node(small) as sub, Node(_settings("fast", endpoint, rig)) as pub:
             port_in = sub.subscribe(t.imu, ImuSample, lambda m, _a: None)
             out = pub.publish(t.imu)
-            time.sleep(0.5)
+            wait_matched(out, DELIVERY_TIMEOUT_S)
             for seq in range(200):  # nobody polls `sub` meanwhile: its inbox overflows
                 out.put(_imu(seq))
-            deadline = time.monotonic() + DELIVERY_TIMEOUT_S
-            while port_in.stats.received < 200 and time.monotonic() < deadline:
-                time.sleep(0.05)
+            wait_until(lambda: port_in.stats.received >= 200, DELIVERY_TIMEOUT_S, "200 samples received")
             sub.poll(0.0)
             assert port_in.stats.received == 200
             assert port_in.stats.queue_drops == 200 - 16
             assert port_in.stats.decoded == 16
 
 
+@pytest.mark.slow
 def test_service_exits_cleanly_on_sigterm_and_sigint(tmp_path: Path) -> None:
     """sim, imu and fusion, busy (IMU through fusion at 1 kHz), exit with 0 within 2 s of SIGINT / SIGTERM."""
     signals = {"fusion": signal.SIGINT, "imu": signal.SIGTERM, "sim": signal.SIGINT}
@@ -113,10 +115,7 @@ def test_service_exits_cleanly_on_sigterm_and_sigint(tmp_path: Path) -> None:
             conf = ZenohSettings(connect=(endpoint,)).to_config()
             with zenoh.open(conf) as s:
                 sub = s.declare_subscriber(topics("exittest").fused, zenoh.handlers.RingChannel(8))
-                deadline = time.monotonic() + 45.0
-                while sub.try_recv() is None:
-                    assert time.monotonic() < deadline, "no fused output: services never ran"
-                    time.sleep(0.05)
+                wait_until(lambda: sub.try_recv() is not None, 45.0, "fused output (the services running)")
             t0 = time.monotonic()
             for name, p in procs.items():
                 p.send_signal(signals[name])
@@ -131,6 +130,7 @@ def test_service_exits_cleanly_on_sigterm_and_sigint(tmp_path: Path) -> None:
         assert f"event=stopped reason={sig.name}" in (tmp_path / f"{name}.log").read_text(), name
 
 
+@pytest.mark.slow
 def test_service_waits_for_router_then_connects(tmp_path: Path) -> None:
     from test_services_helpers import free_port, wait_port
 
@@ -138,7 +138,9 @@ def test_service_waits_for_router_then_connects(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{port}"
     svc = spawn(["service", "sim", "--connect", endpoint, "--rig", "latertest"], tmp_path / "sim.log")
     try:
-        time.sleep(1.0)
+        # the service is up and retrying: it has logged its first failed connection attempt
+        wait_until(lambda: "event=zenoh_open_retry" in (tmp_path / "sim.log").read_text(), 30.0,
+                   "the sim service's first failed attempt to connect")
         assert svc.poll() is None, "a service must keep retrying while the router is not up yet"
         rproc = spawn(["router", "--listen", endpoint], tmp_path / "router.log")
         try:
@@ -146,10 +148,7 @@ def test_service_waits_for_router_then_connects(tmp_path: Path) -> None:
             conf = ZenohSettings(connect=(endpoint,)).to_config()
             with zenoh.open(conf) as s:
                 sub = s.declare_subscriber(topics("latertest").truth, zenoh.handlers.RingChannel(8))
-                deadline = time.monotonic() + 30.0
-                while sub.try_recv() is None:
-                    assert time.monotonic() < deadline
-                    time.sleep(0.05)
+                wait_until(lambda: sub.try_recv() is not None, 30.0, "truth from the service once the router is up")
         finally:
             stop(rproc)
     finally:
@@ -200,7 +199,7 @@ def test_bad_zenoh_config_file_is_one_error(tmp_path: Path) -> None:
 
 
 def _load_sim(path: Path) -> SimServiceSettings:
-    return SimServiceSettings.from_table(load_rig_file(path).service_table("sim"))
+    return SimServiceSettings.from_table(load_rig(path).service_table("sim"))
 
 
 def test_rig_file_sections_are_validated(tmp_path: Path) -> None:
@@ -209,11 +208,11 @@ def test_rig_file_sections_are_validated(tmp_path: Path) -> None:
         '[rig]\nname = "tunnel-2"\n[zenoh]\nconnect = ["tcp/192.168.1.10:7447"]\n'
         '[services]\nrun = ["sim", "fusion"]\n[services.sim]\nrate_hz = 50.0\n'
     )
-    rf = load_rig_file(good)
-    assert rf.rig_name == "tunnel-2"
+    rf = load_rig(good)
+    assert rf.name == "tunnel-2"
     assert rf.zenoh.connect == ("tcp/192.168.1.10:7447",)
     assert SimServiceSettings.from_table(rf.service_table("sim")).rate_hz == 50.0
-    assert "zenoh" not in rf.body and "services" not in rf.body
+    assert rf.services["run"] == ["sim", "fusion"] and rf.scenario is None
     for text, match in [
         ("[zenoh]\nconect = []\n", "unknown key"),
         ("[services]\nfoo = 1\n", "unknown key"),
@@ -226,7 +225,7 @@ def test_rig_file_sections_are_validated(tmp_path: Path) -> None:
         with pytest.raises(RigInputError, match=match):
             _load_sim(good)
     with pytest.raises(RigInputError, match="does not exist"):
-        load_rig_file(tmp_path / "missing.toml")
+        load_rig(tmp_path / "missing.toml")
     with pytest.raises(RigInputError, match="unknown key"):
         zenoh_settings_from_table({"mode": "client", "listen_endpoints": []})
     with pytest.raises(RigInputError, match="unknown key"):

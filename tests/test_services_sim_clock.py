@@ -6,11 +6,14 @@ import signal
 import time
 from pathlib import Path
 
+import pytest
 import zenoh
-from test_services_helpers import router, spawn, stop
+from test_services_helpers import router, spawn, stop, wait_until
 
-from services.messages import Health, Truth, decode, topics
-from services.zenoh_config import ZenohSettings
+from services.runtime.messages import Health, Truth, decode, topics
+from services.runtime.zenoh_config import ZenohSettings
+
+pytestmark = pytest.mark.slow  # real service processes over zenoh: make test, not make check
 
 RIG_NAME = "clocktest"
 TRUTH_TIMEOUT_S = 45.0
@@ -19,27 +22,18 @@ RESUME_T_TOL_S = 1.0
 
 
 def _next_truth(sub: zenoh.Subscriber[zenoh.handlers.FifoChannel[zenoh.Sample]], what: str) -> Truth:
-    deadline = time.monotonic() + TRUTH_TIMEOUT_S
-    while time.monotonic() < deadline:
-        sample = sub.try_recv()
-        if sample is None:
-            time.sleep(0.01)
-            continue
-        return decode(bytes(sample.payload.to_bytes()), Truth)
-    raise AssertionError(f"no truth {what} within {TRUTH_TIMEOUT_S} s")
+    sample = wait_until(sub.try_recv, TRUTH_TIMEOUT_S, f"truth {what}")
+    return decode(bytes(sample.payload.to_bytes()), Truth)
 
 
 def _wait_imu_clock(session: zenoh.Session, epoch: int) -> None:
     sub = session.declare_subscriber(topics(RIG_NAME).health("imu"), zenoh.handlers.FifoChannel(100))
-    deadline = time.monotonic() + TRUTH_TIMEOUT_S
+    def reports_epoch() -> bool:
+        sample = sub.try_recv()
+        return sample is not None and decode(bytes(sample.payload.to_bytes()), Health).notes.get("start_ns") == epoch
+
     try:
-        while time.monotonic() < deadline:
-            sample = sub.try_recv()
-            if sample is None:
-                time.sleep(0.05)
-            elif decode(bytes(sample.payload.to_bytes()), Health).notes.get("start_ns") == epoch:
-                return
-        raise AssertionError(f"the imu did not report the sim clock within {TRUTH_TIMEOUT_S} s")
+        wait_until(reports_epoch, TRUTH_TIMEOUT_S, "the imu's health reporting the sim clock")
     finally:
         sub.undeclare()
 

@@ -9,10 +9,11 @@ import signal
 import time
 from pathlib import Path
 
+import pytest
 import zenoh
-from test_services_helpers import free_port, spawn, stop
+from test_services_helpers import POLL_S, free_port, spawn, stop, wait_port, wait_until
 
-from services.zenoh_config import ZenohSettings
+from services.runtime.zenoh_config import ZenohSettings
 
 RIG = "uptest"
 STARTUP_TIMEOUT_S = 45.0
@@ -28,6 +29,7 @@ def _alive(pid: int) -> bool:
     return True
 
 
+@pytest.mark.slow
 def test_up_restarts_crashed_child_and_stops_all(tmp_path: Path) -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -36,14 +38,8 @@ def test_up_restarts_crashed_child_and_stops_all(tmp_path: Path) -> None:
     )
     pids: dict[str, set[int]] = {}
     try:
-        deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        while True:
-            try:
-                session = zenoh.open(ZenohSettings(connect=(endpoint,)).to_config())
-                break
-            except zenoh.ZError:
-                assert time.monotonic() < deadline, "router of `rig up` never came up"
-                time.sleep(0.2)
+        wait_port(port, STARTUP_TIMEOUT_S)  # the router of `rig up`
+        session = zenoh.open(ZenohSettings(connect=(endpoint,)).to_config())
         with session:
 
             def on_health(sample: zenoh.Sample) -> None:
@@ -51,23 +47,17 @@ def test_up_restarts_crashed_child_and_stops_all(tmp_path: Path) -> None:
                 pids.setdefault(h["service"], set()).add(h["pid"])
 
             session.declare_subscriber(f"rig/{RIG}/health/*", on_health)
-            while not ({"sim", "fusion"} <= pids.keys()):
-                assert time.monotonic() < deadline, f"services did not start: {pids}"
-                time.sleep(0.1)
+            wait_until(lambda: {"sim", "fusion"} <= pids.keys(), STARTUP_TIMEOUT_S, "health of sim and fusion")
             first_sim = next(iter(pids["sim"]))
             os.kill(first_sim, signal.SIGKILL)  # a crash
-            deadline = time.monotonic() + RESTART_TIMEOUT_S
-            while len(pids["sim"]) < 2:
-                assert time.monotonic() < deadline, "crashed sim service was not restarted"
-                time.sleep(0.1)
+            wait_until(lambda: len(pids["sim"]) >= 2, RESTART_TIMEOUT_S, "the crashed sim service's restart")
         all_pids = set().union(*pids.values())
         t0 = time.monotonic()
         up.send_signal(signal.SIGINT)
         rc = up.wait(STOP_TIMEOUT_S)
         assert rc == 0
         assert time.monotonic() - t0 < STOP_TIMEOUT_S
-        time.sleep(0.2)
-        assert not [p for p in all_pids if _alive(p)], "children left running after Ctrl-C"
+        wait_until(lambda: not [p for p in all_pids if _alive(p)], 2.0, "no child left running after Ctrl-C")
     finally:
         stop(up)
     log = (tmp_path / "up.log").read_text()
@@ -79,21 +69,22 @@ def test_child_that_exits_0_stays_down_a_crashed_one_is_restarted() -> None:
     `rig up --config RUN/rig.toml` restarted vision every 5 s after its frames ended."""
     import subprocess
 
-    from services.supervisor import ChildSpec, Supervisor
+    from services.runtime.supervisor import ChildSpec, Supervisor
 
     sup = Supervisor([ChildSpec("done", ("--help",)), ChildSpec("crash", ("evaluate",))], backoff_s=0.05,
                      backoff_max_s=0.05, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     sup.start()
     done, crash = sup.child("done"), sup.child("crash")
-    deadline = time.monotonic() + RESTART_TIMEOUT_S
+    def check() -> None:
+        sup.check()
+        time.sleep(POLL_S)
+
     try:
-        while crash.restarts < 1 or done.proc is not None:
-            assert time.monotonic() < deadline, (crash.restarts, done.proc)
-            sup.check()
-            time.sleep(0.05)
-        for _ in range(5):
-            sup.check()
-            time.sleep(0.05)
+        wait_until(lambda: crash.restarts >= 1 and done.proc is None, RESTART_TIMEOUT_S,
+                   "the crashed child restarted and the finished one exited", step=check)
+        # while the crashed child is restarted twice more, the finished one stays down
+        wait_until(lambda: crash.restarts >= 3, RESTART_TIMEOUT_S, "two more restarts of the crashed child",
+                   step=check)
         assert done.restarts == 0 and done.proc is None and done.finished
     finally:
         sup.stop()

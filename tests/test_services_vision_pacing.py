@@ -1,4 +1,4 @@
-"""The vision service's frame pacing (services.service_vision._run_timed) on a virtual clock: what it processes
+"""The vision service's frame pacing (services.nodes.vision._run_timed) on a virtual clock: what it processes
 when the tracker is slower than the camera."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from services.service_vision import VisionServiceSettings, _run_timed
+from services.nodes.vision import VisionServiceSettings, _run_timed
 from vision.estimators.base import VisionMeasurement
 
 CAMERA_RATE_HZ = 100.0

@@ -1,4 +1,4 @@
-"""`rig simulate` and rig.toml: real rendered run directories, read back with the SPEC §4 readers."""
+"""`rig simulate` and rig.toml: real rendered run directories, read back with the CSV readers."""
 
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ from fusion.errors import RigInputError
 from fusion.formats import read_attitude_csv, read_imu_csv, write_imu_csv
 from fusion.motion import make_scenario
 from services.cli import app
+from services.io.run_dir import build_rig, simulate_run
 from services.rigfile import dump_rig, load_rig, rig_toml_text
-from services.simulate import build_rig, simulate_run
 from vision.aircraft import AircraftModel
 from vision.camera import default_cameras
 
@@ -317,10 +317,10 @@ def test_rig_toml_round_trip_and_errors(tmp_path: Path) -> None:
     dump_rig(back, tmp_path / "again.toml")
     assert load_rig(tmp_path / "again.toml").extra_tables == back.extra_tables
 
-    from services.node import load_rig_file
-    from services.service_imu import sim_spec_from_body
+    from services.nodes.imu import sim_spec_from_rig
 
-    spec = sim_spec_from_body(load_rig_file(p).body, back.scenario)  # type: ignore[arg-type]
+    assert back.scenario is not None
+    spec = sim_spec_from_rig(load_rig(p).imu, back.scenario)
     assert (spec.preset, spec.rate_hz, len(spec.faults)) == ("adis16448", 1000.0, 1)
 
     bad = {
@@ -357,9 +357,9 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path: Path, args: list[str], nee
 
 
 def test_frames_csv_of_another_simulator(tmp_path: Path) -> None:
-    """frames.csv as SPEC §4 allows it: a comment, CRLF, spaces after commas, columns reordered, an extra column;
-    errors name the file's real line (comment lines counted)."""
-    from services.simulate import read_frames_csv
+    """frames.csv as the CSV rules (README: File formats) allow it: a comment, CRLF, spaces after commas, columns
+    reordered, an extra column; errors name the file's real line (comment lines counted)."""
+    from services.io.frames import read_frames_csv
 
     f = tmp_path / "frames.csv"
     f.write_bytes(b"# other simulator\r\nindex, t_s, side, top, exposure_ms\r\n"

@@ -1,4 +1,4 @@
-"""StopFlag: set from a signal handler while the main thread waits on it (see services/stopflag.py)."""
+"""StopFlag: set from a signal handler while the main thread waits on it (see services/runtime/stopflag.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import threading
 import time
 from typing import Any
 
-from services.stopflag import StopFlag
+from services.runtime.stopflag import StopFlag
 
 SIGNALS = 300
 """Signals sent at the waiting main thread."""

@@ -35,7 +35,7 @@ RIG = ROOT / ".venv" / "bin" / "rig"
 W, H = 640, 512
 RATE_HZ = 100.0
 
-# paper-pitch, 1 s, default method (SPEC targets at 1280×1024: 0.05° RMS, 0.2° max, 0.01 rad/s rate RMS; the
+# paper-pitch, 1 s, default method (targets at 1280×1024: 0.05° RMS, 0.2° max, 0.01 rad/s rate RMS; the
 # same bounds hold at half the resolution).
 DEFAULT_RMS_DEG = 0.05
 DEFAULT_MAX_DEG = 0.2
@@ -165,7 +165,7 @@ def test_missing_frames_are_flagged_not_fatal(pitch_run, model, cameras, method:
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory, model: AircraftModel) -> Iterator[Path]:
-    from services.simulate import build_rig, simulate_run
+    from services.io.run_dir import build_rig, simulate_run
 
     mp = pytest.MonkeyPatch()
     mp.setattr(vision.aircraft, "default_aircraft", lambda **_: model)

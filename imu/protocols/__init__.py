@@ -1,7 +1,7 @@
 """Pure byte decoders (and encoders, for the emulator) of the supported IMU serial protocols.
 
 ``make_decoder(name, mounting=...)`` returns a decoder with ``feed(data: bytes) -> list[ImuSample]`` and a
-``counters`` dict (:data:`COUNTER_NAMES`). Serial-port I/O lives in ``services.serial_imu``.
+``counters`` dict (:data:`COUNTER_NAMES`). Serial-port I/O lives in ``services.io.serial_imu``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The ``sim`` service: owns the scenario clock and publishes ground truth on ``rig/<rig>/truth``.
 
 Scenario time ``t_s = 0`` is rig-clock time ``start_ns`` (UNIX epoch ns, default: now + ``start_delay_s``);
-each :class:`~services.messages.Truth` carries both ``t_ns = start_ns + t_s·1e9`` and ``t_s``, so the other
+each :class:`~services.runtime.messages.Truth` carries both ``t_ns = start_ns + t_s·1e9`` and ``t_s``, so the other
 simulated sources (``imu --source sim``, ``vision --source run-dir``) take the epoch from the first truth
 message they receive (``--clock sim``) and stay on the same clock.
 
@@ -17,15 +17,17 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from fusion.errors import RigInputError
-from fusion.motion import MotionState, Scenario, make_scenario, scenario_from_dict
-from services.messages import Health, Truth
-from services.node import Node, NodeSettings, Pacer, settings_from_table
+from fusion.motion import MotionState, Scenario, make_scenario
+from services.runtime.messages import Health, Truth
+from services.runtime.node import Node, NodeSettings, Pacer, settings_from_table
+
+if TYPE_CHECKING:
+    from services.rigfile import RigConfig
 
 __all__ = [
     "SimServiceSettings", "find_running_clock", "run_sim_service", "scenario_for", "truth_messages",
@@ -79,21 +81,12 @@ class SimServiceSettings:
         return settings_from_table(cls, table, "[services.sim]", **given)
 
 
-def scenario_for(body: Mapping[str, Any], name: str | None, base_dir: Path | None = None) -> Scenario:
-    """The scenario of a rig file body (``[scenario]`` table), or the built-in ``name`` (default paper-pitch).
-
-    A csv profile's relative ``path`` is read relative to ``base_dir`` (the rig file's directory)."""
+def scenario_for(rig: RigConfig, name: str | None) -> Scenario:
+    """The built-in scenario ``name``, else the rig file's ``[scenario]`` (a csv profile's path already resolved
+    against the rig file's directory), else paper-pitch."""
     if name is not None:
         return make_scenario(name)
-    table = body.get("scenario")
-    if table is None:
-        return make_scenario("paper-pitch")
-    if not isinstance(table, Mapping):
-        raise RigInputError("[scenario] must be a table")
-    path = table.get("path")
-    if base_dir is not None and table.get("kind") == "csv" and isinstance(path, str) and not Path(path).is_absolute():
-        table = {**table, "path": str(base_dir / path)}
-    return scenario_from_dict(table)
+    return rig.scenario if rig.scenario is not None else make_scenario("paper-pitch")
 
 
 def truth_messages(state: MotionState, pacer: Pacer, seq0: int, scenario: str) -> list[Truth]:

@@ -18,15 +18,18 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import zenoh
 
 from fusion.errors import RigInputError
-from services.messages import topics
-from services.node import SERVICE_NAMES, Logger, RigFile, apply_process_priority, settings_from_table
-from services.stopflag import StopFlag
-from services.zenoh_config import ZenohSettings
+from services.runtime.messages import topics
+from services.runtime.node import SERVICE_NAMES, Logger, apply_process_priority, settings_from_table
+from services.runtime.stopflag import StopFlag
+from services.runtime.zenoh_config import ZenohSettings
+
+if TYPE_CHECKING:
+    from services.rigfile import RigConfig
 
 __all__ = [
     "ChildSpec",
@@ -110,7 +113,7 @@ class SupervisorSettings:
             )
 
 
-def supervisor_settings_from_rigfile(rigfile: RigFile) -> SupervisorSettings:
+def supervisor_settings_from_rigfile(rigfile: RigConfig) -> SupervisorSettings:
     """The ``[services]`` table of ``rigfile`` (per-service sub-tables kept for the children)."""
     table = dict(rigfile.services)
     per = {name: table.pop(name) for name in SERVICE_NAMES if name in table}

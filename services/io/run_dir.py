@@ -1,4 +1,4 @@
-"""``rig simulate`` core: write a simulated run directory (SPEC §4).
+"""``rig simulate`` core: write a simulated run directory (README: File formats).
 
 Contents of ``OUT/``::
 
@@ -35,6 +35,7 @@ import numpy as np
 from fusion.errors import RigInputError
 from fusion.formats import AttitudeTable, ImuTable, write_attitude_csv, write_imu_csv
 from fusion.motion import CsvProfile, Scenario, make_scenario, scenario_from_csv
+from services.io.frames import frame_paths
 from services.rigfile import (
     CAMERA_NAMES,
     DEFAULT_CAMERA_RATE_HZ,
@@ -44,13 +45,14 @@ from services.rigfile import (
     ModelConfig,
     RigConfig,
     RunConfig,
+    checked,
     dump_rig,
 )
 from vision.camera import default_cameras
 from vision.render import RenderSettings
 
-__all__ = ["PNG_COMPRESSION", "Progress", "SimulateResult", "build_rig", "frame_paths", "frame_times_s", "png_params",
-           "read_frames_csv", "simulate_run"]
+__all__ = ["PNG_COMPRESSION", "Progress", "SimulateResult", "build_rig", "frame_times_s", "png_params",
+           "simulate_run"]
 
 PNG_COMPRESSION = 1
 """zlib level of the PNGs. With Huffman-only coding and the AVG row filter (:func:`png_params`) a noisy
@@ -118,8 +120,8 @@ def build_rig(
     """The rig of a ``rig simulate`` call: default top/side cameras (raised/widened for the scenario's heave),
     the procedural Hawk or a user mesh, the IMU preset. RigInputError on any bad value."""
     scen = make_scenario(scenario) if isinstance(scenario, str) else scenario
-    run = RunConfig(camera_rate_hz=camera_rate_hz, duration_s=duration_s, seed=seed, images=images,
-                    width=width, height=height)
+    run = checked(RunConfig, {"camera_rate_hz": camera_rate_hz, "duration_s": duration_s, "seed": seed,
+                              "images": images, "width": width, "height": height}, "rig")
     if (mesh is None) != (skeleton is None):
         raise RigInputError("--mesh and --skeleton go together (a user mesh needs its skeleton TOML)")
     if mesh is not None and skeleton is not None:
@@ -129,9 +131,10 @@ def build_rig(
         model = ModelConfig.user(mesh, skeleton)
     else:
         model = ModelConfig()
-    imu = ImuConfig(preset=imu_preset, rate_hz=DEFAULT_IMU_RATE_HZ if imu_rate_hz is None else imu_rate_hz,
-                    lever_arm_b_m=(float(lever_arm_b_m[0]), float(lever_arm_b_m[1]), float(lever_arm_b_m[2])),
-                    seed=seed, faults=tuple(dict(f) for f in imu_faults))
+    rate_hz = DEFAULT_IMU_RATE_HZ if imu_rate_hz is None else imu_rate_hz
+    imu = checked(ImuConfig, {"preset": imu_preset, "rate_hz": rate_hz,
+                              "lever_arm_b_m": [float(c) for c in lever_arm_b_m], "seed": seed,
+                              "faults": [dict(f) for f in imu_faults]}, "rig")
     cams = default_cameras(width, height, heave_range_e_m=_heave_range(scen, duration_s))
     return RigConfig(name=name, scenario=scen, imu=imu, cameras=cams, model_config=model,
                      render=render if render is not None else RenderSettings(), run=run)
@@ -264,42 +267,6 @@ def _replace_scenario(cfg: RigConfig, scenario: Scenario) -> RigConfig:
     if "model" in cfg.__dict__:  # keep an already built model
         new.__dict__["model"] = cfg.__dict__["model"]
     return new
-
-
-def frame_paths(index: int) -> tuple[str, str]:
-    """Relative image paths of frame ``index`` (top, side)."""
-    return f"top/{index:06d}.png", f"side/{index:06d}.png"
-
-
-def read_frames_csv(run_dir: Path, camera_names: Sequence[str]) -> list[tuple[int, float, tuple[Path, ...]]]:
-    """Rows of ``run_dir/frames.csv`` (``index, t_s, top, side``; SPEC §4 CSV: comments, CRLF, extra columns,
-    columns in any order): (line number, t_s, image path per camera, resolved against ``run_dir``). A missing
-    file or column, a row with the wrong number of fields, or a t_s that is not a finite increasing number, is a
-    :class:`RigInputError` naming the file and line. An empty path cell is a missing frame (reported later)."""
-    from fusion.formats import read_csv_rows
-
-    frames_csv = run_dir / "frames.csv"
-    if not frames_csv.is_file():
-        raise RigInputError(f"{frames_csv}: no frames.csv in the run directory (was it simulated with --no-images?)")
-    header, header_line, data = read_csv_rows(frames_csv)
-    lacking = [c for c in ("t_s", *camera_names) if c not in header]
-    if lacking:
-        raise RigInputError(f"{frames_csv}:{header_line}: missing column(s) {', '.join(lacking)} "
-                            f"(header: {', '.join(header)})")
-    j_t = header.index("t_s")
-    j_cams = [header.index(name) for name in camera_names]
-    rows: list[tuple[int, float, tuple[Path, ...]]] = []
-    last = -math.inf
-    for lineno, cells in data:
-        try:
-            t = float(cells[j_t])
-        except ValueError:
-            raise RigInputError(f"{frames_csv}:{lineno}: t_s: not a number: {cells[j_t]!r}") from None
-        if not math.isfinite(t) or t <= last:
-            raise RigInputError(f"{frames_csv}:{lineno}: t_s: must be finite and increasing, got {cells[j_t]!r}")
-        last = t
-        rows.append((lineno, t, tuple(run_dir / cells[j] for j in j_cams)))
-    return rows
 
 
 def _write_frames_csv(path: Path, t_frames: np.ndarray) -> None:

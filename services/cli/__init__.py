@@ -1,4 +1,5 @@
-"""The `rig` command line: one typer app; each command group lives in its own ``cli_*`` module.
+"""The `rig` command line: one typer app; each command group lives in its own module of this package
+(parsing and printing only; the work is done in ``services.nodes``, ``services.io`` and ``services.runtime``).
 
 Every module exposes ``register(app)``. Bad input anywhere raises :class:`fusion.errors.RigInputError`
 (or an ``OSError`` for unreadable files); :func:`main` turns it into one ``rig: error: ...`` line and
@@ -12,7 +13,7 @@ import sys
 import typer
 
 from fusion.errors import RigInputError
-from services import cli_evaluate, cli_fuse, cli_imu, cli_net, cli_simulate, cli_vision
+from services.cli import evaluate, fuse, imu, net, simulate, vision
 
 __all__ = ["app", "main"]
 
@@ -24,7 +25,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for _module in (cli_net, cli_simulate, cli_vision, cli_fuse, cli_evaluate, cli_imu):
+for _module in (net, simulate, vision, fuse, evaluate, imu):
     _module.register(app)
 
 

@@ -6,7 +6,7 @@
    (the live IMU simulator, paced at 400 Hz), ``vision`` (the run's frames delivered at their capture times
    and processed live by the vision pipeline) and, once they are up, ``sim`` (the scenario clock and truth).
 3. Subscribe to everything: a live line (fused vs truth vs vision, rates and lags), and a recording.
-4. At the end: the recording, CSVs (SPEC §4), plots and a summary table (vision-only vs fused vs the paper's
+4. At the end: the recording, CSVs, plots and a summary table (vision-only vs fused vs the paper's
    published error ranges, plus latency figures) in ``runs/demo/live-<UTC time>/``.
 
 Every number comes from the messages the real services published; nothing is computed offline in their place.
@@ -33,12 +33,12 @@ from typing import Any, Final
 import numpy as np
 
 from fusion.errors import RigInputError
-from services.messages import FusedAttitude, Health, PayloadError, VisionAttitude, decode, topics
-from services.node import Logger, apply_process_priority
-from services.record import RecordedSample, Recorder, export_csv, fused_table, read_recording, vision_table
-from services.stopflag import StopFlag
-from services.supervisor import ChildSpec, Supervisor, rig_command
-from services.zenoh_config import ZenohSettings
+from services.io.record import RecordedSample, Recorder, export_csv, fused_table, read_recording, vision_table
+from services.runtime.messages import FusedAttitude, Health, PayloadError, VisionAttitude, decode, topics
+from services.runtime.node import Logger, apply_process_priority
+from services.runtime.stopflag import StopFlag
+from services.runtime.supervisor import ChildSpec, Supervisor, rig_command
+from services.runtime.zenoh_config import ZenohSettings
 
 __all__ = ["PAPER_TABLE2", "DemoSettings", "run_demo"]
 
@@ -65,8 +65,8 @@ class DemoSettings:
     camera_rate_hz: float = 25.0
     imu_rate_hz: float = 400.0
     """The simulated IMU's rate (Hz): 400, as ``rig simulate``'s default. At 1 kHz the IMU → fusion → recorder path
-    takes so much of a slow 2-core machine that vision (25 Hz at 640×512) falls behind: measured on the
-    2026-12-17 machine, 444 of 500 frames skipped at 1 kHz against 13 at 400 Hz."""
+    takes so much of a 2-core machine that vision (25 Hz at 640×512) falls behind: 444 of 500 frames skipped
+    at 1 kHz against 13 at 400 Hz in one measurement."""
     imu_preset: str = "mpu6050"
     seed: int = 1
     width: int | None = 640
@@ -509,8 +509,7 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
     """Run the demo; returns the summary (also written to the run's live directory)."""
     import zenoh
 
-    from fusion.motion import scenario_from_dict
-    from services.node import load_rig_file
+    from services.rigfile import load_rig
 
     def _log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
@@ -521,11 +520,9 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
             f"demo: tcp/127.0.0.1:{s.port} is in use (a router or another demo running?); use --port N"
         )
     run, render_s = _prepare_run_dir(s, log)
-    rigfile = load_rig_file(run / "rig.toml")
-    scen_table = rigfile.body.get("scenario")
-    if not isinstance(scen_table, Mapping):
+    scenario = load_rig(run / "rig.toml").scenario
+    if scenario is None:
         raise RigInputError(f"{run / 'rig.toml'}: no [scenario] table")
-    scenario = scenario_from_dict(scen_table)
     out = run / time.strftime("live-%Y%m%dT%H%M%SZ", time.gmtime())
     out.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{s.port}"

@@ -63,7 +63,7 @@ def presets(as_json: Annotated[bool, typer.Option("--json", help="Print every pr
 
 @imu_app.command("simulate")
 def simulate(
-    out: Annotated[Path, typer.Option(help="IMU CSV to write (SPEC §4: t_s, gx_rad_s, ..., az_m_s2, temp_c).")],
+    out: Annotated[Path, typer.Option(help="IMU CSV to write (t_s, gx_rad_s, ..., az_m_s2, temp_c).")],
     preset: Annotated[str, typer.Option(help="IMU preset (see `rig imu presets`).")] = "mpu6050",
     scenario: Annotated[str, typer.Option(help="Truth motion: paper-pitch, rig-3dof, heave, static.")] = "static",
     duration: Annotated[float, typer.Option(help="Simulated time, s.")] = 600.0,
@@ -90,7 +90,7 @@ def simulate(
     model = get_preset(preset)
     if constant_temperature:
         model = dataclasses.replace(model, temperature=TemperatureProfile())
-    from services.cli_simulate import parse_lever_arm
+    from services.cli.simulate import parse_lever_arm
 
     arm = parse_lever_arm(lever_arm)
     faults = tuple(parse_fault(f) for f in fault or ())
@@ -108,7 +108,7 @@ def _fmt_opt(x: float | None, scale: float, spec: str) -> str:
 
 @imu_app.command("allan")
 def allan(
-    file: Annotated[Path, typer.Argument(help="IMU CSV (SPEC §4) of a static record, e.g. RUN/imu.csv.")],
+    file: Annotated[Path, typer.Argument(help="IMU CSV (README: File formats) of a static record, e.g. RUN/imu.csv.")],
     plot: Annotated[Path | None, typer.Option(help="Log-log plot PNG (default: FILE's name + _allan.png).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the fitted figures as JSON.")] = False,
     rate: Annotated[float | None, typer.Option(help="Sample rate, Hz (default: from the median time step).")] = None,
@@ -170,7 +170,7 @@ def allan(
 def _capture(port: str, protocol: str, baud: int, mounting: str | None, duration_s: float,
              show_progress: bool = True) -> tuple[ImuTable, dict[str, Any]]:
     """Read ``duration_s`` of samples from a serial IMU into a table (times relative to the first sample)."""
-    from services.serial_imu import SerialImuSource
+    from services.io.serial_imu import SerialImuSource
 
     rows: list[tuple[float, tuple[float, float, float], tuple[float, float, float], float | None]] = []
     with SerialImuSource(port, protocol, baudrate=baud, mounting=mounting) as src:
@@ -200,7 +200,7 @@ def _capture(port: str, protocol: str, baud: int, mounting: str | None, duration
 @imu_app.command("capture")
 def capture(
     port: Annotated[str, typer.Option(help="pyserial URL: /dev/ttyUSB0, /dev/pts/N, socket://host:port, loop://.")],
-    out: Annotated[Path, typer.Option(help="IMU CSV to write (SPEC §4, t_s from the first sample).")],
+    out: Annotated[Path, typer.Option(help="IMU CSV to write (t_s from the first sample).")],
     protocol: Annotated[str, typer.Option(help="csvline, vectornav or witmotion.")] = "csvline",
     duration: Annotated[float, typer.Option(help="How long to record, s.")] = 10.0,
     baud: Annotated[int, typer.Option(help="Baud rate (ignored by ptys).")] = 115_200,
@@ -285,8 +285,8 @@ def emulate(
 ) -> None:
     """Stream a simulated IMU in a protocol's real framing into a pty (path printed) or a serial URL."""
     from imu.mounting import mounting_matrix
-    from services.imu_emulate import EmulatorSettings, open_target, run_emulator
-    from services.stopflag import StopFlag
+    from services.io.imu_emulator import EmulatorSettings, open_target, run_emulator
+    from services.runtime.stopflag import StopFlag
 
     settings = EmulatorSettings(protocol=protocol, preset=preset, rate_hz=rate, scenario=scenario, seed=seed,
                                 duration_s=duration, mounting=mounting, vn_message=message, checksum=checksum,

@@ -11,7 +11,8 @@ from typing import Annotated, Any
 import typer
 
 from fusion.errors import RigInputError
-from services.messages import (
+from services.rigfile import RigConfig, load_rig
+from services.runtime.messages import (
     FusedAttitude,
     Health,
     ImuSample,
@@ -22,8 +23,8 @@ from services.messages import (
     decode_for_key,
     message_type_for_key,
 )
-from services.node import Node, NodeSettings, RigFile, load_rig_file
-from services.zenoh_config import MODES, ZenohSettings, router_settings
+from services.runtime.node import Node, NodeSettings
+from services.runtime.zenoh_config import MODES, ZenohSettings, router_settings
 
 __all__ = ["register"]
 
@@ -70,11 +71,11 @@ def node_setup(
     zenoh_config: Path | None,
     *,
     announce: bool = True,
-) -> tuple[RigFile, NodeSettings]:
+) -> tuple[RigConfig, NodeSettings]:
     """Rig file + node settings from the shared flags (flags override the file's [zenoh] table)."""
-    rigfile = load_rig_file(config)
+    rigfile = load_rig(config)
     zs = rigfile.zenoh.merged(_zenoh_from_flags(connect, listen, mode, zenoh_config))
-    return rigfile, NodeSettings(service=service, rig=rig or rigfile.rig_name, zenoh=zs, announce=announce)
+    return rigfile, NodeSettings(service=service, rig=rig or rigfile.name, zenoh=zs, announce=announce)
 
 
 # ----------------------------------------------------------------------------- live line formatting
@@ -191,7 +192,7 @@ def register(app: typer.Typer) -> None:
         rig: Annotated[str, typer.Option("--rig", help="Rig name for the router's liveliness token.")] = "demo",
     ) -> None:
         """Run a zenoh router (default listening on tcp/127.0.0.1:7447; use --listen tcp/0.0.0.0:7447 for a LAN)."""
-        from services.supervisor import run_router
+        from services.runtime.supervisor import run_router
 
         settings = router_settings(tuple(listen) if listen else None, zenoh_config)
         if connect:
@@ -220,7 +221,7 @@ def register(app: typer.Typer) -> None:
         ] = None,
     ) -> None:
         """Publish ground truth of the scenario on rig/<rig>/truth (owns the scenario clock)."""
-        from services.service_sim import SimServiceSettings, run_sim_service, scenario_for
+        from services.nodes.sim import SimServiceSettings, run_sim_service, scenario_for
 
         rigfile, ns = node_setup("sim", config, rig, connect, listen, mode, zenoh_config)
         settings = SimServiceSettings.from_table(
@@ -230,7 +231,7 @@ def register(app: typer.Typer) -> None:
             start_ns=start_ns,
             wait_for=tuple(wait_for) if wait_for else None,
         )
-        run_sim_service(ns, settings, scenario_for(rigfile.body, scenario, rigfile.run_dir))
+        run_sim_service(ns, settings, scenario_for(rigfile, scenario))
 
     @app.command("listen")
     def listen_cmd(
@@ -249,7 +250,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Show a topic live: one line updated in place (angles in degrees), or --json lines for scripts."""
         _, ns = node_setup("listen", config, rig, connect, listen, mode, zenoh_config, announce=False)
-        from services.messages import topics
+        from services.runtime.messages import topics
 
         run_listen(ns, key or topics(ns.rig).fused, as_json=as_json, count=count, duration_s=duration)
 
@@ -266,7 +267,7 @@ def register(app: typer.Typer) -> None:
         zenoh_config: ZenohConfigOpt = None,
     ) -> None:
         """Record zenoh traffic (every sample with its arrival time, ns) to a JSON-lines file."""
-        from services.record import run_record
+        from services.io.record import run_record
 
         _, ns = node_setup("record", config, rig, connect, listen, mode, zenoh_config)
         n = run_record(ns, out, keys or f"rig/{ns.rig}/**", duration_s=duration)
@@ -286,7 +287,7 @@ def register(app: typer.Typer) -> None:
         zenoh_config: ZenohConfigOpt = None,
     ) -> None:
         """Republish a recording at its recorded pace (imu/raw, vision/attitude, truth, attitude/fused)."""
-        from services.record import replay
+        from services.io.record import replay
 
         if not recording.is_file():
             raise RigInputError(f"recording {str(recording)!r} does not exist")
@@ -332,8 +333,8 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         seed: Annotated[int | None, typer.Option(help="sim source: noise seed.")] = None,
     ) -> None:
         """Publish IMU samples (rad/s, m/s², body FRD) on rig/<rig>/imu/raw at their sensor times."""
-        from services.service_imu import ImuServiceSettings, run_imu_service, sim_spec_from_body
-        from services.service_sim import scenario_for
+        from services.nodes.imu import ImuServiceSettings, run_imu_service, sim_spec_from_rig
+        from services.nodes.sim import scenario_for
 
         rigfile, ns = node_setup("imu", config, rig, connect, listen, mode, zenoh_config)
         settings = ImuServiceSettings.from_table(
@@ -351,9 +352,9 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         sim_spec = None
         csv_path = None
         if settings.source == "sim":
-            sim_spec = sim_spec_from_body(
-                rigfile.body,
-                scenario_for(rigfile.body, scenario, rigfile.run_dir),
+            sim_spec = sim_spec_from_rig(
+                rigfile.imu,
+                scenario_for(rigfile, scenario),
                 preset=preset,
                 rate_hz=rate,
                 seed=seed,
@@ -382,7 +383,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         ] = None,
     ) -> None:
         """Fuse rig/<rig>/imu/raw and rig/<rig>/vision/attitude (EKF); publish rig/<rig>/attitude/fused."""
-        from services.service_fusion import FusionServiceSettings, filter_settings_for, run_fusion_service
+        from services.nodes.fusion import FusionServiceSettings, filter_settings_for, run_fusion_service
 
         rigfile, ns = node_setup("fusion", config, rig, connect, listen, mode, zenoh_config)
         settings = FusionServiceSettings.from_table(
@@ -392,8 +393,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             imu_preset=imu_preset,
             dispatch=dispatch,
         )
-        imu_table = rigfile.body.get("imu", {})
-        filter_settings = filter_settings_for(settings, imu_table if isinstance(imu_table, dict) else {})
+        filter_settings = filter_settings_for(settings, rigfile.imu)
         run_fusion_service(ns, settings, filter_settings)
 
     @service_app.command("vision")
@@ -423,7 +423,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         ] = None,
     ) -> None:
         """Estimate attitude from two cameras; publish rig/<rig>/vision/attitude stamped at capture time."""
-        from services.service_vision import VisionServiceSettings, run_vision_service
+        from services.nodes.vision import VisionServiceSettings, run_vision_service, vision_inputs
 
         rigfile, ns = node_setup("vision", config, rig, connect, listen, mode, zenoh_config)
         settings = VisionServiceSettings.from_table(
@@ -463,9 +463,9 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         """Start the configured services (and a router) as child processes; restart crashed ones; Ctrl-C stops all."""
         import dataclasses
 
-        from services.supervisor import Supervisor, supervisor_settings_from_rigfile, up_specs
+        from services.runtime.supervisor import Supervisor, supervisor_settings_from_rigfile, up_specs
 
-        rigfile = load_rig_file(config)
+        rigfile = load_rig(config)
         sup = supervisor_settings_from_rigfile(rigfile)
         if only:
             sup = dataclasses.replace(sup, run=tuple(only))
@@ -509,7 +509,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
     ) -> None:
         """Everything simulated on this machine over zenoh, in real time: live fused vs truth, then a summary
         (vision-only vs fused vs the paper, lags), plots and recordings under RUN_DIR/live-<time>/."""
-        from services.demo import DemoSettings, run_demo
+        from services.runtime.demo import DemoSettings, run_demo
 
         run_demo(
             DemoSettings(
@@ -531,60 +531,3 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
                 rt_priority=10 if realtime else None,
             )
         )
-
-
-def vision_inputs(rigfile: RigFile, settings: Any) -> tuple[Any, Any]:
-    """(estimator, frame iterator or None) for the vision service from the rig file (cameras, model, scenario)."""
-
-    from services.cli_vision import FrameSource, iter_video_frames
-    from services.rigfile import rig_parts
-    from vision.pipeline import DEFAULT_METHOD, VisionSettings, make_estimator
-
-    if rigfile.path is None:
-        raise RigInputError("rig service vision needs --config RIG.toml (cameras and model)")
-    cameras, model, scenario = rig_parts(rigfile.path)
-    frames: Any = None
-    if settings.source == "run-dir":
-        run_dir = Path(settings.path) if settings.path else rigfile.path.parent
-        if not (run_dir / "frames.csv").is_file():
-            raise RigInputError(f"{run_dir}: no frames.csv (simulate it with `rig simulate ... --out {run_dir}`)")
-        from services.service_vision import RunDirFrames
-
-        frames = RunDirFrames(run_dir, [c.name for c in cameras])
-    elif settings.source == "video":
-        frames = iter_video_frames([Path(v) for v in settings.videos], settings.fps, FrameSource())
-    ref = settings.reference_euler_deg
-    method = settings.method or DEFAULT_METHOD
-    if ref is None and scenario is not None and settings.source == "run-dir":
-        # the reference pose is the scenario's at the first frame actually processed (the service may start
-        # late, or be restarted, and then begins at the current frame, not at the run's first)
-        return _ReferencedAtFirstFrame(method, cameras, model, scenario), frames
-    vs = VisionSettings(reference_euler_deg=ref or (0.0, 0.0, 0.0))
-    estimator = make_estimator(method, cameras, model, vs)
-    return estimator, frames
-
-
-class _ReferencedAtFirstFrame:
-    """A vision estimator built at its first frame, with the scenario's attitude and position at that frame's
-    time as the reference pose (every method reports attitude relative to the first frame it processes)."""
-
-    def __init__(self, method: str, cameras: Any, model: Any, scenario: Any) -> None:
-        self.method = method
-        self._args = (cameras, model, scenario)
-        self._estimator: Any = None
-
-    def process(self, t_s: float, images: Any) -> Any:
-        if self._estimator is None:
-            import numpy as np
-
-            from vision.pipeline import VisionSettings, make_estimator
-
-            cameras, model, scenario = self._args
-            st = scenario.sample(np.array([t_s]))
-            e = np.degrees(st.euler_rad[0])
-            ref = (float(e[0]), float(e[1]), float(e[2]))
-            p = st.position_e_m[0]
-            pos = (float(p[0]), float(p[1]), float(p[2]))
-            vs = VisionSettings(reference_euler_deg=ref, reference_position_m=pos)
-            self._estimator = make_estimator(self.method, cameras, model, vs)
-        return self._estimator.process(t_s, images)

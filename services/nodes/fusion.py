@@ -3,7 +3,7 @@
 * Subscribes ``rig/<rig>/imu/raw`` and ``rig/<rig>/vision/attitude``; the filter runs on sensor time
   (``t_ns``), so late vision (capture time in the past) and out-of-order messages are handled by the filter's
   history; an IMU sample older than the newest one is counted (``imu_out_of_order``) and skipped.
-* Publishes one :class:`~services.messages.FusedAttitude` per IMU sample (or every ``decimate``-th),
+* Publishes one :class:`~services.runtime.messages.FusedAttitude` per IMU sample (or every ``decimate``-th),
   stamped with the time the estimate refers to: that IMU sample's ``t_ns`` minus the IMU's signal delay when
   the filter compensates one (``imu_delay_s``, set from the IMU preset's low-pass group delay).
   ``mode`` = ``fused`` / ``imu_only`` (no recent vision).
@@ -24,17 +24,20 @@ import json
 import math
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 import zenoh
 
 from fusion.conventions import body_rates_from_euler_rates, wrap_angle_rad
 from fusion.errors import RigInputError
-from services.messages import FusedAttitude, ImuSample, VisionAttitude
-from services.node import Node, NodeSettings, OutputPort, settings_from_table
+from services.runtime.messages import FusedAttitude, ImuSample, VisionAttitude
+from services.runtime.node import Node, NodeSettings, OutputPort, settings_from_table
+
+if TYPE_CHECKING:
+    from services.rigfile import ImuConfig
 
 __all__ = ["FusionService", "FusionServiceSettings", "filter_settings_for", "run_fusion_service"]
 
@@ -71,7 +74,7 @@ class FusionServiceSettings:
     imu_preset: str | None = None
     """Tie the filter noise model to this IMU preset (default: the rig file's ``[imu] preset``)."""
     dispatch: str = "callback"
-    """Node dispatch mode (:class:`services.node.NodeSettings`): ``callback`` = lowest latency."""
+    """Node dispatch mode (:class:`services.runtime.node.NodeSettings`): ``callback`` = lowest latency."""
     follow_vision_latency: bool = True
     """Hold the filter state as far behind the newest IMU sample as vision arrives late (median of the last
     25, + 20 ms; never below the filter's ``delay_horizon_s``, at most 0.9 × ``history_s``), so late
@@ -132,9 +135,20 @@ def _flag_names(flags: Any) -> list[str]:
 class FusionService:
     """The fusion service state machine (zenoh-free apart from the publish port; unit-testable)."""
 
-    def __init__(self, node: Node, pub: OutputPort, settings: FusionServiceSettings, filter_settings: Any) -> None:
+    def __init__(
+        self,
+        node: Node,
+        pub: OutputPort,
+        settings: FusionServiceSettings,
+        filter_settings: Any,
+        *,
+        clock: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        """``clock``: monotonic ns of the IMU-loss timeout (arrival times of IMU samples); the wall clock's
+        ``time.monotonic_ns`` unless a test drives it."""
         from fusion.ekf import AttitudeFilter
 
+        self.clock = clock
         self.node = node
         self.pub = pub
         self.settings = settings
@@ -143,7 +157,8 @@ class FusionService:
         self.vision_latency_s: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.t_ref_ns: int | None = None
         self.last_imu_t_ns: int | None = None
-        self.last_imu_arrival_mono: float | None = None
+        self.last_imu_arrival_ns: int | None = None
+        """``clock`` time of the newest IMU sample's arrival, ns."""
         self.imu_lost = False
         self.recovering = False
         self.n_imu = 0
@@ -172,7 +187,7 @@ class FusionService:
 
     # ------------------------------------------------------------------ inputs
     def on_imu(self, msg: ImuSample, _arrival_ns: int) -> None:
-        now = time.monotonic()
+        now = self.clock()
         if self.imu_lost:
             self.imu_lost = False
             last = self.last_imu_t_ns
@@ -184,7 +199,7 @@ class FusionService:
                 self.recovering = True
                 self._reset_filter("imu_recovered")
                 self.node.log.info("imu_recovered", t_ns=msg.t_ns, gap_s=gap_s, action="reset")
-        self.last_imu_arrival_mono = now
+        self.last_imu_arrival_ns = now
         if self.last_imu_t_ns is not None and msg.t_ns <= self.last_imu_t_ns:
             self.counters["imu_out_of_order"] += 1
             return
@@ -345,9 +360,9 @@ class FusionService:
     # ------------------------------------------------------------------ supervision
     def check_imu(self) -> None:
         """Flag IMU loss after ``imu_timeout_ms`` without IMU samples (call from the loop)."""
-        if self.imu_lost or self.last_imu_arrival_mono is None:
+        if self.imu_lost or self.last_imu_arrival_ns is None:
             return
-        if (time.monotonic() - self.last_imu_arrival_mono) * 1e3 > self.settings.imu_timeout_ms:
+        if (self.clock() - self.last_imu_arrival_ns) / 1e6 > self.settings.imu_timeout_ms:
             self.imu_lost = True
             self.mode = "vision_only"
             self.counters["imu_lost_events"] += 1
@@ -424,28 +439,29 @@ class FusionService:
 
 
 def filter_settings_for(
-    settings: FusionServiceSettings, imu_table: Mapping[str, Any], *, where: str = "[services.fusion.filter]"
+    settings: FusionServiceSettings, imu: ImuConfig | None, *, where: str = "[services.fusion.filter]"
 ) -> Any:
     """FilterSettings: the ``filter`` table over the defaults, with the noise model of the IMU preset
-    (``settings.imu_preset`` or the rig's ``[imu] preset``) and the rig's ``[imu] lever_arm_b_m``, unless the
-    table sets those fields itself."""
+    (``settings.imu_preset`` or the rig's ``[imu] preset``, at its ``rate_hz``) and the rig's ``[imu]
+    lever_arm_b_m``, unless the table sets those fields itself. ``imu`` None: no rig file (defaults only, or
+    ``settings.imu_preset`` at 1 kHz)."""
     from fusion.filter_settings import FilterSettings
 
     table = dict(settings.filter)
     base = FilterSettings.from_mapping(table, source=where) if table else FilterSettings()
-    preset = settings.imu_preset or imu_table.get("preset")
+    preset = settings.imu_preset or (imu.preset if imu is not None else None)
     if preset is not None:
+        from imu.filter_presets import settings_for_imu_model
         from imu.presets import get_preset
-        from services.cli_fuse import settings_for_imu_model
 
         model = get_preset(str(preset))
-        tuned = settings_for_imu_model(model, float(imu_table.get("rate_hz", 1000.0)), base=base)
+        tuned = settings_for_imu_model(model, imu.rate_hz if imu is not None else 1000.0, base=base)
         # fields the user set explicitly win over the preset-derived ones
         base = tuned.replace(**{k: getattr(base, k) for k in table}) if table else tuned
     if "history_s" not in table:
         base = base.replace(history_s=max(base.history_s, SERVICE_HISTORY_S))
-    if "lever_arm_b_m" not in table and "lever_arm_b_m" in imu_table:
-        base = base.replace(lever_arm_b_m=tuple(float(v) for v in imu_table["lever_arm_b_m"]))
+    if "lever_arm_b_m" not in table and imu is not None:
+        base = base.replace(lever_arm_b_m=tuple(float(v) for v in imu.lever_arm_b_m))
     return base
 
 

@@ -26,8 +26,8 @@ import numpy as np
 
 from fusion.errors import RigInputError
 from fusion.formats import AttitudeTable, ImuTable, write_attitude_csv, write_imu_csv
-from services.messages import FusedAttitude, ImuSample, PayloadError, Truth, VisionAttitude, decode, topics
-from services.node import Node, NodeSettings
+from services.runtime.messages import FusedAttitude, ImuSample, PayloadError, Truth, VisionAttitude, decode, topics
+from services.runtime.node import Node, NodeSettings
 
 __all__ = [
     "RECORDING_FORMAT",
@@ -276,7 +276,7 @@ def imu_table(msgs: Sequence[ImuSample], t0_ns: int) -> ImuTable:
 def export_csv(
     samples: Sequence[RecordedSample], out_dir: Path, *, t0_ns: int | None = None, suffix: str = ""
 ) -> Mapping[str, Path]:
-    """Write ``truth``, ``imu``, ``vision`` and ``fused`` CSVs (SPEC §4) of a recording into ``out_dir``.
+    """Write ``truth``, ``imu``, ``vision`` and ``fused`` CSVs (README: File formats) of a recording into ``out_dir``.
 
     Times are seconds from ``t0_ns`` (default: the first truth sample's scenario zero, else the first
     sample's ``t_ns``). Returns the files written by kind."""

@@ -44,7 +44,7 @@ from imu.protocols.csvline import encode_csvline
 from imu.protocols.vectornav import encode_vnimu, encode_vnymr
 from imu.protocols.witmotion import encode_accel, encode_angle, encode_gyro, encode_time
 from imu.simulator import ImuSimulator
-from services.stopflag import StopFlag
+from services.runtime.stopflag import StopFlag
 
 __all__ = ["EARTH_FIELD_E_GAUSS", "EmulatorSettings", "encode_table", "open_target", "run_emulator"]
 

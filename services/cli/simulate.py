@@ -1,4 +1,5 @@
-"""`rig simulate`: write a simulated run directory (SPEC §4) — rig.toml, truth.csv, imu.csv, frames.csv, top/, side/."""
+"""`rig simulate`: write a simulated run directory (docs/simulator.md) — rig.toml, truth.csv, imu.csv, frames.csv,
+top/, side/."""
 
 from __future__ import annotations
 
@@ -58,7 +59,7 @@ def run_simulate(
 
     from fusion.motion import Scenario, make_scenario, scenario_from_csv
     from imu.faults import fault_to_dict, parse_fault
-    from services.simulate import build_rig, simulate_run
+    from services.io.run_dir import build_rig, simulate_run
     from vision.render import RenderSettings
 
     if profile is not None and scenario is not None:
@@ -154,8 +155,8 @@ def register(app: typer.Typer) -> None:
             help="Write into a non-empty directory that is not a previous run.")] = False,
         quiet: Annotated[bool, typer.Option(help="No progress bar or summary.")] = False,
     ) -> None:
-        """Simulate a rig run: truth motion, IMU record and rendered top/side camera frames (SPEC §4 run
-        directory). A previous run in --out is overwritten."""
+        """Simulate a rig run: truth motion, IMU record and rendered top/side camera frames (a run
+        directory, docs/simulator.md). A previous run in --out is overwritten."""
         run_simulate(
             scenario=scenario, profile=profile, duration=duration, out=out, seed=seed, imu=imu,
             camera_rate=camera_rate, imu_rate=imu_rate, lever_arm=lever_arm, fault=fault, mesh=mesh,

@@ -1,11 +1,10 @@
-"""`rig vision`: vision attitude (SPEC §4 attitude CSV with sigma columns) from a run directory or from two
-video files plus a rig file."""
+"""`rig vision`: vision attitude (the attitude CSV with sigma columns, docs/vision.md) from a run directory or
+from two video files plus a rig file."""
 
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -14,20 +13,9 @@ import typer
 from numpy.typing import NDArray
 
 from fusion.errors import RigInputError
+from services.io.frames import FrameSource, iter_run_frames, iter_video_frames, read_frames_csv
 
-__all__ = ["FrameSource", "iter_run_frames", "iter_video_frames", "register", "run_vision"]
-
-VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".m4v")
-
-
-@dataclass
-class FrameSource:
-    """Counters of a frame iterator: frames read, and the ones missing or unreadable (reported, skipped)."""
-
-    total: int = 0
-    missing: list[str] = field(default_factory=list)
-    unreadable: list[str] = field(default_factory=list)
-
+__all__ = ["register", "run_vision"]
 
 def _parse_triplet(text: str | None, what: str) -> tuple[float, float, float] | None:
     if text is None:
@@ -40,81 +28,6 @@ def _parse_triplet(text: str | None, what: str) -> tuple[float, float, float] | 
     if len(vals) != 3 or not all(np.isfinite(vals)):
         raise RigInputError(f"{what}: expected three finite comma-separated numbers, got {text!r}")
     return (vals[0], vals[1], vals[2])
-
-
-def _read_image(path: Path, source: FrameSource, where: str) -> NDArray[np.uint8] | None:
-    import cv2
-
-    if not path.is_file():
-        source.missing.append(f"{where}: {path}")
-        return None
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        source.unreadable.append(f"{where}: {path}")
-        return None
-    return np.asarray(img, dtype=np.uint8)
-
-
-def iter_run_frames(
-    rows: Sequence[tuple[int, float, Sequence[Path]]], camera_names: Sequence[str], source: FrameSource,
-    limit: int | None = None,
-) -> Iterator[tuple[float, list[NDArray[np.uint8] | None]]]:
-    """Frame pairs ``(t_s, [image per camera])`` of a run directory's frames.csv ``rows``
-    (:func:`services.simulate.read_frames_csv`).
-
-    A frame whose file is missing or unreadable comes back as ``None`` and is counted in ``source``.
-    """
-    for lineno, t, paths in rows:
-        if limit is not None and source.total >= limit:
-            return
-        imgs = [_read_image(path, source, f"frames.csv:{lineno} {name}") for name, path in zip(camera_names, paths,
-                                                                                              strict=True)]
-        source.total += 1
-        yield t, imgs
-
-
-def iter_video_frames(
-    videos: Sequence[Path], fps: float | None, source: FrameSource, limit: int | None = None, t0_s: float = 0.0
-) -> Iterator[tuple[float, list[NDArray[np.uint8] | None]]]:
-    """Frame pairs from synchronised video files (one per camera, ``cv2.VideoCapture``); time = index / fps
-    (the files' frame rate unless ``fps`` is given). Stops at the end of the shortest video."""
-    import cv2
-
-    caps = []
-    for v in videos:
-        if not v.is_file():
-            raise RigInputError(f"{v}: video file not found")
-        cap = cv2.VideoCapture(str(v))
-        if not cap.isOpened():
-            raise RigInputError(f"{v}: cannot open as a video (unsupported or corrupt file)")
-        caps.append(cap)
-    rate = fps if fps is not None else float(caps[0].get(cv2.CAP_PROP_FPS) or 0.0)
-    if not rate or not np.isfinite(rate) or rate <= 0:
-        raise RigInputError(f"{videos[0]}: the video has no frame rate; give --fps")
-    try:
-        i = 0
-        while limit is None or i < limit:
-            imgs: list[NDArray[np.uint8] | None] = []
-            done = False
-            for v, cap in zip(videos, caps, strict=True):
-                ok, frame = cap.read()
-                if not ok:
-                    done = True
-                    break
-                if frame is None or frame.size == 0:
-                    source.unreadable.append(f"{v}: frame {i}")
-                    imgs.append(None)
-                    continue
-                gray = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
-                imgs.append(np.asarray(gray, dtype=np.uint8))
-            if done:
-                return
-            source.total += 1
-            yield t0_s + i / rate, imgs
-            i += 1
-    finally:
-        for cap in caps:
-            cap.release()
 
 
 def run_vision(
@@ -157,7 +70,6 @@ def run_vision(
     if not rig_path.is_file():
         raise RigInputError(f"{rig_path}: rig file not found")
     from services.rigfile import rig_parts
-    from services.simulate import read_frames_csv
 
     cameras, model, scenario = rig_parts(rig_path)
     if len(cameras) != 2:
@@ -281,7 +193,7 @@ def register(app: typer.Typer) -> None:
             = False,
     ) -> None:
         """Vision attitude (Euler angles in degrees, Euler rates in deg/s, 1σ in degrees, quaternion) of a
-        simulated or recorded run: writes SPEC §4 attitude CSV with sigma columns. Missing or unreadable
+        simulated or recorded run: writes an attitude CSV with sigma columns. Missing or unreadable
         frames are reported (file named), counted and skipped (``--strict``: exit 2); withheld (poor) fits are
         left out of the file."""
         if limit is not None and limit < 1:

@@ -1,11 +1,11 @@
-"""The ``imu`` service: publishes :class:`~services.messages.ImuSample` on ``rig/<rig>/imu/raw``.
+"""The ``imu`` service: publishes :class:`~services.runtime.messages.ImuSample` on ``rig/<rig>/imu/raw``.
 
 Sources
     ``sim``     — :class:`imu.simulator.ImuSimulator` driven by the rig's scenario, each sample published at
                   its sensor time (generated a few tens of ms ahead, paced on the clock).
-    ``csv``     — an IMU CSV (SPEC §4), e.g. a simulated run directory's ``imu.csv``, replayed at its times.
+    ``csv``     — an IMU CSV (README: File formats), e.g. a run directory's ``imu.csv``, replayed at its times.
     ``serial``  — a real IMU on a serial port (``--port URL --protocol NAME``), stamped at reception
-                  (``services.serial_imu``).
+                  (``services.io.serial_imu``).
 
 Calibration (every source): ``[services.imu] calibration = "calib.toml"`` — a file written by ``rig imu
 calibrate`` (``[imu_calibration]``, :mod:`imu.calibration`); its gyro and accelerometer biases are subtracted
@@ -32,11 +32,12 @@ import numpy as np
 from fusion.errors import RigInputError
 from fusion.formats import ImuTable, read_imu_csv
 from fusion.motion import Scenario
-from services.messages import ImuSample, Truth
-from services.node import Node, NodeSettings, OutputPort, Pacer, settings_from_table
+from services.runtime.messages import ImuSample, Truth
+from services.runtime.node import Node, NodeSettings, OutputPort, Pacer, settings_from_table
 
 if TYPE_CHECKING:
     from imu.calibration import ImuCalibration
+    from services.rigfile import ImuConfig
 
 __all__ = [
     "SOURCES",
@@ -44,7 +45,7 @@ __all__ = [
     "SimImuSpec",
     "imu_messages",
     "run_imu_service",
-    "sim_spec_from_body",
+    "sim_spec_from_rig",
     "wait_for_sim_clock",
 ]
 
@@ -117,19 +118,18 @@ class SimImuSpec:
     faults: tuple[Any, ...] = field(default=())
 
 
-def sim_spec_from_body(body: Mapping[str, Any], scenario: Scenario, **overrides: Any) -> SimImuSpec:
-    """The simulated IMU of a rig file's ``[imu]`` table (preset, rate_hz, lever_arm_b_m, seed, faults)."""
-    table = body.get("imu", {})
-    if not isinstance(table, Mapping):
-        raise RigInputError("[imu] must be a table")
-    values: dict[str, Any] = {}
-    for key in ("preset", "rate_hz", "lever_arm_b_m", "seed"):
-        if key in table:
-            values[key] = tuple(table[key]) if key == "lever_arm_b_m" else table[key]
-    if "faults" in table:
-        from imu.faults import faults_from_sequence
+def sim_spec_from_rig(imu: ImuConfig, scenario: Scenario, **overrides: Any) -> SimImuSpec:
+    """The simulated IMU of a rig file's ``[imu]`` table (preset, rate_hz, lever_arm_b_m, seed, faults); the
+    ``overrides`` that are not None win."""
+    from imu.faults import faults_from_sequence
 
-        values["faults"] = faults_from_sequence(table["faults"])
+    values: dict[str, Any] = {
+        "preset": imu.preset,
+        "rate_hz": imu.rate_hz,
+        "lever_arm_b_m": imu.lever_arm_b_m,
+        "seed": imu.seed,
+        "faults": faults_from_sequence(imu.faults),
+    }
     values.update({k: v for k, v in overrides.items() if v is not None})
     return SimImuSpec(scenario=scenario, **values)
 
@@ -251,7 +251,7 @@ def _run_csv(node: Node, pub: OutputPort, settings: ImuServiceSettings, path: Pa
 
 
 def _run_serial(node: Node, pub: OutputPort, settings: ImuServiceSettings, cal: ImuCalibration | None) -> None:
-    from services.serial_imu import open_serial_imu
+    from services.io.serial_imu import open_serial_imu
 
     assert settings.port is not None
     source = open_serial_imu(settings.port, protocol=settings.protocol, baud=settings.baud, mounting=settings.mounting)

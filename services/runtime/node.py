@@ -9,7 +9,7 @@ Malformed payloads are counted and logged (rate-limited), never fatal. SIGINT/SI
 every wait observes, so a service exits within well under 2 s. Logs are one ``key=value`` line per event on
 stderr (``RIG_LOG_FORMAT=json`` for JSON lines).
 
-Never create a Node before forking: spawn child processes (see ``services/supervisor.py``).
+Never create a Node before forking: spawn child processes (see ``services/runtime/supervisor.py``).
 """
 
 from __future__ import annotations
@@ -23,18 +23,16 @@ import socket
 import sys
 import threading
 import time
-import tomllib
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any, Final, Generic, TypeVar
 
 import zenoh
 
 from fusion.errors import RigInputError
-from services.messages import (
+from services.runtime.messages import (
     Health,
     InputHealth,
     Message,
@@ -45,8 +43,8 @@ from services.messages import (
     encode,
     topics,
 )
-from services.stopflag import StopFlag
-from services.zenoh_config import ZenohSettings, zenoh_settings_from_table
+from services.runtime.stopflag import StopFlag
+from services.runtime.zenoh_config import ZenohSettings
 
 __all__ = [
     "SERVICE_NAMES",
@@ -56,9 +54,7 @@ __all__ = [
     "NodeSettings",
     "OutputPort",
     "Pacer",
-    "RigFile",
     "apply_process_priority",
-    "load_rig_file",
     "settings_from_table",
 ]
 
@@ -265,6 +261,12 @@ class OutputPort:
         self.seq = 0
         self.published = 0
         self._window = 0
+
+    @property
+    def matched(self) -> bool:
+        """True once at least one subscriber matches this publisher's key (zenoh's matching status): what a
+        caller waits on before publishing something that must arrive."""
+        return bool(self._publisher.matching_status.matching)
 
     def put(self, msg: Message) -> None:
         """Encode and publish ``msg``; advances :attr:`seq`."""
@@ -601,9 +603,6 @@ class Pacer:
 # --------------------------------------------------------------------------- configuration
 _T = TypeVar("_T")
 
-_RIGFILE_SERVICE_TABLES: Final = ("zenoh", "services")
-
-
 def settings_from_table(cls: type[_T], table: Mapping[str, Any], where: str, **fixed: Any) -> _T:
     """Build the frozen settings dataclass ``cls`` from a TOML table; unknown keys are rejected with their
     names, lists become tuples, type/range errors come from ``cls.__post_init__``. ``fixed`` overrides."""
@@ -619,70 +618,3 @@ def settings_from_table(cls: type[_T], table: Mapping[str, Any], where: str, **f
         return cls(**values)
     except TypeError as exc:
         raise RigInputError(f"{where}: {exc}") from None
-
-
-@dataclass(frozen=True)
-class RigFile:
-    """A ``rig.toml`` as the services read it: the ``[zenoh]`` and ``[services]`` tables (owned here) and the
-    rest (``[rig]``, ``[scenario]``, ``[imu]``, ``[cameras.*]``, ... parsed by ``services.rigfile``)."""
-
-    path: Path | None
-    rig_name: str
-    zenoh: ZenohSettings
-    services: Mapping[str, Any]
-    body: Mapping[str, Any]
-
-    def service_table(self, name: str) -> Mapping[str, Any]:
-        """``[services.<name>]`` (empty if absent)."""
-        table = self.services.get(name, {})
-        if not isinstance(table, Mapping):
-            raise RigInputError(f"{self.where}: [services.{name}] must be a table")
-        return table
-
-    @property
-    def where(self) -> str:
-        return str(self.path) if self.path is not None else "<defaults>"
-
-    @property
-    def run_dir(self) -> Path | None:
-        """The directory of the rig file (a simulated run directory holds its rig.toml)."""
-        return self.path.parent if self.path is not None else None
-
-
-_SERVICES_KEYS: Final = frozenset({"run", "restart_backoff_s", "restart_backoff_max_s", "router", *SERVICE_NAMES})
-
-
-def load_rig_file(path: str | Path | None) -> RigFile:
-    """Read ``path`` (or defaults when None). Unknown ``[services]`` keys are rejected here; the rest of the file
-    is validated by ``services.rigfile`` when a service needs it."""
-    if path is None:
-        return RigFile(path=None, rig_name="demo", zenoh=ZenohSettings(), services={}, body={})
-    p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise RigInputError(f"rig file {str(p)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise RigInputError(f"{p}: {exc}") from None
-    zenoh_table = data.get("zenoh", {})
-    services = data.get("services", {})
-    if not isinstance(zenoh_table, Mapping) or not isinstance(services, Mapping):
-        raise RigInputError(f"{p}: [zenoh] and [services] must be tables")
-    unknown = sorted(set(services) - _SERVICES_KEYS)
-    if unknown:
-        allowed = ", ".join(sorted(_SERVICES_KEYS))
-        raise RigInputError(f"{p}: [services] unknown key(s) {', '.join(unknown)}; allowed: {allowed}")
-    rig_table = data.get("rig", {})
-    rig_name = rig_table.get("name", "demo") if isinstance(rig_table, Mapping) else "demo"
-    if not isinstance(rig_name, str):
-        raise RigInputError(f"{p}: [rig] name = {rig_name!r}: expected a string")
-    topics(rig_name)
-    body = {k: v for k, v in data.items() if k not in _RIGFILE_SERVICE_TABLES}
-    return RigFile(
-        path=p,
-        rig_name=rig_name,
-        zenoh=zenoh_settings_from_table(zenoh_table, f"{p} [zenoh]"),
-        services=services,
-        body=body,
-    )

@@ -8,7 +8,7 @@ Sources
     ``camera``  — two live camera devices (``cv2.VideoCapture``), stamped at grab time.
 
 Each frame pair is processed by :func:`vision.pipeline.make_estimator` ``.process`` and published as a
-:class:`~services.messages.VisionAttitude` stamped at *capture* time (``t_ns``), with ``proc_ms`` (delivery to
+:class:`~services.runtime.messages.VisionAttitude` stamped at *capture* time (``t_ns``), with ``proc_ms`` (delivery to
 publish). When processing falls behind by more than ``max_lag_ms``, older frames are skipped to catch up
 (counted as ``frames_skipped``); when processing a frame pair takes longer than the frame interval (a
 backlog could only grow), due frames are skipped in strides that keep the gap between processed frames within
@@ -27,16 +27,21 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fusion.errors import RigInputError
-from services.messages import VisionAttitude
-from services.node import Node, NodeSettings, OutputPort, Pacer, settings_from_table
+from services.runtime.messages import VisionAttitude
+from services.runtime.node import Node, NodeSettings, OutputPort, Pacer, settings_from_table
 
-__all__ = ["SOURCES", "RunDirFrames", "VisionServiceSettings", "measurement_message", "run_vision_service"]
+if TYPE_CHECKING:
+    from services.rigfile import RigConfig
+
+__all__ = [
+    "SOURCES", "RunDirFrames", "VisionServiceSettings", "measurement_message", "run_vision_service", "vision_inputs",
+]
 
 SOURCES: Final = ("run-dir", "video", "camera")
 CLOCKS: Final = ("sim", "local")
@@ -58,7 +63,7 @@ class RunDirFrames:
     A missing or unreadable image comes back as ``None`` (counted in :attr:`unreadable`)."""
 
     def __init__(self, run_dir: Path, camera_names: Sequence[str], *, ahead: int = PREFETCH_FRAMES) -> None:
-        from services.simulate import read_frames_csv
+        from services.io.frames import read_frames_csv
 
         self.rows: list[tuple[float, tuple[Path, ...]]] = [(t, paths) for _, t, paths in read_frames_csv(
             run_dir, camera_names)]
@@ -383,7 +388,7 @@ def run_vision_service(
     ``(t_s, [top, side])`` with ``t_s`` in scenario seconds (run-dir) or from the first frame (video)."""
     import cv2
 
-    from services.service_imu import wait_for_sim_clock
+    from services.nodes.imu import wait_for_sim_clock
 
     if settings.cv_threads > 0:
         cv2.setNumThreads(settings.cv_threads)
@@ -412,3 +417,57 @@ def run_vision_service(
                 frames.close()
         if node.running:
             node.stop("end of frames")
+
+
+def vision_inputs(rigfile: RigConfig, settings: VisionServiceSettings) -> tuple[Any, Any]:
+    """(estimator, frame iterator or None) for the vision service from the rig file (cameras, model, scenario)."""
+
+    from services.io.frames import FrameSource, iter_video_frames
+    from vision.pipeline import DEFAULT_METHOD, VisionSettings, make_estimator
+
+    if rigfile.path is None:
+        raise RigInputError("rig service vision needs --config RIG.toml (cameras and model)")
+    cameras, model, scenario = rigfile.cameras, rigfile.model, rigfile.scenario
+    frames: Any = None
+    if settings.source == "run-dir":
+        run_dir = Path(settings.path) if settings.path else rigfile.path.parent
+        if not (run_dir / "frames.csv").is_file():
+            raise RigInputError(f"{run_dir}: no frames.csv (simulate it with `rig simulate ... --out {run_dir}`)")
+        frames = RunDirFrames(run_dir, [c.name for c in cameras])
+    elif settings.source == "video":
+        frames = iter_video_frames([Path(v) for v in settings.videos], settings.fps, FrameSource())
+    ref = settings.reference_euler_deg
+    method = settings.method or DEFAULT_METHOD
+    if ref is None and scenario is not None and settings.source == "run-dir":
+        # the reference pose is the scenario's at the first frame actually processed (the service may start
+        # late, or be restarted, and then begins at the current frame, not at the run's first)
+        return _ReferencedAtFirstFrame(method, cameras, model, scenario), frames
+    vs = VisionSettings(reference_euler_deg=ref or (0.0, 0.0, 0.0))
+    estimator = make_estimator(method, cameras, model, vs)
+    return estimator, frames
+
+
+class _ReferencedAtFirstFrame:
+    """A vision estimator built at its first frame, with the scenario's attitude and position at that frame's
+    time as the reference pose (every method reports attitude relative to the first frame it processes)."""
+
+    def __init__(self, method: str, cameras: Any, model: Any, scenario: Any) -> None:
+        self.method = method
+        self._args = (cameras, model, scenario)
+        self._estimator: Any = None
+
+    def process(self, t_s: float, images: Any) -> Any:
+        if self._estimator is None:
+            import numpy as np
+
+            from vision.pipeline import VisionSettings, make_estimator
+
+            cameras, model, scenario = self._args
+            st = scenario.sample(np.array([t_s]))
+            e = np.degrees(st.euler_rad[0])
+            ref = (float(e[0]), float(e[1]), float(e[2]))
+            p = st.position_e_m[0]
+            pos = (float(p[0]), float(p[1]), float(p[2]))
+            vs = VisionSettings(reference_euler_deg=ref, reference_position_m=pos)
+            self._estimator = make_estimator(self.method, cameras, model, vs)
+        return self._estimator.process(t_s, images)

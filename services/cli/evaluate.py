@@ -20,7 +20,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command("evaluate")
     def evaluate(
-        truth: Annotated[Path, typer.Option(help="Truth attitude CSV (SPEC §4), e.g. RUN/truth.csv.")],
+        truth: Annotated[Path, typer.Option(help="Truth attitude CSV (README: File formats), e.g. RUN/truth.csv.")],
         estimate: Annotated[Path, typer.Option(help="Estimated attitude CSV (vision.csv, fused.csv, ...).")],
         plot: Annotated[Path | None, typer.Option(help="Write a PNG of angles vs truth and errors.")] = None,
         as_json: Annotated[bool, typer.Option("--json", help="Print the figures as one JSON object.")] = False,

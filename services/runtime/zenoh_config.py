@@ -1,4 +1,4 @@
-"""Zenoh session settings of every attitude-rig process (SPEC §6), from defaults, a ``[zenoh]`` TOML table,
+"""Zenoh session settings of every attitude-rig process (README: Zenoh topics), from defaults, a ``[zenoh]`` TOML table,
 a zenoh JSON5 file and command-line flags.
 
 Default network: a router (``rig router``, or the one ``rig up`` / ``rig demo`` start) listening on

@@ -1,4 +1,4 @@
-"""Wire messages of attitude-rig (SPEC §6): explicit typed records, one JSON codec, one error type.
+"""Wire messages of attitude-rig (README: Zenoh topics): explicit typed records, one JSON codec, one error type.
 
 Every payload is one JSON object (zenoh encoding ``application/json``) per sample with
 
@@ -7,7 +7,7 @@ Every payload is one JSON object (zenoh encoding ``application/json``) per sampl
   simulated source maps scenario time ``t_s`` to ``start_ns + t_s·1e9``). Capture time, not arrival time;
 * ``seq``  — per-publisher counter, +1 per message, starting at 0 when the publisher starts.
 
-Attitude fields are named as the CSV columns of SPEC §4 (degrees at the edges), IMU fields as the IMU
+Attitude fields are named as the CSV columns (README: File formats) (degrees at the edges), IMU fields as the IMU
 columns. Readers ignore fields they do not know (so fields may be added within a version); a required
 field that is missing, of the wrong type, or not finite is a :class:`PayloadError`, and so is anything
 that is not a JSON object of the expected shape. :func:`decode` never raises anything else.
@@ -72,7 +72,8 @@ class _Msg(msgspec.Struct, frozen=True, kw_only=True):
 
 
 class ImuSample(_Msg, frozen=True, kw_only=True):
-    """One IMU sample, body FRD axes (SPEC §4 IMU columns): angular rate (rad/s) and specific force (m/s²)."""
+    """One IMU sample, body FRD axes (the IMU CSV columns, README: File formats): angular rate (rad/s) and
+    specific force (m/s²)."""
 
     gx_rad_s: float
     gy_rad_s: float
@@ -96,7 +97,7 @@ class VisionAttitude(_Msg, frozen=True, kw_only=True):
     qx: float | None = None
     qy: float | None = None
     qz: float | None = None
-    """The same attitude as a unit quaternion (body → earth); optional as in SPEC §4: all four or none."""
+    """The same attitude as a unit quaternion (body → earth); optional as in the attitude CSV: all four or none."""
     ok: bool = True
     quality: float = 1.0
     n_points: int = 0
@@ -296,7 +297,7 @@ def validate_rig_name(rig: str) -> str:
 
 @dataclass(frozen=True)
 class Topics:
-    """The key expressions of one rig (SPEC §6)."""
+    """The key expressions of one rig (README: Zenoh topics)."""
 
     rig: str
 

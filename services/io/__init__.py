@@ -1,0 +1,1 @@
+"""Files and devices: serial IMUs and their emulator, run directories and their frames, recordings."""
