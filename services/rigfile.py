@@ -32,7 +32,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
 import msgspec
 import tomli_w
@@ -270,6 +270,16 @@ def _lookup(data: Any, parts: Sequence[str | int]) -> tuple[bool, Any]:
     return True, data
 
 
+def _literal_choices(cls: type[msgspec.Struct], name: str) -> list[Any]:
+    """The values of the ``Literal`` in the annotation of field ``name`` of ``cls``."""
+    def flat(tp: Any) -> list[Any]:
+        if get_origin(tp) is Literal:
+            return list(get_args(tp))
+        return [c for arg in get_args(tp) for c in flat(arg)]
+
+    return flat(get_type_hints(cls).get(name))
+
+
 def validation_error(exc: msgspec.ValidationError, where: str, data: Any, prefix: Sequence[str] = ()) -> RigInputError:
     """msgspec's ``Expected `float` >= 1.0 - at `$.imu.rate_hz``` as ``<where> [imu] rate_hz: expected ...``:
     the table in brackets, then the key (with ``[i]`` for an array element), and the value found."""
@@ -293,6 +303,9 @@ def validation_error(exc: msgspec.ValidationError, where: str, data: Any, prefix
         return RigInputError(f"{where} [{table}]: unknown key(s) {unknown[1]}{allowed}")
     text = msg[:1].lower() + msg[1:]
     found, value = _lookup(data, parts)
+    if msg.startswith("Invalid enum value") and len(keys) == 2 and keys[0] in _STRUCT_TABLES:
+        choices = _literal_choices(_STRUCT_TABLES[keys[0]], keys[1])
+        text = f"expected one of {', '.join(repr(c) for c in choices)}, got {value!r}"
     if found and ", got" not in text and not isinstance(value, Mapping):
         text += f", got {value!r}"
     if not parts:

@@ -7,7 +7,8 @@
   stamped with the time the estimate refers to: that IMU sample's ``t_ns`` minus the IMU's signal delay when
   the filter compensates one (``imu_delay_s``, set from the IMU preset's low-pass group delay).
   ``mode`` = ``fused`` / ``imu_only`` (no recent vision).
-* IMU loss: no IMU for ``imu_timeout_ms`` of wall-clock time → ``imu_lost = true``, ``mode = vision_only``,
+* IMU loss: no IMU for ``imu_timeout_ms`` of the service's monotonic clock (``FusionService(clock=...)``, default the
+  machine's) → ``imu_lost = true``, ``mode = vision_only``,
   one message per usable vision measurement (attitude from vision, rates by finite differences). When IMU
   samples come back after a short loss (≤ ``imu_resume_max_gap_s`` of sensor time, e.g. a starved process or
   a cable glitch) the filter simply continues across the gap (it inflates its covariance for the hole); after a
