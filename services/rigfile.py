@@ -347,6 +347,9 @@ class RigConfig:
     """``[zenoh]`` / ``[services]`` as read (written back untouched)."""
     path: Path | None = None
     """The file this was read from (None if built in code)."""
+    given_tables: frozenset[str] = frozenset()
+    """The tables the file has (the others are defaults): e.g. the fusion service tunes its filter to the
+    ``[imu]`` preset only when the file has an ``[imu]`` table."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -480,7 +483,8 @@ def load_rig(path: str | Path | None) -> RigConfig:
     zenoh = zenoh_settings_from_table(doc.zenoh, f"{p} [zenoh]")
     extra = {k: data[k] for k in _PASSTHROUGH if k in data}
     return RigConfig(name=name, scenario=scenario, imu=doc.imu, cameras=tuple(cameras), model_config=model,
-                     render=render, run=doc.run, zenoh=zenoh, extra_tables=extra, path=p)
+                     render=render, run=doc.run, zenoh=zenoh, extra_tables=extra, path=p,
+                     given_tables=frozenset(data))
 
 
 def rig_to_dict(cfg: RigConfig, base: Path) -> dict[str, Any]:

@@ -63,3 +63,19 @@ def test_no_file_gives_the_defaults() -> None:
     cfg = load_rig(None)
     assert (cfg.name, cfg.scenario, cfg.path, dict(cfg.services)) == ("demo", None, None, {})
     assert cfg.where == "<defaults>" and cfg.run_dir is None and cfg.service_table("sim") == {}
+
+
+def test_given_tables_tell_the_fusion_service_whether_to_tune_for_the_imu_preset(tmp_path: Path) -> None:
+    from services.nodes.fusion import FusionServiceSettings, filter_settings_for
+
+    f = tmp_path / "rig.toml"
+    f.write_text('[rig]\nname = "x"\n')
+    assert load_rig(f).given_tables == {"rig"}
+    f.write_text('[imu]\npreset = "adis16448"\nrate_hz = 1000.0\n')
+    cfg = load_rig(f)
+    assert cfg.given_tables == {"imu"}
+    settings = FusionServiceSettings()
+    untuned = filter_settings_for(settings, None).to_dict()
+    tuned = filter_settings_for(settings, cfg.imu).to_dict()
+    assert untuned != tuned
+    assert tuned == filter_settings_for(FusionServiceSettings(imu_preset="adis16448"), None).to_dict()

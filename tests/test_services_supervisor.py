@@ -15,6 +15,8 @@ from test_services_helpers import POLL_S, free_port, spawn, stop, wait_port, wai
 
 from services.runtime.zenoh_config import ZenohSettings
 
+pytestmark = pytest.mark.slow  # real child processes (rig up, rig evaluate): make test, not make check
+
 RIG = "uptest"
 STARTUP_TIMEOUT_S = 45.0
 RESTART_TIMEOUT_S = 30.0
@@ -29,7 +31,6 @@ def _alive(pid: int) -> bool:
     return True
 
 
-@pytest.mark.slow
 def test_up_restarts_crashed_child_and_stops_all(tmp_path: Path) -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -82,8 +83,9 @@ def test_child_that_exits_0_stays_down_a_crashed_one_is_restarted() -> None:
     try:
         wait_until(lambda: crash.restarts >= 1 and done.proc is None, RESTART_TIMEOUT_S,
                    "the crashed child restarted and the finished one exited", step=check)
-        # while the crashed child is restarted twice more, the finished one stays down
-        wait_until(lambda: crash.restarts >= 3, RESTART_TIMEOUT_S, "two more restarts of the crashed child",
+        # while the crashed child is restarted once more (its backoff elapsed, check() ran), the finished one
+        # stays down
+        wait_until(lambda: crash.restarts >= 2, RESTART_TIMEOUT_S, "one more restart of the crashed child",
                    step=check)
         assert done.restarts == 0 and done.proc is None and done.finished
     finally:

@@ -393,7 +393,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             imu_preset=imu_preset,
             dispatch=dispatch,
         )
-        filter_settings = filter_settings_for(settings, rigfile.imu)
+        filter_settings = filter_settings_for(settings, rigfile.imu if "imu" in rigfile.given_tables else None)
         run_fusion_service(ns, settings, filter_settings)
 
     @service_app.command("vision")

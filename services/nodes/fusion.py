@@ -444,8 +444,8 @@ def filter_settings_for(
 ) -> Any:
     """FilterSettings: the ``filter`` table over the defaults, with the noise model of the IMU preset
     (``settings.imu_preset`` or the rig's ``[imu] preset``, at its ``rate_hz``) and the rig's ``[imu]
-    lever_arm_b_m``, unless the table sets those fields itself. ``imu`` None: no rig file (defaults only, or
-    ``settings.imu_preset`` at 1 kHz)."""
+    lever_arm_b_m``, unless the table sets those fields itself. ``imu`` None: the rig file has no ``[imu]`` table
+    (or there is no rig file): the defaults, or ``settings.imu_preset`` at 1 kHz."""
     from fusion.filter_settings import FilterSettings
 
     table = dict(settings.filter)
