@@ -48,6 +48,7 @@ def test_hand_computed_figures(files: tuple[Path, Path]) -> None:
     assert d["rate_source"] == "differentiated"
 
 
+@pytest.mark.slow
 def test_text_table_and_plot(files: tuple[Path, Path], tmp_path: Path) -> None:
     truth, est = files
     png = tmp_path / "e.png"
@@ -76,6 +77,7 @@ def test_bad_csv_one_error_line(files: tuple[Path, Path], tmp_path: Path, conten
     assert len(lines) == 1 and needle in lines[0] and "bad.csv:" in lines[0]
 
 
+@pytest.mark.slow
 def test_help() -> None:
     assert _run("--help").returncode == 0
     res = _run("evaluate", "--help")

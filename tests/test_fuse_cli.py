@@ -57,6 +57,7 @@ def _rms_deg(path: Path, t_from: float) -> np.ndarray:
     return np.sqrt(np.mean(d**2, axis=0))
 
 
+@pytest.mark.slow
 def test_fuse_forward_and_smoothed(run_dir: Path) -> None:
     fwd, smo = run_dir / "fused.csv", run_dir / "smoothed.csv"
     res = _run("fuse", "--imu", str(run_dir / "imu.csv"), "--vision", str(run_dir / "vision.csv"), "--out", str(fwd))

@@ -95,6 +95,7 @@ def test_pure_white_noise_has_no_random_walk_region() -> None:
     assert fit.random_walk is None
 
 
+@pytest.mark.slow
 def test_cli_allan_prints_fits_and_writes_plot(tmp_path: Path) -> None:
     model = _flicker_model(1e-4, 1.5e-4, 2e-3, 3e-3)
     model = dataclasses.replace(model, name="cli")

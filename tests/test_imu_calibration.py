@@ -132,6 +132,7 @@ def test_calibration_file_round_trip_and_errors(tmp_path: Path) -> None:
             load_calibration(bad)
 
 
+@pytest.mark.slow
 def test_rig_imu_calibrate_writes_the_file_and_refuses_motion(tmp_path: Path) -> None:
     still = tmp_path / "still.csv"
     sim, chunk = _still("mpu6050", seed=5)
@@ -152,6 +153,7 @@ def test_rig_imu_calibrate_writes_the_file_and_refuses_motion(tmp_path: Path) ->
     assert not (tmp_path / "no.toml").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("given_by", ["rig-file", "flag"])
 def test_imu_service_applies_the_calibration_file(tmp_path: Path, given_by: str) -> None:
     # A still MEMS record, calibrated from itself; the service replays it (csv source) with the file set in
@@ -212,6 +214,7 @@ def test_imu_service_rejects_a_missing_or_bad_calibration_setting(tmp_path: Path
         ImuServiceSettings.from_table({"source": "serial", "port": "loop://", "mounting": "sideways"})
 
 
+@pytest.mark.slow
 def test_rig_imu_calibrate_live_from_an_emulated_serial_imu(tmp_path: Path) -> None:
     # `rig imu emulate` (a still mpu6050 on a pty) → `rig imu calibrate --port PTY`: the file holds the emulated
     # device's gyro offset (turn-on bias + g-sensitivity response).

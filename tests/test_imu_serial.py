@@ -221,6 +221,7 @@ def _terminate(proc: subprocess.Popen[str]) -> str:
         pytest.fail(f"rig imu emulate ignored SIGTERM for {SIGTERM_EXIT_S} s; its stacks on SIGABRT:\n{err}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("protocol", "extra"),
     [
@@ -302,6 +303,7 @@ class _NullModem:
             sock.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol", PROTOCOL_NAMES)
 def test_rig_imu_emulate_into_a_serial_url(protocol: str) -> None:
     # Emulator process → pyserial socket:// URL → null-modem → SerialImuSource on another socket:// URL.

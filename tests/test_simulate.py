@@ -255,6 +255,7 @@ def test_user_mesh_in_wrong_units_or_skeleton_off_the_mesh_is_refused_at_once(
     assert needle in str(err.value) and "slab" in str(err.value), str(err.value)
 
 
+@pytest.mark.slow
 def test_full_resolution_frames(tmp_path: Path, _cached_hawk: AircraftModel) -> None:  # noqa: PT019
     out = tmp_path / "full"
     calls: list[tuple[str, int, int]] = []

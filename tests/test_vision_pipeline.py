@@ -207,6 +207,7 @@ def test_rig_vision_on_a_simulated_run(run_dir: Path) -> None:
     assert text.startswith("# rig vision --method surface")
 
 
+@pytest.mark.slow
 def test_rig_vision_missing_and_unreadable_frames(run_dir: Path, tmp_path: Path) -> None:
     import shutil
 
@@ -259,6 +260,7 @@ def test_rig_vision_run_that_does_not_start_level(run_dir: Path, tmp_path: Path)
     assert abs(np.degrees(rel.euler_rad[0, 1])) < CLI_RMS_DEG
 
 
+@pytest.mark.slow
 def test_rig_vision_all_frames_missing_says_so(run_dir: Path, tmp_path: Path) -> None:
     elsewhere = tmp_path / "moved"
     elsewhere.mkdir()
