@@ -112,6 +112,7 @@ def test_default_method_accuracy_on_paper_pitch(pitch_run, model, cameras) -> No
     assert np.all(rate_rms <= DEFAULT_RATE_RMS_RAD_S), rate_rms
 
 
+@pytest.mark.slow
 def test_default_method_beats_the_papers_pipeline(pitch_run, model, cameras) -> None:
     t, truth, frames = pitch_run
     err_d, *_ = _errors(DEFAULT_METHOD, t, truth, frames, model, cameras)
@@ -120,6 +121,7 @@ def test_default_method_beats_the_papers_pipeline(pitch_run, model, cameras) -> 
     assert factor >= MIN_FACTOR_OVER_PAPER, factor
 
 
+@pytest.mark.slow
 def test_sigma_is_honest_on_rig_3dof(model, cameras) -> None:
     t = 2.0 + np.arange(round(1.5 * RATE_HZ)) / RATE_HZ
     truth, frames = _render(model, cameras, "rig-3dof", t, seed=5)
@@ -339,6 +341,7 @@ def test_reacquires_after_a_gap_in_fast_pitch(pitch_run, model, cameras) -> None
     assert not any("reacquired" in ms[i].flags for i in settled[10:])  # the flag ends once tracking settled
 
 
+@pytest.mark.slow
 def test_reacquires_when_frames_are_skipped_on_rig_3dof(model, cameras) -> None:
     # A live service that keeps up by processing every 20th frame for 2.6 s (the model turns up to ~8° between
     # processed frames: constant-velocity prediction and KLT alone lose lock here), then every frame again.
