@@ -1,5 +1,5 @@
 # attitude-rig — `make demo`, `make check` and `make test` build .venv from nothing, then run.
-# make check: the fast tier (lint, types, tests not marked slow; under 2 minutes).
+# make check: the fast tier (lint, types, tests not marked slow; about 2 minutes of CPU).
 # make test:  everything (what CI runs, .ci/run).
 PYTHON ?= python3
 VENV   := .venv
