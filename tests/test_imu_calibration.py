@@ -29,8 +29,8 @@ from imu.calibration import (
 )
 from imu.presets import get_preset
 from imu.simulator import ImuSimulator
-from services.messages import ImuSample, decode, topics
-from services.zenoh_config import ZenohSettings
+from services.runtime.messages import ImuSample, decode, topics
+from services.runtime.zenoh_config import ZenohSettings
 
 RIG = [str(Path(sys.executable).with_name("rig"))]
 STILL_S = 30.0
@@ -132,6 +132,7 @@ def test_calibration_file_round_trip_and_errors(tmp_path: Path) -> None:
             load_calibration(bad)
 
 
+@pytest.mark.slow
 def test_rig_imu_calibrate_writes_the_file_and_refuses_motion(tmp_path: Path) -> None:
     still = tmp_path / "still.csv"
     sim, chunk = _still("mpu6050", seed=5)
@@ -152,6 +153,7 @@ def test_rig_imu_calibrate_writes_the_file_and_refuses_motion(tmp_path: Path) ->
     assert not (tmp_path / "no.toml").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("given_by", ["rig-file", "flag"])
 def test_imu_service_applies_the_calibration_file(tmp_path: Path, given_by: str) -> None:
     # A still MEMS record, calibrated from itself; the service replays it (csv source) with the file set in
@@ -200,8 +202,8 @@ def test_imu_service_applies_the_calibration_file(tmp_path: Path, given_by: str)
 
 
 def test_imu_service_rejects_a_missing_or_bad_calibration_setting(tmp_path: Path) -> None:
-    from services.node import NodeSettings
-    from services.service_imu import ImuServiceSettings, run_imu_service
+    from services.nodes.imu import ImuServiceSettings, run_imu_service
+    from services.runtime.node import NodeSettings
 
     csv = tmp_path / "imu.csv"
     write_imu_csv(csv, _still("ideal")[1].table)  # type: ignore[attr-defined]
@@ -212,6 +214,7 @@ def test_imu_service_rejects_a_missing_or_bad_calibration_setting(tmp_path: Path
         ImuServiceSettings.from_table({"source": "serial", "port": "loop://", "mounting": "sideways"})
 
 
+@pytest.mark.slow
 def test_rig_imu_calibrate_live_from_an_emulated_serial_imu(tmp_path: Path) -> None:
     # `rig imu emulate` (a still mpu6050 on a pty) → `rig imu calibrate --port PTY`: the file holds the emulated
     # device's gyro offset (turn-on bias + g-sensitivity response).

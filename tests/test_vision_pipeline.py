@@ -35,7 +35,7 @@ RIG = ROOT / ".venv" / "bin" / "rig"
 W, H = 640, 512
 RATE_HZ = 100.0
 
-# paper-pitch, 1 s, default method (SPEC targets at 1280×1024: 0.05° RMS, 0.2° max, 0.01 rad/s rate RMS; the
+# paper-pitch, 1 s, default method (targets at 1280×1024: 0.05° RMS, 0.2° max, 0.01 rad/s rate RMS; the
 # same bounds hold at half the resolution).
 DEFAULT_RMS_DEG = 0.05
 DEFAULT_MAX_DEG = 0.2
@@ -112,6 +112,7 @@ def test_default_method_accuracy_on_paper_pitch(pitch_run, model, cameras) -> No
     assert np.all(rate_rms <= DEFAULT_RATE_RMS_RAD_S), rate_rms
 
 
+@pytest.mark.slow
 def test_default_method_beats_the_papers_pipeline(pitch_run, model, cameras) -> None:
     t, truth, frames = pitch_run
     err_d, *_ = _errors(DEFAULT_METHOD, t, truth, frames, model, cameras)
@@ -120,6 +121,7 @@ def test_default_method_beats_the_papers_pipeline(pitch_run, model, cameras) -> 
     assert factor >= MIN_FACTOR_OVER_PAPER, factor
 
 
+@pytest.mark.slow
 def test_sigma_is_honest_on_rig_3dof(model, cameras) -> None:
     t = 2.0 + np.arange(round(1.5 * RATE_HZ)) / RATE_HZ
     truth, frames = _render(model, cameras, "rig-3dof", t, seed=5)
@@ -165,7 +167,7 @@ def test_missing_frames_are_flagged_not_fatal(pitch_run, model, cameras, method:
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory, model: AircraftModel) -> Iterator[Path]:
-    from services.simulate import build_rig, simulate_run
+    from services.io.run_dir import build_rig, simulate_run
 
     mp = pytest.MonkeyPatch()
     mp.setattr(vision.aircraft, "default_aircraft", lambda **_: model)
@@ -207,6 +209,7 @@ def test_rig_vision_on_a_simulated_run(run_dir: Path) -> None:
     assert text.startswith("# rig vision --method surface")
 
 
+@pytest.mark.slow
 def test_rig_vision_missing_and_unreadable_frames(run_dir: Path, tmp_path: Path) -> None:
     import shutil
 
@@ -259,6 +262,7 @@ def test_rig_vision_run_that_does_not_start_level(run_dir: Path, tmp_path: Path)
     assert abs(np.degrees(rel.euler_rad[0, 1])) < CLI_RMS_DEG
 
 
+@pytest.mark.slow
 def test_rig_vision_all_frames_missing_says_so(run_dir: Path, tmp_path: Path) -> None:
     elsewhere = tmp_path / "moved"
     elsewhere.mkdir()
@@ -337,6 +341,7 @@ def test_reacquires_after_a_gap_in_fast_pitch(pitch_run, model, cameras) -> None
     assert not any("reacquired" in ms[i].flags for i in settled[10:])  # the flag ends once tracking settled
 
 
+@pytest.mark.slow
 def test_reacquires_when_frames_are_skipped_on_rig_3dof(model, cameras) -> None:
     # A live service that keeps up by processing every 20th frame for 2.6 s (the model turns up to ~8° between
     # processed frames: constant-velocity prediction and KLT alone lose lock here), then every frame again.
