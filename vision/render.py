@@ -73,6 +73,8 @@ class RenderSettings:
         key_light: gain of the key light (tunnel lights above, forward, starboard).
         fill_light: gain of the fill light (from starboard/east, towards the side camera).
         gain: overall exposure gain (grey = 255 · gain · albedo · shading, clipped).
+        psf_sigma_px: optical blur of the painted texture, Gaussian 1σ in image pixels (lens and sensor MTF;
+            0 = the texture point-sampled at each pixel centre, which aliases its fine detail).
     """
 
     samples: int = 4
@@ -85,16 +87,20 @@ class RenderSettings:
     key_light: float = 0.62
     fill_light: float = 0.22
     gain: float = 1.0
+    psf_sigma_px: float = 0.0
 
     def __post_init__(self) -> None:
         if self.samples not in (1, 2, 4, 8):
             raise RigInputError(f"render.samples: expected 1, 2, 4 or 8, got {self.samples!r}")
-        for name in ("read_noise_dn", "shot_noise_gain", "exposure_s", "ambient", "key_light", "fill_light"):
+        for name in ("read_noise_dn", "shot_noise_gain", "exposure_s", "ambient", "key_light", "fill_light",
+                     "psf_sigma_px"):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise RigInputError(f"render.{name}: expected a finite number >= 0, got {v!r}")
         if not isinstance(self.gain, int | float) or not 0 < self.gain <= 10:
             raise RigInputError(f"render.gain: expected 0 < gain <= 10, got {self.gain!r}")
+        if self.psf_sigma_px > 3.0:
+            raise RigInputError(f"render.psf_sigma_px: expected <= 3 px, got {self.psf_sigma_px!r}")
         if self.exposure_s > 0.5:
             raise RigInputError(f"render.exposure_s: expected <= 0.5 s, got {self.exposure_s!r}")
         if not isinstance(self.blur_subframes, int) or not 1 <= self.blur_subframes <= 64:
@@ -155,8 +161,31 @@ in vec3 v_normal_e;
 in vec2 v_uv;
 in float v_albedo;
 out vec2 frag;             // premultiplied grey, coverage
+#ifdef PSF_SIGMA_PX
+// Optical blur of the texture (lens + sensor MTF): a Gaussian of 1 sigma = PSF_SIGMA_PX pixels, as 4 x 4 taps one
+// sigma apart along the pixel's footprint on the texture, each tap from the mip level of that spacing.
+// Point-sampling the texture at the pixel centre instead aliases its fine detail, so that a surface patch's
+// appearance changes with the sub-pixel phase of the pose.
+float albedo() {
+    vec2 dx = dFdx(v_uv) * PSF_SIGMA_PX;
+    vec2 dy = dFdy(v_uv) * PSF_SIGMA_PX;
+    float s = 0.0;
+    float wsum = 0.0;
+    for (int i = 0; i < 4; ++i) {
+        for (int j = 0; j < 4; ++j) {
+            vec2 o = vec2(float(i) - 1.5, float(j) - 1.5);
+            float w = exp(-0.5 * dot(o, o));
+            s += w * textureGrad(albedo_tex, v_uv + o.x * dx + o.y * dy, dx, dy).r;
+            wsum += w;
+        }
+    }
+    return s / wsum;
+}
+#else
+float albedo() { return texture(albedo_tex, v_uv).r; }
+#endif
 void main() {
-    float a = use_texture == 1 ? texture(albedo_tex, v_uv).r : v_albedo;
+    float a = use_texture == 1 ? albedo() : v_albedo;
     vec3 n = normalize(v_normal_e);
     float shade = ambient + key_gain * max(dot(n, key_dir_e), 0.0) + fill_gain * max(dot(n, fill_dir_e), 0.0);
     frag = vec2(clamp(gain * a * shade, 0.0, 1.0), 1.0);
@@ -238,6 +267,14 @@ void main() {
     frag = v;
 }
 """
+
+
+def _model_source(psf_sigma_px: float) -> str:
+    """The model fragment shader; with the optical blur of ``psf_sigma_px`` (> 0) compiled in."""
+    if psf_sigma_px <= 0:
+        return _MODEL_FS
+    head, body = _MODEL_FS.split("\n", 2)[1], _MODEL_FS.split("\n", 2)[2]
+    return f"{head}\n#define PSF_SIGMA_PX {psf_sigma_px:.6f}\n{body}"
 
 
 def _sensor_source(*, use_map: bool, use_bg: bool, use_noise: bool, composite: bool) -> str:
@@ -370,7 +407,8 @@ class Renderer:
         import moderngl
 
         ctx = self.ctx
-        self._model_prog = ctx.program(vertex_shader=_MODEL_VS, fragment_shader=_MODEL_FS)
+        self._model_prog = ctx.program(vertex_shader=_MODEL_VS,
+                                       fragment_shader=_model_source(self.settings.psf_sigma_px))
         self._accum_prog = ctx.program(vertex_shader=_QUAD_VS, fragment_shader=_ACCUM_FS)
         self._sensor_progs: dict[tuple[bool, bool, bool, bool], tuple[Any, Any]] = {}
         quad = ctx.buffer(np.array([-1, -1, 3, -1, -1, 3], dtype=np.float32).tobytes())

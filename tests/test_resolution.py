@@ -1,0 +1,126 @@
+"""Image size: the renderer's geometry at several sizes, the optical blur option, and vision's attitude-correlated
+error at 640×512 (issue 18, open)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_sim_render import ATTITUDES_DEG, FLAT, _boundary, _marker_model, _polygon_area, _polygon_centroid
+
+from fusion.conventions import matrix_from_quaternion, quaternion_from_euler, wrap_angle_rad
+from fusion.errors import RigInputError
+from fusion.motion import make_scenario
+from vision.aircraft import default_aircraft
+from vision.camera import default_cameras
+from vision.estimators.base import VisionSettings
+from vision.pipeline import make_estimator
+from vision.render import Renderer, RenderSettings, frame_seed
+
+SIZES = [(640, 512), (800, 600), (1001, 777), (1920, 1200)]
+"""Image sizes of the fidelity check: the demo's, a 4:3 one, an odd one, a wide one."""
+REF_WIDTH_PX = 1280
+"""Window sizes and dot-isolation limits below are given at this width and scaled with the image."""
+FIDELITY_MAX_PX = 0.1
+"""A rendered dot's centroid must be within this of where cv2.projectPoints puts it (worst dot)."""
+FIDELITY_MEAN_PX = 0.01
+"""The mean offset over all dots (per axis) must be below this: no pixel-centre convention error."""
+MIN_DOTS = 25
+
+SLOPE_SCENARIO, SLOPE_SEED, SLOPE_DURATION_S, SLOPE_RATE_HZ = "paper-pitch", 5, 3.0, 25.0
+SLOPE_MAX_DEG_PER_DEG = 2e-4
+"""|least-squares slope| of the roll error against pitch allowed at 640×512 (error must be noise, not structure)."""
+
+PSF_SIGMA_PX = 0.7
+PSF_DETAIL_RATIO_MAX = 0.8
+"""With the optical blur on, the jet's fine detail (Laplacian energy) must drop at least to this fraction."""
+
+
+def _dot_offsets(width: int, height: int) -> np.ndarray:
+    """Rendered − projected centroids (N, 2) px of flat round dots at several attitudes, both views."""
+    cameras = default_cameras(width, height)
+    scale = width / REF_WIDTH_PX
+    half = max(6, round(28 * scale))
+    offsets = []
+    for cam_index, normal_axis in ((0, 2), (1, 1)):
+        model, discs = _marker_model(normal_axis)
+        cam = cameras[cam_index]
+        with Renderer(model, cameras, FLAT) as renderer:
+            for att in ATTITUDES_DEG:
+                q = quaternion_from_euler(np.deg2rad(att))
+                img = renderer.render(q, seed=0)[cam_index].astype(np.float64)
+                R = matrix_from_quaternion(q)
+                outlines = [cam.project(_boundary(d, 32) @ R.T) for d in discs]
+                expected = [_polygon_centroid(o) for o in outlines]
+                for i, e in enumerate(expected):
+                    others = [np.hypot(*(e - x)) for j, x in enumerate(expected) if j != i]
+                    if min(others) < 60 * scale or _polygon_area(outlines[i]) < 150 * scale**2:
+                        continue  # overlapping another dot, or seen almost edge-on
+                    c = np.round(e).astype(int)
+                    win = img[c[1] - half:c[1] + half + 1, c[0] - half:c[0] + half + 1]
+                    vv, uu = np.mgrid[c[1] - half:c[1] + half + 1, c[0] - half:c[0] + half + 1]
+                    measured = np.array([(uu * win).sum(), (vv * win).sum()]) / win.sum()
+                    offsets.append(measured - e)
+    return np.array(offsets)
+
+
+@pytest.mark.parametrize(("width", "height"), SIZES)
+def test_rendered_points_match_projectpoints_at_every_size(width: int, height: int) -> None:
+    off = _dot_offsets(width, height)
+    assert len(off) >= MIN_DOTS, len(off)
+    worst = float(np.hypot(*off.T).max())
+    mean = np.abs(off.mean(axis=0))
+    assert worst < FIDELITY_MAX_PX, (width, height, worst)
+    assert np.all(mean < FIDELITY_MEAN_PX), (width, height, mean)
+
+
+def test_optical_blur_softens_the_texture_not_the_geometry() -> None:
+    import cv2
+
+    model = default_aircraft()
+    cameras = default_cameras(640, 512)
+    q = quaternion_from_euler(np.deg2rad([4, 8, 15]))
+    base = {"background": "none", "read_noise_dn": 0.0, "shot_noise_gain": 0.0}
+    with Renderer(model, cameras, RenderSettings(**base)) as r:
+        sharp = r.render(q, seed=1)
+    with Renderer(model, cameras, RenderSettings(**base, psf_sigma_px=0.0)) as r:
+        zero = r.render(q, seed=1)
+    with Renderer(model, cameras, RenderSettings(**base, psf_sigma_px=PSF_SIGMA_PX)) as r:
+        soft = r.render(q, seed=1)
+    for a, b, c in zip(sharp, zero, soft, strict=True):
+        np.testing.assert_array_equal(a, b)  # 0 = the default: point-sampled texture
+        inner = cv2.erode((a > 12).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+        lap_a = cv2.Laplacian(a.astype(np.float64), cv2.CV_64F)[inner]
+        lap_c = cv2.Laplacian(c.astype(np.float64), cv2.CV_64F)[inner]
+        assert np.mean(lap_c**2) < PSF_DETAIL_RATIO_MAX * np.mean(lap_a**2)
+        # the outline (coverage) is not blurred: the silhouette stays where it was
+        assert np.mean((a > 12) != (c > 12)) < 0.002
+    with pytest.raises(RigInputError, match="psf_sigma_px"):
+        RenderSettings(psf_sigma_px=-1.0)
+    with pytest.raises(RigInputError, match="psf_sigma_px"):
+        RenderSettings(psf_sigma_px=5.0)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 18 (open): at 640×512 the roll error of 'surface' follows pitch")
+def test_vision_error_at_640_is_not_correlated_with_pitch() -> None:
+    scen = make_scenario(SLOPE_SCENARIO)
+    t = np.arange(round(SLOPE_DURATION_S * SLOPE_RATE_HZ)) / SLOPE_RATE_HZ
+    truth = scen.sample(t)
+    cameras = default_cameras(640, 512)
+    model = default_aircraft()
+    e0, p0 = np.degrees(truth.euler_rad[0]), truth.position_e_m[0]
+    settings = VisionSettings(reference_euler_deg=(float(e0[0]), float(e0[1]), float(e0[2])),
+                              reference_position_m=(float(p0[0]), float(p0[1]), float(p0[2])))
+    est = make_estimator("surface", cameras, model, settings)
+    errs, pitch = [], []
+    with Renderer(model, cameras) as r:
+        for i in range(len(t)):
+            imgs = r.render(truth.q_eb[i], truth.position_e_m[i], seed=frame_seed(SLOPE_SEED, i, 0))
+            m = est.process(float(t[i]), imgs)
+            if m.ok:
+                errs.append(np.degrees(wrap_angle_rad(m.euler_rad - truth.euler_rad[i])))
+                pitch.append(np.degrees(truth.euler_rad[i, 1]))
+    err, p = np.array(errs), np.array(pitch)
+    assert len(err) > 0.9 * len(t)
+    slope = float(np.polyfit(p, err[:, 0], 1)[0])
+    assert abs(slope) < SLOPE_MAX_DEG_PER_DEG, slope
