@@ -28,7 +28,7 @@ from vision.aircraft import default_aircraft  # noqa: E402
 from vision.camera import default_cameras  # noqa: E402
 from vision.estimators.base import VisionSettings  # noqa: E402
 from vision.pipeline import make_estimator  # noqa: E402
-from vision.render import Renderer, RenderSettings, frame_seed  # noqa: E402
+from vision.sim.render import Renderer, RenderSettings, frame_seed  # noqa: E402
 
 AXES = ("roll", "pitch", "yaw")
 MOVING_DEG = 1.0

@@ -14,7 +14,7 @@ from vision.aircraft import default_aircraft
 from vision.camera import default_cameras
 from vision.estimators.base import VisionSettings
 from vision.pipeline import make_estimator
-from vision.render import Renderer, RenderSettings, frame_seed
+from vision.sim.render import Renderer, RenderSettings, frame_seed
 
 SIZES = [(640, 512), (800, 600), (1001, 777), (1920, 1200)]
 """Image sizes of the fidelity check: the demo's, a 4:3 one, an odd one, a wide one."""
