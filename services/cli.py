@@ -12,7 +12,7 @@ import sys
 import typer
 
 from fusion.errors import RigInputError
-from services import cli_evaluate, cli_fuse, cli_imu, cli_net, cli_simulate, cli_vision
+from services import cli_calibrate, cli_evaluate, cli_fuse, cli_imu, cli_net, cli_simulate, cli_vision
 
 __all__ = ["app", "main"]
 
@@ -24,7 +24,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for _module in (cli_net, cli_simulate, cli_vision, cli_fuse, cli_evaluate, cli_imu):
+for _module in (cli_net, cli_simulate, cli_vision, cli_fuse, cli_evaluate, cli_imu, cli_calibrate):
     _module.register(app)
 
 

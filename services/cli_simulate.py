@@ -52,6 +52,7 @@ def run_simulate(
     background: str = "tunnel",
     force: bool = False,
     quiet: bool = False,
+    calibration: str | None = None,
 ) -> Any:
     """Implementation of `rig simulate` (also usable from scripts); returns the SimulateResult."""
     from dataclasses import replace
@@ -75,6 +76,10 @@ def run_simulate(
     render = replace(RenderSettings(), exposure_s=exposure, background=background) if (
         exposure or background != "tunnel") else RenderSettings()
     faults = [fault_to_dict(parse_fault(f)) for f in fault or ()]
+    if calibration is not None:
+        from vision.calibration.boards import load_board
+
+        load_board(calibration)  # a bad board spec fails before the run is rendered
     try:
         cfg = build_rig(
             scenario=scen, duration_s=duration, seed=seed, imu_preset=imu, imu_rate_hz=imu_rate,
@@ -87,7 +92,10 @@ def run_simulate(
             msg = msg.replace(key, flag)
         raise RigInputError(msg) from None
     if quiet:
-        return simulate_run(cfg, out, force=force)
+        result = simulate_run(cfg, out, force=force)
+        if calibration is not None:
+            _simulate_calibration(cfg, calibration, out, seed, quiet)
+        return result
 
     from rich.console import Console
     from rich.progress import (
@@ -116,7 +124,20 @@ def run_simulate(
     console.print(f"rig simulate: {cfg.scenario.name if cfg.scenario else '?'} {duration:g} s: {what}"
                   f"{result.n_imu} IMU samples ({cfg.imu.preset}, {cfg.imu.rate_hz:g} Hz) → {out} "
                   f"in {result.wall_s:.1f} s")
+    if calibration is not None:
+        _simulate_calibration(cfg, calibration, out, seed, quiet)
     return result
+
+
+def _simulate_calibration(cfg: Any, board: str, out: Path, seed: int, quiet: bool) -> None:
+    """``--calibration B``: board photos of the run's cameras into OUT/calibration (services.calibration_io)."""
+    from services.calibration_io import write_calibration_set
+
+    truth = write_calibration_set(cfg.cameras, board, out / "calibration", seed=seed, render=cfg.render)
+    if not quiet:
+        place = [v["board_pose"] for v in truth["views"] if v["kind"] == "place"]
+        print(f"rig simulate: calibration photos of {board} → {out / 'calibration'} ({len(truth['views'])} views; "
+              f"truth.toml holds the true cameras)" + (f"; place/top.png board pose {place[0]}" if place else ""))
 
 
 def register(app: typer.Typer) -> None:
@@ -153,6 +174,9 @@ def register(app: typer.Typer) -> None:
         force: Annotated[bool, typer.Option(
             help="Write into a non-empty directory that is not a previous run.")] = False,
         quiet: Annotated[bool, typer.Option(help="No progress bar or summary.")] = False,
+        calibration: Annotated[str | None, typer.Option(
+            help="Also render board photos for `rig calibrate` into OUT/calibration (board spec, e.g. "
+                 "charuco:12x9:0.05:0.037:DICT_5X5_250), with the true cameras in truth.toml.")] = None,
     ) -> None:
         """Simulate a rig run: truth motion, IMU record and rendered top/side camera frames (SPEC §4 run
         directory). A previous run in --out is overwritten."""
@@ -160,5 +184,5 @@ def register(app: typer.Typer) -> None:
             scenario=scenario, profile=profile, duration=duration, out=out, seed=seed, imu=imu,
             camera_rate=camera_rate, imu_rate=imu_rate, lever_arm=lever_arm, fault=fault, mesh=mesh,
             skeleton=skeleton, width=width, height=height, no_images=no_images, exposure=exposure,
-            background=background, force=force, quiet=quiet,
+            background=background, force=force, quiet=quiet, calibration=calibration,
         )

@@ -181,7 +181,7 @@ def parse_board_spec(spec: str) -> Board:
              "charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT[:legacy] (squares), or a board .toml file")
     if kind not in _KINDS:
         raise RigInputError(f"board {spec!r}: {usage}")
-    n_fields = 3 if kind == "chessboard" else (5, 6)
+    n_fields = "3 fields" if kind == "chessboard" else "5 or 6 fields"
     if (kind == "chessboard" and len(parts) != 3) or (kind == "charuco" and len(parts) not in (5, 6)):
         raise RigInputError(f"board {spec!r}: {len(parts)} field(s), {usage} ({n_fields})")
     m = _SPEC_RE.match(parts[1].lower())

@@ -1,0 +1,117 @@
+"""Calibration loop at full size: simulate a paper-pitch run with board photos (`rig simulate --calibration`),
+calibrate both cameras with `rig calibrate` into a copy of the run's rig file, then run `rig vision` with the
+true and with the calibrated cameras and compare.
+
+    .venv/bin/python bench/calibration.py [--out DIR] [--board SPEC] [--width W --height H] [--duration S]
+
+Prints, per camera, the errors of fx, fy (%), cx, cy (px), rotation (deg) and camera centre (mm) against the
+simulator's true cameras, and the vision RMS (deg, pitch and all axes) with true and calibrated cameras.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RIG = [sys.executable, "-c", "from services.cli import main; main()"]
+
+TARGETS = {"fx_pct": 0.1, "fy_pct": 0.1, "cx_px": 0.5, "cy_px": 0.5, "rotation_deg": 0.02, "centre_mm": 1.0}
+
+
+def rig(*args: str, cwd: Path) -> str:
+    t0 = time.perf_counter()
+    proc = subprocess.run([*RIG, *args], cwd=cwd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        sys.exit(f"rig {' '.join(args)} failed:\n{proc.stderr}")
+    print(f"  rig {args[0]} {args[1] if len(args) > 1 else ''} ({time.perf_counter() - t0:.1f} s)", flush=True)
+    return proc.stdout + proc.stderr
+
+
+def camera_errors(cal_path: Path, truth_path: Path) -> dict[str, dict[str, float]]:
+    sys.path.insert(0, str(ROOT))
+    from services.rigfile import load_rig
+    from vision.calibration.extrinsics import rotation_angle_deg
+    from vision.camera import Camera
+
+    cal = load_rig(cal_path)
+    truth = tomllib.loads(truth_path.read_text())["cameras"]
+    out = {}
+    for c in cal.cameras:
+        t = Camera.from_dict(truth[c.name])
+        out[c.name] = {
+            "fx_pct": 100 * (c.K[0, 0] / t.K[0, 0] - 1), "fy_pct": 100 * (c.K[1, 1] / t.K[1, 1] - 1),
+            "cx_px": c.K[0, 2] - t.K[0, 2], "cy_px": c.K[1, 2] - t.K[1, 2],
+            "rotation_deg": rotation_angle_deg(c.R_ce @ t.R_ce.T),
+            "centre_mm": 1000 * float(np.linalg.norm(c.center_e_m - t.center_e_m)),
+        }
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("/tmp/rig-bench-calibration"))
+    ap.add_argument("--board", default="charuco:12x9:0.06:0.045:DICT_5X5_250")
+    ap.add_argument("--width", type=int, default=1280)
+    ap.add_argument("--height", type=int, default=1024)
+    ap.add_argument("--duration", type=float, default=4.0)
+    ap.add_argument("--camera-rate", type=float, default=25.0)
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    out: Path = args.out
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    b = args.board
+    print(f"calibration loop: {args.width}×{args.height}, board {b}")
+    rig("simulate", "--scenario", "paper-pitch", "--duration", str(args.duration), "--camera-rate",
+        str(args.camera_rate), "--width", str(args.width), "--height", str(args.height), "--seed", str(args.seed),
+        "--out", "run", "--calibration", b, "--quiet", cwd=out)
+    run = out / "run"
+    cal = out / "calibrated.toml"
+    shutil.copyfile(run / "rig.toml", cal)  # the run's rig, cameras to be replaced by calibrated ones
+    logs = []
+    for cam in ("top", "side"):
+        logs.append(rig("calibrate", "intrinsics", "--rig", str(cal), "--camera", cam, "--board", b,
+                        "--coverage", str(out / f"coverage_{cam}.png"), "--corners", str(out / f"corners_{cam}"),
+                        f"run/calibration/{cam}/*.png", cwd=out))
+    truth = tomllib.loads((run / "calibration/truth.toml").read_text())
+    pose = next(v["board_pose"] for v in truth["views"] if v["kind"] == "place")
+    logs.append(rig("calibrate", "place", "--rig", str(cal), "--board", b, "--board-pose", pose, "--camera", "top",
+                    "run/calibration/place/top.png", cwd=out))
+    logs.append(rig("calibrate", "relative", "--rig", str(cal), "--board", b, "--from",
+                    "top:run/calibration/shared/top/*.png", "--to", "side:run/calibration/shared/side/*.png",
+                    cwd=out))
+    (out / "calibrate.log").write_text("\n".join(logs))
+    errs = camera_errors(cal, run / "calibration/truth.toml")
+    rig("vision", "run", "--out", "vision_true.csv", "--quiet", cwd=out)
+    rig("vision", "run", "--rig", str(cal), "--out", "vision_calibrated.csv", "--quiet", cwd=out)
+    rms = {}
+    for label in ("true", "calibrated"):
+        proc = subprocess.run([*RIG, "evaluate", "--truth", "run/truth.csv", "--estimate", f"vision_{label}.csv",
+                               "--json"], cwd=out, capture_output=True, text=True, check=True)
+        rms[label] = json.loads(proc.stdout)
+    print("\ncamera   fx %     fy %     cx px    cy px    rot deg   centre mm")
+    for cam, e in errs.items():
+        print(f"{cam:6} " + " ".join(f"{e[k]:+8.4f}" for k in TARGETS) + "   " +
+              ("ok" if all(abs(e[k]) <= TARGETS[k] for k in TARGETS) else "MISS"))
+    print("target " + " ".join(f"{TARGETS[k]:8.4f}" for k in TARGETS))
+    (out / "figures.json").write_text(json.dumps({"cameras": errs, "vision": rms}, indent=1))
+    print("\nvision RMS (deg)   " + "  ".join(f"{ax:>7}" for ax in ("roll", "pitch", "yaw", "total")))
+    for label, rep in rms.items():
+        vals = [rep["angle_deg"][ax]["rms"] for ax in ("roll", "pitch", "yaw")] + [rep["total_angle_deg"]["rms"]]
+        print(f"{label + ' cameras':18} " + "  ".join(f"{v:7.4f}" for v in vals))
+    ratio = rms["calibrated"]["total_angle_deg"]["rms"] / rms["true"]["total_angle_deg"]["rms"]
+    print(f"calibrated / true: {ratio:.3f} (target <= 1.25)")
+
+
+if __name__ == "__main__":
+    main()
