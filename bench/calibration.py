@@ -59,7 +59,7 @@ def camera_errors(cal_path: Path, truth_path: Path) -> dict[str, dict[str, float
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("/tmp/rig-bench-calibration"))
-    ap.add_argument("--board", default="charuco:12x9:0.06:0.045:DICT_5X5_250")
+    ap.add_argument("--board", default="charuco:16x12:0.045:0.034:DICT_5X5_250")
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=1024)
     ap.add_argument("--duration", type=float, default=4.0)

@@ -160,8 +160,8 @@ def read_gray(path: Path) -> np.ndarray[Any, np.dtype[np.uint8]] | None:
     return np.ascontiguousarray(img, dtype=np.uint8) if img.dtype == np.uint8 else None
 
 
-def write_calibration_set(cameras: Any, board_text: str, out_dir: Path, *, seed: int, n_dedicated: int = 20,
-                          n_shared: int = 12, render: Any = None,
+def write_calibration_set(cameras: Any, board_text: str, out_dir: Path, *, seed: int, n_dedicated: int = 40,
+                          n_shared: int = 16, render: Any = None,
                           progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Render and write a simulated calibration session for ``cameras`` into ``out_dir``::
 

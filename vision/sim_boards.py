@@ -19,6 +19,7 @@ Views (:func:`calibration_views`), seeded:
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +38,6 @@ FloatArray = NDArray[np.float64]
 U8Array = NDArray[np.uint8]
 
 _TEXTURE_MAX_PX = 8192
-_MARGIN_SQUARES = 0.6
 
 
 @dataclass(frozen=True)
@@ -66,15 +66,31 @@ class BoardView:
         return (float(e[0]), float(e[1]), float(e[2]), float(p[0]), float(p[1]), float(p[2]))
 
 
+def _pow2_at_least(n: int) -> int:
+    return 1 << max(0, math.ceil(math.log2(max(1, n))))
+
+
 def board_model(board: Board) -> AircraftModel:
-    """The printed board (squares plus a white margin) as a flat textured plate in the board frame."""
+    """The printed board (squares plus a white margin) as a flat textured plate in the board frame.
+
+    The texture is a power of two on each side, with a power-of-two number of texels per square and the
+    squares on coarse texel boundaries: the renderer's mipmap levels then halve it exactly, with no resampling
+    shift (an odd-sized texture's mipmaps are shifted and scaled by up to ~0.1 %, which biases the corners
+    by view distance).
+    """
     sx, sy = board.squares
-    px = max(8, min(256, _TEXTURE_MAX_PX // int(max(sx, sy) + 2 * _MARGIN_SQUARES + 1)))
-    tex, margin_px = board_image(board, px, _MARGIN_SQUARES)
-    h_px, w_px = tex.shape
+    px = 256
+    while px > 8 and _pow2_at_least((max(sx, sy) + 1) * px) > _TEXTURE_MAX_PX:
+        px //= 2
+    inner, _ = board_image(board, px, margin_squares=0.0)
+    w_px, h_px = _pow2_at_least((sx + 1) * px), _pow2_at_least((sy + 1) * px)
+    mx = (w_px - sx * px) // 2 // (px // 2) * (px // 2)
+    my = (h_px - sy * px) // 2 // (px // 2) * (px // 2)
+    tex = np.full((h_px, w_px), 255, dtype=np.uint8)
+    tex[my:my + sy * px, mx:mx + sx * px] = inner
     m_per_px = board.square_m / px
     x0, y0 = board.squares_origin_m
-    left, top = x0 - margin_px * m_per_px, y0 - margin_px * m_per_px
+    left, top = x0 - mx * m_per_px, y0 - my * m_per_px
     right, bottom = left + w_px * m_per_px, top + h_px * m_per_px
     v = np.array([[left, top, 0.0], [right, top, 0.0], [right, bottom, 0.0], [left, bottom, 0.0]])
     uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], dtype=np.float32)
@@ -128,7 +144,7 @@ def _dedicated(cam: Camera, board: Board, rng: np.random.Generator, n: int, min_
         v = cam.height / 2 + shrink * ((j + rng.uniform(0.2, 0.8)) / g - 0.5) * cam.height
         depth = standoff * rng.uniform(0.4, 0.85)
         axis_angle = rng.uniform(0, 2 * np.pi)
-        tilt = np.radians(rng.uniform(20.0, 50.0))
+        tilt = np.radians(rng.uniform(20.0, 55.0))
         spin = np.radians(rng.uniform(-25.0, 25.0))
         R_cb = _rot(np.array([np.cos(axis_angle), np.sin(axis_angle), 0.0]), tilt) @ _rot(np.array([0, 0, 1.0]), spin)
         ray = np.append(np.linalg.inv(cam.K[:2, :2]) @ (np.array([u, v]) - cam.K[:2, 2]), 1.0)
@@ -168,8 +184,8 @@ def _shared(cams: Sequence[Camera], board: Board, rng: np.random.Generator, n: i
     return views
 
 
-def calibration_views(cameras: Sequence[Camera], board: Board, *, seed: int, n_dedicated: int = 20,
-                      n_shared: int = 12, min_fraction: float = 0.6) -> list[BoardView]:
+def calibration_views(cameras: Sequence[Camera], board: Board, *, seed: int, n_dedicated: int = 40,
+                      n_shared: int = 16, min_fraction: float = 0.6) -> list[BoardView]:
     """The board poses of a simulated calibration session (see the module docstring).
 
     Args:
