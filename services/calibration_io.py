@@ -101,7 +101,7 @@ def update_rig_camera(path: str | Path, name: str, values: Mapping[str, Any]) ->
     table = cams.setdefault(name, {})
     if not isinstance(table, dict):
         raise RigInputError(f"{p}: [cameras.{name}] is not a table")
-    table.update({k: v for k, v in values.items()})
+    table.update(dict(values))
     _check_camera_table(name, table, f"{p} [cameras.{name}]")
     missing_parts = []
     for cname in names or tuple(cams):
@@ -154,7 +154,7 @@ def read_gray(path: Path) -> np.ndarray[Any, np.dtype[np.uint8]] | None:
     if img is None:
         return None
     if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
+        img = np.right_shift(img, 8).astype(np.uint8)
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
     return np.ascontiguousarray(img, dtype=np.uint8) if img.dtype == np.uint8 else None

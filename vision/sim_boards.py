@@ -18,8 +18,8 @@ Views (:func:`calibration_views`), seeded:
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
 import math
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -170,7 +170,7 @@ def _shared(cams: Sequence[Camera], board: Board, rng: np.random.Generator, n: i
             raise RigInputError(f"calibration views: cannot place the board {board.spec} where both cameras see it")
         centre_e = rng.uniform([-0.25, -0.15, -0.15], [0.25, 0.15, 0.15])
         to_cams = [c.center_e_m - centre_e for c in cams]
-        bis = sum(d / np.linalg.norm(d) for d in to_cams)
+        bis = np.sum([d / np.linalg.norm(d) for d in to_cams], axis=0)
         z_b = -bis / np.linalg.norm(bis)
         x_b = np.array([1.0, 0.0, 0.0]) - z_b * z_b[0]
         x_b /= np.linalg.norm(x_b)

@@ -110,7 +110,7 @@ def detect_board(board: Board, image: NDArray[np.uint8]) -> Detection:
     """Find ``board`` in a grey (H, W) uint8 ``image`` (a colour image is converted)."""
     img = np.asarray(image)
     if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        img = np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
     if img.dtype != np.uint8 or img.ndim != 2:
         return _fail(f"not an 8-bit image (dtype {img.dtype}, shape {img.shape})", (0, 0))
     gray = np.ascontiguousarray(img)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -32,6 +33,7 @@ __all__ = ["PlaceResult", "RelativeResult", "chain_pose", "place_camera", "relat
 
 FloatArray = NDArray[np.float64]
 
+_cv: Any = cv2  # OpenCV's stubs reject lists of float32 arrays that it accepts
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
 _PAIR_OUTLIER_FACTOR = 3.0
 _PAIR_OUTLIER_FLOOR_PX = 0.5
@@ -129,7 +131,7 @@ def relative_pose(K_from: FloatArray, dist_from: FloatArray, K_to: FloatArray, d
         p1_l = [np.ascontiguousarray(p, dtype=np.float32).reshape(-1, 1, 2) for _, _, p, _ in data]
         p2_l = [np.ascontiguousarray(p, dtype=np.float32).reshape(-1, 1, 2) for _, _, _, p in data]
         try:
-            out = cv2.stereoCalibrateExtended(obj_l, p1_l, p2_l, K_from.copy(), dist_from.copy(), K_to.copy(),
+            out = _cv.stereoCalibrateExtended(obj_l, p1_l, p2_l, K_from.copy(), dist_from.copy(), K_to.copy(),
                                               dist_to.copy(), image_size_from, None, None, flags=flags,
                                               criteria=_CRITERIA)
         except cv2.error as exc:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -31,6 +32,8 @@ __all__ = ["COVERAGE_GRID", "IntrinsicsResult", "IntrinsicsSettings", "ViewError
 
 FloatArray = NDArray[np.float64]
 U8Array = NDArray[np.uint8]
+
+_cv: Any = cv2  # OpenCV's stubs reject lists of float32 arrays that it accepts
 
 COVERAGE_GRID = (8, 6)
 """(columns, rows) of coverage cells over the image."""
@@ -129,7 +132,7 @@ def _calibrate(dets: Sequence[Detection], size: tuple[int, int], flags: int) -> 
     img = [np.ascontiguousarray(d.image_points_px, dtype=np.float32).reshape(-1, 1, 2) for d in dets]
     criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     try:
-        rms, K, dist, rvecs, tvecs, std_int, _std_ext, per_view = cv2.calibrateCameraExtended(
+        rms, K, dist, rvecs, tvecs, std_int, _std_ext, per_view = _cv.calibrateCameraExtended(
             obj, img, size, None, None, flags=flags, criteria=criteria)
     except cv2.error as exc:
         raise RigInputError(f"calibrateCamera failed: {str(exc).strip().splitlines()[-1]}") from None
