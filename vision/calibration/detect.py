@@ -127,8 +127,10 @@ def detect_board(board: Board, image: NDArray[np.uint8]) -> Detection:
         ch_corners, ch_ids, _marker_corners, marker_ids = _charuco_detector(board).detectBoard(gray)
         n_markers = 0 if marker_ids is None else len(marker_ids)
         if ch_ids is None or len(ch_ids) == 0:
-            return _fail(f"no ChArUco corners found ({n_markers} marker(s) decoded; blurred, too small or not "
-                         "this board?)", size)
+            if n_markers:
+                return _fail(f"{n_markers} marker(s) decoded but no board corner between them: not this board's "
+                             f"layout (check COLSxROWS and the :legacy flag of {board.spec})", size)
+            return _fail("no ChArUco marker decoded (blurred, too small, overexposed or not in view?)", size)
         ids = np.asarray(ch_ids, dtype=np.int32).reshape(-1)
         raw = np.asarray(ch_corners, dtype=np.float64).reshape(-1, 2)
     if len(ids) < MIN_CORNERS:
