@@ -56,6 +56,33 @@ def camera_errors(cal_path: Path, truth_path: Path) -> dict[str, dict[str, float
     return out
 
 
+def picture(calib_dir: Path, board_spec: str, path: Path) -> None:
+    """Detected corners on one top view (a full-resolution crop), the coverage of all top views, and of the
+    first three only (red cells: no corner there: the distortion there is extrapolated)."""
+    import cv2
+
+    sys.path.insert(0, str(ROOT))
+    from vision.calibration import corners_image, coverage_image, detect_board, load_board
+
+    board = load_board(board_spec)
+    files = sorted((calib_dir / "top").glob("*.png"))
+    dets = [detect_board(board, cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)) for f in files]
+    first = next(i for i, d in enumerate(dets) if d.ok)
+    img = cv2.imread(str(files[first]), cv2.IMREAD_GRAYSCALE)
+    marked = corners_image(img, dets[first])
+    h, w = img.shape
+    cx, cy = (int(v) for v in dets[first].image_points_px.mean(axis=0))
+    x0, y0 = min(max(0, cx - w // 4), w // 2), min(max(0, cy - h // 4), h // 2)
+    crop = marked[y0:y0 + h // 2, x0:x0 + w // 2]
+    ok = [d for d in dets if d.ok]
+    all_cov = coverage_image(ok, w, h)
+    few_cov = coverage_image(ok[:3], w, h)
+    tiles = [cv2.resize(t, (w // 2, h // 2), interpolation=cv2.INTER_AREA) for t in (crop, all_cov, few_cov)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.hconcat(tiles))
+    print(f"  picture → {path}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("/tmp/rig-bench-calibration"))
@@ -65,6 +92,8 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=4.0)
     ap.add_argument("--camera-rate", type=float, default=25.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--picture", type=Path, default=None,
+                    help="Write the README picture (detected corners, coverage of all views and of too few views).")
     args = ap.parse_args()
     out: Path = args.out
     if out.exists():
@@ -92,6 +121,8 @@ def main() -> None:
                     cwd=out))
     (out / "calibrate.log").write_text("\n".join(logs))
     errs = camera_errors(cal, run / "calibration/truth.toml")
+    if args.picture is not None:
+        picture(run / "calibration", b, args.picture)
     rig("vision", "run", "--out", "vision_true.csv", "--quiet", cwd=out)
     rig("vision", "run", "--rig", str(cal), "--out", "vision_calibrated.csv", "--quiet", cwd=out)
     rms = {}

@@ -177,7 +177,7 @@ def test_coverage_warning_when_corners_stay_in_one_part_of_the_image() -> None:
 
 def test_outlier_view_is_dropped_by_name() -> None:
     views = _views("chessboard:6x5:0.025", 8)
-    label, det = views[2]
+    _, det = views[2]
     bad = Detection(True, "", det.ids, det.image_points_px + np.random.default_rng(0).normal(0, 3.0, (det.n, 2)),
                     det.object_points_m, det.image_size)
     res = calibrate_intrinsics([*views[:2], ("shaky.png", bad), *views[3:]])
