@@ -53,6 +53,15 @@ def camera_errors(cal_path: Path, truth_path: Path) -> dict[str, dict[str, float
             "rotation_deg": rotation_angle_deg(c.R_ce @ t.R_ce.T),
             "centre_mm": 1000 * float(np.linalg.norm(c.center_e_m - t.center_e_m)),
         }
+    # the pose of side relative to top (what `rig calibrate relative` estimates): x_side = R x_top + t
+    c_top, c_side = cal.cameras
+    t_top, t_side = Camera.from_dict(truth["top"]), Camera.from_dict(truth["side"])
+    R_est, R_true = c_side.R_ce @ c_top.R_ce.T, t_side.R_ce @ t_top.R_ce.T
+    tr_est = c_side.t_ce_m - R_est @ c_top.t_ce_m
+    tr_true = t_side.t_ce_m - R_true @ t_top.t_ce_m
+    out["side_from_top"] = {"rotation_deg": rotation_angle_deg(R_est @ R_true.T),
+                            "translation_mm": 1000 * float(np.linalg.norm(tr_est - tr_true)),
+                            "baseline_mm": 1000 * float(np.linalg.norm(tr_est) - np.linalg.norm(tr_true))}
     return out
 
 
@@ -131,10 +140,14 @@ def main() -> None:
                                "--json"], cwd=out, capture_output=True, text=True, check=True)
         rms[label] = json.loads(proc.stdout)
     print("\ncamera   fx %     fy %     cx px    cy px    rot deg   centre mm")
+    rel = errs.pop("side_from_top")
     for cam, e in errs.items():
         print(f"{cam:6} " + " ".join(f"{e[k]:+8.4f}" for k in TARGETS) + "   " +
               ("ok" if all(abs(e[k]) <= TARGETS[k] for k in TARGETS) else "MISS"))
     print("target " + " ".join(f"{TARGETS[k]:8.4f}" for k in TARGETS))
+    print(f"side relative to top: rotation {rel['rotation_deg']:.4f}°, translation {rel['translation_mm']:.3f} mm "
+          f"(baseline {rel['baseline_mm']:+.3f} mm)")
+    errs["side_from_top"] = rel
     (out / "figures.json").write_text(json.dumps({"cameras": errs, "vision": rms}, indent=1))
     print("\nvision RMS (deg)   " + "  ".join(f"{ax:>7}" for ax in ("roll", "pitch", "yaw", "total")))
     for label, rep in rms.items():
