@@ -79,6 +79,40 @@ def _check_camera_table(name: str, table: Mapping[str, Any], where: str) -> None
         Camera.from_dict({k: probe[k] for k in CAMERA_KEYS}, where=where)
 
 
+_NUMERIC_ARRAY_CHARS = set("0123456789.eE+-,[] infa")
+
+
+def _compact_arrays(text: str) -> str:
+    """tomli_w writes every array one element per line; put purely numeric arrays (K, dist, R_ce, ...) back on
+    one line each, as the simulator's rig files have them. Returns ``text`` unchanged if the result would
+    parse differently."""
+    lines = text.split("\n")
+    out: list[str] = []
+    i = 0
+    while i < len(lines):
+        line = lines[i]
+        if line.rstrip().endswith("= ["):
+            j, depth, body = i + 1, 1, []
+            while j < len(lines) and depth > 0:
+                depth += lines[j].count("[") - lines[j].count("]")
+                body.append(lines[j].strip())
+                j += 1
+            joined = "[" + "".join(body)
+            if depth == 0 and set(joined) <= _NUMERIC_ARRAY_CHARS:
+                joined = joined.replace(",]", "]").replace(",", ", ")
+                out.append(line.rstrip()[:-1] + joined)
+                i = j
+                continue
+        out.append(line)
+        i += 1
+    compact = "\n".join(out)
+    try:
+        same = tomllib.loads(compact) == tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        same = False
+    return compact if same else text
+
+
 def update_rig_camera(path: str | Path, name: str, values: Mapping[str, Any]) -> CameraUpdate:
     """Set ``values`` (plain TOML-able data) in ``[cameras.NAME]`` of the rig file ``path`` (created if absent).
 
@@ -113,7 +147,7 @@ def update_rig_camera(path: str | Path, name: str, values: Mapping[str, Any]) ->
         if lacking:
             hint = " (rig calibrate place/relative)" if set(lacking) <= set(_POSE_KEYS) else ""
             missing_parts.append(f"[cameras.{cname}] lacks {', '.join(lacking)}{hint}")
-    text = tomli_w.dumps(data)
+    text = _compact_arrays(tomli_w.dumps(data))
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
     tmp.write_text(text, encoding="utf-8")

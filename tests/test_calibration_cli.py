@@ -92,6 +92,7 @@ def test_writer_keeps_other_tables_and_rejects_unknown_cameras(tmp_path: Path) -
     data = tomllib.loads(rig.read_text())
     assert data["rig"] == {"name": "lab"} and data["zenoh"] == {"mode": "client"}
     assert data["cameras"]["top"]["K"] == K
+    assert "K = [[1000.0, 0.0, 639.5], [0.0, 1000.0, 511.5], [0.0, 0.0, 1.0]]" in rig.read_text()  # one line
     before = rig.read_text()
     with pytest.raises(RigInputError, match="cameras are top, side"):
         update_rig_camera(rig, "front", {"K": K})
