@@ -33,20 +33,23 @@ def _warn(msg: str) -> None:
 
 
 def _detect_files(board: Any, paths: Sequence[Path], what: str) -> list[tuple[str, Any, tuple[int, int]]]:
-    """(file label, detection, image size) of every readable image; skipped files reported on stderr."""
+    """(file label, detection, image size) of every file, in order (an unreadable file gets a failed detection,
+    so that simultaneous pairs stay paired); skipped files reported on stderr."""
     from services.calibration_io import read_gray
-    from vision.calibration.detect import detect_board
+    from vision.calibration.detect import detect_board, failed_detection
 
     out = []
     for p in paths:
         img = read_gray(p)
         if img is None:
-            _warn(f"{what}: skipped {p}: not an image file OpenCV can read")
-            continue
-        det = detect_board(board, img)
+            det = failed_detection("not an image file OpenCV can read")
+            size = (0, 0)
+        else:
+            det = detect_board(board, img)
+            size = (img.shape[1], img.shape[0])
         if not det.ok:
             _warn(f"{what}: skipped {p}: {det.reason}")
-        out.append((str(p), det, (img.shape[1], img.shape[0])))
+        out.append((str(p), det, size))
     return out
 
 

@@ -112,3 +112,18 @@ def test_vision_with_calibrated_cameras(loop: dict[str, object]) -> None:
     bad.write_text(tomli_w.dumps(data))
     rms_bad = _vision_rms(run, bad, "vision_bad.csv")  # type: ignore[arg-type]
     assert rms_bad / rms_true > VISION_RATIO_MAX, (rms_bad, rms_true)
+
+
+def test_relative_keeps_pairs_in_step_when_a_photo_is_unreadable(loop: dict[str, object]) -> None:
+    base, cal = Path(loop["base"]), Path(loop["cal"])  # type: ignore[arg-type]
+    shared = base / "shared_copy"
+    shutil.copytree(Path(loop["run"]) / "calibration" / "shared", shared)  # type: ignore[arg-type]
+    (shared / "top" / "003.png").write_text("not an image")
+    rig_copy = base / "copy.toml"
+    shutil.copyfile(cal, rig_copy)
+    proc = _rig("calibrate", "relative", "--rig", str(rig_copy), "--board", BOARD, "--from",
+                "top:shared_copy/top/*.png", "--to", "side:shared_copy/side/*.png", cwd=base)
+    assert "skipped pair shared_copy/top/003.png + shared_copy/side/003.png" in proc.stderr
+    a, b = load_rig(cal).cameras[1], load_rig(rig_copy).cameras[1]
+    assert rotation_angle_deg(a.R_ce @ b.R_ce.T) < ROTATION_TOL_DEG / 3  # the same pairs but one: same pose
+    assert np.linalg.norm(a.center_e_m - b.center_e_m) * 1000 < CENTRE_TOL_MM / 3

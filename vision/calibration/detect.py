@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from vision.calibration.boards import Board
 
-__all__ = ["MIN_CORNERS", "Detection", "detect_board"]
+__all__ = ["MIN_CORNERS", "Detection", "detect_board", "failed_detection"]
 
 FloatArray = NDArray[np.float64]
 
@@ -69,6 +69,11 @@ class Detection:
 
 def _fail(reason: str, size: tuple[int, int]) -> Detection:
     return Detection(False, reason, np.zeros(0, np.int32), np.zeros((0, 2)), np.zeros((0, 3)), size)
+
+
+def failed_detection(reason: str) -> Detection:
+    """An unusable view with ``reason`` (e.g. a file that is not an image), for callers that keep views in order."""
+    return _fail(reason, (0, 0))
 
 
 def _refine_half_window(board: Board, spacing_px: float) -> int:
