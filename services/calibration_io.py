@@ -24,8 +24,8 @@ import numpy as np
 
 from fusion.errors import RigInputError
 
-__all__ = ["CAMERA_KEYS", "CameraUpdate", "expand_images", "read_gray", "rig_camera", "update_rig_camera",
-           "write_calibration_set"]
+__all__ = ["CAMERA_KEYS", "CameraUpdate", "check_camera_name", "expand_images", "read_gray", "rig_camera",
+           "update_rig_camera", "write_calibration_set"]
 
 CAMERA_KEYS = ("name", "width", "height", "K", "dist", "R_ce", "t_ce_m")
 """Keys of a complete ``[cameras.NAME]`` table."""
@@ -67,6 +67,13 @@ def _camera_names() -> tuple[str, ...] | None:
 
     names = getattr(rigfile, "CAMERA_NAMES", None)
     return tuple(names) if names is not None else None
+
+
+def check_camera_name(name: str, option: str = "--camera") -> None:
+    """RigInputError unless the rig file has a camera ``name`` (checked before any photo is processed)."""
+    names = _camera_names()
+    if names is not None and name not in names:
+        raise RigInputError(f"{option} {name!r}: the rig's cameras are {', '.join(names)}")
 
 
 def _check_camera_table(name: str, table: Mapping[str, Any], where: str) -> None:
@@ -124,9 +131,8 @@ def update_rig_camera(path: str | Path, name: str, values: Mapping[str, Any]) ->
     from services.rigfile import load_rig
 
     p = Path(path)
+    check_camera_name(name)
     names = _camera_names()
-    if names is not None and name not in names:
-        raise RigInputError(f"--camera {name!r}: the rig's cameras are {', '.join(names)}")
     data = _load_toml(p)
     created = not p.exists()
     cams = data.setdefault("cameras", {})

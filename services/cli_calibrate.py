@@ -143,7 +143,7 @@ def intrinsics_cmd(
     a message naming the file."""
     import cv2
 
-    from services.calibration_io import expand_images, update_rig_camera
+    from services.calibration_io import check_camera_name, expand_images, update_rig_camera
     from services.calibration_io import read_gray as _read
     from vision.calibration.boards import load_board
     from vision.calibration.intrinsics import (
@@ -154,6 +154,7 @@ def intrinsics_cmd(
         coverage_image,
     )
 
+    check_camera_name(camera)
     b = load_board(board)
     paths = expand_images(images, "intrinsics")
     found = _detect_files(b, paths, "intrinsics")
@@ -207,7 +208,7 @@ def relative_cmd(
     """The pose of camera `to` relative to camera `from` from simultaneous photos (paired in sorted order;
     pairs where either view misses the board are skipped), intrinsics fixed. Keeps `from`'s pose in the rig
     frame and writes `to`'s R_ce, t_ce_m."""
-    from services.calibration_io import expand_images, update_rig_camera
+    from services.calibration_io import check_camera_name, expand_images, update_rig_camera
     from vision.calibration.boards import load_board
     from vision.calibration.extrinsics import chain_pose, relative_pose, rotation_angle_deg
 
@@ -217,6 +218,8 @@ def relative_cmd(
                             "cameras may number its corners differently; use a ChArUco board for relative poses")
     name_f, pat_f = _split_camera_glob(from_, "--from")
     name_t, pat_t = _split_camera_glob(to, "--to")
+    check_camera_name(name_f, "--from")
+    check_camera_name(name_t, "--to")
     if name_f == name_t:
         raise RigInputError(f"--from and --to name the same camera {name_f!r}")
     K_f, d_f, size_f, table_f = _camera_intrinsics(rig, name_f)
@@ -266,7 +269,7 @@ def place_cmd(
 ) -> None:
     """Place a camera in the rig frame from one photo of a board at a known pose (e.g. fixed to the model
     mount); writes its R_ce, t_ce_m. Place the other camera the same way or with `rig calibrate relative`."""
-    from services.calibration_io import read_gray, update_rig_camera
+    from services.calibration_io import check_camera_name, read_gray, update_rig_camera
     from vision.calibration.boards import load_board
     from vision.calibration.detect import detect_board
     from vision.calibration.extrinsics import place_camera
@@ -275,6 +278,7 @@ def place_cmd(
     if not b.pose_unique:
         raise RigInputError(f"--board {b.spec}: a chessboard's corner order is ambiguous under a half turn, so it "
                             "cannot give a camera's pose; use a ChArUco board")
+    check_camera_name(camera)
     R_eb, p_e = _parse_pose(board_pose)
     K, dist, size, _ = _camera_intrinsics(rig, camera)
     if not image.is_file():

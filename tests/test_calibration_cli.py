@@ -70,6 +70,8 @@ def test_bad_inputs_are_one_line(tmp_path: Path) -> None:
           "--camera", "top"), "no intrinsics yet"),
         (("calibrate", "relative", "--rig", "rig.toml", "--board", BOARD, "--from", "top", "--to", "side:*.png"),
          "NAME:GLOB"),
+        (("calibrate", "intrinsics", "--rig", "r.toml", "--camera", "front", "--board", BOARD, "a.png"),
+         "the rig's cameras are top, side"),
         (("calibrate", "relative", "--rig", "rig.toml", "--board", BOARD, "--from", "top:*.png", "--to",
           "side:*.png"), "no intrinsics yet"),
     ]
