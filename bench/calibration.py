@@ -67,7 +67,7 @@ def camera_errors(cal_path: Path, truth_path: Path) -> dict[str, dict[str, float
 
 def picture(calib_dir: Path, board_spec: str, path: Path) -> None:
     """Detected corners on one top view (a full-resolution crop), the coverage of all top views, and of the
-    first three only (red cells: no corner there: the distortion there is extrapolated)."""
+    first two only (red cells: no corner there: the distortion there is extrapolated)."""
     import cv2
 
     sys.path.insert(0, str(ROOT))
@@ -85,10 +85,13 @@ def picture(calib_dir: Path, board_spec: str, path: Path) -> None:
     crop = marked[y0:y0 + h // 2, x0:x0 + w // 2]
     ok = [d for d in dets if d.ok]
     all_cov = coverage_image(ok, w, h)
-    few_cov = coverage_image(ok[:3], w, h)
+    few_cov = coverage_image(ok[:2], w, h)
     tiles = [cv2.resize(t, (w // 2, h // 2), interpolation=cv2.INTER_AREA) for t in (crop, all_cov, few_cov)]
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), cv2.hconcat(tiles))
+    from PIL import Image
+
+    rgb = cv2.cvtColor(cv2.hconcat(tiles), cv2.COLOR_BGR2RGB)
+    Image.fromarray(rgb).quantize(colors=64).save(path, optimize=True)  # a 64-colour PNG: ~5× smaller
     print(f"  picture → {path}")
 
 
