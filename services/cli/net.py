@@ -1,4 +1,4 @@
-"""The zenoh side of ``rig``: demo, up, service NAME, listen [KEY], router, record, replay."""
+"""The zenoh side of ``rig``: demo, up, service NAME, listen [KEY], router (record, replay, view: cli.record)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ from typing import Annotated, Any
 
 import typer
 
-from fusion.errors import RigInputError
 from services.rigfile import RigConfig, load_rig
 from services.runtime.messages import (
     FusedAttitude,
@@ -253,48 +252,6 @@ def register(app: typer.Typer) -> None:
         from services.runtime.messages import topics
 
         run_listen(ns, key or topics(ns.rig).fused, as_json=as_json, count=count, duration_s=duration)
-
-    @app.command("record")
-    def record_cmd(
-        out: Annotated[Path, typer.Argument(help="Recording to write (JSON lines, .jsonl).")],
-        keys: Annotated[str | None, typer.Option(help="Key expression to record (default rig/<rig>/**).")] = None,
-        duration: Annotated[float | None, typer.Option(help="Stop after this many seconds (default: Ctrl-C).")] = None,
-        config: ConfigOpt = None,
-        rig: RigOpt = None,
-        connect: ConnectOpt = None,
-        listen: ListenOpt = None,
-        mode: ModeOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
-    ) -> None:
-        """Record zenoh traffic (every sample with its arrival time, ns) to a JSON-lines file."""
-        from services.io.record import run_record
-
-        _, ns = node_setup("record", config, rig, connect, listen, mode, zenoh_config)
-        n = run_record(ns, out, keys or f"rig/{ns.rig}/**", duration_s=duration)
-        typer.echo(f"{n} samples recorded to {out}", err=True)
-
-    @app.command("replay")
-    def replay_cmd(
-        recording: Annotated[Path, typer.Argument(help="A recording written by `rig record` (or `rig demo`).")],
-        speed: Annotated[float, typer.Option(help="Playback speed factor (2 = twice as fast).")] = 1.0,
-        to_rig: Annotated[str | None, typer.Option(help="Publish under rig/<to-rig>/... instead.")] = None,
-        fused: Annotated[bool, typer.Option(help="Also replay attitude/fused (off: a live fusion redoes it).")] = True,
-        config: ConfigOpt = None,
-        rig: RigOpt = None,
-        connect: ConnectOpt = None,
-        listen: ListenOpt = None,
-        mode: ModeOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
-    ) -> None:
-        """Republish a recording at its recorded pace (imu/raw, vision/attitude, truth, attitude/fused)."""
-        from services.io.record import replay
-
-        if not recording.is_file():
-            raise RigInputError(f"recording {str(recording)!r} does not exist")
-        _, ns = node_setup("replay", config, rig, connect, listen, mode, zenoh_config)
-        include = ("imu/raw", "vision/attitude", "truth", *(("attitude/fused",) if fused else ()))
-        n = replay(ns, recording, speed=speed, rig=to_rig, include=include)
-        typer.echo(f"{n} samples replayed from {recording}", err=True)
 
     _register_services(app, service_app)
 

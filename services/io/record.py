@@ -1,4 +1,4 @@
-"""``rig record`` / ``rig replay``: zenoh traffic to and from JSON-lines recordings, and CSV export.
+"""``rig record`` / ``rig replay``: zenoh traffic to and from recordings (MCAP or JSON lines), and CSV export.
 
 Recording format (``.jsonl``, one JSON object per line)::
 
@@ -8,7 +8,8 @@ Recording format (``.jsonl``, one JSON object per line)::
 
 ``arrival_ns`` is the recorder's wall clock at reception; ``payload`` is the message as published (or
 ``payload_text`` / ``payload_b64`` when it was not JSON). Replay republishes every sample at its recorded
-relative arrival time (optionally faster or slower, optionally to another rig name).
+relative arrival time (optionally faster or slower, optionally to another rig name). MCAP recordings
+(the default of ``rig record``) are written and read by :mod:`services.io.mcap_record`.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from services.runtime.messages import FusedAttitude, ImuSample, PayloadError, Tr
 from services.runtime.node import Node, NodeSettings
 
 __all__ = [
+    "DEFAULT_REPLAY_TOPICS",
     "RECORDING_FORMAT",
     "RecordedSample",
     "Recorder",
@@ -39,8 +41,10 @@ __all__ = [
     "read_recording",
     "replay",
     "run_record",
+    "topic_selected",
     "truth_table",
     "vision_table",
+    "wait_precise",
 ]
 
 RECORDING_FORMAT: Final = "attitude-rig-recording"
@@ -129,15 +133,54 @@ def run_record(
     *,
     duration_s: float | None = None,
     max_samples: int | None = None,
+    images: Path | None = None,
+    image_rate_hz: float = 5.0,
+    ready: Any = None,
 ) -> int:
-    """Record ``keys`` into ``out`` until stopped / ``duration_s`` / ``max_samples``; returns the count."""
+    """Record ``keys`` into ``out`` until stopped / ``duration_s`` / ``max_samples``; returns the sample count.
+
+    ``out`` ending in ``.jsonl``: JSON lines (this module's format); anything else: MCAP
+    (:mod:`services.io.mcap_record`). ``images``: a run directory whose camera frames are added to an MCAP
+    recording at ``image_rate_hz``, placed on the rig clock by the recorded truth (``t_ns − t_s``).
+    ``ready``: an object with ``set()`` (a threading.Event) set once the subscription is declared."""
     import time
 
-    with Node(node_settings) as node, Recorder(out, keys, time.time_ns()) as rec:
-        node.subscribe_raw(keys, rec.write)
-        deadline = math.inf if duration_s is None else time.monotonic() + duration_s
-        while node.running and time.monotonic() < deadline and (max_samples is None or rec.count < max_samples):
-            node.poll(min(0.2, max(0.0, deadline - time.monotonic())))
+    from services.io.mcap_record import McapRecorder, run_images
+
+    jsonl = out.suffix.lower() == ".jsonl"
+    if images is not None and jsonl:
+        raise RigInputError(f"{out}: camera images go into MCAP recordings only (not .jsonl)")
+    rec: Recorder | McapRecorder = (
+        Recorder(out, keys, time.time_ns()) if jsonl else McapRecorder(out, node_settings.rig)
+    )
+    clock: dict[str, int] = {}
+
+    def on_sample(key: str, payload: bytes, arrival_ns: int) -> None:
+        rec.write(key, payload, arrival_ns)
+        if images is not None and "start_ns" not in clock and key.endswith("/truth"):
+            try:
+                tr = decode(payload, Truth)
+            except PayloadError:
+                return
+            clock["start_ns"] = tr.t_ns - round(tr.t_s * 1e9)
+
+    with Node(node_settings) as node:
+        try:
+            node.subscribe_raw(keys, on_sample)
+            if ready is not None:
+                ready.set()
+            deadline = math.inf if duration_s is None else time.monotonic() + duration_s
+            while node.running and time.monotonic() < deadline and (max_samples is None or rec.count < max_samples):
+                node.poll(min(0.2, max(0.0, deadline - time.monotonic())))
+            node.stop("recorded")
+            if images is not None and isinstance(rec, McapRecorder):
+                if "start_ns" not in clock:
+                    node.log.warning("no truth recorded: camera images not placed on the rig clock, left out")
+                else:
+                    for cam, t_ns, png in run_images(images, clock["start_ns"], image_rate_hz):
+                        rec.write_image(cam, t_ns, png, t_ns)
+        finally:
+            rec.close()
         node.log.info("recorded", samples=rec.count, file=str(out))
         return rec.count
 
@@ -151,31 +194,81 @@ def _remap(key: str, rig: str | None) -> str:
     return "/".join(parts)
 
 
+DEFAULT_REPLAY_TOPICS: Final = ("imu/raw", "vision/attitude", "attitude/fused", "truth")
+_SPIN_S: Final = 0.0002
+"""Replay waits the last this-many seconds before a sample by spinning: sleeps overshoot by ~0.1 ms."""
+
+
+def topic_selected(key: str, patterns: Sequence[str]) -> bool:
+    """``key`` matches one of ``patterns``: a key suffix (``imu/raw``) or a zenoh key expression (``rig/*/truth``)."""
+    import zenoh
+
+    for pat in patterns:
+        if key.endswith("/" + pat.strip("/")) or key == pat:
+            return True
+        if "*" in pat or "$" in pat:
+            try:
+                if zenoh.KeyExpr(pat).intersects(zenoh.KeyExpr(key)):
+                    return True
+            except zenoh.ZError:
+                raise RigInputError(f"--topics {pat!r}: not a valid key expression") from None
+    return False
+
+
+def wait_precise(node: Node, t_mono: float) -> None:
+    """Dispatch the node's inputs until shortly before monotonic ``t_mono``, then sleep/spin to it (≈10 µs)."""
+    import time
+
+    while node.running:
+        remaining = t_mono - time.monotonic()
+        if remaining <= 0.002:
+            break
+        node.poll(remaining - 0.0015)
+    while True:
+        remaining = t_mono - time.monotonic()
+        if remaining <= 0:
+            return
+        if remaining > _SPIN_S:
+            time.sleep(remaining - _SPIN_S)
+
+
 def replay(
     node_settings: NodeSettings,
     path: Path,
     *,
     speed: float = 1.0,
     rig: str | None = None,
-    include: Sequence[str] = ("imu/raw", "vision/attitude", "attitude/fused", "truth"),
+    include: Sequence[str] = DEFAULT_REPLAY_TOPICS,
+    match_timeout_s: float = 3.0,
 ) -> int:
-    """Republish a recording (keys ending with one of ``include``) at recorded pace × ``speed``."""
+    """Republish a recording (MCAP or JSON lines; keys selected by ``include``, see :func:`topic_selected`) with
+    its recorded arrival spacing ÷ ``speed``. Waits up to ``match_timeout_s`` for every key to have a subscriber
+    (so that a live fusion started just before gets the first samples). Returns the number of samples published."""
     import time
 
-    if not speed > 0:
-        raise RigInputError(f"replay speed {speed!r}: must be > 0")
-    samples = [s for s in read_recording(path) if any(s.key.endswith(i) for i in include)]
+    from services.io.mcap_record import read_samples
+
+    if not speed > 0 or not math.isfinite(speed):
+        raise RigInputError(f"replay speed {speed!r}: must be a finite number > 0")
+    samples = [s for s in read_samples(path) if topic_selected(s.key, include)]
     if not samples:
         return 0
+    samples.sort(key=lambda s: s.arrival_ns)
     with Node(node_settings) as node:
         ports = {}
         for key in sorted({s.key for s in samples}):
-            ports[key] = node.publish(_remap(key, rig))
+            ports[key] = node.publish(_remap(key, rig), express=True)
+        deadline = time.monotonic() + match_timeout_s
+        while node.running and time.monotonic() < deadline and not all(p.matched for p in ports.values()):
+            node.poll(0.01)
+        unmatched = [p.key for p in ports.values() if not p.matched]
+        if unmatched:
+            node.log.info("replaying without subscribers", keys=",".join(unmatched))
         t0_ns = samples[0].arrival_ns
-        mono0 = time.monotonic() + 0.2  # let subscribers' routes settle
+        mono0 = time.monotonic() + 0.05
         n = 0
         for s in samples:
-            node.sleep_until(mono0 + (s.arrival_ns - t0_ns) / 1e9 / speed)
+            wait_precise(node, mono0 + (s.arrival_ns - t0_ns) / 1e9 / speed)
             if not node.running:
                 break
             ports[s.key].put_raw(s.payload)

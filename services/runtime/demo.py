@@ -634,6 +634,10 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
     if not live.samples:
         raise RigInputError("demo: nothing was received from the services (see services.log)")
     samples = list(read_recording(out / "recording.jsonl"))
+    from services.io.mcap_record import run_images, write_mcap
+
+    frames = run_images(run, start_ns, 5.0) if start_ns and (run / "frames.csv").is_file() else ()
+    write_mcap(out / "recording.mcap", s.rig, samples, images=frames)
     export_csv(samples, out, t0_ns=start_ns)
     summary = _summary(live, scenario, start_ns, s.duration_s, out)
     summary["run_dir"] = str(run)
