@@ -249,6 +249,13 @@ class RigChannels:
         ]
         self._scene.log(SceneUpdate(entities=entities), log_time=log_time_ns)
 
+    def log_scene_now(self) -> None:
+        """Log the model scene again (a viewer that subscribed late gets it), stamped now."""
+        import time
+
+        with self._lock:
+            self.log_scene(time.time_ns())
+
     def _log_world(self, arrival_ns: int) -> None:
         if arrival_ns >= self._next_world_ns:
             self._world.log(
