@@ -60,6 +60,10 @@ def test_demo_end_to_end_then_rig_up_on_its_run(tmp_path: Path) -> None:
     # the recording replays: every line is one sample with key, arrival time and payload
     first = json.loads((out / "recording.jsonl").read_text().splitlines()[1])
     assert first["key"].startswith("rig/demo/")
+    from services.io.mcap_record import read_samples
+
+    n_jsonl = len((out / "recording.jsonl").read_text().splitlines()) - 1  # the header line
+    assert sum(1 for _ in read_samples(out / "recording.mcap")) == n_jsonl  # the MCAP has the same samples
 
     _rig_up_on_run(run_dir, tmp_path)
 
