@@ -173,3 +173,34 @@ def test_live_record_and_replay_timing(tmp_path: Path) -> None:
             print(f"replay speed {speed:g}: median |spacing error| {med * 1e3:.1f} µs, p95 "
                   f"{np.percentile(np.abs(err_ms), 95) * 1e3:.1f} µs over {len(err_ms)} spacings")
             assert med <= SPACING_TOL_MS
+
+
+def test_camera_frames_at_a_reduced_rate(tmp_path: Path) -> None:
+    import cv2
+    from foxglove.messages import CompressedImage, Timestamp
+
+    from services.io.mcap_record import run_images
+
+    run = tmp_path / "run"
+    (run / "top").mkdir(parents=True)
+    (run / "side").mkdir()
+    rows = ["index,t_s,top,side"]
+    for i in range(25):  # 1 s at 25 Hz
+        for cam in ("top", "side"):
+            img = np.full((8, 12), 10 * i + (cam == "side"), dtype=np.uint8)
+            cv2.imwrite(str(run / cam / f"{i:06d}.png"), img)
+        rows.append(f"{i},{i / 25:.6f},top/{i:06d}.png,side/{i:06d}.png")
+    (run / "frames.csv").write_text("\n".join(rows) + "\n")
+    start = 1_800_000_000_000_000_000
+    frames = list(run_images(run, start, 5.0))
+    assert [t for cam, t, _ in frames if cam == "top"] == [start + k * 200_000_000 for k in range(5)]
+    path = tmp_path / "img.mcap"
+    write_mcap(path, RIG, _samples(start, 10), images=frames, mesh=None)
+    with open(path, "rb") as fh:
+        msgs = list(make_reader(fh).iter_messages(topics=[f"/rig/{RIG}/camera/top"]))
+    assert len(msgs) == 5 and msgs[0][0].name == "foxglove.CompressedImage"
+    _s, _c, m = msgs[1]
+    png = (run / "top" / "000005.png").read_bytes()
+    expected = CompressedImage(timestamp=Timestamp(sec=(start + 200_000_000) // 10**9, nsec=200_000_000),
+                               frame_id="camera_top", data=png, format="png")
+    assert m.log_time == start + 200_000_000 and m.data == expected.encode()
