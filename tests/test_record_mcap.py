@@ -204,3 +204,16 @@ def test_camera_frames_at_a_reduced_rate(tmp_path: Path) -> None:
     expected = CompressedImage(timestamp=Timestamp(sec=(start + 200_000_000) // 10**9, nsec=200_000_000),
                                frame_id="camera_top", data=png, format="png")
     assert m.log_time == start + 200_000_000 and m.data == expected.encode()
+
+
+def test_a_recording_cut_short_reads_its_complete_chunks(tmp_path: Path) -> None:
+    """A recorder killed before closing its file leaves no summary: the complete chunks still read."""
+    samples = _samples(1_800_000_000_000_000_000, 3000)  # several 1 MiB chunks
+    path = tmp_path / "full.mcap"
+    write_mcap(path, RIG, samples, mesh=None)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    got = list(read_samples(cut))
+    assert 0 < len(got) < len(samples)
+    assert got == samples[: len(got)]  # a prefix, in order, unchanged

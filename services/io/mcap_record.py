@@ -9,9 +9,10 @@ or a JSON-lines recording of the earlier format (:mod:`services.io.record`) into
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Final
+from typing import Any, Final
 
 import foxglove
 import numpy as np
@@ -136,18 +137,41 @@ def is_mcap(path: Path) -> bool:
 
 
 def _read_mcap(path: Path) -> Iterator[RecordedSample]:
+    """Rig samples in log-time order; a file cut short (a recorder killed before it closed the file) has no
+    summary: its complete chunks are read in file order instead, and sorted."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    def wanted(channel: Any) -> bool:
+        return not is_derived_topic(channel.topic) and channel.message_encoding == "json"
 
     with open(path, "rb") as fh:
         try:
             reader = make_reader(fh)
-            for _schema, channel, message in reader.iter_messages(log_time_order=True):
-                if is_derived_topic(channel.topic) or channel.message_encoding != "json":
-                    continue
-                yield RecordedSample(channel.topic, int(message.log_time), bytes(message.data))
-        except (McapError, EOFError, ValueError) as exc:
-            raise RigInputError(f"{path}: not a readable MCAP recording ({exc})") from None
+            out = [RecordedSample(c.topic, int(m.log_time), bytes(m.data))
+                   for _s, c, m in reader.iter_messages(log_time_order=True) if wanted(c)]
+        except (McapError, EOFError, ValueError, struct.error) as exc:
+            first_error = exc
+        else:
+            yield from out
+            return
+    partial: list[RecordedSample] = []
+    channels: dict[int, Any] = {}
+    with open(path, "rb") as fh:
+        try:
+            for rec in StreamReader(fh).records:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message) and rec.channel_id in channels and wanted(channels[rec.channel_id]):
+                    partial.append(RecordedSample(channels[rec.channel_id].topic, int(rec.log_time), bytes(rec.data)))
+        except (McapError, EOFError, ValueError, struct.error):
+            pass  # the cut (or damage): what came before it is complete
+    if not partial:
+        raise RigInputError(f"{path}: not a readable MCAP recording ({first_error})") from None
+    partial.sort(key=lambda x: x.arrival_ns)
+    yield from partial
 
 
 def read_samples(path: str | Path) -> Iterator[RecordedSample]:
