@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import struct
 import threading
 import time
@@ -18,7 +19,7 @@ import pytest
 import websockets
 import zenoh
 from test_record_mcap import _fused, _samples, _truth
-from test_services_helpers import free_port, router, spawn, stop, wait_port
+from test_services_helpers import router, spawn, stop, wait_until
 
 from services.io.mcap_channels import RigChannels
 from services.io.mcap_record import write_mcap
@@ -28,6 +29,16 @@ from services.runtime.zenoh_config import ZenohSettings
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 OP_MESSAGE_DATA = 0x01
+
+
+def _served_port(log: Path) -> int:
+    """The port a `rig view` process announced on stderr (it was started with --port 0: any free port)."""
+    def port() -> int | None:
+        m = re.search(r"ws://127\.0\.0\.1:(\d+)", log.read_text()) if log.exists() else None
+        return int(m.group(1)) if m else None
+
+    found: int = wait_until(port, 30.0, "rig view's announcement of its port")
+    return found
 
 
 def _message_data(frame: bytes) -> tuple[int, int, bytes]:
@@ -78,12 +89,11 @@ async def _client(port: int, want: dict[str, int], timeout_s: float,
 @pytest.mark.slow
 def test_view_live_over_foxglove_websocket(tmp_path: Path) -> None:
     rig = "viewtest"
-    port = free_port()
     with router(tmp_path) as endpoint:
-        view = spawn(["view", "--rig", rig, "--connect", endpoint, "--port", str(port)], tmp_path / "view.log")
+        view = spawn(["view", "--rig", rig, "--connect", endpoint, "--port", "0"], tmp_path / "view.log")
         stop_pub = threading.Event()
         try:
-            wait_port(port, 30.0)
+            port = _served_port(tmp_path / "view.log")
             with zenoh.open(ZenohSettings(connect=(endpoint,)).to_config()) as session:
                 fused_pub = session.declare_publisher(f"rig/{rig}/attitude/fused")
                 truth_pub = session.declare_publisher(f"rig/{rig}/truth")
@@ -134,10 +144,9 @@ def test_view_recording_over_foxglove_websocket(tmp_path: Path) -> None:
     samples = _samples(time.time_ns(), 100)  # 1 s of truth + fused at 100 Hz
     rec = tmp_path / "rec.mcap"
     write_mcap(rec, rig, samples)
-    port = free_port()
-    view = spawn(["view", str(rec), "--port", str(port)], tmp_path / "view.log")
+    view = spawn(["view", str(rec), "--port", "0"], tmp_path / "view.log")
     try:
-        wait_port(port, 30.0)
+        port = _served_port(tmp_path / "view.log")
         info, _channels, got = asyncio.run(_client(port, {f"rig/{rig}/attitude/fused": 20}, 30.0))
     finally:
         assert stop(view) == 0, (tmp_path / "view.log").read_text()

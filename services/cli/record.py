@@ -117,7 +117,7 @@ def register(app: typer.Typer) -> None:
         recording: Annotated[
             Path | None, typer.Argument(help="Play this MCAP recording instead of the live topics (seek, pause).")
         ] = None,
-        port: Annotated[int, typer.Option(help="Foxglove WebSocket port (ws://HOST:PORT).")] = 8765,
+        port: Annotated[int, typer.Option(help="Foxglove WebSocket port (ws://HOST:PORT; 0 = any free port).")] = 8765,
         host: Annotated[str, typer.Option(help="Address to serve on (0.0.0.0 for the LAN).")] = "127.0.0.1",
         images: Annotated[
             Path | None, typer.Option(help="Live: a run directory whose camera frames are shown at --image-rate.")

@@ -13,6 +13,7 @@ recording's range). Derived channels are recomputed from the rig samples while p
 from __future__ import annotations
 
 import bisect
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -53,8 +54,9 @@ class ViewSettings:
             raise RigInputError(f"--images {str(self.images)!r}: not a directory")
 
 
-class _SceneOnSubscribe(foxglove.websocket.ServerListener):
-    """Re-log the model scene whenever a client subscribes to it (it is logged once, not streamed)."""
+class _Listener(foxglove.websocket.ServerListener):
+    """Re-logs the model scene whenever a client subscribes to it (it is logged once, not streamed); hands
+    playback control requests to the player."""
 
     def __init__(self) -> None:
         self.channels: RigChannels | None = None
@@ -68,7 +70,7 @@ class _SceneOnSubscribe(foxglove.websocket.ServerListener):
         return self.player.control(playback_control_request) if self.player is not None else None
 
 
-def _start(settings: ViewSettings, context: foxglove.Context, listener: _SceneOnSubscribe,
+def _start(settings: ViewSettings, context: foxglove.Context, listener: _Listener,
            **kw: Any) -> WebSocketServer:
     try:
         return foxglove.start_server(name=SERVER_NAME, host=settings.host, port=settings.port, context=context,
@@ -117,6 +119,11 @@ class Player:
                 self.status = PlaybackStatus.Playing
             return self._state(request.request_id)
 
+    def state_now(self) -> PlaybackState:
+        """The current playback state (to broadcast when it changes on its own, e.g. at the end)."""
+        with self._lock:
+            return self._state()
+
     def _state(self, request_id: str | None = None) -> PlaybackState:
         state = PlaybackState(status=self.status, current_time=self.current_ns, playback_speed=self.speed,
                               did_seek=self.did_seek, request_id=request_id)
@@ -158,20 +165,19 @@ def _play(recording: Path, settings: ViewSettings, stop: threading.Event | None)
     rig = samples[0].key.split("/")[1] if samples and samples[0].key.startswith("rig/") else "demo"
     channels = RigChannels(context, rig, mesh=default_mesh())
     player = Player(samples, channels)
-    listener = _SceneOnSubscribe()
+    listener = _Listener()
     listener.channels, listener.player = channels, player
     server = _start(settings, context, listener, capabilities=[Capability.PlaybackControl, Capability.Time],
                     playback_time_range=(player.start_ns, player.end_ns))
     print(f"rig view: {recording} on ws://{settings.host}:{server.port} (open it in Foxglove or Lichtblick)",
-          flush=True)
+          file=sys.stderr, flush=True)
     last_status = player.status
     try:
         while not stop.is_set():
             player.step()
             server.broadcast_time(player.current_ns)
             if player.status != last_status:
-                with player._lock:
-                    server.broadcast_playback_state(player._state())
+                server.broadcast_playback_state(player.state_now())
                 last_status = player.status
             time.sleep(_TICK_S)
     except KeyboardInterrupt:
@@ -189,7 +195,7 @@ def _live_images(settings: ViewSettings, start_ns: int) -> Iterator[tuple[str, i
 def _live(node_settings: NodeSettings, settings: ViewSettings) -> None:
     context = foxglove.Context()
     channels = RigChannels(context, node_settings.rig, mesh=default_mesh())
-    listener = _SceneOnSubscribe()
+    listener = _Listener()
     listener.channels = channels
     server = _start(settings, context, listener)
     clock: dict[str, int] = {}
@@ -208,7 +214,7 @@ def _live(node_settings: NodeSettings, settings: ViewSettings) -> None:
     with Node(node_settings) as node:
         node.subscribe_raw(f"rig/{node_settings.rig}/**", on_sample)
         print(f"rig view: live rig/{node_settings.rig}/** on ws://{settings.host}:{server.port} "
-              "(open it in Foxglove or Lichtblick)", flush=True)
+              "(open it in Foxglove or Lichtblick)", file=sys.stderr, flush=True)
         frames: Iterator[tuple[str, int, bytes]] | None = None
         pending: tuple[str, int, bytes] | None = None
         try:
