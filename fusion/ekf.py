@@ -26,8 +26,10 @@ IMU gap). Φ only differs from I in its attitude rows, so Φ P Φᵀ is one 3×n
 Updates (Joseph form — filterpy's ``KalmanFilter.update`` evaluated for ``H = [H3 0]``, see
 :func:`fusion.filter_math.joseph_update_att`; NIS ``zᵀ S⁻¹ z``; chi-square gate):
 
-- vision: ``z = log(q⁻¹ ⊗ q_vision) ≈ δθ + v``, ``H = [I 0]``, ``R`` from the measurement's Euler sigma
-  mapped to body axes (or ``settings.vision_sigma_rad``);
+- vision: ``z = log(q⁻¹ ⊗ q_vision) ≈ δθ + v``, ``H = [I 0]``, ``R`` the measurement's rotation-vector
+  covariance (body axes; defined through ±90° pitch), else its Euler sigma mapped to body axes, else
+  ``settings.vision_sigma_rad``; with ``settings.vision_noise_adaptive`` scaled per axis by the estimate of
+  the vision error's frame-to-frame correlation (:mod:`fusion.vision_noise`);
 - gravity: ``z = f − f̂``, ``f̂ = R(q)ᵀ(−g_e)``, ``H = [[f̂]× 0]``, with the accelerometer compensated for the
   lever arm (``f − ω̇ × r − ω × (ω × r)``) and used only when ``| |f| − g |`` and ``|ω|`` are small.
 
@@ -314,12 +316,20 @@ class AttitudeFilter:
         if self._core.st.initialised:
             self._core.flush_cov()
 
-    def add_vision(self, t_s: float, q_eb: ArrayLike, sigma_rad: ArrayLike | None = None) -> UpdateResult:
+    def add_vision(
+        self,
+        t_s: float,
+        q_eb: ArrayLike,
+        sigma_rad: ArrayLike | None = None,
+        cov_rotvec_rad2: ArrayLike | None = None,
+    ) -> UpdateResult:
         """Fuse a vision attitude stamped at its capture time ``t_s`` (s).
 
-        ``q_eb`` (4,) body → earth; ``sigma_rad`` (3,) 1σ of roll, pitch, yaw (None: the settings' default).
-        Late (t_s before the latest IMU sample), out-of-order and duplicated measurements are handled; see
-        :class:`UpdateResult` for the outcomes.
+        ``q_eb`` (4,) body → earth. Its noise: ``cov_rotvec_rad2`` (3, 3), rad², the covariance of the attitude
+        error as a rotation vector in body axes (``q_true = q_eb ⊗ exp(δθ)``; defined at every attitude), else
+        ``sigma_rad`` (3,) 1σ of roll, pitch, yaw (mapped to body axes; singular at ±90° pitch), else the
+        settings' default. Late (t_s before the latest IMU sample), out-of-order and duplicated measurements are
+        handled; see :class:`UpdateResult` for the outcomes.
         """
         t = float(t_s)
         try:
@@ -332,7 +342,16 @@ class AttitudeFilter:
             raise RigInputError("vision quaternion has zero norm")
         q: Quat = quat_normalize((qw, qx, qy, qz))
         self.counters["vision_received"] += 1
-        if sigma_rad is None:
+        if cov_rotvec_rad2 is not None:
+            C = np.asarray(cov_rotvec_rad2, dtype=np.float64)
+            if C.shape != (3, 3) or not np.all(np.isfinite(C)) or np.any(np.diag(C) < 0.0):
+                raise RigInputError(
+                    "vision cov_rotvec_rad2 must be a finite (3, 3) covariance (diagonal >= 0), "
+                    f"got {cov_rotvec_rad2!r}"
+                )
+            k = self.settings.vision_sigma_scale**2
+            R = 0.5 * k * (C + C.T) + self._eye3 * self.settings.vision_sigma_floor_rad**2
+        elif sigma_rad is None:
             R = self._R_vision_default
         else:
             sig = np.asarray(sigma_rad, dtype=np.float64).reshape(-1)
@@ -394,6 +413,7 @@ class AttitudeFilter:
                 )
             sigma = tuple(math.sqrt(max(v, 0.0)) for v in var)
         return FusedEstimate(
+            cov_rotvec_rad2=np.array(P, dtype=np.float64),
             t_s=t,
             q_eb=np.array(qt),
             euler_rad=np.array(e),
@@ -427,7 +447,12 @@ class AttitudeFilter:
             "initialised": st.initialised,
             "q_eb": list(st.q),
             "euler_deg": None if est is None else np.rad2deg(est.euler_rad).tolist(),
-            "sigma_deg": None if est is None else np.rad2deg(est.sigma_rad).tolist(),
+            "sigma_deg": (
+                None
+                if est is None or not np.all(np.isfinite(est.sigma_rad))
+                else np.rad2deg(est.sigma_rad).tolist()
+            ),
+            "cov_rotvec_rad2": None if est is None else est.cov_rotvec_rad2.tolist(),
             "gyro_bias_rad_s": list(st.b),
             "gyro_bias_sigma_rad_s": np.sqrt(np.diag(st.P)[3:6]).tolist(),
             "gyro_correction": core.c_matrix().tolist(),

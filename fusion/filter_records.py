@@ -93,7 +93,8 @@ class FusedEstimate:
     body_rate_rad_s: FloatArray
     """(3,) bias-, scale- and misalignment-corrected body rates p, q, r."""
     sigma_rad: FloatArray
-    """(3,) 1σ of roll, pitch, yaw (filter covariance mapped to Euler angles)."""
+    """(3,) 1σ of roll, pitch, yaw (filter covariance mapped to Euler angles; NaN within the gimbal-lock threshold
+    of ±90° pitch, see ``cov_rotvec_rad2``)."""
     gyro_bias_rad_s: FloatArray
     """(3,) estimated gyro offset at this sample, body axes: ``b + G f + K dT`` (g-sensitivity and
     temperature terms included)."""
@@ -103,6 +104,9 @@ class FusedEstimate:
     """State flags."""
     gyro_correction: FloatArray = field(default_factory=lambda: np.eye(3))
     """(3, 3) estimated gyro correction matrix C (ω = C (ω_meas − b))."""
+    cov_rotvec_rad2: FloatArray = field(default_factory=lambda: np.full((3, 3), np.nan))
+    """(3, 3) attitude-error covariance, rad², of the rotation vector δθ in body axes (``q_true = q ⊗ exp(δθ)``):
+    defined at every attitude, also in the gimbal band where ``sigma_rad`` is NaN."""
 
 
 @dataclass(frozen=True)

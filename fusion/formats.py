@@ -6,8 +6,12 @@ Degrees and seconds in files, radians inside (:class:`AttitudeTable`).
 
 Attitude columns: ``t_s, roll_deg, pitch_deg, yaw_deg`` required; optional ``roll_rate_deg_s, pitch_rate_deg_s,
 yaw_rate_deg_s`` (Euler rates), ``roll_sigma_deg, pitch_sigma_deg, yaw_sigma_deg`` (1σ), ``qw, qx, qy, qz``,
-``p_rad_s, q_rad_s, r_rad_s`` (body rates). IMU columns: ``t_s, gx_rad_s, gy_rad_s, gz_rad_s, ax_m_s2, ay_m_s2,
-az_m_s2`` (body FRD), optional ``temp_c``. Other columns are kept in ``extra`` when numeric, else ignored.
+``p_rad_s, q_rad_s, r_rad_s`` (body rates), ``cov_rotvec_xx_rad2, cov_rotvec_xy_rad2, cov_rotvec_xz_rad2,
+cov_rotvec_yy_rad2, cov_rotvec_yz_rad2, cov_rotvec_zz_rad2`` (the upper triangle of the attitude-error covariance,
+:data:`COV_ROTVEC_COLUMNS`). An empty sigma cell means "not defined" (pitch within the gimbal band, where the
+covariance carries the uncertainty); it is allowed only beside the covariance columns (so are empty Euler-rate
+cells). IMU columns: ``t_s, gx_rad_s, gy_rad_s, gz_rad_s, ax_m_s2, ay_m_s2, az_m_s2`` (body FRD), optional
+``temp_c``. Other columns are kept in ``extra`` when numeric, else ignored.
 
 Readers raise :class:`FormatError` naming file, line and column for: a missing required column, a column with
 the wrong unit (``roll_rad`` where ``roll_deg`` is required), a non-numeric or NaN value in a used column, and
@@ -17,6 +21,7 @@ non-increasing time.
 from __future__ import annotations
 
 import csv as csv_module
+import io
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -29,6 +34,7 @@ from fusion.errors import RigInputError
 
 __all__ = [
     "ATTITUDE_COLUMNS",
+    "COV_ROTVEC_COLUMNS",
     "IMU_COLUMNS",
     "AttitudeTable",
     "FormatError",
@@ -47,6 +53,13 @@ _RATE_COLUMNS = ("roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s")
 _SIGMA_COLUMNS = ("roll_sigma_deg", "pitch_sigma_deg", "yaw_sigma_deg")
 _Q_COLUMNS = ("qw", "qx", "qy", "qz")
 _BODY_RATE_COLUMNS = ("p_rad_s", "q_rad_s", "r_rad_s")
+COV_ROTVEC_COLUMNS = (
+    "cov_rotvec_xx_rad2", "cov_rotvec_xy_rad2", "cov_rotvec_xz_rad2",
+    "cov_rotvec_yy_rad2", "cov_rotvec_yz_rad2", "cov_rotvec_zz_rad2",
+)
+"""Upper triangle (xx, xy, xz, yy, yz, zz) of the attitude-error covariance, rad²: the rotation vector δθ in body
+axes (FRD) with ``q_true = q ⊗ exp(δθ)``. Defined at every attitude, also where the Euler 1σ is not."""
+_TRIU = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 IMU_COLUMNS = ("t_s", "gx_rad_s", "gy_rad_s", "gz_rad_s", "ax_m_s2", "ay_m_s2", "az_m_s2")
 
 
@@ -70,6 +83,9 @@ class AttitudeTable:
     """(N, 4) quaternion [w, x, y, z], body → earth, or None."""
     body_rate_rad_s: FloatArray | None = None
     """(N, 3) body rates p, q, r, or None."""
+    cov_rotvec_rad2: FloatArray | None = None
+    """(N, 3, 3) attitude-error covariance, rad², body axes (:data:`COV_ROTVEC_COLUMNS`), or None. Where it is
+    given, ``sigma_rad`` may be NaN (Euler 1σ undefined near ±90° pitch)."""
     extra: dict[str, FloatArray] = field(default_factory=dict)
     """Other numeric columns by name, (N,) each."""
 
@@ -84,6 +100,10 @@ class AttitudeTable:
         ):
             if arr is not None and arr.shape != (n, width):
                 raise RigInputError(f"AttitudeTable.{label} must have shape ({n}, {width}), got {arr.shape}")
+        if self.cov_rotvec_rad2 is not None and self.cov_rotvec_rad2.shape != (n, 3, 3):
+            raise RigInputError(
+                f"AttitudeTable.cov_rotvec_rad2 must have shape ({n}, 3, 3), got {self.cov_rotvec_rad2.shape}"
+            )
         for name, col in self.extra.items():
             if col.shape != (n,):
                 raise RigInputError(f"AttitudeTable.extra[{name!r}] must have shape ({n},), got {col.shape}")
@@ -194,10 +214,13 @@ def _require(csv: _Csv, names: Sequence[str]) -> None:
         raise FormatError(f"{csv.path}:{csv.header_line}: missing required column {name!r}")
 
 
-def _column(csv: _Csv, name: str) -> FloatArray:
+def _column(csv: _Csv, name: str, *, allow_empty: bool = False) -> FloatArray:
     j = csv.col(name)
     out = np.empty(len(csv.rows), dtype=np.float64)
     for i, row in enumerate(csv.rows):
+        if allow_empty and j < len(row) and row[j] == "":
+            out[i] = math.nan
+            continue
         if j >= len(row) or row[j] == "":
             raise FormatError(f"{csv.path}:{csv.row_lines[i]}: column {name!r} is empty")
         try:
@@ -214,14 +237,14 @@ def _columns(csv: _Csv, names: Sequence[str]) -> FloatArray:
     return np.stack([_column(csv, n) for n in names], axis=-1)
 
 
-def _optional(csv: _Csv, names: Sequence[str]) -> FloatArray | None:
+def _optional(csv: _Csv, names: Sequence[str], *, allow_empty: bool = False) -> FloatArray | None:
     present = [n for n in names if n in csv.header]
     if not present:
         return None
     if len(present) != len(names):
         missing = [n for n in names if n not in csv.header]
         raise FormatError(f"{csv.path}:{csv.header_line}: column group incomplete, missing {', '.join(missing)}")
-    return _columns(csv, names)
+    return np.stack([_column(csv, n, allow_empty=allow_empty) for n in names], axis=-1)
 
 
 def _check_rows(csv: _Csv) -> None:
@@ -266,10 +289,21 @@ def read_attitude_csv(path: str | Path) -> AttitudeTable:
     _check_rows(csv)
     t = _time(csv)
     euler = np.deg2rad(_columns(csv, ATTITUDE_COLUMNS[1:]))
-    rates = _optional(csv, _RATE_COLUMNS)
-    sigma = _optional(csv, _SIGMA_COLUMNS)
+    cov6 = _optional(csv, COV_ROTVEC_COLUMNS)
+    # Euler 1σ and rates may be left empty where undefined (gimbal band) when the covariance is on file.
+    rates = _optional(csv, _RATE_COLUMNS, allow_empty=cov6 is not None)
+    sigma = _optional(csv, _SIGMA_COLUMNS, allow_empty=cov6 is not None)
     q = _optional(csv, _Q_COLUMNS)
     pqr = _optional(csv, _BODY_RATE_COLUMNS)
+    cov: FloatArray | None = None
+    if cov6 is not None:
+        cov = np.empty((len(csv.rows), 3, 3))
+        for k, (a, b) in enumerate(_TRIU):
+            cov[:, a, b] = cov6[:, k]
+            cov[:, b, a] = cov6[:, k]
+        bad = np.nonzero(np.any(np.diagonal(cov, axis1=1, axis2=2) < 0.0, axis=1))[0]
+        if bad.size:
+            raise FormatError(f"{csv.path}:{csv.row_lines[int(bad[0])]}: covariance diagonal must be >= 0")
     if sigma is not None and np.any(sigma < 0):
         i = int(np.nonzero(np.any(sigma < 0, axis=1))[0][0])
         raise FormatError(f"{csv.path}:{csv.row_lines[i]}: sigma columns must be >= 0")
@@ -279,7 +313,7 @@ def read_attitude_csv(path: str | Path) -> AttitudeTable:
         if bad.size:
             i = int(bad[0])
             raise FormatError(f"{csv.path}:{csv.row_lines[i]}: quaternion qw..qz has norm {norms[i]:.6f}, not 1")
-    used = (*ATTITUDE_COLUMNS, *_RATE_COLUMNS, *_SIGMA_COLUMNS, *_Q_COLUMNS, *_BODY_RATE_COLUMNS)
+    used = (*ATTITUDE_COLUMNS, *_RATE_COLUMNS, *_SIGMA_COLUMNS, *_Q_COLUMNS, *_BODY_RATE_COLUMNS, *COV_ROTVEC_COLUMNS)
     return AttitudeTable(
         t_s=t,
         euler_rad=euler,
@@ -287,6 +321,7 @@ def read_attitude_csv(path: str | Path) -> AttitudeTable:
         sigma_rad=None if sigma is None else np.deg2rad(sigma),
         q_eb=q,
         body_rate_rad_s=pqr,
+        cov_rotvec_rad2=cov,
         extra=_extra(csv, used),
     )
 
@@ -309,7 +344,12 @@ def read_imu_csv(path: str | Path) -> ImuTable:
 
 
 def _write(
-    path: str | Path, names: list[str], cols: list[FloatArray], fmts: list[str], comments: Iterable[str]
+    path: str | Path,
+    names: list[str],
+    cols: list[FloatArray],
+    fmts: list[str],
+    comments: Iterable[str],
+    empty_if_nan: Sequence[int] = (),
 ) -> None:
     data = np.column_stack(cols) if cols else np.empty((0, 0))
     p = Path(path)
@@ -319,7 +359,19 @@ def _write(
             for line in str(c).splitlines():
                 fh.write(f"# {line}\n")
         fh.write(",".join(names) + "\n")
-        np.savetxt(fh, data, fmt=fmts, delimiter=",")
+        cells = list(empty_if_nan)
+        if data.size and cells and np.any(np.isnan(data[:, cells])):
+            # An undefined value (an Euler 1σ or rate in the gimbal band) is an empty cell in those columns.
+            buf = io.StringIO()
+            np.savetxt(buf, data, fmt=fmts, delimiter=",")
+            for line in buf.getvalue().splitlines():
+                parts = line.split(",")
+                for j in cells:
+                    if parts[j].lstrip("+-") == "nan":
+                        parts[j] = ""
+                fh.write(",".join(parts) + "\n")
+        else:
+            np.savetxt(fh, data, fmt=fmts, delimiter=",")
 
 
 def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterable[str] = ()) -> None:
@@ -327,6 +379,7 @@ def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterabl
     names = list(ATTITUDE_COLUMNS)
     cols: list[FloatArray] = [table.t_s, *np.rad2deg(table.euler_rad).T]
     fmts = ["%.6f"] + ["%.6f"] * 3
+    undefined_ok: list[int] = []  # columns whose NaN (gimbal band, beside the covariance) is an empty cell
     for group, arr, scale, fmt in (
         (_RATE_COLUMNS, table.euler_rate_rad_s, 180.0 / math.pi, "%.6f"),
         (_SIGMA_COLUMNS, table.sigma_rad, 180.0 / math.pi, "%.6g"),
@@ -334,14 +387,20 @@ def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterabl
         (_BODY_RATE_COLUMNS, table.body_rate_rad_s, 1.0, "%.8f"),
     ):
         if arr is not None:
+            if table.cov_rotvec_rad2 is not None and group in (_RATE_COLUMNS, _SIGMA_COLUMNS):
+                undefined_ok.extend(range(len(names), len(names) + len(group)))
             names.extend(group)
             cols.extend((arr * scale).T)
             fmts.extend([fmt] * len(group))
+    if table.cov_rotvec_rad2 is not None:
+        names.extend(COV_ROTVEC_COLUMNS)
+        cols.extend(table.cov_rotvec_rad2[:, a, b] for a, b in _TRIU)
+        fmts.extend(["%.6g"] * len(COV_ROTVEC_COLUMNS))
     for name, col in table.extra.items():
         names.append(name)
         cols.append(col)
         fmts.append("%.9g")
-    _write(path, names, cols, fmts, comments)
+    _write(path, names, cols, fmts, comments, undefined_ok)
 
 
 def write_imu_csv(path: str | Path, table: ImuTable, comments: Iterable[str] = ()) -> None:

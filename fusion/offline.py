@@ -3,7 +3,8 @@
 Vision measurements are fed to the filter in capture-time order just before the IMU sample that passes
 them, so the run needs no rewinds (the filter would handle late ones the same way). Output: one row per
 IMU sample from initialisation on (earlier samples have no valid attitude and are left out), with the
-attitude columns (README, "File formats") plus ``extra`` columns ``gyro_bias_x_rad_s``, ``gyro_bias_y_rad_s``,
+attitude columns (README, "File formats"; the attitude-error covariance as ``cov_rotvec_*_rad2``, the Euler 1σ
+empty where undefined) plus ``extra`` columns ``gyro_bias_x_rad_s``, ``gyro_bias_y_rad_s``,
 ``gyro_bias_z_rad_s`` (effective gyro offset ``b + G f``, rad/s), ``nis`` (latest vision NIS; NaN before any)
 and ``flags`` (bit mask,
 :data:`fusion.ekf.FLAG_BITS`). With ``smooth=True`` a fixed-interval RTS smoother replaces the attitude,
@@ -37,14 +38,25 @@ EXTRA_COLUMNS = ("gyro_bias_x_rad_s", "gyro_bias_y_rad_s", "gyro_bias_z_rad_s", 
 _PROGRESS_EVERY = 2000
 
 
-def _vision_arrays(vision: AttitudeTable) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+def _vision_arrays(
+    vision: AttitudeTable,
+) -> tuple[FloatArray, FloatArray, FloatArray | None, FloatArray | None]:
     q = vision.q_eb if vision.q_eb is not None else quaternion_from_euler(vision.euler_rad)
     keep = np.ones(len(vision), dtype=bool)
     ok = vision.extra.get("ok")
     if ok is not None:
         keep &= ok != 0.0
     sigma = vision.sigma_rad
-    return vision.t_s[keep], q[keep], None if sigma is None else sigma[keep]
+    cov = vision.cov_rotvec_rad2
+    if cov is None and sigma is not None:
+        # Euler 1σ only: rows where it is undefined (gimbal band, empty cells) cannot be weighted: skipped.
+        keep &= np.all(np.isfinite(sigma), axis=1)
+    return (
+        vision.t_s[keep],
+        q[keep],
+        None if sigma is None or cov is not None else sigma[keep],
+        None if cov is None else cov[keep],
+    )
 
 
 def run_forward(
@@ -61,9 +73,9 @@ def run_forward(
     filt = AttitudeFilter((settings or FilterSettings()).replace(delay_horizon_s=0.0))
     rec = filt.record(smoother=smoother)
     if vision is not None:
-        tv, qv, sv = _vision_arrays(vision)
+        tv, qv, sv, cv = _vision_arrays(vision)
     else:
-        tv, qv, sv = np.zeros(0), np.zeros((0, 4)), None
+        tv, qv, sv, cv = np.zeros(0), np.zeros((0, 4)), None, None
     # Plain lists: per-element numpy indexing would dominate the per-sample cost.
     t_imu, gyro, accel = imu.t_s.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
     temp: list[float | None] = imu.temp_c.tolist() if imu.temp_c is not None else [None] * len(t_imu)
@@ -79,7 +91,7 @@ def run_forward(
         for i in range(n):
             ti = t_imu[i]
             while j < nv and tvl[j] <= ti:
-                add_v(tvl[j], qvl[j], None if sv is None else sv[j])
+                add_v(tvl[j], qvl[j], None if sv is None else sv[j], None if cv is None else cv[j])
                 j += 1
             adv(ti, gyro[i], accel[i], temp[i])
             if progress is not None and (i % _PROGRESS_EVERY == 0 or i == n - 1):
@@ -88,7 +100,7 @@ def run_forward(
         if gc_was_enabled:
             gc.enable()
     while j < nv:  # measurements after the last IMU sample: still pending → counted, never applied
-        add_v(tvl[j], qvl[j], None if sv is None else sv[j])
+        add_v(tvl[j], qvl[j], None if sv is None else sv[j], None if cv is None else cv[j])
         j += 1
     filt.flush()
     return filt, rec
@@ -164,5 +176,6 @@ def fuse_offline(
         sigma_rad=sigma,
         q_eb=q,
         body_rate_rad_s=w,
+        cov_rotvec_rad2=np.ascontiguousarray(P_att, dtype=np.float64),
         extra=extra,
     )

@@ -122,7 +122,8 @@ def euler_rates(t_s: FloatArray, euler_rad: FloatArray, method: str, *, window: 
 def measurements_to_table(
     measurements: Sequence[VisionMeasurement], method: str, settings: VisionSettings, *, only_ok: bool = True
 ) -> AttitudeTable:
-    """Attitude table (the attitude CSV columns of README.md's file formats, incl. sigma, quaternion) of the
+    """Attitude table (the attitude CSV columns of README.md's file formats, incl. sigma, quaternion and the
+    rotation-vector covariance ``cov_rotvec_*_rad2``, body axes, when every row has one) of the
     measurements (only the ``ok`` ones by default), with Euler rates by ``settings.rate_method`` (``auto``:
     backward for paper/dlt, else savgol).
 
@@ -147,8 +148,12 @@ def measurements_to_table(
         rate_method = "backward" if method in _PAPER_RATE_METHODS else "savgol"
     rates = euler_rates(t, e, rate_method, window=settings.savgol_window, order=settings.savgol_order)
     bwd = euler_rates(t, e, "backward")
+    cov = np.array([m.cov_rotvec_rad2 for m in ms], dtype=np.float64).reshape(-1, 3, 3)
+    have_cov = bool(np.all(np.isfinite(cov)))
     sigma = np.array([m.sigma_rad for m in ms])
-    sigma = np.where(np.isfinite(sigma), sigma, 1e3)
+    # With the covariance on file an undefined Euler 1σ (gimbal band: NaN) stays undefined (an empty cell);
+    # without it (withheld rows in the table) an unknown one is written as 1000 rad.
+    sigma = np.where(np.isfinite(sigma) | (have_cov & np.isnan(sigma)), sigma, 1e3)
     extra = {
         "quality": np.array([m.quality for m in ms]),
         "n_points": np.array([float(m.n_points) for m in ms]),
@@ -164,6 +169,7 @@ def measurements_to_table(
         euler_rate_rad_s=rates,
         sigma_rad=sigma,
         q_eb=np.array([m.q_eb for m in ms]),
+        cov_rotvec_rad2=cov if have_cov else None,
         extra=extra,
     )
 

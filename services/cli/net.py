@@ -83,6 +83,11 @@ def _fmt(x: float | None, width: int = 7, prec: int = 2) -> str:
     return " " * (width - 1) + "-" if x is None else f"{x:+{width}.{prec}f}"
 
 
+def _sig(value: float | None) -> str:
+    """An Euler 1σ for display ("-" where undefined: the gimbal band)."""
+    return "-" if value is None else f"{value:.2f}"
+
+
 def format_line(msg: Message, *, t0_ns: int | None = None, lag_ms: float | None = None) -> str:
     """One human line summarising ``msg`` (used by ``rig listen``)."""
     t = (msg.t_ns - t0_ns) / 1e9 if t0_ns is not None else msg.t_ns / 1e9
@@ -91,7 +96,7 @@ def format_line(msg: Message, *, t0_ns: int | None = None, lag_ms: float | None 
     if isinstance(msg, FusedAttitude):
         return (
             f"{head} roll={_fmt(msg.roll_deg)}° pitch={_fmt(msg.pitch_deg)}° yaw={_fmt(msg.yaw_deg)}° "
-            f"σ=({msg.roll_sigma_deg:.2f},{msg.pitch_sigma_deg:.2f},{msg.yaw_sigma_deg:.2f})° "
+            f"σ=({_sig(msg.roll_sigma_deg)},{_sig(msg.pitch_sigma_deg)},{_sig(msg.yaw_sigma_deg)})° "
             f"q={_fmt(msg.q_rad_s, 6)}rad/s mode={msg.mode}{' IMU-LOST' if msg.imu_lost else ''}{tail}"
         )
     if isinstance(msg, VisionAttitude | Truth):

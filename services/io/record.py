@@ -26,7 +26,16 @@ import numpy as np
 
 from fusion.errors import RigInputError
 from fusion.formats import AttitudeTable, ImuTable, write_attitude_csv, write_imu_csv
-from services.runtime.messages import FusedAttitude, ImuSample, PayloadError, Truth, VisionAttitude, decode, topics
+from services.runtime.messages import (
+    FusedAttitude,
+    ImuSample,
+    PayloadError,
+    Truth,
+    VisionAttitude,
+    cov_from_wire,
+    decode,
+    topics,
+)
 from services.runtime.node import Node, NodeSettings
 
 __all__ = [
@@ -219,6 +228,13 @@ def _cols(msgs: Sequence[Any], names: Sequence[str]) -> np.ndarray:
     return np.array([[getattr(m, n) for n in names] for m in msgs], dtype=np.float64).reshape(len(msgs), len(names))
 
 
+def _cov(msgs: Sequence[FusedAttitude | VisionAttitude]) -> np.ndarray | None:
+    """(N, 3, 3) rotation-vector covariances of the records, or None unless every record has one."""
+    if not msgs or any(m.cov_rotvec_rad2 is None for m in msgs):
+        return None
+    return np.array([cov_from_wire(m.cov_rotvec_rad2 or []) for m in msgs], dtype=np.float64).reshape(-1, 3, 3)
+
+
 def truth_table(msgs: Sequence[Truth], t0_ns: int) -> AttitudeTable:
     """Truth records → :class:`AttitudeTable` with time relative to ``t0_ns``."""
     keep, t = _increasing(list(msgs), t0_ns)
@@ -241,6 +257,7 @@ def fused_table(msgs: Sequence[FusedAttitude], t0_ns: int) -> AttitudeTable:
         sigma_rad=np.radians(_cols(keep, ("roll_sigma_deg", "pitch_sigma_deg", "yaw_sigma_deg"))),
         q_eb=_cols(keep, ("qw", "qx", "qy", "qz")),
         body_rate_rad_s=_cols(keep, ("p_rad_s", "q_rad_s", "r_rad_s")),
+        cov_rotvec_rad2=_cov(keep),
         extra={"vision_only": np.array([1.0 if m.imu_lost else 0.0 for m in keep])},
     )
 
@@ -252,10 +269,12 @@ def vision_table(msgs: Sequence[VisionAttitude], t0_ns: int, *, ok_only: bool = 
         [[math.nan if s is None else s for s in (m.roll_sigma_deg, m.pitch_sigma_deg, m.yaw_sigma_deg)] for m in keep],
         dtype=np.float64,
     ).reshape(len(keep), 3)
+    cov = _cov(keep)
     return AttitudeTable(
         t_s=t,
         euler_rad=np.radians(_cols(keep, ("roll_deg", "pitch_deg", "yaw_deg"))),
-        sigma_rad=None if np.isnan(sig).any() else np.radians(sig),
+        sigma_rad=None if np.isnan(sig).any() and cov is None else np.radians(sig),
+        cov_rotvec_rad2=cov,
         q_eb=np.array([m.q_eb() for m in keep], dtype=np.float64).reshape(len(keep), 4),
         extra={"quality": np.array([m.quality for m in keep]), "n_points": np.array([float(m.n_points) for m in keep])},
     )

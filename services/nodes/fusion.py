@@ -34,7 +34,7 @@ import zenoh
 
 from fusion.conventions import body_rates_from_euler_rates, wrap_angle_rad
 from fusion.errors import RigInputError
-from services.runtime.messages import FusedAttitude, ImuSample, VisionAttitude
+from services.runtime.messages import FusedAttitude, ImuSample, VisionAttitude, cov_from_wire, cov_to_wire
 from services.runtime.node import Node, NodeSettings, OutputPort, settings_from_table
 
 if TYPE_CHECKING:
@@ -118,6 +118,12 @@ def _jsonable(x: Any) -> Any:
     if hasattr(x, "__dataclass_fields__"):
         return _jsonable(dataclasses.asdict(x))
     return x
+
+
+def _finite_or_none(x: Any) -> float | None:
+    """A float, or None where it is not finite (an undefined Euler 1σ: JSON has no NaN)."""
+    v = float(x)
+    return v if math.isfinite(v) else None
 
 
 def _flag_names(flags: Any) -> list[str]:
@@ -237,10 +243,12 @@ class FusionService:
             return  # the filter is reset when the IMU comes back; nothing to propagate against now
         if self.last_imu_t_ns is not None:
             self._follow_latency((self.last_imu_t_ns - msg.t_ns) / 1e9)
+        # The rotation-vector covariance where the message has one (defined at every attitude), else its Euler 1σ.
+        cov = None if msg.cov_rotvec_rad2 is None else np.array(cov_from_wire(msg.cov_rotvec_rad2))
         sig = [msg.roll_sigma_deg, msg.pitch_sigma_deg, msg.yaw_sigma_deg]
         sigma_rad = None if any(s is None for s in sig) else np.radians(np.array(sig, dtype=np.float64))
         q = np.array(msg.q_eb())
-        result = self.filter.add_vision(self._t_s(msg.t_ns), q, sigma_rad)
+        result = self.filter.add_vision(self._t_s(msg.t_ns), q, sigma_rad, cov)
         nis = float(result.nis)
         if math.isfinite(nis):
             self.last_nis = nis
@@ -267,7 +275,9 @@ class FusionService:
         if not np.all(np.isfinite(de_deg)):  # gimbal lock: Euler rates undefined (body rates still valid)
             de_deg = np.nan_to_num(de_deg, nan=0.0, posinf=0.0, neginf=0.0)
             extra_flags.append("euler_rates_undefined")
-        s_deg = np.degrees(np.asarray(est.sigma_rad, dtype=np.float64))
+        s_deg = np.degrees(np.asarray(est.sigma_rad, dtype=np.float64))  # NaN in the gimbal band → null
+        cov = getattr(est, "cov_rotvec_rad2", None)
+        cov_wire = cov_to_wire(cov) if cov is not None and np.all(np.isfinite(cov)) else None
         q = np.asarray(est.q_eb, dtype=np.float64)
         w = np.asarray(est.body_rate_rad_s, dtype=np.float64)
         b = np.asarray(est.gyro_bias_rad_s, dtype=np.float64)
@@ -288,9 +298,10 @@ class FusionService:
                 roll_rate_deg_s=float(de_deg[0]),
                 pitch_rate_deg_s=float(de_deg[1]),
                 yaw_rate_deg_s=float(de_deg[2]),
-                roll_sigma_deg=float(s_deg[0]),
-                pitch_sigma_deg=float(s_deg[1]),
-                yaw_sigma_deg=float(s_deg[2]),
+                roll_sigma_deg=_finite_or_none(s_deg[0]),
+                pitch_sigma_deg=_finite_or_none(s_deg[1]),
+                yaw_sigma_deg=_finite_or_none(s_deg[2]),
+                cov_rotvec_rad2=cov_wire,
                 qw=float(q[0]),
                 qx=float(q[1]),
                 qy=float(q[2]),
@@ -326,7 +337,10 @@ class FusionService:
         except RigInputError:  # gimbal lock: body rates undefined from Euler rates
             pqr = np.zeros(3)
         sig = [msg.roll_sigma_deg, msg.pitch_sigma_deg, msg.yaw_sigma_deg]
-        sig_f = [DEFAULT_VISION_SIGMA_DEG if s is None else float(s) for s in sig]
+        if msg.cov_rotvec_rad2 is not None:
+            sig_f: list[float | None] = [None if s is None else float(s) for s in sig]  # null: gimbal band
+        else:
+            sig_f = [DEFAULT_VISION_SIGMA_DEG if s is None else float(s) for s in sig]
         q = np.array(msg.q_eb())
         self.mode = "vision_only"
         self.pub.put(
@@ -342,6 +356,7 @@ class FusionService:
                 roll_sigma_deg=sig_f[0],
                 pitch_sigma_deg=sig_f[1],
                 yaw_sigma_deg=sig_f[2],
+                cov_rotvec_rad2=msg.cov_rotvec_rad2,
                 qw=float(q[0]),
                 qx=float(q[1]),
                 qy=float(q[2]),

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion.errors import RigInputError
-from services.runtime.messages import VisionAttitude
+from services.runtime.messages import VisionAttitude, cov_to_wire
 from services.runtime.node import Node, NodeSettings, OutputPort, Pacer, settings_from_table
 
 if TYPE_CHECKING:
@@ -224,6 +224,8 @@ def measurement_message(m: Any, t_ns: int, seq: int, proc_ms: float) -> VisionAt
         e = np.zeros(3)
         q = np.array([1.0, 0.0, 0.0, 0.0])
     quality = float(m.quality) if np.isfinite(m.quality) else 0.0
+    cov = getattr(m, "cov_rotvec_rad2", None)
+    cov_wire = cov_to_wire(cov) if cov is not None and ok and np.all(np.isfinite(cov)) else None
     return VisionAttitude(
         t_ns=t_ns,
         seq=seq,
@@ -237,6 +239,7 @@ def measurement_message(m: Any, t_ns: int, seq: int, proc_ms: float) -> VisionAt
         qx=float(q[1]),
         qy=float(q[2]),
         qz=float(q[3]),
+        cov_rotvec_rad2=cov_wire,
         ok=ok,
         quality=quality,
         n_points=int(m.n_points),

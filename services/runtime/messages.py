@@ -27,6 +27,7 @@ import msgspec
 from fusion.errors import RigInputError
 
 __all__ = [
+    "COV_ROTVEC_ORDER",
     "DEFAULT_RIG",
     "FUSED_MODES",
     "SCHEMA_VERSION",
@@ -40,6 +41,8 @@ __all__ = [
     "Topics",
     "Truth",
     "VisionAttitude",
+    "cov_from_wire",
+    "cov_to_wire",
     "decode",
     "decode_for_key",
     "encode",
@@ -98,6 +101,10 @@ class VisionAttitude(_Msg, frozen=True, kw_only=True):
     qy: float | None = None
     qz: float | None = None
     """The same attitude as a unit quaternion (body → earth); optional as in the attitude CSV: all four or none."""
+    cov_rotvec_rad2: list[float] | None = None
+    """Covariance (rad²) of the attitude error as a rotation vector δθ in body axes FRD (``q_true = q ⊗ exp(δθ)``),
+    upper triangle ``[xx, xy, xz, yy, yz, zz]`` (:data:`COV_ROTVEC_ORDER`): defined at every attitude, also near
+    ±90° pitch where the Euler 1σ fields are null. Receivers prefer it to the Euler 1σ."""
     ok: bool = True
     quality: float = 1.0
     n_points: int = 0
@@ -116,6 +123,24 @@ class VisionAttitude(_Msg, frozen=True, kw_only=True):
         return self.qw / n, self.qx / n, self.qy / n, self.qz / n
 
 
+COV_ROTVEC_ORDER: Final = ("xx", "xy", "xz", "yy", "yz", "zz")
+"""Order of the 6 values of a ``cov_rotvec_rad2`` field: the upper triangle of the 3×3 covariance, row by row."""
+_TRIU: Final = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def cov_to_wire(cov: Any) -> list[float]:
+    """A (3, 3) covariance → the 6 upper-triangle values of a ``cov_rotvec_rad2`` field (symmetrised)."""
+    return [0.5 * (float(cov[a][b]) + float(cov[b][a])) for a, b in _TRIU]
+
+
+def cov_from_wire(values: list[float]) -> list[list[float]]:
+    """The 6 values of a ``cov_rotvec_rad2`` field → the (3, 3) covariance as nested lists."""
+    out = [[0.0] * 3 for _ in range(3)]
+    for (a, b), v in zip(_TRIU, values, strict=True):
+        out[a][b] = out[b][a] = float(v)
+    return out
+
+
 QUATERNION_NORM_TOL: Final = 0.01
 """A message's quaternion must have |‖q‖ − 1| within this (it is then normalised)."""
 
@@ -129,9 +154,10 @@ class FusedAttitude(_Msg, frozen=True, kw_only=True):
     roll_rate_deg_s: float
     pitch_rate_deg_s: float
     yaw_rate_deg_s: float
-    roll_sigma_deg: float
-    pitch_sigma_deg: float
-    yaw_sigma_deg: float
+    roll_sigma_deg: float | None
+    pitch_sigma_deg: float | None
+    yaw_sigma_deg: float | None
+    """Euler 1σ; null where undefined (pitch within the gimbal-lock threshold of ±90°: see ``cov_rotvec_rad2``)."""
     qw: float
     qx: float
     qy: float
@@ -139,6 +165,8 @@ class FusedAttitude(_Msg, frozen=True, kw_only=True):
     p_rad_s: float
     q_rad_s: float
     r_rad_s: float
+    cov_rotvec_rad2: list[float] | None = None
+    """The filter's attitude-error covariance (rad², body axes, upper triangle as in :class:`VisionAttitude`)."""
     bgx_rad_s: float = 0.0
     bgy_rad_s: float = 0.0
     bgz_rad_s: float = 0.0
@@ -237,6 +265,13 @@ def _check_finite(msg: msgspec.Struct) -> None:
     if isinstance(msg, Health):
         for item in (*msg.inputs, *msg.outputs):
             _check_finite(item)
+    cov = getattr(msg, "cov_rotvec_rad2", None)
+    if cov is not None:
+        name = type(msg).__name__
+        if len(cov) != 6 or not all(math.isfinite(c) for c in cov):
+            raise PayloadError(f"{name}.cov_rotvec_rad2 must be 6 finite numbers (xx, xy, xz, yy, yz, zz)")
+        if cov[0] < 0.0 or cov[3] < 0.0 or cov[5] < 0.0:
+            raise PayloadError(f"{name}.cov_rotvec_rad2: variances (xx, yy, zz) must be >= 0, got {cov}")
     if isinstance(msg, VisionAttitude):
         q = (msg.qw, msg.qx, msg.qy, msg.qz)
         given = [c for c in q if c is not None]

@@ -20,7 +20,9 @@ __all__ = [
     "ModelLike",
     "VisionMeasurement",
     "VisionSettings",
+    "body_rotvec_covariance",
     "check_frame_images",
+    "rotvec_sigma_rad",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -66,7 +68,7 @@ class VisionSettings:
         redetect_fraction: re-detect features in a view when fewer than this fraction of the target survive.
         min_points: fewer accepted observations than this → measurement withheld (ok False).
         max_rms_px: reprojection RMS above this → ok False.
-        max_sigma_deg: any 1σ above this → ok False.
+        max_sigma_deg: any 1σ about a body axis (the rotation-vector covariance) above this → ok False.
         workers: threads for the per-camera work of "surface" (1 = all in the caller's thread).
         rate_method: one of :data:`RATE_METHODS`.
         savgol_window: Savitzky–Golay window (samples, odd); savgol_order: its polynomial order.
@@ -157,7 +159,8 @@ class VisionMeasurement:
         t_s: capture time (s).
         q_eb: (4,) attitude body → earth [w, x, y, z].
         euler_rad: (3,) roll, pitch, yaw (rad).
-        sigma_rad: (3,) 1σ of roll, pitch, yaw (rad).
+        sigma_rad: (3,) 1σ of roll, pitch, yaw (rad); NaN where undefined (pitch within the gimbal-lock threshold
+            of ±90°), inf when withheld.
         ok: False = withheld (missing frame, too few points, poor fit): must not be fused.
         quality: 0..1 (fraction of the expected observations that were used, scaled down by fit RMS).
         n_points: observations used in the fit (sum over cameras).
@@ -165,6 +168,9 @@ class VisionMeasurement:
         euler_rate_rad_s: (3,) streaming Euler rates (backward difference, paper eq. 39), NaN on the first.
         position_e_m: (3,) estimated centre of rotation (earth NED m), NaN if the method has none.
         rms_px: reprojection RMS (pixels), NaN if the method has none.
+        cov_rotvec_rad2: (3, 3) covariance (rad²) of the attitude error as a rotation vector in body axes FRD,
+            ``q_true = q_eb ⊗ exp(δθ)`` — defined at every attitude (the Euler 1σ is not near ±90° pitch); NaN
+            when withheld.
     """
 
     t_s: float
@@ -178,6 +184,22 @@ class VisionMeasurement:
     euler_rate_rad_s: FloatArray = field(default_factory=lambda: np.full(3, np.nan))
     position_e_m: FloatArray = field(default_factory=lambda: np.full(3, np.nan))
     rms_px: float = float("nan")
+    cov_rotvec_rad2: FloatArray = field(default_factory=lambda: np.full((3, 3), np.nan))
+
+
+def body_rotvec_covariance(R_eb: FloatArray, cov_rot_e: FloatArray) -> FloatArray:
+    """Body-axes covariance (3, 3) of an attitude error given as a left earth-axes perturbation
+    ``R_eb ← exp([δ_e]×) R_eb`` with covariance ``cov_rot_e`` (3, 3, rad²): ``δ_b = R_ebᵀ δ_e`` (the right,
+    body-axes perturbation ``R_eb exp([δ_b]×)`` of the fusion filter), so ``Σ_b = R_ebᵀ Σ_e R_eb``."""
+    R = np.asarray(R_eb, dtype=np.float64)
+    C = R.T @ np.asarray(cov_rot_e, dtype=np.float64) @ R
+    return np.asarray(0.5 * (C + C.T), dtype=np.float64)
+
+
+def rotvec_sigma_rad(cov_rotvec_rad2: FloatArray) -> FloatArray:
+    """(3,) 1σ (rad) about each body axis of a rotation-vector covariance (3, 3): what ``max_sigma_deg`` gates
+    (defined at every attitude, unlike the Euler 1σ)."""
+    return np.asarray(np.sqrt(np.maximum(np.diag(cov_rotvec_rad2), 0.0)), dtype=np.float64)
 
 
 class AttitudeEstimator(Protocol):

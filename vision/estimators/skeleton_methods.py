@@ -16,18 +16,27 @@ from fusion.conventions import (
     euler_from_matrix,
     matrix_from_quaternion,
     quaternion_from_euler,
+    quaternion_from_matrix,
     wrap_angle_rad,
 )
 from fusion.errors import RigInputError
+from fusion.filter_math import body_from_euler_matrix, euler_sigma_rad
 from vision.camera import Camera
-from vision.estimators.base import ModelLike, VisionMeasurement, VisionSettings, check_frame_images
+from vision.estimators.base import (
+    ModelLike,
+    VisionMeasurement,
+    VisionSettings,
+    body_rotvec_covariance,
+    check_frame_images,
+    rotvec_sigma_rad,
+)
 from vision.estimators.geometry import (
     kabsch_rotation,
     paper_rotation,
     triangulate_dlt,
     undistort_to_ideal_pixels,
 )
-from vision.estimators.posefit import PoseObservations, euler_covariance, fit_pose
+from vision.estimators.posefit import PoseObservations, fit_pose
 from vision.features import track_lk
 from vision.skeleton import SkeletonPixels, assemble_skeleton, initial_skeleton_pixels
 
@@ -202,14 +211,19 @@ class SkeletonEstimator:
                 flags.append("high_sigma")
                 ok = False
             quality = n_used / len(self.names)
+            # The paper's methods propagate pixel noise to Euler angles: mapped to body axes (W⁻¹ is defined
+            # everywhere; their Euler 1σ itself grows without bound towards ±90° pitch).
+            Winv = body_from_euler_matrix(euler)
+            cov_b = Winv @ np.diag(sigma**2) @ Winv.T if ok else np.full((3, 3), np.nan)
             meas = VisionMeasurement(t_s, quaternion_from_euler(euler), euler, sigma, ok, quality, n_used,
-                                     tuple(flags))
+                                     tuple(flags), cov_rotvec_rad2=cov_b)
         rate = np.full(3, np.nan)
         if self.last_euler is not None and self.last_t is not None and t_s > self.last_t:
             rate = wrap_angle_rad(meas.euler_rad - self.last_euler) / (t_s - self.last_t)
         self.last_euler, self.last_t = meas.euler_rad, t_s
         return VisionMeasurement(meas.t_s, meas.q_eb, meas.euler_rad, meas.sigma_rad, meas.ok, meas.quality,
-                                 meas.n_points, meas.flags, rate, meas.position_e_m, meas.rms_px)
+                                 meas.n_points, meas.flags, rate, meas.position_e_m, meas.rms_px,
+                                 meas.cov_rotvec_rad2)
 
     def _observed_body_points(self, pixels: FloatArray) -> FloatArray:
         """(V, N, 3) body points that the reference corners actually are: on each corner's viewing ray at the
@@ -255,18 +269,18 @@ class SkeletonEstimator:
             self.valid[v, k] = False
             flags.append("dropped_corner")
         assert fit is not None
-        cov_e = euler_covariance(fit.R_eb, fit.cov[:3, :3])
-        sigma = np.sqrt(np.maximum(np.diag(cov_e), 0.0))
         euler = euler_from_matrix(fit.R_eb)
+        cov_b = body_rotvec_covariance(fit.R_eb, fit.cov[:3, :3])
+        sigma = euler_sigma_rad(euler, cov_b)  # NaN within the gimbal-lock threshold; the covariance is gated
         ok = True
         if fit.rms_px > s.max_rms_px:
             flags.append("high_residual")
             ok = False
-        if np.any(sigma > np.radians(s.max_sigma_deg)):
+        if not np.all(np.isfinite(cov_b)) or np.any(rotvec_sigma_rad(cov_b) > np.radians(s.max_sigma_deg)):
             flags.append("high_sigma")
             ok = False
         if ok:
             self.R_last, self.c_last = fit.R_eb, fit.position_e_m
         quality = float(n / (len(self.names) * len(self.cameras)))
-        return VisionMeasurement(t_s, quaternion_from_euler(euler), euler, sigma, ok, quality, n, tuple(flags),
-                                 position_e_m=fit.position_e_m, rms_px=fit.rms_px)
+        return VisionMeasurement(t_s, quaternion_from_matrix(fit.R_eb), euler, sigma, ok, quality, n, tuple(flags),
+                                 position_e_m=fit.position_e_m, rms_px=fit.rms_px, cov_rotvec_rad2=cov_b)

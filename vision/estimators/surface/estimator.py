@@ -22,13 +22,20 @@ from fusion.conventions import (
     wrap_angle_rad,
 )
 from fusion.errors import RigInputError
+from fusion.filter_math import euler_sigma_rad
 from vision.camera import Camera
-from vision.estimators.base import ModelLike, VisionMeasurement, VisionSettings, check_frame_images
+from vision.estimators.base import (
+    ModelLike,
+    VisionMeasurement,
+    VisionSettings,
+    body_rotvec_covariance,
+    check_frame_images,
+    rotvec_sigma_rad,
+)
 from vision.estimators.geometry import project_pinhole, undistort_to_ideal_pixels
 from vision.estimators.posefit import (
     PoseFit,
     PoseObservations,
-    euler_covariance,
     fit_pose,
     refit_without_outliers,
     rotation_exp,
@@ -443,7 +450,8 @@ class SurfaceEstimator:
             self._settle -= 1
             # Points detected while settling inherit the larger error of the pose then.
             self._anchor_scale = _REACQ_SIGMA_FACTOR**2 if self._settle > 0 else 1.0
-            meas = replace(meas, flags=(*meas.flags, "reacquired"), sigma_rad=meas.sigma_rad * _REACQ_SIGMA_FACTOR)
+            meas = replace(meas, flags=(*meas.flags, "reacquired"), sigma_rad=meas.sigma_rad * _REACQ_SIGMA_FACTOR,
+                           cov_rotvec_rad2=meas.cov_rotvec_rad2 * _REACQ_SIGMA_FACTOR**2)
         elif reacquired:
             meas = replace(meas, flags=(*meas.flags, "reacquire_failed"))
         return self._finish(t_s, meas)
@@ -513,12 +521,17 @@ class SurfaceEstimator:
         if fit.cov_cluster is not None and np.trace(fit.cov_cluster[:3, :3]) > np.trace(fit.cov[:3, :3]):
             cov_meas = fit.cov_cluster
         cov_pose = cov_meas + self._anchor_covariance(fit, per_view)
-        sigma = np.sqrt(np.maximum(np.diag(euler_covariance(fit.R_eb, cov_pose[:3, :3])), 0.0))
+        # The rotation-vector covariance (body axes) carries the uncertainty at every attitude and is what is
+        # gated; the Euler 1σ is derived from it (NaN within the gimbal-lock threshold).
+        euler = euler_from_matrix(fit.R_eb)
+        cov_b = body_rotvec_covariance(fit.R_eb, cov_pose[:3, :3])
+        sigma = euler_sigma_rad(euler, cov_b)
+        sig_b = rotvec_sigma_rad(cov_b)
         ok = True
         if fit.rms_px > s.max_rms_px:
             flags.append("high_residual")
             ok = False
-        if not np.all(np.isfinite(sigma)) or np.any(sigma > np.radians(s.max_sigma_deg)):
+        if not np.all(np.isfinite(cov_b)) or np.any(sig_b > np.radians(s.max_sigma_deg)):
             flags.append("high_sigma")
             ok = False
         if not fit.converged:
@@ -549,10 +562,10 @@ class SurfaceEstimator:
             live = {int(b) for st in self.views for b in np.unique(st.batch)}
             for b in [b for b in self._batch_cov_b if b not in live]:
                 del self._batch_cov_b[b]
-        euler = euler_from_matrix(fit.R_eb)
         quality = float((n_obs / max(n_cand, 1)) * np.exp(-0.5 * (fit.rms_px / s.max_rms_px) ** 2))
-        return VisionMeasurement(t_s, quaternion_from_euler(euler), euler, sigma, ok, quality, n_obs, tuple(flags),
-                                 position_e_m=fit.position_e_m, rms_px=fit.rms_px)
+        return VisionMeasurement(t_s, quaternion_from_matrix(fit.R_eb), euler, sigma, ok, quality, n_obs,
+                                 tuple(flags), position_e_m=fit.position_e_m, rms_px=fit.rms_px,
+                                 cov_rotvec_rad2=cov_b)
 
     def _rot_blocks(self, R: FloatArray) -> FloatArray:
         """blockdiag(R, R) (or R when the position is held): the pose-perturbation axes map of an attitude."""
@@ -610,4 +623,5 @@ class SurfaceEstimator:
                 rate = wrap_angle_rad(meas.euler_rad - self.last_euler) / (t_s - self.last_euler_t)
             self.last_euler, self.last_euler_t = meas.euler_rad, t_s
         return VisionMeasurement(meas.t_s, meas.q_eb, meas.euler_rad, meas.sigma_rad, meas.ok, meas.quality,
-                                 meas.n_points, meas.flags, rate, meas.position_e_m, meas.rms_px)
+                                 meas.n_points, meas.flags, rate, meas.position_e_m, meas.rms_px,
+                                 meas.cov_rotvec_rad2)
