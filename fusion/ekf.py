@@ -374,7 +374,9 @@ class AttitudeFilter:
         q = quat_normalize(quat_mul(st.q, self._dq_window))
         bias = core.effective_bias(self._newest_a)
         rate = core.corrected_rate(self._newest_g, bias)
-        P = st.P[:3, :3]
+        vx = core.vis_excess
+        # + the variance vision's frame-to-frame correlated error leaves in the estimate (fusion.vision_noise)
+        P = st.P[:3, :3] + np.diag(vx[:3])
         lag = self._newest_t - (core.t - st.acc[0])  # P is at the start of the pending block
         if lag > 0.0:
             P = P + self._eye3 * (self._gyro_var_rate * lag)

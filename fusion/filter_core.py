@@ -32,6 +32,7 @@ from fusion.filter_math import (
 from fusion.filter_records import FLAG_BITS, Epoch, ForwardRecord, VisionMeasurement
 from fusion.filter_settings import FilterSettings
 from fusion.filter_state import EMPTY_BLOCK, IDENTITY_C, FilterState, HistoryRecord, Vec3
+from fusion.vision_noise import correlated_excess_variance, frame_correlation
 
 __all__ = ["ErrorStateCore"]
 
@@ -126,6 +127,9 @@ class ErrorStateCore:
         self.temp_in: float | None = None  # temperature of the latest processed sample as given (history)
         self.bits = 0  # event bits of the current sample interval
         self._gap_var_rate = 0.0
+        self.vis_excess: tuple[float, ...] = (0.0,) * 6
+        """Attitude variance (rad², body x, y, z: forward, then smoothed) that vision's correlated error adds to
+        the filter's own (:mod:`fusion.vision_noise`), as of the latest accepted vision update."""
 
     # --- samples and records ------------------------------------------------------------------------------
 
@@ -422,6 +426,7 @@ class ErrorStateCore:
     def _fill_epoch(self, ep: Epoch) -> None:
         st = self.st
         ep.q, ep.b, ep.C, ep.G, ep.K, ep.m, ep.P = st.q, st.b, st.C, st.G, st.K, st.m, st.P
+        ep.vx = self.vis_excess
 
     # --- updates --------------------------------------------------------------------------------------------
 
@@ -505,7 +510,11 @@ class ErrorStateCore:
         q = st.q
         qe = quat_mul((q[0], -q[1], -q[2], -q[3]), m.q)
         z = np.array(quat_log(qe))
+        p_prior = (float(st.P[0, 0]), float(st.P[1, 1]), float(st.P[2, 2]))
+        last_t = st.last_vision_t
         ok, nis = self._kalman_update(z, m.R, None, self._gate_vision)
+        if ok:
+            self._note_correlated_error(m, p_prior, last_t)
         m.nis = nis
         st.nis = nis
         if self.nis_log is not None:
@@ -541,6 +550,21 @@ class ErrorStateCore:
             self.bits |= _REINIT
             return
         self._set_status(m, "rejected")
+
+    def _note_correlated_error(self, m: VisionMeasurement, p_prior: Vec3, last_t: float | None) -> None:
+        """The variance vision's correlated error adds to the estimate (:mod:`fusion.vision_noise`): per body
+        axis ``ρ R_ii (g − g0)`` at this update's gain ``K_i = P⁻_ii / (P⁻_ii + R_ii)`` and frame interval."""
+        rho = self.settings.vision_correlated_fraction
+        if rho <= 0.0 or last_t is None or not m.t > last_t:
+            return
+        phi = frame_correlation(m.t - last_t, self.settings.vision_correlation_time_s)
+        fwd, smo = [], []
+        for i in range(3):
+            r = float(m.R[i, i])
+            gf, gs = correlated_excess_variance(p_prior[i] / (p_prior[i] + r), phi)
+            fwd.append(rho * r * gf)
+            smo.append(rho * r * gs)
+        self.vis_excess = (*fwd, *smo)
 
     def _gravity(self, t0: float, g0: Vec3, t1: float, g1: Vec3, a1: Vec3) -> None:
         """Gravity (roll/pitch) update from the accelerometer sample at t1, lever-arm compensated."""

@@ -145,7 +145,7 @@ class Epoch:
 
     __slots__ = (
         "C", "G", "K", "P", "P_pred", "Phi", "accel", "b", "bits", "brk", "dT", "dx", "gyro", "m", "nis", "q",
-        "sample", "t",
+        "sample", "t", "vx",
     )
 
     def __init__(self, t: float) -> None:
@@ -178,6 +178,9 @@ class Epoch:
         """Raw accelerometer sample (sample epochs)."""
         self.nis = math.nan
         self.bits = 0
+        self.vx: tuple[float, ...] = (0.0,) * 6
+        """Attitude variance (rad², body x, y, z) that vision's correlated error adds to the forward estimate's,
+        then to the smoothed one's (:mod:`fusion.vision_noise`)."""
 
 
 class ForwardRecord:

@@ -98,6 +98,13 @@ class FilterSettings:
     as independent from frame to frame; where they are correlated (``rig simulate`` + ``rig vision`` on
     rig-3dof: 0.8 frame-to-frame, ~0.3 s) it averages them as if they were not and its 1σ is optimistic:
     3–5 there makes the 1σ honest at about the same RMS."""
+    vision_correlated_fraction: float = 0.8
+    """Share ρ of each vision measurement's error variance that is correlated from frame to frame (a first-order
+    Gauss–Markov error per axis, :mod:`fusion.vision_noise`); the fused covariance adds what of it the
+    averaging cannot remove (the estimate itself is unchanged). 0 = white vision errors. Default: measured on
+    ``rig simulate`` + ``rig vision`` (surface method; docs/fusion.md)."""
+    vision_correlation_time_s: float = 0.5
+    """Correlation time τ_c of that correlated part (s)."""
     vision_sigma_floor_rad: float = 1.0e-5
     """Lower bound on any vision sigma (guards against a zero sigma column)."""
     # --- gates, recovery --------------------------------------------------------------------------------------
@@ -173,6 +180,7 @@ class FilterSettings:
             "vision_sigma_rad",
             "vision_sigma_floor_rad",
             "vision_sigma_scale",
+            "vision_correlation_time_s",
             "vision_timeout_s",
             "reinit_after_s",
             "reinit_bias_inflation",
@@ -201,6 +209,9 @@ class FilterSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0.0:
                 raise RigInputError(f"FilterSettings.{name} must be a finite number >= 0, got {v!r}")
+        rho = self.vision_correlated_fraction
+        if isinstance(rho, bool) or not isinstance(rho, int | float) or not 0.0 <= rho < 1.0:
+            raise RigInputError(f"FilterSettings.vision_correlated_fraction must be in [0, 1), got {rho!r}")
         if not isinstance(self.initial_yaw_rad, int | float) or not math.isfinite(self.initial_yaw_rad):
             raise RigInputError(f"FilterSettings.initial_yaw_rad must be finite, got {self.initial_yaw_rad!r}")
         if self.calibration not in CALIBRATION_MODES:

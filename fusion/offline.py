@@ -142,7 +142,9 @@ def fuse_offline(
         b = sm.gyro_bias_rad_s
         u = gyro[idx] - b - np.einsum("nij,nj->ni", sm.g_sensitivity, accel[idx]) - sm.temp_coeff * dT[idx, None]
         w = np.einsum("nij,nj->ni", sm.gyro_correction, u)
-        P_att = sm.P_att
+        # + what vision's correlated error leaves in the smoothed estimate (fusion.vision_noise)
+        vx_s = np.array([samples[k].vx[3:] for k in idx], dtype=np.float64).reshape(-1, 3)
+        P_att = sm.P_att + vx_s[:, :, None] * np.eye(3)
     else:
         idx = np.nonzero(good)[0]
         sel = [samples[k] for k in idx]
@@ -154,6 +156,8 @@ def fuse_offline(
         u = gyro[idx] - b - np.einsum("nij,nj->ni", G, accel[idx]) - K * dT[idx, None]
         w = np.einsum("nij,nj->ni", C, u)
         P_att = np.array([ep.P[:3, :3] for ep in sel if ep.P is not None]).reshape(-1, 3, 3)
+        vx_f = np.array([ep.vx[:3] for ep in sel], dtype=np.float64).reshape(-1, 3)
+        P_att = P_att + vx_f[:, :, None] * np.eye(3)  # vision's correlated error (fusion.vision_noise)
     euler = euler_from_quaternion(q)
     W = euler_rate_matrix(euler)
     rates = np.einsum("nij,nj->ni", W, w)
