@@ -32,6 +32,8 @@ from fusion.offline import fuse_offline, run_forward
 
 DEG = math.pi / 180.0
 VISION_SIGMA_RAD = 0.05 * DEG
+WHITE_VISION = FilterSettings(vision_correlated_fraction=0.0)
+"""The simulated vision of these tests has white errors (fusion.filter_sim): no correlated part to model."""
 IMU_RATE_HZ = 200.0
 VISION_RATE_HZ = 100.0
 LATENCY_S = 0.030
@@ -320,7 +322,7 @@ def test_reinitialise_from_vision_after_persistent_rejection() -> None:
 
 def test_dropout_coasts_flagged_with_growing_sigma() -> None:
     _, imu, _, vis = _data(duration_s=10.0, dropouts_s=((4.0, 7.0),))
-    out = fuse_offline(imu, vis.table())
+    out = fuse_offline(imu, vis.table(), WHITE_VISION)
     flags = out.extra["flags"].astype(int)
     s = FilterSettings()
     coast = (flags & FLAG_BITS["coasting"]) != 0
@@ -438,7 +440,8 @@ def _mems_run(  # type: ignore[no-untyped-def]
         latency_s=LATENCY_S,
         **vision_kw,  # type: ignore[arg-type]
     )
-    return sc, chunk.table, true_bias, vis, settings_for_imu_model(model, IMU_RATE_HZ)
+    # The simulated vision errors here are white: no frame-to-frame correlated part in the vision noise model.
+    return sc, chunk.table, true_bias, vis, settings_for_imu_model(model, IMU_RATE_HZ, base=WHITE_VISION)
 
 
 def _live(settings: FilterSettings, imu: ImuTable, vis) -> dict[str, np.ndarray]:  # type: ignore[no-untyped-def]
