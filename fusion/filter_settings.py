@@ -94,10 +94,10 @@ class FilterSettings:
     vision_sigma_rad: float = 0.05 * _DEG
     """1σ per axis of a vision attitude when the measurement carries no sigma."""
     vision_sigma_scale: float = 1.0
-    """Multiplies every vision sigma (the measurement's or ``vision_sigma_rad``). The filter treats vision errors
-    as independent from frame to frame; where they are correlated (``rig simulate`` + ``rig vision`` on
-    rig-3dof: 0.8 frame-to-frame, ~0.3 s) it averages them as if they were not and its 1σ is optimistic:
-    3–5 there makes the 1σ honest at about the same RMS."""
+    """Multiplies every vision sigma or covariance (the measurement's or ``vision_sigma_rad``): for a vision
+    whose own 1σ is too small or too large per frame. Frame-to-frame correlation of its errors is modelled by
+    ``vision_correlated_fraction`` (scaling R for it, 3–5 on ``rig simulate`` + ``rig vision``, also lowers the
+    weight of vision and changes the RMS)."""
     vision_correlated_fraction: float = 0.8
     """Share ρ of each vision measurement's error variance that is correlated from frame to frame (a first-order
     Gauss–Markov error per axis, :mod:`fusion.vision_noise`); the fused covariance adds what of it the

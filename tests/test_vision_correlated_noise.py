@@ -32,8 +32,8 @@ CORRELATION_TIME_S = 0.2
 SEEDS = (1, 2, 3)
 COVERAGE_RANGE = (0.55, 0.92)
 """Fraction of errors within 1σ, per axis, pooled over the seeds and both scenarios (0.68 if honest). Measured:
-forward 0.70 / 0.68 / 0.87, smoothed 0.70 / 0.68 / 0.90 (yaw is conservative: the model's steady-gain
-approximation); errors correlated over ~0.5 s leave ~30 independent samples per run, hence the width."""
+forward 0.60 / 0.60 / 0.63, smoothed 0.70 / 0.68 / 0.90 (smoothed yaw is conservative: the model's steady-gain
+approximation); errors correlated over ~0.2 s leave ~60 independent samples per run, hence the width."""
 WHITE_MODEL_MAX_COVERAGE = 0.5
 """The same data with the white-noise model (correlated fraction 0): the 1σ is optimistic."""
 
