@@ -28,8 +28,9 @@ Updates (Joseph form — filterpy's ``KalmanFilter.update`` evaluated for ``H = 
 
 - vision: ``z = log(q⁻¹ ⊗ q_vision) ≈ δθ + v``, ``H = [I 0]``, ``R`` the measurement's rotation-vector
   covariance (body axes; defined through ±90° pitch), else its Euler sigma mapped to body axes, else
-  ``settings.vision_sigma_rad``; with ``settings.vision_noise_adaptive`` scaled per axis by the estimate of
-  the vision error's frame-to-frame correlation (:mod:`fusion.vision_noise`);
+  ``settings.vision_sigma_rad`` (× ``vision_sigma_scale``²). Vision's frame-to-frame correlated error (a
+  Gauss–Markov part, ``vision_correlated_fraction``) is a consider term: the output covariance adds what of
+  it the averaging leaves in the estimate (:mod:`fusion.vision_noise`);
 - gravity: ``z = f − f̂``, ``f̂ = R(q)ᵀ(−g_e)``, ``H = [[f̂]× 0]``, with the accelerometer compensated for the
   lever arm (``f − ω̇ × r − ω × (ω × r)``) and used only when ``| |f| − g |`` and ``|ω|`` are small.
 
