@@ -42,7 +42,7 @@ FUSED_FIELDS = (
     "v", "t_ns", "seq", "roll_deg", "pitch_deg", "yaw_deg", "roll_rate_deg_s", "pitch_rate_deg_s",
     "yaw_rate_deg_s", "roll_sigma_deg", "pitch_sigma_deg", "yaw_sigma_deg", "qw", "qx", "qy", "qz",
     "p_rad_s", "q_rad_s", "r_rad_s", "bgx_rad_s", "bgy_rad_s", "bgz_rad_s", "nis", "mode", "imu_lost",
-    "vision_age_ms", "flags",
+    "vision_age_ms", "flags", "cov_rotvec_rad2",
 )  # fmt: skip
 
 
