@@ -93,7 +93,8 @@ class FusedEstimate:
     body_rate_rad_s: FloatArray
     """(3,) bias-, scale- and misalignment-corrected body rates p, q, r."""
     sigma_rad: FloatArray
-    """(3,) 1σ of roll, pitch, yaw (filter covariance mapped to Euler angles)."""
+    """(3,) 1σ of roll, pitch, yaw (filter covariance mapped to Euler angles; NaN within the gimbal-lock threshold
+    of ±90° pitch, see ``cov_rotvec_rad2``)."""
     gyro_bias_rad_s: FloatArray
     """(3,) estimated gyro offset at this sample, body axes: ``b + G f + K dT`` (g-sensitivity and
     temperature terms included)."""
@@ -103,6 +104,9 @@ class FusedEstimate:
     """State flags."""
     gyro_correction: FloatArray = field(default_factory=lambda: np.eye(3))
     """(3, 3) estimated gyro correction matrix C (ω = C (ω_meas − b))."""
+    cov_rotvec_rad2: FloatArray = field(default_factory=lambda: np.full((3, 3), np.nan))
+    """(3, 3) attitude-error covariance, rad², of the rotation vector δθ in body axes (``q_true = q ⊗ exp(δθ)``):
+    defined at every attitude, also in the gimbal band where ``sigma_rad`` is NaN."""
 
 
 @dataclass(frozen=True)
@@ -141,7 +145,7 @@ class Epoch:
 
     __slots__ = (
         "C", "G", "K", "P", "P_pred", "Phi", "accel", "b", "bits", "brk", "dT", "dx", "gyro", "m", "nis", "q",
-        "sample", "t",
+        "sample", "t", "vx",
     )
 
     def __init__(self, t: float) -> None:
@@ -174,6 +178,9 @@ class Epoch:
         """Raw accelerometer sample (sample epochs)."""
         self.nis = math.nan
         self.bits = 0
+        self.vx: tuple[float, ...] = (0.0,) * 6
+        """Attitude variance (rad², body x, y, z) that vision's correlated error adds to the forward estimate's,
+        then to the smoothed one's (:mod:`fusion.vision_noise`)."""
 
 
 class ForwardRecord:
