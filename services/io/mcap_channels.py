@@ -102,9 +102,9 @@ class AttitudeError(msgspec.Struct, frozen=True, kw_only=True):
     roll_err_deg: float
     pitch_err_deg: float
     yaw_err_deg: float
-    roll_sigma_deg: float
-    pitch_sigma_deg: float
-    yaw_sigma_deg: float
+    roll_sigma_deg: float | None  # null where the Euler 1σ is undefined (pitch at ±90°)
+    pitch_sigma_deg: float | None
+    yaw_sigma_deg: float | None
     truth_age_ms: float
 
 

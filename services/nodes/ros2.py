@@ -34,14 +34,14 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, cast
 
 import numpy as np
 import xxhash
 
 from fusion.conventions import quaternion_multiply
 from fusion.errors import RigInputError
-from services.runtime.messages import FusedAttitude, PayloadError, Truth, VisionAttitude, decode, topics
+from services.runtime.messages import FusedAttitude, PayloadError, Truth, VisionAttitude, cov_from_wire, decode, topics
 from services.runtime.node import Node, NodeSettings
 
 __all__ = [
@@ -183,14 +183,24 @@ def _quat(q_ros: np.ndarray) -> Any:
 
 def imu_message(
     t_ns: int, q_eb: Any, sigma_deg: tuple[float, float, float] | None, pqr_rad_s: tuple[float, float, float] | None,
-    frame_id: str,
+    frame_id: str, cov_rotvec_frd_rad2: Any = None,
 ) -> Any:
-    """A ``sensor_msgs/msg/Imu`` (ENU/FLU) of one attitude; None parts are 'not provided' (covariance[0] = −1)."""
+    """A ``sensor_msgs/msg/Imu`` (ENU/FLU) of one attitude; None parts are 'not provided' (covariance[0] = −1).
+
+    The orientation covariance is the rotation-vector covariance ``cov_rotvec_frd_rad2`` (3, 3; body FRD, rad²)
+    turned to body FLU (``D Σ D``, ``D = diag(1, −1, −1)``) when given, else the diagonal of ``sigma_deg``.
+    """
     ts = typestore()
     Imu = ts.types[IMU_TYPE]
     Vector3 = ts.types["geometry_msgs/msg/Vector3"]
     not_given = np.array([-1.0] + [0.0] * 8)
-    cov_q = not_given if sigma_deg is None else np.diag([math.radians(s) ** 2 for s in sigma_deg]).reshape(9)
+    if cov_rotvec_frd_rad2 is not None:
+        d = np.array([1.0, -1.0, -1.0])
+        cov_q = (np.asarray(cov_rotvec_frd_rad2, dtype=float) * np.outer(d, d)).reshape(9)
+    elif sigma_deg is not None:
+        cov_q = np.diag([math.radians(s) ** 2 for s in sigma_deg]).reshape(9)
+    else:
+        cov_q = not_given
     if pqr_rad_s is None:
         w, cov_w = Vector3(x=0.0, y=0.0, z=0.0), not_given
     else:
@@ -213,8 +223,10 @@ def quaternion_message(t_ns: int, q_eb: Any, frame_id: str) -> Any:
 
 
 def _fused_imu(f: FusedAttitude, frame_id: str) -> Any:
-    return imu_message(f.t_ns, (f.qw, f.qx, f.qy, f.qz), (f.roll_sigma_deg, f.pitch_sigma_deg, f.yaw_sigma_deg),
-                       (f.p_rad_s, f.q_rad_s, f.r_rad_s), frame_id)
+    sig = (f.roll_sigma_deg, f.pitch_sigma_deg, f.yaw_sigma_deg)
+    sigma = None if None in sig else cast("tuple[float, float, float]", sig)
+    cov = None if f.cov_rotvec_rad2 is None else cov_from_wire(f.cov_rotvec_rad2)
+    return imu_message(f.t_ns, (f.qw, f.qx, f.qy, f.qz), sigma, (f.p_rad_s, f.q_rad_s, f.r_rad_s), frame_id, cov)
 
 
 class Ros2Publisher:
