@@ -1,0 +1,768 @@
+"""Model registration: the 6-DOF pose of the model's mesh in a reference frame pair, from its silhouette.
+
+The CAD mesh's pose at the reference is never known exactly; a nominal pose (from an inclinometer, the sting's
+drawing) may be a few degrees and millimetres off. :func:`register_model` refines it by aligning the mesh's
+**outer silhouette** with the images of every camera — a cue that does not depend on the model's paint,
+lighting or texture, only on its shape and the cameras' calibration.
+
+Pose
+    ``q_eb`` (4,) [w, x, y, z] body → earth and ``p_e_m`` (3,) earth NED metres: a body point ``p_b`` (FRD,
+    metres about the model's body origin) is at ``R_eb(q_eb) p_b + p_e_m``, as the renderer
+    (:mod:`vision.sim.render`) draws it and as :class:`vision.camera.Camera` projects it. The fit perturbs the
+    pose as ``R = exp([δ]×) R₀`` (δ in earth axes, rotation about the body origin) and ``p = p₀ + δp``.
+
+Method (per camera; all cameras fitted jointly, ``scipy.optimize.least_squares``)
+    1. **Silhouette samples.** The mesh's contour generators at the current pose: edges where the surface folds
+       over as seen from the camera (both adjacent triangles' third vertices project to the same side of the
+       edge; open boundary edges too) — a test that needs no consistent winding, so any user mesh works.
+       Points are sampled along them every ``sample_step_px`` and kept only where they lie on the *outer*
+       outline: the mesh's rasterised silhouette (:func:`cv2.fillConvexPoly` of the projected triangles) is
+       empty just outside the point and filled just inside. Each keeps its body coordinates and its outward
+       image normal.
+    2. **Coarse: directional chamfer**, on an image pyramid (``coarse_levels``). Canny edges, split into
+       ``orientation_bins`` by gradient direction, each bin's distance transform
+       (:func:`cv2.distanceTransform`) truncated at ``chamfer_truncation_px``; a silhouette sample reads the
+       distance transform of its normal's bin (a background stripe or a painted line across the outline does
+       not attract it). Robust (soft-ℓ1) least squares over the 6 parameters, samples re-extracted at the new
+       pose until the pose settles.
+    3. **Fine: sub-pixel edges**, full resolution. Along each sample's normal (±``search_px``) the smoothed
+       image's profile; the strongest gradient (weighted towards the prediction, its direction within
+       ``max_normal_angle_deg`` of the normal) located to sub-pixel by a parabola; Huber least squares on the
+       signed normal distances, re-associated at each new pose until the step is negligible.
+    4. **1σ**: Gauss–Newton covariance at the solution scaled by the residual variance, and its cluster-robust
+       (sandwich) version over ``cluster_px`` image cells (neighbouring samples share edge-localisation errors);
+       the larger of the two per parameter. Rotation 1σ is about body axes (the right-multiplied error of
+       :func:`fusion.conventions.attitude_error_rotvec`), position 1σ in earth NED.
+    5. **Refusal**: a registration is ``converged=False`` (with the reason in ``message``) when, in any view, too
+       few silhouette samples find their edge (``min_inlier_fraction``), the residual RMS exceeds
+       ``max_rms_px``, the solution moved more than ``max_correction_deg`` / ``max_correction_m`` from the
+       nominal pose, or the fine iterations did not settle — a start too far off, images that do not show the
+       model, or cameras that do not match.
+
+Bad input (image sizes, counts, a non-finite or non-unit pose, a model out of every view at the nominal pose)
+raises :class:`RegistrationError`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+from fusion.conventions import matrix_from_quaternion, quaternion_from_matrix, quaternion_normalize
+from fusion.errors import RigInputError
+from vision.aircraft import AircraftModel
+from vision.camera import Camera
+
+__all__ = ["Registration", "RegistrationError", "RegistrationSettings", "register_model"]
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+U8Array = NDArray[np.uint8]
+
+_WELD_M = 1e-7
+"""Vertices closer than this (m) are one vertex when the mesh's edges are built (UV seams split vertices)."""
+_VISIBILITY_OFFSET_PX = 2.0
+"""A silhouette sample is on the outer outline if the mesh mask is empty this far outside it and full inside."""
+_THIN_PART_PX = 5.0
+"""...and full this far inside: parts thinner than this (a probe, a fin seen end-on) have both edges in one edge
+search and are not used."""
+_EDGE_MARGIN_PX = 6.0
+"""Samples closer than this to the image border are not used (their search profile would leave the image)."""
+_MIN_SAMPLES_PER_VIEW = 40
+"""Fewer outer-silhouette samples than this in a view: the view cannot constrain the pose."""
+_PROFILE_STEP_PX = 0.5
+"""Spacing of the intensity profile along a sample's normal (pixels)."""
+_MIN_SEARCH_PX = 2.0
+"""Narrowest edge search of the fine stage's later iterations (± pixels)."""
+
+
+class RegistrationError(RigInputError):
+    """Model registration cannot run on this input (image sizes or count, pose, model out of view), or did not
+    converge and the caller asked for an exception (:meth:`Registration.raise_if_failed`)."""
+
+
+@dataclass(frozen=True)
+class RegistrationSettings:
+    """Settings of :func:`register_model` (defaults measured on rendered 1280×1024 frames, bench/registration.py).
+
+    Attributes:
+        coarse_levels: pyramid levels of the directional-chamfer stage, coarse to fine (level L = 1/2^L size).
+        orientation_bins: gradient-direction bins (over 180°) of the directional chamfer.
+        canny_low, canny_high: Canny hysteresis thresholds (3×3 Sobel of the image blurred by ``edge_sigma_px``).
+        chamfer_truncation_px: distance-transform truncation (pixels of the level).
+        chamfer_scale_px: soft-ℓ1 scale of the chamfer residuals (pixels of the level).
+        coarse_iterations: silhouette re-extractions per pyramid level at most.
+        sample_step_px: spacing of the silhouette samples (full-resolution pixels; × 2^L on level L).
+        edge_sigma_px: Gaussian smoothing of the image before edges and profiles (pixels).
+        search_px: half-length of the fine stage's edge search along each normal (full-resolution pixels).
+        max_normal_angle_deg: an edge whose image gradient is further than this from the sample's normal is
+            not the silhouette.
+        min_gradient_dn_px: weakest accepted edge (grey levels per pixel of the smoothed image).
+        huber_px: Huber scale of the fine residuals (pixels).
+        inlier_px: fine residuals within this are inliers (RMS, covariance, inlier fraction).
+        fine_iterations: re-associations of the fine stage at most.
+        settle_deg, settle_m: the fine stage has converged when a re-association moves the pose less.
+        min_inlier_fraction: refuse when, in any view, fewer silhouette samples find their edge as inliers.
+        max_rms_px: refuse when any view's inlier RMS is above this.
+        max_correction_deg, max_correction_m: refuse a solution this far from the nominal pose.
+        cluster_px: image cell (pixels) of the cluster-robust covariance.
+    """
+
+    coarse_levels: tuple[int, ...] = (3, 2, 1)
+    orientation_bins: int = 8
+    canny_low: float = 20.0
+    canny_high: float = 40.0
+    chamfer_truncation_px: float = 8.0
+    chamfer_scale_px: float = 1.5
+    coarse_iterations: int = 3
+    sample_step_px: float = 2.0
+    edge_sigma_px: float = 1.0
+    search_px: float = 4.0
+    max_normal_angle_deg: float = 30.0
+    min_gradient_dn_px: float = 2.0
+    huber_px: float = 0.5
+    inlier_px: float = 1.5
+    fine_iterations: int = 8
+    settle_deg: float = 0.01
+    settle_m: float = 5e-5
+    min_inlier_fraction: float = 0.6
+    max_rms_px: float = 0.6
+    max_correction_deg: float = 10.0
+    max_correction_m: float = 0.05
+    cluster_px: float = 32.0
+
+    def __post_init__(self) -> None:
+        levels = tuple(self.coarse_levels)
+        if not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 5 for v in levels):
+            raise RigInputError(f"registration.coarse_levels: expected integers 0..5, got {self.coarse_levels!r}")
+        if list(levels) != sorted(levels, reverse=True):
+            raise RigInputError(f"registration.coarse_levels: expected coarse to fine (decreasing), got {levels!r}")
+        object.__setattr__(self, "coarse_levels", levels)
+        if not isinstance(self.orientation_bins, int) or not 1 <= self.orientation_bins <= 36:
+            raise RigInputError(f"registration.orientation_bins: expected an integer 1..36, got "
+                                f"{self.orientation_bins!r}")
+        for name in ("canny_low", "canny_high", "chamfer_truncation_px", "chamfer_scale_px", "sample_step_px",
+                     "edge_sigma_px", "search_px", "min_gradient_dn_px", "huber_px", "inlier_px", "settle_deg",
+                     "settle_m", "max_rms_px", "max_correction_deg", "max_correction_m", "cluster_px"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+                raise RigInputError(f"registration.{name}: expected a finite number > 0, got {v!r}")
+        if self.canny_low > self.canny_high:
+            raise RigInputError(f"registration.canny_low: expected <= canny_high ({self.canny_high!r}), got "
+                                f"{self.canny_low!r}")
+        if self.search_px < 2 * _PROFILE_STEP_PX:
+            raise RigInputError(f"registration.search_px: expected >= {2 * _PROFILE_STEP_PX} px, got "
+                                f"{self.search_px!r}")
+        if not 0 < self.max_normal_angle_deg < 90:
+            raise RigInputError(f"registration.max_normal_angle_deg: expected in (0, 90), got "
+                                f"{self.max_normal_angle_deg!r}")
+        for name in ("coarse_iterations", "fine_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 50:
+                raise RigInputError(f"registration.{name}: expected an integer 1..50, got {v!r}")
+        if not 0 < self.min_inlier_fraction <= 1:
+            raise RigInputError(f"registration.min_inlier_fraction: expected in (0, 1], got "
+                                f"{self.min_inlier_fraction!r}")
+
+
+@dataclass(frozen=True)
+class Registration:
+    """The registered pose of the model and how well it is known.
+
+    Attributes:
+        q_eb: (4,) attitude [w, x, y, z] body → earth (canonical sign).
+        p_e_m: (3,) earth NED position (m) of the model's body origin.
+        sigma_rot_deg: (3,) 1σ of the attitude about body axes x, y, z (deg).
+        sigma_pos_m: (3,) 1σ of the position along NED x, y, z (m).
+        residual_px: inlier RMS of the silhouette-edge distances per view (camera order, pixels).
+        converged: False = refused (see ``message``): the pose must not be used as a reference.
+        message: what was done, or why it was refused.
+        n_samples: silhouette samples per view at the solution.
+        inlier_fraction: fraction of each view's samples whose edge was found within ``inlier_px``.
+    """
+
+    q_eb: FloatArray
+    p_e_m: FloatArray
+    sigma_rot_deg: FloatArray
+    sigma_pos_m: FloatArray
+    residual_px: tuple[float, ...]
+    converged: bool
+    message: str
+    n_samples: tuple[int, ...] = ()
+    inlier_fraction: tuple[float, ...] = ()
+
+    def raise_if_failed(self) -> Registration:
+        """This registration if it converged, else :class:`RegistrationError` with its message."""
+        if not self.converged:
+            raise RegistrationError(f"model registration: {self.message}")
+        return self
+
+
+# --- geometry ----------------------------------------------------------------------------------------------
+
+
+def _skew_rows(v: FloatArray) -> FloatArray:
+    """Cross-product matrices (N, 3, 3) of rows (N, 3)."""
+    z = np.zeros(len(v))
+    x, y, w = v[:, 0], v[:, 1], v[:, 2]
+    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], axis=-2)
+
+
+def _rot_exp(rv: FloatArray) -> FloatArray:
+    """Rotation matrix (3, 3) of a rotation vector (3,) (rad)."""
+    R, _ = cv2.Rodrigues(np.asarray(rv, dtype=np.float64).reshape(3, 1))
+    return np.asarray(R, dtype=np.float64)
+
+
+def _apply(R_eb: FloatArray, p_e_m: FloatArray, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The pose perturbed by ``x`` (6,): ``exp([x₀₋₂]×) R_eb``, ``p_e_m + x₃₋₅``."""
+    return _rot_exp(x[:3]) @ R_eb, p_e_m + x[3:]
+
+
+def _project(cam: Camera, X_b: FloatArray, R_eb: FloatArray, p_e_m: FloatArray,
+             with_jacobian: bool) -> tuple[FloatArray, FloatArray | None, FloatArray]:
+    """Pixels (N, 2) of body points (N, 3) at the pose, their Jacobian (N, 2, 6) with respect to the perturbation
+    of :func:`_apply` (or None), and the depths (N,) in the camera (m)."""
+    X_r = X_b @ R_eb.T
+    X_c = (X_r + p_e_m) @ cam.R_ce.T + cam.t_ce_m
+    n = len(X_c)
+    if n == 0:
+        return np.zeros((0, 2)), (np.zeros((0, 2, 6)) if with_jacobian else None), np.zeros(0)
+    zero = np.zeros(3)
+    # Projecting camera-frame points with a zero extrinsic: the Jacobian with respect to tvec is d(uv)/d(X_c).
+    uv, J = cv2.projectPoints(np.ascontiguousarray(X_c.reshape(-1, 1, 3)), zero, zero, np.asarray(cam.K),
+                              np.asarray(cam.dist))
+    uv_px = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    if not with_jacobian:
+        return uv_px, None, X_c[:, 2]
+    duv_dXc = np.asarray(J, dtype=np.float64)[:, 3:6].reshape(n, 2, 3)
+    dXc_drot = -np.einsum("ij,njk->nik", cam.R_ce, _skew_rows(X_r))  # d(R_ce exp(δ) X_r)/dδ at δ = 0
+    jac = np.empty((n, 2, 6))
+    jac[:, :, :3] = np.einsum("nij,njk->nik", duv_dXc, dXc_drot)
+    jac[:, :, 3:] = duv_dXc @ cam.R_ce
+    return uv_px, jac, X_c[:, 2]
+
+
+@dataclass(frozen=True)
+class _Edges:
+    """The welded mesh's edges: endpoints (E, 2) and the third vertex of each adjacent face (E,) (−1: none)."""
+
+    vertices_b_m: FloatArray
+    faces: NDArray[np.int64]
+    ends: NDArray[np.int64]
+    opposite_1: NDArray[np.int64]
+    opposite_2: NDArray[np.int64]
+
+
+def _mesh_edges(model: AircraftModel) -> _Edges:
+    """Edges of the model's mesh with vertices welded (seams of a texture atlas split vertices)."""
+    v = np.asarray(model.vertices_b_m, dtype=np.float64)
+    key = np.round(v / _WELD_M).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    V = v[first]
+    F = inverse.reshape(-1)[np.asarray(model.faces, dtype=np.int64)]
+    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    opp = np.concatenate([F[:, 2], F[:, 0], F[:, 1]])
+    e_sorted = np.sort(e, axis=1)
+    uniq, inv, counts = np.unique(e_sorted, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    starts = np.cumsum(counts) - counts
+    o1 = opp[order[starts]]
+    o2 = np.full(len(uniq), -1, dtype=np.int64)
+    two = counts >= 2
+    o2[two] = opp[order[starts[two] + 1]]
+    return _Edges(V, F, uniq.astype(np.int64), o1.astype(np.int64), o2)
+
+
+@dataclass(frozen=True)
+class _Samples:
+    """Silhouette samples of one view: body points (N, 3), outward unit image normals (N, 2) and their pixels
+    (N, 2) at the pose they were extracted at."""
+
+    X_b: FloatArray
+    normal: FloatArray
+    uv_px: FloatArray
+
+
+def _silhouette_samples(cam: Camera, edges: _Edges, R_eb: FloatArray, p_e_m: FloatArray,
+                        step_px: float) -> _Samples:
+    """Points on the mesh's outer outline in ``cam`` at the pose, about every ``step_px`` pixels."""
+    V = edges.vertices_b_m
+    uv, _, depth = _project(cam, V, R_eb, p_e_m, with_jacobian=False)
+    ok_v = depth > 0.05
+    a_i, b_i = edges.ends[:, 0], edges.ends[:, 1]
+    a, b, c1 = uv[a_i], uv[b_i], uv[edges.opposite_1]
+    d = b - a
+    s1 = d[:, 0] * (c1[:, 1] - a[:, 1]) - d[:, 1] * (c1[:, 0] - a[:, 0])
+    has2 = edges.opposite_2 >= 0
+    c2 = uv[np.where(has2, edges.opposite_2, 0)]
+    s2 = d[:, 0] * (c2[:, 1] - a[:, 1]) - d[:, 1] * (c2[:, 0] - a[:, 0])
+    # a contour generator: the surface folds over (both faces on one side of the edge), or an open boundary
+    cand = np.where(has2, s1 * s2 > 0, True) & ok_v[a_i] & ok_v[b_i] & (np.abs(s1) > 1e-9)
+    length = np.linalg.norm(d, axis=1)
+    cand &= length > 1e-6
+    idx = np.nonzero(cand)[0]
+    empty = _Samples(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)))
+    if len(idx) == 0:
+        return empty
+    n_per = np.maximum(1, np.ceil(length[idx] / step_px).astype(np.int64))
+    e_rep = np.repeat(idx, n_per)
+    k = np.arange(int(n_per.sum())) - np.repeat(np.cumsum(n_per) - n_per, n_per)
+    t = (k + 0.5) / np.repeat(n_per, n_per)
+    X_b = V[a_i[e_rep]] + t[:, None] * (V[b_i[e_rep]] - V[a_i[e_rep]])
+    dd = d[e_rep] / length[e_rep, None]
+    normal = np.column_stack([dd[:, 1], -dd[:, 0]])
+    # outward: away from the adjacent faces' side (s1 > 0: c1 lies along (−dy, dx) from the edge, so (dy, −dx)
+    # points away from it)
+    flip = s1[e_rep] < 0
+    normal[flip] *= -1.0
+    pts, _, z = _project(cam, X_b, R_eb, p_e_m, with_jacobian=False)
+    W, H = cam.width, cam.height
+    inside = (z > 0.05) & (pts[:, 0] >= _EDGE_MARGIN_PX) & (pts[:, 0] <= W - 1 - _EDGE_MARGIN_PX) \
+        & (pts[:, 1] >= _EDGE_MARGIN_PX) & (pts[:, 1] <= H - 1 - _EDGE_MARGIN_PX)
+    if not np.any(inside):
+        return empty
+    X_b, normal, pts = X_b[inside], normal[inside], pts[inside]
+    # outer outline only: the silhouette mask is empty just outside and filled just inside
+    mask = _mesh_mask(cam, edges, R_eb, p_e_m)
+    out_px = np.rint(pts + _VISIBILITY_OFFSET_PX * normal).astype(np.int64)
+    in_px = np.rint(pts - _VISIBILITY_OFFSET_PX * normal).astype(np.int64)
+    out_px[:, 0] = np.clip(out_px[:, 0], 0, W - 1)
+    out_px[:, 1] = np.clip(out_px[:, 1], 0, H - 1)
+    in_px[:, 0] = np.clip(in_px[:, 0], 0, W - 1)
+    in_px[:, 1] = np.clip(in_px[:, 1], 0, H - 1)
+    deep_px = np.rint(pts - _THIN_PART_PX * normal).astype(np.int64)
+    deep_px[:, 0] = np.clip(deep_px[:, 0], 0, W - 1)
+    deep_px[:, 1] = np.clip(deep_px[:, 1], 0, H - 1)
+    outer = (mask[out_px[:, 1], out_px[:, 0]] == 0) & (mask[in_px[:, 1], in_px[:, 0]] > 0) \
+        & (mask[deep_px[:, 1], deep_px[:, 0]] > 0)
+    X_b, normal, pts = X_b[outer], normal[outer], pts[outer]
+    if len(pts) == 0:
+        return empty
+    # one sample per step × step cell (short mesh edges along the outline would otherwise crowd it)
+    cell = np.floor(pts / step_px).astype(np.int64)
+    _, keep = np.unique(cell[:, 0] * 1_000_003 + cell[:, 1], return_index=True)
+    keep = np.sort(keep)
+    return _Samples(X_b[keep], normal[keep], pts[keep])
+
+
+def _mesh_mask(cam: Camera, edges: _Edges, R_eb: FloatArray, p_e_m: FloatArray) -> U8Array:
+    """Silhouette (H, W) uint8 (255 on the model) of the welded mesh at the pose (¼-pixel vertex precision)."""
+    uv, _, z = _project(cam, edges.vertices_b_m, R_eb, p_e_m, with_jacobian=False)
+    mask = np.zeros((cam.height, cam.width), dtype=np.uint8)
+    tri = uv[edges.faces]
+    good = np.all(z[edges.faces] > 0.05, axis=1) & np.all(np.abs(tri) < 1e5, axis=(1, 2))
+    pts = np.round(tri[good] * 4.0).astype(np.int32)
+    # One call per triangle: fillPoly on a list of overlapping polygons fills by the even-odd rule.
+    for t in pts:
+        cv2.fillConvexPoly(mask, t, 255, lineType=cv2.LINE_8, shift=2)
+    return mask
+
+
+# --- coarse stage: directional chamfer -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _ChamferLevel:
+    """Per-orientation truncated distance transforms (B, H, W) float32 of one pyramid level of one view."""
+
+    level: int
+    dt: NDArray[np.float32]
+
+
+def _smoothed(image: U8Array, sigma_px: float) -> NDArray[np.float32]:
+    return np.asarray(cv2.GaussianBlur(image.astype(np.float32), (0, 0), sigma_px), dtype=np.float32)
+
+
+def _chamfer_level(image: U8Array, level: int, s: RegistrationSettings) -> _ChamferLevel:
+    img = image
+    for _ in range(level):
+        img = np.asarray(cv2.pyrDown(img), dtype=np.uint8)
+    blur = np.asarray(cv2.GaussianBlur(img, (0, 0), s.edge_sigma_px), dtype=np.uint8)
+    gx = cv2.Sobel(blur, cv2.CV_16S, 1, 0, ksize=3)
+    gy = cv2.Sobel(blur, cv2.CV_16S, 0, 1, ksize=3)
+    edges = cv2.Canny(gx, gy, s.canny_low, s.canny_high, L2gradient=True)
+    theta = np.mod(np.arctan2(gy.astype(np.float32), gx.astype(np.float32)), np.pi)
+    nb = s.orientation_bins
+    width = np.pi / nb
+    on = edges > 0
+    dts = np.empty((nb, *img.shape), dtype=np.float32)
+    for k in range(nb):
+        centre = (k + 0.5) * width
+        diff = np.abs(np.mod(theta - centre + 0.5 * np.pi, np.pi) - 0.5 * np.pi)
+        sel = on & (diff <= width) if nb > 1 else on
+        src = np.where(sel, 0, 255).astype(np.uint8)
+        dt = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        dts[k] = np.minimum(dt, s.chamfer_truncation_px)
+    return _ChamferLevel(level, dts)
+
+
+def _orientation_bin(normal: FloatArray, bins: int) -> NDArray[np.int64]:
+    ang = np.mod(np.arctan2(normal[:, 1], normal[:, 0]), np.pi)
+    return np.minimum((ang / (np.pi / bins)).astype(np.int64), bins - 1)
+
+
+def _bilinear(stack: NDArray[np.float32], b: NDArray[np.int64], uv: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Values (N,) and gradients (N, 2) (d/du, d/dv) of the bilinear interpolant of ``stack[b]`` at ``uv``."""
+    _, H, W = stack.shape
+    u = np.clip(uv[:, 0], 0.0, W - 1.001)
+    v = np.clip(uv[:, 1], 0.0, H - 1.001)
+    u0 = np.floor(u).astype(np.int64)
+    v0 = np.floor(v).astype(np.int64)
+    fu, fv = u - u0, v - v0
+    f00 = stack[b, v0, u0].astype(np.float64)
+    f01 = stack[b, v0, u0 + 1].astype(np.float64)
+    f10 = stack[b, v0 + 1, u0].astype(np.float64)
+    f11 = stack[b, v0 + 1, u0 + 1].astype(np.float64)
+    val = (1 - fv) * ((1 - fu) * f00 + fu * f01) + fv * ((1 - fu) * f10 + fu * f11)
+    du = (1 - fv) * (f01 - f00) + fv * (f11 - f10)
+    dv = (1 - fu) * (f10 - f00) + fu * (f11 - f01)
+    return val, np.column_stack([du, dv])
+
+
+# --- fine stage: sub-pixel edges along the normals ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _FineView:
+    """Smoothed image (H, W) float32 and its gradients of one view."""
+
+    image: NDArray[np.float32]
+    gx: NDArray[np.float32]
+    gy: NDArray[np.float32]
+
+
+def _fine_view(image: U8Array, s: RegistrationSettings) -> _FineView:
+    sm = _smoothed(image, s.edge_sigma_px)
+    gx = np.asarray(cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3), dtype=np.float32) / 8.0
+    gy = np.asarray(cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3), dtype=np.float32) / 8.0
+    return _FineView(sm, gx, gy)
+
+
+def _find_edges(view: _FineView, uv_px: FloatArray, normal: FloatArray, search_px: float,
+                s: RegistrationSettings) -> tuple[FloatArray, BoolArray]:
+    """Signed offsets (N,) along the normals (pixels) of the silhouette edge nearest each predicted point, searched
+    within ±``search_px``, and whether one was found (N,)."""
+    n = len(uv_px)
+    if n == 0:
+        return np.zeros(0), np.zeros(0, dtype=bool)
+    steps = np.arange(-search_px - _PROFILE_STEP_PX, search_px + 1.5 * _PROFILE_STEP_PX, _PROFILE_STEP_PX)
+    pos = uv_px[:, None, :] + steps[None, :, None] * normal[:, None, :]
+    mx = pos[..., 0].astype(np.float32)
+    my = pos[..., 1].astype(np.float32)
+    prof = cv2.remap(view.image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    deriv = (prof[:, 2:] - prof[:, :-2]) / (2 * _PROFILE_STEP_PX)  # at steps[1:-1]
+    mid = steps[1:-1]
+    mag = np.abs(deriv)
+    weight = np.exp(-0.5 * (mid / (0.5 * search_px)) ** 2)
+    # candidates: interior local maxima of |d| (the parabola needs both neighbours); the strongest, weighted
+    # towards the prediction
+    peak = np.zeros_like(mag, dtype=bool)
+    peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] >= mag[:, 2:])
+    score = np.where(peak, mag * weight, -1.0)
+    k = np.argmax(score, axis=1)
+    rows = np.arange(n)
+    a, b, c = mag[rows, k - 1], mag[rows, k], mag[rows, k + 1]
+    denom = a - 2 * b + c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sub = np.where(denom < 0, 0.5 * (a - c) / denom, 0.0)
+    sub = np.clip(sub, -0.5, 0.5)
+    offset = mid[k] + sub * _PROFILE_STEP_PX
+    found = peak[rows, k] & (b >= s.min_gradient_dn_px) & (np.abs(offset) <= search_px)
+    # the image gradient at the edge must be across the outline, not along it (a stripe crossing it)
+    at = uv_px + offset[:, None] * normal
+    gx = cv2.remap(view.gx, at[:, 0:1].astype(np.float32), at[:, 1:2].astype(np.float32), cv2.INTER_LINEAR,
+                   borderMode=cv2.BORDER_REPLICATE).reshape(-1).astype(np.float64)
+    gy = cv2.remap(view.gy, at[:, 0:1].astype(np.float32), at[:, 1:2].astype(np.float32), cv2.INTER_LINEAR,
+                   borderMode=cv2.BORDER_REPLICATE).reshape(-1).astype(np.float64)
+    g = np.hypot(gx, gy)
+    cos = np.abs(gx * normal[:, 0] + gy * normal[:, 1]) / np.maximum(g, 1e-9)
+    found &= cos >= math.cos(math.radians(s.max_normal_angle_deg))
+    return offset, found
+
+
+# --- the fit ---------------------------------------------------------------------------------------------------------
+
+
+def _check_inputs(cameras: Sequence[Camera], images: Sequence[NDArray[np.uint8]], q_eb_nominal: NDArray[np.float64],
+                  p_e_nominal_m: NDArray[np.float64]) -> tuple[list[U8Array], FloatArray, FloatArray]:
+    if len(cameras) == 0:
+        raise RegistrationError("model registration: no cameras given")
+    if len(images) != len(cameras):
+        raise RegistrationError(f"model registration: expected one image per camera ({len(cameras)}), got "
+                                f"{len(images)}")
+    out: list[U8Array] = []
+    for cam, im in zip(cameras, images, strict=True):
+        a = np.asarray(im)
+        if a.ndim != 2 or a.shape != (cam.height, cam.width) or a.dtype != np.uint8:
+            raise RegistrationError(
+                f"model registration: camera {cam.name!r} image is {a.dtype} of shape {a.shape}, expected uint8 "
+                f"grey ({cam.height}, {cam.width}) (the camera's height × width)")
+        out.append(np.ascontiguousarray(a))
+    q = np.asarray(q_eb_nominal, dtype=np.float64)
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
+        raise RegistrationError(f"model registration: q_eb_nominal must be a finite unit quaternion (4,) "
+                                f"[w, x, y, z], got {q.tolist()}")
+    p = np.asarray(p_e_nominal_m, dtype=np.float64)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise RegistrationError(f"model registration: p_e_nominal_m must be 3 finite numbers (m), got {p.tolist()}")
+    return out, matrix_from_quaternion(quaternion_normalize(q)), p.copy()
+
+
+def _coarse_fit(cameras: Sequence[Camera], edges: _Edges, levels: Sequence[_ChamferLevel], R: FloatArray,
+                p: FloatArray, s: RegistrationSettings) -> tuple[FloatArray, FloatArray]:
+    """Directional-chamfer refinement of the pose on one pyramid level (all views)."""
+    scale = 2.0 ** -levels[0].level
+    step = s.sample_step_px / scale
+    for _ in range(s.coarse_iterations):
+        samples = [_silhouette_samples(cam, edges, R, p, step) for cam in cameras]
+        bins = [_orientation_bin(sm.normal, s.orientation_bins) for sm in samples]
+        if sum(len(sm.X_b) for sm in samples) < 6:
+            return R, p
+        R0, p0 = R, p
+
+        def fun(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
+            Rx, px = _apply(R0, p0, x)
+            out = []
+            for cam, sm, b, lv in zip(cameras, samples, bins, levels, strict=True):
+                uv, _, _ = _project(cam, sm.X_b, Rx, px, with_jacobian=False)
+                val, _ = _bilinear(lv.dt, b, uv * scale)
+                out.append(val)
+            return np.concatenate(out)
+
+        def jac(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
+            Rx, px = _apply(R0, p0, x)
+            out = []
+            for cam, sm, b, lv in zip(cameras, samples, bins, levels, strict=True):
+                uv, J, _ = _project(cam, sm.X_b, Rx, px, with_jacobian=True)
+                assert J is not None
+                _, g = _bilinear(lv.dt, b, uv * scale)
+                # perturbation about the current x: exp(x + dx) ≈ exp(dx) exp(x) to first order at small x
+                out.append(np.einsum("ni,nij->nj", g * scale, J))
+            return np.concatenate(out)
+
+        sol = least_squares(fun, np.zeros(6), jac=jac, loss="soft_l1", f_scale=s.chamfer_scale_px,
+                            x_scale=np.full(6, 1e-2), max_nfev=30, method="trf")
+        R, p = _apply(R0, p0, np.asarray(sol.x, dtype=np.float64))
+        moved_px = (np.linalg.norm(sol.x[:3]) * 0.5 + np.linalg.norm(sol.x[3:])) * 1e3 * scale
+        if moved_px < 0.2:
+            break
+    return R, p
+
+
+@dataclass(frozen=True)
+class _FineResult:
+    R: FloatArray
+    p: FloatArray
+    residual: list[FloatArray]  # per view (N_v,) signed distances at the solution (px), NaN where no edge
+    jacobian: list[FloatArray]  # per view (N_v, 6 + V): pose, then the views' outline offsets
+    samples: list[_Samples]
+    settled: bool
+    last_step_deg: float
+    last_step_m: float
+    offset_px: FloatArray  # (V,) outline offset per view (pixels)
+
+
+def _fine_fit(cameras: Sequence[Camera], edges: _Edges, views: Sequence[_FineView], R: FloatArray, p: FloatArray,
+              s: RegistrationSettings) -> _FineResult:
+    settled = False
+    step_deg = step_m = float("inf")
+    nv = len(cameras)
+    # per-view outline offset (pixels, + = the image outline lies inside the mesh's): the edge detector's bias
+    # from blur, anti-aliasing and the shading of surfaces seen edge-on — a nuisance parameter of the fit
+    offset_px = np.zeros(nv)
+    samples: list[_Samples] = []
+    targets: list[FloatArray] = []
+    found: list[BoolArray] = []
+    for it in range(s.fine_iterations):
+        # the search narrows as the pose converges (a wide window lets associations flip between neighbours)
+        search = max(_MIN_SEARCH_PX, s.search_px / 2.0**it)
+        samples = [_silhouette_samples(cam, edges, R, p, s.sample_step_px) for cam in cameras]
+        targets, found = [], []
+        for view, sm in zip(views, samples, strict=True):
+            off, ok = _find_edges(view, sm.uv_px, sm.normal, search, s)
+            targets.append(sm.uv_px + off[:, None] * sm.normal)
+            found.append(ok)
+        if sum(int(f.sum()) for f in found) < 6:
+            break
+        R0, p0 = R, p
+
+        def fun(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
+            Rx, px = _apply(R0, p0, x[:6])
+            out = []
+            for v, (cam, sm, tg, ok) in enumerate(zip(cameras, samples, targets, found, strict=True)):
+                uv, _, _ = _project(cam, sm.X_b[ok], Rx, px, with_jacobian=False)
+                out.append(np.einsum("ni,ni->n", uv - tg[ok], sm.normal[ok]) + x[6 + v])
+            return np.concatenate(out)
+
+        def jac(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
+            Rx, px = _apply(R0, p0, x[:6])
+            out = []
+            for v, (cam, sm, ok) in enumerate(zip(cameras, samples, found, strict=True)):
+                _, J, _ = _project(cam, sm.X_b[ok], Rx, px, with_jacobian=True)
+                assert J is not None
+                Jv = np.zeros((int(ok.sum()), 6 + nv))
+                Jv[:, :6] = np.einsum("ni,nij->nj", sm.normal[ok], J)
+                Jv[:, 6 + v] = 1.0
+                out.append(Jv)
+            return np.concatenate(out)
+
+        x0 = np.concatenate([np.zeros(6), offset_px])
+        sol = least_squares(fun, x0, jac=jac, loss="huber", f_scale=s.huber_px,
+                            x_scale=np.concatenate([np.full(6, 1e-3), np.full(nv, 0.1)]), max_nfev=30, method="trf")
+        x = np.asarray(sol.x, dtype=np.float64)
+        offset_px = x[6:].copy()
+        R, p = _apply(R0, p0, x[:6])
+        step_deg = math.degrees(float(np.linalg.norm(x[:3])))
+        step_m = float(np.linalg.norm(x[3:6]))
+        if step_deg < s.settle_deg and step_m < s.settle_m:
+            settled = True
+            break
+    residual: list[FloatArray] = []
+    jacobian: list[FloatArray] = []
+    for v, (cam, sm, tg, ok) in enumerate(zip(cameras, samples, targets, found, strict=True)):
+        uv, J, _ = _project(cam, sm.X_b, R, p, with_jacobian=True)
+        assert J is not None
+        r = np.einsum("ni,ni->n", uv - tg, sm.normal) + offset_px[v]
+        residual.append(np.where(ok, r, np.nan))
+        Jv = np.zeros((len(r), 6 + nv))
+        Jv[:, :6] = np.einsum("ni,nij->nj", sm.normal, J)
+        Jv[:, 6 + v] = 1.0
+        jacobian.append(Jv)
+    return _FineResult(R, p, residual, jacobian, samples, settled, step_deg, step_m, offset_px)
+
+
+def _covariance(cameras: Sequence[Camera], fine: _FineResult, s: RegistrationSettings) -> FloatArray | None:
+    """Parameter covariance (6, 6) (δ earth rad, δp m): max per parameter of the residual-scaled Gauss–Newton and
+    the cluster-robust covariance (returned as the one with the larger diagonal, entry by entry), or None."""
+    Js, rs, cl = [], [], []
+    for vi, (sm, r, J) in enumerate(zip(fine.samples, fine.residual, fine.jacobian, strict=True)):
+        inl = np.isfinite(r) & (np.abs(np.nan_to_num(r, nan=1e9)) <= s.inlier_px)
+        Js.append(J[inl])
+        rs.append(r[inl])
+        cell = np.floor(sm.uv_px[inl] / s.cluster_px).astype(np.int64)
+        cl.append((cell[:, 0] * 100_003 + cell[:, 1]) * len(cameras) + vi)
+    J_all = np.concatenate(Js)
+    r_all = np.concatenate(rs)
+    n = len(r_all)
+    if n <= 12:
+        return None
+    k = J_all.shape[1]
+    H = J_all.T @ J_all
+    try:
+        H_inv = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return None
+    s2 = float(r_all @ r_all) / (n - k)
+    C_gn = s2 * H_inv
+    _, ids = np.unique(np.concatenate(cl), return_inverse=True)
+    g = int(ids.max()) + 1
+    if g >= 2:
+        S = np.zeros((g, k))
+        np.add.at(S, ids.reshape(-1), J_all * r_all[:, None])
+        C_cl = H_inv @ (S.T @ S) @ H_inv * (g / (g - 1.0))
+    else:
+        C_cl = C_gn
+    # the one with the larger variance per parameter, scaled to keep each covariance's correlations
+    d_gn, d_cl = np.sqrt(np.diag(C_gn)), np.sqrt(np.diag(C_cl))
+    d = np.maximum(d_gn, d_cl)
+    corr = C_cl / np.outer(d_cl, d_cl) if np.all(d_cl > 0) else C_gn / np.outer(d_gn, d_gn)
+    return np.asarray((corr * np.outer(d, d))[:6, :6], dtype=np.float64)
+
+
+def register_model(
+    cameras: Sequence[Camera],
+    model: AircraftModel,
+    images: Sequence[NDArray[np.uint8]],
+    q_eb_nominal: NDArray[np.float64],
+    p_e_nominal_m: NDArray[np.float64],
+    settings: RegistrationSettings | None = None,
+) -> Registration:
+    """Refine the model's pose in one frame pair from a nominal pose a few degrees and millimetres off.
+
+    Args:
+        cameras: the calibrated cameras (earth NED → OpenCV), one per image.
+        model: the mesh in body FRD metres (texture not used).
+        images: (H, W) uint8 grey per camera, of the camera's size, showing the model at the pose sought.
+        q_eb_nominal: (4,) [w, x, y, z] body → earth, the nominal attitude.
+        p_e_nominal_m: (3,) earth NED (m), the nominal position of the model's body origin.
+        settings: :class:`RegistrationSettings` (defaults if None).
+
+    Returns:
+        The :class:`Registration`; ``converged=False`` (with the reason) when the fit is not trustworthy.
+
+    Raises:
+        RegistrationError: unusable input (see the module docstring).
+    """
+    s = settings if settings is not None else RegistrationSettings()
+    imgs, R_nom, p_nom = _check_inputs(cameras, images, q_eb_nominal, p_e_nominal_m)
+    edges = _mesh_edges(model)
+    start = [_silhouette_samples(cam, edges, R_nom, p_nom, s.sample_step_px) for cam in cameras]
+    if all(len(sm.X_b) < _MIN_SAMPLES_PER_VIEW for sm in start):
+        raise RegistrationError(
+            f"model registration: at the nominal pose the model's outline is in no camera's view "
+            f"({', '.join(f'{c.name}: {len(sm.X_b)} samples' for c, sm in zip(cameras, start, strict=True))}); "
+            "check the cameras and the nominal pose")
+    R, p = R_nom, p_nom
+    for level in s.coarse_levels:
+        R, p = _coarse_fit(cameras, edges, [_chamfer_level(im, level, s) for im in imgs], R, p, s)
+    fine = _fine_fit(cameras, edges, [_fine_view(im, s) for im in imgs], R, p, s)
+    R, p = fine.R, fine.p
+
+    q = quaternion_from_matrix(R)
+    rms, frac, counts = [], [], []
+    for r in fine.residual:
+        inl = np.isfinite(r) & (np.abs(np.nan_to_num(r, nan=1e9)) <= s.inlier_px)
+        counts.append(len(r))
+        frac.append(float(inl.sum()) / max(len(r), 1))
+        rms.append(float(np.sqrt(np.mean(r[inl] ** 2))) if np.any(inl) else float("nan"))
+    C = _covariance(cameras, fine, s)
+    if C is not None:
+        C_rot_b = R.T @ C[:3, :3] @ R  # δ_body = R_ebᵀ δ_earth
+        sig_rot = np.degrees(np.sqrt(np.maximum(np.diag(C_rot_b), 0.0)))
+        sig_pos = np.sqrt(np.maximum(np.diag(C[3:, 3:]), 0.0))
+    else:
+        sig_rot = np.full(3, np.inf)
+        sig_pos = np.full(3, np.inf)
+    moved_deg = math.degrees(float(np.linalg.norm(cv2.Rodrigues(R @ R_nom.T)[0])))
+    moved_m = float(np.linalg.norm(p - p_nom))
+
+    problems: list[str] = []
+    for cam, n_v, f_v, r_v in zip(cameras, counts, frac, rms, strict=True):
+        if n_v < _MIN_SAMPLES_PER_VIEW:
+            problems.append(f"{cam.name}: only {n_v} silhouette samples in view")
+        elif f_v < s.min_inlier_fraction:
+            problems.append(f"{cam.name}: {100 * f_v:.0f} % of the outline matches an image edge "
+                            f"(< {100 * s.min_inlier_fraction:.0f} %)")
+        elif not r_v <= s.max_rms_px:
+            problems.append(f"{cam.name}: residual RMS {r_v:.2f} px > {s.max_rms_px:g} px")
+    if moved_deg > s.max_correction_deg or moved_m > s.max_correction_m:
+        problems.append(f"the fit moved {moved_deg:.2f}° / {1e3 * moved_m:.1f} mm from the nominal pose (more than "
+                        f"{s.max_correction_deg:g}° / {1e3 * s.max_correction_m:g} mm)")
+    if not fine.settled:
+        problems.append(f"the fine alignment did not settle in {s.fine_iterations} iterations (last step "
+                        f"{fine.last_step_deg:.4f}° / {1e3 * fine.last_step_m:.3f} mm)")
+    if C is None:
+        problems.append("too few matched outline samples for a covariance")
+    views = ", ".join(f"{cam.name} {r_v:.2f} px ({100 * f_v:.0f} % of {n_v})"
+                      for cam, n_v, f_v, r_v in zip(cameras, counts, frac, rms, strict=True))
+    if problems:
+        message = ("not converged (is the nominal pose within a few degrees and centimetres, and does every "
+                   f"image show the model?): {'; '.join(problems)}. Outline residuals: {views}")
+    else:
+        message = (f"converged: moved {moved_deg:.3f}° / {1e3 * moved_m:.2f} mm from the nominal pose; 1σ "
+                   f"{', '.join(f'{v:.4f}' for v in sig_rot)}° (body x, y, z), "
+                   f"{', '.join(f'{1e3 * v:.3f}' for v in sig_pos)} mm (N, E, D); outline residuals: {views}")
+    return Registration(
+        q_eb=q, p_e_m=np.asarray(p, dtype=np.float64), sigma_rot_deg=np.asarray(sig_rot, dtype=np.float64),
+        sigma_pos_m=np.asarray(sig_pos, dtype=np.float64), residual_px=tuple(rms), converged=not problems,
+        message=message, n_samples=tuple(counts), inlier_fraction=tuple(frac),
+    )
