@@ -58,6 +58,8 @@ from fusion.conventions import matrix_from_quaternion, quaternion_from_matrix, q
 from fusion.errors import RigInputError
 from vision.aircraft import AircraftModel
 from vision.camera import Camera
+from vision.estimators.geometry import project_pinhole
+from vision.estimators.surface.raycast import cast_pixels, mesh_mask
 
 __all__ = ["Registration", "RegistrationError", "RegistrationSettings", "register_model"]
 
@@ -68,7 +70,11 @@ U8Array = NDArray[np.uint8]
 _WELD_M = 1e-7
 """Vertices closer than this (m) are one vertex when the mesh's edges are built (UV seams split vertices)."""
 _VISIBILITY_OFFSET_PX = 2.0
-"""A silhouette sample is on the outer outline if the mesh mask is empty this far outside it and full inside."""
+"""Outline samples are tested this far (pixels) outside them (empty, or a surface well behind)."""
+_OWN_SURFACE_M = 0.02
+"""The ray just inside a sample must hit within this distance (m) of the sample: nothing of the model in front."""
+_DEPTH_JUMP_M = 0.03
+"""An occluding contour: the surface just outside the sample is at least this much (m) farther from the camera."""
 _THIN_PART_PX = 5.0
 """...and full this far inside: parts thinner than this (a probe, a fin seen end-on) have both edges in one edge
 search and are not used."""
@@ -128,7 +134,7 @@ class RegistrationSettings:
     min_gradient_dn_px: float = 2.0
     huber_px: float = 0.5
     inlier_px: float = 1.5
-    fine_iterations: int = 8
+    fine_iterations: int = 10
     settle_deg: float = 0.01
     settle_m: float = 5e-5
     min_inlier_fraction: float = 0.6
@@ -284,17 +290,20 @@ def _mesh_edges(model: AircraftModel) -> _Edges:
 
 @dataclass(frozen=True)
 class _Samples:
-    """Silhouette samples of one view: body points (N, 3), outward unit image normals (N, 2) and their pixels
-    (N, 2) at the pose they were extracted at."""
+    """Outline samples of one view: body points (N, 3), outward unit image normals (N, 2), their pixels (N, 2) at
+    the pose they were extracted at, and whether each is on the outer silhouette (N,) (else an occluding contour
+    over a farther part of the model)."""
 
     X_b: FloatArray
     normal: FloatArray
     uv_px: FloatArray
+    outer: BoolArray
 
 
 def _silhouette_samples(cam: Camera, edges: _Edges, R_eb: FloatArray, p_e_m: FloatArray,
-                        step_px: float) -> _Samples:
-    """Points on the mesh's outer outline in ``cam`` at the pose, about every ``step_px`` pixels."""
+                        step_px: float, *, occluding: bool = False) -> _Samples:
+    """Points on the mesh's visible outline in ``cam`` at the pose, about every ``step_px`` pixels: the outer
+    silhouette, and with ``occluding`` also the occluding contours inside it."""
     V = edges.vertices_b_m
     uv, _, depth = _project(cam, V, R_eb, p_e_m, with_jacobian=False)
     ok_v = depth > 0.05
@@ -310,7 +319,7 @@ def _silhouette_samples(cam: Camera, edges: _Edges, R_eb: FloatArray, p_e_m: Flo
     length = np.linalg.norm(d, axis=1)
     cand &= length > 1e-6
     idx = np.nonzero(cand)[0]
-    empty = _Samples(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)))
+    empty = _Samples(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=bool))
     if len(idx) == 0:
         return empty
     n_per = np.maximum(1, np.ceil(length[idx] / step_px).astype(np.int64))
@@ -331,40 +340,42 @@ def _silhouette_samples(cam: Camera, edges: _Edges, R_eb: FloatArray, p_e_m: Flo
     if not np.any(inside):
         return empty
     X_b, normal, pts = X_b[inside], normal[inside], pts[inside]
-    # outer outline only: the silhouette mask is empty just outside and filled just inside
-    mask = _mesh_mask(cam, edges, R_eb, p_e_m)
-    out_px = np.rint(pts + _VISIBILITY_OFFSET_PX * normal).astype(np.int64)
-    in_px = np.rint(pts - _VISIBILITY_OFFSET_PX * normal).astype(np.int64)
-    out_px[:, 0] = np.clip(out_px[:, 0], 0, W - 1)
-    out_px[:, 1] = np.clip(out_px[:, 1], 0, H - 1)
-    in_px[:, 0] = np.clip(in_px[:, 0], 0, W - 1)
-    in_px[:, 1] = np.clip(in_px[:, 1], 0, H - 1)
-    deep_px = np.rint(pts - _THIN_PART_PX * normal).astype(np.int64)
-    deep_px[:, 0] = np.clip(deep_px[:, 0], 0, W - 1)
-    deep_px[:, 1] = np.clip(deep_px[:, 1], 0, H - 1)
-    outer = (mask[out_px[:, 1], out_px[:, 0]] == 0) & (mask[in_px[:, 1], in_px[:, 0]] > 0) \
-        & (mask[deep_px[:, 1], deep_px[:, 0]] > 0)
-    X_b, normal, pts = X_b[outer], normal[outer], pts[outer]
-    if len(pts) == 0:
-        return empty
     # one sample per step × step cell (short mesh edges along the outline would otherwise crowd it)
     cell = np.floor(pts / step_px).astype(np.int64)
     _, keep = np.unique(cell[:, 0] * 1_000_003 + cell[:, 1], return_index=True)
     keep = np.sort(keep)
-    return _Samples(X_b[keep], normal[keep], pts[keep])
+    X_b, normal, pts = X_b[keep], normal[keep], pts[keep]
+    # Visible outlines only. The outer silhouette: the mesh's rasterised silhouette is empty just outside the
+    # sample and full just inside and deeper inside (not a thin part).
+    tri_e = edges.vertices_b_m[edges.faces] @ R_eb.T + p_e_m
+    mask = mesh_mask(cam, tri_e)
 
+    def filled(uv: FloatArray) -> BoolArray:
+        q = np.rint(uv).astype(np.int64)
+        q[:, 0] = np.clip(q[:, 0], 0, W - 1)
+        q[:, 1] = np.clip(q[:, 1], 0, H - 1)
+        return np.asarray(mask[q[:, 1], q[:, 0]] > 0)
 
-def _mesh_mask(cam: Camera, edges: _Edges, R_eb: FloatArray, p_e_m: FloatArray) -> U8Array:
-    """Silhouette (H, W) uint8 (255 on the model) of the welded mesh at the pose (¼-pixel vertex precision)."""
-    uv, _, z = _project(cam, edges.vertices_b_m, R_eb, p_e_m, with_jacobian=False)
-    mask = np.zeros((cam.height, cam.width), dtype=np.uint8)
-    tri = uv[edges.faces]
-    good = np.all(z[edges.faces] > 0.05, axis=1) & np.all(np.abs(tri) < 1e5, axis=(1, 2))
-    pts = np.round(tri[good] * 4.0).astype(np.int32)
-    # One call per triangle: fillPoly on a list of overlapping polygons fills by the even-odd rule.
-    for t in pts:
-        cv2.fillConvexPoly(mask, t, 255, lineType=cv2.LINE_8, shift=2)
-    return mask
+    full_in = filled(pts - _VISIBILITY_OFFSET_PX * normal) & filled(pts - _THIN_PART_PX * normal)
+    full_out = filled(pts + _VISIBILITY_OFFSET_PX * normal)
+    outer = full_in & ~full_out
+    inner = np.zeros(len(pts), dtype=bool)
+    behind = np.nonzero(full_in & full_out)[0] if occluding else np.zeros(0, dtype=np.int64)
+    if len(behind):
+        # Occluding contours inside the silhouette (the fin over the fuselage, a wing over the body: they carry
+        # roll at level attitudes), by casting rays onto the mesh: just inside the sample the first surface hit
+        # is the sample's own (nothing in front of it), just outside it is well behind.
+        tri_uv = project_pinhole(cam, tri_e.reshape(-1, 3)).reshape(-1, 3, 2)
+        centre = cam.center_e_m
+        dist = np.linalg.norm(X_b[behind] @ R_eb.T + p_e_m - centre, axis=1)
+        hit_in, _ = cast_pixels(cam, pts[behind] - 0.5 * normal[behind], tri_e, tri_uv)
+        hit_out, _ = cast_pixels(cam, pts[behind] + _VISIBILITY_OFFSET_PX * normal[behind], tri_e, tri_uv)
+        d_in = np.linalg.norm(hit_in - centre, axis=1)
+        d_out = np.linalg.norm(hit_out - centre, axis=1)
+        inner[behind] = np.isfinite(d_in) & (np.abs(d_in - dist) < _OWN_SURFACE_M) & np.isfinite(d_out) \
+            & (d_out > dist + _DEPTH_JUMP_M)
+    use = outer | inner if occluding else outer
+    return _Samples(X_b[use], normal[use], pts[use], outer[use])
 
 
 # --- coarse stage: directional chamfer -----------------------------------------------------------------------
@@ -529,7 +540,8 @@ def _coarse_fit(cameras: Sequence[Camera], edges: _Edges, levels: Sequence[_Cham
             return R, p
         R0, p0 = R, p
 
-        def fun(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
+        def fun(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0, samples: list[_Samples] = samples,
+                bins: list[NDArray[np.int64]] = bins) -> FloatArray:
             Rx, px = _apply(R0, p0, x)
             out = []
             for cam, sm, b, lv in zip(cameras, samples, bins, levels, strict=True):
@@ -538,7 +550,8 @@ def _coarse_fit(cameras: Sequence[Camera], edges: _Edges, levels: Sequence[_Cham
                 out.append(val)
             return np.concatenate(out)
 
-        def jac(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
+        def jac(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0, samples: list[_Samples] = samples,
+                bins: list[NDArray[np.int64]] = bins) -> FloatArray:
             Rx, px = _apply(R0, p0, x)
             out = []
             for cam, sm, b, lv in zip(cameras, samples, bins, levels, strict=True):
@@ -582,10 +595,17 @@ def _fine_fit(cameras: Sequence[Camera], edges: _Edges, views: Sequence[_FineVie
     samples: list[_Samples] = []
     targets: list[FloatArray] = []
     found: list[BoolArray] = []
+    occluding = False
     for it in range(s.fine_iterations):
         # the search narrows as the pose converges (a wide window lets associations flip between neighbours)
         search = max(_MIN_SEARCH_PX, s.search_px / 2.0**it)
-        samples = [_silhouette_samples(cam, edges, R, p, s.sample_step_px) for cam in cameras]
+        # occluding contours join once the outer silhouette has settled (or half-way), with the narrow search:
+        # their edges are model against model, and from afar they would latch onto painted lines
+        if not occluding and (settled or it >= s.fine_iterations // 2):
+            occluding, settled = True, False
+        if occluding:
+            search = _MIN_SEARCH_PX
+        samples = [_silhouette_samples(cam, edges, R, p, s.sample_step_px, occluding=occluding) for cam in cameras]
         targets, found = [], []
         for view, sm in zip(views, samples, strict=True):
             off, ok = _find_edges(view, sm.uv_px, sm.normal, search, s)
@@ -595,7 +615,8 @@ def _fine_fit(cameras: Sequence[Camera], edges: _Edges, views: Sequence[_FineVie
             break
         R0, p0 = R, p
 
-        def fun(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
+        def fun(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0, samples: list[_Samples] = samples,
+                targets: list[FloatArray] = targets, found: list[BoolArray] = found) -> FloatArray:
             Rx, px = _apply(R0, p0, x[:6])
             out = []
             for v, (cam, sm, tg, ok) in enumerate(zip(cameras, samples, targets, found, strict=True)):
@@ -603,7 +624,8 @@ def _fine_fit(cameras: Sequence[Camera], edges: _Edges, views: Sequence[_FineVie
                 out.append(np.einsum("ni,ni->n", uv - tg[ok], sm.normal[ok]) + x[6 + v])
             return np.concatenate(out)
 
-        def jac(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
+        def jac(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0, samples: list[_Samples] = samples,
+                found: list[BoolArray] = found) -> FloatArray:
             Rx, px = _apply(R0, p0, x[:6])
             out = []
             for v, (cam, sm, ok) in enumerate(zip(cameras, samples, found, strict=True)):
@@ -625,7 +647,8 @@ def _fine_fit(cameras: Sequence[Camera], edges: _Edges, views: Sequence[_FineVie
         step_m = float(np.linalg.norm(x[3:6]))
         if step_deg < s.settle_deg and step_m < s.settle_m:
             settled = True
-            break
+            if occluding:
+                break
     residual: list[FloatArray] = []
     jacobian: list[FloatArray] = []
     for v, (cam, sm, tg, ok) in enumerate(zip(cameras, samples, targets, found, strict=True)):
@@ -719,10 +742,12 @@ def register_model(
 
     q = quaternion_from_matrix(R)
     rms, frac, counts = [], [], []
-    for r in fine.residual:
+    for r, sm in zip(fine.residual, fine.samples, strict=True):
         inl = np.isfinite(r) & (np.abs(np.nan_to_num(r, nan=1e9)) <= s.inlier_px)
-        counts.append(len(r))
-        frac.append(float(inl.sum()) / max(len(r), 1))
+        n_outer = int(sm.outer.sum())
+        counts.append(n_outer)
+        # the outer silhouette must match; occluding contours inside it may lack contrast (same paint both sides)
+        frac.append(float((inl & sm.outer).sum()) / max(n_outer, 1))
         rms.append(float(np.sqrt(np.mean(r[inl] ** 2))) if np.any(inl) else float("nan"))
     C = _covariance(cameras, fine, s)
     if C is not None:

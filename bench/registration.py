@@ -1,0 +1,209 @@
+"""Model registration on rendered frames: accuracy from a nominal pose 3° / 10 mm off, refusals, and the vision RMS
+of a short run referenced to the registered pose against the true one.
+
+    .venv/bin/python bench/registration.py [--cases 12] [--seed 0] [--width 1280 --height 1024] [--no-vision]
+
+Frames are rendered by vision.sim.render (tunnel background, sensor noise) through the default top/side cameras;
+the nominal pose is the truth rotated 3° about a random axis and moved 10 mm in a random direction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fusion.conventions import (
+    attitude_error_rotvec,
+    euler_from_quaternion,
+    quaternion_from_euler,
+    quaternion_from_rotvec,
+    quaternion_multiply,
+    wrap_angle_rad,
+)
+from fusion.motion import make_scenario
+from vision.aircraft import AircraftModel, default_aircraft, load_aircraft
+from vision.camera import Camera, default_cameras
+from vision.pipeline import VisionSettings, estimate_run
+from vision.registration import Registration, register_model
+from vision.sim.render import Renderer, frame_seed
+
+FloatArray = NDArray[np.float64]
+
+TRUE_POSES: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = (
+    ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+    ((2.0, 20.0, 5.0), (0.003, -0.002, 0.004)),
+    ((-10.0, -8.0, 40.0), (0.0, 0.01, -0.005)),
+    ((15.0, 10.0, -120.0), (-0.004, 0.0, 0.002)),
+)
+"""True (roll, pitch, yaw) deg and NED position (m) of the rendered reference pairs."""
+
+
+def user_mesh(out_dir: Path) -> AircraftModel:
+    """A second model, unlike the default jet: a trimesh-built high-wing monoplane (cylinder fuselage, box wing,
+    tailplane and fin), written as STL + skeleton TOML and loaded as a user mesh (generic texture)."""
+    import trimesh
+
+    parts = [
+        trimesh.creation.cylinder(radius=0.05, height=0.9, sections=32,
+                                  transform=trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0])),
+        trimesh.creation.box(extents=(0.16, 0.8, 0.02), transform=trimesh.transformations.translation_matrix(
+            [0.05, 0.0, 0.05])),
+        trimesh.creation.box(extents=(0.08, 0.3, 0.012), transform=trimesh.transformations.translation_matrix(
+            [-0.4, 0.0, 0.0])),
+        trimesh.creation.box(extents=(0.1, 0.012, 0.14), transform=trimesh.transformations.translation_matrix(
+            [-0.4, 0.0, 0.09])),
+    ]
+    mesh = trimesh.util.concatenate(parts)  # mesh axes FLU, metres
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stl = out_dir / "monoplane.stl"
+    mesh.export(stl)
+    toml = out_dir / "monoplane.toml"
+    toml.write_text('units = "m"\naxes = ["x", "-y", "-z"]\n[skeleton]\nnose = [0.45, 0.0, 0.0]\n'
+                    "left_wing_tip = [0.05, 0.4, 0.05]\nright_wing_tip = [0.05, -0.4, 0.05]\n"
+                    "hs_mid = [-0.4, 0.0, 0.0]\nfin_tip = [-0.4, 0.0, 0.16]\ntail = [-0.45, 0.0, 0.0]\n")
+    return load_aircraft(stl, toml)
+
+
+def render_pairs(model: AircraftModel, cameras: tuple[Camera, Camera],
+                 poses: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...],
+                 seed: int) -> list[list[NDArray[np.uint8]]]:
+    """One (top, side) image pair per true pose."""
+    with Renderer(model, cameras) as r:
+        return [r.render(quaternion_from_euler(np.radians(e)), p, seed=frame_seed(seed, i, 0))
+                for i, (e, p) in enumerate(poses)]
+
+
+def perturbed(q_eb: FloatArray, p_e_m: FloatArray, rng: np.random.Generator, angle_deg: float,
+              shift_m: float) -> tuple[FloatArray, FloatArray]:
+    """The pose rotated by ``angle_deg`` about a random axis and moved ``shift_m`` in a random direction."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    return quaternion_multiply(quaternion_from_rotvec(np.radians(angle_deg) * axis), q_eb), p_e_m + shift_m * d
+
+
+def errors(reg: Registration, q_true: FloatArray, p_true: FloatArray) -> tuple[float, float]:
+    """(attitude error deg, position error mm) of a registration."""
+    return (float(np.degrees(np.linalg.norm(attitude_error_rotvec(reg.q_eb, q_true)))),
+            float(1e3 * np.linalg.norm(reg.p_e_m - p_true)))
+
+
+def accuracy(model: AircraftModel, cameras: tuple[Camera, Camera], n_cases: int, seed: int, label: str) -> None:
+    pairs = render_pairs(model, cameras, TRUE_POSES, seed)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k in range(n_cases):
+        i = k % len(TRUE_POSES)
+        e, p = TRUE_POSES[i]
+        q_true, p_true = quaternion_from_euler(np.radians(e)), np.asarray(p, dtype=np.float64)
+        q_nom, p_nom = perturbed(q_true, p_true, rng, 3.0, 0.010)
+        t0 = time.perf_counter()
+        reg = register_model(cameras, model, pairs[i], q_nom, p_nom)
+        dt = time.perf_counter() - t0
+        err_deg, err_mm = errors(reg, q_true, p_true)
+        axis_err = np.degrees(attitude_error_rotvec(reg.q_eb, q_true))
+        z = np.abs(axis_err) / np.maximum(reg.sigma_rot_deg, 1e-12)
+        rows.append((err_deg, err_mm, dt, reg.converged, float(z.max())))
+        print(f"{label} case {k:2d} pose {i}: {'ok ' if reg.converged else 'REF'} attitude error {err_deg:.4f}° "
+              f"(body {', '.join(f'{v:+.4f}' for v in axis_err)}), position {err_mm:.3f} mm, 1σ "
+              f"{', '.join(f'{v:.4f}' for v in reg.sigma_rot_deg)}° / "
+              f"{', '.join(f'{1e3 * v:.3f}' for v in reg.sigma_pos_m)} mm, residual "
+              f"{', '.join(f'{v:.2f}' for v in reg.residual_px)} px, {dt:.1f} s")
+    a = np.array([r[0] for r in rows])
+    b = np.array([r[1] for r in rows])
+    t = np.array([r[2] for r in rows])
+    conv = sum(r[3] for r in rows)
+    zmax = np.array([r[4] for r in rows])
+    print(f"{label}: {conv}/{len(rows)} converged; attitude error median {np.median(a):.4f}°, max {a.max():.4f}°, "
+          f"within 0.05°: {int((a <= 0.05).sum())}/{len(a)}; position error median {np.median(b):.3f} mm, max "
+          f"{b.max():.3f} mm, within 0.5 mm: {int((b <= 0.5).sum())}/{len(b)}; max |error|/1σ per axis "
+          f"median {np.median(zmax):.1f}; time per registration median {np.median(t):.1f} s")
+
+
+def refusals(model: AircraftModel, cameras: tuple[Camera, Camera], seed: int) -> None:
+    pairs = render_pairs(model, cameras, TRUE_POSES[:2], seed)
+    rng = np.random.default_rng(seed + 1)
+    for k in range(4):
+        i = k % 2
+        e, p = TRUE_POSES[i]
+        q_true, p_true = quaternion_from_euler(np.radians(e)), np.asarray(p, dtype=np.float64)
+        q_nom, p_nom = perturbed(q_true, p_true, rng, 30.0, 0.010)
+        reg = register_model(cameras, model, pairs[i], q_nom, p_nom)
+        err_deg, err_mm = errors(reg, q_true, p_true)
+        print(f"30° off, case {k}: converged={reg.converged} (error {err_deg:.2f}° / {err_mm:.1f} mm): {reg.message}")
+    # images without the model: the empty tunnel
+    with Renderer(model, cameras) as r:
+        empty = r.render(quaternion_from_euler(np.radians([0.0, 0.0, 0.0])), (0.0, 0.0, 30.0), seed=seed)
+    q_true = quaternion_from_euler(np.zeros(3))
+    q_nom, p_nom = perturbed(q_true, np.zeros(3), rng, 3.0, 0.010)
+    reg = register_model(cameras, model, empty, q_nom, p_nom)
+    print(f"no model in the images: converged={reg.converged}: {reg.message}")
+
+
+def vision_rms(model: AircraftModel, cameras: tuple[Camera, Camera], seed: int, duration_s: float,
+               rate_hz: float) -> None:
+    """Vision RMS of paper-pitch with the estimator's reference pose = the registered one vs the true one."""
+    t = np.arange(0.0, duration_s, 1.0 / rate_hz)
+    truth = make_scenario("paper-pitch").sample(t)
+    with Renderer(model, cameras) as r:
+        frames = [r.render(truth.q_eb[i], truth.position_e_m[i], seed=frame_seed(seed, i, 0)) for i in range(len(t))]
+    rng = np.random.default_rng(seed + 2)
+    q0, p0 = truth.q_eb[0], truth.position_e_m[0]
+    q_nom, p_nom = perturbed(q0, p0, rng, 3.0, 0.010)
+    t0 = time.perf_counter()
+    reg = register_model(cameras, model, frames[0], q_nom, p_nom)
+    dt = time.perf_counter() - t0
+    err_deg, err_mm = errors(reg, q0, p0)
+    print(f"paper-pitch reference: registration {'converged' if reg.converged else 'REFUSED'} in {dt:.1f} s, "
+          f"error {err_deg:.4f}° / {err_mm:.3f} mm")
+
+    def run(q_ref: FloatArray, p_ref: FloatArray) -> FloatArray:
+        e = np.degrees(euler_from_quaternion(q_ref))
+        s = VisionSettings(reference_euler_deg=(float(e[0]), float(e[1]), float(e[2])),
+                           reference_position_m=(float(p_ref[0]), float(p_ref[1]), float(p_ref[2])))
+        table = estimate_run(cameras, model, zip(t, frames, strict=True), settings=s)
+        idx = np.searchsorted(t, table.t_s)
+        err = np.degrees(wrap_angle_rad(table.euler_rad - truth.euler_rad[idx]))
+        return np.asarray(np.sqrt(np.mean(err**2, axis=0)), dtype=np.float64)
+
+    rms_true = run(q0, p0)
+    rms_reg = run(reg.q_eb, reg.p_e_m)
+    rms_nom = run(q_nom, p_nom)
+    ratio = rms_reg / np.maximum(rms_true, 1e-12)
+    print(f"paper-pitch {duration_s:g} s at {rate_hz:g} Hz, vision RMS roll/pitch/yaw: true reference "
+          f"{', '.join(f'{v:.4f}' for v in rms_true)}°; registered reference "
+          f"{', '.join(f'{v:.4f}' for v in rms_reg)}° (ratio {', '.join(f'{v:.2f}' for v in ratio)}); "
+          f"nominal (3°/10 mm off, unregistered) {', '.join(f'{v:.3f}' for v in rms_nom)}°")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cases", type=int, default=12)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--width", type=int, default=1280)
+    ap.add_argument("--height", type=int, default=1024)
+    ap.add_argument("--no-vision", action="store_true", help="skip the paper-pitch vision run")
+    ap.add_argument("--vision-duration", type=float, default=2.0)
+    ap.add_argument("--vision-rate", type=float, default=25.0)
+    args = ap.parse_args()
+    cameras = default_cameras(args.width, args.height)
+    jet = default_aircraft()
+    accuracy(jet, cameras, args.cases, args.seed, "jet")
+    with tempfile.TemporaryDirectory() as tmp:
+        accuracy(user_mesh(Path(tmp)), cameras, max(4, args.cases // 2), args.seed + 10, "monoplane")
+    refusals(jet, cameras, args.seed)
+    if not args.no_vision:
+        vision_rms(jet, cameras, args.seed, args.vision_duration, args.vision_rate)
+
+
+if __name__ == "__main__":
+    main()
