@@ -317,7 +317,11 @@ def _silhouette_samples(cam: Camera, edges: _Edges, R_eb: FloatArray, p_e_m: Flo
     # a contour generator: the surface folds over (both faces on one side of the edge), or an open boundary
     cand = np.where(has2, s1 * s2 > 0, True) & ok_v[a_i] & ok_v[b_i] & (np.abs(s1) > 1e-9)
     length = np.linalg.norm(d, axis=1)
-    cand &= length > 1e-6
+    W, H = cam.width, cam.height
+    # edges near the image only (a model far out of view would otherwise be sampled over millions of pixels)
+    near = (np.minimum(a[:, 0], b[:, 0]) < 1.5 * W) & (np.maximum(a[:, 0], b[:, 0]) > -0.5 * W) \
+        & (np.minimum(a[:, 1], b[:, 1]) < 1.5 * H) & (np.maximum(a[:, 1], b[:, 1]) > -0.5 * H) & (length < 2 * (W + H))
+    cand &= (length > 1e-6) & near
     idx = np.nonzero(cand)[0]
     empty = _Samples(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=bool))
     if len(idx) == 0:
@@ -334,7 +338,6 @@ def _silhouette_samples(cam: Camera, edges: _Edges, R_eb: FloatArray, p_e_m: Flo
     flip = s1[e_rep] < 0
     normal[flip] *= -1.0
     pts, _, z = _project(cam, X_b, R_eb, p_e_m, with_jacobian=False)
-    W, H = cam.width, cam.height
     inside = (z > 0.05) & (pts[:, 0] >= _EDGE_MARGIN_PX) & (pts[:, 0] <= W - 1 - _EDGE_MARGIN_PX) \
         & (pts[:, 1] >= _EDGE_MARGIN_PX) & (pts[:, 1] <= H - 1 - _EDGE_MARGIN_PX)
     if not np.any(inside):
