@@ -166,7 +166,7 @@ def test_bad_input_raises_one_clear_error(jet: AircraftModel, cameras: tuple[Cam
     with pytest.raises(RegistrationError, match="in no camera's view"):
         register_model(cameras, jet, images, q, np.array([0.0, 0.0, 50.0]))
     assert issubclass(RegistrationError, RigInputError)
-    with pytest.raises(RigInputError, match="registration.coarse_levels"):
+    with pytest.raises(RigInputError, match=r"registration\.coarse_levels"):
         RegistrationSettings(coarse_levels=(1, 2))
-    with pytest.raises(RigInputError, match="registration.huber_px"):
+    with pytest.raises(RigInputError, match=r"registration\.huber_px"):
         RegistrationSettings(huber_px=0.0)
