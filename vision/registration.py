@@ -17,8 +17,10 @@ Method (per camera; all cameras fitted jointly, ``scipy.optimize.least_squares``
        edge; open boundary edges too) — a test that needs no consistent winding, so any user mesh works.
        Points are sampled along them every ``sample_step_px`` and kept only where they lie on the *outer*
        outline: the mesh's rasterised silhouette (:func:`cv2.fillConvexPoly` of the projected triangles) is
-       empty just outside the point and filled just inside. Each keeps its body coordinates and its outward
-       image normal.
+       empty just outside the point and filled just inside (parts thinner than 5 px are skipped). Each keeps its
+       body coordinates and its outward image normal. In the last fine iterations, **occluding contours** inside
+       the silhouette join (found by ray casting the mesh: nothing in front of the sample, a surface well behind
+       it) — at a level attitude they are what carries roll in a top and a side view.
     2. **Coarse: directional chamfer**, on an image pyramid (``coarse_levels``). Canny edges, split into
        ``orientation_bins`` by gradient direction, each bin's distance transform
        (:func:`cv2.distanceTransform`) truncated at ``chamfer_truncation_px``; a silhouette sample reads the
@@ -28,7 +30,9 @@ Method (per camera; all cameras fitted jointly, ``scipy.optimize.least_squares``
     3. **Fine: sub-pixel edges**, full resolution. Along each sample's normal (±``search_px``) the smoothed
        image's profile; the strongest gradient (weighted towards the prediction, its direction within
        ``max_normal_angle_deg`` of the normal) located to sub-pixel by a parabola; Huber least squares on the
-       signed normal distances, re-associated at each new pose until the step is negligible.
+       signed normal distances plus one outline offset per view (a nuisance parameter: the edge detector's bias
+       from blur and from the shading of surfaces seen edge-on), re-associated at each new pose, the search
+       narrowing, until the step is negligible.
     4. **1σ**: Gauss–Newton covariance at the solution scaled by the residual variance, and its cluster-robust
        (sandwich) version over ``cluster_px`` image cells (neighbouring samples share edge-localisation errors);
        the larger of the two per parameter. Rotation 1σ is about body axes (the right-multiplied error of
