@@ -394,7 +394,10 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             dispatch=dispatch,
         )
         filter_settings = filter_settings_for(settings, rigfile.imu if "imu" in rigfile.given_tables else None)
-        run_fusion_service(ns, settings, filter_settings)
+        from imu.limits import sensor_limits_for_preset
+
+        preset = settings.imu_preset or (rigfile.imu.preset if "imu" in rigfile.given_tables else None)
+        run_fusion_service(ns, settings, filter_settings, limits=sensor_limits_for_preset(preset))
 
     @service_app.command("vision")
     def service_vision(

@@ -32,8 +32,10 @@ from typing import TYPE_CHECKING, Any, Final
 import numpy as np
 import zenoh
 
-from fusion.conventions import body_rates_from_euler_rates, wrap_angle_rad
+from fusion.conventions import body_rates_from_euler_rates
 from fusion.errors import RigInputError
+from fusion.plausibility import INT64_MAX, SensorLimits, check_attitude_deg, imu_sample_problem
+from fusion.vision_only import VisionOnlyTracker
 from services.runtime.messages import FusedAttitude, ImuSample, VisionAttitude
 from services.runtime.node import Node, NodeSettings, OutputPort, settings_from_table
 
@@ -57,7 +59,9 @@ LATENCY_QUANTILE: Final = 0.5
 stretch it (those are applied by rewinding the history, as before), a sustained latency does."""
 LATENCY_MARGIN_S: Final = 0.02
 DEFAULT_VISION_SIGMA_DEG: Final = 0.5
-"""1σ reported for a vision-only attitude whose measurement carried no sigma (deg)."""
+"""1σ assumed for a vision measurement that carried no sigma, in vision-only mode (deg)."""
+REJECT_LOG_EVERY_S: Final = 5.0
+"""At most one warning per input per this many seconds about rejected samples (all are counted)."""
 
 
 @dataclass(frozen=True)
@@ -76,6 +80,9 @@ class FusionServiceSettings:
     """Tie the filter noise model to this IMU preset (default: the rig file's ``[imu] preset``)."""
     dispatch: str = "callback"
     """Node dispatch mode (:class:`services.runtime.node.NodeSettings`): ``callback`` = lowest latency."""
+    max_future_ms: float = 1000.0
+    """A sample stamped more than this ahead of its arrival time (receiver's clock), or jumping this much further
+    ahead of its stream than the arrival times did, is rejected (clock skew between machines must be below)."""
     follow_vision_latency: bool = True
     """Hold the filter state as far behind the newest IMU sample as vision arrives late (median of the last
     25, + 20 ms; never below the filter's ``delay_horizon_s``, at most 0.9 × ``history_s``), so late
@@ -93,6 +100,8 @@ class FusionServiceSettings:
             )
         if not isinstance(self.filter, Mapping):
             raise RigInputError("[services.fusion] filter must be a table")
+        if not (isinstance(self.max_future_ms, int | float) and 1 <= self.max_future_ms <= 3_600_000):
+            raise RigInputError(f"[services.fusion] max_future_ms = {self.max_future_ms!r}: expected 1..3600000 ms")
         if not isinstance(self.follow_vision_latency, bool):
             raise RigInputError(
                 f"[services.fusion] follow_vision_latency = {self.follow_vision_latency!r}: expected true or false"
@@ -144,9 +153,10 @@ class FusionService:
         filter_settings: Any,
         *,
         clock: Callable[[], int] = time.monotonic_ns,
+        limits: SensorLimits | None = None,
     ) -> None:
         """``clock``: monotonic ns of the IMU-loss timeout (arrival times of IMU samples); the wall clock's
-        ``time.monotonic_ns`` unless a test drives it."""
+        ``time.monotonic_ns`` unless a test drives it. ``limits``: the IMU's ranges (default generic)."""
         from fusion.ekf import AttitudeFilter
 
         self.clock = clock
@@ -159,13 +169,25 @@ class FusionService:
         self.t_ref_ns: int | None = None
         self.last_imu_t_ns: int | None = None
         self.last_imu_arrival_ns: int | None = None
-        """``clock`` time of the newest IMU sample's arrival, ns."""
+        """``clock`` time of the newest accepted IMU sample's arrival, ns."""
+        self.limits = limits or SensorLimits()
+        self._last_arrival: dict[str, tuple[int, int]] = {}
+        """Per stream (imu, vision): (t_ns, arrival_ns) of its last accepted sample."""
+        self._last_reject_log: dict[str, float] = {}
+        self.tracker = VisionOnlyTracker()
+        self.last_estimate: tuple[int, Any, Any, Any] | None = None
+        """(t_ns, euler_rad, euler_rate_rad_s, sigma_rad) of the last fused estimate published."""
         self.imu_lost = False
         self.recovering = False
         self.n_imu = 0
         self.counters: dict[str, int] = {
             "imu_used": 0,
             "imu_out_of_order": 0,
+            "imu_rejected_time": 0,
+            "imu_rejected_range": 0,
+            "vision_rejected_time": 0,
+            "vision_rejected_range": 0,
+            "vision_only_rejected": 0,
             "vision_used": 0,
             "vision_withheld": 0,
             "fused_published": 0,
@@ -179,6 +201,7 @@ class FusionService:
         """The filter's outcome counters summed over the filters before the last reset."""
         self.last_nis: float | None = None
         self.mode = "initialising"
+        self._vision_only_t_ref_ns = 0
 
     # ------------------------------------------------------------------ time
     def _t_s(self, t_ns: int) -> float:
@@ -186,9 +209,48 @@ class FusionService:
             self.t_ref_ns = t_ns
         return (t_ns - self.t_ref_ns) / 1e9
 
+    # ------------------------------------------------------------------ input checks
+    def _time_problem(self, stream: str, t_ns: int, arrival_ns: int) -> str | None:
+        """Why ``t_ns`` (a sample of ``stream`` arriving at ``arrival_ns``, receiver's wall clock) is not a
+        plausible sensor time, or None."""
+        window_ns = round(self.settings.max_future_ms * 1e6)
+        if t_ns > INT64_MAX - window_ns:
+            return f"t_ns = {t_ns} is beyond the int64 range"
+        ahead_ns = t_ns - arrival_ns
+        if ahead_ns > window_ns:
+            return f"stamped {ahead_ns / 1e9:.3f} s ahead of the receiver's clock (at most {window_ns / 1e9:g} s)"
+        last = self._last_arrival.get(stream)
+        if last is not None:
+            jump_ns = (t_ns - last[0]) - (arrival_ns - last[1])
+            if jump_ns > window_ns:
+                return (f"jumps {(t_ns - last[0]) / 1e9:.3f} s ahead of the stream's last sample in "
+                        f"{(arrival_ns - last[1]) / 1e9:.3f} s of arrival time")
+        return None
+
+    def _reject(self, counter: str, stream: str, msg: Any, reason: str) -> None:
+        self.counters[counter] += 1
+        now = time.monotonic()
+        if now - self._last_reject_log.get(counter, -1e9) >= REJECT_LOG_EVERY_S:
+            self._last_reject_log[counter] = now
+            self.node.log.warning("rejected_sample", input=stream, seq=msg.seq, t_ns=msg.t_ns, reason=reason,
+                                  total=self.counters[counter])
+
     # ------------------------------------------------------------------ inputs
-    def on_imu(self, msg: ImuSample, _arrival_ns: int) -> None:
+    def on_imu(self, msg: ImuSample, arrival_ns: int) -> None:
+        problem = self._time_problem("imu", msg.t_ns, arrival_ns)
+        if problem is not None:
+            self._reject("imu_rejected_time", "imu", msg, problem)
+            return
+        problem = imu_sample_problem((msg.gx_rad_s, msg.gy_rad_s, msg.gz_rad_s),
+                                     (msg.ax_m_s2, msg.ay_m_s2, msg.az_m_s2), self.limits)
+        if problem is not None:
+            self._reject("imu_rejected_range", "imu", msg, problem)
+            return
+        if self.last_imu_t_ns is not None and msg.t_ns <= self.last_imu_t_ns:
+            self.counters["imu_out_of_order"] += 1
+            return
         now = self.clock()
+        self._last_arrival["imu"] = (msg.t_ns, arrival_ns)
         if self.imu_lost:
             self.imu_lost = False
             last = self.last_imu_t_ns
@@ -201,9 +263,6 @@ class FusionService:
                 self._reset_filter("imu_recovered")
                 self.node.log.info("imu_recovered", t_ns=msg.t_ns, gap_s=gap_s, action="reset")
         self.last_imu_arrival_ns = now
-        if self.last_imu_t_ns is not None and msg.t_ns <= self.last_imu_t_ns:
-            self.counters["imu_out_of_order"] += 1
-            return
         self.last_imu_t_ns = msg.t_ns
         est = self.filter.add_imu(
             self._t_s(msg.t_ns),
@@ -216,6 +275,7 @@ class FusionService:
             self.mode = "initialising"
             return
         self.recovering = False
+        self.tracker.clear()
         self.n_imu += 1
         if self.n_imu % self.settings.decimate:
             return
@@ -224,15 +284,23 @@ class FusionService:
         assert self.t_ref_ns is not None
         self._publish_estimate(est, self.t_ref_ns + round(float(est.t_s) * 1e9))
 
-    def on_vision(self, msg: VisionAttitude, _arrival_ns: int) -> None:
+    def on_vision(self, msg: VisionAttitude, arrival_ns: int) -> None:
         if not msg.ok:
             self.counters["vision_withheld"] += 1
             return
-        previous = self.last_vision
+        problem = self._time_problem("vision", msg.t_ns, arrival_ns)
+        if problem is not None:
+            self._reject("vision_rejected_time", "vision", msg, problem)
+            return
+        finding = check_attitude_deg(np.array([[msg.roll_deg, msg.pitch_deg, msg.yaw_deg]]))
+        if finding is not None:
+            self._reject("vision_rejected_range", "vision", msg, f"{finding.column}: {finding.reason}")
+            return
+        self._last_arrival["vision"] = (msg.t_ns, arrival_ns)
         self.last_vision = msg
         self.counters["vision_used"] += 1
         if self.imu_lost or self.recovering:
-            self._publish_vision_only(msg, previous)
+            self._publish_vision_only(msg)
         if self.imu_lost:
             return  # the filter is reset when the IMU comes back; nothing to propagate against now
         if self.last_imu_t_ns is not None:
@@ -268,6 +336,7 @@ class FusionService:
             de_deg = np.nan_to_num(de_deg, nan=0.0, posinf=0.0, neginf=0.0)
             extra_flags.append("euler_rates_undefined")
         s_deg = np.degrees(np.asarray(est.sigma_rad, dtype=np.float64))
+        self.last_estimate = (t_ns, np.radians(e_deg), np.radians(de_deg), np.radians(s_deg))
         q = np.asarray(est.q_eb, dtype=np.float64)
         w = np.asarray(est.body_rate_rad_s, dtype=np.float64)
         b = np.asarray(est.gyro_bias_rad_s, dtype=np.float64)
@@ -310,38 +379,48 @@ class FusionService:
         )
         self.counters["fused_published"] += 1
 
-    def _publish_vision_only(self, msg: VisionAttitude, previous: VisionAttitude | None) -> None:
-        e = np.radians([msg.roll_deg, msg.pitch_deg, msg.yaw_deg])
-        rate = np.zeros(3)
-        flags = ["imu_lost" if self.imu_lost else "recovering", "vision_only"]
-        if previous is not None and msg.t_ns > previous.t_ns:
-            dt = (msg.t_ns - previous.t_ns) / 1e9
-            e_prev = np.radians([previous.roll_deg, previous.pitch_deg, previous.yaw_deg])
-            rate = np.asarray(wrap_angle_rad(e - e_prev), dtype=np.float64) / dt
-            flags.append("rates_from_vision")
-        else:
-            flags.append("rates_unknown")
+    def _publish_vision_only(self, msg: VisionAttitude) -> None:
+        """Update the vision-only tracker with ``msg`` and publish its estimate (if the measurement passed)."""
+        from fusion.conventions import quaternion_from_euler
+
+        t_ref = self._vision_only_t_ref_ns
+        if not self.tracker.initialised:
+            t_ref = msg.t_ns
+            last = self.last_estimate
+            if last is not None and 0 <= msg.t_ns - last[0] <= 5e9:
+                t_ref = last[0]
+                self.tracker.reset(0.0, last[1], last[3], last[2])
+            self._vision_only_t_ref_ns = t_ref
+        sig = [msg.roll_sigma_deg, msg.pitch_sigma_deg, msg.yaw_sigma_deg]
+        sigma = np.radians([DEFAULT_VISION_SIGMA_DEG if s is None else float(s) for s in sig])
+        z = np.radians([msg.roll_deg, msg.pitch_deg, msg.yaw_deg])
+        if not self.tracker.update((msg.t_ns - t_ref) / 1e9, z, sigma):
+            self._reject("vision_only_rejected", "vision", msg, "outside the vision-only tracker's gate (or not newer)")
+            return
+        e = self.tracker.euler_rad
+        rate = self.tracker.euler_rate_rad_s
+        s_deg = np.degrees(self.tracker.sigma_rad)
+        flags = ["imu_lost" if self.imu_lost else "recovering", "vision_only", "rates_from_vision"]
         try:
             pqr = np.asarray(body_rates_from_euler_rates(e, rate), dtype=np.float64)
         except RigInputError:  # gimbal lock: body rates undefined from Euler rates
             pqr = np.zeros(3)
-        sig = [msg.roll_sigma_deg, msg.pitch_sigma_deg, msg.yaw_sigma_deg]
-        sig_f = [DEFAULT_VISION_SIGMA_DEG if s is None else float(s) for s in sig]
-        q = np.array(msg.q_eb())
+        q = np.asarray(quaternion_from_euler(e), dtype=np.float64)
+        e_deg = np.degrees(e)
         self.mode = "vision_only"
         self.pub.put(
             FusedAttitude(
-                t_ns=msg.t_ns,
+                t_ns=t_ref + round(self.tracker.t_s * 1e9),
                 seq=self.pub.seq,
-                roll_deg=msg.roll_deg,
-                pitch_deg=msg.pitch_deg,
-                yaw_deg=msg.yaw_deg,
+                roll_deg=float(e_deg[0]),
+                pitch_deg=float(e_deg[1]),
+                yaw_deg=float(e_deg[2]),
                 roll_rate_deg_s=float(np.degrees(rate[0])),
                 pitch_rate_deg_s=float(np.degrees(rate[1])),
                 yaw_rate_deg_s=float(np.degrees(rate[2])),
-                roll_sigma_deg=sig_f[0],
-                pitch_sigma_deg=sig_f[1],
-                yaw_sigma_deg=sig_f[2],
+                roll_sigma_deg=float(s_deg[0]),
+                pitch_sigma_deg=float(s_deg[1]),
+                yaw_sigma_deg=float(s_deg[2]),
                 qw=float(q[0]),
                 qx=float(q[1]),
                 qy=float(q[2]),
@@ -365,6 +444,7 @@ class FusionService:
             return
         if (self.clock() - self.last_imu_arrival_ns) / 1e6 > self.settings.imu_timeout_ms:
             self.imu_lost = True
+            self.tracker.clear()  # restarts from the last fused estimate at the next vision measurement
             self.mode = "vision_only"
             self.counters["imu_lost_events"] += 1
             self.node.log.warning("imu_lost", timeout_ms=self.settings.imu_timeout_ms, last_t_ns=self.last_imu_t_ns)
@@ -466,12 +546,15 @@ def filter_settings_for(
     return base
 
 
-def run_fusion_service(node_settings: NodeSettings, settings: FusionServiceSettings, filter_settings: Any) -> None:
-    """Run the fusion service until stopped."""
-    node_settings = dataclasses.replace(node_settings, dispatch=settings.dispatch)
+def run_fusion_service(
+    node_settings: NodeSettings, settings: FusionServiceSettings, filter_settings: Any,
+    limits: SensorLimits | None = None,
+) -> None:
+    """Run the fusion service until stopped (``limits``: the IMU's ranges for the input checks)."""
+    node_settings = dataclasses.replace(node_settings, dispatch=settings.dispatch, exclusive=True)
     with Node(node_settings) as node:
         pub = node.publish(node.topics.fused, express=True)
-        svc = FusionService(node, pub, settings, filter_settings)
+        svc = FusionService(node, pub, settings, filter_settings, limits=limits)
         node.subscribe(node.topics.imu, ImuSample, svc.on_imu)
         node.subscribe(node.topics.vision, VisionAttitude, svc.on_vision)
         node.queryable(node.topics.fusion_state, svc.on_state_query)

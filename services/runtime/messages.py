@@ -57,6 +57,9 @@ FUSED_MODES: Final = ("fused", "imu_only", "vision_only")
 _RIG_NAME_RE: Final = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
+INT64_MAX: Final = 2**63 - 1
+Int64NonNeg = Annotated[int, msgspec.Meta(ge=0, le=INT64_MAX)]
+"""``t_ns`` and ``seq``: non-negative and within int64 (what every subscriber language can hold)."""
 
 
 class PayloadError(RigInputError):
@@ -67,8 +70,8 @@ class _Msg(msgspec.Struct, frozen=True, kw_only=True):
     """Common header: schema version, sensor time (ns) and per-publisher sequence number."""
 
     v: int = SCHEMA_VERSION
-    t_ns: NonNegInt
-    seq: NonNegInt
+    t_ns: Int64NonNeg
+    seq: Int64NonNeg
 
 
 class ImuSample(_Msg, frozen=True, kw_only=True):

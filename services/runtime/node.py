@@ -18,11 +18,13 @@ import contextlib
 import dataclasses
 import json
 import os
+import re
 import signal
 import socket
 import sys
 import threading
 import time
+import uuid
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -68,6 +70,25 @@ DECODE_ERROR_LOG_EVERY_S: Final = 5.0
 """At most one log line per input per this many seconds about bad payloads (all are counted)."""
 SEQ_RESET_BACKSTEP: Final = 1000
 """A sequence number this far below the last one is a publisher restart, not a late message."""
+SEQ_JUMP_MAX: Final = 100_000
+"""A sequence number this far above the last one is a new or foreign publisher (counted as a reset), not
+that many lost messages."""
+OPEN_BACKOFF_MAX_S: Final = 5.0
+"""Longest wait between two attempts to reach the zenoh network (s); each backoff step is logged once."""
+INSTANCE_ENV: Final = "RIG_INSTANCE"
+"""Environment variable carrying the rig instance id (``rig up`` sets one per run for all its children)."""
+
+
+def new_instance_id() -> str:
+    """A fresh rig instance id (12 hex digits)."""
+    return uuid.uuid4().hex[:12]
+
+
+def plain_zenoh_error(exc: BaseException) -> str:
+    """A zenoh error in plain words: without the Rust source location zenoh appends (`` at /root/...rs:N``)."""
+    text = str(exc).strip()
+    text = re.sub(r"\s+at\s+\S+\.rs:\d+\.?$", "", text)
+    return text.rstrip(". ") or type(exc).__name__
 
 
 def apply_process_priority(log: Logger, *, nice: int | None = None, rt_priority: int | None = None) -> str:
@@ -182,11 +203,19 @@ class InputPort(Generic[M]):
         # zenoh thread: copy and enqueue only; decoding happens in the service thread.
         key = str(sample.key_expr) if self.raw_handler is not None else self.key
         arrival_ns = time.time_ns()
+        if self.node.closing:
+            return  # the session is closing: publishing from a handler would fail (ZError: session closed)
         if self.node.settings.dispatch == "callback":
             # low-latency mode: handle right here on the zenoh thread, serialised by the node lock
             with self.node.lock:
+                if self.node.closing:
+                    return
                 self.stats.received += 1
-                self._dispatch((key, sample.payload.to_bytes()), arrival_ns)
+                try:
+                    self._dispatch((key, sample.payload.to_bytes()), arrival_ns)
+                except zenoh.ZError as exc:
+                    if not self.node.closing:
+                        self.node.log.warning("publish_failed", key=self.key, error=plain_zenoh_error(exc))
             return
         self.node._enqueue(self, (key, sample.payload.to_bytes()), arrival_ns)
 
@@ -215,7 +244,9 @@ class InputPort(Generic[M]):
         if self.check_seq:
             last = st.last_seq
             if last is not None:
-                if msg.seq > last + 1:
+                if msg.seq > last + SEQ_JUMP_MAX:
+                    st.seq_resets += 1  # a new / foreign publisher, not lost messages
+                elif msg.seq > last + 1:
                     st.seq_gaps += msg.seq - last - 1
                 elif msg.seq <= last:
                     if msg.seq + SEQ_RESET_BACKSTEP < last or msg.seq == 0:
@@ -300,6 +331,11 @@ class NodeSettings:
     install_signal_handlers: bool = True
     announce: bool = True
     """Declare the liveliness token and publish health (False for tools such as ``rig listen``)."""
+    instance: str = field(default_factory=lambda: os.environ.get(INSTANCE_ENV) or new_instance_id())
+    """Rig instance id (``RIG_INSTANCE``; ``rig up`` sets one per run): the second liveliness token
+    ``rig/<rig>/alive/<service>/<instance>`` tells this rig's processes from another one's on the same network."""
+    exclusive: bool = False
+    """Refuse to start while a process of this service from another rig instance is alive (sim, fusion)."""
     dispatch: str = "queue"
     """``queue``: zenoh callbacks only enqueue, handlers run in :meth:`Node.poll` (bounded inbox, drops counted).
     ``callback``: handlers run directly on zenoh's thread under :attr:`Node.lock` (one thread hop less: lower
@@ -315,6 +351,8 @@ class NodeSettings:
             raise RigInputError(f"inbox_size = {self.inbox_size!r}: must be >= 16")
         if self.dispatch not in ("queue", "callback"):
             raise RigInputError(f"dispatch = {self.dispatch!r}: expected 'queue' or 'callback'")
+        if not self.instance or "/" in self.instance or "*" in self.instance:
+            raise RigInputError(f"rig instance id {self.instance!r}: one key chunk without '/' or '*'")
         if self.open_timeout_s is not None and self.open_timeout_s < 0:
             raise RigInputError(f"open_timeout_s = {self.open_timeout_s!r}: must be >= 0 (or None: forever)")
 
@@ -331,6 +369,8 @@ class Node:
         self.topics: Topics = topics(settings.rig)
         self.log = Logger(settings.service, quiet=not settings.announce)
         self.status = "starting"
+        self.closing = False
+        """True once the session is being closed: zenoh callbacks then return at once."""
         self.message = ""
         self.notes: dict[str, float | int | str | bool | None] = {}
         self.session: zenoh.Session | None = None
@@ -343,6 +383,7 @@ class Node:
         self._outputs: list[OutputPort] = []
         self._declared: list[Any] = []
         self._token: Any = None
+        self._instance_token: Any = None
         self._health_port: OutputPort | None = None
         self._t_start_mono = time.monotonic()
         self._last_health_mono = self._t_start_mono
@@ -364,8 +405,18 @@ class Node:
         if self.session is None:
             self._restore_signals()
             raise RigInputError(f"{self.service}: stopped before the zenoh session opened ({self.stop_reason})")
+        if self.settings.exclusive:
+            try:
+                self._refuse_second_instance()
+            except BaseException:
+                self.session.close()  # type: ignore[no-untyped-call]
+                self.session = None
+                self._restore_signals()
+                raise
         if self.settings.announce:
-            self._token = self.session.liveliness().declare_token(self.topics.alive(self.service))
+            alive = self.topics.alive(self.service)
+            self._token = self.session.liveliness().declare_token(alive)
+            self._instance_token = self.session.liveliness().declare_token(f"{alive}/{self.settings.instance}")
             self._health_port = self.publish(self.topics.health(self.service), block=False)
         self.status = "ok"
         self.log.info("started", alive=self.topics.alive(self.service) if self.settings.announce else None)
@@ -381,6 +432,13 @@ class Node:
             except Exception as err:  # the session may already be unusable; exiting matters more
                 self.log.debug("final_health_failed", error=str(err))
         if self.session is not None:
+            with self.lock:  # no handler is running once this is held; later callbacks return at once
+                self.closing = True
+            for port in self._inputs:
+                if port._subscriber is not None:
+                    with contextlib.suppress(zenoh.ZError):
+                        port._subscriber.undeclare()
+                    port._subscriber = None
             self.session.close()  # type: ignore[no-untyped-call]  # undeclares subscribers, publishers, queryables and the liveliness token
             self.session = None
         self._restore_signals()
@@ -394,24 +452,55 @@ class Node:
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         self.stop(signal.Signals(signum).name)
 
+    def _refuse_second_instance(self) -> None:
+        """Raise if a process of this service from another rig instance is alive on this network."""
+        assert self.session is not None
+        alive = self.topics.alive(self.service)
+        found: set[str] = set()
+        for reply in self.session.liveliness().get(f"{alive}/**", timeout=2.0):
+            if reply.ok is not None:
+                found.add(str(reply.ok.key_expr))
+        mine = self.settings.instance
+        others = sorted(k.rsplit("/", 1)[-1] for k in found if k != alive and k.rsplit("/", 1)[-1] != mine)
+        if others or (alive in found and not any(k != alive for k in found)):
+            who = f"instance {', '.join(others)}" if others else "an instance without an id"
+            raise RigInputError(
+                f"{self.service}: rig {self.settings.rig!r} already has a {self.service} running ({who}, "
+                f"{self.settings.zenoh.describe()}); refusing to start a second one (stop the other rig, or use "
+                "another --rig name or router port)"
+            )
+
     def _open_session(self) -> zenoh.Session | None:
+        """Open the zenoh session, retrying with backoff (one plain log line per backoff step) until
+        ``open_timeout_s``; then one error naming the endpoint and how to start a router."""
         deadline = None if self.settings.open_timeout_s is None else time.monotonic() + self.settings.open_timeout_s
-        delay = 0.05
+        delay = 0.1
         attempt = 0
+        where = self.settings.zenoh.describe()
+        endpoints = ", ".join(self.settings.zenoh.connect or ()) or where
         while not self._stop.is_set():
             conf = self.settings.zenoh.to_config()
             try:
-                return zenoh.open(conf)
+                session = zenoh.open(conf)
+                if attempt:
+                    self.log.info("zenoh_connected", endpoint=endpoints, attempts=attempt + 1)
+                return session
             except zenoh.ZError as exc:
                 attempt += 1
-                if attempt == 1 or attempt % 20 == 0:
-                    self.log.warning("zenoh_open_retry", error=str(exc)[:200], attempt=attempt)
+                reason = plain_zenoh_error(exc)
                 if deadline is not None and time.monotonic() + delay > deadline:
                     raise RigInputError(
-                        f"{self.service}: cannot open zenoh session ({self.settings.zenoh.describe()}): {exc}"
+                        f"{self.service}: no zenoh router reachable at {endpoints} after "
+                        f"{self.settings.open_timeout_s:g} s ({reason}); start one with `rig router` "
+                        "(or `rig up`), or pass --connect ENDPOINT"
                     ) from None
+                self.log.warning(
+                    "zenoh_unreachable", endpoint=endpoints, attempt=attempt, retry_in_s=round(delay, 2),
+                    message=f"no zenoh router at {endpoints} yet; retrying in {delay:g} s "
+                    "(start one with `rig router`)", error=reason,
+                )
                 self._stop.wait(delay)
-                delay = min(delay * 2, 0.5)
+                delay = min(delay * 2, OPEN_BACKOFF_MAX_S)
         return None
 
     @property
