@@ -28,6 +28,9 @@ from services.runtime.zenoh_config import MODES, ZenohSettings, router_settings
 
 __all__ = ["register"]
 
+LISTEN_OPEN_TIMEOUT_S = 10.0
+"""`rig listen` gives up after this long without a reachable router (services wait 30 s)."""
+
 # ----------------------------------------------------------------------------- shared options
 ConfigOpt = Annotated[
     Path | None,
@@ -249,7 +252,10 @@ def register(app: typer.Typer) -> None:
         zenoh_config: ZenohConfigOpt = None,
     ) -> None:
         """Show a topic live: one line updated in place (angles in degrees), or --json lines for scripts."""
+        import dataclasses
+
         _, ns = node_setup("listen", config, rig, connect, listen, mode, zenoh_config, announce=False)
+        ns = dataclasses.replace(ns, open_timeout_s=LISTEN_OPEN_TIMEOUT_S)
         from services.runtime.messages import topics
 
         run_listen(ns, key or topics(ns.rig).fused, as_json=as_json, count=count, duration_s=duration)
@@ -462,11 +468,19 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             list[str] | None,
             typer.Option(help="Router listen endpoint (repeatable; default the services' connect endpoint)."),
         ] = None,
+        keep_running: Annotated[
+            bool, typer.Option("--keep-running", help="Stay up when a service finishes its input (end of frames).")
+        ] = False,
     ) -> None:
         """Start the configured services (and a router) as child processes; restart crashed ones; Ctrl-C stops all."""
         import dataclasses
 
-        from services.runtime.supervisor import Supervisor, supervisor_settings_from_rigfile, up_specs
+        from services.runtime.supervisor import (
+            Supervisor,
+            check_listen_free,
+            supervisor_settings_from_rigfile,
+            up_specs,
+        )
 
         rigfile = load_rig(config)
         sup = supervisor_settings_from_rigfile(rigfile)
@@ -479,7 +493,14 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             sup = dataclasses.replace(sup, router=router)
         zs = rigfile.zenoh.merged(_zenoh_from_flags(connect, None, mode, zenoh_config))
         specs = up_specs(config, sup, zs, rig=rig, router_listen=router_listen)
-        Supervisor(specs, backoff_s=sup.restart_backoff_s, backoff_max_s=sup.restart_backoff_max_s).run()
+        if sup.router:
+            router_args = specs[0].args
+            check_listen_free([router_args[i + 1] for i, a in enumerate(router_args[:-1]) if a == "--listen"]
+                              or ["tcp/127.0.0.1:7447"])
+        rc = Supervisor(specs, backoff_s=sup.restart_backoff_s, backoff_max_s=sup.restart_backoff_max_s,
+                        stop_when_finished=not keep_running).run()
+        if rc:
+            raise typer.Exit(rc)
 
 
     @app.command("demo")

@@ -13,6 +13,7 @@ not put truth on a different clock from the IMU and vision already running.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Mapping
@@ -165,7 +166,8 @@ def run_sim_service(node_settings: NodeSettings, settings: SimServiceSettings, s
     """Run the sim service until stopped (or ``duration_s`` of scenario time has been published)."""
     dt = 1.0 / settings.rate_hz
     n_total = math.inf if settings.duration_s is None else math.floor(settings.duration_s * settings.rate_hz) + 1
-    with Node(node_settings) as node:
+    # one clock per rig: a second sim (another rig's `rig up` on the same network) refuses to start
+    with Node(dataclasses.replace(node_settings, exclusive=True)) as node:
         start_ns = settings.start_ns
         resumed = False
         if start_ns is None and settings.resume_clock:

@@ -1,15 +1,20 @@
 """``rig router`` and ``rig up``: the zenoh router process and a supervisor of service child processes.
 
 The supervisor never opens zenoh itself: it only spawns ``rig service NAME ...`` children (fresh
-interpreters, never a fork of a process with an open session), restarts a child that crashes (non-zero exit,
-killed) with exponential backoff — one that exits 0 has finished its job (end of a file) and stays down —
-and on SIGINT/SIGTERM sends SIGTERM to every child, waits, and kills what is left.
+interpreters, never a fork of a process with an open session), restarts a child that crashes (exit code other
+than 0 and 2, killed) with exponential backoff, and on SIGINT/SIGTERM sends SIGTERM to every child, waits, and
+kills what is left. Exit code 2 is a configuration or input error (``rig: error: ...``): restarting cannot fix
+it, so the supervisor stops every child and :meth:`Supervisor.run` returns 2. Exit 0 is a finished job (the
+end of a run's frames or of a CSV): that child stays down, and with ``stop_when_finished`` (``rig up``
+without ``--keep-running``) the whole rig stops. Every child gets the same rig instance id
+(``RIG_INSTANCE``), which its liveliness token carries.
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -24,7 +29,7 @@ import zenoh
 
 from fusion.errors import RigInputError
 from services.runtime.messages import topics
-from services.runtime.node import SERVICE_NAMES, Logger, apply_process_priority, settings_from_table
+from services.runtime.node import INSTANCE_ENV, SERVICE_NAMES, Logger, apply_process_priority, settings_from_table
 from services.runtime.stopflag import StopFlag
 from services.runtime.zenoh_config import ZenohSettings
 
@@ -35,6 +40,7 @@ __all__ = [
     "ChildSpec",
     "Supervisor",
     "SupervisorSettings",
+    "check_listen_free",
     "rig_command",
     "run_router",
     "supervisor_settings_from_rigfile",
@@ -42,6 +48,10 @@ __all__ = [
 
 STOP_GRACE_S: Final = 3.0
 """Time a child gets to exit after SIGTERM before it is killed."""
+CONFIG_ERROR_RC: Final = 2
+"""A child's exit code for a configuration / input error (``rig: error: ...``): final, never restarted."""
+ROUTER_READY_TIMEOUT_S: Final = 30.0
+"""How long ``rig up`` waits for its router to accept connections before starting the services."""
 
 
 def rig_command() -> list[str]:
@@ -89,6 +99,10 @@ class ChildSpec:
     restart: bool = True
     env: Mapping[str, str] | None = None
     """Extra environment of this child (e.g. ``RIG_NICE``), over the supervisor's."""
+    command: tuple[str, ...] | None = None
+    """The full argv instead of ``rig ARGS`` (tests)."""
+    ready_port: int | None = None
+    """A loopback TCP port this child listens on (the router): the next children start once it accepts."""
 
 
 @dataclass(frozen=True)
@@ -145,8 +159,16 @@ class Supervisor:
         log: Logger | None = None,
         stdout: Any = None,
         stderr: Any = None,
+        stop_when_finished: bool = False,
+        instance: str | None = None,
     ) -> None:
+        from services.runtime.node import new_instance_id
+
         self.children = [_Child(s) for s in specs]
+        self.stop_when_finished = stop_when_finished
+        self.instance = instance or new_instance_id()
+        self.exit_code = 0
+        """What :meth:`run` returns: 0, or 2 after a child's configuration error (or a router that never came up)."""
         self.backoff_s = backoff_s
         self.backoff_max_s = backoff_max_s
         self.env = dict(env) if env is not None else None
@@ -163,19 +185,48 @@ class Supervisor:
 
     def _spawn(self, child: _Child) -> None:
         child.finished = False
-        argv = [*rig_command(), *child.spec.args]
+        argv = list(child.spec.command) if child.spec.command else [*rig_command(), *child.spec.args]
         env = dict(os.environ if self.env is None else self.env)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env[INSTANCE_ENV] = self.instance
         env.update(child.spec.env or {})
         child.proc = subprocess.Popen(argv, env=env, stdout=self._stdout, stderr=self._stderr)
         child.started_mono = time.monotonic()
         self.log.info("spawned", child=child.spec.name, pid=child.proc.pid, restarts=child.restarts)
 
     def start(self, names: Sequence[str] | None = None) -> None:
-        """Spawn the children (all, or those named), in order."""
+        """Spawn the children (all, or those named), in order; after a child with a ``ready_port``, wait until
+        that port accepts connections (or the child exits: then stop, see :meth:`check`)."""
         for c in self.children:
             if names is None or c.spec.name in names:
                 self._spawn(c)
+                if c.spec.ready_port is not None and not self._wait_ready(c):
+                    return
+
+    def _wait_ready(self, child: _Child) -> bool:
+        assert child.spec.ready_port is not None
+        assert child.proc is not None
+        deadline = time.monotonic() + ROUTER_READY_TIMEOUT_S
+        while not self.stop_event.is_set():
+            if child.proc.poll() is not None:
+                self.check()  # reports it (a configuration error stops the rig)
+                return not self.stop_event.is_set()
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", child.spec.ready_port)) == 0:
+                    return True
+            if time.monotonic() > deadline:
+                self.fail(f"{child.spec.name} did not accept connections on port {child.spec.ready_port} "
+                          f"within {ROUTER_READY_TIMEOUT_S:g} s")
+                return False
+            self.stop_event.wait(0.05)
+        return False
+
+    def fail(self, message: str) -> None:
+        """Stop the rig with exit code 2 and one error line."""
+        self.exit_code = CONFIG_ERROR_RC
+        self.log.error("rig_stopped", reason=message)
+        print(f"rig up: error: {message}; stopping the rig", file=sys.stderr, flush=True)
+        self.stop_event.set()
 
     def check(self) -> None:
         """Restart children that have exited (with backoff); call periodically."""
@@ -193,9 +244,25 @@ class Supervisor:
                 if c.backoff_s and now - c.started_mono > 30.0:
                     c.backoff_s = 0.0  # it has run well for a while: forget earlier crashes
                 continue
-            restart = c.spec.restart and rc != 0  # exit code 0 is a finished job (end of a file), not a crash
+            # exit code 0 is a finished job (end of a file), 2 a configuration error: neither is a crash
+            restart = c.spec.restart and rc not in (0, CONFIG_ERROR_RC)
             self.log.log("info" if rc == 0 else "warning", "child_exited", child=c.spec.name, rc=rc, restart=restart)
             c.proc = None
+            if rc == CONFIG_ERROR_RC and not self.stop_event.is_set():
+                c.finished = True
+                self.fail(f"{c.spec.name} exited with a configuration error (exit 2, its message is above); "
+                          "restarting it cannot help")
+                continue
+            if rc == 0 and self.stop_when_finished and not self.stop_event.is_set():
+                c.finished = True
+                self.log.info("rig_finished", child=c.spec.name)
+                print(f"rig up: {c.spec.name} finished its input (exit 0, e.g. the end of the run's frames); "
+                      "stopping the rig (--keep-running stays up)", file=sys.stderr, flush=True)
+                self.stop_event.set()
+                continue
+            if rc == 0 and not self.stop_when_finished:
+                print(f"rig up: {c.spec.name} finished its input (exit 0); the other services keep running",
+                      file=sys.stderr, flush=True)
             if not restart:
                 c.finished = True  # was respawned by the next check() all the same (proc None, restart set)
                 continue
@@ -225,8 +292,9 @@ class Supervisor:
         if c.proc is not None:
             c.proc.send_signal(sig)
 
-    def run(self) -> None:
-        """Supervise until SIGINT/SIGTERM (main thread) or :attr:`stop_event`; then stop all children."""
+    def run(self) -> int:
+        """Supervise until SIGINT/SIGTERM (main thread) or :attr:`stop_event`; then stop all children.
+        Returns :attr:`exit_code` (0, or 2 after a configuration error)."""
         old: dict[int, Any] = {}
         if threading.current_thread() is threading.main_thread():
 
@@ -244,7 +312,8 @@ class Supervisor:
             self.stop()
             for sig, handler in old.items():
                 signal.signal(sig, handler)
-            self.log.info("stopped")
+            self.log.info("stopped", rc=self.exit_code)
+        return self.exit_code
 
 
 def up_specs(
@@ -267,7 +336,7 @@ def up_specs(
             # the services' connect endpoint is where the router must listen
             for ep in zenoh_settings.connect:
                 args += ["--listen", ep]
-        specs.append(ChildSpec("router", tuple(args)))
+        specs.append(ChildSpec("router", tuple(args), ready_port=_loopback_port(args)))
     common = [*zenoh_settings.to_args()]
     if config is not None:
         common += ["--config", str(config)]
@@ -284,3 +353,45 @@ def up_specs(
                     args += ["--wait-for", other]
         specs.append(ChildSpec(name, tuple(args)))
     return specs
+
+
+def _tcp_host_port(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of a ``tcp/HOST:PORT`` zenoh endpoint (options after ``#`` or ``?`` dropped), else None."""
+    if not endpoint.startswith("tcp/"):
+        return None
+    rest = endpoint[4:].split("#", 1)[0].split("?", 1)[0]
+    host, _, port = rest.rpartition(":")
+    if not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
+
+
+def _loopback_port(router_args: Sequence[str]) -> int | None:
+    """The port of the router's first loopback/any-address TCP listen endpoint (to wait on), else None."""
+    eps = [router_args[i + 1] for i, a in enumerate(router_args[:-1]) if a == "--listen"] or ["tcp/127.0.0.1:7447"]
+    for ep in eps:
+        hp = _tcp_host_port(ep)
+        if hp is not None and hp[0] in ("127.0.0.1", "localhost", "0.0.0.0", "::", ""):
+            return hp[1]
+    return None
+
+
+def check_listen_free(endpoints: Sequence[str]) -> None:
+    """Raise :class:`RigInputError` if a TCP listen endpoint of the router is already in use (another rig's
+    router): ``rig up`` must not start services that would join that rig's network."""
+    for ep in endpoints:
+        hp = _tcp_host_port(ep)
+        if hp is None:
+            continue
+        host, port = hp
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a port in TIME_WAIT is free; a listener is not
+            try:
+                s.bind((host or "0.0.0.0", port))
+            except OSError as exc:
+                raise RigInputError(
+                    f"router endpoint {ep} is already in use ({exc.strerror}): another `rig up` or `rig router` "
+                    "is running there; stop it, or start this rig on another port (--connect tcp/127.0.0.1:PORT), "
+                    "or join it with --no-router"
+                ) from None
