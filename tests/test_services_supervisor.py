@@ -72,7 +72,10 @@ def test_child_that_exits_0_stays_down_a_crashed_one_is_restarted() -> None:
 
     from services.runtime.supervisor import ChildSpec, Supervisor
 
-    sup = Supervisor([ChildSpec("done", ("--help",)), ChildSpec("crash", ("evaluate",))], backoff_s=0.05,
+    import sys
+
+    crash_argv = (sys.executable, "-c", "raise SystemExit(1)")  # a crash (exit 2 would be a final config error)
+    sup = Supervisor([ChildSpec("done", ("--help",)), ChildSpec("crash", (), command=crash_argv)], backoff_s=0.05,
                      backoff_max_s=0.05, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     sup.start()
     done, crash = sup.child("done"), sup.child("crash")

@@ -367,7 +367,8 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             )
         elif settings.source == "csv":
             csv_path = Path(settings.path) if settings.path else (rigfile.run_dir or Path()) / "imu.csv"
-        run_imu_service(ns, settings, sim_spec=sim_spec, csv_path=csv_path)
+        imu_preset = preset or (rigfile.imu.preset if "imu" in rigfile.given_tables else None)
+        run_imu_service(ns, settings, sim_spec=sim_spec, csv_path=csv_path, preset=imu_preset)
 
     @service_app.command("fusion")
     def service_fusion(

@@ -143,6 +143,11 @@ class SerialImuSource:
         return self._port is not None
 
     @property
+    def retry_in_s(self) -> float:
+        """Seconds until the next attempt to (re)open the port (0 while connected)."""
+        return 0.0 if self._port is not None else max(0.0, self._next_open - time.monotonic())
+
+    @property
     def counters(self) -> Counters:
         """Decoder counters (frames_ok, checksum_errors, garbage_bytes, ...) plus bytes_read, samples, opens,
         reopens, open_failures, disconnects, time_resyncs, connected."""

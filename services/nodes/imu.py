@@ -32,8 +32,9 @@ import numpy as np
 from fusion.errors import RigInputError
 from fusion.formats import ImuTable, read_imu_csv
 from fusion.motion import Scenario
+from fusion.plausibility import SensorLimits, check_imu_file, imu_sample_problem
 from services.runtime.messages import ImuSample, Truth
-from services.runtime.node import Node, NodeSettings, OutputPort, Pacer, settings_from_table
+from services.runtime.node import Logger, Node, NodeSettings, OutputPort, Pacer, settings_from_table
 
 if TYPE_CHECKING:
     from imu.calibration import ImuCalibration
@@ -250,17 +251,49 @@ def _run_csv(node: Node, pub: OutputPort, settings: ImuServiceSettings, path: Pa
     node.stop("end of file")
 
 
-def _run_serial(node: Node, pub: OutputPort, settings: ImuServiceSettings, cal: ImuCalibration | None) -> None:
+def _serial_status(node: Node, source: Any, port: str, seen_failures: int, was_connected: bool) -> tuple[int, bool]:
+    """Log each failed open at once (one line per backoff step) and keep health's status and message on the
+    port's state: ``degraded`` with the reason while it cannot be opened."""
+    failures = int(source.counters()["open_failures"]) + int(source.counters()["disconnects"])
+    connected = bool(source.connected)
+    if failures > seen_failures and not connected:
+        reason = source.last_error or "unknown error"
+        retry = source.retry_in_s
+        node.log.warning("serial_unavailable", port=port, reason=reason, attempt=failures, retry_in_s=round(retry, 2),
+                         message=f"cannot open serial port {port}: {reason}; retrying in {retry:.1f} s")
+        node.status = "degraded"
+        node.message = f"serial port {port} cannot be opened: {reason} (retrying with backoff)"
+    elif connected and not was_connected:
+        node.log.info("serial_connected", port=port)
+        node.status = "ok"
+        node.message = ""
+    return max(failures, seen_failures), connected
+
+
+def _run_serial(node: Node, pub: OutputPort, settings: ImuServiceSettings, cal: ImuCalibration | None,
+                limits: SensorLimits) -> None:
     from services.io.serial_imu import open_serial_imu
 
     assert settings.port is not None
     source = open_serial_imu(settings.port, protocol=settings.protocol, baud=settings.baud, mounting=settings.mounting)
     bg = cal.gyro_bias_rad_s if cal is not None else (0.0, 0.0, 0.0)
     ba = cal.accel_bias_m_s2 if cal is not None else (0.0, 0.0, 0.0)
-    node.notes.update(source="serial", port=str(settings.port), protocol=settings.protocol)
+    node.notes.update(source="serial", port=str(settings.port), protocol=settings.protocol, rejected_range=0)
+    seen_failures = 0
+    was_connected = False
+    last_reject_log = -1e9
     try:
         while node.running:
+            seen_failures, was_connected = _serial_status(node, source, settings.port, seen_failures, was_connected)
             for sample in source.read(timeout_s=0.05):
+                problem = imu_sample_problem(sample.gyro_rad_s, sample.accel_m_s2, limits)
+                if problem is not None:  # a corrupt frame that passed the protocol's checks: not published
+                    n_rejected = int(node.notes.get("rejected_range") or 0) + 1
+                    node.notes["rejected_range"] = n_rejected
+                    if time.monotonic() - last_reject_log >= 5.0:
+                        last_reject_log = time.monotonic()
+                        node.log.warning("rejected_sample", port=settings.port, reason=problem, total=n_rejected)
+                    continue
                 pub.put(
                     ImuSample(
                         t_ns=sample.t_ns,
@@ -288,12 +321,20 @@ def run_imu_service(
     *,
     sim_spec: SimImuSpec | None = None,
     csv_path: Path | None = None,
+    preset: str | None = None,
 ) -> None:
-    """Run the imu service until stopped (or the end of a CSV)."""
+    """Run the imu service until stopped (or the end of a CSV). ``preset``: the IMU preset whose ranges the
+    csv and serial sources' samples are checked against (default: generic limits)."""
     if settings.source == "sim" and sim_spec is None:
         raise RigInputError("imu --source sim needs a scenario and [imu] settings")
     if settings.source == "csv" and (csv_path is None or not csv_path.is_file()):
         raise RigInputError(f"imu --source csv: IMU CSV {str(csv_path)!r} does not exist")
+    if settings.source == "csv":
+        from imu.limits import sensor_limits_for_preset
+
+        assert csv_path is not None
+        for warning in check_imu_file(csv_path, read_imu_csv(csv_path), sensor_limits_for_preset(preset)):
+            Logger("imu").warning("implausible_input", message=warning)
     cal = None
     if settings.calibration is not None:
         from imu.calibration import load_calibration
@@ -316,4 +357,6 @@ def run_imu_service(
             assert csv_path is not None
             _run_csv(node, pub, settings, csv_path, cal)
         else:
-            _run_serial(node, pub, settings, cal)
+            from imu.limits import sensor_limits_for_preset
+
+            _run_serial(node, pub, settings, cal, sensor_limits_for_preset(preset))
