@@ -9,6 +9,7 @@ exit code 2, never a traceback.
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 import typer
 
@@ -27,6 +28,24 @@ app = typer.Typer(
 
 for _module in (net, simulate, vision, fuse, evaluate, imu):
     _module.register(app)
+
+
+def _flags_without_type() -> None:
+    """typer's help shows a value type after every option, ``<bool>`` also after on/off flags, which take no
+    value: show nothing there (options with a value keep ``<float>``, ``<path>``, ...)."""
+    from typer.core import TyperOption
+
+    if not hasattr(TyperOption, "display_type_rich"):  # another typer: nothing to adjust
+        return
+    shown = TyperOption.display_type_rich
+
+    def display_type_rich(self: TyperOption, ctx: Any) -> str | None:
+        return None if self.is_flag else shown(self, ctx)
+
+    TyperOption.display_type_rich = display_type_rich  # type: ignore[method-assign]
+
+
+_flags_without_type()
 
 
 def main() -> None:

@@ -91,6 +91,8 @@ def run_simulate(
         return simulate_run(cfg, out, force=force)
 
     from rich.console import Console
+
+    typer.echo(f"rig simulate: writing {_expected_size(cfg)} to {out}", err=True)
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -118,6 +120,28 @@ def run_simulate(
                   f"{result.n_imu} IMU samples ({cfg.imu.preset}, {cfg.imu.rate_hz:g} Hz) → {out} "
                   f"in {result.wall_s:.1f} s")
     return result
+
+
+PNG_BYTES_PER_PIXEL = 0.5
+"""The renderer's 8-bit grayscale PNGs take about 0.48–0.52 bytes per pixel (measured at 640×512 and 1280×1024)."""
+IMU_CSV_BYTES_PER_ROW = 90
+TRUTH_CSV_BYTES_PER_ROW = 150
+
+
+def _expected_size(cfg: Any) -> str:
+    """What a run directory of ``cfg`` will hold and about how large it will be (said before writing)."""
+    n_frames = int(cfg.run.n_frames)
+    n_imu = int(cfg.run.duration_s * cfg.imu.rate_hz)
+    total = n_imu * IMU_CSV_BYTES_PER_ROW + n_frames * TRUTH_CSV_BYTES_PER_ROW
+    what = f"{n_imu} IMU samples, "
+    if cfg.run.images:
+        n_images = n_frames * len(cfg.cameras)
+        total += round(n_images * cfg.run.width * cfg.run.height * PNG_BYTES_PER_PIXEL)
+        what += f"{n_images} images ({n_frames} frames × {len(cfg.cameras)} views at {cfg.run.width}×{cfg.run.height})"
+    else:
+        what += f"truth at {n_frames} frame times, no images"
+    size = f"{total / 1e9:.2f} GB" if total >= 1e9 else f"{total / 1e6:.1f} MB"
+    return f"{what}, about {size}"
 
 
 def register(app: typer.Typer) -> None:

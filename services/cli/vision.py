@@ -194,7 +194,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Vision attitude (Euler angles in degrees, Euler rates in deg/s, 1σ in degrees, quaternion) of a
         simulated or recorded run: writes an attitude CSV with sigma columns. Missing or unreadable
-        frames are reported (file named), counted and skipped (``--strict``: exit 2); withheld (poor) fits are
+        frames are reported (file named), counted and skipped (--strict: exit 2); withheld (poor) fits are
         left out of the file."""
         if limit is not None and limit < 1:
             raise RigInputError(f"--limit: expected >= 1, got {limit}")
