@@ -18,7 +18,7 @@ from test_services_helpers import RIG, ROOT, free_port, router, spawn, stop, wai
 from services.runtime.supervisor import ChildSpec, Supervisor
 from services.runtime.zenoh_config import ZenohSettings
 
-EXIT_TIMEOUT_S = 60.0
+EXIT_TIMEOUT_S = 150.0
 """A refusing process must have exited by then (start-up of a `rig` interpreter on a loaded machine)."""
 LISTEN_GIVE_UP_S = 10.0
 """`rig listen`'s router timeout (services.cli.net.LISTEN_OPEN_TIMEOUT_S)."""

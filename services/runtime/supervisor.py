@@ -50,7 +50,7 @@ STOP_GRACE_S: Final = 3.0
 """Time a child gets to exit after SIGTERM before it is killed."""
 CONFIG_ERROR_RC: Final = 2
 """A child's exit code for a configuration / input error (``rig: error: ...``): final, never restarted."""
-ROUTER_READY_TIMEOUT_S: Final = 30.0
+ROUTER_READY_TIMEOUT_S: Final = 60.0
 """How long ``rig up`` waits for its router to accept connections before starting the services."""
 
 
