@@ -598,7 +598,7 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
             killed = False
             last_line_mono = 0.0
             end_mono = time.monotonic() + CLOCK_LEAD_S + s.duration_s + TAIL_S + 0.5
-            while not stop.is_set() and time.monotonic() < end_mono:
+            while not stop.is_set() and not sup.stop_event.is_set() and time.monotonic() < end_mono:
                 time.sleep(LIVE_PERIOD_S)
                 sup.check()
                 now_s = (time.time_ns() - start_ns) / 1e9
@@ -611,6 +611,8 @@ def run_demo(s: DemoSettings, *, log: Any = None) -> dict[str, Any]:
                     line = _live_line(live, scenario, start_ns, s.duration_s)
                     sys.stderr.write("\r\x1b[2K" + line[:240] if tty else line + "\n")
                     sys.stderr.flush()
+            if sup.exit_code:
+                raise RigInputError("rig demo: a service exited with a configuration error (its message is above)")
             live_wall_s = time.monotonic() - live_t0
             if rt_ok:  # the analysis below is not real-time work
                 with contextlib.suppress(OSError):
