@@ -123,6 +123,7 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Rig, Any, Pa
             thread.start()
             wait_until(lambda: any(m["mode"] == "fused" for _, m in r.fused[-50:]), STARTUP_TIMEOUT_S,
                        "fused output")
+            wait_until(lambda: r.notes().get("mode") == "fused", STARTUP_TIMEOUT_S, "health notes of the fused mode")
             yield r, proc, log
         finally:
             r.stop.set()
