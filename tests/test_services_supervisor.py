@@ -69,10 +69,9 @@ def test_child_that_exits_0_stays_down_a_crashed_one_is_restarted() -> None:
     """Exit 0 is a finished job (the end of a run's frames): the next check() respawned it all the same, so
     `rig up --config RUN/rig.toml` restarted vision every 5 s after its frames ended."""
     import subprocess
+    import sys
 
     from services.runtime.supervisor import ChildSpec, Supervisor
-
-    import sys
 
     crash_argv = (sys.executable, "-c", "raise SystemExit(1)")  # a crash (exit 2 would be a final config error)
     sup = Supervisor([ChildSpec("done", ("--help",)), ChildSpec("crash", (), command=crash_argv)], backoff_s=0.05,
