@@ -149,3 +149,14 @@ def test_up_with_an_unknown_key_exits_2(tmp_path: Path) -> None:
     assert "unknown key(s) bogus" in res.stderr
     assert "fusion exited with a configuration error (exit 2" in res.stderr, res.stderr
     assert res.stderr.count("spawned child=fusion") == 1  # never restarted
+
+
+def test_zenoh_errors_in_plain_words() -> None:
+    from services.runtime.node import plain_zenoh_error
+
+    raw = ("Can not create a new TCP listener bound to tcp/127.0.0.1:7651: [127.0.0.1:7651: Address already in use "
+           "(os error 98) at /root/.cargo/git/checkouts/zenoh/io/zenoh-link-commons/src/tcp.rs:61.] at "
+           "/root/.cargo/x/orchestrator.rs:447.")
+    plain = plain_zenoh_error(Exception(raw))
+    assert ".rs:" not in plain and "cargo" not in plain
+    assert plain.endswith("Address already in use (os error 98)]")

@@ -87,7 +87,7 @@ def new_instance_id() -> str:
 def plain_zenoh_error(exc: BaseException) -> str:
     """A zenoh error in plain words: without the Rust source location zenoh appends (`` at /root/...rs:N``)."""
     text = str(exc).strip()
-    text = re.sub(r"\s+at\s+\S+\.rs:\d+\.?$", "", text)
+    text = re.sub(r"\s+at\s+\S+?\.rs:\d+\.?", "", text)
     return text.rstrip(". ") or type(exc).__name__
 
 

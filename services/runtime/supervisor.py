@@ -29,7 +29,14 @@ import zenoh
 
 from fusion.errors import RigInputError
 from services.runtime.messages import topics
-from services.runtime.node import INSTANCE_ENV, SERVICE_NAMES, Logger, apply_process_priority, settings_from_table
+from services.runtime.node import (
+    INSTANCE_ENV,
+    SERVICE_NAMES,
+    Logger,
+    apply_process_priority,
+    plain_zenoh_error,
+    settings_from_table,
+)
 from services.runtime.stopflag import StopFlag
 from services.runtime.zenoh_config import ZenohSettings
 
@@ -77,7 +84,10 @@ def run_router(settings: ZenohSettings, stop: StopFlag | threading.Event | None 
         try:
             session = zenoh.open(conf)
         except zenoh.ZError as exc:
-            raise RigInputError(f"cannot start the zenoh router ({settings.describe()}): {exc}") from None
+            raise RigInputError(
+                f"cannot start the zenoh router ({settings.describe()}): {plain_zenoh_error(exc)}"
+                + ("; is another `rig router` or `rig up` running there?" if "in use" in str(exc) else "")
+            ) from None
         with session:
             token = session.liveliness().declare_token(topics(rig).alive("router"))
             log.info("router_up", zenoh=settings.describe(), pid=os.getpid(), priority=priority or "default")
