@@ -27,6 +27,9 @@ from services.runtime.zenoh_config import MODES, ZenohSettings, router_settings
 
 __all__ = ["register"]
 
+LISTEN_OPEN_TIMEOUT_S = 10.0
+"""`rig listen` gives up after this long without a reachable router (services wait 30 s)."""
+
 # ----------------------------------------------------------------------------- shared options
 ConfigOpt = Annotated[
     Path | None,
@@ -253,7 +256,10 @@ def register(app: typer.Typer) -> None:
         zenoh_config: ZenohConfigOpt = None,
     ) -> None:
         """Show a topic live: one line updated in place (angles in degrees), or --json lines for scripts."""
+        import dataclasses
+
         _, ns = node_setup("listen", config, rig, connect, listen, mode, zenoh_config, announce=False)
+        ns = dataclasses.replace(ns, open_timeout_s=LISTEN_OPEN_TIMEOUT_S)
         from services.runtime.messages import topics
 
         run_listen(ns, key or topics(ns.rig).fused, as_json=as_json, count=count, duration_s=duration)
@@ -323,7 +329,8 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             )
         elif settings.source == "csv":
             csv_path = Path(settings.path) if settings.path else (rigfile.run_dir or Path()) / "imu.csv"
-        run_imu_service(ns, settings, sim_spec=sim_spec, csv_path=csv_path)
+        imu_preset = preset or (rigfile.imu.preset if "imu" in rigfile.given_tables else None)
+        run_imu_service(ns, settings, sim_spec=sim_spec, csv_path=csv_path, preset=imu_preset)
 
     @service_app.command("fusion")
     def service_fusion(
@@ -356,7 +363,10 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             dispatch=dispatch,
         )
         filter_settings = filter_settings_for(settings, rigfile.imu if "imu" in rigfile.given_tables else None)
-        run_fusion_service(ns, settings, filter_settings)
+        from imu.limits import sensor_limits_for_preset
+
+        preset = settings.imu_preset or (rigfile.imu.preset if "imu" in rigfile.given_tables else None)
+        run_fusion_service(ns, settings, filter_settings, limits=sensor_limits_for_preset(preset))
 
     @service_app.command("vision")
     def service_vision(
@@ -421,11 +431,19 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             list[str] | None,
             typer.Option(help="Router listen endpoint (repeatable; default the services' connect endpoint)."),
         ] = None,
+        keep_running: Annotated[
+            bool, typer.Option("--keep-running", help="Stay up when a service finishes its input (end of frames).")
+        ] = False,
     ) -> None:
         """Start the configured services (and a router) as child processes; restart crashed ones; Ctrl-C stops all."""
         import dataclasses
 
-        from services.runtime.supervisor import Supervisor, supervisor_settings_from_rigfile, up_specs
+        from services.runtime.supervisor import (
+            Supervisor,
+            check_listen_free,
+            supervisor_settings_from_rigfile,
+            up_specs,
+        )
 
         rigfile = load_rig(config)
         sup = supervisor_settings_from_rigfile(rigfile)
@@ -438,7 +456,14 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             sup = dataclasses.replace(sup, router=router)
         zs = rigfile.zenoh.merged(_zenoh_from_flags(connect, None, mode, zenoh_config))
         specs = up_specs(config, sup, zs, rig=rig, router_listen=router_listen)
-        Supervisor(specs, backoff_s=sup.restart_backoff_s, backoff_max_s=sup.restart_backoff_max_s).run()
+        if sup.router:
+            router_args = specs[0].args
+            check_listen_free([router_args[i + 1] for i, a in enumerate(router_args[:-1]) if a == "--listen"]
+                              or ["tcp/127.0.0.1:7447"])
+        rc = Supervisor(specs, backoff_s=sup.restart_backoff_s, backoff_max_s=sup.restart_backoff_max_s,
+                        stop_when_finished=not keep_running).run()
+        if rc:
+            raise typer.Exit(rc)
 
 
     @app.command("demo")
