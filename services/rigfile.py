@@ -12,6 +12,8 @@ units in the key names::
     [model]      kind = "default"  |  mesh = "...", skeleton = "..."   (paths relative to this file)
     [render]     RenderSettings.to_dict()                   vision.sim.render
     [run]        camera_rate_hz, duration_s, seed, images, width, height   (:class:`RunConfig`)
+    [reference]  path                                       the rig's stored reference directory (relative to
+                                                            this file; ``rig reference capture`` writes it)
     [zenoh]      mode, connect, listen, config, multicast_scouting   (services.runtime.zenoh_config)
     [services]   run, router, restart_backoff_s, restart_backoff_max_s, and one [services.<name>] table per
                  service (sim, imu, vision, fusion; each validated by that service's settings)
@@ -238,6 +240,13 @@ class ServicesTable(_Table, frozen=True):
     fusion: dict[str, Any] = {}
 
 
+class ReferenceTable(_Table, frozen=True):
+    """``[reference]``: where the rig's stored reference lives (``rig reference``; vision loads it at start)."""
+
+    path: str = "reference"
+    """The reference directory, relative to the rig file."""
+
+
 class RigFileSchema(_Table, frozen=True):
     """The whole ``rig.toml``: every table optional, unknown tables rejected."""
 
@@ -248,13 +257,14 @@ class RigFileSchema(_Table, frozen=True):
     model: ModelTable = msgspec.field(default_factory=ModelTable)
     render: dict[str, Any] = {}
     run: RunConfig = msgspec.field(default_factory=RunConfig)
+    reference: ReferenceTable | None = None
     zenoh: dict[str, Any] = {}
     services: ServicesTable = msgspec.field(default_factory=ServicesTable)
 
 
 _STRUCT_TABLES: dict[str, type[msgspec.Struct]] = {
     "rig": RigTable, "imu": ImuConfig, "cameras": CamerasTable, "model": ModelTable, "run": RunConfig,
-    "services": ServicesTable,
+    "services": ServicesTable, "reference": ReferenceTable,
 }
 _AT = re.compile(r"^(?P<msg>.*?)(?: - at `\$(?P<path>[^`]*)`)?$", re.DOTALL)
 _PATH_PART = re.compile(r"\.([^.\[]+)|\[(\d+)\]")
@@ -347,6 +357,8 @@ class RigConfig:
     """``[zenoh]`` / ``[services]`` as read (written back untouched)."""
     path: Path | None = None
     """The file this was read from (None if built in code)."""
+    reference_path: str | None = None
+    """``[reference] path`` as written (relative to the rig file), or None: the rig has no stored reference."""
     given_tables: frozenset[str] = frozenset()
     """The tables the file has (the others are defaults): e.g. the fusion service tunes its filter to the
     ``[imu]`` preset only when the file has an ``[imu]`` table."""
@@ -387,6 +399,14 @@ class RigConfig:
     def where(self) -> str:
         """The file, for error messages."""
         return str(self.path) if self.path is not None else "<defaults>"
+
+    @property
+    def reference_dir(self) -> Path | None:
+        """The stored reference directory (``[reference] path`` resolved against the rig file), or None."""
+        if self.reference_path is None:
+            return None
+        base = self.path.resolve().parent if self.path is not None else Path.cwd()
+        return (base / self.reference_path).resolve()
 
     @property
     def run_dir(self) -> Path | None:
@@ -484,7 +504,8 @@ def load_rig(path: str | Path | None) -> RigConfig:
     extra = {k: data[k] for k in _PASSTHROUGH if k in data}
     return RigConfig(name=name, scenario=scenario, imu=doc.imu, cameras=tuple(cameras), model_config=model,
                      render=render, run=doc.run, zenoh=zenoh, extra_tables=extra, path=p,
-                     given_tables=frozenset(data))
+                     given_tables=frozenset(data),
+                     reference_path=doc.reference.path if doc.reference is not None else None)
 
 
 def rig_to_dict(cfg: RigConfig, base: Path) -> dict[str, Any]:
@@ -500,6 +521,8 @@ def rig_to_dict(cfg: RigConfig, base: Path) -> dict[str, Any]:
     out["model"] = cfg.model_config.to_dict(base)
     out["render"] = cfg.render.to_dict()
     out["run"] = cfg.run.to_dict()
+    if cfg.reference_path is not None:
+        out["reference"] = {"path": cfg.reference_path}
     for key in _PASSTHROUGH:
         if key in cfg.extra_tables:
             out[key] = cfg.extra_tables[key]

@@ -12,8 +12,10 @@ Methods (:data:`METHODS`):
 * ``surface`` — many natural-texture surface points with mesh body coordinates, anchored to their reference
   appearance, occlusion-aware, joint robust fit (:mod:`vision.estimators.surface`). The default.
 
-All methods report absolute attitude assuming the model is at ``VisionSettings.reference_euler_deg`` (and
-``reference_position_m``) in the first frame processed — the paper's "initial frame" P_i.
+All methods can report attitude assuming the model is at ``VisionSettings.reference_euler_deg`` (and
+``reference_position_m``) in the first frame processed — the paper's "initial frame" P_i. ``surface`` can
+instead be anchored to the rig's stored reference (:mod:`vision.reference`) and then re-acquires its first
+frame against it: absolute attitude whatever the pose when it starts.
 
 The streaming path (:func:`make_estimator` ``.process(t_s, images)``) is the one :func:`estimate_run` uses.
 """
@@ -175,14 +177,18 @@ def estimate_run(
     method: str = DEFAULT_METHOD,
     settings: VisionSettings | None = None,
     progress: Callable[[VisionMeasurement], None] | None = None,
+    *,
+    estimator: AttitudeEstimator | None = None,
 ) -> AttitudeTable:
     """Run ``method`` over frame pairs ``(t_s, images)`` (time order; ``None`` images = missing frame) and
     return the attitude table of the usable measurements (see :func:`measurements_to_table`).
 
-    ``progress`` is called with every measurement (also the withheld ones).
+    ``progress`` is called with every measurement (also the withheld ones). ``estimator``: an estimator already
+    built (e.g. anchored to a stored reference, :func:`vision.reference.referenced_estimator`) instead of a new
+    one from ``method`` and ``settings``.
     """
     s = settings if settings is not None else VisionSettings()
-    est = make_estimator(method, cameras, model, s)
+    est = estimator if estimator is not None else make_estimator(method, cameras, model, s)
     ms: list[VisionMeasurement] = []
     for t_s, images in frames:
         m = est.process(float(t_s), images)

@@ -13,7 +13,7 @@ import sys
 import typer
 
 from fusion.errors import RigInputError
-from services.cli import evaluate, fuse, imu, net, simulate, vision
+from services.cli import evaluate, fuse, imu, net, reference, simulate, vision
 
 __all__ = ["app", "main"]
 
@@ -25,7 +25,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for _module in (net, simulate, vision, fuse, evaluate, imu):
+for _module in (net, simulate, vision, reference, fuse, evaluate, imu):
     _module.register(app)
 
 

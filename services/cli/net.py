@@ -13,6 +13,7 @@ import typer
 from fusion.errors import RigInputError
 from services.rigfile import RigConfig, load_rig
 from services.runtime.messages import (
+    Clock,
     FusedAttitude,
     Health,
     ImuSample,
@@ -99,6 +100,8 @@ def format_line(msg: Message, *, t0_ns: int | None = None, lag_ms: float | None 
         return (
             f"{head} roll={_fmt(msg.roll_deg)}° pitch={_fmt(msg.pitch_deg)}° yaw={_fmt(msg.yaw_deg)}°{extra}{tail}"
         )
+    if isinstance(msg, Clock):
+        return f"{head} clock t_s={msg.t_s:.3f} start_ns={msg.start_ns}{tail}"
     if isinstance(msg, ImuSample):
         return (
             f"{head} g=({_fmt(msg.gx_rad_s, 7, 3)},{_fmt(msg.gy_rad_s, 7, 3)},{_fmt(msg.gz_rad_s, 7, 3)})rad/s "
@@ -324,7 +327,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             help="IMU calibration TOML from 'rig imu calibrate'; its biases are subtracted from every sample.")]
         = None,
         clock: Annotated[
-            str | None, typer.Option(help="Simulated sources: 'sim' (epoch from rig/<rig>/truth) or 'local'.")
+            str | None, typer.Option(help="Simulated sources: 'sim' (epoch from rig/<rig>/clock) or 'local'.")
         ] = None,
         start_ns: Annotated[int | None, typer.Option(help="Rig-clock time of scenario t=0, UNIX ns.")] = None,
         scenario: Annotated[str | None, typer.Option(help="sim source: built-in scenario (default: rig file).")] = None,
@@ -416,7 +419,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         ] = None,
         fps: Annotated[float | None, typer.Option(help="video/camera frame rate, Hz.")] = None,
         method: Annotated[str | None, typer.Option(help="Vision method (default: the most accurate).")] = None,
-        clock: Annotated[str | None, typer.Option(help="run-dir: 'sim' (epoch from truth) or 'local'.")] = None,
+        clock: Annotated[str | None, typer.Option(help="run-dir: 'sim' (epoch from rig/<rig>/clock) or 'local'.")] = None,
         start_ns: Annotated[int | None, typer.Option(help="Rig-clock time of scenario t=0, UNIX ns.")] = None,
         max_lag_ms: Annotated[
             float | None, typer.Option(help="Skip to the newest frame when further behind than this, ms.")

@@ -37,7 +37,7 @@ def run_vision(
     method: str,
     reference_euler_deg: tuple[float, float, float] | None,
     reference_position_m: tuple[float, float, float] | None,
-    reference_from_rig: bool,
+    use_reference: bool | None,
     rig: Path | None,
     top_video: Path | None,
     side_video: Path | None,
@@ -69,9 +69,10 @@ def run_vision(
         raise RigInputError("--rig: a rig file is needed with video files")
     if not rig_path.is_file():
         raise RigInputError(f"{rig_path}: rig file not found")
-    from services.rigfile import rig_parts
+    from services.rigfile import load_rig
 
-    cameras, model, scenario = rig_parts(rig_path)
+    rigfile = load_rig(rig_path)
+    cameras, model = rigfile.cameras, rigfile.model
     if len(cameras) != 2:
         raise RigInputError(f"{rig_path}: expected two cameras (top, side), got {len(cameras)}")
     source = FrameSource()
@@ -89,25 +90,33 @@ def run_vision(
             total = min(total, limit)
     if strict:
         frames = _strict(frames, source)
-    ref_e = reference_euler_deg
-    ref_p = reference_position_m
-    if reference_from_rig and scenario is None:
-        raise RigInputError(f"{rig_path}: --reference-from-rig needs a [scenario] in the rig file")
-    if reference_from_rig or (scenario is not None and ref_e is None and ref_p is None):
-        # a simulated run: the model's pose in the first frame is known (as the vision service does); without
-        # it a run that does not start level would be reported relative to its first frame
-        assert scenario is not None
-        # the reference is the first frame processed: the first pair whose files are there
-        t0 = next((t for _, t, paths in rows if all(p.is_file() for p in paths)), rows[0][1] if rows else 0.0)
-        st = scenario.sample(np.array([t0]))
-        e0 = np.degrees(st.euler_rad[0])
-        p0 = st.position_e_m[0]
-        ref_e = (float(e0[0]), float(e0[1]), float(e0[2]))
-        ref_p = (float(p0[0]), float(p0[1]), float(p0[2]))
     settings = VisionSettings(
-        reference_euler_deg=ref_e if ref_e is not None else (0.0, 0.0, 0.0),
-        reference_position_m=ref_p if ref_p is not None else (0.0, 0.0, 0.0),
+        reference_euler_deg=reference_euler_deg if reference_euler_deg is not None else (0.0, 0.0, 0.0),
+        reference_position_m=reference_position_m if reference_position_m is not None else (0.0, 0.0, 0.0),
     )
+    # The rig's stored reference (never the [scenario]): absolute attitude by re-acquisition against it.
+    estimator = None
+    ref_dir = rigfile.reference_dir
+    explicit = reference_euler_deg is not None or reference_position_m is not None
+    if use_reference and explicit:
+        raise RigInputError("--reference and --reference-euler-deg/--reference-position-m exclude each other")
+    if use_reference is None:
+        use_reference = ref_dir is not None and not explicit
+    if use_reference:
+        from vision.reference import load_reference, referenced_estimator
+
+        if ref_dir is None:
+            raise RigInputError(f"{rig_path}: --reference needs a [reference] table (`rig reference capture`)")
+        if method != "surface":
+            raise RigInputError(f"--method {method}: the stored reference needs method 'surface' (give "
+                                f"--reference-euler-deg for the other methods, or --no-reference)")
+        reference = load_reference(ref_dir)
+        reference.check_against(cameras, model, str(ref_dir))
+        estimator = referenced_estimator(cameras, model, reference)
+        e_ref = reference.euler_deg
+        settings = VisionSettings(reference_euler_deg=(float(e_ref[0]), float(e_ref[1]), float(e_ref[2])),
+                                  reference_position_m=(float(reference.p_e_m[0]), float(reference.p_e_m[1]),
+                                                        float(reference.p_e_m[2])))
     out_path = out if out is not None else ((run_dir or Path(".")) / "vision.csv")
     console = Console(stderr=True)
     counts = {"ok": 0, "withheld": 0}
@@ -122,7 +131,7 @@ def run_vision(
             bar.update(task, advance=1, withheld=counts["withheld"])
 
         try:
-            table = estimate_run(cameras, model, frames, method, settings, progress)
+            table = estimate_run(cameras, model, frames, method, settings, progress, estimator=estimator)
         except RigInputError as exc:
             bad = [f"{len(items)} {label} (first: {items[0]})"
                    for label, items in (("missing", source.missing), ("unreadable", source.unreadable)) if items]
@@ -133,7 +142,9 @@ def run_vision(
         raise RigInputError("no frames to process")
     comments = [
         f"rig vision --method {method}",
-        f"reference attitude (roll, pitch, yaw) deg: {', '.join(f'{v:g}' for v in settings.reference_euler_deg)}",
+        (f"stored rig reference {ref_dir} at (roll, pitch, yaw) deg: " if estimator is not None else
+         "first frame assumed at (roll, pitch, yaw) deg: ")
+        + ', '.join(f'{v:g}' for v in settings.reference_euler_deg),
         f"frames {source.total}, missing {len(source.missing)}, unreadable {len(source.unreadable)}, "
         f"withheld {counts['withheld']}",
     ]
@@ -174,14 +185,16 @@ def register(app: typer.Typer) -> None:
                                                  "the most accurate).")] = "surface",
         out: Annotated[Path | None, typer.Option(help="Output attitude CSV (default DIR/vision.csv).")] = None,
         reference_euler_deg: Annotated[str | None, typer.Option(
-            help="Attitude of the model in the first frame: 'roll,pitch,yaw' in degrees (default: the rig file's"
-                 " \\[scenario] at the first frame, else 0,0,0).")] = None,
+            help="Without a stored reference: attitude of the model in the first frame, 'roll,pitch,yaw' in "
+                 "degrees (default 0,0,0).")] = None,
         reference_position_m: Annotated[str | None, typer.Option(
             help="Centre of rotation in the first frame: 'x,y,z' earth NED metres (default: as the attitude).")]
             = None,
-        reference_from_rig: Annotated[bool, typer.Option(
-            help="Take the first-frame pose from the rig file's \\[scenario] (the default when it has one and no"
-                 " --reference-euler-deg/--reference-position-m is given).")] = False,
+        use_reference: Annotated[bool | None, typer.Option(
+            "--reference/--no-reference",
+            help="Measure against the rig's stored reference (rig.toml \\[reference]; absolute attitude by "
+                 "re-acquisition, whatever the first frame's pose). Default: when the rig file has one and no "
+                 "--reference-euler-deg/--reference-position-m is given.")] = None,
         rig: Annotated[Path | None, typer.Option(help="Rig file (default DIR/rig.toml); required with videos.")] = None,
         top_video: Annotated[Path | None, typer.Option(help="Top-camera video file (instead of a run dir).")] = None,
         side_video: Annotated[Path | None, typer.Option(help="Side-camera video file (with --top-video).")] = None,
@@ -202,6 +215,6 @@ def register(app: typer.Typer) -> None:
             run_dir=run_dir, out=out, method=method,
             reference_euler_deg=_parse_triplet(reference_euler_deg, "--reference-euler-deg"),
             reference_position_m=_parse_triplet(reference_position_m, "--reference-position-m"),
-            reference_from_rig=reference_from_rig, rig=rig, top_video=top_video, side_video=side_video,
+            use_reference=use_reference, rig=rig, top_video=top_video, side_video=side_video,
             fps=fps, limit=limit, quiet=quiet, strict=strict,
         )

@@ -11,6 +11,9 @@ Contents of ``OUT/``::
     frames.csv    index, t_s, top, side (image paths relative to OUT)        (not with --no-images)
     top/, side/   000000.png, ... 8-bit grayscale PNGs                        (not with --no-images)
     profile.csv   the user CSV profile, copied (only for a CSV scenario; [scenario] path points to it)
+    reference/    the run's stored rig reference (vision.reference): the first frame pair at its known
+                  attitude, so that vision measures absolute attitude without truth; rig.toml's [reference]
+                  names it                                                      (not with --no-images)
 
 Deterministic: the IMU uses ``[imu] seed``, the camera noise of frame ``i`` the seed
 ``vision.sim.render.frame_seed(run.seed, i, 0)`` (the renderer derives one per camera), so the same rig gives
@@ -209,6 +212,8 @@ def simulate_run(
         scenario = scenario_from_csv(dst)
         cfg = _replace_scenario(cfg, scenario)
     run = cfg.run
+    if run.images:
+        cfg = _replace_reference(cfg, REFERENCE_DIR)
     dump_rig(cfg, out / "rig.toml")
 
     t_frames = frame_times_s(run)
@@ -225,9 +230,46 @@ def simulate_run(
     if run.images:
         render_s, render_cpu_s = _render_frames(cfg, scenario, t_frames, out, progress)
         _write_frames_csv(out / "frames.csv", t_frames)
+        if not _write_reference(cfg, scenario, float(t_frames[0]), out):
+            dump_rig(_replace_reference(cfg, None), out / "rig.toml")
     return SimulateResult(out_dir=out, n_frames=len(t_frames) if run.images else 0, n_imu=len(imu_table),
                           images=run.images, wall_s=time.perf_counter() - t_start, render_s=render_s,
                           render_cpu_s=render_cpu_s)
+
+
+REFERENCE_DIR = "reference"
+"""The run directory's stored rig reference (rig.toml ``[reference] path``)."""
+
+
+def _replace_reference(cfg: RigConfig, path: str | None) -> RigConfig:
+    from dataclasses import replace
+
+    new = replace(cfg, reference_path=path)
+    if "model" in cfg.__dict__:  # keep an already built model
+        new.__dict__["model"] = cfg.__dict__["model"]
+    return new
+
+
+def _write_reference(cfg: RigConfig, scenario: Scenario, t0_s: float, out: Path) -> bool:
+    """The run's reference: the first frame pair at the scenario's pose then (the simulator knows its truth;
+    a lab gives the attitude by inclinometer). False if the frames leave the surface estimator too little to
+    work with (e.g. tiny images): the run then has no reference."""
+    import cv2
+
+    from vision.reference import capture_reference, save_reference
+
+    st = scenario.sample(np.array([t0_s]))
+    images = [cv2.imread(str(out / path), cv2.IMREAD_GRAYSCALE) for path in frame_paths(0)]
+    if any(im is None for im in images):
+        return False
+    try:
+        ref = capture_reference(cfg.cameras, cfg.model, [np.asarray(im, dtype=np.uint8) for im in images],
+                                st.q_eb[0], st.position_e_m[0], source=f"rig simulate: frame 0 (t = {t0_s:g} s)",
+                                given_attitude_deg=np.degrees(st.euler_rad[0]))
+    except RigInputError:
+        return False
+    save_reference(ref, out / REFERENCE_DIR)
+    return True
 
 
 IMU_CHUNK_S = 20.0

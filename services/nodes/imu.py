@@ -13,7 +13,7 @@ from every sample before it is published (the health notes show the file and the
 taken from the current directory, as ``path``. ``mounting`` (serial source): the sensor's axes → body FRD
 (:mod:`imu.mounting`; default: the protocol's usual axes).
 
-Clock (simulated sources): ``sim`` takes the scenario epoch from the first ``rig/<rig>/truth`` message (so
+Clock (simulated sources): ``sim`` takes the scenario epoch from the first ``rig/<rig>/clock`` message (so
 the IMU is on the sim service's clock, also after a restart); ``local`` starts the scenario now (+ delay);
 ``start_ns`` pins it. A restarted simulated IMU resumes at the current scenario time.
 """
@@ -32,7 +32,7 @@ import numpy as np
 from fusion.errors import RigInputError
 from fusion.formats import ImuTable, read_imu_csv
 from fusion.motion import Scenario
-from services.runtime.messages import ImuSample, Truth
+from services.runtime.messages import Clock, ImuSample
 from services.runtime.node import Node, NodeSettings, OutputPort, Pacer, settings_from_table
 
 if TYPE_CHECKING:
@@ -74,7 +74,7 @@ class ImuServiceSettings:
     start_ns: int | None = None
     start_delay_s: float = 0.5
     clock_timeout_s: float = 60.0
-    """How long to wait for the sim clock (truth) before giving up (s)."""
+    """How long to wait for the sim clock (``rig/<rig>/clock``) before giving up (s)."""
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -156,21 +156,22 @@ def imu_messages(table: ImuTable, pacer: Pacer, seq0: int) -> list[ImuSample]:
 
 
 def wait_for_sim_clock(node: Node, timeout_s: float) -> int | None:
-    """Scenario epoch (rig-clock ns of t_s = 0) from the first truth message, or None if stopped."""
+    """Scenario epoch (rig-clock ns of t_s = 0) from the first message on ``rig/<rig>/clock`` (the sim
+    service's clock; never the truth), or None if stopped."""
     found: dict[str, int] = {}
 
-    def on_truth(msg: Truth, _arrival_ns: int) -> None:
-        found.setdefault("start_ns", msg.t_ns - round(msg.t_s * 1e9))
+    def on_clock(msg: Clock, _arrival_ns: int) -> None:
+        found.setdefault("start_ns", msg.start_ns)
 
-    port = node.subscribe(node.topics.truth, Truth, on_truth, check_seq=False)
+    port = node.subscribe(node.topics.clock, Clock, on_clock, check_seq=False)
     node.status = "waiting_clock"
-    node.log.info("waiting_for_clock", key=node.topics.truth)
+    node.log.info("waiting_for_clock", key=node.topics.clock)
     deadline = time.monotonic() + timeout_s
     while node.running and "start_ns" not in found:
         if time.monotonic() > deadline:
-            raise RigInputError(f"{node.service}: no truth on {node.topics.truth} within {timeout_s} s (sim clock)")
+            raise RigInputError(f"{node.service}: no clock on {node.topics.clock} within {timeout_s} s (sim clock)")
         node.poll(0.1)
-    # stay subscribed: truth is this service's clock input, its rate / gaps / bad payloads show in health
+    # stay subscribed: the clock is this service's input, its rate / gaps / bad payloads show in health
     _ = port
     node.status = "ok"
     return found.get("start_ns")

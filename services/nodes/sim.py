@@ -23,7 +23,7 @@ import numpy as np
 
 from fusion.errors import RigInputError
 from fusion.motion import MotionState, Scenario, make_scenario
-from services.runtime.messages import Health, Truth
+from services.runtime.messages import Clock, Health, Truth
 from services.runtime.node import Node, NodeSettings, Pacer, settings_from_table
 
 if TYPE_CHECKING:
@@ -36,6 +36,8 @@ __all__ = [
 
 CHUNK_S = 0.1
 """Scenario samples are computed in vectorised chunks of this length (s)."""
+CLOCK_RATE_HZ = 10.0
+"""Rate of the clock messages on ``rig/<rig>/clock`` (Hz; at most the truth rate)."""
 
 
 @dataclass(frozen=True)
@@ -176,6 +178,9 @@ def run_sim_service(node_settings: NodeSettings, settings: SimServiceSettings, s
                 return
             start_ns = time.time_ns() + round(settings.start_delay_s * 1e9)
         pub = node.publish(node.topics.truth)
+        # the simulated clock on its own key: the imu and vision services follow it without reading truth
+        clock_pub = node.publish(node.topics.clock)
+        clock_every = max(1, round(settings.rate_hz / CLOCK_RATE_HZ))
         pacer = Pacer(node, start_ns)
         # A resumed clock continues at the current scenario time (no burst of the truth already past).
         k = max(0, math.ceil((time.time_ns() - start_ns) / 1e9 * settings.rate_hz)) if resumed else 0
@@ -192,6 +197,8 @@ def run_sim_service(node_settings: NodeSettings, settings: SimServiceSettings, s
                 if not node.running:
                     break
                 pub.put(msg)
+                if msg.seq % clock_every == 0:
+                    clock_pub.put(Clock(t_ns=msg.t_ns, seq=clock_pub.seq, t_s=msg.t_s, start_ns=start_ns))
                 node.notes["t_s"] = round(msg.t_s, 3)
             k += n
         if node.running:

@@ -3,11 +3,15 @@
 Sources
     ``run-dir`` — a simulated run directory (``frames.csv``, ``top/``, ``side/``): each frame pair is delivered
                   at its capture time on the rig clock, as the cameras would deliver it (clock ``sim``: the
-                  epoch of the sim service's truth; ``local``: now).
+                  epoch on the sim service's ``rig/<rig>/clock``; ``local``: now).
     ``video``   — two synchronised video files (top, side), delivered at their frame rate from now.
     ``camera``  — two live camera devices (``cv2.VideoCapture``), stamped at grab time.
 
-Each frame pair is processed by :func:`vision.pipeline.make_estimator` ``.process`` and published as a
+The estimator is anchored to the rig's stored reference (:mod:`vision.reference`, rig.toml ``[reference]``):
+whenever the service starts it re-acquires the current pose against the reference, so its attitude is absolute
+from the first measurement; it never reads the rig file's ``[scenario]`` or ``rig/<rig>/truth``.
+
+Each frame pair is processed by the estimator's ``.process`` and published as a
 :class:`~services.runtime.messages.VisionAttitude` stamped at *capture* time (``t_ns``), with ``proc_ms`` (delivery to
 publish). When processing falls behind by more than ``max_lag_ms``, older frames are skipped to catch up
 (counted as ``frames_skipped``); when processing a frame pair takes longer than the frame interval (a
@@ -180,7 +184,8 @@ class VisionServiceSettings:
     """OpenCV worker threads (``cv2.setNumThreads``): 1 keeps the vision process on one core, leaving the
     other to the IMU → fusion path on a 2-core machine (0 = OpenCV's default, all cores)."""
     reference_euler_deg: tuple[float, float, float] | None = None
-    """Model attitude in the first frame (deg); default: the scenario's at the first frame time (run-dir)."""
+    """Without a stored rig reference (``[reference]``): the model's attitude in the first frame processed
+    (deg). With one, leave it unset: the service then re-acquires its first frame against the reference."""
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -420,14 +425,19 @@ def run_vision_service(
 
 
 def vision_inputs(rigfile: RigConfig, settings: VisionServiceSettings) -> tuple[Any, Any]:
-    """(estimator, frame iterator or None) for the vision service from the rig file (cameras, model, scenario)."""
+    """(estimator, frame iterator or None) for the vision service from the rig file: its cameras, its model
+    and its stored reference (``[reference]``), never its ``[scenario]``.
+
+    With a reference, the estimator re-acquires its first frame pair (whenever the service starts: first start,
+    late start, restart) against it and reports absolute attitude. Without one, ``reference_euler_deg`` must
+    say where the model is in the first frame processed (a restarted service assumes that again)."""
 
     from services.io.frames import FrameSource, iter_video_frames
     from vision.pipeline import DEFAULT_METHOD, VisionSettings, make_estimator
 
     if rigfile.path is None:
         raise RigInputError("rig service vision needs --config RIG.toml (cameras and model)")
-    cameras, model, scenario = rigfile.cameras, rigfile.model, rigfile.scenario
+    cameras, model = rigfile.cameras, rigfile.model
     frames: Any = None
     if settings.source == "run-dir":
         run_dir = Path(settings.path) if settings.path else rigfile.path.parent
@@ -436,38 +446,22 @@ def vision_inputs(rigfile: RigConfig, settings: VisionServiceSettings) -> tuple[
         frames = RunDirFrames(run_dir, [c.name for c in cameras])
     elif settings.source == "video":
         frames = iter_video_frames([Path(v) for v in settings.videos], settings.fps, FrameSource())
-    ref = settings.reference_euler_deg
     method = settings.method or DEFAULT_METHOD
-    if ref is None and scenario is not None and settings.source == "run-dir":
-        # the reference pose is the scenario's at the first frame actually processed (the service may start
-        # late, or be restarted, and then begins at the current frame, not at the run's first)
-        return _ReferencedAtFirstFrame(method, cameras, model, scenario), frames
-    vs = VisionSettings(reference_euler_deg=ref or (0.0, 0.0, 0.0))
-    estimator = make_estimator(method, cameras, model, vs)
+    ref = settings.reference_euler_deg
+    ref_dir = rigfile.reference_dir
+    if ref_dir is not None and ref is None:
+        from vision.reference import load_reference, referenced_estimator
+
+        if method != "surface":
+            raise RigInputError(f"{rigfile.where} [reference]: the stored reference needs method 'surface' "
+                                f"(method {method!r} measures relative to its first frame: give "
+                                f"[services.vision] reference_euler_deg instead)")
+        reference = load_reference(ref_dir)
+        reference.check_against(cameras, model, str(ref_dir))
+        return referenced_estimator(cameras, model, reference), frames
+    if ref is None:
+        raise RigInputError(f"{rigfile.where}: the vision service needs a stored rig reference ([reference] "
+                            f"path; `rig reference capture`) or [services.vision] reference_euler_deg (the "
+                            f"model's attitude in the first frame it processes)")
+    estimator = make_estimator(method, cameras, model, VisionSettings(reference_euler_deg=ref))
     return estimator, frames
-
-
-class _ReferencedAtFirstFrame:
-    """A vision estimator built at its first frame, with the scenario's attitude and position at that frame's
-    time as the reference pose (every method reports attitude relative to the first frame it processes)."""
-
-    def __init__(self, method: str, cameras: Any, model: Any, scenario: Any) -> None:
-        self.method = method
-        self._args = (cameras, model, scenario)
-        self._estimator: Any = None
-
-    def process(self, t_s: float, images: Any) -> Any:
-        if self._estimator is None:
-            import numpy as np
-
-            from vision.pipeline import VisionSettings, make_estimator
-
-            cameras, model, scenario = self._args
-            st = scenario.sample(np.array([t_s]))
-            e = np.degrees(st.euler_rad[0])
-            ref = (float(e[0]), float(e[1]), float(e[2]))
-            p = st.position_e_m[0]
-            pos = (float(p[0]), float(p[1]), float(p[2]))
-            vs = VisionSettings(reference_euler_deg=ref, reference_position_m=pos)
-            self._estimator = make_estimator(self.method, cameras, model, vs)
-        return self._estimator.process(t_s, images)

@@ -30,6 +30,7 @@ __all__ = [
     "DEFAULT_RIG",
     "FUSED_MODES",
     "SCHEMA_VERSION",
+    "Clock",
     "FusedAttitude",
     "Health",
     "ImuSample",
@@ -172,6 +173,15 @@ class Truth(_Msg, frozen=True, kw_only=True):
     scenario: str = ""
 
 
+class Clock(_Msg, frozen=True, kw_only=True):
+    """The simulated rig clock (simulation only): scenario time ``t_s`` is rig-clock time ``t_ns``, so the
+    scenario epoch is ``start_ns = t_ns - t_s·1e9``. The services that follow the simulated clock (imu,
+    vision) read this, never the truth."""
+
+    t_s: float
+    start_ns: int
+
+
 class InputHealth(msgspec.Struct, frozen=True, kw_only=True):
     """Counters of one subscribed key (totals since start unless named per window)."""
 
@@ -210,7 +220,7 @@ class Health(_Msg, frozen=True, kw_only=True):
     message: str = ""
 
 
-Message = ImuSample | VisionAttitude | FusedAttitude | Truth | Health
+Message = ImuSample | VisionAttitude | FusedAttitude | Truth | Clock | Health
 M = TypeVar("M", bound=_Msg)
 
 _ENCODER: Final = msgspec.json.Encoder()
@@ -322,6 +332,10 @@ class Topics:
         return f"rig/{self.rig}/truth"
 
     @property
+    def clock(self) -> str:
+        return f"rig/{self.rig}/clock"
+
+    @property
     def fusion_state(self) -> str:
         return f"rig/{self.rig}/fusion/state"
 
@@ -346,6 +360,7 @@ _SUFFIX_TYPES: Final[tuple[tuple[str, type[Any]], ...]] = (
     ("/vision/attitude", VisionAttitude),
     ("/attitude/fused", FusedAttitude),
     ("/truth", Truth),
+    ("/clock", Clock),
 )
 
 

@@ -162,6 +162,7 @@ class SurfaceEstimator:
         self._dt_min = float("inf")
         self._force_occlusion = False
         self._anchor_scale = 1.0
+        self._force_reacquire = False
 
     @property
     def method(self) -> str:
@@ -402,6 +403,41 @@ class SurfaceEstimator:
             st.occluded[:] = False
             st.prev_image = None
 
+    def start_from_reference(self, images: Sequence[NDArray[np.uint8]],
+                             keyframe_views: Sequence[tuple[NDArray[np.float32], FloatArray]] | None = None) -> None:
+        """Anchor the estimator to a stored reference: the reference frame pair ``images`` (camera order), taken
+        with the model at the settings' reference pose, gives the surface points (body coordinates, reference
+        appearance) and the first keyframe (its SIFT descriptors and body points per view: ``keyframe_views``
+        if stored, else computed at the first re-acquisition). Every later frame is then measured absolutely:
+        the first (and any frame until one succeeds) is re-acquired against the keyframes, not assumed to be
+        at the reference pose. Call once, before the first :meth:`process`."""
+        if self.frame != 0:
+            raise RigInputError("vision: start_from_reference must come before the first frame")
+        check_frame_images(self.cameras, images)
+        imgs = [np.asarray(im, dtype=np.uint8) for im in images]
+        meas = self._track(0.0, imgs, True)
+        if not meas.ok:
+            raise RigInputError(f"vision: the reference frame pair does not fit the model at the reference pose "
+                                f"({', '.join(meas.flags) or 'not ok'}): recapture the reference")
+        self._keyframes.maybe_add(imgs, self.R, self.c)
+        if keyframe_views is not None and len(keyframe_views) == len(self.cameras):
+            kf = self._keyframes.keyframes[0]
+            kf.views = [(np.asarray(d, dtype=np.float32), np.asarray(X, dtype=np.float64)) for d, X in keyframe_views]
+            kf.images = None
+        self.R_prev = self.c_prev = None
+        self.t_last = self.t_prev = None
+        self.last_euler = self.last_euler_t = None
+        self._force_reacquire = True
+
+    def reference_state(self) -> tuple[list[tuple[FloatArray, FloatArray]],
+                                       list[tuple[NDArray[np.float32], FloatArray]]]:
+        """After :meth:`start_from_reference`: per view the surface points (body FRD m (N, 3), reference pixels
+        (N, 2)) and the reference keyframe's (SIFT descriptors (K, 128), body points (K, 3) m)."""
+        points = [(st.X_b.copy(), st.last_px.copy()) for st in self.views]
+        self._keyframes.describe(self._map)
+        kf = self._keyframes.keyframes[0]
+        return points, [(d.copy(), X.copy()) for d, X in kf.views]
+
     def process(self, t_s: float, images: Sequence[NDArray[np.uint8] | None]) -> VisionMeasurement:
         """Attitude of one frame pair (see :class:`vision.estimators.base.AttitudeEstimator`).
 
@@ -419,10 +455,23 @@ class SurfaceEstimator:
         self._missing_run = 0
         if self.t_last is not None and t_s > self.t_last:
             self._dt_min = min(self._dt_min, t_s - self.t_last)
-        snap = self._snapshot() if suspect else None
-        meas = self._track(t_s, imgs, first)
-        self._force_occlusion = False
         reacquired = False
+        if self._force_reacquire and not first:
+            # anchored to a stored reference, not yet acquired: the pose comes from the keyframes alone
+            pose = self._keyframes.reacquire(imgs, self.c, self._map)
+            if pose is None:
+                return self._finish(t_s, self._withheld(t_s, ("not_acquired",)))
+            self._reset_to(pose[0], pose[1])
+            self._anchor_scale = _REACQ_SIGMA_FACTOR**2
+            meas = self._track(t_s, imgs, False, pose)
+            self._force_occlusion = False
+            reacquired = True
+            self._force_reacquire = not meas.ok
+            suspect = False
+        snap = self._snapshot() if suspect else None
+        if not reacquired:
+            meas = self._track(t_s, imgs, first)
+            self._force_occlusion = False
         if snap is not None and (not meas.ok or "klt_fallback" in meas.flags):
             pose = self._keyframes.reacquire(imgs, self.c, self._map)
             if pose is not None:

@@ -141,7 +141,7 @@ class KeyframeStore:
                 return
         self.keyframes.append(Keyframe(R, c, [np.array(im, dtype=np.uint8) for im in imgs]))
 
-    def _describe(self, view_map: ViewMap) -> None:
+    def describe(self, view_map: ViewMap) -> None:
         """SIFT descriptors and body points of every keyframe not described yet (its images are then dropped)."""
         for kf in self.keyframes:
             if kf.images is not None:
@@ -182,7 +182,7 @@ class KeyframeStore:
         held (``settings.fit_position`` False)."""
         if not self.keyframes:
             return None
-        self._describe(view_map)
+        self.describe(view_map)
         s = self.settings
         views = range(len(self.cameras))
         matched = view_map(lambda v: self._matches(v, imgs[v]), views)
