@@ -419,7 +419,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         ] = None,
         fps: Annotated[float | None, typer.Option(help="video/camera frame rate, Hz.")] = None,
         method: Annotated[str | None, typer.Option(help="Vision method (default: the most accurate).")] = None,
-        clock: Annotated[str | None, typer.Option(help="run-dir: 'sim' (epoch from rig/<rig>/clock) or 'local'.")] = None,
+        clock: Annotated[str | None, typer.Option(help="run-dir: 'sim' (epoch from the rig clock) or 'local'.")] = None,
         start_ns: Annotated[int | None, typer.Option(help="Rig-clock time of scenario t=0, UNIX ns.")] = None,
         max_lag_ms: Annotated[
             float | None, typer.Option(help="Skip to the newest frame when further behind than this, ms.")
