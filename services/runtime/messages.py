@@ -225,7 +225,7 @@ M = TypeVar("M", bound=_Msg)
 
 _ENCODER: Final = msgspec.json.Encoder()
 _DECODERS: Final[dict[type[Any], msgspec.json.Decoder[Any]]] = {
-    cls: msgspec.json.Decoder(cls) for cls in (ImuSample, VisionAttitude, FusedAttitude, Truth, Health)
+    cls: msgspec.json.Decoder(cls) for cls in (ImuSample, VisionAttitude, FusedAttitude, Truth, Clock, Health)
 }
 _VERSION_DECODER: Final = msgspec.json.Decoder(dict[str, Any])
 _STRUCTS: Final[tuple[type[msgspec.Struct], ...]] = (*_DECODERS, InputHealth, OutputHealth)
