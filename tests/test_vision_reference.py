@@ -123,7 +123,7 @@ def test_a_reference_for_another_model_or_cameras_is_refused(run_dir: Path, tmp_
     broken = tmp_path / "broken"
     shutil.copytree(cfg.reference_dir, broken)
     (broken / "keyframe_side.npz").write_bytes(b"not an npz")
-    with pytest.raises(RigInputError, match="keyframe_side.npz"):
+    with pytest.raises(RigInputError, match=r"keyframe_side\.npz"):
         load_reference(broken)
 
 

@@ -35,6 +35,7 @@ from fusion.errors import RigInputError
 from vision.camera import Camera
 from vision.estimators.base import ModelLike, VisionSettings
 from vision.estimators.surface import SurfaceEstimator
+from vision.estimators.surface.selfcheck import SelfCheckSettings
 
 __all__ = [
     "REFERENCE_FILE",
@@ -142,11 +143,12 @@ def capture_reference(cameras: Sequence[Camera], model: ModelLike, images: Seque
 
 
 def referenced_estimator(cameras: Sequence[Camera], model: ModelLike, reference: RigReference,
-                         settings: VisionSettings | None = None) -> SurfaceEstimator:
+                         settings: VisionSettings | None = None,
+                         self_check: SelfCheckSettings | None = None) -> SurfaceEstimator:
     """A ``surface`` estimator anchored to ``reference``: it re-acquires every frame pair it starts on against
     the reference and reports absolute attitude (no assumption about the pose in its first frame)."""
     est = SurfaceEstimator(cameras, model, _settings_at(settings or VisionSettings(), reference.q_eb,
-                                                        reference.p_e_m))
+                                                        reference.p_e_m), self_check=self_check)
     est.start_from_reference(reference.images, reference.keyframe)
     return est
 

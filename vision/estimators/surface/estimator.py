@@ -36,6 +36,7 @@ from vision.estimators.posefit import (
 from vision.estimators.surface.align import SurfaceWarp, align_templates, sample_templates
 from vision.estimators.surface.raycast import cast_pixels, mesh_mask, unit_vectors
 from vision.estimators.surface.reacquire import KeyframeStore
+from vision.estimators.surface.selfcheck import SelfCheck, SelfCheckSettings, check_measurement
 from vision.features import detect_harris, track_lk
 
 __all__ = ["SurfaceEstimator"]
@@ -117,10 +118,13 @@ class SurfaceEstimator:
     """Streaming many-point surface estimator (method ``"surface"``); see the module docstring."""
 
     def __init__(self, cameras: Sequence[Camera], model: ModelLike, settings: VisionSettings,
-                 *, method: str = "surface") -> None:
+                 *, method: str = "surface", self_check: SelfCheckSettings | None = None) -> None:
         if len(cameras) < 1:
             raise RigInputError("vision method 'surface' needs at least one camera")
         self._method = method
+        self.self_check = self_check if self_check is not None else SelfCheckSettings()
+        self.last_check: SelfCheck | None = None
+        """The self-checks of the last fitted frame (None before the first fit, or when none was fitted)."""
         self.cameras = tuple(cameras)
         self.settings = settings
         self.use_klt = settings.surface_klt
@@ -572,6 +576,15 @@ class SurfaceEstimator:
             ok = False
         if not fit.converged:
             flags.append("not_converged")
+        self.last_check = None
+        if ok and not first:
+            # Each measurement checks itself against the model (appearance, each camera, the two cameras'
+            # agreement); one that fails is withheld, never published as ok.
+            self.last_check = check_measurement(obs, fit, n_cand, settings=self.self_check, huber_px=s.huber_px,
+                                                min_residual_px=_MIN_RESIDUAL_PX)
+            if not self.last_check.ok:
+                flags.extend(self.last_check.flags)
+                ok = False
         self._advance(t_s, fit.R_eb if ok else R_p, fit.position_e_m if ok else c_p)
         # Keep enough points: re-detect at the fitted pose where too few survive.
         if ok:

@@ -1,0 +1,129 @@
+"""Self-checks of one ``surface`` measurement against the model: a measurement that fails one is withheld.
+
+Three independent checks, each against what the model and the measurement itself predict:
+
+* **photometric** — the share of the candidate surface points whose patch still matches its *reference*
+  appearance (NCC ≥ ``min_ncc``, within ``max_patch_shift_px`` of the prediction, not a reprojection outlier).
+  A wrong appearance model (mirrored texture, texture on the wrong faces, a reference from another model)
+  leaves few matching patches: flag ``appearance``.
+* **reprojection per view** — each camera's RMS residual at the joint pose against the expected noise of the
+  patch alignment: one camera whose geometry disagrees (wrong extrinsics, wrong mesh) shows it in its own
+  residual before the joint fit averages it away: flag ``view_residual``.
+* **two-view agreement** — the attitude fitted to each camera alone (position held at the joint fit's),
+  compared with its 1σ: the difference ``δ = log(R_top R_sideᵀ)`` (rad, earth axes) against
+  ``Σ_top + Σ_side``; the Mahalanobis distance above ``max_disagreement_sigma`` *and* the angle above
+  ``min_disagreement_deg`` (the floor keeps good frames whose 1σ is optimistic): flag ``views_disagree``.
+  Wrong extrinsics (1°) and a wrong mesh show here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.conventions import quaternion_from_matrix, rotvec_from_quaternion
+from fusion.errors import RigInputError
+from vision.estimators.posefit import PoseFit, PoseObservations, fit_pose
+
+__all__ = ["SelfCheck", "SelfCheckSettings", "check_measurement"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SelfCheckSettings:
+    """Thresholds of :func:`check_measurement` (defaults measured on the standard rendered scenarios:
+    docs/vision.md, "Self-checks").
+
+    Attributes:
+        min_accept_fraction: fewer of the candidate points matching their reference appearance → ``appearance``.
+        max_view_rms_px: a camera's RMS residual at the joint pose above this (pixels) → ``view_residual``.
+        max_disagreement_sigma: Mahalanobis distance of the two single-view attitudes above this...
+        min_disagreement_deg: ...and their angle above this (deg) → ``views_disagree``.
+        min_view_points: a camera with fewer observations takes no part in the agreement check.
+    """
+
+    min_accept_fraction: float = 0.5
+    max_view_rms_px: float = 0.6
+    max_disagreement_sigma: float = 4.0
+    min_disagreement_deg: float = 0.15
+    min_view_points: int = 12
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_accept_fraction < 1.0:
+            raise RigInputError(f"SelfCheckSettings.min_accept_fraction: expected in [0, 1), got "
+                                f"{self.min_accept_fraction!r}")
+        for name in ("max_view_rms_px", "max_disagreement_sigma", "min_disagreement_deg"):
+            if not float(getattr(self, name)) > 0:
+                raise RigInputError(f"SelfCheckSettings.{name}: expected > 0, got {getattr(self, name)!r}")
+        if self.min_view_points < 4:
+            raise RigInputError(f"SelfCheckSettings.min_view_points: expected >= 4, got {self.min_view_points!r}")
+
+
+@dataclass(frozen=True)
+class SelfCheck:
+    """What :func:`check_measurement` found.
+
+    Attributes:
+        accept_fraction: accepted / candidate points (photometric check).
+        view_rms_px: per camera with observations, the RMS residual at the joint pose (pixels).
+        disagreement_deg: angle between the two single-view attitudes (deg; NaN if not both views).
+        disagreement_sigma: its Mahalanobis distance (NaN if not both views).
+        flags: the failed checks (``appearance``, ``view_residual``, ``views_disagree``).
+    """
+
+    accept_fraction: float
+    view_rms_px: tuple[float, ...]
+    disagreement_deg: float
+    disagreement_sigma: float
+    flags: tuple[str, ...]
+
+    @property
+    def ok(self) -> bool:
+        return not self.flags
+
+
+def _rotation_cov(fit: PoseFit) -> FloatArray:
+    cov = fit.cov[:3, :3]
+    if fit.cov_cluster is not None and np.trace(fit.cov_cluster[:3, :3]) > np.trace(cov):
+        cov = fit.cov_cluster[:3, :3]
+    return np.asarray(cov, dtype=np.float64)
+
+
+def check_measurement(obs: Sequence[PoseObservations], fit: PoseFit, n_candidates: int, *,
+                      settings: SelfCheckSettings, huber_px: float, min_residual_px: float) -> SelfCheck:
+    """Self-checks of the joint fit ``fit`` of the observations ``obs`` (one entry per camera with points, the
+    order of ``fit.residual_px``) out of ``n_candidates`` candidate points (see the module docstring)."""
+    s = settings
+    flags: list[str] = []
+    n_obs = sum(len(o.uv_px) for o in obs)
+    accept = n_obs / max(n_candidates, 1)
+    if accept < s.min_accept_fraction:
+        flags.append("appearance")
+    view_rms: list[float] = []
+    k0 = 0
+    for o in obs:
+        r = fit.residual_px[k0: k0 + len(o.uv_px)]
+        k0 += len(o.uv_px)
+        view_rms.append(float(np.sqrt(np.mean(r**2))) if len(r) else float("nan"))
+    if any(np.isfinite(v) and v > s.max_view_rms_px for v in view_rms):
+        flags.append("view_residual")
+    big = [o for o in obs if len(o.uv_px) >= s.min_view_points]
+    dis_deg = dis_sigma = float("nan")
+    if len(big) >= 2:
+        singles = [fit_pose([o], fit.R_eb, fit.position_e_m, fit_position=False, huber_px=huber_px,
+                            min_residual_px=min_residual_px) for o in big[:2]]
+        R_a, R_b = singles[0].R_eb, singles[1].R_eb
+        delta = rotvec_from_quaternion(quaternion_from_matrix(R_a @ R_b.T))
+        cov = _rotation_cov(singles[0]) + _rotation_cov(singles[1])
+        dis_deg = float(np.degrees(np.linalg.norm(delta)))
+        try:
+            dis_sigma = float(np.sqrt(max(float(delta @ np.linalg.solve(cov, delta)), 0.0)))
+        except np.linalg.LinAlgError:
+            dis_sigma = float("inf")
+        if dis_sigma > s.max_disagreement_sigma and dis_deg > s.min_disagreement_deg:
+            flags.append("views_disagree")
+    return SelfCheck(accept, tuple(view_rms), dis_deg, dis_sigma, tuple(flags))
