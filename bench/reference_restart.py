@@ -23,12 +23,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import zenoh  # noqa: E402
+import zenoh
 
-from fusion.conventions import attitude_error_rotvec, euler_error_rad  # noqa: E402
-from fusion.formats import read_attitude_csv  # noqa: E402
-from services.runtime.messages import Clock, Health, VisionAttitude, decode, topics  # noqa: E402
-from services.runtime.zenoh_config import ZenohSettings  # noqa: E402
+from fusion.conventions import attitude_error_rotvec, euler_error_rad
+from fusion.formats import read_attitude_csv
+from services.runtime.messages import Clock, Health, VisionAttitude, decode, topics
+from services.runtime.zenoh_config import ZenohSettings
 
 RIG = [sys.executable, "-c", "from services.cli import main; main()"]
 

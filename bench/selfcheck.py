@@ -13,8 +13,8 @@ a mirrored texture) is measured with ``--reference OTHER_RUN/reference``.
 from __future__ import annotations
 
 import argparse
-import sys
 import json
+import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Any

@@ -1,0 +1,134 @@
+"""Self-checking vision measurements: a gallery of faulty cases, rendered with deliberate errors.
+
+One short rig-3dof sequence (640×512, 25 Hz) is rendered three times: as it is, with the texture mirrored,
+and with the texture on the wrong faces (vertex texture coordinates shifted: the audit's "faces in the wrong
+order"). The estimator is anchored to a reference captured from the true rendering's first frame pair at its
+true attitude, or believes a wrong mesh (scaled by 3 %) or wrong cameras (top camera rotated 1°). A bad
+measurement (error > 5σ on any axis, against truth) must be withheld, never published as ok; on the
+faultless sequence almost nothing is withheld.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from fusion.conventions import euler_error_rad, matrix_from_euler
+from fusion.motion import make_scenario
+from vision.camera import default_cameras
+from vision.estimators.surface.selfcheck import SelfCheckSettings
+from vision.reference import capture_reference, referenced_estimator
+
+WIDTH, HEIGHT = 640, 512
+RATE_HZ = 25.0
+N_FRAMES = 30
+BAD_SIGMA = 5.0
+BAD_WITHHELD_MIN = 0.95
+"""Of the measurements more than 5σ off, at least this share is withheld."""
+GOOD_WITHHELD_MAX = 0.02
+"""Of the faultless sequence's measurements, at most this share is withheld."""
+
+
+@dataclass
+class Sequence_:
+    t_s: np.ndarray
+    q_eb: np.ndarray
+    euler_rad: np.ndarray
+    frames: dict[str, list[list[np.ndarray]]]
+    model: Any
+    cameras: tuple[Any, ...]
+
+
+@pytest.fixture(scope="module")
+def seq() -> Sequence_:
+    from vision.aircraft import default_aircraft
+    from vision.sim.render import Renderer, frame_seed
+
+    model = default_aircraft()
+    cams = tuple(default_cameras(WIDTH, HEIGHT))
+    t = np.arange(N_FRAMES) / RATE_HZ
+    st = make_scenario("rig-3dof").sample(t)
+    assert model.texture is not None and model.uv is not None
+    variants = {
+        "true": model,
+        "mirrored_texture": replace(model, texture=np.ascontiguousarray(cv2.flip(model.texture, 1))),
+        "texture_on_wrong_faces": replace(model, uv=np.ascontiguousarray(np.roll(model.uv, len(model.uv) // 3,
+                                                                                 axis=0))),
+    }
+    frames: dict[str, list[list[np.ndarray]]] = {}
+    for name, m in variants.items():
+        with Renderer(m, cams) as r:
+            frames[name] = [r.render(st.q_eb[i], st.position_e_m[i], seed=frame_seed(1, i, 0))
+                            for i in range(N_FRAMES)]
+    return Sequence_(t, st.q_eb, st.euler_rad, frames, model, cams)
+
+
+class _Mesh:
+    def __init__(self, vertices_b_m: Any, faces: Any, skeleton_b_m: Any) -> None:
+        self.vertices_b_m, self.faces, self.skeleton_b_m = vertices_b_m, faces, skeleton_b_m
+
+
+def _belief(seq: Sequence_, fault: str) -> tuple[tuple[Any, ...], Any]:
+    cams, model = seq.cameras, seq.model
+    if fault == "wrong_mesh":
+        return cams, _Mesh(model.vertices_b_m * 1.03, model.faces, model.skeleton_b_m)
+    if fault == "wrong_extrinsics":
+        top = cams[0]
+        dR = matrix_from_euler(np.radians([1.0, 0.0, 0.0]))
+        return (replace(top, R_ce=dR @ top.R_ce, t_ce_m=dR @ top.t_ce_m), *cams[1:]), model
+    return cams, model
+
+
+def _run(seq: Sequence_, world: str, fault: str = "none",
+         self_check: SelfCheckSettings | None = None) -> list[tuple[bool, np.ndarray, np.ndarray, tuple[str, ...]]]:
+    cams, model = _belief(seq, fault)
+    ref = capture_reference(cams, model, seq.frames["true"][0], seq.q_eb[0], np.zeros(3))
+    est = referenced_estimator(cams, model, ref, self_check=self_check)
+    out = []
+    for i in range(N_FRAMES):
+        m = est.process(float(seq.t_s[i]), seq.frames[world][i])
+        err = np.degrees(np.abs(euler_error_rad(m.euler_rad, seq.euler_rad[i])))
+        out.append((bool(m.ok), err, np.degrees(m.sigma_rad), m.flags))
+    return out
+
+
+def _bad(rows: list[tuple[bool, np.ndarray, np.ndarray, tuple[str, ...]]]) -> list[bool]:
+    """Measurements (a fit with a finite 1σ) more than 5σ off on any axis."""
+    return [bool(np.all(np.isfinite(s)) and np.any(e > BAD_SIGMA * s)) for _, e, s, _ in rows]
+
+
+GALLERY = [("mirrored_texture", "none"), ("texture_on_wrong_faces", "none"), ("true", "wrong_mesh"),
+           ("true", "wrong_extrinsics")]
+
+
+@pytest.mark.parametrize(("world", "fault"), GALLERY)
+def test_a_faulty_model_is_never_published_as_ok(seq: Sequence_, world: str, fault: str) -> None:
+    rows = _run(seq, world, fault)
+    bad = _bad(rows)
+    ok_bad = [i for i, (r, b) in enumerate(zip(rows, bad, strict=True)) if b and r[0]]
+    n_bad = sum(bad)
+    assert len(ok_bad) <= (1.0 - BAD_WITHHELD_MIN) * max(n_bad, 1), [(i, rows[i]) for i in ok_bad]
+    # and the fault shows: most frames are withheld with a self-check flag, or none is more than 5σ off
+    flagged = sum(1 for ok, *_ in rows if not ok)
+    assert n_bad == 0 or flagged >= n_bad
+
+
+def test_the_gallery_fails_without_the_self_checks(seq: Sequence_) -> None:
+    """Negative control: with the self-checks off, the wrong mesh and the wrong cameras publish measurements
+    more than 5σ off as ok."""
+    off = SelfCheckSettings(min_accept_fraction=0.0, max_view_rms_px=1e9, max_disagreement_sigma=1e9)
+    published_bad = 0
+    for world, fault in (("true", "wrong_mesh"), ("true", "wrong_extrinsics")):
+        rows = _run(seq, world, fault, off)
+        published_bad += sum(1 for r, b in zip(rows, _bad(rows), strict=True) if b and r[0])
+    assert published_bad >= 3
+
+
+def test_good_frames_are_not_withheld(seq: Sequence_) -> None:
+    rows = _run(seq, "true")
+    withheld = [r[3] for r in rows if not r[0]]
+    assert len(withheld) <= GOOD_WITHHELD_MAX * len(rows) + 0.5, withheld
