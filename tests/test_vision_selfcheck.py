@@ -111,6 +111,9 @@ def test_a_faulty_model_is_never_published_as_ok(seq: Sequence_, world: str, fau
     bad = _bad(rows)
     ok_bad = [i for i, (r, b) in enumerate(zip(rows, bad, strict=True)) if b and r[0]]
     n_bad = sum(bad)
+    flags = sorted({f for *_, fl in rows for f in fl})
+    print(f"{world}/{fault}: {n_bad} bad, {n_bad - len(ok_bad)} of them withheld; {sum(not r[0] for r in rows)}"
+          f"/{len(rows)} withheld; flags {flags}")
     assert len(ok_bad) <= (1.0 - BAD_WITHHELD_MIN) * max(n_bad, 1), [(i, rows[i]) for i in ok_bad]
     # and the fault shows: most frames are withheld with a self-check flag, or none is more than 5σ off
     flagged = sum(1 for ok, *_ in rows if not ok)
@@ -125,10 +128,13 @@ def test_the_gallery_fails_without_the_self_checks(seq: Sequence_) -> None:
     for world, fault in (("true", "wrong_mesh"), ("true", "wrong_extrinsics")):
         rows = _run(seq, world, fault, off)
         published_bad += sum(1 for r, b in zip(rows, _bad(rows), strict=True) if b and r[0])
+    print(f"self-checks off: {published_bad} bad measurements published as ok")
     assert published_bad >= 3
 
 
 def test_good_frames_are_not_withheld(seq: Sequence_) -> None:
     rows = _run(seq, "true")
     withheld = [r[3] for r in rows if not r[0]]
+    bad = _bad(rows)
+    print(f"true/none: {len(withheld)}/{len(rows)} withheld; {sum(bad)} bad")
     assert len(withheld) <= GOOD_WITHHELD_MAX * len(rows) + 0.5, withheld
