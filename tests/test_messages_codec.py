@@ -16,6 +16,7 @@ from fusion.conventions import quaternion_from_euler
 from fusion.errors import RigInputError
 from services.runtime.messages import (
     SCHEMA_VERSION,
+    Clock,
     FusedAttitude,
     Health,
     ImuSample,
@@ -31,7 +32,7 @@ from services.runtime.messages import (
     topics,
 )
 
-ALL_TYPES = (ImuSample, VisionAttitude, FusedAttitude, Truth, Health)
+ALL_TYPES = (ImuSample, VisionAttitude, FusedAttitude, Truth, Clock, Health)
 GARBAGE_EXAMPLES = 300
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
@@ -132,7 +133,8 @@ def _samples() -> list[object]:
         outputs=[OutputHealth(key="rig/demo/attitude/fused", published=9, rate_hz=999.0)],
         notes={"imu_lost": True, "filter": "ekf"},
     )
-    return [_imu(), _imu(temp_c=None), vision, _fused(), truth, health]
+    clock = Clock(t_ns=1_500_000_000, seq=3, t_s=0.5, start_ns=1_000_000_000)
+    return [_imu(), _imu(temp_c=None), vision, _fused(), truth, clock, health]
 
 
 @pytest.mark.parametrize("msg", _samples(), ids=lambda m: type(m).__name__)
@@ -219,6 +221,7 @@ def test_key_to_type() -> None:
     assert message_type_for_key(t.vision) is VisionAttitude
     assert message_type_for_key(t.fused) is FusedAttitude
     assert message_type_for_key(t.truth) is Truth
+    assert message_type_for_key(t.clock) is Clock
     assert message_type_for_key(t.health("fusion")) is Health
     assert message_type_for_key("rig/x/other") is None
     assert decode_for_key(t.imu, encode(_imu())) == _imu()

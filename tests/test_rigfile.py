@@ -44,7 +44,7 @@ def test_errors_name_the_file_table_key_and_value(tmp_path: Path, text: str, nee
 
 def test_the_schema_lists_every_table() -> None:
     assert set(RigFileSchema.__struct_fields__) == {
-        "rig", "scenario", "imu", "cameras", "model", "render", "run", "zenoh", "services",
+        "rig", "scenario", "imu", "cameras", "model", "render", "run", "reference", "zenoh", "services",
     }
 
 

@@ -240,12 +240,13 @@ def test_rig_vision_missing_and_unreadable_frames(run_dir: Path, tmp_path: Path)
 
 
 def test_rig_vision_run_that_does_not_start_level(run_dir: Path, tmp_path: Path) -> None:
-    """frames.csv starting at t = 0.25 s (pitch 14°): the reference is the rig's scenario at the first frame
-    (as the vision service does), not a silent 0, 0, 0; --reference-euler-deg overrides it."""
+    """frames.csv starting at t = 0.25 s (pitch 14°): the first frame is re-acquired against the run's stored
+    reference (as the vision service does), not assumed at a silent 0, 0, 0; --reference-euler-deg overrides it."""
     lines = (run_dir / "frames.csv").read_text().splitlines()
     late = tmp_path / "late"
     late.mkdir()
-    (late / "rig.toml").write_text((run_dir / "rig.toml").read_text())
+    (late / "rig.toml").write_text((run_dir / "rig.toml").read_text().replace(
+        'path = "reference"', f'path = "{(run_dir / "reference").as_posix()}"'))
     (late / "frames.csv").write_text("\n".join([lines[0], *(
         ",".join([c if k < 2 else str(run_dir / c) for k, c in enumerate(ln.split(","))]) for ln in lines[26:36])]))
     code, out = _rig("vision", str(late), "--quiet")
