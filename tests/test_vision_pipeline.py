@@ -267,7 +267,8 @@ def test_rig_vision_run_that_does_not_start_level(run_dir: Path, tmp_path: Path)
 def test_rig_vision_all_frames_missing_says_so(run_dir: Path, tmp_path: Path) -> None:
     elsewhere = tmp_path / "moved"
     elsewhere.mkdir()
-    (elsewhere / "rig.toml").write_text((run_dir / "rig.toml").read_text())
+    (elsewhere / "rig.toml").write_text((run_dir / "rig.toml").read_text().replace(
+        'path = "reference"', f'path = "{(run_dir / "reference").as_posix()}"'))
     (elsewhere / "frames.csv").write_text((run_dir / "frames.csv").read_text())  # relative paths, no images here
     code, err = _rig_process("vision", str(elsewhere), "--quiet", "--limit", "3")
     assert code == 2

@@ -70,6 +70,12 @@ _GAP_FRAMES = 3
 """A run of at least this many missing frame pairs makes the next frame suspect (the prediction is stale)."""
 _GAP_DT_FACTOR = 2.5
 """A frame more than this many shortest frame intervals after the previous one is suspect (frames skipped)."""
+_SIGMA_FLOOR_PX = 0.025
+"""Error floor of the attitude (pixels at the model's image radius): the patch alignment's errors of one frame
+are partly common to all points of a view (shading and blur change with attitude), which no point count averages
+away. The rotation covariance gets ``(floor_px / r_px)²`` rad² per axis, ``r_px`` the RMS image radius of the
+largest view's observed points (measured: 3σ coverage of pitch 0.91 without it at 1280×1024 on rig-3dof, pitch
+errors ~2× the 1σ at 640×512)."""
 _SETTLE_FRAMES = 5
 """Measurements of this many ok frames from a re-acquisition on carry the flag ``reacquired``..."""
 _REACQ_SIGMA_FACTOR = 2.0
@@ -566,6 +572,8 @@ class SurfaceEstimator:
         if fit.cov_cluster is not None and np.trace(fit.cov_cluster[:3, :3]) > np.trace(fit.cov[:3, :3]):
             cov_meas = fit.cov_cluster
         cov_pose = cov_meas + self._anchor_covariance(fit, per_view)
+        r_px = max(float(np.sqrt(np.mean(np.sum((o.uv_px - o.uv_px.mean(axis=0)) ** 2, axis=1)))) for o in obs)
+        cov_pose[:3, :3] += (_SIGMA_FLOOR_PX / max(r_px, 1.0)) ** 2 * np.eye(3)
         sigma = np.sqrt(np.maximum(np.diag(euler_covariance(fit.R_eb, cov_pose[:3, :3])), 0.0))
         ok = True
         if fit.rms_px > s.max_rms_px:
