@@ -128,7 +128,8 @@ def _prepare_run_dir(s: DemoSettings, log: Any) -> tuple[Path, float | None]:
     run = s.run_dir
     stamp_path = run / "demo-simulate.json"
     stamp = s.simulate_stamp()
-    if not s.fresh and (run / "frames.csv").is_file() and (run / "rig.toml").is_file() and stamp_path.is_file():
+    if (not s.fresh and (run / "frames.csv").is_file() and (run / "rig.toml").is_file() and stamp_path.is_file()
+            and (run / "reference" / "reference.json").is_file()):  # a run from before the stored reference: redo
         try:
             if json.loads(stamp_path.read_text()) == stamp:
                 log(f"rig demo: reusing the pre-rendered run in {run} (--fresh to render again)")
