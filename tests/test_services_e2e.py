@@ -254,7 +254,7 @@ def test_fusion_imu_loss_recovery_and_malformed_inputs(tmp_path: Path) -> None:
                     b"[1, 2, 3]",
                     b'{"v":1,"t_ns":-5}',
                 ]
-                for key in ("imu/raw", "vision/attitude", "truth"):
+                for key in ("imu/raw", "vision/attitude", "clock"):
                     for payload in garbage:
                         session.put(f"rig/{RIG}/{key}", payload)
                 counts: dict[str, int] = {}
@@ -265,9 +265,9 @@ def test_fusion_imu_loss_recovery_and_malformed_inputs(tmp_path: Path) -> None:
                         ih = world.health.get("imu", {})
                     counts.update({i["key"].split("/", 2)[2]: i["decode_errors"] for i in fh.get("inputs", [])})
                     for i in ih.get("inputs", []):
-                        if i["key"].endswith("/truth"):
-                            counts["truth@imu"] = i["decode_errors"]
-                    return all(counts.get(k, 0) >= len(garbage) for k in ("imu/raw", "vision/attitude", "truth@imu"))
+                        if i["key"].endswith("/clock"):  # the imu's clock input (it never reads the truth)
+                            counts["clock@imu"] = i["decode_errors"]
+                    return all(counts.get(k, 0) >= len(garbage) for k in ("imu/raw", "vision/attitude", "clock@imu"))
 
                 wait_until(all_counted, 10.0, "decode errors counted in the health of fusion and imu")
                 mark = world.mark()
