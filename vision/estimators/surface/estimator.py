@@ -43,6 +43,7 @@ from vision.estimators.posefit import (
 from vision.estimators.surface.align import SurfaceWarp, align_templates, sample_templates
 from vision.estimators.surface.raycast import cast_pixels, mesh_mask, unit_vectors
 from vision.estimators.surface.reacquire import KeyframeStore
+from vision.estimators.surface.selfcheck import SelfCheck, SelfCheckSettings, check_measurement
 from vision.features import detect_harris, track_lk
 
 __all__ = ["SurfaceEstimator"]
@@ -76,6 +77,12 @@ _GAP_FRAMES = 3
 """A run of at least this many missing frame pairs makes the next frame suspect (the prediction is stale)."""
 _GAP_DT_FACTOR = 2.5
 """A frame more than this many shortest frame intervals after the previous one is suspect (frames skipped)."""
+_SIGMA_FLOOR_PX = 0.025
+"""Error floor of the attitude (pixels at the model's image radius): the patch alignment's errors of one frame
+are partly common to all points of a view (shading and blur change with attitude), which no point count averages
+away. The rotation covariance gets ``(floor_px / r_px)²`` rad² per axis, ``r_px`` the RMS image radius of the
+largest view's observed points (measured: 3σ coverage of pitch 0.91 without it at 1280×1024 on rig-3dof, pitch
+errors ~2× the 1σ at 640×512)."""
 _SETTLE_FRAMES = 5
 """Measurements of this many ok frames from a re-acquisition on carry the flag ``reacquired``..."""
 _REACQ_SIGMA_FACTOR = 2.0
@@ -124,10 +131,13 @@ class SurfaceEstimator:
     """Streaming many-point surface estimator (method ``"surface"``); see the module docstring."""
 
     def __init__(self, cameras: Sequence[Camera], model: ModelLike, settings: VisionSettings,
-                 *, method: str = "surface") -> None:
+                 *, method: str = "surface", self_check: SelfCheckSettings | None = None) -> None:
         if len(cameras) < 1:
             raise RigInputError("vision method 'surface' needs at least one camera")
         self._method = method
+        self.self_check = self_check if self_check is not None else SelfCheckSettings()
+        self.last_check: SelfCheck | None = None
+        """The self-checks of the last fitted frame (None before the first fit, or when none was fitted)."""
         self.cameras = tuple(cameras)
         self.settings = settings
         self.use_klt = settings.surface_klt
@@ -169,6 +179,7 @@ class SurfaceEstimator:
         self._dt_min = float("inf")
         self._force_occlusion = False
         self._anchor_scale = 1.0
+        self._force_reacquire = False
 
     @property
     def method(self) -> str:
@@ -409,6 +420,41 @@ class SurfaceEstimator:
             st.occluded[:] = False
             st.prev_image = None
 
+    def start_from_reference(self, images: Sequence[NDArray[np.uint8]],
+                             keyframe_views: Sequence[tuple[NDArray[np.float32], FloatArray]] | None = None) -> None:
+        """Anchor the estimator to a stored reference: the reference frame pair ``images`` (camera order), taken
+        with the model at the settings' reference pose, gives the surface points (body coordinates, reference
+        appearance) and the first keyframe (its SIFT descriptors and body points per view: ``keyframe_views``
+        if stored, else computed at the first re-acquisition). Every later frame is then measured absolutely:
+        the first (and any frame until one succeeds) is re-acquired against the keyframes, not assumed to be
+        at the reference pose. Call once, before the first :meth:`process`."""
+        if self.frame != 0:
+            raise RigInputError("vision: start_from_reference must come before the first frame")
+        check_frame_images(self.cameras, images)
+        imgs = [np.asarray(im, dtype=np.uint8) for im in images]
+        meas = self._track(0.0, imgs, True)
+        if not meas.ok:
+            raise RigInputError(f"vision: the reference frame pair does not fit the model at the reference pose "
+                                f"({', '.join(meas.flags) or 'not ok'}): recapture the reference")
+        self._keyframes.maybe_add(imgs, self.R, self.c)
+        if keyframe_views is not None and len(keyframe_views) == len(self.cameras):
+            kf = self._keyframes.keyframes[0]
+            kf.views = [(np.asarray(d, dtype=np.float32), np.asarray(X, dtype=np.float64)) for d, X in keyframe_views]
+            kf.images = None
+        self.R_prev = self.c_prev = None
+        self.t_last = self.t_prev = None
+        self.last_euler = self.last_euler_t = None
+        self._force_reacquire = True
+
+    def reference_state(self) -> tuple[list[tuple[FloatArray, FloatArray]],
+                                       list[tuple[NDArray[np.float32], FloatArray]]]:
+        """After :meth:`start_from_reference`: per view the surface points (body FRD m (N, 3), reference pixels
+        (N, 2)) and the reference keyframe's (SIFT descriptors (K, 128), body points (K, 3) m)."""
+        points = [(st.X_b.copy(), st.last_px.copy()) for st in self.views]
+        self._keyframes.describe(self._map)
+        kf = self._keyframes.keyframes[0]
+        return points, [(d.copy(), X.copy()) for d, X in kf.views]
+
     def process(self, t_s: float, images: Sequence[NDArray[np.uint8] | None]) -> VisionMeasurement:
         """Attitude of one frame pair (see :class:`vision.estimators.base.AttitudeEstimator`).
 
@@ -426,10 +472,23 @@ class SurfaceEstimator:
         self._missing_run = 0
         if self.t_last is not None and t_s > self.t_last:
             self._dt_min = min(self._dt_min, t_s - self.t_last)
-        snap = self._snapshot() if suspect else None
-        meas = self._track(t_s, imgs, first)
-        self._force_occlusion = False
         reacquired = False
+        if self._force_reacquire and not first:
+            # anchored to a stored reference, not yet acquired: the pose comes from the keyframes alone
+            pose = self._keyframes.reacquire(imgs, self.c, self._map)
+            if pose is None:
+                return self._finish(t_s, self._withheld(t_s, ("not_acquired",)))
+            self._reset_to(pose[0], pose[1])
+            self._anchor_scale = _REACQ_SIGMA_FACTOR**2
+            meas = self._track(t_s, imgs, False, pose)
+            self._force_occlusion = False
+            reacquired = True
+            self._force_reacquire = not meas.ok
+            suspect = False
+        snap = self._snapshot() if suspect else None
+        if not reacquired:
+            meas = self._track(t_s, imgs, first)
+            self._force_occlusion = False
         if snap is not None and (not meas.ok or "klt_fallback" in meas.flags):
             pose = self._keyframes.reacquire(imgs, self.c, self._map)
             if pose is not None:
@@ -521,6 +580,8 @@ class SurfaceEstimator:
         if fit.cov_cluster is not None and np.trace(fit.cov_cluster[:3, :3]) > np.trace(fit.cov[:3, :3]):
             cov_meas = fit.cov_cluster
         cov_pose = cov_meas + self._anchor_covariance(fit, per_view)
+        r_px = max(float(np.sqrt(np.mean(np.sum((o.uv_px - o.uv_px.mean(axis=0)) ** 2, axis=1)))) for o in obs)
+        cov_pose[:3, :3] += (_SIGMA_FLOOR_PX / max(r_px, 1.0)) ** 2 * np.eye(3)
         # The rotation-vector covariance (body axes) carries the uncertainty at every attitude and is what is
         # gated; the Euler 1σ is derived from it (NaN within the gimbal-lock threshold).
         euler = euler_from_matrix(fit.R_eb)
@@ -536,6 +597,15 @@ class SurfaceEstimator:
             ok = False
         if not fit.converged:
             flags.append("not_converged")
+        self.last_check = None
+        if ok and not first:
+            # Each measurement checks itself against the model (appearance, each camera, the two cameras'
+            # agreement); one that fails is withheld, never published as ok.
+            self.last_check = check_measurement(obs, fit, n_cand, settings=self.self_check, huber_px=s.huber_px,
+                                                min_residual_px=_MIN_RESIDUAL_PX)
+            if not self.last_check.ok:
+                flags.extend(self.last_check.flags)
+                ok = False
         self._advance(t_s, fit.R_eb if ok else R_p, fit.position_e_m if ok else c_p)
         # Keep enough points: re-detect at the fitted pose where too few survive.
         if ok:
