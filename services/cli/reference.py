@@ -3,9 +3,8 @@ named by rig.toml's ``[reference]`` that every vision process measures absolute 
 
 from __future__ import annotations
 
-import importlib
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -15,19 +14,9 @@ from numpy.typing import NDArray
 
 from fusion.errors import RigInputError
 
-__all__ = ["add_reference_table", "capture", "register", "registration_function"]
+__all__ = ["add_reference_table", "capture", "register"]
 
 _DEFAULT_DIR = "reference"
-
-
-def registration_function() -> Callable[..., Any] | None:
-    """``vision.registration.register_model`` if this installation has the model registration, else None."""
-    try:
-        module = importlib.import_module("vision.registration")
-    except ImportError:
-        return None
-    fn = getattr(module, "register_model", None)
-    return fn if callable(fn) else None
 
 
 def _triplet(text: str, what: str) -> NDArray[np.float64]:
@@ -89,7 +78,7 @@ def add_reference_table(rig_path: Path, reference_path: str) -> bool:
 
 def capture(*, rig: Path, attitude_deg: NDArray[np.float64], position_m: NDArray[np.float64],
             run: Path | None = None, frame: int = 0, images: Sequence[Path] | None = None,
-            out: Path | None = None, register_pose: bool | None = None) -> tuple[Path, Any]:
+            out: Path | None = None, register_pose: bool = True) -> tuple[Path, Any]:
     """Implementation of `rig reference capture`: (reference.json path, the reference)."""
     from fusion.conventions import quaternion_from_euler
     from services.rigfile import load_rig
@@ -100,13 +89,10 @@ def capture(*, rig: Path, attitude_deg: NDArray[np.float64], position_m: NDArray
     q_nominal = quaternion_from_euler(np.radians(attitude_deg))
     q, p = q_nominal, position_m
     registration: dict[str, Any] = {"registered": False, "message": "not run (--no-register)"}
-    register_fn = registration_function()
-    if register_pose is None:
-        register_pose = register_fn is not None
     if register_pose:
-        if register_fn is None:
-            raise RigInputError("--register: this installation has no model registration (vision.registration)")
-        reg = register_fn(rigfile.cameras, rigfile.model, imgs, q_nominal, position_m)
+        from vision.registration import register_model
+
+        reg = register_model(rigfile.cameras, rigfile.model, imgs, q_nominal, position_m)
         if not reg.converged:
             raise RigInputError(f"model registration did not converge: {reg.message} (check the attitude and "
                                 f"position given, or capture with --no-register)")
@@ -114,8 +100,6 @@ def capture(*, rig: Path, attitude_deg: NDArray[np.float64], position_m: NDArray
         registration = {"registered": True, "sigma_rot_deg": np.asarray(reg.sigma_rot_deg).tolist(),
                         "sigma_pos_m": np.asarray(reg.sigma_pos_m).tolist(),
                         "residual_px": np.asarray(reg.residual_px).tolist(), "message": str(reg.message)}
-    elif register_fn is None:
-        registration["message"] = "not available in this installation"
     ref = capture_reference(rigfile.cameras, rigfile.model, imgs, q, p, given_attitude_deg=attitude_deg,
                             registration=registration, source=source)
     if out is not None:
@@ -172,9 +156,9 @@ def register(app: typer.Typer) -> None:
                                                               "then side (give twice).")] = None,
         out: Annotated[Path | None, typer.Option(help="Reference directory (default: \\[reference] path, "
                                                       "else 'reference' next to the rig file).")] = None,
-        register_pose: Annotated[bool | None, typer.Option(
-            "--register/--no-register", help="Refine the model's 6-DOF pose by registering the mesh to both "
-                                             "views (default: on where available).")] = None,
+        register_pose: Annotated[bool, typer.Option(
+            "--register/--no-register", help="Refine the model's 6-DOF pose by registering the mesh's outline "
+                                             "to both views (docs/vision.md, Model registration).")] = True,
     ) -> None:
         """Capture the rig reference from one frame pair at a known attitude: reference images, model pose,
         surface points with body coordinates, re-acquisition keyframe."""
