@@ -616,6 +616,130 @@ def write_markdown(path: Path, header: list[str], results: list[ScenarioResult])
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
+# --- camera-to-IMU time offsets (issue 11) -------------------------------------------------------------------------
+
+OFFSETS_MS = (-10.0, -2.5, 0.0, 5.0, 15.0)
+OFFSET_VISION_HZ = 50.0
+OFFSET_TD_AFTER_S = 30.0
+TARGET_TD_ERR_S = 0.2e-3
+TARGET_OFFSET_RMS_RATIO = 1.10
+CONVENTIONS = ("instant", "interval-mean")
+
+
+def interval_mean_imu(sc: Scenario, imu: ImuTable, rate_hz: float) -> ImuTable:
+    """The same samples with the motion part replaced by its mean over the interval before each stamp (an
+    integrating sensor / many simulators): ``g + mean_(t−dt, t] ω − ω(t)`` (sensor errors as simulated);
+    5-point Gauss–Legendre over the interval."""
+    dt = 1.0 / rate_hz
+    x, wq = np.polynomial.legendre.leggauss(5)
+    t = imu.t_s
+    st0 = sc.sample(t)
+    w_mean = np.zeros_like(imu.gyro_rad_s)
+    f_mean = np.zeros_like(imu.accel_m_s2)
+    for xi, wi in zip(x, wq, strict=True):
+        st = sc.sample(t - dt * (1.0 - xi) / 2.0)
+        w_mean += 0.5 * wi * st.omega_b_rad_s
+        f_mean += 0.5 * wi * st.specific_force_b()
+    return ImuTable(
+        t_s=t,
+        gyro_rad_s=imu.gyro_rad_s + w_mean - st0.omega_b_rad_s,
+        accel_m_s2=imu.accel_m_s2 + f_mean - st0.specific_force_b(),
+        temp_c=imu.temp_c,
+    )
+
+
+@dataclass
+class OffsetRun:
+    rms_deg: FloatArray
+    nees_avg: FloatArray
+    td_30_s: float
+    td_sigma_30_s: float
+
+
+def offset_case(
+    sc: Scenario, model: ImuModel, settings: FilterSettings, seed: int, duration: float, warmup: float,
+    td_true_s: float, convention: str,
+) -> OffsetRun:
+    """One seeded run: IMU stamped on its own clock ``t_imu = t + t_d`` (vision at true capture times, so
+    ``t_imu = t_cam + t_d``), fused live (arrival order, 30 ms latency); t̂_d read at ``OFFSET_TD_AFTER_S``;
+    errors against the truth at the output stamps (the filter's default output clock is vision's)."""
+    sim = ImuSimulator(sc, model, IMU_RATE_HZ, (0.0, 0.0, 0.0), seed, ())
+    imu = sim.next_chunk(duration).table
+    if convention == "interval-mean":
+        imu = interval_mean_imu(sc, imu, IMU_RATE_HZ)
+    vis = simulate_vision(
+        sc, rate_hz=OFFSET_VISION_HZ, duration_s=duration, sigma_rad=VISION_SIGMA_RAD, seed=10_000 + seed,
+        t0_s=0.0021, latency_s=LATENCY_S,
+    )
+    tl, gl, al = (imu.t_s + td_true_s).tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
+    temps: list[float | None] = imu.temp_c.tolist() if imu.temp_c is not None else [None] * len(tl)
+    arr, tv, qv = (vis.arrival_s + td_true_s).tolist(), vis.t_s.tolist(), vis.q_eb.tolist()
+    filt = AttitudeFilter(settings)
+    has_td = hasattr(filt, "time_offset_s")
+    rows = []
+    td30, sd30 = math.nan, math.nan
+    j = 0
+    for i in range(len(tl)):
+        ti = tl[i]
+        while j < len(arr) and arr[j] <= ti:
+            filt.add_vision(tv[j], qv[j])
+            j += 1
+        if filt.advance_imu(ti, gl[i], al[i], temps[i]):
+            rows.append(filt.raw_state())
+        if math.isnan(td30) and ti >= OFFSET_TD_AFTER_S:
+            td30 = filt.time_offset_s if has_td else 0.0
+            sd30 = math.sqrt(float(filt.state.P[-1, -1])) if has_td and settings.time_offset_state else math.nan
+    out = Output(
+        t_s=np.array([r[0] for r in rows]), q_eb=np.array([r[1] for r in rows]), P_att=np.array([r[3] for r in rows])
+    )
+    run = Run(sc, imu, np.zeros((len(imu), 3)), vis)
+    e = errors(run, out, warmup)
+    assert e.nees is not None
+    return OffsetRun(rms(e.angle_deg), e.nees, td30, sd30)
+
+
+def offsets_study(
+    model: ImuModel, settings: FilterSettings, scenarios: list[str], seeds: int, duration: float, warmup: float
+) -> tuple[list[str], bool]:
+    """The time-offset table: per scenario × sample convention × true offset, over ``seeds`` seeds."""
+    lines = [
+        "| scenario | IMU samples | true t_d ms | expected t̂_d ms | t̂_d err at 30 s ms: RMS / worst | 1σ ms |"
+        " fused RMS deg (r p y) | RMS / zero-offset run (worst axis) | avg NEES [95 % bounds] | |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * seeds) / seeds
+    all_ok = True
+    half = 0.5 / IMU_RATE_HZ
+    for sc_name in scenarios:
+        sc = make_scenario(sc_name)
+        for conv in CONVENTIONS:
+            base_rms: FloatArray | None = None
+            for td_ms in sorted(OFFSETS_MS, key=lambda v: v != 0.0):  # the zero-offset run first
+                td = td_ms * 1e-3
+                runs = [offset_case(sc, model, settings, k, duration, warmup, td, conv) for k in range(seeds)]
+                # Interval-mean samples are the mean over (t − dt, t]: as instants they are dt/2 late.
+                expect = td + (half if conv == "interval-mean" else 0.0)
+                err = np.array([r.td_30_s - expect for r in runs])
+                td_rms, td_worst = float(np.sqrt(np.mean(err**2))), float(np.max(np.abs(err)))
+                rms_axes = np.mean([r.rms_deg for r in runs], axis=0)
+                if base_rms is None:
+                    base_rms = rms_axes
+                ratio = float(np.max(rms_axes / base_rms))
+                m = min(r.nees_avg.size for r in runs)
+                nees = float(np.stack([r.nees_avg[:m] for r in runs]).mean(axis=0).mean())
+                ok = td_rms <= TARGET_TD_ERR_S and ratio <= TARGET_OFFSET_RMS_RATIO and lo <= nees <= hi
+                all_ok &= ok
+                sd = float(np.mean([r.td_sigma_30_s for r in runs]))
+                lines.append(
+                    f"| {sc_name} | {conv} | {td_ms:+.1f} | {expect * 1e3:+.2f}"
+                    f" | {td_rms * 1e3:.3f} / {td_worst * 1e3:.3f}"
+                    f" | {sd * 1e3:.3f} | {fmt3(rms_axes, '.4f')} | {ratio:.3f} | {nees:.2f} [{lo:.2f}, {hi:.2f}]"
+                    f" | {'PASS' if ok else 'MISS'} |"
+                )
+                print(lines[-1], flush=True)
+    return lines, all_ok
+
+
 # --- main ----------------------------------------------------------------------------------------------------------
 
 
@@ -630,7 +754,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", default="paper-pitch,rig-3dof")
     ap.add_argument("--repeat", type=int, default=3, help="timing: best of N runs (default 3)")
     ap.add_argument("--out", type=Path, default=OUT_MD, help=f"markdown table (default {OUT_MD})")
+    ap.add_argument(
+        "--offsets",
+        action="store_true",
+        help="camera-to-IMU time-offset study only (true offsets × sample conventions × scenarios)",
+    )
     args = ap.parse_args(argv)
+    if args.offsets:
+        model = low_cost_mems()
+        settings = settings_for_imu_model(model, IMU_RATE_HZ)
+        seeds = 3 if args.quick else args.seeds
+        print(
+            f"time offsets: {model.name} preset at {IMU_RATE_HZ:.0f} Hz, vision {np.rad2deg(VISION_SIGMA_RAD):.2f} deg"
+            f" at {OFFSET_VISION_HZ:.0f} Hz ({LATENCY_S * 1e3:.0f} ms late, live),"
+            f" {seeds} seeds x {args.duration:.0f} s,"
+            f" errors from {args.warmup:.0f} s; filter: {settings.n_states} error states"
+        )
+        lines, ok = offsets_study(model, settings, args.scenarios.split(","), seeds, args.duration, args.warmup)
+        print("\n".join(lines))
+        print("all offset targets:", "PASS" if ok else "MISS")
+        return 0
     seeds = 3 if args.quick else args.seeds
     duration = 32.0 if args.quick else args.duration
     if duration < DROPOUT_S[1] + 3.0 or duration <= BIAS_AFTER_S:

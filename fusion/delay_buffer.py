@@ -3,6 +3,10 @@ measurements of that window, so that a measurement stamped in the past rewinds t
 before its stamp and re-propagates the stored IMU samples, re-applying every measurement of the window in
 time order (late, out-of-order and duplicated measurements give the same result as in-order ones).
 Measurements stamped after the state time wait until the IMU reaches them.
+
+With the camera-to-IMU time offset estimated, a measurement captured at ``t_cam`` (camera clock) is due at
+IMU time ``t_cam + t̂_d`` with the estimate of the state it is applied to (decided when the core reaches it,
+in a replay too), so the result does not depend on the order in which measurements arrive.
 """
 
 from __future__ import annotations
@@ -16,16 +20,23 @@ from fusion.filter_state import HistoryRecord, Vec3
 __all__ = ["DUPLICATE_TOL_S", "DelayBuffer"]
 
 DUPLICATE_TOL_S = 1e-9
-"""Vision measurements whose capture times round to the same multiple of this (s) are duplicates."""
+"""Vision measurements whose capture times (camera clock) round to the same multiple of this (s) are duplicates."""
 
 
 def _key(t_s: float) -> int:
     return round(t_s / DUPLICATE_TOL_S)
 
 
+def _due(m: VisionMeasurement, td: float, t_state: float | None) -> None:
+    """Set the filter time of ``m`` (about to be applied in the interval after ``t_state``): t_cam + t̂_d, not
+    before the interval start (t̂_d may have decreased since it was found due)."""
+    t = m.t_cam + td
+    m.t = t if t_state is None or t > t_state else t_state
+
+
 def _insert_sorted(lst: list[VisionMeasurement], m: VisionMeasurement) -> None:
     i = len(lst)
-    while i > 0 and lst[i - 1].t > m.t:
+    while i > 0 and lst[i - 1].t_cam > m.t_cam:
         i -= 1
     lst.insert(i, m)
 
@@ -65,8 +76,10 @@ class DelayBuffer:
             return
         meas: list[VisionMeasurement] = []
         pend = self._pending
-        while pend and pend[0].t <= t1:
+        td = core.st.td
+        while pend and pend[0].t_cam + td <= t1:
             m = pend.pop(0)
+            _due(m, td, core.t)
             meas.append(m)
             self._applied.append(m)
         core.advance(t1, g1, a1, meas, temp_c, self.history)
@@ -75,33 +88,35 @@ class DelayBuffer:
     def add_vision(self, m: VisionMeasurement, newest_t: float | None, max_future_s: float) -> UpdateResult:
         """Take a vision measurement: duplicate, pending (after the state time; ``future`` beyond
         ``newest_t + max_future_s``), ``too_old`` (before the history) or late (rewind and replay now)."""
-        t = m.t
+        t_cam = m.t_cam
         counters = self.core.counters
-        key = _key(t)
+        key = _key(m.t_cam)
         if key in self._keys:
             counters["vision_duplicate"] += 1
-            return UpdateResult(t, "duplicate")
+            return UpdateResult(m.t_cam, "duplicate")
         t_state = self.core.t
-        if t_state is None or t > t_state:
-            if newest_t is not None and t > newest_t + max_future_s:
+        td = self.core.st.td
+        if t_state is None or t_cam + td > t_state:
+            if newest_t is not None and t_cam + td > newest_t + max_future_s:
                 counters["vision_future"] += 1
-                return UpdateResult(t, "future")
+                return UpdateResult(m.t_cam, "future")
             _insert_sorted(self._pending, m)
             self._keys.add(key)
-            return UpdateResult(t, "pending")
-        # Late: rewind to the last record strictly before t and re-propagate.
+            return UpdateResult(m.t_cam, "pending")
+        # Late: rewind to the last record strictly before its due time and re-propagate.
         hist = self.history
         k = len(hist) - 1
-        while k >= 0 and hist[k].t_s >= t:
+        while k >= 0 and hist[k].t_s >= t_cam + hist[k].state.td:
             k -= 1
         if k < 0:
             counters["vision_too_old"] += 1
-            return UpdateResult(t, "too_old")
+            return UpdateResult(m.t_cam, "too_old")
         counters["vision_late"] += 1
+        m.t = t_cam + hist[k].state.td
         _insert_sorted(self._applied, m)
         self._keys.add(key)
         self._rewind_and_replay(k)
-        return UpdateResult(t, m.status, m.nis)
+        return UpdateResult(m.t_cam, m.status, m.nis)
 
     def _push_record(self) -> None:
         hist = self.history
@@ -117,7 +132,7 @@ class DelayBuffer:
         if applied and applied[0].t <= oldest:
             i = 0
             while i < len(applied) and applied[i].t <= oldest:
-                self._keys.discard(_key(applied[i].t))
+                self._keys.discard(_key(applied[i].t_cam))
                 i += 1
             del applied[:i]
 
@@ -141,7 +156,9 @@ class DelayBuffer:
             for rec in later:
                 t1 = rec.t_s
                 meas: list[VisionMeasurement] = []
-                while i < len(applied) and applied[i].t <= t1:
+                td = core.st.td
+                while i < len(applied) and applied[i].t_cam + td <= t1:
+                    _due(applied[i], td, core.t)
                     meas.append(applied[i])
                     i += 1
                 core.advance(t1, rec.gyro_rad_s, rec.accel_m_s2, meas, rec.temp_c, hist)
@@ -153,10 +170,11 @@ class DelayBuffer:
         t_state = self.core.t
         assert t_state is not None
         keep = []
+        td = self.core.st.td
         for m in self._pending:
-            if m.t < t_state:
+            if m.t_cam + td < t_state:
                 self.core.counters["vision_too_old"] += 1
-                self._keys.discard(_key(m.t))
+                self._keys.discard(_key(m.t_cam))
             else:
                 keep.append(m)
         self._pending = keep

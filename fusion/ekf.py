@@ -136,6 +136,15 @@ def _as3(v: Any, what: str) -> Vec3:
     return (x, y, z)
 
 
+def _vision_clock_cov(w_b: Vec3, P_att: FloatArray, P: FloatArray) -> FloatArray:
+    """Attitude covariance of an output stamped in the vision clock (``t_imu − t̂_d``): its error is
+    ``δθ + ω δt_d``, so ``P_att + ω P_td,θ + P_θ,td ωᵀ + σ_td² ω ωᵀ`` (``P`` the full covariance, the time offset
+    last; ``w_b`` rad/s)."""
+    w = np.array(w_b)
+    cw = np.outer(P[:3, -1], w)
+    return P_att + cw + cw.T + float(P[-1, -1]) * np.outer(w, w)
+
+
 class AttitudeFilter:
     """The fusion filter; feed it IMU samples and vision attitudes (any order, late is fine).
 
@@ -159,6 +168,7 @@ class AttitudeFilter:
         self._imu_delay_s = s.imu_delay_s
         self._horizon_s = s.delay_horizon_s
         self._history_s = s.history_s
+        self._vision_clock = s.time_offset_state and s.time_offset_output_clock == "vision"
         self.reset()
 
     # --- public API -----------------------------------------------------------------------------------------
@@ -173,6 +183,8 @@ class AttitudeFilter:
         self._dq_window: Quat = (1.0, 0.0, 0.0, 0.0)
         self._newest_t: float | None = None
         self._newest_g: Vec3 = (0.0, 0.0, 0.0)
+        self._last_out_t: float | None = None  # vision clock: the latest output stamp ...
+        self._last_out_key: float | None = None  # ... and the sample it belongs to
         self._newest_a: Vec3 = (0.0, 0.0, -GRAVITY_M_S2)
         self.counters = dict.fromkeys(_COUNTERS, 0)
         core.counters = self.counters
@@ -236,6 +248,11 @@ class AttitudeFilter:
         if not math.isfinite(v):
             raise RigInputError(f"delay_horizon_s must be finite, got {value!r}")
         self._horizon_s = min(max(v, 1e-3), 0.9 * self._history_s)
+
+    @property
+    def time_offset_s(self) -> float:
+        """Camera-to-IMU time offset estimate t̂_d (s, ``t_imu = t_cam + t_d``; 0 unless estimated)."""
+        return self._core.st.td
 
     @property
     def pending_vision(self) -> int:
@@ -341,7 +358,9 @@ class AttitudeFilter:
             sig = np.maximum(sig * self.settings.vision_sigma_scale, self.settings.vision_sigma_floor_rad)
             Winv = body_from_euler_matrix(euler_from_quaternion(np.array(q)))
             R = Winv @ np.diag(sig**2) @ Winv.T
-        return self._buffer.add_vision(VisionMeasurement(t, q, R), self._newest_t, self.settings.max_future_s)
+        # t_imu = t_cam + t_d: the measurement is applied at IMU time t_cam + t̂_d (the estimate now).
+        m = VisionMeasurement(t + self._core.st.td, q, R, t)
+        return self._buffer.add_vision(m, self._newest_t, self.settings.max_future_s)
 
     # --- outputs --------------------------------------------------------------------------------------------
 
@@ -359,7 +378,21 @@ class AttitudeFilter:
         lag = self._newest_t - (core.t - st.acc[0])  # P is at the start of the pending block
         if lag > 0.0:
             P = P + self._eye3 * (self._gyro_var_rate * lag)
-        return self._newest_t, q, rate, P, bias
+        t = self._newest_t
+        if self._vision_clock:
+            # The attitude at IMU time t is the one at vision-clock time t − t̂_d (exact: a relabelling, as
+            # imu_delay_s), kept strictly increasing while t̂_d converges.
+            if self._last_out_key != t:
+                key, t = t, t - st.td
+                last = self._last_out_t
+                if last is not None and t <= last:
+                    t = last + 1e-6
+                self._last_out_t, self._last_out_key = t, key
+            else:
+                assert self._last_out_t is not None
+                t = self._last_out_t
+            P = _vision_clock_cov(rate, P, st.P)
+        return t, q, rate, P, bias
 
     def estimate(self) -> FusedEstimate | None:
         """The fused estimate at the newest IMU sample (None until initialised)."""
@@ -404,7 +437,14 @@ class AttitudeFilter:
             nis=core.st.nis,
             flags=FusionFlags.from_bits(core.output_bits()),
             gyro_correction=core.c_matrix(),
+            **self._time_offset(),
         )
+
+    def _time_offset(self) -> dict[str, float]:
+        st = self._core.st
+        if not self.settings.time_offset_state:
+            return {}
+        return {"time_offset_s": st.td, "time_offset_sigma_s": math.sqrt(max(float(st.P[-1, -1]), 0.0))}
 
     def raw_state(self) -> tuple[float | None, Quat, Vec3, FloatArray, Vec3, int]:
         """Cheap accessor for batch evaluation, at the newest sample: ``(t_s, q_eb, body_rate_rad_s,
@@ -433,6 +473,8 @@ class AttitudeFilter:
             "gyro_correction": core.c_matrix().tolist(),
             "gyro_temp_coeff_rad_s_per_c": list(st.K) if self.settings.n_temp_states else None,
             "temp_ref_c": core.temp_ref_c,
+            "time_offset_s": self._time_offset().get("time_offset_s"),
+            "time_offset_sigma_s": self._time_offset().get("time_offset_sigma_s"),
             "nis": None if math.isnan(st.nis) else st.nis,
             "flags": None if est is None else {f.name: getattr(est.flags, f.name) for f in fields(est.flags)},
             "pending_vision": self.pending_vision,

@@ -73,6 +73,9 @@ class ErrorStateCore:
         self._nk = s.n_temp_states
         self._nm = s.n_gm_states
         self._om = 6 + self._nc + self._ng + self._nk  # first Gauss–Markov bias state
+        self._ntd = s.n_time_offset_states  # 1: the time offset t_d is the last error state
+        self._td_max_s = s.time_offset_max_s
+        self._td_min_rate2 = s.time_offset_min_rate_rad_s**2
         self._gm_tau_s = s.gyro_bias_gm_time_s
         self._gm_var = s.gyro_bias_gm_sigma_rad_s**2
         self._eye = np.eye(self._n)
@@ -82,6 +85,7 @@ class ErrorStateCore:
         q_diag += [(0.1 * s.calibration_rw_rthz * s.gyro_temp_coeff_sigma_rad_s_per_c) ** 2] * self._nk
         # Gauss–Markov: ṁ = −m/τ + w, E[w²] = 2σ²/τ (stationary variance σ²; added as (1 − φ²)σ² per step).
         q_diag += [0.0] * self._nm
+        q_diag += [s.time_offset_rw_s_rthz**2] * self._ntd
         self._q_diag_rate = np.array(q_diag)
         """Process noise density per error state when the temperature is modelled for the interval."""
         self._q_diag_rate_hold = self._q_diag_rate.copy()
@@ -219,7 +223,11 @@ class ErrorStateCore:
             tc, gc = m.t, gm
             if was_init and not exact:
                 self.flush_cov()
-            self._vision(m)
+            if self._ntd:
+                _, _, _, wx, wy, wz = self.rate_terms(gm, gm, fm)
+                self._vision(m, (wx, wy, wz))
+            else:
+                self._vision(m)
             if exact or not was_init:
                 tcov, gcov = tc, gc
         grav_due = False
@@ -409,7 +417,7 @@ class ErrorStateCore:
         st = self.st
         T = self._T
         r = rot_matrix_rows(q_rot)
-        transition_rows(T, r, st.C, u, fm, st.temp_offset_c, dt, self._nc, self._ng, self._nk, self._nm)
+        transition_rows(T, r, st.C, u, fm, st.temp_offset_c, dt, self._nc, self._ng, self._nk, self._nm, self._ntd)
         q_diag = self._q_diag_rate_hold if st.temp_hold else self._q_diag_rate
         if self._nm:
             phi = math.exp(-dt / self._gm_tau_s)
@@ -422,20 +430,33 @@ class ErrorStateCore:
     def _fill_epoch(self, ep: Epoch) -> None:
         st = self.st
         ep.q, ep.b, ep.C, ep.G, ep.K, ep.m, ep.P = st.q, st.b, st.C, st.G, st.K, st.m, st.P
+        ep.td = st.td
 
     # --- updates --------------------------------------------------------------------------------------------
 
-    def _kalman_update(self, z: FloatArray, R: FloatArray, H3: FloatArray | None, gate: float) -> tuple[bool, float]:
-        """Joseph-form update of the (zero) error state with ``H = [H3 0]`` (``H3`` None: identity).
+    def _kalman_update(
+        self,
+        z: FloatArray,
+        R: FloatArray,
+        H3: FloatArray | None,
+        gate: float,
+        h_td: FloatArray | None = None,
+        update_td: bool = True,
+    ) -> tuple[bool, float]:
+        """Joseph-form update of the (zero) error state with ``H = [H3 0 h_td]`` (``H3`` None: identity;
+        ``h_td`` the time-offset column, None: zero).
 
         :func:`~fusion.filter_math.joseph_update_att` — filterpy's ``KalmanFilter.update`` restricted to
-        measurements of the attitude error only (tests pin the two to round-off). Rejected (NIS > gate) → the
-        prior covariance is kept. Accepted → the error is injected into the nominal state and reset.
+        measurements of the attitude error (and the time offset) only (tests pin the two to round-off).
+        Rejected (NIS > gate) → the prior covariance is kept. Accepted → the error is injected into the
+        nominal state and reset; P is symmetrised (round-off of the update's products).
         """
         st = self.st
-        dx, P_post, nis = joseph_update_att(st.P, z, R, H3)
+        dx, P_post, nis = joseph_update_att(st.P, z, R, H3, h_td, update_last=update_td or h_td is None)
         if not nis <= gate or P_post is None:  # also rejects NaN
             return False, nis
+        P_post += P_post.T
+        P_post *= 0.5
         st.P = P_post
         self._inject(dx)
         return True, nis
@@ -468,6 +489,9 @@ class ErrorStateCore:
             o = self._om
             m = st.m
             st.m = (m[0] + d[o], m[1] + d[o + 1], m[2] + d[o + 2])
+        if self._ntd:
+            lim = self._td_max_s
+            st.td = min(max(st.td + d[-1], -lim), lim)
         # st.P is the fresh array the update just made (the history holds earlier ones): reset in place.
         reset_attitude_cov(st.P, dth)
         rec = self.recorder
@@ -485,18 +509,21 @@ class ErrorStateCore:
         m.counted = True
         m.status = status
 
-    def _vision(self, m: VisionMeasurement) -> None:
-        """Apply vision measurement ``m`` at the current nominal time (== m.t)."""
+    def _vision(self, m: VisionMeasurement, w_b: Vec3 = (0.0, 0.0, 0.0)) -> None:
+        """Apply vision measurement ``m`` at the current nominal time (== m.t = t_cam + t̂_d); ``w_b`` the
+        corrected body rate there (rad/s: the time-offset column of H)."""
         s = self.settings
         st = self.st
         if not st.initialised:
             self._init_attitude(m.t, m.q, m.R, keep_calibration=False)
+            self._couple_time_offset(w_b)
             self._set_status(m, "initialised")
             st.last_vision_t = m.t
             return
         if st.yaw_unobserved:
             # Initialised from accelerometer tilt with an assumed yaw: take the first vision attitude whole.
             self._init_attitude(m.t, m.q, m.R, keep_calibration=True)
+            self._couple_time_offset(w_b)
             st.yaw_unobserved = False
             self._set_status(m, "reinitialised")
             st.last_vision_t = m.t
@@ -505,11 +532,18 @@ class ErrorStateCore:
         q = st.q
         qe = quat_mul((q[0], -q[1], -q[2], -q[3]), m.q)
         z = np.array(quat_log(qe))
-        ok, nis = self._kalman_update(z, m.R, None, self._gate_vision)
+        if self._ntd:
+            # z ≈ δθ + ω̂ δt_d (q_vis = q(t_cam + t_d) ≈ q(t_cam + t̂_d) ⊗ exp(ω δt_d)); while still, t_d is
+            # unobservable and left alone.
+            h_td = np.array(w_b)
+            moving = w_b[0] * w_b[0] + w_b[1] * w_b[1] + w_b[2] * w_b[2] >= self._td_min_rate2
+            ok, nis = self._kalman_update(z, m.R, None, self._gate_vision, h_td, moving)
+        else:
+            ok, nis = self._kalman_update(z, m.R, None, self._gate_vision)
         m.nis = nis
         st.nis = nis
         if self.nis_log is not None:
-            self.nis_log[m.t] = nis
+            self.nis_log[m.t_cam] = nis
         if ok:
             st.accepted_since_init += 1
             self._set_status(m, "accepted")
@@ -525,6 +559,7 @@ class ErrorStateCore:
             # The attitude came from one measurement that the next ones contradict (an outlier, most
             # likely): start again from the latest one instead of waiting reinit_after_s.
             self._init_attitude(m.t, m.q, m.R, keep_calibration=True)
+            self._couple_time_offset(w_b)
             self._set_status(m, "reinitialised")
             st.last_vision_t = m.t
             st.rej_since_t = None
@@ -534,6 +569,7 @@ class ErrorStateCore:
         if st.rej_count >= s.reinit_min_rejections and m.t - st.rej_since_t >= s.reinit_after_s:
             # Vision has disagreed for too long: trust it again (the IMU-propagated attitude has diverged).
             self._init_attitude(m.t, m.q, m.R, keep_calibration=True, reopen=True)
+            self._couple_time_offset(w_b)
             self._set_status(m, "reinitialised")
             st.last_vision_t = m.t
             st.rej_since_t = None
@@ -590,6 +626,7 @@ class ErrorStateCore:
         d += [s.g_sensitivity_sigma_rad_s_per_m_s2**2] * self._ng
         d += [s.gyro_temp_coeff_sigma_rad_s_per_c**2] * self._nk
         d += [s.gyro_bias_gm_sigma_rad_s**2] * self._nm
+        d += [s.time_offset_sigma_s**2] * self._ntd
         P = np.diag(d)
         P[:3, :3] = P_att
         return P
@@ -611,6 +648,8 @@ class ErrorStateCore:
             P = self.prior_cov(P_att)
             k = self.settings.reinit_bias_inflation**2
             P[3:6, 3:6] *= k
+            if self._ntd:  # the time offset is no gyro error: keep what is known of it
+                P[-1, -1] = st.P[-1, -1]
         elif keep_calibration:
             P = st.P.copy()
             P[:3, :] = 0.0
@@ -622,6 +661,7 @@ class ErrorStateCore:
             st.G = (0.0,) * 9
             st.K = (0.0, 0.0, 0.0)
             st.m = (0.0, 0.0, 0.0)
+            st.td = 0.0
             P = self.prior_cov(P_att)
         st.P = P
         st.initialised = True
@@ -637,6 +677,20 @@ class ErrorStateCore:
             ep.brk = True
             ep.Phi = ep.P_pred = ep.dx = None
             self._fill_epoch(ep)
+
+    def _couple_time_offset(self, w_b: Vec3) -> None:
+        """After an attitude (re-)initialisation from a vision measurement at ``t_cam + t̂_d`` with body rate
+        ``w_b`` (rad/s): its error is ``δθ = −ω δt_d − v``, so ``P_θθ += σ_td² ω ωᵀ``, ``P_θ,td = −ω σ_td²``
+        (without this, the attitude taken from a measurement a time offset away would look far more certain
+        than it is)."""
+        if not self._ntd:
+            return
+        P = self.st.P
+        w = np.array(w_b)
+        v = float(P[-1, -1])
+        P[:3, :3] += v * np.outer(w, w)
+        P[:3, -1] = -v * w
+        P[-1, :3] = -v * w
 
     def _maybe_accel_init(self, t1: float, history: Reversible[HistoryRecord]) -> None:
         """Initialise roll and pitch from the mean specific force when static enough (yaw assumed)."""

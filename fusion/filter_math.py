@@ -182,11 +182,21 @@ def inv3(S: FloatArray) -> FloatArray:
 
 
 def joseph_update_att(
-    P: FloatArray, z: FloatArray, R: FloatArray, H3: FloatArray | None
+    P: FloatArray,
+    z: FloatArray,
+    R: FloatArray,
+    H3: FloatArray | None,
+    h_last: FloatArray | None = None,
+    *,
+    update_last: bool = True,
 ) -> tuple[FloatArray, FloatArray | None, float]:
     """Kalman update of a zero error state with covariance ``P`` (n, n) by ``z`` (3,) = ``H x + v``,
     ``H = [H3 0]`` (3, n) — only the attitude-error columns; ``H3`` (3, 3), None for the identity — and
     ``v ~ N(0, R)``. Returns ``(δx (n,), P⁺ (n, n), NIS)``; ``P⁺`` None when ``S`` is singular.
+
+    ``h_last`` (3,): H also has this last column (the time-offset state: ``ω̂``). ``update_last`` False: the
+    last state is a Schmidt "consider" state here (its gain row zeroed; the Joseph form below is exact for
+    any gain, so P⁺ stays the covariance of the estimate).
 
     The Joseph form of filterpy's ``KalmanFilter.update``, ``P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ`` (kept
     positive semi-definite for any gain), evaluated without n×n×n products: with ``HP = H P`` (3, n),
@@ -200,16 +210,24 @@ def joseph_update_att(
     else:
         HP = H3 @ P3
         S = HP[:, :3] @ H3.T + R
+    if h_last is not None:
+        HP = HP + np.outer(h_last, P[-1])
+        hd = HP[:, -1]
+        S = S + np.outer(hd, h_last) + np.outer(h_last, P[-1, :3] if H3 is None else H3 @ P[-1, :3])
     SI = inv3(S)
     y = SI @ z
     nis = float(z @ y)
     if not math.isfinite(nis):
         return np.zeros(P.shape[0]), None, math.nan
     K = HP.T @ SI
+    if not update_last:
+        K[-1] = 0.0
     A = P - K @ HP
     AH = A[:, :3] if H3 is None else A[:, :3] @ H3.T
+    if h_last is not None:
+        AH = AH + np.outer(A[:, -1], h_last)
     P_post = A + (K @ R - AH) @ K.T  # = A − A Hᵀ Kᵀ + K R Kᵀ in one product
-    return HP.T @ y, P_post, nis
+    return K @ z, P_post, nis
 
 
 def transition_rows(
@@ -224,13 +242,15 @@ def transition_rows(
     n_g_sensitivity: int,
     n_temp: int,
     n_gm: int,
+    n_td: int = 0,
 ) -> None:
     """Fill ``T`` (3, n) with the attitude rows of the error transition Φ over ``dt`` (s).
 
     ``r`` row-major R(ω dt) (9,), ``C`` row-major gyro correction (9,), ``u`` the mean bias-corrected raw rate
     (rad/s), ``fm`` the mean specific force (m/s²), ``dT`` the temperature offset (°C); the state counts select
     the columns: ``δθ⁺ = R(ω dt)ᵀ δθ − C dt δb + C U(u) dt δc − C F(f) dt δG − C dT dt δK − C dt δm``
-    (the other states are random walks). C U ≈ U and is used as U: C − I is a fraction of a percent, a
+    (the other states are random walks; the time offset, ``n_td`` = 1, only enters the vision measurement:
+    a zero column). C U ≈ U and is used as U: C − I is a fraction of a percent, a
     second-order term.
     """
     ux, uy, uz = u
@@ -267,6 +287,10 @@ def transition_rows(
         row0 += [c0, c1, c2]
         row1 += [c3, c4, c5]
         row2 += [c6, c7, c8]
+    if n_td:
+        row0.append(0.0)
+        row1.append(0.0)
+        row2.append(0.0)
     T.flat[:] = row0 + row1 + row2
 
 
@@ -287,7 +311,7 @@ def propagate_cov(
     transpose), ``P⁺[3:, 3:] = P[3:, 3:]``. ``q_diag_rate`` (n,) noise density per error state,
     ``gap_var_rate`` extra attitude variance per second (rad²/s). Gauss–Markov states from index
     ``gm_from`` (0: none): φ = ``gm_phi`` on Φ's diagonal (rows and columns scaled; the attitude rows already
-    hold T's −C dt columns for them), noise ``(1 − φ²) gm_var``.
+    hold T's −C dt columns for them; the 3 states from there), noise ``(1 − φ²) gm_var``.
     """
     M = T @ P0
     P = P0.copy()
@@ -301,9 +325,9 @@ def propagate_cov(
         diag[:3] += gap_var_rate * dt
     if gm_from:
         o = gm_from
-        P[o:, :] *= gm_phi
-        P[:, o:] *= gm_phi
-        diag[o:] += (1.0 - gm_phi * gm_phi) * gm_var
+        P[o : o + 3, :] *= gm_phi
+        P[:, o : o + 3] *= gm_phi
+        diag[o : o + 3] += (1.0 - gm_phi * gm_phi) * gm_var
     return P
 
 

@@ -103,6 +103,10 @@ class FusedEstimate:
     """State flags."""
     gyro_correction: FloatArray = field(default_factory=lambda: np.eye(3))
     """(3, 3) estimated gyro correction matrix C (ω = C (ω_meas − b))."""
+    time_offset_s: float = math.nan
+    """Camera-to-IMU time offset estimate t̂_d, s (``t_imu = t_cam + t_d``; NaN unless estimated)."""
+    time_offset_sigma_s: float = math.nan
+    """Its 1σ, s."""
 
 
 @dataclass(frozen=True)
@@ -119,13 +123,15 @@ class UpdateResult:
 
 
 class VisionMeasurement:
-    """A vision measurement inside the history window: capture time ``t`` (s), attitude ``q`` (body → earth),
-    body-axis attitude-error covariance ``R`` (3, 3, rad²), and its latest outcome (a rewind may change it)."""
+    """A vision measurement inside the history window: filter time ``t`` (s, IMU clock: the capture time
+    ``t_cam`` plus the time-offset estimate when it was taken in), attitude ``q`` (body → earth), body-axis
+    attitude-error covariance ``R`` (3, 3, rad²), and its latest outcome (a rewind may change it)."""
 
-    __slots__ = ("R", "counted", "nis", "q", "status", "t")
+    __slots__ = ("R", "counted", "nis", "q", "status", "t", "t_cam")
 
-    def __init__(self, t: float, q: Quat, R: FloatArray) -> None:
+    def __init__(self, t: float, q: Quat, R: FloatArray, t_cam: float | None = None) -> None:
         self.t = t
+        self.t_cam = t if t_cam is None else t_cam
         self.q = q
         self.R = R
         self.counted = False
@@ -141,7 +147,7 @@ class Epoch:
 
     __slots__ = (
         "C", "G", "K", "P", "P_pred", "Phi", "accel", "b", "bits", "brk", "dT", "dx", "gyro", "m", "nis", "q",
-        "sample", "t",
+        "sample", "t", "td",
     )
 
     def __init__(self, t: float) -> None:
@@ -174,6 +180,8 @@ class Epoch:
         """Raw accelerometer sample (sample epochs)."""
         self.nis = math.nan
         self.bits = 0
+        self.td = 0.0
+        """Camera-to-IMU time offset estimate, s."""
 
 
 class ForwardRecord:

@@ -18,7 +18,10 @@ from scipy.stats import chi2
 
 from fusion.errors import RigInputError
 
-__all__ = ["CALIBRATION_MODES", "FilterSettings"]
+__all__ = ["CALIBRATION_MODES", "OUTPUT_CLOCKS", "FilterSettings"]
+
+OUTPUT_CLOCKS = ("vision", "imu")
+"""Clocks the fused output can be stamped in when the time offset is estimated."""
 
 CALIBRATION_MODES = ("full", "scale", "none")
 """Gyro calibration states: ``full`` = 3×3 correction matrix (3 scale + 6 misalignment, 15-state filter),
@@ -144,6 +147,29 @@ class FilterSettings:
     gap_angular_accel_rad_s2: float = 3.0
     """Typical angular acceleration of the rig: a gap of length T adds (a·T²/4)² per axis to the attitude
     variance (the error of integrating a linearly interpolated rate)."""
+    time_offset_state: bool = True
+    """Estimate the camera-to-IMU time offset ``t_d`` online (one error state; Li & Mourikis 2014, OpenVINS'
+    convention ``t_imu = t_cam + t_d``): a vision attitude stamped ``t_cam`` is applied at IMU time
+    ``t_cam + t̂_d`` and its residual is ``δθ + ω̂ δt_d``. It absorbs, on top of ``imu_delay_s``, an unknown
+    IMU filter delay, a camera trigger latency, and the sample-time convention of a foreign IMU file:
+    samples that are the mean rate over the interval before their stamp (integrating sensors, many
+    simulators) are treated as instants ``dt/2`` late, so the filter finds ``t̂_d ≈ t_d + dt/2`` (set
+    ``imu_delay_s = dt/2`` to declare that convention instead)."""
+    time_offset_output_clock: str = "vision"
+    """Clock of the fused output with the time offset estimated, one of :data:`OUTPUT_CLOCKS`. ``vision``: the
+    offset is taken as the IMU's (its stamps' convention, filter or transport delay — as ``imu_delay_s``):
+    the output stamped ``t`` is the attitude at vision-clock time ``t``, i.e. ``q(t + t̂_d) = q ⊗ exp(ω t̂_d)``
+    (its 1σ includes ``ω σ_td``). ``imu``: the offset is the camera's (trigger latency, a late capture
+    stamp): outputs are at the IMU's own stamps (OpenVINS' choice)."""
+    time_offset_sigma_s: float = 0.02
+    """Prior 1σ of ``t_d`` (s)."""
+    time_offset_max_s: float = 0.1
+    """``t̂_d`` is clamped to ±this (s; below ``history_s``, so that a shifted measurement stays in the history)."""
+    time_offset_rw_s_rthz: float = 1.0e-5
+    """Random walk density of ``t_d`` (s/√s): tiny, keeps it adaptable."""
+    time_offset_min_rate_rad_s: float = 0.02
+    """Below this body rate ``t_d`` is unobservable: the update leaves ``t̂_d`` alone (Schmidt: its gain row is
+    zero), so the estimate does not drift while the model is still."""
     # --- initialisation ---------------------------------------------------------------------------------------
     accel_init_wait_s: float = 0.5
     """Without vision for this long after the first IMU sample, initialise from accelerometer tilt."""
@@ -182,6 +208,8 @@ class FilterSettings:
             "gap_angular_accel_rad_s2",
             "initial_tilt_sigma_rad",
             "initial_yaw_sigma_rad",
+            "time_offset_sigma_s",
+            "time_offset_max_s",
         )
         for name in positive:
             v = getattr(self, name)
@@ -196,6 +224,8 @@ class FilterSettings:
             "imu_delay_s",
             "delay_horizon_s",
             "covariance_interval_s",
+            "time_offset_rw_s_rthz",
+            "time_offset_min_rate_rad_s",
         )
         for name in non_negative:
             v = getattr(self, name)
@@ -203,6 +233,11 @@ class FilterSettings:
                 raise RigInputError(f"FilterSettings.{name} must be a finite number >= 0, got {v!r}")
         if not isinstance(self.initial_yaw_rad, int | float) or not math.isfinite(self.initial_yaw_rad):
             raise RigInputError(f"FilterSettings.initial_yaw_rad must be finite, got {self.initial_yaw_rad!r}")
+        if self.time_offset_output_clock not in OUTPUT_CLOCKS:
+            raise RigInputError(
+                f"FilterSettings.time_offset_output_clock must be one of {', '.join(OUTPUT_CLOCKS)},"
+                f" got {self.time_offset_output_clock!r}"
+            )
         if self.calibration not in CALIBRATION_MODES:
             raise RigInputError(
                 f"FilterSettings.calibration must be one of {', '.join(CALIBRATION_MODES)}, got {self.calibration!r}"
@@ -221,6 +256,7 @@ class FilterSettings:
             "g_sensitivity_states",
             "gyro_temp_states",
             "gyro_bias_gm_states",
+            "time_offset_state",
         ):
             if not isinstance(getattr(self, name), bool):
                 raise RigInputError(f"FilterSettings.{name} must be true or false, got {getattr(self, name)!r}")
@@ -232,6 +268,11 @@ class FilterSettings:
         ):
             raise RigInputError(f"FilterSettings.lever_arm_b_m must be 3 finite numbers (m), got {arm!r}")
         object.__setattr__(self, "lever_arm_b_m", tuple(float(v) for v in arm))
+        if self.time_offset_state and self.time_offset_max_s >= 0.9 * self.history_s:
+            raise RigInputError(
+                f"FilterSettings.time_offset_max_s ({self.time_offset_max_s}) must be below 0.9 × history_s"
+                f" ({self.history_s})"
+            )
 
     # --- derived ----------------------------------------------------------------------------------------------
     @property
@@ -265,9 +306,22 @@ class FilterSettings:
         return 3 if self.gyro_bias_gm_states else 0
 
     @property
+    def n_time_offset_states(self) -> int:
+        """Number of camera-to-IMU time-offset error states (1 or 0; the last error state)."""
+        return 1 if self.time_offset_state else 0
+
+    @property
     def n_states(self) -> int:
-        """Error-state dimension: δθ (3) + gyro bias (3) + calibration + g-sensitivity + temperature + GM bias."""
-        return 6 + self.n_calibration_states + self.n_g_sensitivity_states + self.n_temp_states + self.n_gm_states
+        """Error-state dimension: δθ (3) + gyro bias (3) + calibration + g-sensitivity + temperature + GM bias
+        + time offset."""
+        return (
+            6
+            + self.n_calibration_states
+            + self.n_g_sensitivity_states
+            + self.n_temp_states
+            + self.n_gm_states
+            + self.n_time_offset_states
+        )
 
     def replace(self, **changes: Any) -> FilterSettings:
         """A validated copy with some fields changed."""

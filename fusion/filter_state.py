@@ -36,7 +36,7 @@ class FilterState:
 
     P: FloatArray
     """(n, n) error-state covariance (attitude error rad, bias rad/s, calibration, g-sensitivity, temperature
-    coefficients, Gauss–Markov bias — :attr:`fusion.filter_settings.FilterSettings.n_states`)."""
+    coefficients, Gauss–Markov bias, time offset s — :attr:`fusion.filter_settings.FilterSettings.n_states`)."""
     initialised: bool = False
     """The attitude was initialised (from vision or accelerometer tilt)."""
     q: Quat = (1.0, 0.0, 0.0, 0.0)
@@ -71,6 +71,8 @@ class FilterState:
     """Initialised from accelerometer tilt, no vision since (yaw assumed)."""
     acc: CovBlock = EMPTY_BLOCK
     """Covariance block not yet propagated (P is at the start of it)."""
+    td: float = 0.0
+    """Camera-to-IMU time offset estimate t̂_d, s (``t_imu = t_cam + t_d``; 0 unless estimated)."""
 
     def copy(self) -> FilterState:
         """A snapshot (shallow: the fields are immutable values or arrays never modified once shared)."""
@@ -93,6 +95,7 @@ class FilterState:
             self.last_gravity_t,
             self.yaw_unobserved,
             self.acc,
+            self.td,
         )
 
 

@@ -18,7 +18,13 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion.conventions import euler_from_quaternion, quaternion_from_euler
+from fusion.conventions import (
+    euler_from_quaternion,
+    quaternion_from_euler,
+    quaternion_from_rotvec,
+    quaternion_multiply,
+    quaternion_normalize,
+)
 from fusion.ekf import AttitudeFilter
 from fusion.errors import RigInputError
 from fusion.filter_math import euler_rate_matrix, euler_sigma_rad
@@ -27,13 +33,15 @@ from fusion.filter_settings import FilterSettings
 from fusion.formats import AttitudeTable, ImuTable
 from fusion.smoother import rts_smooth
 
-__all__ = ["EXTRA_COLUMNS", "ProgressFn", "fuse_offline", "run_forward"]
+__all__ = ["EXTRA_COLUMNS", "TIME_OFFSET_COLUMNS", "ProgressFn", "fuse_offline", "run_forward"]
 
 FloatArray = NDArray[np.float64]
 ProgressFn = Callable[[int, int], None]
 """Called as ``progress(done, total)`` with sample counts."""
 
 EXTRA_COLUMNS = ("gyro_bias_x_rad_s", "gyro_bias_y_rad_s", "gyro_bias_z_rad_s", "nis", "flags")
+TIME_OFFSET_COLUMNS = ("time_offset_s", "time_offset_sigma_s")
+"""Extra columns when the filter estimates the camera-to-IMU time offset (``t_imu = t_cam + t_d``)."""
 _PROGRESS_EVERY = 2000
 
 
@@ -45,6 +53,38 @@ def _vision_arrays(vision: AttitudeTable) -> tuple[FloatArray, FloatArray, Float
         keep &= ok != 0.0
     sigma = vision.sigma_rad
     return vision.t_s[keep], q[keep], None if sigma is None else sigma[keep]
+
+
+def _to_vision_clock(
+    t: FloatArray,
+    q: FloatArray,
+    w: FloatArray,
+    td: FloatArray,
+    P_att: FloatArray,
+    P_full: list[FloatArray | None],
+    smoothed: bool,
+) -> tuple[FloatArray, FloatArray]:
+    """Outputs at IMU stamps ``t`` (N,) re-expressed in the vision clock: the attitude at IMU time
+    ``t + t̂_d`` (N,), from the sample nearest to it and the linearly interpolated corrected rate ``w``
+    (N, 3) (across an IMU gap too: the nearest sample is on the near side); beyond the ends, from the first
+    / last. Covariance: the error is ``δθ + ω δt_d`` (``P_att + ω P_td,θ + P_θ,td ωᵀ + σ_td² ω ωᵀ``; the
+    smoothed attitude's cross term with t_d is not kept by the smoother and is left out)."""
+    n = t.size
+    tau = t + td
+    # From the sample nearest to τ, towards its neighbour on τ's side (forwards or backwards in time).
+    k = np.clip(np.searchsorted(t, tau), 1, max(n - 1, 1))
+    j = np.where(np.abs(tau - t[k - 1]) <= np.abs(t[np.minimum(k, n - 1)] - tau), k - 1, np.minimum(k, n - 1))
+    h = tau - t[j]
+    jn = np.clip(np.where(h >= 0.0, j + 1, j - 1), 0, n - 1)
+    span = t[jn] - t[j]
+    f = np.divide(h, span, out=np.zeros(n), where=span != 0.0)
+    # ∫ of the rate from t_j over h with the rate linear between t_j and its neighbour: h (w_j + f/2 (w_n − w_j))
+    rot = h[:, None] * (w[j] + 0.5 * f[:, None] * (w[jn] - w[j]))
+    q_out = quaternion_normalize(quaternion_multiply(q[j], quaternion_from_rotvec(rot)))
+    c = np.array([p[:3, -1] if p is not None and not smoothed else np.zeros(3) for p in P_full]).reshape(n, 3)
+    v = np.array([p[-1, -1] if p is not None else 0.0 for p in P_full])
+    cw = np.einsum("ni,nj->nij", c, w)
+    return q_out, P_att[j] + cw + cw.transpose(0, 2, 1) + v[:, None, None] * np.einsum("ni,nj->nij", w, w)
 
 
 def run_forward(
@@ -78,7 +118,7 @@ def run_forward(
     try:
         for i in range(n):
             ti = t_imu[i]
-            while j < nv and tvl[j] <= ti:
+            while j < nv and tvl[j] + filt.time_offset_s <= ti:  # due at t_cam + t̂_d
                 add_v(tvl[j], qvl[j], None if sv is None else sv[j])
                 j += 1
             adv(ti, gyro[i], accel[i], temp[i])
@@ -142,6 +182,9 @@ def fuse_offline(
         u = gyro[idx] - b - np.einsum("nij,nj->ni", G, accel[idx]) - K * dT[idx, None]
         w = np.einsum("nij,nj->ni", C, u)
         P_att = np.array([ep.P[:3, :3] for ep in sel if ep.P is not None]).reshape(-1, 3, 3)
+    td = np.array([samples[k].td for k in idx], dtype=np.float64)
+    if filt.settings.time_offset_state and filt.settings.time_offset_output_clock == "vision":
+        q, P_att = _to_vision_clock(t[idx], q, w, td, P_att, [samples[k].P for k in idx], smooth)
     euler = euler_from_quaternion(q)
     W = euler_rate_matrix(euler)
     rates = np.einsum("nij,nj->ni", W, w)
@@ -155,6 +198,11 @@ def fuse_offline(
         "nis": nis,
         "flags": bits[idx].astype(np.float64),
     }
+    if filt.settings.time_offset_state:
+        extra[TIME_OFFSET_COLUMNS[0]] = td
+        extra[TIME_OFFSET_COLUMNS[1]] = np.sqrt(
+            np.maximum([samples[k].P[-1, -1] if samples[k].P is not None else np.nan for k in idx], 0.0)
+        )
     if counters_out is not None:
         counters_out.update(filt.counters)
     return AttitudeTable(

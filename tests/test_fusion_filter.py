@@ -131,7 +131,7 @@ def test_settings_from_mapping_and_imu_noise() -> None:
     with pytest.raises(RigInputError, match="bogus"):
         FilterSettings.from_mapping({"bogus": 1}, source="cfg.toml")
     s = FilterSettings.from_mapping({"calibration": "scale", "lever_arm_b_m": [0.1, 0, 0]})
-    assert s.n_states == 9 and s.lever_arm_b_m == (0.1, 0.0, 0.0)
+    assert s.n_states == 9 + 1 and s.lever_arm_b_m == (0.1, 0.0, 0.0)  # + the time offset
     s2 = FilterSettings.from_imu_noise(
         gyro_noise_density_rad_s_rthz=1e-4,
         gyro_bias_rw_rad_s2_rthz=1e-5,
@@ -141,7 +141,7 @@ def test_settings_from_mapping_and_imu_noise() -> None:
     )
     assert s2.gyro_noise_density_rad_s_rthz == 1e-4
     assert s2.gyro_bias_sigma_rad_s > 0.01
-    assert s2.g_sensitivity_states and s2.n_states == 24
+    assert s2.g_sensitivity_states and s2.n_states == 24 + 1
     assert FilterSettings.from_mapping(s2.to_dict()) == s2
 
 
@@ -247,7 +247,7 @@ def test_late_out_of_order_and_duplicated_vision_give_the_in_order_result() -> N
 
 def test_too_old_and_future_measurements_are_rejected_and_counted() -> None:
     _, imu, _, vis = _data(duration_s=3.0)
-    filt = AttitudeFilter(FilterSettings(delay_horizon_s=0.0))
+    filt = AttitudeFilter(FilterSettings(delay_horizon_s=0.0, time_offset_state=False))  # stamps as given
     for i in range(len(imu)):
         filt.advance_imu(float(imu.t_s[i]), imu.gyro_rad_s[i], imu.accel_m_s2[i])
         if i == 10:
@@ -522,7 +522,12 @@ def test_consistency_nees_and_nis_over_seeds() -> None:
 def test_gyro_bias_converges_from_turn_on_bias() -> None:
     # Without the preset's 15 °/h bias instability (bench/fusion.py measures the full preset: ≈ 0.006 °/s RMS,
     # worst seed ≈ 0.01): the convergence from a 0.5 °/s turn-on bias with warm-up drift and g-sensitivity.
+    # The time offset is not estimated here: on paper-pitch's single-frequency pitch oscillation the attitude
+    # error of a g-sensitivity term G_yx f_x (f_x ∝ sin θ, integrated ∝ cos ∝ ω_y) has the time offset's
+    # signature ω δt_d (correlation −0.99 at 30 s), so with t_d estimated the effective y bias (which includes
+    # G f) is less well determined: 0.0135 °/s RMS instead of 0.0034 (docs/fusion.md, time offset).
     _, imu, true_bias, vis, s = _mems_run("paper-pitch", seed=2, duration_s=30.0, bias_instability=False)
+    s = s.replace(time_offset_state=False)
     out = _live(s, imu, vis)
     idx = np.clip(np.searchsorted(imu.t_s, out["t"] + s.imu_delay_s - 1e-9), 0, len(imu) - 1)
     err = np.rad2deg(out["b"] - true_bias[idx])
@@ -682,7 +687,7 @@ def test_settings_for_mems_preset_model_gauss_markov_and_temperature() -> None:
     g = m.gyro
     s = settings_for_imu_model(m, IMU_RATE_HZ)
     assert s.gyro_bias_gm_states and s.gyro_temp_states and s.g_sensitivity_states
-    assert s.n_states == 30
+    assert s.n_states == 30 + 1
     var = flicker_weights(g.bias_correlation_times_s, g.bias_instability_rad_s)
     # The fastest Gauss–Markov part of the bias instability → states; the slower ones → 2σ²/T random walk.
     assert s.gyro_bias_gm_time_s == g.bias_correlation_times_s[0]
@@ -699,7 +704,7 @@ def test_settings_for_mems_preset_model_gauss_markov_and_temperature() -> None:
         bare.gyro, bias_instability_rad_s=0.0, bias_correlation_times_s=(), temp_coeff_rad_s_per_c=0.0
     )
     s0 = settings_for_imu_model(dataclasses.replace(bare, gyro=bare_g), IMU_RATE_HZ)
-    assert not s0.gyro_bias_gm_states and not s0.gyro_temp_states and s0.n_states == 24
+    assert not s0.gyro_bias_gm_states and not s0.gyro_temp_states and s0.n_states == 24 + 1
 
 
 def _warm_up_run(seed: int):  # type: ignore[no-untyped-def]
