@@ -33,7 +33,7 @@ from fusion.filter_settings import FilterSettings
 from fusion.formats import AttitudeTable, ImuTable
 from fusion.smoother import rts_smooth
 
-__all__ = ["EXTRA_COLUMNS", "TIME_OFFSET_COLUMNS", "ProgressFn", "fuse_offline", "run_forward"]
+__all__ = ["EXTRA_COLUMNS", "TIME_OFFSET_COLUMNS", "ProgressFn", "fuse_offline", "hemisphere_continuous", "run_forward"]
 
 FloatArray = NDArray[np.float64]
 ProgressFn = Callable[[int, int], None]
@@ -53,6 +53,17 @@ def _vision_arrays(vision: AttitudeTable) -> tuple[FloatArray, FloatArray, Float
         keep &= ok != 0.0
     sigma = vision.sigma_rad
     return vision.t_s[keep], q[keep], None if sigma is None else sigma[keep]
+
+
+def hemisphere_continuous(q: FloatArray) -> FloatArray:
+    """Quaternions (N, 4) with the sign of each chosen so that consecutive ones have a non-negative dot
+    product (q and −q are one attitude; the filter normalises to w ≥ 0, which flips the sign where w
+    crosses 0)."""
+    if q.shape[0] < 2:
+        return q
+    flip = np.einsum("ij,ij->i", q[1:], q[:-1]) < 0.0
+    sign = np.concatenate([[1.0], np.where(np.cumsum(flip) % 2 == 1, -1.0, 1.0)])
+    return np.asarray(q * sign[:, None], dtype=np.float64)
 
 
 def _to_vision_clock(
@@ -185,6 +196,7 @@ def fuse_offline(
     td = np.array([samples[k].td for k in idx], dtype=np.float64)
     if filt.settings.time_offset_state and filt.settings.time_offset_output_clock == "vision":
         q, P_att = _to_vision_clock(t[idx], q, w, td, P_att, [samples[k].P for k in idx], smooth)
+    q = hemisphere_continuous(q)
     euler = euler_from_quaternion(q)
     W = euler_rate_matrix(euler)
     rates = np.einsum("nij,nj->ni", W, w)

@@ -117,6 +117,13 @@ def register(app: typer.Typer) -> None:
             " accepted, {gravity_rejected} rejected".format(**counters),
             err=True,
         )
+        if "time_offset_s" in table.extra and len(table):
+            td_ms, sd_ms = table.extra["time_offset_s"][-1] * 1e3, table.extra["time_offset_sigma_s"][-1] * 1e3
+            typer.echo(
+                f"camera-to-IMU time offset t_d (t_imu = t_cam + t_d): {td_ms:+.3f} ms ± {sd_ms:.3f} ms (1σ) at the"
+                f" end; outputs stamped in the {settings.time_offset_output_clock} clock",
+                err=True,
+            )
         if source == _DEFAULTS_NOTE and counters["vision_rejected"] > counters["vision_accepted"]:
             # the defaults' gyro priors (turn-on bias 1σ 0.6 °/s, no low-pass delay) do not fit a MEMS part
             # such as the MPU-6050 (several °/s of turn-on bias): the filter then rejects correct vision

@@ -120,6 +120,11 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
+def _ms(t_s: float) -> float | None:
+    """Seconds → milliseconds (µs resolution); None for NaN (not estimated)."""
+    return round(float(t_s) * 1e3, 4) if math.isfinite(float(t_s)) else None
+
+
 def _flag_names(flags: Any) -> list[str]:
     """FusionFlags (dataclass of bools, an enum.Flag, or a sequence of names) → sorted list of set names."""
     if flags is None:
@@ -157,6 +162,7 @@ class FusionService:
         self.filter = AttitudeFilter(filter_settings)
         self.vision_latency_s: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.t_ref_ns: int | None = None
+        self._last_q: np.ndarray | None = None  # the latest published quaternion (hemisphere continuity)
         self.last_imu_t_ns: int | None = None
         self.last_imu_arrival_ns: int | None = None
         """``clock`` time of the newest IMU sample's arrival, ns."""
@@ -269,6 +275,9 @@ class FusionService:
             extra_flags.append("euler_rates_undefined")
         s_deg = np.degrees(np.asarray(est.sigma_rad, dtype=np.float64))
         q = np.asarray(est.q_eb, dtype=np.float64)
+        if self._last_q is not None and float(q @ self._last_q) < 0.0:
+            q = -q  # hemisphere continuity: q and −q are one attitude; no sign flip when w crosses 0
+        self._last_q = q
         w = np.asarray(est.body_rate_rad_s, dtype=np.float64)
         b = np.asarray(est.gyro_bias_rad_s, dtype=np.float64)
         flags = _flag_names(getattr(est, "flags", None)) + extra_flags
@@ -302,6 +311,8 @@ class FusionService:
                 bgy_rad_s=float(b[1]),
                 bgz_rad_s=float(b[2]),
                 nis=nis_f,
+                time_offset_ms=_ms(getattr(est, "time_offset_s", math.nan)),
+                time_offset_sigma_ms=_ms(getattr(est, "time_offset_sigma_s", math.nan)),
                 mode=self.mode,
                 imu_lost=False,
                 vision_age_ms=None if age is None else round(age, 3),
@@ -328,6 +339,9 @@ class FusionService:
         sig = [msg.roll_sigma_deg, msg.pitch_sigma_deg, msg.yaw_sigma_deg]
         sig_f = [DEFAULT_VISION_SIGMA_DEG if s is None else float(s) for s in sig]
         q = np.array(msg.q_eb())
+        if self._last_q is not None and float(q @ self._last_q) < 0.0:
+            q = -q
+        self._last_q = q
         self.mode = "vision_only"
         self.pub.put(
             FusedAttitude(
@@ -391,6 +405,10 @@ class FusionService:
         self.node.notes.update(self.filter_counters())
         self.node.notes.update(mode=self.mode, imu_lost=self.imu_lost, last_nis=self.last_nis,
                                delay_horizon_ms=round(self.filter.delay_horizon_s * 1e3, 1))
+        if self.filter.settings.time_offset_state:
+            P = self.filter.state.P
+            self.node.notes.update(time_offset_ms=_ms(self.filter.time_offset_s),
+                                   time_offset_sigma_ms=_ms(math.sqrt(max(float(P[-1, -1]), 0.0))))
         self.node.status = "degraded" if self.imu_lost else ("ok" if self.mode in ("fused",) else "degraded")
         self.node.message = {
             "fused": "",

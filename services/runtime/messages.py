@@ -143,6 +143,10 @@ class FusedAttitude(_Msg, frozen=True, kw_only=True):
     bgy_rad_s: float = 0.0
     bgz_rad_s: float = 0.0
     nis: float | None = None
+    time_offset_ms: float | None = None
+    """Camera-to-IMU time offset estimate t̂_d, ms (``t_imu = t_cam + t_d``; None when not estimated)."""
+    time_offset_sigma_ms: float | None = None
+    """Its 1σ, ms."""
     mode: str = "fused"
     imu_lost: bool = False
     vision_age_ms: float | None = None
