@@ -699,7 +699,13 @@ def offset_case(
 
 
 def offsets_study(
-    model: ImuModel, settings: FilterSettings, scenarios: list[str], seeds: int, duration: float, warmup: float
+    model: ImuModel,
+    settings: FilterSettings,
+    scenarios: list[str],
+    seeds: int,
+    duration: float,
+    warmup: float,
+    offsets_ms: tuple[float, ...] = OFFSETS_MS,
 ) -> tuple[list[str], bool]:
     """The time-offset table: per scenario × sample convention × true offset, over ``seeds`` seeds."""
     lines = [
@@ -714,7 +720,7 @@ def offsets_study(
         sc = make_scenario(sc_name)
         for conv in CONVENTIONS:
             base_rms: FloatArray | None = None
-            for td_ms in sorted(OFFSETS_MS, key=lambda v: v != 0.0):  # the zero-offset run first
+            for td_ms in sorted(offsets_ms, key=lambda v: v != 0.0):  # the zero-offset run first
                 td = td_ms * 1e-3
                 runs = [offset_case(sc, model, settings, k, duration, warmup, td, conv) for k in range(seeds)]
                 # Interval-mean samples are the mean over (t − dt, t]: as instants they are dt/2 late.
@@ -759,6 +765,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="camera-to-IMU time-offset study only (true offsets × sample conventions × scenarios)",
     )
+    ap.add_argument(
+        "--offset-values",
+        default=",".join(f"{v:g}" for v in OFFSETS_MS),
+        help="true offsets for --offsets, ms (comma-separated; 0 first is the reference)",
+    )
     args = ap.parse_args(argv)
     if args.offsets:
         model = low_cost_mems()
@@ -770,7 +781,12 @@ def main(argv: list[str] | None = None) -> int:
             f" {seeds} seeds x {args.duration:.0f} s,"
             f" errors from {args.warmup:.0f} s; filter: {settings.n_states} error states"
         )
-        lines, ok = offsets_study(model, settings, args.scenarios.split(","), seeds, args.duration, args.warmup)
+        values = tuple(float(v) for v in args.offset_values.split(","))
+        if 0.0 not in values:
+            ap.error("--offset-values must include 0 (the reference run)")
+        lines, ok = offsets_study(
+            model, settings, args.scenarios.split(","), seeds, args.duration, args.warmup, values
+        )
         print("\n".join(lines))
         print("all offset targets:", "PASS" if ok else "MISS")
         return 0

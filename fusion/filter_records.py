@@ -200,6 +200,8 @@ class ForwardRecord:
         self.n_gm = n_gm
         """Gauss–Markov bias error states (3 or 0)."""
         self.epochs: list[Epoch] = []
+        self.t_ref_s = 0.0
+        """Time the epochs' ``t`` are relative to (s; offline runs subtract the first IMU sample's time)."""
 
     def truncate_after(self, t_s: float) -> None:
         """Drop epochs later than ``t_s`` (the filter rewound to ``t_s``)."""

@@ -115,8 +115,14 @@ def run_forward(
         tv, qv, sv = _vision_arrays(vision)
     else:
         tv, qv, sv = np.zeros(0), np.zeros((0, 4)), None
+    # Times relative to the first IMU sample (as the service does): absolute epoch seconds (~1.7e9) would
+    # quantise every dt to ~2e-7 s in float arithmetic. The record's epochs are relative; rec.t_ref_s is added
+    # back to the outputs.
+    t_ref = float(imu.t_s[0]) if len(imu) else 0.0
+    rec.t_ref_s = t_ref
+    tv = tv - t_ref
     # Plain lists: per-element numpy indexing would dominate the per-sample cost.
-    t_imu, gyro, accel = imu.t_s.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
+    t_imu, gyro, accel = (imu.t_s - t_ref).tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
     temp: list[float | None] = imu.temp_c.tolist() if imu.temp_c is not None else [None] * len(t_imu)
     n = len(t_imu)
     j, nv = 0, tv.size
@@ -170,7 +176,7 @@ def fuse_offline(
         raise RigInputError(
             "fuse: the filter never initialised (no usable vision attitude and no static accelerometer window)"
         )
-    t = np.array([ep.t for ep in samples])
+    t = np.array([ep.t for ep in samples])  # relative to rec.t_ref_s
     gyro = np.array([ep.gyro for ep in samples], dtype=np.float64)
     accel = np.array([ep.accel for ep in samples], dtype=np.float64)
     dT = np.array([ep.dT for ep in samples], dtype=np.float64)  # temperature − the filter's reference, °C
@@ -218,7 +224,7 @@ def fuse_offline(
     if counters_out is not None:
         counters_out.update(filt.counters)
     return AttitudeTable(
-        t_s=t[idx],
+        t_s=t[idx] + rec.t_ref_s,
         euler_rad=euler,
         euler_rate_rad_s=rates,
         sigma_rad=sigma,
