@@ -3,8 +3,9 @@
 A :class:`Node` owns one zenoh session (``with Node(...) as node``), a liveliness token
 ``rig/<rig>/alive/<service>``, and a 1 Hz health message on ``rig/<rig>/health/<service>`` (per input: rate,
 sequence gaps, decode errors, queue drops, lag; per output: rate; plus service notes). Subscriptions decode
-in the service's own thread: the zenoh callback only copies the payload into one bounded inbox (oldest
-dropped and counted when full), and :meth:`Node.poll` dispatches in arrival order, so handlers never race.
+in the service's own thread: the zenoh callback only copies the payload into the inbox, bounded per input
+(``inbox_size`` messages each; a full input drops and counts its own oldest, so an IMU burst cannot evict
+vision), and :meth:`Node.poll` dispatches in arrival order, so handlers never race.
 Malformed payloads are counted and logged (rate-limited), never fatal. SIGINT/SIGTERM set a stop flag that
 every wait observes, so a service exits within well under 2 s. Logs are one ``key=value`` line per event on
 stderr (``RIG_LOG_FORMAT=json`` for JSON lines).
@@ -296,6 +297,7 @@ class NodeSettings:
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     health_period_s: float = 1.0
     inbox_size: int = 16_384
+    """Messages each input (and the queries) may hold in the inbox before its own oldest is dropped."""
     open_timeout_s: float | None = 30.0
     install_signal_handlers: bool = True
     announce: bool = True
@@ -339,6 +341,7 @@ class Node:
         self.lock = threading.RLock()
         """Serialises handlers, queries and health (hold it when touching handler state from the loop)."""
         self._inbox: deque[tuple[Any, Any, int]] = deque()
+        self._inbox_counts: dict[int, int] = {}  # id(port) → its messages in the inbox
         self._inputs: list[InputPort[Any]] = []
         self._outputs: list[OutputPort] = []
         self._declared: list[Any] = []
@@ -488,14 +491,23 @@ class Node:
 
     # ---------------------------------------------------------------- loop
     def _enqueue(self, port: Any, payload: Any, arrival_ns: int) -> None:
+        # Each input (and the queries) is bounded on its own: a full one drops its own oldest message, so
+        # a burst on one input (IMU) cannot evict another's (vision).
         with self._cond:
-            if len(self._inbox) >= self.settings.inbox_size:
-                dropped_port, _, _ = self._inbox.popleft()
-                if isinstance(dropped_port, InputPort):
-                    dropped_port.stats.queue_drops += 1
+            key = id(port)
+            n = self._inbox_counts.get(key, 0)
+            if n >= self.settings.inbox_size:
+                for i, item in enumerate(self._inbox):
+                    if item[0] is port:
+                        del self._inbox[i]
+                        break
+                n -= 1
+                if isinstance(port, InputPort):
+                    port.stats.queue_drops += 1
             if isinstance(port, InputPort):
                 port.stats.received += 1
             self._inbox.append((port, payload, arrival_ns))
+            self._inbox_counts[key] = n + 1
             self._cond.notify()
 
     def poll(self, timeout_s: float) -> int:
@@ -514,6 +526,7 @@ class Node:
                     self._cond.wait(min(remaining, 0.05))
                 items = list(self._inbox)
                 self._inbox.clear()
+                self._inbox_counts.clear()
             if items:
                 with self.lock:
                     for port, payload, arrival_ns in items:
