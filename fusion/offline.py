@@ -13,12 +13,15 @@ rates, bias and sigma by their smoothed values (``nis``/``flags`` stay those of 
 from __future__ import annotations
 
 import gc
+import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fusion.conventions import (
+    GRAVITY_M_S2,
     euler_from_quaternion,
     quaternion_from_euler,
     quaternion_from_rotvec,
@@ -33,7 +36,16 @@ from fusion.filter_settings import FilterSettings
 from fusion.formats import AttitudeTable, ImuTable
 from fusion.smoother import rts_smooth
 
-__all__ = ["EXTRA_COLUMNS", "TIME_OFFSET_COLUMNS", "ProgressFn", "fuse_offline", "hemisphere_continuous", "run_forward"]
+__all__ = [
+    "EXTRA_COLUMNS",
+    "TIME_OFFSET_COLUMNS",
+    "ProgressFn",
+    "StillSegment",
+    "fuse_offline",
+    "hemisphere_continuous",
+    "run_forward",
+    "still_segment",
+]
 
 FloatArray = NDArray[np.float64]
 ProgressFn = Callable[[int, int], None]
@@ -53,6 +65,72 @@ def _vision_arrays(vision: AttitudeTable) -> tuple[FloatArray, FloatArray, Float
         keep &= ok != 0.0
     sigma = vision.sigma_rad
     return vision.t_s[keep], q[keep], None if sigma is None else sigma[keep]
+
+
+@dataclass(frozen=True)
+class StillSegment:
+    """The longest still stretch of an IMU table and the gyro white noise measured on it."""
+
+    t0_s: float
+    """Start, s (the table's clock)."""
+    t1_s: float
+    """End, s."""
+    gyro_noise_density_rad_s_rthz: float
+    """Angle random walk density (mean over the axes) from the Allan deviation at ``STILL_TAU_S``:
+    ``N = σ_A(τ) √τ`` (above a typical IMU low-pass's correlation time, below bias instability)."""
+
+
+STILL_WINDOW_S = 0.5
+"""Stillness is judged per window of this length ..."""
+STILL_GYRO_STD_RAD_S = 0.005
+"""... a window is still when every gyro axis varies by less than this (1σ, rad/s: 0.3 °/s) ..."""
+STILL_ACCEL_STD_M_S2 = 0.1
+"""... every accelerometer axis by less than this (1σ) ..."""
+STILL_GRAVITY_TOL_M_S2 = 0.3
+"""... and the mean specific force is g within this."""
+STILL_MIN_S = 2.0
+"""A still segment shorter than this tells nothing reliable (fewer than 20 Allan clusters)."""
+STILL_TAU_S = 0.1
+"""Allan cluster time for the white-noise level."""
+
+
+def still_segment(imu: ImuTable) -> StillSegment | None:
+    """The longest run of still windows (:data:`STILL_WINDOW_S`) of at least :data:`STILL_MIN_S`, with the gyro
+    white noise measured on it; None when the data has none (the settings' noise level then stands)."""
+    t = imu.t_s
+    if len(imu) < 10:
+        return None
+    rate_hz = 1.0 / float(np.median(np.diff(t)))
+    w = max(round(STILL_WINDOW_S * rate_hz), 4)
+    n_win = len(imu) // w
+    if n_win < 2:
+        return None
+    g = imu.gyro_rad_s[: n_win * w].reshape(n_win, w, 3)
+    a = imu.accel_m_s2[: n_win * w].reshape(n_win, w, 3)
+    still = (
+        np.all(g.std(axis=1) < STILL_GYRO_STD_RAD_S, axis=1)
+        & np.all(a.std(axis=1) < STILL_ACCEL_STD_M_S2, axis=1)
+        & (np.abs(np.linalg.norm(a.mean(axis=1), axis=1) - GRAVITY_M_S2) < STILL_GRAVITY_TOL_M_S2)
+    )
+    best, run_start, best_span = None, None, 0
+    for k in range(n_win + 1):
+        if k < n_win and still[k]:
+            if run_start is None:
+                run_start = k
+        elif run_start is not None:
+            if k - run_start > best_span:
+                best, best_span = (run_start, k), k - run_start
+            run_start = None
+    if best is None or best_span * w / rate_hz < STILL_MIN_S:
+        return None
+    i0, i1 = best[0] * w, best[1] * w
+    m = max(round(STILL_TAU_S * rate_hz), 1)
+    seg = imu.gyro_rad_s[i0:i1]
+    k = seg.shape[0] // m
+    means = seg[: k * m].reshape(k, m, 3).mean(axis=1)
+    adev = np.sqrt(0.5 * np.mean(np.diff(means, axis=0) ** 2, axis=0))
+    tau = m / rate_hz
+    return StillSegment(float(t[i0]), float(t[i1 - 1]), float(np.mean(adev) * math.sqrt(tau)))
 
 
 def hemisphere_continuous(q: FloatArray) -> FloatArray:

@@ -16,7 +16,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from fusion.ekf import FLAG_BITS, FilterSettings
 from fusion.errors import RigInputError
 from fusion.formats import read_attitude_csv, read_imu_csv, write_attitude_csv
-from fusion.offline import fuse_offline
+from fusion.offline import fuse_offline, still_segment
 from imu.filter_presets import settings_for_imu_model
 
 __all__ = ["load_filter_config", "register"]
@@ -72,6 +72,19 @@ def register(app: typer.Typer) -> None:
         vision_table = read_attitude_csv(vision) if vision is not None else None
         rate_hz = 1.0 / float(np.median(np.diff(imu_table.t_s))) if len(imu_table) > 1 else 200.0
         settings, source = _base_settings(imu, imu_preset, rate_hz)
+        learned: list[str] = []
+        if source == _DEFAULTS_NOTE:
+            # No preset: learn what the data can tell. The time offset (sample-time convention, filter and
+            # transport delays) is estimated by the filter itself; the gyro white noise from a still stretch.
+            seg = still_segment(imu_table)
+            if seg is not None:
+                settings = settings.replace(gyro_noise_density_rad_s_rthz=seg.gyro_noise_density_rad_s_rthz)
+                learned.append(
+                    f"gyro white noise {np.degrees(seg.gyro_noise_density_rad_s_rthz):.5f} deg/s/rtHz from the still"
+                    f" stretch {seg.t0_s:.2f}-{seg.t1_s:.2f} s"
+                )
+            else:
+                learned.append("no still stretch (>= 2 s): gyro white noise left at the default")
         if config is not None:
             settings = load_filter_config(config, settings)
         n = len(imu_table)
@@ -106,6 +119,18 @@ def register(app: typer.Typer) -> None:
         coasting = int(np.count_nonzero(flags & FLAG_BITS["coasting"]))
         if source:
             typer.echo(f"filter noise model: {source}", err=True)
+        if source == _DEFAULTS_NOTE:
+            d = FilterSettings()
+            typer.echo(
+                "defaults used: gyro white noise"
+                f" {np.degrees(d.gyro_noise_density_rad_s_rthz):.4f} deg/s/rtHz, turn-on bias prior"
+                f" {np.degrees(d.gyro_bias_sigma_rad_s):.1f} deg/s, scale/misalignment priors"
+                f" {d.scale_sigma * 100:.1f} %,"
+                f" vision {np.degrees(d.vision_sigma_rad):.2f} deg where a row has no sigma, IMU samples taken as"
+                f" instants with no delay, camera-to-IMU time offset prior {d.time_offset_sigma_s * 1e3:.0f} ms (1σ)"
+                " estimated; learned from the data: " + "; ".join(learned),
+                err=True,
+            )
         typer.echo(
             f"fused {len(table)} of {n} IMU samples -> {out}"
             f" ({'smoothed' if smooth else 'forward filter'}; {coasting} samples coasting on IMU only)",
