@@ -1,0 +1,99 @@
+"""The camera-to-IMU time offset state, seeded and short (bench/fusion.py --offsets is the full study): the
+offset is found for instantaneous and interval-mean samples, the fused error and consistency match the
+zero-offset run, and t̂_d does not drift while the model is still."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from fusion.conventions import attitude_error_rotvec
+from fusion.ekf import AttitudeFilter, FilterSettings
+from fusion.filter_sim import simulate_gyro_accel, simulate_vision
+from fusion.formats import ImuTable
+from fusion.motion import Scenario, make_scenario
+
+IMU_RATE_HZ = 200.0
+VISION_RATE_HZ = 50.0
+VISION_SIGMA_RAD = math.radians(0.05)
+DURATION_S = 20.0
+WARMUP_S = 5.0
+SEEDS = 3
+
+TD_TOL_S = 0.3e-3
+"""|t̂_d − expected| at the end of each run (the bench's target is 0.2 ms at 30 s over 10 seeds)."""
+RMS_RATIO_MAX = 1.15
+"""Fused RMS (worst axis, mean over seeds) / the zero-offset run's."""
+STILL_DRIFT_MAX_S = 1e-9
+"""t̂_d change over a still run (unobservable there: the update leaves it alone)."""
+
+
+def _interval_mean(sc: Scenario, imu: ImuTable) -> ImuTable:
+    """Motion part replaced by its mean over the interval before each stamp (8-point rule)."""
+    dt = 1.0 / IMU_RATE_HZ
+    w0 = sc.sample(imu.t_s).omega_b_rad_s
+    wm = np.mean([sc.sample(imu.t_s - dt * (k + 0.5) / 8.0).omega_b_rad_s for k in range(8)], axis=0)
+    return ImuTable(t_s=imu.t_s, gyro_rad_s=imu.gyro_rad_s + wm - w0, accel_m_s2=imu.accel_m_s2)
+
+
+def _run(td_s: float, convention: str, seed: int) -> tuple[np.ndarray, float, float]:
+    """Per-axis RMS (rad) after WARMUP_S, time-averaged NEES and t̂_d (s) of one live run; the IMU stamps
+    are on their own clock t + t_d, vision at true capture times (t_imu = t_cam + t_d)."""
+    sc = make_scenario("rig-3dof")
+    imu, _ = simulate_gyro_accel(sc, rate_hz=IMU_RATE_HZ, duration_s=DURATION_S, seed=seed)
+    if convention == "interval-mean":
+        imu = _interval_mean(sc, imu)
+    vis = simulate_vision(sc, rate_hz=VISION_RATE_HZ, duration_s=DURATION_S, sigma_rad=VISION_SIGMA_RAD,
+                          seed=100 + seed, t0_s=0.0021, latency_s=0.03)  # fmt: skip
+    filt = AttitudeFilter(FilterSettings())
+    t_imu = (imu.t_s + td_s).tolist()
+    arr = (vis.arrival_s + td_s).tolist()
+    j = 0
+    rows = []
+    for i, t in enumerate(t_imu):
+        while j < len(arr) and arr[j] <= t:
+            filt.add_vision(float(vis.t_s[j]), vis.q_eb[j])
+            j += 1
+        if filt.advance_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i]):
+            rows.append(filt.raw_state())
+    t_out = np.array([r[0] for r in rows])
+    k = t_out >= WARMUP_S
+    q = np.array([r[1] for r in rows])[k]
+    P = np.array([r[3] for r in rows])[k]
+    d = attitude_error_rotvec(sc.sample(t_out[k]).q_eb, q)
+    nees = np.einsum("ni,ni->n", d, np.linalg.solve(P, d[..., None])[..., 0])
+    return np.sqrt(np.mean(d**2, axis=0)), float(nees.mean()), filt.time_offset_s
+
+
+@pytest.mark.parametrize("convention", ["instant", "interval-mean"])
+def test_time_offset_is_found_and_costs_no_accuracy(convention: str) -> None:
+    half = 0.5 / IMU_RATE_HZ if convention == "interval-mean" else 0.0
+    ref = np.mean([_run(0.0, convention, s)[0] for s in range(SEEDS)], axis=0)
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * SEEDS) / SEEDS
+    for td in (-10e-3, 15e-3):
+        runs = [_run(td, convention, s) for s in range(SEEDS)]
+        for _, _, td_hat in runs:
+            assert abs(td_hat - (td + half)) < TD_TOL_S, (td, td_hat)
+        rms = np.mean([r[0] for r in runs], axis=0)
+        assert np.max(rms / ref) <= RMS_RATIO_MAX, (td, rms / ref)
+        nees = float(np.mean([r[1] for r in runs]))
+        assert lo <= nees <= hi, (td, nees)
+
+
+def test_time_offset_does_not_drift_while_still() -> None:
+    sc = make_scenario("static")
+    imu, _ = simulate_gyro_accel(sc, rate_hz=IMU_RATE_HZ, duration_s=10.0, seed=1)
+    vis = simulate_vision(sc, rate_hz=VISION_RATE_HZ, duration_s=10.0, sigma_rad=VISION_SIGMA_RAD, seed=2)
+    filt = AttitudeFilter(FilterSettings(delay_horizon_s=0.0))
+    j = 0
+    for i, t in enumerate(imu.t_s.tolist()):
+        while j < vis.t_s.size and vis.t_s[j] <= t:
+            filt.add_vision(float(vis.t_s[j]), vis.q_eb[j])
+            j += 1
+        filt.advance_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i])
+    assert filt.counters["vision_accepted"] > 0.95 * vis.t_s.size
+    assert abs(filt.time_offset_s) < STILL_DRIFT_MAX_S
+    assert math.sqrt(filt.state.P[-1, -1]) > 0.9 * FilterSettings().time_offset_sigma_s  # nothing learned
