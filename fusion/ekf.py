@@ -261,8 +261,12 @@ class AttitudeFilter:
 
     @property
     def last_vision_t_s(self) -> float | None:
-        """Time (s, filter clock) of the latest vision measurement applied and accepted (or initialising)."""
-        return self._core.st.last_vision_t
+        """Time of the latest vision measurement applied and accepted (or initialising), s, in the outputs'
+        clock (vision clock: its capture time; else the filter clock, t_cam + t̂_d)."""
+        st = self._core.st
+        if st.last_vision_t is None or not self._vision_clock:
+            return st.last_vision_t
+        return st.last_vision_t - st.td
 
     def add_imu(
         self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike, temp_c: float | None = None
