@@ -140,9 +140,14 @@ def _vision_clock_cov(w_b: Vec3, P_att: FloatArray, P: FloatArray) -> FloatArray
     """Attitude covariance of an output stamped in the vision clock (``t_imu − t̂_d``): its error is
     ``δθ + ω δt_d``, so ``P_att + ω P_td,θ + P_θ,td ωᵀ + σ_td² ω ωᵀ`` (``P`` the full covariance, the time offset
     last; ``w_b`` rad/s)."""
-    w = np.array(w_b)
-    cw = np.outer(P[:3, -1], w)
-    return P_att + cw + cw.T + float(P[-1, -1]) * np.outer(w, w)
+    # Scalar form (per output sample: numpy's per-call overhead on 3-vectors would dominate).
+    c0, c1, c2 = P[:3, -1].tolist()
+    v = float(P[-1, -1])
+    w0, w1, w2 = w_b
+    c, w = (c0, c1, c2), (w0, w1, w2)
+    add = [c[i] * w[j] + w[i] * c[j] + v * w[i] * w[j] for i in range(3) for j in range(3)]
+    out: FloatArray = P_att + np.array(add).reshape(3, 3)
+    return out
 
 
 class AttitudeFilter:
