@@ -107,6 +107,10 @@ class FusedEstimate:
     cov_rotvec_rad2: FloatArray = field(default_factory=lambda: np.full((3, 3), np.nan))
     """(3, 3) attitude-error covariance, rad², of the rotation vector δθ in body axes (``q_true = q ⊗ exp(δθ)``):
     defined at every attitude, also in the gimbal band where ``sigma_rad`` is NaN."""
+    time_offset_s: float = math.nan
+    """Camera-to-IMU time offset estimate t̂_d, s (``t_imu = t_cam + t_d``; NaN unless estimated)."""
+    time_offset_sigma_s: float = math.nan
+    """Its 1σ, s."""
 
 
 @dataclass(frozen=True)
@@ -123,13 +127,15 @@ class UpdateResult:
 
 
 class VisionMeasurement:
-    """A vision measurement inside the history window: capture time ``t`` (s), attitude ``q`` (body → earth),
-    body-axis attitude-error covariance ``R`` (3, 3, rad²), and its latest outcome (a rewind may change it)."""
+    """A vision measurement inside the history window: filter time ``t`` (s, IMU clock: the capture time
+    ``t_cam`` plus the time-offset estimate when it was taken in), attitude ``q`` (body → earth), body-axis
+    attitude-error covariance ``R`` (3, 3, rad²), and its latest outcome (a rewind may change it)."""
 
-    __slots__ = ("R", "counted", "nis", "q", "status", "t")
+    __slots__ = ("R", "counted", "nis", "q", "status", "t", "t_cam")
 
-    def __init__(self, t: float, q: Quat, R: FloatArray) -> None:
+    def __init__(self, t: float, q: Quat, R: FloatArray, t_cam: float | None = None) -> None:
         self.t = t
+        self.t_cam = t if t_cam is None else t_cam
         self.q = q
         self.R = R
         self.counted = False
@@ -145,7 +151,7 @@ class Epoch:
 
     __slots__ = (
         "C", "G", "K", "P", "P_pred", "Phi", "accel", "b", "bits", "brk", "dT", "dx", "gyro", "m", "nis", "q",
-        "sample", "t", "vx",
+        "sample", "t", "td", "vx",
     )
 
     def __init__(self, t: float) -> None:
@@ -181,6 +187,8 @@ class Epoch:
         self.vx: tuple[float, ...] = (0.0,) * 6
         """Attitude variance (rad², body x, y, z) that vision's correlated error adds to the forward estimate's,
         then to the smoothed one's (:mod:`fusion.vision_noise`)."""
+        self.td = 0.0
+        """Camera-to-IMU time offset estimate, s."""
 
 
 class ForwardRecord:
@@ -199,6 +207,8 @@ class ForwardRecord:
         self.n_gm = n_gm
         """Gauss–Markov bias error states (3 or 0)."""
         self.epochs: list[Epoch] = []
+        self.t_ref_s = 0.0
+        """Time the epochs' ``t`` are relative to (s; offline runs subtract the first IMU sample's time)."""
 
     def truncate_after(self, t_s: float) -> None:
         """Drop epochs later than ``t_s`` (the filter rewound to ``t_s``)."""

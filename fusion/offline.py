@@ -14,12 +14,21 @@ rates, bias and sigma by their smoothed values (``nis``/``flags`` stay those of 
 from __future__ import annotations
 
 import gc
+import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion.conventions import euler_from_quaternion, quaternion_from_euler
+from fusion.conventions import (
+    GRAVITY_M_S2,
+    euler_from_quaternion,
+    quaternion_from_euler,
+    quaternion_from_rotvec,
+    quaternion_multiply,
+    quaternion_normalize,
+)
 from fusion.ekf import AttitudeFilter
 from fusion.errors import RigInputError
 from fusion.filter_math import euler_rate_matrix, euler_sigma_rad
@@ -28,13 +37,24 @@ from fusion.filter_settings import FilterSettings
 from fusion.formats import AttitudeTable, ImuTable
 from fusion.smoother import rts_smooth
 
-__all__ = ["EXTRA_COLUMNS", "ProgressFn", "fuse_offline", "run_forward"]
+__all__ = [
+    "EXTRA_COLUMNS",
+    "TIME_OFFSET_COLUMNS",
+    "ProgressFn",
+    "StillSegment",
+    "fuse_offline",
+    "hemisphere_continuous",
+    "run_forward",
+    "still_segment",
+]
 
 FloatArray = NDArray[np.float64]
 ProgressFn = Callable[[int, int], None]
 """Called as ``progress(done, total)`` with sample counts."""
 
 EXTRA_COLUMNS = ("gyro_bias_x_rad_s", "gyro_bias_y_rad_s", "gyro_bias_z_rad_s", "nis", "flags")
+TIME_OFFSET_COLUMNS = ("time_offset_s", "time_offset_sigma_s")
+"""Extra columns when the filter estimates the camera-to-IMU time offset (``t_imu = t_cam + t_d``)."""
 _PROGRESS_EVERY = 2000
 
 
@@ -59,6 +79,115 @@ def _vision_arrays(
     )
 
 
+@dataclass(frozen=True)
+class StillSegment:
+    """The longest still stretch of an IMU table and the gyro white noise measured on it."""
+
+    t0_s: float
+    """Start, s (the table's clock)."""
+    t1_s: float
+    """End, s."""
+    gyro_noise_density_rad_s_rthz: float
+    """Angle random walk density (mean over the axes) from the Allan deviation at ``STILL_TAU_S``:
+    ``N = σ_A(τ) √τ`` (above a typical IMU low-pass's correlation time, below bias instability)."""
+
+
+STILL_WINDOW_S = 0.5
+"""Stillness is judged per window of this length ..."""
+STILL_GYRO_STD_RAD_S = 0.005
+"""... a window is still when every gyro axis varies by less than this (1σ, rad/s: 0.3 °/s) ..."""
+STILL_ACCEL_STD_M_S2 = 0.1
+"""... every accelerometer axis by less than this (1σ) ..."""
+STILL_GRAVITY_TOL_M_S2 = 0.3
+"""... and the mean specific force is g within this."""
+STILL_MIN_S = 2.0
+"""A still segment shorter than this tells nothing reliable (fewer than 20 Allan clusters)."""
+STILL_TAU_S = 0.1
+"""Allan cluster time for the white-noise level."""
+
+
+def still_segment(imu: ImuTable) -> StillSegment | None:
+    """The longest run of still windows (:data:`STILL_WINDOW_S`) of at least :data:`STILL_MIN_S`, with the gyro
+    white noise measured on it; None when the data has none (the settings' noise level then stands)."""
+    t = imu.t_s
+    if len(imu) < 10:
+        return None
+    rate_hz = 1.0 / float(np.median(np.diff(t)))
+    w = max(round(STILL_WINDOW_S * rate_hz), 4)
+    n_win = len(imu) // w
+    if n_win < 2:
+        return None
+    g = imu.gyro_rad_s[: n_win * w].reshape(n_win, w, 3)
+    a = imu.accel_m_s2[: n_win * w].reshape(n_win, w, 3)
+    still = (
+        np.all(g.std(axis=1) < STILL_GYRO_STD_RAD_S, axis=1)
+        & np.all(a.std(axis=1) < STILL_ACCEL_STD_M_S2, axis=1)
+        & (np.abs(np.linalg.norm(a.mean(axis=1), axis=1) - GRAVITY_M_S2) < STILL_GRAVITY_TOL_M_S2)
+    )
+    best, run_start, best_span = None, None, 0
+    for k in range(n_win + 1):
+        if k < n_win and still[k]:
+            if run_start is None:
+                run_start = k
+        elif run_start is not None:
+            if k - run_start > best_span:
+                best, best_span = (run_start, k), k - run_start
+            run_start = None
+    if best is None or best_span * w / rate_hz < STILL_MIN_S:
+        return None
+    i0, i1 = best[0] * w, best[1] * w
+    m = max(round(STILL_TAU_S * rate_hz), 1)
+    seg = imu.gyro_rad_s[i0:i1]
+    k = seg.shape[0] // m
+    means = seg[: k * m].reshape(k, m, 3).mean(axis=1)
+    adev = np.sqrt(0.5 * np.mean(np.diff(means, axis=0) ** 2, axis=0))
+    tau = m / rate_hz
+    return StillSegment(float(t[i0]), float(t[i1 - 1]), float(np.mean(adev) * math.sqrt(tau)))
+
+
+def hemisphere_continuous(q: FloatArray) -> FloatArray:
+    """Quaternions (N, 4) with the sign of each chosen so that consecutive ones have a non-negative dot
+    product (q and −q are one attitude; the filter normalises to w ≥ 0, which flips the sign where w
+    crosses 0)."""
+    if q.shape[0] < 2:
+        return q
+    flip = np.einsum("ij,ij->i", q[1:], q[:-1]) < 0.0
+    sign = np.concatenate([[1.0], np.where(np.cumsum(flip) % 2 == 1, -1.0, 1.0)])
+    return np.asarray(q * sign[:, None], dtype=np.float64)
+
+
+def _to_vision_clock(
+    t: FloatArray,
+    q: FloatArray,
+    w: FloatArray,
+    td: FloatArray,
+    P_att: FloatArray,
+    P_full: list[FloatArray | None],
+    smoothed: bool,
+) -> tuple[FloatArray, FloatArray]:
+    """Outputs at IMU stamps ``t`` (N,) re-expressed in the vision clock: the attitude at IMU time
+    ``t + t̂_d`` (N,), from the sample nearest to it and the linearly interpolated corrected rate ``w``
+    (N, 3) (across an IMU gap too: the nearest sample is on the near side); beyond the ends, from the first
+    / last. Covariance: the error is ``δθ + ω δt_d`` (``P_att + ω P_td,θ + P_θ,td ωᵀ + σ_td² ω ωᵀ``; the
+    smoothed attitude's cross term with t_d is not kept by the smoother and is left out)."""
+    n = t.size
+    tau = t + td
+    # From the sample nearest to τ, towards its neighbour on τ's side (forwards or backwards in time).
+    k = np.clip(np.searchsorted(t, tau), 1, max(n - 1, 1))
+    j = np.where(np.abs(tau - t[k - 1]) <= np.abs(t[np.minimum(k, n - 1)] - tau), k - 1, np.minimum(k, n - 1))
+    h = tau - t[j]
+    jn = np.clip(np.where(h >= 0.0, j + 1, j - 1), 0, n - 1)
+    span = t[jn] - t[j]
+    f = np.divide(h, span, out=np.zeros(n), where=span != 0.0)
+    # ∫ of the rate from t_j over h with the rate linear between t_j and its neighbour: h (w_j + f/2 (w_n − w_j))
+    rot = h[:, None] * (w[j] + 0.5 * f[:, None] * (w[jn] - w[j]))
+    q_out = quaternion_normalize(quaternion_multiply(q[j], quaternion_from_rotvec(rot)))
+    c = np.array([p[:3, -1] if p is not None and not smoothed else np.zeros(3) for p in P_full]).reshape(n, 3)
+    v = np.array([p[-1, -1] if p is not None else 0.0 for p in P_full])
+    cw = np.einsum("ni,nj->nij", c, w)
+    return q_out, P_att[j] + cw + cw.transpose(0, 2, 1) + v[:, None, None] * np.einsum("ni,nj->nij", w, w)
+
+
 def run_forward(
     imu: ImuTable,
     vision: AttitudeTable | None,
@@ -76,8 +205,14 @@ def run_forward(
         tv, qv, sv, cv = _vision_arrays(vision)
     else:
         tv, qv, sv, cv = np.zeros(0), np.zeros((0, 4)), None, None
+    # Times relative to the first IMU sample (as the service does): absolute epoch seconds (~1.7e9) would
+    # quantise every dt to ~2e-7 s in float arithmetic. The record's epochs are relative; rec.t_ref_s is added
+    # back to the outputs.
+    t_ref = float(imu.t_s[0]) if len(imu) else 0.0
+    rec.t_ref_s = t_ref
+    tv = tv - t_ref
     # Plain lists: per-element numpy indexing would dominate the per-sample cost.
-    t_imu, gyro, accel = imu.t_s.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
+    t_imu, gyro, accel = (imu.t_s - t_ref).tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
     temp: list[float | None] = imu.temp_c.tolist() if imu.temp_c is not None else [None] * len(t_imu)
     n = len(t_imu)
     j, nv = 0, tv.size
@@ -90,7 +225,7 @@ def run_forward(
     try:
         for i in range(n):
             ti = t_imu[i]
-            while j < nv and tvl[j] <= ti:
+            while j < nv and tvl[j] + filt.time_offset_s <= ti:  # due at t_cam + t̂_d
                 add_v(tvl[j], qvl[j], None if sv is None else sv[j], None if cv is None else cv[j])
                 j += 1
             adv(ti, gyro[i], accel[i], temp[i])
@@ -131,7 +266,7 @@ def fuse_offline(
         raise RigInputError(
             "fuse: the filter never initialised (no usable vision attitude and no static accelerometer window)"
         )
-    t = np.array([ep.t for ep in samples])
+    t = np.array([ep.t for ep in samples])  # relative to rec.t_ref_s
     gyro = np.array([ep.gyro for ep in samples], dtype=np.float64)
     accel = np.array([ep.accel for ep in samples], dtype=np.float64)
     dT = np.array([ep.dT for ep in samples], dtype=np.float64)  # temperature − the filter's reference, °C
@@ -158,6 +293,10 @@ def fuse_offline(
         P_att = np.array([ep.P[:3, :3] for ep in sel if ep.P is not None]).reshape(-1, 3, 3)
         vx_f = np.array([ep.vx[:3] for ep in sel], dtype=np.float64).reshape(-1, 3)
         P_att = P_att + vx_f[:, :, None] * np.eye(3)  # vision's correlated error (fusion.vision_noise)
+    td = np.array([samples[k].td for k in idx], dtype=np.float64)
+    if filt.settings.time_offset_state and filt.settings.time_offset_output_clock == "vision":
+        q, P_att = _to_vision_clock(t[idx], q, w, td, P_att, [samples[k].P for k in idx], smooth)
+    q = hemisphere_continuous(q)
     euler = euler_from_quaternion(q)
     W = euler_rate_matrix(euler)
     rates = np.einsum("nij,nj->ni", W, w)
@@ -171,10 +310,15 @@ def fuse_offline(
         "nis": nis,
         "flags": bits[idx].astype(np.float64),
     }
+    if filt.settings.time_offset_state:
+        extra[TIME_OFFSET_COLUMNS[0]] = td
+        extra[TIME_OFFSET_COLUMNS[1]] = np.sqrt(
+            np.maximum([samples[k].P[-1, -1] if samples[k].P is not None else np.nan for k in idx], 0.0)
+        )
     if counters_out is not None:
         counters_out.update(filt.counters)
     return AttitudeTable(
-        t_s=t[idx],
+        t_s=t[idx] + rec.t_ref_s,
         euler_rad=euler,
         euler_rate_rad_s=rates,
         sigma_rad=sigma,

@@ -135,6 +135,11 @@ def _finite_or_none(x: Any) -> float | None:
     return v if math.isfinite(v) else None
 
 
+def _ms(t_s: float) -> float | None:
+    """Seconds → milliseconds (µs resolution); None for NaN (not estimated)."""
+    return round(float(t_s) * 1e3, 4) if math.isfinite(float(t_s)) else None
+
+
 def _flag_names(flags: Any) -> list[str]:
     """FusionFlags (dataclass of bools, an enum.Flag, or a sequence of names) → sorted list of set names."""
     if flags is None:
@@ -173,6 +178,7 @@ class FusionService:
         self.filter = AttitudeFilter(filter_settings)
         self.vision_latency_s: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.t_ref_ns: int | None = None
+        self._last_q: np.ndarray | None = None  # the latest published quaternion (hemisphere continuity)
         self.last_imu_t_ns: int | None = None
         self.last_imu_arrival_ns: int | None = None
         """``clock`` time of the newest accepted IMU sample's arrival, ns."""
@@ -348,6 +354,9 @@ class FusionService:
         cov_wire = cov_to_wire(cov) if cov is not None and np.all(np.isfinite(cov)) else None
         self.last_estimate = (t_ns, np.radians(e_deg), np.radians(de_deg), np.radians(s_deg))
         q = np.asarray(est.q_eb, dtype=np.float64)
+        if self._last_q is not None and float(q @ self._last_q) < 0.0:
+            q = -q  # hemisphere continuity: q and −q are one attitude; no sign flip when w crosses 0
+        self._last_q = q
         w = np.asarray(est.body_rate_rad_s, dtype=np.float64)
         b = np.asarray(est.gyro_bias_rad_s, dtype=np.float64)
         flags = _flag_names(getattr(est, "flags", None)) + extra_flags
@@ -382,6 +391,8 @@ class FusionService:
                 bgy_rad_s=float(b[1]),
                 bgz_rad_s=float(b[2]),
                 nis=nis_f,
+                time_offset_ms=_ms(getattr(est, "time_offset_s", math.nan)),
+                time_offset_sigma_ms=_ms(getattr(est, "time_offset_sigma_s", math.nan)),
                 mode=self.mode,
                 imu_lost=False,
                 vision_age_ms=None if age is None else round(age, 3),
@@ -418,6 +429,9 @@ class FusionService:
             pqr = np.zeros(3)
         q = np.asarray(quaternion_from_euler(e), dtype=np.float64)
         e_deg = np.degrees(e)
+        if self._last_q is not None and float(q @ self._last_q) < 0.0:
+            q = -q
+        self._last_q = q
         self.mode = "vision_only"
         self.pub.put(
             FusedAttitude(
@@ -482,6 +496,10 @@ class FusionService:
         self.node.notes.update(self.filter_counters())
         self.node.notes.update(mode=self.mode, imu_lost=self.imu_lost, last_nis=self.last_nis,
                                delay_horizon_ms=round(self.filter.delay_horizon_s * 1e3, 1))
+        if self.filter.settings.time_offset_state:
+            P = self.filter.state.P
+            self.node.notes.update(time_offset_ms=_ms(self.filter.time_offset_s),
+                                   time_offset_sigma_ms=_ms(math.sqrt(max(float(P[-1, -1]), 0.0))))
         self.node.status = "degraded" if self.imu_lost else ("ok" if self.mode in ("fused",) else "degraded")
         self.node.message = {
             "fused": "",
