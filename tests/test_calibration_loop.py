@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fusion.formats import read_attitude_csv
 from services.rigfile import load_rig
 from vision.calibration.extrinsics import rotation_angle_deg
 from vision.camera import Camera
@@ -41,6 +42,13 @@ def _rig(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
 
 
 def _vision_rms(run: Path, rig_file: Path, out: str) -> float:
+    if rig_file.parent != run:
+        # Other cameras need their own rig reference (a reference is tied to the cameras it was taken with):
+        # captured from the first frame pair at its attitude, as a lab would with an inclinometer.
+        truth = read_attitude_csv(run / "truth.csv")
+        attitude = ",".join(f"{x:.9f}" for x in np.degrees(truth.euler_rad[0]))
+        _rig("reference", "capture", "--rig", str(rig_file), "--run", str(run), "--frame", "0", "--attitude",
+             attitude, "--no-register", cwd=run.parent)
     _rig("vision", str(run), "--rig", str(rig_file), "--out", out, "--quiet", cwd=run.parent)
     proc = _rig("evaluate", "--truth", str(run / "truth.csv"), "--estimate", out, "--json", cwd=run.parent)
     return float(json.loads(proc.stdout)["total_angle_deg"]["rms"])

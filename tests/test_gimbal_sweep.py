@@ -112,7 +112,8 @@ def test_offline_fusion_measures_through_the_vertical(tmp_path: Path) -> None:
         back = read_attitude_csv(path)
         assert len(back) == len(out)
     assert counters["vision_rejected"] == 0
-    assert counters["vision_accepted"] == tv.size - 1  # all but the initialising one
+    # All but the initialising one, and the last frame (at the final IMU sample: due at t_cam + t̂_d, after it).
+    assert counters["vision_accepted"] >= tv.size - 2
 
 
 class _Log:

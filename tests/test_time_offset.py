@@ -48,7 +48,7 @@ def _run(td_s: float, convention: str, seed: int) -> tuple[np.ndarray, float, fl
         imu = _interval_mean(sc, imu)
     vis = simulate_vision(sc, rate_hz=VISION_RATE_HZ, duration_s=DURATION_S, sigma_rad=VISION_SIGMA_RAD,
                           seed=100 + seed, t0_s=0.0021, latency_s=0.03)  # fmt: skip
-    filt = AttitudeFilter(FilterSettings())
+    filt = AttitudeFilter(FilterSettings(vision_correlated_fraction=0.0))  # white simulated vision: no consider term
     t_imu = (imu.t_s + td_s).tolist()
     arr = (vis.arrival_s + td_s).tolist()
     j = 0

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import tomli_w
 
-from fusion.conventions import attitude_error_rotvec
+from fusion.conventions import attitude_error_rotvec, quaternion_from_euler
 from fusion.formats import read_attitude_csv
 from fusion.motion import make_scenario
 from services.io.frames import read_frames_csv
@@ -194,6 +194,35 @@ def test_reference_cli_capture_show_check(run_dir: Path, tmp_path: Path) -> None
     assert "ok" in r.stdout
     r = _rig("reference", "capture", "--rig", str(run / "rig.toml"), "--attitude", "0,0", "--no-register")
     assert r.returncode == 2 and "--attitude" in r.stderr
+
+
+REGISTER_FRAME = 60
+"""A frame where the model is pitched and rolled (registration is weakest for a level model: docs/vision.md)."""
+NOMINAL_OFF_DEG = 2.0
+"""The attitude given to ``rig reference capture`` is this far off the truth, in every axis."""
+REGISTERED_GAIN = 3.0
+"""Registration brings the stored attitude at least this many times closer to the truth than the nominal one."""
+
+
+@pytest.mark.slow
+def test_reference_cli_capture_registers_the_model(run_dir: Path, tmp_path: Path) -> None:
+    run = tmp_path / "lab"
+    shutil.copytree(run_dir, run, ignore=shutil.ignore_patterns("reference"))
+    data = tomllib.loads((run / "rig.toml").read_text(encoding="utf-8"))
+    del data["reference"]
+    (run / "rig.toml").write_text(tomli_w.dumps(data), encoding="utf-8")
+    truth = read_attitude_csv(run / "truth.csv")
+    t_s, _ = _frame(run, REGISTER_FRAME)
+    k = int(np.argmin(np.abs(truth.t_s - t_s)))
+    q_true = quaternion_from_euler(truth.euler_rad[k])
+    nominal = np.degrees(truth.euler_rad[k]) + NOMINAL_OFF_DEG
+    r = _rig("reference", "capture", "--rig", str(run / "rig.toml"), "--run", str(run), "--frame",
+             str(REGISTER_FRAME), "--attitude", ",".join(f"{x:.6f}" for x in nominal))
+    assert r.returncode == 0, r.stderr
+    ref = load_reference(run / "reference")
+    off_nominal = np.degrees(np.linalg.norm(attitude_error_rotvec(quaternion_from_euler(np.radians(nominal)), q_true)))
+    off_registered = np.degrees(np.linalg.norm(attitude_error_rotvec(ref.q_eb, q_true)))
+    assert off_registered * REGISTERED_GAIN < off_nominal, (off_registered, off_nominal)
 
 
 # --- real processes: late start and restart of the vision service ---------------------------------------
