@@ -567,25 +567,24 @@ class ErrorStateCore:
         if st.accepted_since_init < s.init_confirm_updates and st.rej_count >= s.init_confirm_rejections:
             # The attitude came from one measurement that the next ones contradict (an outlier, most
             # likely): start again from the latest one instead of waiting reinit_after_s.
-            self._init_attitude(m.t, m.q, m.R, keep_calibration=True)
-            self._couple_time_offset(w_b)
-            self._set_status(m, "reinitialised")
-            st.last_vision_t = m.t
-            st.rej_since_t = None
-            st.rej_count = 0
-            self.bits |= _REINIT
+            self._reinitialise(m, w_b, reopen=False)
             return
         if st.rej_count >= s.reinit_min_rejections and m.t - st.rej_since_t >= s.reinit_after_s:
             # Vision has disagreed for too long: trust it again (the IMU-propagated attitude has diverged).
-            self._init_attitude(m.t, m.q, m.R, keep_calibration=True, reopen=True)
-            self._couple_time_offset(w_b)
-            self._set_status(m, "reinitialised")
-            st.last_vision_t = m.t
-            st.rej_since_t = None
-            st.rej_count = 0
-            self.bits |= _REINIT
+            self._reinitialise(m, w_b, reopen=True)
             return
         self._set_status(m, "rejected")
+
+    def _reinitialise(self, m: VisionMeasurement, w_b: Vec3, *, reopen: bool) -> None:
+        """Attitude again from ``m`` (calibration kept; ``reopen``: its covariance re-opened to the prior)."""
+        st = self.st
+        self._init_attitude(m.t, m.q, m.R, keep_calibration=True, reopen=reopen)
+        self._couple_time_offset(w_b)
+        self._set_status(m, "reinitialised")
+        st.last_vision_t = m.t
+        st.rej_since_t = None
+        st.rej_count = 0
+        self.bits |= _REINIT
 
     def _note_correlated_error(self, m: VisionMeasurement, p_prior: Vec3, last_t: float | None) -> None:
         """The variance vision's correlated error adds to the estimate (:mod:`fusion.vision_noise`): per body
