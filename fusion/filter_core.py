@@ -367,7 +367,7 @@ class ErrorStateCore:
             Phi[:3] = self._T
             if self._nm:
                 o = self._om
-                Phi[o:, o:] *= math.exp(-dt / self._gm_tau_s)
+                Phi[o : o + 3, o : o + 3] *= math.exp(-dt / self._gm_tau_s)  # the 3 GM states only, not t_d
             ep = Epoch(tb)
             ep.Phi = Phi
             ep.P_pred = self.st.P

@@ -280,14 +280,6 @@ def fuse_offline(
         # + what vision's correlated error leaves in the smoothed estimate (fusion.vision_noise)
         vx_s = np.array([samples[k].vx[3:] for k in idx], dtype=np.float64).reshape(-1, 3)
         P_att = sm.P_att + vx_s[:, :, None] * np.eye(3)
-        # Known defect: with the time-offset state, the smoothed attitude covariance of the first ~0.1 s after
-        # initialisation can come out indefinite. There the forward covariance (an upper bound of the smoothed
-        # one) is reported instead, so no row claims a negative variance.
-        bad = np.linalg.eigvalsh(0.5 * (P_att + P_att.transpose(0, 2, 1)))[:, 0] < 0.0
-        if np.any(bad):
-            P_fwd = np.array([samples[k].P[:3, :3] for k in idx[bad]], dtype=np.float64).reshape(-1, 3, 3)
-            vx_f = np.array([samples[k].vx[:3] for k in idx[bad]], dtype=np.float64).reshape(-1, 3)
-            P_att[bad] = P_fwd + vx_f[:, :, None] * np.eye(3)
     else:
         idx = np.nonzero(good)[0]
         sel = [samples[k] for k in idx]

@@ -97,3 +97,36 @@ def test_time_offset_does_not_drift_while_still() -> None:
     assert filt.counters["vision_accepted"] > 0.95 * vis.t_s.size
     assert abs(filt.time_offset_s) < STILL_DRIFT_MAX_S
     assert math.sqrt(filt.state.P[-1, -1]) > 0.9 * FilterSettings().time_offset_sigma_s  # nothing learned
+
+
+SMOOTHER_RECORD_TOL = 1e-18
+"""Round-off allowed in ``P_pred − Φ P Φᵀ`` (rad², s²…): the recorded process noise must be a covariance."""
+
+
+def test_smoother_record_is_consistent_with_the_time_offset_and_gauss_markov_states() -> None:
+    """The smoother's recorded transition Φ must be the one the filter propagated with: ``P_pred − Φ P Φᵀ`` (the
+    process noise) positive semi-definite at every step, so the smoothed covariance is one too. (The recorded Φ
+    once decayed the time offset like a Gauss–Markov bias state: smoothed attitude variances came out negative
+    for ~0.1 s after initialisation.)"""
+    from fusion.offline import fuse_offline, run_forward
+    from imu.filter_presets import settings_for_imu_model
+    from imu.presets import get_preset
+    from imu.simulator import simulate_imu
+
+    sc = make_scenario("rig-3dof")
+    model = get_preset("mpu6050")
+    imu = simulate_imu(sc, rate_hz=IMU_RATE_HZ, duration_s=3.0, model=model, seed=7)
+    vis = simulate_vision(sc, rate_hz=VISION_RATE_HZ, duration_s=3.0, sigma_rad=VISION_SIGMA_RAD, seed=8)
+    settings = settings_for_imu_model(model, IMU_RATE_HZ)
+    assert settings.time_offset_state and settings.gyro_bias_gm_states  # both kinds of state in one filter
+    _, rec = run_forward(imu, vis.table(sigma_rad=VISION_SIGMA_RAD), settings, smoother=True)
+    worst = math.inf
+    for prev, ep in zip(rec.epochs, rec.epochs[1:], strict=False):
+        if ep.brk or ep.Phi is None or ep.P_pred is None or prev.P is None:
+            continue
+        Q = ep.P_pred - ep.Phi @ prev.P @ ep.Phi.T
+        worst = min(worst, float(np.linalg.eigvalsh(0.5 * (Q + Q.T))[0]))
+    assert worst > -SMOOTHER_RECORD_TOL, worst
+    out = fuse_offline(imu, vis.table(sigma_rad=VISION_SIGMA_RAD), settings, smooth=True)
+    assert out.cov_rotvec_rad2 is not None
+    assert np.linalg.eigvalsh(out.cov_rotvec_rad2)[:, 0].min() > 0.0
