@@ -182,10 +182,12 @@ def _to_vision_clock(
     # ∫ of the rate from t_j over h with the rate linear between t_j and its neighbour: h (w_j + f/2 (w_n − w_j))
     rot = h[:, None] * (w[j] + 0.5 * f[:, None] * (w[jn] - w[j]))
     q_out = quaternion_normalize(quaternion_multiply(q[j], quaternion_from_rotvec(rot)))
-    c = np.array([p[:3, -1] if p is not None and not smoothed else np.zeros(3) for p in P_full]).reshape(n, 3)
-    v = np.array([p[-1, -1] if p is not None else 0.0 for p in P_full])
-    cw = np.einsum("ni,nj->nij", c, w)
-    return q_out, P_att[j] + cw + cw.transpose(0, 2, 1) + v[:, None, None] * np.einsum("ni,nj->nij", w, w)
+    # All from sample j, whose attitude is carried: H P_j Hᵀ with H = [I ω_j] (positive semi-definite).
+    c = np.array([p[:3, -1] if p is not None and not smoothed else np.zeros(3) for p in P_full]).reshape(n, 3)[j]
+    v = np.array([p[-1, -1] if p is not None else 0.0 for p in P_full])[j]
+    wj = w[j]
+    cw = np.einsum("ni,nj->nij", c, wj)
+    return q_out, P_att[j] + cw + cw.transpose(0, 2, 1) + v[:, None, None] * np.einsum("ni,nj->nij", wj, wj)
 
 
 def run_forward(

@@ -139,7 +139,7 @@ def test_service_waits_for_router_then_connects(tmp_path: Path) -> None:
     svc = spawn(["service", "sim", "--connect", endpoint, "--rig", "latertest"], tmp_path / "sim.log")
     try:
         # the service is up and retrying: it has logged its first failed connection attempt
-        wait_until(lambda: "event=zenoh_open_retry" in (tmp_path / "sim.log").read_text(), 30.0,
+        wait_until(lambda: "event=zenoh_unreachable" in (tmp_path / "sim.log").read_text(), 30.0,
                    "the sim service's first failed attempt to connect")
         assert svc.poll() is None, "a service must keep retrying while the router is not up yet"
         rproc = spawn(["router", "--listen", endpoint], tmp_path / "router.log")
