@@ -28,11 +28,15 @@ VISION_LATENCY_NS = 40_000_000
 QUIET_S = 0.5
 """The fused stream has ended when nothing arrived for this long after the replay finished."""
 MATCH_NS = 1_000
-AGREEMENT_MAX_DEG = 1e-3
-AGREEMENT_RMS_DEG = 2e-4
+AGREEMENT_MAX_DEG = 0.1
+AGREEMENT_RMS_DEG = 0.01
 """Live fused minus offline fused, when both run the same filter on the same samples: not bit-identical,
-consistent with the live filter clock being UNIX-epoch seconds in float64 (a 238 ns quantum at 1.8e9 s; the
-matched rows are 237 ns apart) while `rig fuse` counts seconds from the run start."""
+consistent with the live filter clock being UNIX-epoch seconds in float64 (a 238 ns quantum at 1.7e9 s; the
+matched rows are 237 ns apart) while `rig fuse` counts seconds from the run start. On a quiet machine the
+largest difference is 3e-4°; under load a vision sample replayed at its capture time can reach the service
+after the IMU sample it precedes (two publishers: no order between them), and outputs published before it
+differ: measured once 0.06° max over t = 1–2 s, RMS 0.0014 / 0.0043 / 0.0024° (roll, pitch, yaw). The bounds
+cover that; a replay that does not reproduce the offline result is off by degrees."""
 PREDICTOR_MAX_DEG = 1.0
 PREDICTOR_RMS_DEG = 0.15
 """The same with the live output predictor (delay horizon) on: it outputs before late vision is in."""
