@@ -71,8 +71,8 @@ def register(app: typer.Typer) -> None:
         imu_table = read_imu_csv(imu)
         vision_table = read_attitude_csv(vision) if vision is not None else None
         rate_hz = 1.0 / float(np.median(np.diff(imu_table.t_s))) if len(imu_table) > 1 else 200.0
-        settings, source = _base_settings(imu, imu_preset, rate_hz)
-        for warning in _check_inputs(imu, imu_table, vision, vision_table, imu_preset):
+        settings, source, preset = _base_settings(imu, imu_preset, rate_hz)
+        for warning in _check_inputs(imu, imu_table, vision, vision_table, preset):
             typer.echo(f"rig fuse: warning: {warning}", err=True)
         learned: list[str] = []
         if source == _DEFAULTS_NOTE:
@@ -161,13 +161,16 @@ def register(app: typer.Typer) -> None:
             )
 
 
-def _base_settings(imu: Path, imu_preset: str | None, rate_hz: float) -> tuple[FilterSettings, str]:
+def _base_settings(
+    imu: Path, imu_preset: str | None, rate_hz: float
+) -> tuple[FilterSettings, str, str | None]:
     """Settings before ``--config``: from ``--imu-preset``, else from the ``rig.toml`` of a run directory
-    holding the IMU file (its ``[imu]`` preset and lever arm), else the defaults. Also says which."""
+    holding the IMU file (its ``[imu]`` preset and lever arm), else the defaults. Also says which, and the
+    IMU preset used (None: the defaults)."""
     from imu.presets import get_preset
 
     if imu_preset is not None:
-        return settings_for_imu_model(get_preset(imu_preset), rate_hz), f"--imu-preset {imu_preset}"
+        return settings_for_imu_model(get_preset(imu_preset), rate_hz), f"--imu-preset {imu_preset}", imu_preset
     rig_toml = imu.parent / "rig.toml"
     if rig_toml.is_file():
         from services.rigfile import load_rig
@@ -176,24 +179,18 @@ def _base_settings(imu: Path, imu_preset: str | None, rate_hz: float) -> tuple[F
         arm = cfg.lever_arm_b_m
         base = FilterSettings(lever_arm_b_m=(float(arm[0]), float(arm[1]), float(arm[2])))
         note = f"{rig_toml} ([imu] preset {cfg.preset}, lever arm {list(cfg.lever_arm_b_m)} m)"
-        return settings_for_imu_model(get_preset(cfg.preset), rate_hz, base=base), note
-    return FilterSettings(), _DEFAULTS_NOTE
+        return settings_for_imu_model(get_preset(cfg.preset), rate_hz, base=base), note, cfg.preset
+    return FilterSettings(), _DEFAULTS_NOTE, None
 
 
 def _check_inputs(
-    imu: Path, imu_table: Any, vision: Path | None, vision_table: Any, imu_preset: str | None
+    imu: Path, imu_table: Any, vision: Path | None, vision_table: Any, preset: str | None
 ) -> list[str]:
-    """Implausible values (beyond the IMU's range: the preset's, else generic; |f| far from g at rest; angles
+    """Implausible values (beyond the IMU's range: ``preset``'s, else generic; |f| far from g at rest; angles
     out of range) → RigInputError naming file, line and column; returns warnings."""
     from fusion.plausibility import check_attitude_file, check_imu_file
     from imu.limits import sensor_limits_for_preset
 
-    preset = imu_preset
-    rig_toml = imu.parent / "rig.toml"
-    if preset is None and rig_toml.is_file():
-        from services.rigfile import load_rig
-
-        preset = load_rig(rig_toml).imu.preset
     warnings = check_imu_file(imu, imu_table, sensor_limits_for_preset(preset))
     if vision is not None and vision_table is not None:
         check_attitude_file(vision, vision_table)
