@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+from test_services_helpers import FakeNode, FakePub
 
 from fusion.conventions import (
     GIMBAL_LOCK_MIN_COS_PITCH,
@@ -25,7 +25,6 @@ from fusion.formats import AttitudeTable, ImuTable, read_attitude_csv, write_att
 from fusion.offline import fuse_offline
 from services.nodes.fusion import FusionService, FusionServiceSettings
 from services.runtime.messages import (
-    FusedAttitude,
     ImuSample,
     VisionAttitude,
     cov_from_wire,
@@ -116,41 +115,14 @@ def test_offline_fusion_measures_through_the_vertical(tmp_path: Path) -> None:
     assert counters["vision_accepted"] >= tv.size - 2
 
 
-class _Log:
-    def info(self, *_a: Any, **_k: Any) -> None: ...
-
-    def warning(self, *_a: Any, **_k: Any) -> None: ...
-
-
-class _Node:
-    def __init__(self) -> None:
-        self.log = _Log()
-        self.notes: dict[str, Any] = {}
-        self.service = "fusion"
-        self.status = "ok"
-        self.message = ""
-
-
-class _EncodingPub:
-    """The publish port: every message goes through the wire codec (a message that cannot be encoded raises)."""
-
-    def __init__(self) -> None:
-        self.seq = 0
-        self.msgs: list[FusedAttitude] = []
-
-    def put(self, msg: FusedAttitude) -> None:
-        self.msgs.append(decode(encode(msg), FusedAttitude))
-        self.seq += 1
-
-
 def test_fusion_service_publishes_every_sample_through_the_vertical() -> None:
     imu = _imu()
     tv, qv, cov = _vision(noise_scale=0.0)
     euler = euler_from_quaternion(qv)
     sigma = _euler_sigma_or_nan(euler, cov)
     settings = FusionServiceSettings()
-    pub = _EncodingPub()
-    svc = FusionService(_Node(), pub, settings, FilterSettings(history_s=2.0))  # type: ignore[arg-type]
+    pub = FakePub(through_codec=True)
+    svc = FusionService(FakeNode(), pub, settings, FilterSettings(history_s=2.0))  # type: ignore[arg-type]
     j = 0
     for i, t in enumerate(imu.t_s):
         t_ns = T0_NS + round(float(t) * 1e9)

@@ -4,39 +4,15 @@ a long one (or an IMU clock that went backwards) resets it; vision-only output w
 from __future__ import annotations
 
 import math
-from typing import Any
+
+from test_services_helpers import FakeNode, FakePub
 
 from services.nodes.fusion import FusionService, FusionServiceSettings, filter_settings_for
-from services.runtime.messages import FusedAttitude, ImuSample, VisionAttitude
+from services.runtime.messages import ImuSample, VisionAttitude
 
 IMU_TIMEOUT_MS = 20.0
 T0_NS = 1_800_000_000_000_000_000
 G = 9.80665
-
-
-class _Log:
-    def info(self, *_a: Any, **_k: Any) -> None: ...
-
-    def warning(self, *_a: Any, **_k: Any) -> None: ...
-
-
-class _Node:
-    def __init__(self) -> None:
-        self.log = _Log()
-        self.notes: dict[str, Any] = {}
-        self.service = "fusion"
-        self.status = "ok"
-        self.message = ""
-
-
-class _Pub:
-    def __init__(self) -> None:
-        self.seq = 0
-        self.msgs: list[FusedAttitude] = []
-
-    def put(self, msg: FusedAttitude) -> None:
-        self.msgs.append(msg)
-        self.seq += 1
 
 
 def _imu(k: int, t_ns: int) -> ImuSample:
@@ -79,9 +55,9 @@ def _lose(svc: FusionService, clock: _Clock) -> None:
 
 def test_short_imu_loss_continues_long_loss_resets() -> None:
     settings = FusionServiceSettings(imu_timeout_ms=IMU_TIMEOUT_MS, imu_resume_max_gap_s=1.0)
-    pub = _Pub()
+    pub = FakePub()
     clock = _Clock()
-    svc = FusionService(_Node(), pub, settings, filter_settings_for(settings, None), clock=clock)  # type: ignore[arg-type]
+    svc = FusionService(FakeNode(), pub, settings, filter_settings_for(settings, None), clock=clock)  # type: ignore[arg-type]
     t = _feed(svc, 0, T0_NS, 500)
     assert pub.msgs and pub.msgs[-1].mode == "fused"
 
@@ -110,8 +86,8 @@ state reaches their time, so they are pending when added and applied later."""
 
 def test_late_vision_is_counted_when_applied_and_its_age_is_reported() -> None:
     settings = FusionServiceSettings(imu_timeout_ms=60_000.0)
-    pub = _Pub()
-    node = _Node()
+    pub = FakePub()
+    node = FakeNode()
     svc = FusionService(node, pub, settings, filter_settings_for(settings, None))  # type: ignore[arg-type]
     n_vision = 0
     for i in range(3000):  # 3 s of 1 kHz IMU, 25 Hz vision captured 30 ms before it is delivered
@@ -138,8 +114,8 @@ def test_the_delay_horizon_follows_vision_latency_so_late_vision_is_applied_in_o
     # measurements are applied in time order without rewinds; the output stays at the newest IMU sample.
     late_ns = 800_000_000
     settings = FusionServiceSettings(imu_timeout_ms=60_000.0)
-    pub = _Pub()
-    node = _Node()
+    pub = FakePub()
+    node = FakeNode()
     svc = FusionService(node, pub, settings, filter_settings_for(settings, None))  # type: ignore[arg-type]
     n_vision = 0
     n_imu = 6000

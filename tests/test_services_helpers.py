@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 ROOT = Path(__file__).resolve().parents[1]
 RIG = [sys.executable, "-c", "from services.cli import main; main()"]
@@ -118,3 +118,42 @@ def router(tmp_path: Path) -> Iterator[str]:
         yield endpoint
     finally:
         stop(proc)
+
+
+class FakeLog:
+    """A service node's logger that discards everything (service logic tested without a zenoh node)."""
+
+    def info(self, *_a: Any, **_k: Any) -> None: ...
+
+    def warning(self, *_a: Any, **_k: Any) -> None: ...
+
+
+class FakeNode:
+    """The parts of :class:`services.runtime.node.Node` a service's handlers touch: log, notes, status."""
+
+    running = True
+
+    def __init__(self, service: str = "fusion") -> None:
+        self.log = FakeLog()
+        self.notes: dict[str, Any] = {}
+        self.service = service
+        self.status = "ok"
+        self.message = ""
+
+
+class FakePub:
+    """A publish port that keeps what it is given; ``through_codec`` sends each message through the wire codec
+    first (a message that cannot be encoded raises)."""
+
+    def __init__(self, through_codec: bool = False) -> None:
+        self.seq = 0
+        self.msgs: list[Any] = []
+        self._through_codec = through_codec
+
+    def put(self, msg: Any) -> None:
+        if self._through_codec:
+            from services.runtime.messages import decode, encode
+
+            msg = decode(encode(msg), type(msg))
+        self.msgs.append(msg)
+        self.seq += 1

@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from test_services_helpers import FakeNode, FakePub
 
 from services.nodes.vision import VisionServiceSettings, _run_timed
 from vision.estimators.base import VisionMeasurement
@@ -58,20 +59,6 @@ class _Estimator:
         return VisionMeasurement(t_s, np.array([1.0, 0, 0, 0]), np.zeros(3), np.full(3, 1e-4), True, 1.0, 100)
 
 
-class _Node:
-    running = True
-
-    def __init__(self) -> None:
-        self.notes: dict[str, Any] = {}
-
-
-class _Pub:
-    seq = 0
-
-    def put(self, msg: Any) -> None:
-        self.seq += 1
-
-
 def test_vision_slower_than_the_camera_keeps_gaps_trackable() -> None:
     """It used to work off the backlog up to max_lag_ms (500 ms) and then stay there: every measurement reached
     fusion > 0.5 s late (`rig up --config RUN/rig.toml` on a default 1280×1024, 100 Hz run stayed imu_only while
@@ -80,7 +67,8 @@ def test_vision_slower_than_the_camera_keeps_gaps_trackable() -> None:
     clock = _Clock()
     est = _Estimator(clock)
     frames = [(i / CAMERA_RATE_HZ, [None, None]) for i in range(N_FRAMES)]
-    _run_timed(_Node(), _Pub(), est, iter(frames), clock, VisionServiceSettings(source="run-dir", path="x"))  # type: ignore[arg-type]
+    settings = VisionServiceSettings(source="run-dir", path="x")
+    _run_timed(FakeNode("vision"), FakePub(), est, iter(frames), clock, settings)  # type: ignore[arg-type]
     t_cap, t_pub = np.array(est.processed).T
     age = t_pub - t_cap
     assert est.reacquisitions <= 2, est.reacquisitions
@@ -92,5 +80,6 @@ def test_vision_faster_than_the_camera_processes_every_frame() -> None:
     clock = _Clock()
     est = _Estimator(clock)
     frames = [(i / 25.0, [None, None]) for i in range(200)]  # 25 Hz: 40 ms per frame, tracking 20 ms
-    _run_timed(_Node(), _Pub(), est, iter(frames), clock, VisionServiceSettings(source="run-dir", path="x"))  # type: ignore[arg-type]
+    settings = VisionServiceSettings(source="run-dir", path="x")
+    _run_timed(FakeNode("vision"), FakePub(), est, iter(frames), clock, settings)  # type: ignore[arg-type]
     assert len(est.processed) == 200 and est.reacquisitions == 0
