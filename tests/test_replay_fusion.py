@@ -89,8 +89,9 @@ def test_replay_into_live_fusion_matches_offline_fuse(
             t_ns=t_ns, seq=i, roll_deg=e[0], pitch_deg=e[1], yaw_deg=e[2], roll_sigma_deg=0.3, pitch_sigma_deg=0.3,
             yaw_sigma_deg=0.3, qw=q[0], qx=q[1], qy=q[2], qz=q[3]))))
     samples.sort(key=lambda s: s.arrival_ns)
-    # Without the time-offset state: with it, live output is stamped t − t̂_d and offline rows are interpolated
-    # onto the IMU stamps, and the two paths then differ by up to 0.76° (open: docs/fusion.md, time offset).
+    # Without the time-offset state: with it, vision delivered at capture time is due in the live filter's past
+    # while t̂_d < 0 converges, and outputs already published cannot have it (causal; tests/test_time_offset.py
+    # checks the two paths agree once it has converged and when vision comes before it is due).
     clock = "time_offset_state = false\n"
     rig_toml = tmp_path / "rig-replay.toml"
     rig_toml.write_text((run / "rig.toml").read_text() + "\n[services.fusion.filter]\n" + clock

@@ -130,3 +130,52 @@ def test_smoother_record_is_consistent_with_the_time_offset_and_gauss_markov_sta
     out = fuse_offline(imu, vis.table(sigma_rad=VISION_SIGMA_RAD), settings, smooth=True)
     assert out.cov_rotvec_rad2 is not None
     assert np.linalg.eigvalsh(out.cov_rotvec_rad2)[:, 0].min() > 0.0
+
+
+LIVE_OFFLINE_MAX_DEG = 1e-6
+"""Live per-sample fusion vs ``fuse_offline`` on the same samples, with every measurement delivered before it is
+due: the same computation (measured 1.6e-15°; the bound leaves room for a compiled kernel's round-off)."""
+CAUSAL_WINDOW_S = 3.0
+"""Delivered at capture time instead, measurements due in the live filter's past (t̂_d < 0 while it converges)
+are applied by rewinding, but outputs already published stay as they were; offline has every measurement in time.
+The two then differ only while t̂_d converges (measured: 0.73° in the first 2 s, 1.6e-15° after 3 s)."""
+
+
+@pytest.mark.parametrize("delivery", ["before_due", "at_capture"])
+def test_live_fusion_reproduces_offline_with_the_time_offset_state(delivery: str) -> None:
+    """With t̂_d estimated, live and offline fusion are one computation; the only difference is causal."""
+    from fusion.conventions import euler_from_quaternion
+    from fusion.formats import AttitudeTable
+    from fusion.offline import fuse_offline
+
+    sc = make_scenario("paper-pitch")
+    imu, _ = simulate_gyro_accel(sc, rate_hz=400.0, duration_s=6.0, seed=3)
+    vis = simulate_vision(sc, rate_hz=25.0, duration_s=6.0, sigma_rad=math.radians(0.3), seed=4, t0_s=0.0021)
+    settings = FilterSettings(time_offset_output_clock="imu", delay_horizon_s=0.0, history_s=2.0)
+    sigma = np.full(3, math.radians(0.3))
+    table = AttitudeTable(t_s=vis.t_s, euler_rad=euler_from_quaternion(vis.q_eb),
+                          sigma_rad=np.tile(sigma, (len(vis.t_s), 1)), q_eb=vis.q_eb)
+    offline = fuse_offline(imu, table, settings)
+    lead_s = 0.03 if delivery == "before_due" else 0.0
+    arrival = (vis.t_s - lead_s).tolist()
+    filt = AttitudeFilter(settings)
+    live: dict[int, np.ndarray] = {}
+    j = 0
+    for i, t in enumerate(imu.t_s.tolist()):
+        while j < len(arrival) and arrival[j] <= t:
+            filt.add_vision(float(vis.t_s[j]), vis.q_eb[j], sigma)
+            j += 1
+        est = filt.add_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i])
+        if est is not None:
+            live[round(float(est.t_s) * 1e9)] = np.asarray(est.q_eb)
+    keys = np.round(offline.t_s * 1e9).astype(np.int64)
+    assert all(int(k) in live for k in keys)
+    err_deg = np.degrees(np.linalg.norm(
+        attitude_error_rotvec(np.array([live[int(k)] for k in keys]), offline.q_eb), axis=1))
+    rewinds = filt.counters["rewinds"]
+    if delivery == "before_due":
+        assert rewinds == 0
+        assert float(err_deg.max()) <= LIVE_OFFLINE_MAX_DEG
+    else:
+        assert rewinds > 0, "no measurement was due in the past: the case does not test the causal difference"
+        assert float(err_deg[offline.t_s >= CAUSAL_WINDOW_S].max()) <= LIVE_OFFLINE_MAX_DEG
