@@ -15,6 +15,8 @@ units in the key names::
     [reference]  path                                       the rig's stored reference directory (relative to
                                                             this file; ``rig reference capture`` writes it)
     [zenoh]      mode, connect, listen, config, multicast_scouting   (services.runtime.zenoh_config)
+    [zenoh.security]  certs, tls, mtls, auth, acl, identity, viewers, operators, log_denied
+                                                            (:class:`SecurityTable`, services.runtime.security)
     [services]   run, router, restart_backoff_s, restart_backoff_max_s, and one [services.<name>] table per
                  service (sim, imu, vision, fusion; each validated by that service's settings)
 
@@ -42,6 +44,7 @@ import tomli_w
 from fusion.errors import RigInputError
 from fusion.motion import Scenario, make_scenario, scenario_from_dict
 from services.runtime.messages import topics
+from services.runtime.security import security_from_table
 from services.runtime.zenoh_config import ZenohSettings, zenoh_settings_from_table
 from vision.aircraft import AircraftModel
 from vision.camera import Camera, default_cameras
@@ -57,6 +60,7 @@ __all__ = [
     "RigConfig",
     "RigFileSchema",
     "RunConfig",
+    "SecurityTable",
     "checked",
     "default_rig",
     "dump_rig",
@@ -247,6 +251,21 @@ class ReferenceTable(_Table, frozen=True):
     """The reference directory, relative to the rig file."""
 
 
+class SecurityTable(_Table, frozen=True):
+    """``[zenoh.security]``: TLS, credentials and access control of the rig network (README: "Securing the rig
+    network"). ``certs`` is a directory made by ``rig certs init`` (relative to the rig file)."""
+
+    certs: Annotated[str, msgspec.Meta(min_length=1)]
+    tls: bool = True
+    mtls: bool = False
+    auth: bool = True
+    acl: bool = True
+    identity: str | None = None
+    viewers: tuple[str, ...] = ("viewer",)
+    operators: tuple[str, ...] = ("operator",)
+    log_denied: bool = True
+
+
 class RigFileSchema(_Table, frozen=True):
     """The whole ``rig.toml``: every table optional, unknown tables rejected."""
 
@@ -264,7 +283,7 @@ class RigFileSchema(_Table, frozen=True):
 
 _STRUCT_TABLES: dict[str, type[msgspec.Struct]] = {
     "rig": RigTable, "imu": ImuConfig, "cameras": CamerasTable, "model": ModelTable, "run": RunConfig,
-    "services": ServicesTable, "reference": ReferenceTable,
+    "services": ServicesTable, "reference": ReferenceTable, "zenoh.security": SecurityTable,
 }
 _AT = re.compile(r"^(?P<msg>.*?)(?: - at `\$(?P<path>[^`]*)`)?$", re.DOTALL)
 _PATH_PART = re.compile(r"\.([^.\[]+)|\[(\d+)\]")
@@ -500,7 +519,18 @@ def load_rig(path: str | Path | None) -> RigConfig:
                 table = {"name": cname, **table}
             cams.append(Camera.from_dict(table, where=where))
         cameras = (cams[0], cams[1])
-    zenoh = zenoh_settings_from_table(doc.zenoh, f"{p} [zenoh]")
+    zenoh_table = dict(doc.zenoh)
+    security = None
+    if "security" in zenoh_table:
+        raw = zenoh_table.pop("security")
+        if not isinstance(raw, Mapping):
+            raise RigInputError(f"{p} [zenoh] security: expected a table [zenoh.security], got {raw!r}")
+        try:
+            sec_table = msgspec.convert(raw, SecurityTable)
+        except msgspec.ValidationError as exc:
+            raise validation_error(exc, str(p), {"zenoh.security": raw}, prefix=("zenoh.security",)) from None
+        security = security_from_table(msgspec.structs.asdict(sec_table), base, f"{p} [zenoh.security]")
+    zenoh = zenoh_settings_from_table(zenoh_table, f"{p} [zenoh]", security=security)
     extra = {k: data[k] for k in _PASSTHROUGH if k in data}
     return RigConfig(name=name, scenario=scenario, imu=doc.imu, cameras=tuple(cameras), model_config=model,
                      render=render, run=doc.run, zenoh=zenoh, extra_tables=extra, path=p,

@@ -14,7 +14,7 @@ from typing import Any
 import typer
 
 from fusion.errors import RigInputError
-from services.cli import calibrate, evaluate, fuse, imu, net, record, reference, simulate, vision
+from services.cli import calibrate, certs, evaluate, fuse, imu, net, record, reference, simulate, vision
 
 __all__ = ["app", "main"]
 
@@ -26,7 +26,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for _module in (net, record, simulate, vision, reference, fuse, evaluate, imu, calibrate):
+for _module in (net, record, simulate, vision, reference, fuse, evaluate, imu, calibrate, certs):
     _module.register(app)
 
 

@@ -51,6 +51,16 @@ ZenohConfigOpt = Annotated[
     Path | None,
     typer.Option("--zenoh-config", help="A zenoh JSON5 config file (TLS, custom transports); flags override it."),
 ]
+CertsOpt = Annotated[
+    Path | None,
+    typer.Option("--certs", help="Secure network: a directory from 'rig certs init' (TLS, user/password, access "
+                 "control with the defaults; overrides \\[zenoh.security] certs)."),
+]
+IdentityOpt = Annotated[
+    str | None,
+    typer.Option("--identity", help="Who this process is on a secure network (default: the service name; "
+                 "'viewer' for rig listen)."),
+]
 
 
 def _zenoh_from_flags(
@@ -77,8 +87,32 @@ def node_setup(
 ) -> tuple[RigConfig, NodeSettings]:
     """Rig file + node settings from the shared flags (flags override the file's [zenoh] table)."""
     rigfile = load_rig(config)
-    zs = rigfile.zenoh.merged(_zenoh_from_flags(connect, listen, mode, zenoh_config))
+    zs = with_identity(rigfile.zenoh.merged(_zenoh_from_flags(connect, listen, mode, zenoh_config)), service)
     return rigfile, NodeSettings(service=service, rig=rig or rigfile.name, zenoh=zs, announce=announce)
+
+
+def with_identity(zs: ZenohSettings, service: str, certs: Path | None = None, identity: str | None = None
+                  ) -> ZenohSettings:
+    """``zs`` with security from ``--certs`` / ``RIG_CERTS`` when the rig file has none, and this process's
+    identity: ``--identity``, else ``RIG_IDENTITY``, else ``[zenoh.security] identity``, else the service name
+    (``viewer`` for tools such as ``rig listen``)."""
+    import dataclasses
+    import os
+
+    from services.runtime.node import SERVICE_NAMES
+    from services.runtime.security import IDENTITY_ENV, SecuritySettings, security_from_env
+
+    sec = zs.security
+    if certs is not None:
+        sec = dataclasses.replace(sec, certs_dir=certs) if sec is not None else SecuritySettings(certs_dir=certs)
+    elif sec is None:
+        sec = security_from_env()
+    if sec is None:
+        return zs
+    who = identity or os.environ.get(IDENTITY_ENV, "").strip() or sec.identity
+    if not who:
+        who = service if service in SERVICE_NAMES else "viewer"
+    return dataclasses.replace(zs, security=sec, identity=who)
 
 
 # ----------------------------------------------------------------------------- live line formatting
@@ -199,15 +233,27 @@ def register(app: typer.Typer) -> None:
             typer.Option("--connect", help="Another router to link to (repeatable): one network over several sites."),
         ] = None,
         zenoh_config: ZenohConfigOpt = None,
-        rig: Annotated[str, typer.Option("--rig", help="Rig name for the router's liveliness token.")] = "demo",
+        rig: RigOpt = None,
+        config: ConfigOpt = None,
+        certs: CertsOpt = None,
+        service: Annotated[
+            list[str] | None,
+            typer.Option("--service", help="Services of the access policy (repeatable; default \\[services] run)."),
+        ] = None,
     ) -> None:
-        """Run a zenoh router (default listening on tcp/127.0.0.1:7447; use --listen tcp/0.0.0.0:7447 for a LAN)."""
-        from services.runtime.supervisor import run_router
+        """Run a zenoh router (default listening on tcp/127.0.0.1:7447; use --listen tcp/0.0.0.0:7447 for a LAN).
+        With \\[zenoh.security] (or --certs) it enforces TLS, credentials and the rig's access policy."""
+        from services.runtime.supervisor import run_router, supervisor_settings_from_rigfile
 
+        rigfile = load_rig(config)
         settings = router_settings(tuple(listen) if listen else None, zenoh_config)
         if connect:
             settings = settings.merged(ZenohSettings(connect=tuple(connect)))
-        run_router(settings, rig=rig)
+        sec = with_identity(ZenohSettings(security=rigfile.zenoh.security), "router", certs).security
+        if sec is not None:
+            settings = settings.merged(ZenohSettings(security=sec))
+        services = tuple(service) if service else supervisor_settings_from_rigfile(rigfile).run
+        run_router(settings, rig=rig or rigfile.name, services=services)
 
     @service_app.command("sim")
     def service_sim(
@@ -257,12 +303,15 @@ def register(app: typer.Typer) -> None:
         listen: ListenOpt = None,
         mode: ModeOpt = None,
         zenoh_config: ZenohConfigOpt = None,
+        certs: CertsOpt = None,
+        identity: IdentityOpt = None,
     ) -> None:
         """Show a topic live: one line updated in place (angles in degrees), or --json lines for scripts."""
         import dataclasses
 
         _, ns = node_setup("listen", config, rig, connect, listen, mode, zenoh_config, announce=False)
-        ns = dataclasses.replace(ns, open_timeout_s=LISTEN_OPEN_TIMEOUT_S)
+        ns = dataclasses.replace(ns, open_timeout_s=LISTEN_OPEN_TIMEOUT_S,
+                                 zenoh=with_identity(ns.zenoh, "listen", certs, identity))
         from services.runtime.messages import topics
 
         run_listen(ns, key or topics(ns.rig).fused, as_json=as_json, count=count, duration_s=duration)
@@ -437,6 +486,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         keep_running: Annotated[
             bool, typer.Option("--keep-running", help="Stay up when a service finishes its input (end of frames).")
         ] = False,
+        certs: CertsOpt = None,
     ) -> None:
         """Start the configured services (and a router) as child processes; restart crashed ones; Ctrl-C stops all."""
         import dataclasses
@@ -458,6 +508,18 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
         if router is not None:
             sup = dataclasses.replace(sup, router=router)
         zs = rigfile.zenoh.merged(_zenoh_from_flags(connect, None, mode, zenoh_config))
+        if certs is not None:
+            import os
+
+            from services.runtime.security import CERTS_ENV
+
+            os.environ[CERTS_ENV] = str(certs.resolve())  # every child inherits it
+        zs = with_identity(zs, "router", certs)
+        if zs.security is not None:  # a missing certificate or password: one error before anything starts
+            dataclasses.replace(zs, mode="router").security_items(rig=rig or rigfile.name, services=sup.run)
+            for name in sup.run:
+                dataclasses.replace(zs, identity=name).security_items()
+            zs = dataclasses.replace(zs, identity=None)
         specs = up_specs(config, sup, zs, rig=rig, router_listen=router_listen)
         if sup.router:
             router_args = specs[0].args

@@ -46,6 +46,7 @@ from services.runtime.messages import (
     encode,
     topics,
 )
+from services.runtime.security import tls_preflight
 from services.runtime.stopflag import StopFlag
 from services.runtime.zenoh_config import ZenohSettings
 
@@ -481,8 +482,13 @@ class Node:
         attempt = 0
         where = self.settings.zenoh.describe()
         endpoints = ", ".join(self.settings.zenoh.connect or ()) or where
+        sec = self.settings.zenoh.security
         while not self._stop.is_set():
             conf = self.settings.zenoh.to_config()
+            # a certificate problem is final: say so once, in plain words, instead of retrying
+            tls_ok = sec is not None and sec.tls and any(
+                tls_preflight(ep, sec, self.settings.zenoh.identity or self.service)
+                for ep in self.settings.zenoh.effective()["connect"] or ())
             try:
                 session = zenoh.open(conf)
                 if attempt:
@@ -491,6 +497,13 @@ class Node:
             except zenoh.ZError as exc:
                 attempt += 1
                 reason = plain_zenoh_error(exc)
+                if tls_ok and sec is not None and sec.auth:
+                    who = self.settings.zenoh.identity
+                    raise RigInputError(
+                        f"{self.service}: the router at {endpoints} accepted TLS but refused the session: user "
+                        f"{who!r} with {sec.path(f'{who}.password')} is not in its user list (the router's "
+                        f"{sec.certs_dir.name}/users.txt), or the password differs"
+                    ) from None
                 if deadline is not None and time.monotonic() + delay > deadline:
                     raise RigInputError(
                         f"{self.service}: no zenoh router reachable at {endpoints} after "

@@ -37,6 +37,7 @@ from services.runtime.node import (
     plain_zenoh_error,
     settings_from_table,
 )
+from services.runtime.security import IDENTITY_ENV
 from services.runtime.stopflag import StopFlag
 from services.runtime.zenoh_config import ZenohSettings
 
@@ -66,8 +67,15 @@ def rig_command() -> list[str]:
     return [sys.executable, "-c", "from services.cli import main; main()"]
 
 
-def run_router(settings: ZenohSettings, stop: StopFlag | threading.Event | None = None, *, rig: str = "demo") -> None:
-    """Run a zenoh router (mode router) until SIGINT/SIGTERM or ``stop`` is set."""
+def run_router(
+    settings: ZenohSettings,
+    stop: StopFlag | threading.Event | None = None,
+    *,
+    rig: str = "demo",
+    services: Sequence[str] = SERVICE_NAMES,
+) -> None:
+    """Run a zenoh router (mode router) until SIGINT/SIGTERM or ``stop`` is set. With ``settings.security``
+    it enforces TLS, credentials and the access policy of rig ``rig`` running ``services``."""
     log = Logger("router")
     stop = stop or StopFlag()
     old: dict[int, Any] = {}
@@ -80,7 +88,12 @@ def run_router(settings: ZenohSettings, stop: StopFlag | threading.Event | None 
             old[sig] = signal.signal(sig, on_signal)
     try:
         priority = apply_process_priority(log)
-        conf = settings.to_config()
+        conf = settings.to_config(rig=rig, services=services)
+        sec = settings.security
+        if sec is not None and sec.acl and sec.log_denied:
+            from services.runtime.acl_log import start_denial_log
+
+            start_denial_log(log)
         try:
             session = zenoh.open(conf)
         except zenoh.ZError as exc:
@@ -90,7 +103,8 @@ def run_router(settings: ZenohSettings, stop: StopFlag | threading.Event | None 
             ) from None
         with session:
             token = session.liveliness().declare_token(topics(rig).alive("router"))
-            log.info("router_up", zenoh=settings.describe(), pid=os.getpid(), priority=priority or "default")
+            log.info("router_up", zenoh=settings.describe(), pid=os.getpid(), priority=priority or "default",
+                     services=",".join(services) if sec is not None and sec.acl else None)
             while not stop.wait(0.1):
                 pass
             token.undeclare()  # type: ignore[no-untyped-call]
@@ -346,7 +360,14 @@ def up_specs(
             # the services' connect endpoint is where the router must listen
             for ep in zenoh_settings.connect:
                 args += ["--listen", ep]
-        specs.append(ChildSpec("router", tuple(args), ready_port=_loopback_port(args)))
+        if config is not None:
+            args += ["--config", str(config)]
+        if rig is not None:
+            args += ["--rig", rig]
+        for name in settings.run:
+            args += ["--service", name]
+        specs.append(ChildSpec("router", tuple(args), ready_port=_loopback_port(args),
+                               env={IDENTITY_ENV: "router"}))
     common = [*zenoh_settings.to_args()]
     if config is not None:
         common += ["--config", str(config)]
@@ -361,13 +382,14 @@ def up_specs(
             for other in settings.run:
                 if other != "sim":
                     args += ["--wait-for", other]
-        specs.append(ChildSpec(name, tuple(args)))
+        specs.append(ChildSpec(name, tuple(args), env={IDENTITY_ENV: name}))
     return specs
 
 
 def _tcp_host_port(endpoint: str) -> tuple[str, int] | None:
-    """(host, port) of a ``tcp/HOST:PORT`` zenoh endpoint (options after ``#`` or ``?`` dropped), else None."""
-    if not endpoint.startswith("tcp/"):
+    """(host, port) of a ``tcp/`` or ``tls/HOST:PORT`` zenoh endpoint (options after ``#`` or ``?`` dropped),
+    else None."""
+    if not endpoint.startswith(("tcp/", "tls/")):
         return None
     rest = endpoint[4:].split("#", 1)[0].split("?", 1)[0]
     host, _, port = rest.rpartition(":")

@@ -24,6 +24,7 @@ from typing import Any, Final
 import zenoh
 
 from fusion.errors import RigInputError
+from services.runtime.security import SecuritySettings
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -36,7 +37,7 @@ __all__ = [
 DEFAULT_ENDPOINT: Final = "tcp/127.0.0.1:7447"
 MODES: Final = ("client", "peer", "router")
 _ENDPOINT_RE: Final = re.compile(r"^[a-z0-9]+/\S+$")
-_TABLE_KEYS: Final = frozenset({"mode", "connect", "listen", "config", "multicast_scouting"})
+_TABLE_KEYS: Final = frozenset({"mode", "connect", "listen", "config", "multicast_scouting", "security"})
 
 
 def _check_endpoints(endpoints: Sequence[str], what: str) -> tuple[str, ...]:
@@ -60,10 +61,17 @@ class ZenohSettings:
     listen: tuple[str, ...] | None = None
     config_file: Path | None = None
     multicast_scouting: bool | None = None
+    security: SecuritySettings | None = None
+    """``[zenoh.security]`` (TLS, credentials, access control); None: an open network."""
+    identity: str | None = None
+    """Who this process is on a secured network (its user name and certificate)."""
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
             raise RigInputError(f"zenoh mode {self.mode!r}: expected one of {', '.join(MODES)}")
+        if self.security is not None and self.mode == "peer":
+            raise RigInputError("zenoh mode 'peer' with [zenoh.security]: every process must be a client of the "
+                                "router, which enforces the rules (peers connected directly bypass them)")
         if self.connect is not None:
             object.__setattr__(self, "connect", _check_endpoints(self.connect, "connect"))
         if self.listen is not None:
@@ -76,7 +84,8 @@ class ZenohSettings:
 
     def merged(self, override: ZenohSettings) -> ZenohSettings:
         """These settings with every field that ``override`` gives replacing ours."""
-        changes = {k: getattr(override, k) for k in ("mode", "connect", "listen", "config_file", "multicast_scouting")}
+        changes = {k: getattr(override, k)
+                   for k in ("mode", "connect", "listen", "config_file", "multicast_scouting", "security", "identity")}
         return replace(self, **{k: v for k, v in changes.items() if v is not None})
 
     def effective(self) -> dict[str, Any]:
@@ -90,12 +99,18 @@ class ZenohSettings:
         if listen is None and not file_given and mode == "router":
             listen = (DEFAULT_ENDPOINT,)
         scouting = self.multicast_scouting
-        if scouting is None and not file_given:
+        if scouting is None and (not file_given or self.security is not None):
             scouting = False
+        if self.security is not None:
+            connect = tuple(self.security.endpoint(ep) for ep in connect) if connect is not None else None
+            listen = tuple(self.security.endpoint(ep) for ep in listen) if listen is not None else None
         return {"mode": mode, "connect": connect, "listen": listen, "multicast_scouting": scouting}
 
-    def to_config(self) -> zenoh.Config:
-        """A fresh :class:`zenoh.Config` (config file first, then explicit settings, then defaults)."""
+    def to_config(self, *, rig: str = "demo", services: Sequence[str] = ()) -> zenoh.Config:
+        """A fresh :class:`zenoh.Config` (config file first, then explicit settings, then defaults).
+
+        With security, a router gets the TLS listener, the user dictionary and the access policy of rig ``rig``
+        running ``services``; any other process its identity's credentials."""
         if self.config_file is not None:
             try:
                 conf = zenoh.Config.from_file(str(self.config_file))
@@ -115,7 +130,24 @@ class ZenohSettings:
                 conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(eff["multicast_scouting"])))
         except Exception as exc:  # zenoh.ZError: a value zenoh refuses
             raise RigInputError(f"zenoh settings {eff}: {exc}") from None
+        for key, value in self.security_items(rig=rig, services=services):
+            try:
+                conf.insert_json5(key, json.dumps(value))
+            except Exception as exc:  # zenoh.ZError
+                raise RigInputError(f"[zenoh.security] {key} = {value!r}: {exc}") from None
         return conf
+
+    def security_items(self, *, rig: str = "demo", services: Sequence[str] = ()) -> list[tuple[str, Any]]:
+        """The (zenoh config key, value) pairs that security adds (none for an open network)."""
+        sec = self.security
+        if sec is None:
+            return []
+        if self.mode == "router":
+            return [("scouting/gossip/enabled", False), *sec.router_items(rig, services)]
+        if not self.identity:
+            raise RigInputError("[zenoh.security]: this process has no identity (set RIG_IDENTITY or "
+                                "[zenoh.security] identity)")
+        return [("scouting/gossip/enabled", False), *sec.client_items(self.identity)]
 
     def describe(self) -> str:
         """One line for logs."""
@@ -127,6 +159,12 @@ class ZenohSettings:
             parts.append("listen=" + ",".join(eff["listen"]))
         if self.config_file is not None:
             parts.append(f"config={self.config_file}")
+        if self.security is not None:
+            sec = self.security
+            on = [n for n, v in (("tls", sec.tls), ("mtls", sec.mtls), ("auth", sec.auth), ("acl", sec.acl)) if v]
+            parts.append("security=" + "+".join(on or ["none"]))
+            if self.identity and self.mode != "router":
+                parts.append(f"identity={self.identity}")
         return " ".join(parts)
 
     def to_args(self) -> list[str]:
@@ -152,9 +190,11 @@ def router_settings(listen: Sequence[str] | None = None, config_file: Path | Non
     )
 
 
-def zenoh_settings_from_table(table: Mapping[str, Any], where: str = "[zenoh]") -> ZenohSettings:
+def zenoh_settings_from_table(
+    table: Mapping[str, Any], where: str = "[zenoh]", security: SecuritySettings | None = None
+) -> ZenohSettings:
     """Parse a ``[zenoh]`` TOML table: ``mode``, ``connect`` (list), ``listen`` (list), ``config`` (path),
-    ``multicast_scouting`` (bool). Unknown keys are rejected."""
+    ``multicast_scouting`` (bool); ``[zenoh.security]`` comes parsed (``security``). Unknown keys are rejected."""
     unknown = sorted(set(table) - _TABLE_KEYS)
     if unknown:
         raise RigInputError(f"{where}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(_TABLE_KEYS))}")
@@ -173,4 +213,5 @@ def zenoh_settings_from_table(table: Mapping[str, Any], where: str = "[zenoh]") 
         listen=tuple(table["listen"]) if "listen" in table else None,
         config_file=Path(table["config"]) if "config" in table else None,
         multicast_scouting=table.get("multicast_scouting"),
+        security=security,
     )
