@@ -500,6 +500,7 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
 
         rigfile = load_rig(config)
         sup = supervisor_settings_from_rigfile(rigfile)
+        rig_services = sup.run  # the access policy covers them all, wherever they run
         if only:
             sup = dataclasses.replace(sup, run=tuple(only))
         elif config is None:
@@ -516,11 +517,11 @@ def _register_services(app: typer.Typer, service_app: typer.Typer) -> None:
             os.environ[CERTS_ENV] = str(certs.resolve())  # every child inherits it
         zs = with_identity(zs, "router", certs)
         if zs.security is not None:  # a missing certificate or password: one error before anything starts
-            dataclasses.replace(zs, mode="router").security_items(rig=rig or rigfile.name, services=sup.run)
+            dataclasses.replace(zs, mode="router").security_items(rig=rig or rigfile.name, services=rig_services)
             for name in sup.run:
                 dataclasses.replace(zs, identity=name).security_items()
             zs = dataclasses.replace(zs, identity=None)
-        specs = up_specs(config, sup, zs, rig=rig, router_listen=router_listen)
+        specs = up_specs(config, sup, zs, rig=rig, router_listen=router_listen, acl_services=rig_services)
         if sup.router:
             router_args = specs[0].args
             check_listen_free([router_args[i + 1] for i, a in enumerate(router_args[:-1]) if a == "--listen"]

@@ -28,14 +28,18 @@ from services.runtime.node import Logger
 __all__ = ["SUMMARY_EVERY_S", "DenialLog", "start_denial_log"]
 
 SUMMARY_EVERY_S: Final = 10.0
+PENDING_S: Final = 0.2
+"""An uncached decision waits this long for the rest of a declaration's evaluation before it counts."""
 _ANSI: Final = re.compile(r"\x1b\[[0-9;]*m")
 _DENIED: Final = re.compile(
-    r"(?:Using cached result: )?(?P<zid>[0-9a-f]+)(?: on (?P<subject>\S+))? is unauthorized to "
+    r"(?P<cached>Using cached result: )?(?P<zid>[0-9a-f]+)(?: on (?P<subject>\S+))? is unauthorized to "
     r"(?P<action>.+?) \((?P<flow>ingress|egress)\) on (?P<key>\S+)"
 )
 _USER: Final = re.compile(r"Username\((?P<user>[^)]*)\)")
 _CN: Final = re.compile(r"CertCommonName\((?P<cn>[^)]*)\)")
 _LOCATION: Final = re.compile(r"\s+at\s+\S+?\.rs:\d+\.?")
+_ZENOH_LINE: Final = re.compile(r"^\S+\s+(?P<level>[A-Z]+)\s+(?:\S+\s+)?ThreadId\(\d+\)\s+(?P<text>.*)$")
+_HINT: Final = re.compile(r"\s*Hint: increase the system open file limit\.?")
 _FILTER: Final = "warn,zenoh::net::routing::interceptor::access_control=trace"
 
 
@@ -48,6 +52,8 @@ class DenialLog:
         """zenoh session id → user name (or certificate common name), from the uncached decision lines."""
         self.counts: Counter[tuple[str, str, str]] = Counter()
         self._reported: Counter[tuple[str, str, str]] = Counter()
+        self._declared: set[tuple[str, str]] = set()
+        self._pending: list[tuple[float, str, str, str]] = []
         self.lock = threading.Lock()
 
     def feed(self, raw_line: str) -> None:
@@ -57,28 +63,56 @@ class DenialLog:
         if m is None:
             if " is authorized to " in line or "access_control" in line or not line.strip():
                 return
-            print(_LOCATION.sub("", line), file=sys.stderr, flush=True)  # a zenoh warning or error
+            w = _ZENOH_LINE.match(line)
+            text = _LOCATION.sub("", _HINT.sub("", w["text"] if w else line)).strip()
+            self.log.log("error" if w and w["level"] == "ERROR" else "warning", "zenoh", message=text)
             return
         zid = m["zid"]
         if m["subject"]:
             um, cm = _USER.search(m["subject"]), _CN.search(m["subject"])
             self.users[zid] = um["user"] if um else (cm["cn"] if cm else zid)
         action, key = m["action"].lower(), m["key"]
-        if m["flow"] != "ingress" or not (action == "put" or (action == "query" and "/fusion/" in key)):
-            return  # declarations the router evaluates in advance, and what it would forward: not a refusal
-        if key.count("/") < 2:
-            return  # a key prefix the session declared (``rig/<rig>`` of a subscription), evaluated in advance
+        if m["flow"] != "ingress":
+            return  # what the router would forward to a session: not something the session tried
+        with self.lock:
+            if action == "delete" and m["cached"] is None:
+                # zenoh evaluates every action on a key once when a session declares it (a subscription, a
+                # publisher); no rig process deletes, so a delete decision marks that evaluation in advance
+                self._declared.add((zid, key))
+                return
+            if not (action == "put" or (action == "query" and "/fusion/" in key)):
+                return
+            if m["cached"] is not None:
+                self._count(zid, action, key)  # a message on a declared publisher: always a real refusal
+            else:
+                self._pending.append((time.monotonic(), zid, action, key))
+
+    def flush(self, min_age_s: float = PENDING_S) -> None:
+        """Decide the uncached decisions older than ``min_age_s``: refusals unless they were part of a
+        declaration's evaluation in advance."""
+        now = time.monotonic()
+        with self.lock:
+            keep: list[tuple[float, str, str, str]] = []
+            for item in self._pending:
+                t, zid, action, key = item
+                if now - t < min_age_s:
+                    keep.append(item)
+                elif (zid, key) not in self._declared:
+                    self._count(zid, action, key)
+            self._pending = keep
+
+    def _count(self, zid: str, action: str, key: str) -> None:
         who = self.users.get(zid, zid)
         item = (who, action, key)
-        with self.lock:
-            first = item not in self.counts
-            self.counts[item] += 1
+        first = item not in self.counts
+        self.counts[item] += 1
         if first:
             self.log.warning("acl_denied", user=who, action=action, key=key, session=zid,
                              message=f"refused: {who} may not {action} on {key}")
 
     def summary(self) -> None:
         """Log the refusals counted since the last summary (nothing if none)."""
+        self.flush()
         with self.lock:
             new = {k: n - self._reported[k] for k, n in self.counts.items() if n > self._reported[k]}
             self._reported = Counter(self.counts)
@@ -104,9 +138,13 @@ def start_denial_log(log: Logger) -> DenialLog:
                 denials.feed(line)
 
     def summaries() -> None:
+        next_summary = time.monotonic() + SUMMARY_EVERY_S
         while True:
-            time.sleep(SUMMARY_EVERY_S)
-            denials.summary()
+            time.sleep(PENDING_S / 2)
+            denials.flush()
+            if time.monotonic() >= next_summary:
+                next_summary += SUMMARY_EVERY_S
+                denials.summary()
 
     threading.Thread(target=reader, name="acl-log", daemon=True).start()
     threading.Thread(target=summaries, name="acl-summary", daemon=True).start()

@@ -348,8 +348,11 @@ def up_specs(
     rig: str | None = None,
     router_listen: Sequence[str] | None = None,
     start_ns: int | None = None,
+    acl_services: Sequence[str] | None = None,
 ) -> list[ChildSpec]:
-    """Children of ``rig up``: the router (if configured) then each service of ``settings.run``."""
+    """Children of ``rig up``: the router (if configured) then each service of ``settings.run``. The router's
+    access policy (on a secure network) covers ``acl_services`` (default ``settings.run``): the rig's whole
+    service list, also the services that run on other machines."""
     specs: list[ChildSpec] = []
     if settings.router:
         listen = list(router_listen) if router_listen else None
@@ -364,7 +367,7 @@ def up_specs(
             args += ["--config", str(config)]
         if rig is not None:
             args += ["--rig", rig]
-        for name in settings.run:
+        for name in acl_services if acl_services is not None else settings.run:
             args += ["--service", name]
         specs.append(ChildSpec("router", tuple(args), ready_port=_loopback_port(args),
                                env={IDENTITY_ENV: "router"}))
