@@ -92,3 +92,37 @@ def test_child_that_exits_0_stays_down_a_crashed_one_is_restarted() -> None:
         assert done.restarts == 0 and done.proc is None and done.finished
     finally:
         sup.stop()
+
+
+def _zombie_or_gone(pid: int) -> bool:
+    """The process has exited (gone, or a zombie waiting for a reaper that is no longer there)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+    return state in ("Z", "X")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="needs Linux /proc (PR_SET_PDEATHSIG)")
+def test_a_sigkilled_rig_up_takes_its_children_along(tmp_path: Path) -> None:
+    port = free_port()
+    log = tmp_path / "up.log"
+    up = spawn(["up", "--only", "fusion", "--rig", RIG, "--connect", f"tcp/127.0.0.1:{port}", "--keep-running"], log)
+    try:
+        wait_port(port)
+        wait_until(lambda: "svc=fusion event=started" in log.read_text(), STARTUP_TIMEOUT_S, "fusion to start")
+        pids = {line.split("child=")[1].split()[0]: int(line.split("pid=")[1].split()[0])
+                for line in log.read_text().splitlines() if "event=spawned" in line}
+        assert set(pids) == {"router", "fusion"}, pids
+        assert all(_alive(p) for p in pids.values())
+        up.send_signal(signal.SIGKILL)  # no handler runs: only the children's own guard can stop them
+        up.wait()
+        wait_until(lambda: all(_zombie_or_gone(p) for p in pids.values()), STOP_TIMEOUT_S,
+                   "the children of the killed rig up to exit")
+        text = log.read_text()
+        assert "svc=fusion event=stopped reason=SIGTERM" in text and "svc=router event=router_down" in text
+    finally:
+        stop(up)
+        for pid in locals().get("pids", {}).values():
+            if not _zombie_or_gone(pid):
+                os.kill(pid, signal.SIGKILL)

@@ -50,6 +50,9 @@ _flags_without_type()
 
 def main() -> None:
     """Console entry point `rig`."""
+    from services.runtime.parent import die_with_parent
+
+    die_with_parent()  # a child of `rig up` must not outlive it
     try:
         rc = app(standalone_mode=False)
     except typer.TyperException as exc:  # bad option / missing argument (typer's click usage errors)

@@ -37,6 +37,7 @@ from services.runtime.node import (
     plain_zenoh_error,
     settings_from_table,
 )
+from services.runtime.parent import PARENT_ENV
 from services.runtime.security import IDENTITY_ENV
 from services.runtime.stopflag import StopFlag
 from services.runtime.zenoh_config import ZenohSettings
@@ -214,6 +215,7 @@ class Supervisor:
         env.setdefault("PYTHONUNBUFFERED", "1")
         env[INSTANCE_ENV] = self.instance
         env.update(child.spec.env or {})
+        env[PARENT_ENV] = str(os.getpid())  # the child dies with this supervisor (services.runtime.parent)
         child.proc = subprocess.Popen(argv, env=env, stdout=self._stdout, stderr=self._stderr)
         child.started_mono = time.monotonic()
         self.log.info("spawned", child=child.spec.name, pid=child.proc.pid, restarts=child.restarts)
