@@ -47,7 +47,7 @@ RIG_CMD = [sys.executable, "-c", "from services.cli import main; main()"]
 
 def _rig(args: list[str], log: Path, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
     return subprocess.Popen([*RIG_CMD, *args], cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
-                            stdout=subprocess.DEVNULL, stderr=open(log, "ab"))  # noqa: SIM115  (owned by the child)
+                            stdout=subprocess.DEVNULL, stderr=open(log, "ab"))
 
 
 def _run_rig(args: list[str], timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
@@ -221,7 +221,7 @@ def test_only_an_operator_may_reset_fusion(secure_rig: SecureRig) -> None:
     viewer, operator = secure_rig.open("viewer"), secure_rig.open("operator")
     state = [r.ok for r in viewer.get(f"rig/{RIG}/fusion/state", timeout=5.0) if r.ok is not None]
     assert state, "the viewer may read fusion/state"
-    refused = [r for r in viewer.get(key, timeout=2.0)]
+    refused = list(viewer.get(key, timeout=2.0))
     assert not any(r.ok is not None for r in refused), "a viewer reset fusion"
     replies = [json.loads(r.ok.payload.to_bytes()) for r in operator.get(key, timeout=5.0) if r.ok is not None]
     assert replies and replies[0]["ok"] is True, replies

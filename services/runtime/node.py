@@ -684,8 +684,27 @@ class Node:
             message=self.message,
         )
 
+    def check_router(self) -> None:
+        """A client's link to its router, in the notes: ``router_connected`` and ``router_losses`` (times it was
+        found gone; zenoh reconnects a client by itself, so a later health message shows it back). Logged."""
+        if self.session is None or (self.settings.zenoh.effective()["mode"] or "client") != "client":
+            return
+        try:
+            connected = any(True for _ in self.session.info.routers_zid())
+        except zenoh.ZError:
+            return
+        was = self.notes.get("router_connected")
+        if was is True and not connected:
+            self.notes["router_losses"] = int(self.notes.get("router_losses") or 0) + 1
+            self.log.warning("router_lost", message="the link to the zenoh router is down; zenoh reconnects")
+        elif was is False and connected:
+            self.log.info("router_reconnected", losses=self.notes.get("router_losses"))
+        self.notes["router_connected"] = connected
+        self.notes.setdefault("router_losses", 0)
+
     def publish_health(self) -> Health:
         """Publish :meth:`health` now and schedule the next one."""
+        self.check_router()
         msg = self.health()
         self._next_health_mono = time.monotonic() + self.settings.health_period_s
         if self._health_port is not None:

@@ -91,7 +91,7 @@ class ZenohSettings:
     def effective(self) -> dict[str, Any]:
         """The values that will be applied on top of the config file (or the zenoh defaults)."""
         file_given = self.config_file is not None
-        mode = self.mode if self.mode is not None else (None if file_given else "client")
+        mode = self.mode if self.mode is not None else (None if file_given and self.security is None else "client")
         connect = self.connect
         if connect is None and not file_given and mode != "router":
             connect = (DEFAULT_ENDPOINT,)
