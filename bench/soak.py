@@ -101,7 +101,9 @@ def main() -> int:
         "scenario": make_scenario("rig-3dof").to_dict(),
         "imu": {"preset": "mpu6050", "rate_hz": IMU_RATE_HZ},
         "zenoh": {"connect": [endpoint]},
-        "services": {"run": ["sim", "imu", "fusion"]},
+        # the rig's service list includes vision (the router's access policy lets it publish); `rig up` starts the
+        # others, this bench is the vision publisher
+        "services": {"run": ["sim", "imu", "vision", "fusion"]},
     }
     certs = tmp / "certs"
     if args.secure:
@@ -110,7 +112,8 @@ def main() -> int:
     rigfile = tmp / "rig.toml"
     rigfile.write_text(tomli_w.dumps(doc))
     log_path = tmp / "up.log"
-    up = subprocess.Popen([*rig_command(), "up", "--config", str(rigfile), "--keep-running"],
+    up = subprocess.Popen([*rig_command(), "up", "--config", str(rigfile), "--keep-running",
+                           "--only", "sim", "--only", "imu", "--only", "fusion"],
                           stdout=subprocess.DEVNULL, stderr=open(log_path, "wb"),  # noqa: SIM115
                           env={**os.environ, "PYTHONUNBUFFERED": "1", "RIG_IDENTITY": ""})
 
@@ -206,6 +209,9 @@ def main() -> int:
             t_truth, truth_copy, tseq = list(truth_t), dict(truth_att), list(truth_seq)
             fusion_health = health.get("fusion", {})
         up_alive = up.poll() is None
+        state = [json.loads(r.ok.payload.to_bytes()) for r in sub.get(f"rig/{RIG}/fusion/state", timeout=5.0)
+                 if r.ok is not None]
+        counters = state[0].get("counters", {}) if state else {}
     pub_session.close()  # type: ignore[no-untyped-call]
     up.send_signal(signal.SIGINT)
     try:
@@ -247,6 +253,8 @@ def main() -> int:
         "rss_mb": {name: {"start": None if rss_start.get(name) is None else round(rss_start[name] or 0, 1),
                           "end": None if rss_end.get(name) is None else round(rss_end[name] or 0, 1)}
                    for name in rss_end},
+        "fusion_counters": {k: counters.get(k) for k in ("vision_used", "vision_rejected", "vision_too_old",
+                                                          "vision_withheld", "imu_lost_events", "resets")},
         "bench_cpu_s": round(sum(os.times()[:2]) - sum(cpu_start[:2]), 1),
         "rig_up_alive_to_the_end": up_alive, "rig_up_rc": up_rc,
     }
@@ -257,6 +265,7 @@ def main() -> int:
     print("  |fused − truth|: " + ", ".join(f"{ax} median {v['median']}° p99 {v['p99']}°"
                                            for ax, v in report["error_deg"].items()))
     print("  RSS MB start → end: " + ", ".join(f"{n} {v['start']} → {v['end']}" for n, v in report["rss_mb"].items()))
+    print(f"  fusion counters: {report['fusion_counters']}")
     if args.json:
         print(json.dumps(report))
     if fused_gaps or imu_gaps or not up_alive:
