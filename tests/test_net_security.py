@@ -227,3 +227,48 @@ def test_only_an_operator_may_reset_fusion(secure_rig: SecureRig) -> None:
     assert replies and replies[0]["ok"] is True, replies
     wait_until(lambda: f"user=viewer action=query key={key}" in secure_rig.router_log(), 5.0,
                "the router to log the refused reset")
+
+
+def test_mutual_tls_requires_a_certificate_whose_name_matches_the_user(tmp_path: Path) -> None:
+    certs = tmp_path / "certs"
+    init_certs(certs, identities=("imu", "viewer"), router_hosts=("127.0.0.1",))
+    swapped = tmp_path / "swapped"  # the viewer's password with the imu's certificate
+    shutil.copytree(certs, swapped)
+    for ext in (".crt", ".key"):
+        shutil.copy(certs / f"imu{ext}", swapped / f"viewer{ext}")
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    rigfile = tmp_path / "rig.toml"
+    rigfile.write_text(f'[rig]\nname = "{RIG}"\n[zenoh.security]\ncerts = "certs"\nmtls = true\n')
+    log = tmp_path / "router.log"
+    router = _rig(["router", "--config", str(rigfile), "--listen", endpoint], log)
+    sessions: list[zenoh.Session] = []
+    try:
+        wait_port(port)
+
+        def open_as(identity: str, directory: Path) -> zenoh.Session:
+            zs = with_identity(ZenohSettings(connect=(endpoint,)), identity, directory, identity)
+            from dataclasses import replace
+
+            assert zs.security is not None
+            session = zenoh.open(replace(zs, security=replace(zs.security, mtls=True)).to_config(rig=RIG))
+            sessions.append(session)
+            return session
+
+        honest, impostor = _Collector(), _Collector()
+        open_as("viewer", certs).declare_subscriber(f"rig/{RIG}/**", honest)
+        open_as("viewer", swapped).declare_subscriber(f"rig/{RIG}/**", impostor)
+        pub = open_as("imu", certs).declare_publisher(f"rig/{RIG}/imu/raw")
+
+        def sent() -> bool:
+            pub.put(encode(ImuSample(t_ns=time.time_ns(), seq=0, gx_rad_s=0.0, gy_rad_s=0.0, gz_rad_s=0.0,
+                                     ax_m_s2=0.0, ay_m_s2=0.0, az_m_s2=-G)))
+            return bool(honest.of("/imu/raw"))
+
+        wait_until(sent, 10.0, "the viewer with its own certificate to receive the imu")  # the control
+        wait_until(lambda: "security=tls+mtls+auth+acl" in log.read_text(), 5.0, "the router's start line")
+        assert not impostor.of("/imu/raw"), "a session whose certificate names another identity got data"
+    finally:
+        for s in sessions:
+            s.close()  # type: ignore[no-untyped-call]
+        stop(router)

@@ -481,7 +481,7 @@ class Node:
         delay = 0.1
         attempt = 0
         where = self.settings.zenoh.describe()
-        endpoints = ", ".join(self.settings.zenoh.connect or ()) or where
+        endpoints = ", ".join(self.settings.zenoh.effective()["connect"] or ()) or where
         sec = self.settings.zenoh.security
         while not self._stop.is_set():
             conf = self.settings.zenoh.to_config()

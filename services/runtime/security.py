@@ -130,7 +130,8 @@ class SecuritySettings:
         if self.tls:
             items.append(("transport/link/tls/root_ca_certificate", self._need("ca.crt")))
             if self.mtls:
-                items += [("transport/link/tls/connect_private_key", self._need(f"{identity}.key")),
+                items += [("transport/link/tls/enable_mtls", True),  # a client presents its certificate only then
+                          ("transport/link/tls/connect_private_key", self._need(f"{identity}.key")),
                           ("transport/link/tls/connect_certificate", self._need(f"{identity}.crt"))]
         if self.auth:
             items += [("transport/auth/usrpwd/user", identity),
