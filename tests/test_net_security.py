@@ -272,3 +272,18 @@ def test_mutual_tls_requires_a_certificate_whose_name_matches_the_user(tmp_path:
         for s in sessions:
             s.close()  # type: ignore[no-untyped-call]
         stop(router)
+
+
+def test_a_forged_liveliness_token_does_not_reach_other_clients(secure_rig: SecureRig) -> None:
+    """Measured with zenoh 1.10.2 and the policy at the router: a viewer's ``alive/imu`` token is not forwarded
+    (eclipse-zenoh/zenoh#1562 reports tokens passing a deny-all policy set on the declaring peer itself)."""
+    forger, operator = secure_rig.open("viewer"), secure_rig.open("operator")
+    forger.liveliness().declare_token(f"rig/{RIG}/alive/imu")
+
+    def alive() -> set[str]:
+        return {str(r.ok.key_expr) for r in operator.liveliness().get(f"rig/{RIG}/alive/**", timeout=2.0)
+                if r.ok is not None}
+
+    seen = wait_until(lambda: alive() if f"rig/{RIG}/alive/fusion" in alive() else None, 10.0,
+                      "the fusion service's own token (the control)")
+    assert f"rig/{RIG}/alive/imu" not in seen, seen

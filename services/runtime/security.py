@@ -19,8 +19,9 @@ certificate directory (``rig certs init DIR``, see :mod:`services.runtime.certs`
 
 Zenoh's limits (README, "Securing the rig network"): rules apply per session at the router (two processes
 inside one session, or peers talking directly, are not separated); a refused publication is dropped
-silently at the router (the publisher is not told); liveliness tokens are not reliably filtered
-(eclipse-zenoh/zenoh#1562), so "alive" means "connected with valid credentials", not "allowed".
+silently at the router (the publisher is not told); liveliness tokens are reported to pass a deny-all
+policy (eclipse-zenoh/zenoh#1562, with the policy on the declaring peer; at the router a forged token was
+not forwarded in our test), so "alive" means "connected with valid credentials", not "allowed".
 """
 
 from __future__ import annotations
