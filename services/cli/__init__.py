@@ -14,7 +14,7 @@ from typing import Any
 import typer
 
 from fusion.errors import RigInputError
-from services.cli import calibrate, evaluate, fuse, imu, net, record, reference, simulate, vision
+from services.cli import calibrate, certs, evaluate, fuse, imu, net, record, reference, simulate, vision
 
 __all__ = ["app", "main"]
 
@@ -26,7 +26,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for _module in (net, record, simulate, vision, reference, fuse, evaluate, imu, calibrate):
+for _module in (net, record, simulate, vision, reference, fuse, evaluate, imu, calibrate, certs):
     _module.register(app)
 
 
@@ -50,6 +50,9 @@ _flags_without_type()
 
 def main() -> None:
     """Console entry point `rig`."""
+    from services.runtime.parent import die_with_parent
+
+    die_with_parent()  # a child of `rig up` must not outlive it
     try:
         rc = app(standalone_mode=False)
     except typer.TyperException as exc:  # bad option / missing argument (typer's click usage errors)

@@ -46,6 +46,7 @@ from services.runtime.messages import (
     encode,
     topics,
 )
+from services.runtime.security import tls_preflight
 from services.runtime.stopflag import StopFlag
 from services.runtime.zenoh_config import ZenohSettings
 
@@ -480,9 +481,14 @@ class Node:
         delay = 0.1
         attempt = 0
         where = self.settings.zenoh.describe()
-        endpoints = ", ".join(self.settings.zenoh.connect or ()) or where
+        endpoints = ", ".join(self.settings.zenoh.effective()["connect"] or ()) or where
+        sec = self.settings.zenoh.security
         while not self._stop.is_set():
             conf = self.settings.zenoh.to_config()
+            # a certificate problem is final: say so once, in plain words, instead of retrying
+            tls_ok = sec is not None and sec.tls and any(
+                tls_preflight(ep, sec, self.settings.zenoh.identity or self.service)
+                for ep in self.settings.zenoh.effective()["connect"] or ())
             try:
                 session = zenoh.open(conf)
                 if attempt:
@@ -491,6 +497,13 @@ class Node:
             except zenoh.ZError as exc:
                 attempt += 1
                 reason = plain_zenoh_error(exc)
+                if tls_ok and sec is not None and sec.auth:
+                    who = self.settings.zenoh.identity
+                    raise RigInputError(
+                        f"{self.service}: the router at {endpoints} accepted TLS but refused the session: user "
+                        f"{who!r} with {sec.path(f'{who}.password')} is not in its user list (the router's "
+                        f"{sec.certs_dir.name}/users.txt), or the password differs"
+                    ) from None
                 if deadline is not None and time.monotonic() + delay > deadline:
                     raise RigInputError(
                         f"{self.service}: no zenoh router reachable at {endpoints} after "
@@ -671,8 +684,27 @@ class Node:
             message=self.message,
         )
 
+    def check_router(self) -> None:
+        """A client's link to its router, in the notes: ``router_connected`` and ``router_losses`` (times it was
+        found gone; zenoh reconnects a client by itself, so a later health message shows it back). Logged."""
+        if self.session is None or (self.settings.zenoh.effective()["mode"] or "client") != "client":
+            return
+        try:
+            connected = any(True for _ in self.session.info.routers_zid())
+        except zenoh.ZError:
+            return
+        was = self.notes.get("router_connected")
+        if was is True and not connected:
+            self.notes["router_losses"] = int(self.notes.get("router_losses") or 0) + 1
+            self.log.warning("router_lost", message="the link to the zenoh router is down; zenoh reconnects")
+        elif was is False and connected:
+            self.log.info("router_reconnected", losses=self.notes.get("router_losses"))
+        self.notes["router_connected"] = connected
+        self.notes.setdefault("router_losses", 0)
+
     def publish_health(self) -> Health:
         """Publish :meth:`health` now and schedule the next one."""
+        self.check_router()
         msg = self.health()
         self._next_health_mono = time.monotonic() + self.settings.health_period_s
         if self._health_port is not None:
