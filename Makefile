@@ -12,6 +12,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/python -m fusion.filter_kernels  # compile the numba kernels into their cache once (~40 s of CPU)
 	touch $(STAMP)
 
 demo: $(STAMP)

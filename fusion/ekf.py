@@ -164,11 +164,11 @@ class AttitudeFilter:
     the delay buffer (:mod:`fusion.delay_buffer`) into the error-state core (:mod:`fusion.filter_core`).
     """
 
-    def __init__(self, settings: FilterSettings | None = None) -> None:
+    def __init__(self, settings: FilterSettings | None = None, *, kernels: str | None = None) -> None:
         self.settings = settings if settings is not None else FilterSettings()
         s = self.settings
         self.counters: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
-        self._core = ErrorStateCore(s, self.counters)
+        self._core = ErrorStateCore(s, self.counters, kernels)
         self._buffer = DelayBuffer(self._core, s.history_s)
         self._eye3 = np.eye(3)
         self._R_vision_default = np.eye(3) * (s.vision_sigma_rad * s.vision_sigma_scale) ** 2
@@ -219,6 +219,12 @@ class AttitudeFilter:
     @nis_log.setter
     def nis_log(self, value: dict[float, float] | None) -> None:
         self._core.nis_log = value
+
+    @property
+    def kernels(self) -> str:
+        """Numeric kernels in use: ``numba`` (compiled, :mod:`fusion.filter_kernels`) or ``numpy`` (the reference;
+        ``kernels="numpy"`` or ``RIG_FUSION_KERNELS=numpy``)."""
+        return self._core.kernels
 
     @property
     def initialised(self) -> bool:

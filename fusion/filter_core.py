@@ -30,7 +30,7 @@ from fusion.filter_math import (
     transition_rows,
 )
 from fusion.filter_records import FLAG_BITS, Epoch, ForwardRecord, VisionMeasurement
-from fusion.filter_settings import FilterSettings
+from fusion.filter_settings import FilterSettings, resolve_kernels
 from fusion.filter_state import EMPTY_BLOCK, IDENTITY_C, FilterState, HistoryRecord, Vec3
 from fusion.vision_noise import correlated_excess_variance, frame_correlation
 
@@ -65,8 +65,20 @@ class ErrorStateCore:
     buffer while it re-propagates after a rewind (events then are not counted twice).
     """
 
-    def __init__(self, settings: FilterSettings, counters: dict[str, int]) -> None:
+    def __init__(self, settings: FilterSettings, counters: dict[str, int], kernels: str | None = None) -> None:
         self.settings = s = settings
+        self.kernels = resolve_kernels(kernels)
+        """``numba`` (compiled kernels, :mod:`fusion.filter_kernels`) or ``numpy`` (the reference)."""
+        if self.kernels == "numba":
+            from fusion import filter_kernels as k
+
+            self._k_propagate, self._k_joseph, self._k_reset = (
+                k.propagate_cov,
+                k.joseph_update_att,
+                k.reset_attitude_cov,
+            )
+        else:
+            self._k_propagate, self._k_joseph, self._k_reset = propagate_cov, joseph_update_att, reset_attitude_cov
         self.counters = counters
         self._n = s.n_states
         self._nc = s.n_calibration_states
@@ -425,11 +437,11 @@ class ErrorStateCore:
         q_diag = self._q_diag_rate_hold if st.temp_hold else self._q_diag_rate
         if self._nm:
             phi = math.exp(-dt / self._gm_tau_s)
-            st.P = propagate_cov(st.P, T, q_diag, dt, gap_var_rate, self._om, phi, self._gm_var)
+            st.P = self._k_propagate(st.P, T, q_diag, dt, gap_var_rate, self._om, phi, self._gm_var)
             m = st.m
             st.m = (m[0] * phi, m[1] * phi, m[2] * phi)  # the Gauss–Markov estimate decays as its covariance
         else:
-            st.P = propagate_cov(st.P, T, q_diag, dt, gap_var_rate, 0, 1.0, 0.0)
+            st.P = self._k_propagate(st.P, T, q_diag, dt, gap_var_rate, 0, 1.0, 0.0)
 
     def _fill_epoch(self, ep: Epoch) -> None:
         st = self.st
@@ -457,7 +469,7 @@ class ErrorStateCore:
         nominal state and reset; P is symmetrised (round-off of the update's products).
         """
         st = self.st
-        dx, P_post, nis = joseph_update_att(st.P, z, R, H3, h_td, update_last=update_td or h_td is None)
+        dx, P_post, nis = self._k_joseph(st.P, z, R, H3, h_td, update_last=update_td or h_td is None)
         if not nis <= gate or P_post is None:  # also rejects NaN
             return False, nis
         P_post += P_post.T
@@ -498,7 +510,7 @@ class ErrorStateCore:
             lim = self._td_max_s
             st.td = min(max(st.td + d[-1], -lim), lim)
         # st.P is the fresh array the update just made (the history holds earlier ones): reset in place.
-        reset_attitude_cov(st.P, dth)
+        self._k_reset(st.P, dth)
         rec = self.recorder
         if rec is not None and rec.smoother and rec.epochs:
             ep = rec.epochs[-1]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -18,7 +19,22 @@ from scipy.stats import chi2
 
 from fusion.errors import RigInputError
 
-__all__ = ["CALIBRATION_MODES", "OUTPUT_CLOCKS", "FilterSettings"]
+__all__ = ["CALIBRATION_MODES", "KERNELS", "KERNELS_ENV", "OUTPUT_CLOCKS", "FilterSettings", "resolve_kernels"]
+
+KERNELS = ("numba", "numpy")
+"""Numeric kernel sets of the filter: compiled (:mod:`fusion.filter_kernels`, the default) and the numpy
+reference (:mod:`fusion.filter_math`)."""
+KERNELS_ENV = "RIG_FUSION_KERNELS"
+"""Environment variable selecting the default kernel set (``numba`` or ``numpy``)."""
+
+
+def resolve_kernels(kernels: str | None) -> str:
+    """``kernels`` (None: ``$RIG_FUSION_KERNELS``, else ``numba``) checked against :data:`KERNELS`."""
+    k = kernels if kernels is not None else os.environ.get(KERNELS_ENV, "").strip().lower() or "numba"
+    if k not in KERNELS:
+        src = "kernels" if kernels is not None else f"${KERNELS_ENV}"
+        raise RigInputError(f"{src} must be one of {', '.join(KERNELS)}, got {k!r}")
+    return k
 
 OUTPUT_CLOCKS = ("vision", "imu")
 """Clocks the fused output can be stamped in when the time offset is estimated."""

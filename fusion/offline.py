@@ -31,9 +31,10 @@ from fusion.conventions import (
 )
 from fusion.ekf import AttitudeFilter
 from fusion.errors import RigInputError
+from fusion.filter_batch import rows_from_epochs
 from fusion.filter_math import euler_rate_matrix, euler_sigma_rad
 from fusion.filter_records import Epoch, ForwardRecord
-from fusion.filter_settings import FilterSettings
+from fusion.filter_settings import FilterSettings, resolve_kernels
 from fusion.formats import AttitudeTable, ImuTable
 from fusion.smoother import rts_smooth
 
@@ -162,14 +163,15 @@ def _to_vision_clock(
     w: FloatArray,
     td: FloatArray,
     P_att: FloatArray,
-    P_full: list[FloatArray | None],
-    smoothed: bool,
+    P_td: FloatArray,
+    var_td: FloatArray,
 ) -> tuple[FloatArray, FloatArray]:
     """Outputs at IMU stamps ``t`` (N,) re-expressed in the vision clock: the attitude at IMU time
     ``t + t̂_d`` (N,), from the sample nearest to it and the linearly interpolated corrected rate ``w``
     (N, 3) (across an IMU gap too: the nearest sample is on the near side); beyond the ends, from the first
-    / last. Covariance: the error is ``δθ + ω δt_d`` (``P_att + ω P_td,θ + P_θ,td ωᵀ + σ_td² ω ωᵀ``; the
-    smoothed attitude's cross term with t_d is not kept by the smoother and is left out)."""
+    / last. Covariance: the error is ``δθ + ω δt_d`` (``P_att + ω P_td,θ + P_θ,td ωᵀ + σ_td² ω ωᵀ``, ``P_td``
+    (N, 3) the cross covariance ``P_θ,td`` — zeros for the smoothed attitude, whose cross term with t_d the
+    smoother does not keep — and ``var_td`` (N,) σ_td²)."""
     n = t.size
     tau = t + td
     # From the sample nearest to τ, towards its neighbour on τ's side (forwards or backwards in time).
@@ -183,11 +185,46 @@ def _to_vision_clock(
     rot = h[:, None] * (w[j] + 0.5 * f[:, None] * (w[jn] - w[j]))
     q_out = quaternion_normalize(quaternion_multiply(q[j], quaternion_from_rotvec(rot)))
     # All from sample j, whose attitude is carried: H P_j Hᵀ with H = [I ω_j] (positive semi-definite).
-    c = np.array([p[:3, -1] if p is not None and not smoothed else np.zeros(3) for p in P_full]).reshape(n, 3)[j]
-    v = np.array([p[-1, -1] if p is not None else 0.0 for p in P_full])[j]
+    c = P_td[j]
+    v = var_td[j]
     wj = w[j]
     cw = np.einsum("ni,nj->nij", c, wj)
     return q_out, P_att[j] + cw + cw.transpose(0, 2, 1) + v[:, None, None] * np.einsum("ni,nj->nij", wj, wj)
+
+
+def _t_ref(imu: ImuTable) -> float:
+    """The time offline runs are relative to: the first IMU sample's (s)."""
+    return float(imu.t_s[0]) if len(imu) else 0.0
+
+
+def _run_batch(
+    imu: ImuTable,
+    vision: AttitudeTable | None,
+    settings: FilterSettings | None,
+    progress: ProgressFn | None,
+    kernels: str,
+) -> tuple[AttitudeFilter, FloatArray] | None:
+    """The compiled forward pass (:func:`fusion.filter_batch.run_samples`), fed as :func:`run_forward` feeds."""
+    from fusion.filter_batch import run_samples
+
+    if vision is not None:
+        tv, qv, sv, cv = _vision_arrays(vision)
+    else:
+        tv, qv, sv, cv = np.zeros(0), np.zeros((0, 4)), None, None
+    t_ref = _t_ref(imu)
+    return run_samples(
+        np.ascontiguousarray(imu.t_s - t_ref),
+        np.ascontiguousarray(imu.gyro_rad_s, dtype=np.float64),
+        np.ascontiguousarray(imu.accel_m_s2, dtype=np.float64),
+        imu.temp_c,
+        np.ascontiguousarray(tv - t_ref),
+        np.ascontiguousarray(qv, dtype=np.float64),
+        sv,
+        cv,
+        settings or FilterSettings(),
+        kernels=kernels,
+        progress=progress,
+    )
 
 
 def run_forward(
@@ -197,11 +234,12 @@ def run_forward(
     *,
     smoother: bool = False,
     progress: ProgressFn | None = None,
+    kernels: str | None = None,
 ) -> tuple[AttitudeFilter, ForwardRecord]:
-    """Run the filter over the data; returns it (counters) and its forward record."""
+    """Run the filter over the data sample by sample; returns it (counters) and its forward record."""
     # Offline the measurements are fed in time order just before the IMU sample that passes them: the
     # live output predictor (delay_horizon_s) would only add work, so the state follows every sample.
-    filt = AttitudeFilter((settings or FilterSettings()).replace(delay_horizon_s=0.0))
+    filt = AttitudeFilter((settings or FilterSettings()).replace(delay_horizon_s=0.0), kernels=kernels)
     rec = filt.record(smoother=smoother)
     if vision is not None:
         tv, qv, sv, cv = _vision_arrays(vision)
@@ -210,7 +248,7 @@ def run_forward(
     # Times relative to the first IMU sample (as the service does): absolute epoch seconds (~1.7e9) would
     # quantise every dt to ~2e-7 s in float arithmetic. The record's epochs are relative; rec.t_ref_s is added
     # back to the outputs.
-    t_ref = float(imu.t_s[0]) if len(imu) else 0.0
+    t_ref = _t_ref(imu)
     rec.t_ref_s = t_ref
     tv = tv - t_ref
     # Plain lists: per-element numpy indexing would dominate the per-sample cost.
@@ -251,28 +289,44 @@ def fuse_offline(
     progress: ProgressFn | None = None,
     *,
     counters_out: dict[str, int] | None = None,
+    kernels: str | None = None,
 ) -> AttitudeTable:
     """Fused attitude at every IMU sample (from initialisation on) as an :class:`AttitudeTable`.
 
     ``imu`` body-frame gyro/accel; ``vision`` capture-time-stamped attitudes (``q_eb`` or Euler angles,
     ``sigma_rad`` per row when present; rows with an extra column ``ok`` = 0 are skipped). The filter's
     counters (accepted / rejected / too-old measurements, ...) are copied into ``counters_out`` if given.
+    ``kernels``: ``numba`` (the compiled forward pass, :mod:`fusion.filter_batch`) or ``numpy`` (the reference
+    filter); None: ``$RIG_FUSION_KERNELS``, else ``numba``.
     """
     if len(imu) < 2:
         raise RigInputError("fuse: the IMU table needs at least 2 samples")
-    filt, rec = run_forward(imu, vision, settings, smoother=smooth, progress=progress)
-    samples: list[Epoch] = [ep for ep in rec.epochs if ep.sample]
-    bits = np.array([ep.bits for ep in samples], dtype=np.int64)
+    from fusion import filter_kernels as fk  # the output-row layout (numba is imported on first kernel use)
+
+    kern = resolve_kernels(kernels)
+    res = None if smooth or kern == "numpy" else _run_batch(imu, vision, settings, progress, kern)
+    rec: ForwardRecord | None = None
+    if res is None:
+        filt, rec = run_forward(imu, vision, settings, smoother=smooth, progress=progress, kernels=kern)
+        samples: list[Epoch] = [ep for ep in rec.epochs if ep.sample]
+        rows = rows_from_epochs(samples)
+        t = np.array([ep.t for ep in samples])  # relative to t_ref
+        gyro = np.array([ep.gyro for ep in samples], dtype=np.float64).reshape(-1, 3)
+        accel = np.array([ep.accel for ep in samples], dtype=np.float64).reshape(-1, 3)
+    else:
+        filt, rows = res
+        t = (imu.t_s - _t_ref(imu)) - filt.settings.imu_delay_s
+        gyro, accel = imu.gyro_rad_s, imu.accel_m_s2
+    t_ref = _t_ref(imu)
+    bits = rows[:, fk.O_BITS].astype(np.int64)
     good = (bits & 1) != 0
     if not np.any(good):
         raise RigInputError(
             "fuse: the filter never initialised (no usable vision attitude and no static accelerometer window)"
         )
-    t = np.array([ep.t for ep in samples])  # relative to rec.t_ref_s
-    gyro = np.array([ep.gyro for ep in samples], dtype=np.float64)
-    accel = np.array([ep.accel for ep in samples], dtype=np.float64)
-    dT = np.array([ep.dT for ep in samples], dtype=np.float64)  # temperature − the filter's reference, °C
+    dT = rows[:, fk.O_DT]  # temperature − the filter's reference, °C
     if smooth:
+        assert rec is not None
         sm = rts_smooth(rec)
         idx = sm.index
         q = sm.q_eb
@@ -280,30 +334,33 @@ def fuse_offline(
         u = gyro[idx] - b - np.einsum("nij,nj->ni", sm.g_sensitivity, accel[idx]) - sm.temp_coeff * dT[idx, None]
         w = np.einsum("nij,nj->ni", sm.gyro_correction, u)
         # + what vision's correlated error leaves in the smoothed estimate (fusion.vision_noise)
-        vx_s = np.array([samples[k].vx[3:] for k in idx], dtype=np.float64).reshape(-1, 3)
+        vx_s = rows[idx, fk.O_VX + 3 : fk.O_VX + 6]
         P_att = sm.P_att + vx_s[:, :, None] * np.eye(3)
+        P_td = np.zeros((idx.size, 3))
     else:
         idx = np.nonzero(good)[0]
-        sel = [samples[k] for k in idx]
-        q = np.array([ep.q for ep in sel], dtype=np.float64)
-        b = np.array([ep.b for ep in sel], dtype=np.float64) + np.array([ep.m for ep in sel], dtype=np.float64)
-        C = np.array([ep.C for ep in sel], dtype=np.float64).reshape(-1, 3, 3)
-        G = np.array([ep.G for ep in sel], dtype=np.float64).reshape(-1, 3, 3)
-        K = np.array([ep.K for ep in sel], dtype=np.float64).reshape(-1, 3)
+        sel = rows[idx]
+        q = sel[:, fk.O_Q : fk.O_Q + 4]
+        b = sel[:, fk.O_B : fk.O_B + 3] + sel[:, fk.O_M : fk.O_M + 3]
+        C = sel[:, fk.O_C : fk.O_C + 9].reshape(-1, 3, 3)
+        G = sel[:, fk.O_G : fk.O_G + 9].reshape(-1, 3, 3)
+        K = sel[:, fk.O_K : fk.O_K + 3]
         u = gyro[idx] - b - np.einsum("nij,nj->ni", G, accel[idx]) - K * dT[idx, None]
         w = np.einsum("nij,nj->ni", C, u)
-        P_att = np.array([ep.P[:3, :3] for ep in sel if ep.P is not None]).reshape(-1, 3, 3)
-        vx_f = np.array([ep.vx[:3] for ep in sel], dtype=np.float64).reshape(-1, 3)
+        P_att = sel[:, fk.O_PATT : fk.O_PATT + 9].reshape(-1, 3, 3)
+        vx_f = sel[:, fk.O_VX : fk.O_VX + 3]
         P_att = P_att + vx_f[:, :, None] * np.eye(3)  # vision's correlated error (fusion.vision_noise)
-    td = np.array([samples[k].td for k in idx], dtype=np.float64)
+        P_td = sel[:, fk.O_PTD : fk.O_PTD + 3]
+    td = rows[idx, fk.O_TD]
+    var_td = rows[idx, fk.O_PTDTD]
     if filt.settings.time_offset_state and filt.settings.time_offset_output_clock == "vision":
-        q, P_att = _to_vision_clock(t[idx], q, w, td, P_att, [samples[k].P for k in idx], smooth)
+        q, P_att = _to_vision_clock(t[idx], q, w, td, P_att, P_td, var_td)
     q = hemisphere_continuous(q)
     euler = euler_from_quaternion(q)
     W = euler_rate_matrix(euler)
     rates = np.einsum("nij,nj->ni", W, w)
     sigma = euler_sigma_rad(euler, P_att)
-    nis = np.array([samples[k].nis for k in idx], dtype=np.float64)
+    nis = rows[idx, fk.O_NIS]
     b_eff = gyro[idx] - u  # = b + G f + K dT: the gyro offset at the current specific force and temperature
     extra = {
         EXTRA_COLUMNS[0]: b_eff[:, 0].copy(),
@@ -314,13 +371,11 @@ def fuse_offline(
     }
     if filt.settings.time_offset_state:
         extra[TIME_OFFSET_COLUMNS[0]] = td
-        extra[TIME_OFFSET_COLUMNS[1]] = np.sqrt(
-            np.maximum([samples[k].P[-1, -1] if samples[k].P is not None else np.nan for k in idx], 0.0)
-        )
+        extra[TIME_OFFSET_COLUMNS[1]] = np.sqrt(np.maximum(var_td, 0.0))
     if counters_out is not None:
         counters_out.update(filt.counters)
     return AttitudeTable(
-        t_s=t[idx] + rec.t_ref_s,
+        t_s=t[idx] + t_ref,
         euler_rad=euler,
         euler_rate_rad_s=rates,
         sigma_rad=sigma,
