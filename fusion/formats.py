@@ -21,8 +21,8 @@ non-increasing time.
 from __future__ import annotations
 
 import csv as csv_module
-import io
 import math
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +47,7 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 ATTITUDE_COLUMNS = ("t_s", "roll_deg", "pitch_deg", "yaw_deg")
 _RATE_COLUMNS = ("roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s")
@@ -61,6 +62,11 @@ COV_ROTVEC_COLUMNS = (
 axes (FRD) with ``q_true = q ⊗ exp(δθ)``. Defined at every attitude, also where the Euler 1σ is not."""
 _TRIU = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 IMU_COLUMNS = ("t_s", "gx_rad_s", "gy_rad_s", "gz_rad_s", "ax_m_s2", "ay_m_s2", "az_m_s2")
+
+
+def _check_t_ns(t_ns: IntArray | None, n: int) -> None:
+    if t_ns is not None and t_ns.shape != (n,):
+        raise RigInputError(f"t_ns must have shape ({n},), got {t_ns.shape}")
 
 
 class FormatError(RigInputError):
@@ -88,9 +94,13 @@ class AttitudeTable:
     given, ``sigma_rad`` may be NaN (Euler 1σ undefined near ±90° pitch)."""
     extra: dict[str, FloatArray] = field(default_factory=dict)
     """Other numeric columns by name, (N,) each."""
+    t_ns: IntArray | None = None
+    """(N,) the same times as integer nanoseconds, exact as written in the file (``t_s`` as a float64 of epoch
+    seconds is only good to ~2.4e-7 s), or None. Readers fill it; writers use it for the time column."""
 
     def __post_init__(self) -> None:
         n = self.t_s.shape[0]
+        _check_t_ns(self.t_ns, n)
         for label, arr, width in (
             ("euler_rad", self.euler_rad, 3),
             ("euler_rate_rad_s", self.euler_rate_rad_s, 3),
@@ -129,9 +139,13 @@ class ImuTable:
     """(N, 3) specific force along body x, y, z, m/s² (level at rest: z = −9.80665)."""
     temp_c: FloatArray | None = None
     """(N,) sensor temperature, °C, or None."""
+    t_ns: IntArray | None = None
+    """(N,) the sample times as integer nanoseconds, exact as written in the file, or None (see
+    :attr:`AttitudeTable.t_ns`)."""
 
     def __post_init__(self) -> None:
         n = self.t_s.shape[0]
+        _check_t_ns(self.t_ns, n)
         if self.gyro_rad_s.shape != (n, 3) or self.accel_m_s2.shape != (n, 3):
             raise RigInputError(
                 f"ImuTable needs gyro and accel of shape ({n}, 3), got {self.gyro_rad_s.shape}, {self.accel_m_s2.shape}"
@@ -153,19 +167,106 @@ class _Csv:
     header_line: int
     rows: list[list[str]]
     row_lines: list[int]
+    data: FloatArray | None = None
+    """Fast path: every cell parsed at once (N, width); ``rows`` / ``row_lines`` are then empty, and any check that
+    fails is repeated on the row-by-row parse, which names the line."""
+    body: str = ""
+    """Fast path: the text after the header row."""
 
     def col(self, name: str) -> int:
         return self.header.index(name)
 
+    @property
+    def n_rows(self) -> int:
+        return len(self.rows) if self.data is None else int(self.data.shape[0])
 
-def _load(path: str | Path) -> _Csv:
-    p = str(path)
+    def text_column(self, j: int) -> list[str]:
+        """The cells of column ``j`` as written."""
+        if self.data is None:
+            return [row[j] for row in self.rows]
+        lines = [ln for ln in self.body.split("\n") if ln.strip()]
+        if j == 0:
+            return [ln.split(",", 1)[0].strip() for ln in lines]
+        return [ln.split(",")[j].strip() for ln in lines]
+
+
+class _RecheckError(Exception):
+    """A check failed on the fast parse: repeat it row by row (for the message naming file, line and column)."""
+
+
+def _read_text(p: str) -> str:
     try:
         # utf-8-sig: a byte-order mark (spreadsheets, Windows tools) is not part of the first column's name
         with open(p, encoding="utf-8-sig", newline="") as fh:
-            text = fh.read()
+            return fh.read()
     except UnicodeDecodeError as exc:
         raise FormatError(f"{p}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from exc
+
+
+def _load_fast(p: str, text: str) -> _Csv | None:
+    """Plain numeric files (no quotes, no comment or blank lines after the header, LF line ends, every cell a
+    number): all cells in one vectorised parse. None: anything else (the row-by-row parse takes it)."""
+    pos, lineno, end = 0, 0, len(text)
+    line = ""
+    while pos < end:
+        nl = text.find("\n", pos)
+        stop = end if nl < 0 else nl
+        lineno += 1
+        line = text[pos:stop].strip()
+        pos = stop + 1
+        if line and not line.startswith("#"):
+            break
+    else:
+        return None
+    body = text[pos:]
+    if '"' in line or '"' in body or "#" in body or "\r" in text or "\n\n" in body:
+        return None
+    header = [c.strip() for c in line.split(",")]
+    if len(set(header)) != len(header):
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # (loadtxt warns on an empty body)
+            data = np.loadtxt(
+                p, delimiter=",", dtype=np.float64, ndmin=2, comments=None, skiprows=lineno, encoding="utf-8-sig"
+            )
+    except (ValueError, UserWarning):
+        return None
+    if data.shape[0] == 0 or data.shape[1] != len(header):
+        return None
+    return _Csv(p, header, lineno, [], [], data, body)
+
+
+_EXACT_FLOAT_TIME_S = 1e6
+
+
+def _ns_from_text(cells: list[str]) -> IntArray | None:
+    """Decimal seconds as written (``[-]int[.frac]``) → exact integer nanoseconds (digits past 1 ns dropped);
+    None if a cell has another form (exponent, inf, nan)."""
+    joined = "".join(cells)
+    if not cells or any(c in joined for c in "eEnNiIxX"):
+        return None
+    try:
+        a = np.array(cells, dtype=str)
+        neg = np.strings.startswith(a, "-")
+        a = np.strings.lstrip(a, "+-")
+        ip, _, fp = np.strings.partition(a, ".")
+        ip = np.where(np.strings.str_len(ip) == 0, "0", ip)
+        fp = np.strings.ljust(fp.astype("U9"), 9, "0")  # (the cast to 9 characters drops sub-ns digits)
+        ns = ip.astype(np.int64) * 1_000_000_000 + fp.astype(np.int64)
+    except (ValueError, OverflowError):
+        return None
+    out: IntArray = np.where(neg, -ns, ns)
+    return out
+
+
+def _load(path: str | Path, *, fast: bool = True) -> _Csv:
+    p = str(path)
+    text = _read_text(p)
+    if fast:
+        csv = _load_fast(p, text)
+        if csv is not None:
+            return csv
     header: list[str] | None = None
     header_line = 0
     rows: list[list[str]] = []
@@ -196,7 +297,7 @@ def read_csv_rows(path: str | Path) -> tuple[list[str], int, list[tuple[int, lis
     (column names, header line number, [(line number, cells)] of the data rows). Comments, blank lines, a
     byte-order mark, CRLF and quotes are handled; a row whose number of fields differs from the header's, or no
     data row, is a :class:`FormatError` naming the file and line."""
-    csv = _load(path)
+    csv = _load(path, fast=False)
     _check_rows(csv)
     return csv.header, csv.header_line, list(zip(csv.row_lines, csv.rows, strict=True))
 
@@ -216,6 +317,11 @@ def _require(csv: _Csv, names: Sequence[str]) -> None:
 
 def _column(csv: _Csv, name: str, *, allow_empty: bool = False) -> FloatArray:
     j = csv.col(name)
+    if csv.data is not None:
+        col: FloatArray = csv.data[:, j]
+        if not np.all(np.isfinite(col)):
+            raise _RecheckError(name)
+        return col
     out = np.empty(len(csv.rows), dtype=np.float64)
     for i, row in enumerate(csv.rows):
         if allow_empty and j < len(row) and row[j] == "":
@@ -248,6 +354,8 @@ def _optional(csv: _Csv, names: Sequence[str], *, allow_empty: bool = False) -> 
 
 
 def _check_rows(csv: _Csv) -> None:
+    if csv.data is not None:
+        return  # (the fast parse has every row of the header's width, and at least one)
     width = len(csv.header)
     for i, row in enumerate(csv.rows):
         if len(row) != width:
@@ -256,16 +364,27 @@ def _check_rows(csv: _Csv) -> None:
         raise FormatError(f"{csv.path}: header but no data rows")
 
 
-def _time(csv: _Csv) -> FloatArray:
+def _time(csv: _Csv) -> tuple[FloatArray, IntArray | None]:
+    """The time column (s) and the same as exact integer nanoseconds (None where the cells are not plain
+    decimals)."""
     t = _column(csv, "t_s")
     bad = np.nonzero(np.diff(t) <= 0.0)[0]
+    if bad.size and csv.data is not None:
+        raise _RecheckError("t_s")
     if bad.size:
         i = int(bad[0]) + 1
         raise FormatError(
             f"{csv.path}:{csv.row_lines[i]}: column 't_s': time {float(t[i])!r} does not increase"
             f" (previous {float(t[i - 1])!r})"
         )
-    return t
+    if float(np.max(np.abs(t))) < _EXACT_FLOAT_TIME_S:
+        # |t| < 1e6 s: the float64 is within 1e-10 s of the decimal as written, so its nanoseconds are exact
+        t_ns: IntArray | None = np.rint(t * 1e9).astype(np.int64)
+    else:
+        t_ns = _ns_from_text(csv.text_column(csv.col("t_s")))
+    if t_ns is not None and (t_ns.shape != t.shape or np.any(np.diff(t_ns) <= 0)):
+        t_ns = None
+    return t, t_ns
 
 
 def _extra(csv: _Csv, used: Iterable[str]) -> dict[str, FloatArray]:
@@ -275,6 +394,9 @@ def _extra(csv: _Csv, used: Iterable[str]) -> dict[str, FloatArray]:
         if name in used_set:
             continue
         j = csv.col(name)
+        if csv.data is not None:
+            out[name] = csv.data[:, j].copy()
+            continue
         try:
             out[name] = np.array([float(r[j]) for r in csv.rows], dtype=np.float64)
         except ValueError:
@@ -284,10 +406,16 @@ def _extra(csv: _Csv, used: Iterable[str]) -> dict[str, FloatArray]:
 
 def read_attitude_csv(path: str | Path) -> AttitudeTable:
     """Read an attitude CSV into an :class:`AttitudeTable` (radians)."""
-    csv = _load(path)
+    try:
+        return _attitude_table(_load(path))
+    except _RecheckError:
+        return _attitude_table(_load(path, fast=False))
+
+
+def _attitude_table(csv: _Csv) -> AttitudeTable:
     _require(csv, ATTITUDE_COLUMNS)
     _check_rows(csv)
-    t = _time(csv)
+    t, t_ns = _time(csv)
     euler = np.deg2rad(_columns(csv, ATTITUDE_COLUMNS[1:]))
     cov6 = _optional(csv, COV_ROTVEC_COLUMNS)
     # Euler 1σ and rates may be left empty where undefined (gimbal band) when the covariance is on file.
@@ -297,20 +425,23 @@ def read_attitude_csv(path: str | Path) -> AttitudeTable:
     pqr = _optional(csv, _BODY_RATE_COLUMNS)
     cov: FloatArray | None = None
     if cov6 is not None:
-        cov = np.empty((len(csv.rows), 3, 3))
+        cov = np.empty((csv.n_rows, 3, 3))
         for k, (a, b) in enumerate(_TRIU):
             cov[:, a, b] = cov6[:, k]
             cov[:, b, a] = cov6[:, k]
         bad = np.nonzero(np.any(np.diagonal(cov, axis1=1, axis2=2) < 0.0, axis=1))[0]
         if bad.size:
+            _recheck_fast(csv)
             raise FormatError(f"{csv.path}:{csv.row_lines[int(bad[0])]}: covariance diagonal must be >= 0")
     if sigma is not None and np.any(sigma < 0):
+        _recheck_fast(csv)
         i = int(np.nonzero(np.any(sigma < 0, axis=1))[0][0])
         raise FormatError(f"{csv.path}:{csv.row_lines[i]}: sigma columns must be >= 0")
     if q is not None:
         norms = np.linalg.norm(q, axis=1)
         bad = np.nonzero(np.abs(norms - 1.0) > 1e-3)[0]
         if bad.size:
+            _recheck_fast(csv)
             i = int(bad[0])
             raise FormatError(f"{csv.path}:{csv.row_lines[i]}: quaternion qw..qz has norm {norms[i]:.6f}, not 1")
     used = (*ATTITUDE_COLUMNS, *_RATE_COLUMNS, *_SIGMA_COLUMNS, *_Q_COLUMNS, *_BODY_RATE_COLUMNS, *COV_ROTVEC_COLUMNS)
@@ -323,24 +454,47 @@ def read_attitude_csv(path: str | Path) -> AttitudeTable:
         body_rate_rad_s=pqr,
         cov_rotvec_rad2=cov,
         extra=_extra(csv, used),
+        t_ns=t_ns,
     )
 
 
 def read_imu_csv(path: str | Path) -> ImuTable:
     """Read an IMU CSV into an :class:`ImuTable`."""
-    csv = _load(path)
+    try:
+        return _imu_table(_load(path))
+    except _RecheckError:
+        return _imu_table(_load(path, fast=False))
+
+
+def _imu_table(csv: _Csv) -> ImuTable:
     _require(csv, IMU_COLUMNS)
     _check_rows(csv)
-    t = _time(csv)
+    t, t_ns = _time(csv)
     return ImuTable(
         t_s=t,
         gyro_rad_s=_columns(csv, IMU_COLUMNS[1:4]),
         accel_m_s2=_columns(csv, IMU_COLUMNS[4:7]),
         temp_c=_column(csv, "temp_c") if "temp_c" in csv.header else None,
+        t_ns=t_ns,
     )
 
 
+def _recheck_fast(csv: _Csv) -> None:
+    if csv.data is not None:
+        raise _RecheckError("row check")
+
+
 # --- writing -----------------------------------------------------------------------------------------------
+
+
+def _time_text(t_ns: IntArray) -> list[str]:
+    """Exact ``%.6f`` of integer-nanosecond times (rounded half up to the microsecond)."""
+    us = (t_ns + 500) // 1000
+    a = np.abs(us)
+    whole, frac = (a // 1_000_000).tolist(), (a % 1_000_000).tolist()
+    return [
+        f"-{w}.{f:06d}" if neg else f"{w}.{f:06d}" for w, f, neg in zip(whole, frac, (us < 0).tolist(), strict=True)
+    ]
 
 
 def _write(
@@ -350,28 +504,38 @@ def _write(
     fmts: list[str],
     comments: Iterable[str],
     empty_if_nan: Sequence[int] = (),
+    t_ns: IntArray | None = None,
 ) -> None:
+    """One line per row, ``fmts`` (printf) per column, as ``numpy.savetxt`` writes them (one format operation per
+    row); NaN in the ``empty_if_nan`` columns is an empty cell; ``t_ns`` given: column 0 written exactly from it."""
     data = np.column_stack(cols) if cols else np.empty((0, 0))
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
+    line_fmt = ",".join(fmts)
+    rows = data.tolist()
+    if t_ns is not None and rows and np.all(np.abs(t_ns * 1e-9 - data[:, 0]) <= 1e-6):
+        # (the exact stamps only where they are the time column's: a table whose t_s was changed is written as is)
+        line_fmt = ",".join(["%s", *fmts[1:]])
+        for row, ts in zip(rows, _time_text(t_ns), strict=True):
+            row[0] = ts
+    lines = [line_fmt % tuple(r) for r in rows]
+    cells = list(empty_if_nan)
+    if data.size and cells:
+        # An undefined value (an Euler 1σ or rate in the gimbal band) is an empty cell in those columns.
+        for i in np.nonzero(np.any(np.isnan(data[:, cells]), axis=1))[0].tolist():
+            parts = lines[i].split(",")
+            for j in cells:
+                if parts[j].lstrip("+-") == "nan":
+                    parts[j] = ""
+            lines[i] = ",".join(parts)
     with open(p, "w", encoding="utf-8", newline="\n") as fh:
         for c in comments:
             for line in str(c).splitlines():
                 fh.write(f"# {line}\n")
         fh.write(",".join(names) + "\n")
-        cells = list(empty_if_nan)
-        if data.size and cells and np.any(np.isnan(data[:, cells])):
-            # An undefined value (an Euler 1σ or rate in the gimbal band) is an empty cell in those columns.
-            buf = io.StringIO()
-            np.savetxt(buf, data, fmt=fmts, delimiter=",")
-            for line in buf.getvalue().splitlines():
-                parts = line.split(",")
-                for j in cells:
-                    if parts[j].lstrip("+-") == "nan":
-                        parts[j] = ""
-                fh.write(",".join(parts) + "\n")
-        else:
-            np.savetxt(fh, data, fmt=fmts, delimiter=",")
+        if lines:
+            fh.write("\n".join(lines))
+            fh.write("\n")
 
 
 def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterable[str] = ()) -> None:
@@ -400,7 +564,7 @@ def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterabl
         names.append(name)
         cols.append(col)
         fmts.append("%.9g")
-    _write(path, names, cols, fmts, comments, undefined_ok)
+    _write(path, names, cols, fmts, comments, undefined_ok, table.t_ns)
 
 
 def write_imu_csv(path: str | Path, table: ImuTable, comments: Iterable[str] = ()) -> None:
@@ -412,4 +576,4 @@ def write_imu_csv(path: str | Path, table: ImuTable, comments: Iterable[str] = (
         names.append("temp_c")
         cols.append(table.temp_c)
         fmts.append("%.3f")
-    _write(path, names, cols, fmts, comments)
+    _write(path, names, cols, fmts, comments, t_ns=table.t_ns)

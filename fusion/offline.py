@@ -59,9 +59,26 @@ TIME_OFFSET_COLUMNS = ("time_offset_s", "time_offset_sigma_s")
 _PROGRESS_EVERY = 2000
 
 
+def _relative_times(imu: ImuTable, vision: AttitudeTable | None) -> tuple[FloatArray, FloatArray]:
+    """IMU and vision times relative to the first IMU sample (s; vision: every row, before ``_vision_arrays``'s
+    selection). From the exact integer-nanosecond stamps where the files gave them: absolute epoch seconds
+    (~1.7e9) parsed into float64 are only good to ~1.2e-7 s, which would quantise every interval."""
+    t_ref = _t_ref(imu)
+    exact = imu.t_ns is not None and len(imu) > 0
+    t_imu = (imu.t_ns - imu.t_ns[0]) * 1e-9 if exact and imu.t_ns is not None else imu.t_s - t_ref
+    if vision is None:
+        return np.ascontiguousarray(t_imu), np.zeros(0)
+    if exact and imu.t_ns is not None and vision.t_ns is not None:
+        tv = (vision.t_ns - imu.t_ns[0]) * 1e-9
+    else:
+        tv = vision.t_s - t_ref
+    return np.ascontiguousarray(t_imu), np.ascontiguousarray(tv)
+
+
 def _vision_arrays(
-    vision: AttitudeTable,
+    vision: AttitudeTable, t_rel: FloatArray | None = None
 ) -> tuple[FloatArray, FloatArray, FloatArray | None, FloatArray | None]:
+    """Capture times (``t_rel``, else the table's), quaternions, Euler 1σ and covariances of the usable rows."""
     q = vision.q_eb if vision.q_eb is not None else quaternion_from_euler(vision.euler_rad)
     keep = np.ones(len(vision), dtype=bool)
     ok = vision.extra.get("ok")
@@ -73,7 +90,7 @@ def _vision_arrays(
         # Euler 1σ only: rows where it is undefined (gimbal band, empty cells) cannot be weighted: skipped.
         keep &= np.all(np.isfinite(sigma), axis=1)
     return (
-        vision.t_s[keep],
+        (vision.t_s if t_rel is None else t_rel)[keep],
         q[keep],
         None if sigma is None or cov is not None else sigma[keep],
         None if cov is None else cov[keep],
@@ -207,17 +224,17 @@ def _run_batch(
     """The compiled forward pass (:func:`fusion.filter_batch.run_samples`), fed as :func:`run_forward` feeds."""
     from fusion.filter_batch import run_samples
 
+    t_imu, tv_all = _relative_times(imu, vision)
     if vision is not None:
-        tv, qv, sv, cv = _vision_arrays(vision)
+        tv, qv, sv, cv = _vision_arrays(vision, tv_all)
     else:
         tv, qv, sv, cv = np.zeros(0), np.zeros((0, 4)), None, None
-    t_ref = _t_ref(imu)
     return run_samples(
-        np.ascontiguousarray(imu.t_s - t_ref),
+        t_imu,
         np.ascontiguousarray(imu.gyro_rad_s, dtype=np.float64),
         np.ascontiguousarray(imu.accel_m_s2, dtype=np.float64),
         imu.temp_c,
-        np.ascontiguousarray(tv - t_ref),
+        np.ascontiguousarray(tv),
         np.ascontiguousarray(qv, dtype=np.float64),
         sv,
         cv,
@@ -241,18 +258,17 @@ def run_forward(
     # live output predictor (delay_horizon_s) would only add work, so the state follows every sample.
     filt = AttitudeFilter((settings or FilterSettings()).replace(delay_horizon_s=0.0), kernels=kernels)
     rec = filt.record(smoother=smoother)
-    if vision is not None:
-        tv, qv, sv, cv = _vision_arrays(vision)
-    else:
-        tv, qv, sv, cv = np.zeros(0), np.zeros((0, 4)), None, None
     # Times relative to the first IMU sample (as the service does): absolute epoch seconds (~1.7e9) would
     # quantise every dt to ~2e-7 s in float arithmetic. The record's epochs are relative; rec.t_ref_s is added
     # back to the outputs.
-    t_ref = _t_ref(imu)
-    rec.t_ref_s = t_ref
-    tv = tv - t_ref
+    t_rel, tv_all = _relative_times(imu, vision)
+    if vision is not None:
+        tv, qv, sv, cv = _vision_arrays(vision, tv_all)
+    else:
+        tv, qv, sv, cv = np.zeros(0), np.zeros((0, 4)), None, None
+    rec.t_ref_s = _t_ref(imu)
     # Plain lists: per-element numpy indexing would dominate the per-sample cost.
-    t_imu, gyro, accel = (imu.t_s - t_ref).tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
+    t_imu, gyro, accel = t_rel.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
     temp: list[float | None] = imu.temp_c.tolist() if imu.temp_c is not None else [None] * len(t_imu)
     n = len(t_imu)
     j, nv = 0, tv.size
@@ -315,7 +331,7 @@ def fuse_offline(
         accel = np.array([ep.accel for ep in samples], dtype=np.float64).reshape(-1, 3)
     else:
         filt, rows = res
-        t = (imu.t_s - _t_ref(imu)) - filt.settings.imu_delay_s
+        t = _relative_times(imu, None)[0] - filt.settings.imu_delay_s
         gyro, accel = imu.gyro_rad_s, imu.accel_m_s2
     t_ref = _t_ref(imu)
     bits = rows[:, fk.O_BITS].astype(np.int64)
@@ -376,6 +392,7 @@ def fuse_offline(
         counters_out.update(filt.counters)
     return AttitudeTable(
         t_s=t[idx] + t_ref,
+        t_ns=None if imu.t_ns is None else imu.t_ns[0] + np.rint(t[idx] * 1e9).astype(np.int64),
         euler_rad=euler,
         euler_rate_rad_s=rates,
         sigma_rad=sigma,
