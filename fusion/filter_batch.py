@@ -186,6 +186,8 @@ class _Bridge:
         core.temp_ref_c = _none(v[k._TREF])
         core.temp_in = temp_in
         st.P = self.P.copy()
+        # the façade's newest sample (offline: no output predictor, the state is at the newest sample)
+        self.filt._newest_t, self.filt._newest_g, self.filt._newest_a = core.t, core.g, core.a
 
 
 def _vision_noise(

@@ -984,7 +984,7 @@ def warm_up() -> dict[str, float]:
     m = 4
     pos = np.array([1, 0, 0], dtype=np.int64)
     run_batch(
-        np.arange(m) * 0.01, np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m), np.array([0.015]),
+        np.arange(m, dtype=np.float64) * 0.01, np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m), np.array([0.015]),
         np.array([[1.0, 0.0, 0.0, 0.0]]), R[None], x, P, cf, ci, qd, qd, np.zeros(len(CNT_NAMES), dtype=np.int64),
         np.zeros((m, NO)), pos, m, 0.0,
     )  # fmt: skip

@@ -1,0 +1,188 @@
+"""The compiled (numba) kernels against the numpy reference: the drop-in kernels on seeded matrices, and the
+whole filter — offline (the compiled batch pass, its hand-overs to the reference filter at IMU gaps and
+re-initialisations), smoothed and live per sample — on seeded data with the time-offset state."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fusion import filter_kernels as fk
+from fusion import filter_math as fm
+from fusion.conventions import quaternion_from_rotvec, quaternion_multiply
+from fusion.ekf import AttitudeFilter, FilterSettings
+from fusion.errors import RigInputError
+from fusion.filter_sim import SimpleImuErrors, simulate_gyro_accel, simulate_vision
+from fusion.formats import AttitudeTable, ImuTable
+from fusion.motion import make_scenario
+from fusion.offline import _run_batch, fuse_offline
+
+EQUAL_TOL = 1e-10
+"""Largest difference allowed between the compiled and the reference results (angles rad, covariances, rates)."""
+NIS_REL_TOL = 1e-10
+"""... and relative, for the NIS (a ratio of small numbers)."""
+IMU_RATE_HZ = 200.0
+DURATION_S = 12.0
+
+
+def _random_cov(rng: np.random.Generator, n: int) -> np.ndarray:
+    A = rng.standard_normal((n, n)) * 1e-2
+    return A @ A.T + np.eye(n) * 1e-6
+
+
+def test_drop_in_kernels_equal_the_reference() -> None:
+    rng = np.random.default_rng(11)
+    for n in (16, 31):
+        P = _random_cov(rng, n)
+        T = rng.standard_normal((3, n))
+        qd = rng.random(n) * 1e-6
+        for gap, gm_from in ((0.0, 0), (0.3, n - 4)):
+            a = fk.propagate_cov(P, T, qd, 0.01, gap, gm_from, 0.97, 1e-6)
+            b = fm.propagate_cov(P, T, qd, 0.01, gap, gm_from, 0.97, 1e-6)
+            assert np.max(np.abs(a - b)) <= EQUAL_TOL * np.max(np.abs(b))
+        z = rng.standard_normal(3) * 1e-3
+        R = _random_cov(rng, 3) * 1e-2
+        H3 = rng.standard_normal((3, 3))
+        h = rng.standard_normal(3)
+        for H, hl, upd in ((None, None, True), (None, h, True), (None, h, False), (H3, None, True), (H3, h, False)):
+            dx1, P1, nis1 = fk.joseph_update_att(P, z, R, H, hl, update_last=upd)
+            dx2, P2, nis2 = fm.joseph_update_att(P, z, R, H, hl, update_last=upd)
+            assert P1 is not None and P2 is not None
+            assert np.max(np.abs(dx1 - dx2)) <= EQUAL_TOL * max(np.max(np.abs(dx2)), 1e-12)
+            assert np.max(np.abs(P1 - P2)) <= EQUAL_TOL * np.max(np.abs(P2))
+            assert abs(nis1 - nis2) <= NIS_REL_TOL * abs(nis2)
+        _, P_sing, nis_sing = fk.joseph_update_att(np.zeros((n, n)), z, np.zeros((3, 3)), None)
+        assert P_sing is None and math.isnan(nis_sing)  # a singular S fails, as the reference's
+        P1, P2 = P.copy(), P.copy()
+        fk.reset_attitude_cov(P1, (0.01, -0.02, 0.03))
+        fm.reset_attitude_cov(P2, (0.01, -0.02, 0.03))
+        assert np.max(np.abs(P1 - P2)) <= EQUAL_TOL * np.max(np.abs(P2))
+
+
+def _settings() -> FilterSettings:
+    """31 error states: full calibration, g-sensitivity, temperature, Gauss–Markov bias and the time offset."""
+    return FilterSettings(
+        g_sensitivity_states=True,
+        gyro_temp_states=True,
+        gyro_bias_gm_states=True,
+        lever_arm_b_m=(0.05, -0.02, 0.1),
+    )
+
+
+def _data(seed: int) -> tuple[ImuTable, AttitudeTable]:
+    """rig-3dof at 200 Hz with a temperature ramp, a 0.2 s IMU gap, 3 ms of time offset; vision at 50 Hz with
+    a 1 s dropout (gravity updates) and 1.6 s of a wrong attitude (rejections, then a re-initialisation)."""
+    sc = make_scenario("rig-3dof")
+    imu, _ = simulate_gyro_accel(
+        sc, rate_hz=IMU_RATE_HZ, duration_s=DURATION_S, seed=seed, errors=SimpleImuErrors(), t0_s=0.0
+    )
+    keep = ~((imu.t_s > 6.0) & (imu.t_s < 6.2))
+    t = imu.t_s[keep] + 0.003
+    temp = 25.0 + 0.5 * t
+    imu = ImuTable(t_s=t, gyro_rad_s=imu.gyro_rad_s[keep], accel_m_s2=imu.accel_m_s2[keep], temp_c=temp)
+    vis = simulate_vision(
+        sc, rate_hz=50.0, duration_s=DURATION_S, sigma_rad=math.radians(0.05), seed=100 + seed, t0_s=0.0021,
+        dropouts_s=((3.0, 4.0),),
+    )  # fmt: skip
+    q = vis.q_eb.copy()
+    wrong = (vis.t_s > 8.0) & (vis.t_s < 9.6)
+    q[wrong] = quaternion_multiply(q[wrong], quaternion_from_rotvec(np.array([0.0, 0.0, math.radians(8.0)])))
+    table = dataclasses.replace(vis.table(math.radians(0.05)), q_eb=q)
+    return imu, table
+
+
+def _assert_tables_equal(a: AttitudeTable, b: AttitudeTable) -> None:
+    assert len(a) == len(b)
+    np.testing.assert_array_equal(a.t_s, b.t_s)
+    for name in ("euler_rad", "euler_rate_rad_s", "sigma_rad", "q_eb", "body_rate_rad_s", "cov_rotvec_rad2"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert np.max(np.abs(x - y)) <= EQUAL_TOL, name
+    assert a.extra.keys() == b.extra.keys()
+    for name, x in a.extra.items():
+        y = b.extra[name]
+        finite = np.abs(y[np.isfinite(y)])
+        tol = NIS_REL_TOL * float(np.max(finite, initial=0.0)) if name == "nis" else EQUAL_TOL
+        np.testing.assert_allclose(x, y, rtol=0.0, atol=tol, err_msg=name)
+
+
+def test_offline_compiled_pass_equals_the_reference() -> None:
+    imu, vis = _data(1)
+    s = _settings()
+    assert s.n_states == 31
+    batch = _run_batch(imu, vis, s, None, "numba")
+    assert batch is not None  # the compiled pass took the run (no fallback to the reference throughout)
+    c_nb: dict[str, int] = {}
+    c_np: dict[str, int] = {}
+    a = fuse_offline(imu, vis, s, kernels="numba", counters_out=c_nb)
+    b = fuse_offline(imu, vis, s, kernels="numpy", counters_out=c_np)
+    assert c_nb == c_np
+    # the data exercise what the kernel hands over or covers: a gap, a re-initialisation, gravity updates
+    assert c_np["imu_gaps"] == 1 and c_np["reinitialisations"] >= 1 and c_np["gravity_accepted"] > 0
+    assert c_np["vision_rejected"] > 0
+    _assert_tables_equal(a, b)
+    assert "time_offset_s" in a.extra
+
+
+def test_offline_default_settings_and_no_vision_equal_the_reference() -> None:
+    imu, vis = _data(2)
+    imu = dataclasses.replace(imu, temp_c=None)
+    for v in (vis, None):
+        _assert_tables_equal(fuse_offline(imu, v, kernels="numba"), fuse_offline(imu, v, kernels="numpy"))
+
+
+def test_smoother_and_live_paths_equal_the_reference() -> None:
+    imu, vis = _data(3)
+    s = _settings()
+    _assert_tables_equal(fuse_offline(imu, vis, s, smooth=True, kernels="numba"),
+                         fuse_offline(imu, vis, s, smooth=True, kernels="numpy"))  # fmt: skip
+    # live: 30 ms late vision in arrival order, the estimate after every sample
+    out = {}
+    for k in ("numba", "numpy"):
+        filt = AttitudeFilter(s, kernels=k)
+        assert filt.kernels == k
+        j, est = 0, []
+        tv, qv, sv = vis.t_s, vis.q_eb, vis.sigma_rad
+        assert qv is not None and sv is not None
+        for i, t in enumerate(imu.t_s[:1200].tolist()):
+            while j < tv.size and tv[j] + 0.03 <= t:
+                filt.add_vision(float(tv[j]), qv[j], sv[j])
+                j += 1
+            e = filt.add_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i], None if imu.temp_c is None else imu.temp_c[i])
+            if e is not None:
+                est.append(np.concatenate([e.q_eb, e.cov_rotvec_rad2.ravel(), [e.time_offset_s or 0.0]]))
+        out[k] = (np.array(est), dict(filt.counters))
+    assert out["numba"][1] == out["numpy"][1]
+    assert np.max(np.abs(out["numba"][0] - out["numpy"][0])) <= EQUAL_TOL
+
+
+def test_kernel_selection(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("RIG_FUSION_KERNELS", "numpy")
+    assert AttitudeFilter().kernels == "numpy"
+    monkeypatch.setenv("RIG_FUSION_KERNELS", "fortran")
+    with pytest.raises(RigInputError, match="RIG_FUSION_KERNELS"):
+        AttitudeFilter()
+    monkeypatch.delenv("RIG_FUSION_KERNELS")
+    assert AttitudeFilter().kernels == "numba"
+    with pytest.raises(RigInputError, match="kernels must be one of"):
+        AttitudeFilter(kernels="cuda")
+
+
+def test_kernels_compile_without_a_writable_cache(tmp_path: object) -> None:
+    """No cache location (a read-only install, no writable home): the kernels compile in memory."""
+    code = (
+        "import numba\n"
+        "def refuse(*a, **k):\n"
+        "    raise RuntimeError('cannot cache function: no locator available')\n"
+        "real = numba.njit\n"
+        "numba.njit = lambda *a, **k: refuse() if k.get('cache') else real(*a, **k)\n"
+        "from fusion import filter_kernels as fk\n"
+        "import numpy as np\n"
+        "print(fk.reset_attitude_cov.__module__, fk._reset_nb._cache.__class__.__name__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert "NullCache" in out.stdout
