@@ -749,6 +749,142 @@ def offsets_study(
 # --- main ----------------------------------------------------------------------------------------------------------
 
 
+# --- speed ---------------------------------------------------------------------------------------------------------
+
+SPEED_IMU_HZ = 1000.0
+SPEED_VISION_HZ = 100.0
+TARGET_FUSE_VS_IMUFUSION = 0.5
+TARGET_LIVE_SAMPLES_PER_S = 30_000.0
+
+
+def _rig_exe() -> list[str]:
+    exe = Path(sys.executable).with_name("rig")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "services.cli"]
+
+
+def _timed_subprocess(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, float, str]:
+    """(wall s, CPU s of the child, stderr) of one run of ``cmd``."""
+    import os
+    import resource
+    import subprocess
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **(env or {})}, check=False)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if res.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed: {res.stderr.strip()}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, res.stderr
+
+
+def _live_rate(imu: ImuTable, vis_t: FloatArray, vis_q: FloatArray, sig: FloatArray, settings: FilterSettings,
+               kernels: str) -> tuple[float, float, FloatArray]:  # fmt: skip
+    """Per-sample live API (add_vision 30 ms late, add_imu → estimate every sample): (samples/s wall, samples/s
+    CPU, fused quaternions)."""
+    tl, gl, al = imu.t_s.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist()
+    temps: list[float | None] = imu.temp_c.tolist() if imu.temp_c is not None else [None] * len(tl)
+    tv, qv, sv = vis_t.tolist(), vis_q.tolist(), sig.tolist()
+    filt = AttitudeFilter(settings, kernels=kernels)
+    q_out = []
+    j = 0
+    w0, c0 = time.perf_counter(), time.process_time()
+    for i in range(len(tl)):
+        ti = tl[i]
+        while j < len(tv) and tv[j] + LATENCY_S <= ti:
+            filt.add_vision(tv[j], qv[j], sv[j])
+            j += 1
+        est = filt.add_imu(ti, gl[i], al[i], temps[i])
+        if est is not None:
+            q_out.append(est.q_eb)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    return len(tl) / wall, len(tl) / cpu, np.array(q_out)
+
+
+def speed_study(duration_s: float, live_s: float, out_dir: Path, compile_check: bool) -> list[str]:
+    """`rig fuse` (a real subprocess, start-up and I/O included) vs imufusion per sample on one data set, the
+    live per-sample API with the compiled kernels vs the numpy reference, import and compile times."""
+    import tempfile
+
+    from fusion.conventions import euler_from_quaternion
+    from fusion.formats import AttitudeTable, read_attitude_csv, write_attitude_csv, write_imu_csv
+
+    lines: list[str] = []
+    model = low_cost_mems()
+    settings = settings_for_imu_model(model, SPEED_IMU_HZ)
+    sc = make_scenario("rig-3dof")
+    sim = ImuSimulator(sc, model, SPEED_IMU_HZ, (0.0, 0.0, 0.0), 0, ())
+    imu = sim.next_chunk(duration_s).table
+    vis = simulate_vision(sc, rate_hz=SPEED_VISION_HZ, duration_s=duration_s, sigma_rad=VISION_SIGMA_RAD,
+                          seed=10_000, t0_s=0.0021)  # fmt: skip
+    sig = np.full((vis.t_s.size, 3), VISION_SIGMA_RAD)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    imu_csv, vis_csv = out_dir / "speed_imu.csv", out_dir / "speed_vision.csv"
+    write_imu_csv(imu_csv, imu)
+    write_attitude_csv(vis_csv, AttitudeTable(vis.t_s, euler_from_quaternion(vis.q_eb), sigma_rad=sig, q_eb=vis.q_eb))
+    n = len(imu)
+    lines.append(
+        f"data: rig-3dof {duration_s:.0f} s, IMU {SPEED_IMU_HZ:.0f} Hz ({n} samples, {model.name} preset:"
+        f" {settings.n_states} error states incl. the time offset), vision {SPEED_VISION_HZ:.0f} Hz"
+        f" ({vis.t_s.size} rows)"
+    )
+    # import and compile times (subprocesses: a fresh interpreter each)
+    w, c, _ = _timed_subprocess([sys.executable, "-c", "import fusion.filter_kernels"])
+    w0, c0, _ = _timed_subprocess([sys.executable, "-c", "import fusion.filter_settings"])
+    lines.append(f"import fusion.filter_kernels (numba): {w:.2f} s wall, {c:.2f} s CPU"
+                 f" (vs fusion.filter_settings alone {w0:.2f} s / {c0:.2f} s)")  # fmt: skip
+    if compile_check:
+        with tempfile.TemporaryDirectory() as cache:
+            code = "from fusion.filter_kernels import warm_up; import json; print(json.dumps(warm_up()))"
+            for label in ("first call, empty cache (compile)", "next process (from the cache)"):
+                w, c, _ = _timed_subprocess([sys.executable, "-c", code], {"NUMBA_CACHE_DIR": cache})
+                lines.append(f"kernels {label}: {w:.2f} s wall, {c:.2f} s CPU (process incl. imports)")
+    # rig fuse, compiled (default) and with the numpy reference
+    fuse = [*_rig_exe(), "fuse", "--imu", str(imu_csv), "--vision", str(vis_csv), "--imu-preset", model.name]
+    out_nb, out_np = out_dir / "speed_fused_numba.csv", out_dir / "speed_fused_numpy.csv"
+    w_nb, c_nb, _ = _timed_subprocess([*fuse, "--out", str(out_nb)])
+    w_np, c_np, _ = _timed_subprocess([*fuse, "--out", str(out_np)], {"RIG_FUSION_KERNELS": "numpy"})
+    w_help, _, _ = _timed_subprocess([*_rig_exe(), "fuse", "--help"])
+    a, b = read_attitude_csv(out_nb), read_attitude_csv(out_np)
+    diff = max(
+        float(np.max(np.abs(a.euler_rad - b.euler_rad))),
+        float(np.max(np.abs(np.asarray(a.q_eb) - np.asarray(b.q_eb)))),
+    )
+    # imufusion per sample from Python on the same IMU samples
+    import imufusion  # noqa: F401  (dev dependency)
+
+    w0, c0 = time.perf_counter(), time.process_time()
+    peer_imufusion(imu.gyro_rad_s, imu.accel_m_s2, SPEED_IMU_HZ)
+    w_if, c_if = time.perf_counter() - w0, time.process_time() - c0
+    r_nb, r_np, r_if = n / w_nb, n / w_np, n / w_if
+    lines += [
+        f"rig fuse (compiled kernels): {w_nb:.2f} s wall -> {r_nb:,.0f} samples/s ({n / c_nb:,.0f} per CPU s)",
+        f"rig fuse (RIG_FUSION_KERNELS=numpy, the reference): {w_np:.2f} s wall -> {r_np:,.0f} samples/s"
+        f" ({n / c_np:,.0f} per CPU s); speed-up x{w_np / w_nb:.1f}",
+        f"rig fuse --help (start-up alone): {w_help:.2f} s wall",
+        f"imufusion (C AHRS, per sample from Python): {w_if:.2f} s wall -> {r_if:,.0f} samples/s"
+        f" ({n / c_if:,.0f} per CPU s)",
+        f"ratio rig fuse / imufusion: {r_nb / r_if:.2f} wall, {(n / c_nb) / (n / c_if):.2f} CPU"
+        f"  (target >= {TARGET_FUSE_VS_IMUFUSION}: {'PASS' if r_nb / r_if >= TARGET_FUSE_VS_IMUFUSION else 'MISS'})",
+        f"fused output compiled vs numpy reference: max |difference| {diff:.2e} (angles rad, quaternion)",
+    ]
+    # live per-sample API on the first live_s seconds
+    k = imu.t_s < live_s
+    imu_live = ImuTable(imu.t_s[k], imu.gyro_rad_s[k], imu.accel_m_s2[k], None if imu.temp_c is None else imu.temp_c[k])
+    _live_rate(ImuTable(imu.t_s[:200], imu.gyro_rad_s[:200], imu.accel_m_s2[:200]), vis.t_s, vis.q_eb, sig,
+               settings, "numba")  # (kernels loaded)  # fmt: skip
+    lw_nb, lc_nb, q_nb = _live_rate(imu_live, vis.t_s, vis.q_eb, sig, settings, "numba")
+    lw_np, lc_np, q_np = _live_rate(imu_live, vis.t_s, vis.q_eb, sig, settings, "numpy")
+    ok = lw_nb >= TARGET_LIVE_SAMPLES_PER_S
+    lines += [
+        f"live per-sample API ({int(k.sum())} samples): compiled kernels {lw_nb:,.0f} samples/s ({lc_nb:,.0f} per CPU"
+        f" s), numpy reference {lw_np:,.0f} ({lc_np:,.0f} per CPU s); target >= {TARGET_LIVE_SAMPLES_PER_S:,.0f}:"
+        f" {'PASS' if ok else 'MISS'}; max |q difference| {float(np.max(np.abs(q_nb - q_np))):.2e}",
+    ]
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20, help="Monte Carlo seeds per scenario (default 20)")
@@ -770,7 +906,15 @@ def main(argv: list[str] | None = None) -> int:
         default=",".join(f"{v:g}" for v in OFFSETS_MS),
         help="true offsets for --offsets, ms (comma-separated; 0 first is the reference)",
     )
+    ap.add_argument("--speed", action="store_true", help="speed study only: rig fuse vs imufusion, live API")
+    ap.add_argument("--speed-duration", type=float, default=300.0, help="speed study data length, s (default 300)")
+    ap.add_argument("--speed-live", type=float, default=30.0, help="live API timing over the first S s (default 30)")
+    ap.add_argument("--no-compile-check", action="store_true", help="speed study: skip the cold-cache compile")
     args = ap.parse_args(argv)
+    if args.speed:
+        lines = speed_study(args.speed_duration, args.speed_live, OUT_MD.parent, not args.no_compile_check)
+        print("\n".join(lines))
+        return 0
     if args.offsets:
         model = low_cost_mems()
         settings = settings_for_imu_model(model, IMU_RATE_HZ)

@@ -246,7 +246,6 @@ def run_samples(
     cv: FloatArray | None,
     settings: FilterSettings,
     *,
-    kernels: str,
     progress: ProgressFn | None = None,
 ) -> tuple[AttitudeFilter, FloatArray] | None:
     """The offline forward pass with the batch kernel: ``(filter, output rows (N, NO))``; None when the data
@@ -257,7 +256,9 @@ def run_samples(
     """
     from fusion import filter_kernels as k
 
-    filt = AttitudeFilter(settings.replace(delay_horizon_s=0.0), kernels=kernels)
+    # The samples the kernel hands over go through the reference filter with its numpy kernels (the compiled
+    # drop-ins would only add their load time: a few hundred samples before the time offset has settled).
+    filt = AttitudeFilter(settings.replace(delay_horizon_s=0.0), kernels="numpy")
     rec = filt.record(smoother=False)
     noise = _vision_noise(filt, qv, sv, cv)
     if noise is None:

@@ -219,7 +219,6 @@ def _run_batch(
     vision: AttitudeTable | None,
     settings: FilterSettings | None,
     progress: ProgressFn | None,
-    kernels: str,
 ) -> tuple[AttitudeFilter, FloatArray] | None:
     """The compiled forward pass (:func:`fusion.filter_batch.run_samples`), fed as :func:`run_forward` feeds."""
     from fusion.filter_batch import run_samples
@@ -239,7 +238,6 @@ def _run_batch(
         sv,
         cv,
         settings or FilterSettings(),
-        kernels=kernels,
         progress=progress,
     )
 
@@ -320,7 +318,7 @@ def fuse_offline(
     from fusion import filter_kernels as fk  # the output-row layout (numba is imported on first kernel use)
 
     kern = resolve_kernels(kernels)
-    res = None if smooth or kern == "numpy" else _run_batch(imu, vision, settings, progress, kern)
+    res = None if smooth or kern == "numpy" else _run_batch(imu, vision, settings, progress)
     rec: ForwardRecord | None = None
     if res is None:
         filt, rec = run_forward(imu, vision, settings, smoother=smooth, progress=progress, kernels=kern)

@@ -114,7 +114,7 @@ def test_offline_compiled_pass_equals_the_reference() -> None:
     imu, vis = _data(1)
     s = _settings()
     assert s.n_states == 31
-    batch = _run_batch(imu, vis, s, None, "numba")
+    batch = _run_batch(imu, vis, s, None)
     assert batch is not None  # the compiled pass took the run (no fallback to the reference throughout)
     c_nb: dict[str, int] = {}
     c_np: dict[str, int] = {}
