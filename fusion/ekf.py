@@ -65,14 +65,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fusion.conventions import GRAVITY_M_S2, euler_from_quaternion
+from fusion.conventions import GRAVITY_M_S2
 from fusion.delay_buffer import DelayBuffer
 from fusion.errors import RigInputError
 from fusion.filter_core import ErrorStateCore
 from fusion.filter_math import (
     FloatArray,
     Quat,
-    body_from_euler_matrix,
     euler_from_quat,
     euler_rate_matrix,
     euler_rate_rows,
@@ -139,18 +138,15 @@ def _as3(v: Any, what: str) -> Vec3:
     return (x, y, z)
 
 
-def _vision_clock_cov(w_b: Vec3, P_att: FloatArray, P: FloatArray) -> FloatArray:
-    """Attitude covariance of an output stamped in the vision clock (``t_imu − t̂_d``): its error is
+def _vision_clock_cov(w_b: Vec3, p_att: list[float], P: FloatArray) -> list[float]:
+    """Attitude covariance (row-major 9) of an output stamped in the vision clock (``t_imu − t̂_d``): its error is
     ``δθ + ω δt_d``, so ``P_att + ω P_td,θ + P_θ,td ωᵀ + σ_td² ω ωᵀ`` (``P`` the full covariance, the time offset
     last; ``w_b`` rad/s)."""
     # Scalar form (per output sample: numpy's per-call overhead on 3-vectors would dominate).
     c0, c1, c2 = P[:3, -1].tolist()
     v = float(P[-1, -1])
-    w0, w1, w2 = w_b
-    c, w = (c0, c1, c2), (w0, w1, w2)
-    add = [c[i] * w[j] + w[i] * c[j] + v * w[i] * w[j] for i in range(3) for j in range(3)]
-    out: FloatArray = P_att + np.array(add).reshape(3, 3)
-    return out
+    c, w = (c0, c1, c2), w_b
+    return [p_att[3 * i + j] + (c[i] * w[j] + w[i] * c[j] + v * w[i] * w[j]) for i in range(3) for j in range(3)]
 
 
 class AttitudeFilter:
@@ -222,8 +218,11 @@ class AttitudeFilter:
 
     @property
     def kernels(self) -> str:
-        """Numeric kernels in use: ``numba`` (compiled, :mod:`fusion.filter_kernels`) or ``numpy`` (the reference;
-        ``kernels="numpy"`` or ``RIG_FUSION_KERNELS=numpy``)."""
+        """Numeric kernels in use: ``numpy`` (the reference, :mod:`fusion.filter_math`) or ``numba`` (compiled,
+        :mod:`fusion.filter_kernels`), chosen by ``kernels=`` or ``$RIG_FUSION_KERNELS``. The per-sample filter
+        defaults to numpy: per sample its cost is the Python around the kernels (measured equal with either, see
+        docs/fusion.md "Speed"), and a live service must not stall compiling where no kernel cache exists; the
+        offline forward pass (:func:`fusion.offline.fuse_offline`) defaults to the compiled one."""
         return self._core.kernels
 
     @property
@@ -391,17 +390,21 @@ class AttitudeFilter:
             if sig.shape != (3,) or not np.all(np.isfinite(sig)) or np.any(sig < 0.0):
                 raise RigInputError(f"vision sigma_rad must be 3 finite numbers >= 0, got {sigma_rad!r}")
             sig = np.maximum(sig * self.settings.vision_sigma_scale, self.settings.vision_sigma_floor_rad)
-            Winv = body_from_euler_matrix(euler_from_quaternion(np.array(q)))
-            R = Winv @ np.diag(sig**2) @ Winv.T
+            # W⁻¹ (ω = W⁻¹ ė, fusion.filter_math.body_from_euler_matrix) in scalar form: per measurement, the
+            # array conversions of fusion.conventions cost more than the filter update
+            roll, pitch, _ = euler_from_quat(q)
+            sf, cf, st, ct = math.sin(roll), math.cos(roll), math.sin(pitch), math.cos(pitch)
+            Winv = np.array([[1.0, 0.0, -st], [0.0, cf, sf * ct], [0.0, -sf, cf * ct]])
+            R = (Winv * (sig * sig)) @ Winv.T
         # t_imu = t_cam + t_d: the measurement is applied at IMU time t_cam + t̂_d (the estimate now).
         m = VisionMeasurement(t + self._core.st.td, q, R, t)
         return self._buffer.add_vision(m, self._newest_t, self.settings.max_future_s)
 
     # --- outputs --------------------------------------------------------------------------------------------
 
-    def _predicted(self) -> tuple[float, Quat, Vec3, FloatArray, Vec3]:
-        """Newest-sample time, attitude, corrected body rate, attitude covariance and effective gyro bias
-        (output predictor)."""
+    def _predicted(self) -> tuple[float, Quat, Vec3, list[float], Vec3]:
+        """Newest-sample time, attitude, corrected body rate, attitude covariance (row-major 9) and effective gyro
+        bias (output predictor)."""
         core = self._core
         st = core.st
         assert self._newest_t is not None
@@ -411,10 +414,16 @@ class AttitudeFilter:
         rate = core.corrected_rate(self._newest_g, bias)
         vx = core.vis_excess
         # + the variance vision's frame-to-frame correlated error leaves in the estimate (fusion.vision_noise)
-        P = st.P[:3, :3] + np.diag(vx[:3])
+        p = st.P[:3, :3].ravel().tolist()
+        p[0] += vx[0]
+        p[4] += vx[1]
+        p[8] += vx[2]
         lag = self._newest_t - (core.t - st.acc[0])  # P is at the start of the pending block
         if lag > 0.0:
-            P = P + self._eye3 * (self._gyro_var_rate * lag)
+            grow = self._gyro_var_rate * lag
+            p[0] += grow
+            p[4] += grow
+            p[8] += grow
         t = self._newest_t
         if self._vision_clock:
             # The attitude at IMU time t is the one at vision-clock time t − t̂_d (exact: a relabelling, as
@@ -428,15 +437,15 @@ class AttitudeFilter:
             else:
                 assert self._last_out_t is not None
                 t = self._last_out_t
-            P = _vision_clock_cov(rate, P, st.P)
-        return t, q, rate, P, bias
+            p = _vision_clock_cov(rate, p, st.P)
+        return t, q, rate, p, bias
 
     def estimate(self) -> FusedEstimate | None:
         """The fused estimate at the newest IMU sample (None until initialised)."""
         core = self._core
         if not core.st.initialised or core.t is None:
             return None
-        t, qt, wt, P, bias = self._predicted()
+        t, qt, wt, p, bias = self._predicted()
         # Scalar forms of fusion.conventions' Euler angles / rates (pinned by tests): numpy's per-call
         # overhead on one sample would cost more than the filter step.
         e = euler_from_quat(qt)
@@ -453,7 +462,6 @@ class AttitudeFilter:
                 W[3] * wx + W[4] * wy + W[5] * wz,
                 W[6] * wx + W[7] * wy + W[8] * wz,
             )
-            p = P.ravel().tolist()
             var = []
             for i in (0, 3, 6):
                 a, b, c = W[i], W[i + 1], W[i + 2]
@@ -463,15 +471,17 @@ class AttitudeFilter:
                     + c * (a * p[6] + b * p[7] + c * p[8])
                 )
             sigma = tuple(math.sqrt(max(v, 0.0)) for v in var)
+        # one array for the vectors (views into it): one numpy call instead of six per sample
+        v = np.array((*qt, *e, *rates, *wt, *sigma, *bias), dtype=np.float64)
         return FusedEstimate(
-            cov_rotvec_rad2=np.array(P, dtype=np.float64),
+            cov_rotvec_rad2=np.array(p, dtype=np.float64).reshape(3, 3),
             t_s=t,
-            q_eb=np.array(qt),
-            euler_rad=np.array(e),
-            euler_rate_rad_s=np.array(rates),
-            body_rate_rad_s=np.array(wt),
-            sigma_rad=np.array(sigma),
-            gyro_bias_rad_s=np.array(bias),
+            q_eb=v[0:4],
+            euler_rad=v[4:7],
+            euler_rate_rad_s=v[7:10],
+            body_rate_rad_s=v[10:13],
+            sigma_rad=v[13:16],
+            gyro_bias_rad_s=v[16:19],
             nis=core.st.nis,
             flags=FusionFlags.from_bits(core.output_bits()),
             gyro_correction=core.c_matrix(),
@@ -491,8 +501,8 @@ class AttitudeFilter:
         st = core.st
         if not st.initialised or core.t is None:
             return None, st.q, (math.nan,) * 3, np.full((3, 3), math.nan), st.b, core.output_bits()
-        t, q, rate, P, bias = self._predicted()
-        return t, q, rate, P, bias, core.output_bits()
+        t, q, rate, p, bias = self._predicted()
+        return t, q, rate, np.array(p, dtype=np.float64).reshape(3, 3), bias, core.output_bits()
 
     def snapshot(self) -> dict[str, Any]:
         """State, settings and counters as plain data (for a queryable / health message)."""

@@ -67,8 +67,9 @@ class ErrorStateCore:
 
     def __init__(self, settings: FilterSettings, counters: dict[str, int], kernels: str | None = None) -> None:
         self.settings = s = settings
-        self.kernels = resolve_kernels(kernels)
-        """``numba`` (compiled kernels, :mod:`fusion.filter_kernels`) or ``numpy`` (the reference)."""
+        self.kernels = resolve_kernels(kernels, default="numpy")
+        """``numba`` (compiled kernels, :mod:`fusion.filter_kernels`) or ``numpy`` (the reference; the default of
+        the per-sample filter: see :class:`fusion.ekf.AttitudeFilter`)."""
         if self.kernels == "numba":
             from fusion import filter_kernels as k
 

@@ -285,8 +285,11 @@ def propagate_cov(
     gm_var: float,
 ) -> FloatArray:
     """Compiled :func:`fusion.filter_math.propagate_cov` (a new array; ``P0`` left alone)."""
-    P = P0.copy()
-    _propagate_cov_nb(P, T, q_diag_rate, dt, gap_var_rate, gm_from, gm_phi, gm_var)
+    # (C-contiguous float64 arrays and plain scalars: the one signature the cache holds, never a compile mid-run)
+    P = np.array(P0, dtype=np.float64, order="C")
+    _propagate_cov_nb(
+        P, _c(T), _c(q_diag_rate), float(dt), float(gap_var_rate), int(gm_from), float(gm_phi), float(gm_var)
+    )
     return P
 
 
@@ -304,14 +307,14 @@ def joseph_update_att(
     dx = np.zeros(n)
     P_post = np.empty((n, n))
     nis = _joseph_nb(
-        P,
-        z,
-        R,
-        _NONE33 if H3 is None else H3,
+        _c(P),
+        _c(z),
+        _c(R),
+        _NONE33 if H3 is None else _c(H3),
         H3 is not None,
-        _NONE3 if h_last is None else h_last,
+        _NONE3 if h_last is None else _c(h_last),
         h_last is not None,
-        update_last,
+        bool(update_last),
         dx,
         P_post,
     )
@@ -322,7 +325,13 @@ def joseph_update_att(
 
 def reset_attitude_cov(P: FloatArray, dth: tuple[float, float, float]) -> None:
     """Compiled :func:`fusion.filter_math.reset_attitude_cov` (in place)."""
-    _reset_nb(P, dth[0], dth[1], dth[2])
+    if not (P.flags.c_contiguous and P.dtype == np.float64):
+        raise ValueError("reset_attitude_cov: P must be a C-contiguous float64 array (it is updated in place)")
+    _reset_nb(P, float(dth[0]), float(dth[1]), float(dth[2]))
+
+
+def _c(a: FloatArray) -> FloatArray:
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 # --- the batch kernel --------------------------------------------------------------------------------------------

@@ -28,9 +28,9 @@ KERNELS_ENV = "RIG_FUSION_KERNELS"
 """Environment variable selecting the default kernel set (``numba`` or ``numpy``)."""
 
 
-def resolve_kernels(kernels: str | None) -> str:
-    """``kernels`` (None: ``$RIG_FUSION_KERNELS``, else ``numba``) checked against :data:`KERNELS`."""
-    k = kernels if kernels is not None else os.environ.get(KERNELS_ENV, "").strip().lower() or "numba"
+def resolve_kernels(kernels: str | None, default: str = "numba") -> str:
+    """``kernels`` (None: ``$RIG_FUSION_KERNELS``, else ``default``) checked against :data:`KERNELS`."""
+    k = kernels if kernels is not None else os.environ.get(KERNELS_ENV, "").strip().lower() or default
     if k not in KERNELS:
         src = "kernels" if kernels is not None else f"${KERNELS_ENV}"
         raise RigInputError(f"{src} must be one of {', '.join(KERNELS)}, got {k!r}")

@@ -167,7 +167,8 @@ def test_kernel_selection(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(RigInputError, match="RIG_FUSION_KERNELS"):
         AttitudeFilter()
     monkeypatch.delenv("RIG_FUSION_KERNELS")
-    assert AttitudeFilter().kernels == "numba"
+    assert AttitudeFilter().kernels == "numpy"  # the per-sample filter's default (fuse_offline's is numba)
+    assert AttitudeFilter(kernels="numba").kernels == "numba"
     with pytest.raises(RigInputError, match="kernels must be one of"):
         AttitudeFilter(kernels="cuda")
 
