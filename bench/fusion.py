@@ -17,6 +17,13 @@ Studies per seed: 5 s vision dropout (20–25 s), 5 % of the vision measurements
 Targets of issue 6 are checked at the end (mean over seeds and worst seed) and the tables are written to
 ``bench/out/fusion.md``.
 
+Speed (``--speed``, on its own): one 5-minute rig-3dof data set, 1 kHz IMU (``mpu6050`` preset: 31 error states
+with the time offset) and 100 Hz vision as CSV files; ``rig fuse`` as a real subprocess (start-up and I/O
+included) with the compiled kernels and with ``RIG_FUSION_KERNELS=numpy`` (the reference), imufusion driven per
+sample from Python on the same IMU samples, the live per-sample API (``AttitudeFilter``, estimate after every
+sample) with either kernel set; import, first-call compile (empty numba cache) and cached-load times. Wall time
+and per-CPU-second rates (the latter robust to other jobs on the machine).
+
 Run: ``.venv/bin/python bench/fusion.py [--seeds N] [--duration S] [--quick] [--no-peers] [--ablation]``
 (20 seeds × 40 s: about 10 min on 2 cores; ``--quick``: 3 seeds × 32 s, about a minute).
 Timings are process CPU time, best of ``--repeat`` runs (robust to other processes running alongside).
@@ -802,7 +809,7 @@ def _live_rate(imu: ImuTable, vis_t: FloatArray, vis_q: FloatArray, sig: FloatAr
     return len(tl) / wall, len(tl) / cpu, np.array(q_out)
 
 
-def speed_study(duration_s: float, live_s: float, out_dir: Path, compile_check: bool) -> list[str]:
+def speed_study(duration_s: float, live_s: float, compile_check: bool) -> list[str]:
     """`rig fuse` (a real subprocess, start-up and I/O included) vs imufusion per sample on one data set, the
     live per-sample API with the compiled kernels vs the numpy reference, import and compile times."""
     import tempfile
@@ -819,7 +826,8 @@ def speed_study(duration_s: float, live_s: float, out_dir: Path, compile_check: 
     vis = simulate_vision(sc, rate_hz=SPEED_VISION_HZ, duration_s=duration_s, sigma_rad=VISION_SIGMA_RAD,
                           seed=10_000, t0_s=0.0021)  # fmt: skip
     sig = np.full((vis.t_s.size, 3), VISION_SIGMA_RAD)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = tempfile.TemporaryDirectory()
+    out_dir = Path(tmp.name)  # (~230 MB of CSV for 300 s: not kept)
     imu_csv, vis_csv = out_dir / "speed_imu.csv", out_dir / "speed_vision.csv"
     write_imu_csv(imu_csv, imu)
     write_attitude_csv(vis_csv, AttitudeTable(vis.t_s, euler_from_quaternion(vis.q_eb), sigma_rad=sig, q_eb=vis.q_eb))
@@ -867,8 +875,10 @@ def speed_study(duration_s: float, live_s: float, out_dir: Path, compile_check: 
         f" ({n / c_if:,.0f} per CPU s)",
         f"ratio rig fuse / imufusion: {r_nb / r_if:.2f} wall, {(n / c_nb) / (n / c_if):.2f} CPU"
         f"  (target >= {TARGET_FUSE_VS_IMUFUSION}: {'PASS' if r_nb / r_if >= TARGET_FUSE_VS_IMUFUSION else 'MISS'})",
-        f"fused output compiled vs numpy reference: max |difference| {diff:.2e} (angles rad, quaternion)",
+        f"fused CSV compiled vs numpy reference: max |difference| {diff:.2e} (angles rad, quaternion; the files"
+        " print 1e-6 deg: a last-digit flip is 1.7e-8 rad)",
     ]
+    tmp.cleanup()
     # live per-sample API on the first live_s seconds
     k = imu.t_s < live_s
     imu_live = ImuTable(imu.t_s[k], imu.gyro_rad_s[k], imu.accel_m_s2[k], None if imu.temp_c is None else imu.temp_c[k])
@@ -912,7 +922,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-compile-check", action="store_true", help="speed study: skip the cold-cache compile")
     args = ap.parse_args(argv)
     if args.speed:
-        lines = speed_study(args.speed_duration, args.speed_live, OUT_MD.parent, not args.no_compile_check)
+        lines = speed_study(args.speed_duration, args.speed_live, not args.no_compile_check)
         print("\n".join(lines))
         return 0
     if args.offsets:
