@@ -163,6 +163,12 @@ def still_segment(imu: ImuTable) -> StillSegment | None:
     return StillSegment(float(t[i0]), float(t[i1 - 1]), float(np.mean(adev) * math.sqrt(tau)))
 
 
+def _mat_vec(A: FloatArray, x: FloatArray) -> FloatArray:
+    """``A_n x_n`` for (N, 3, 3) and (N, 3) (column sums: several times faster than einsum at this size)."""
+    out: FloatArray = A[:, :, 0] * x[:, 0:1] + A[:, :, 1] * x[:, 1:2] + A[:, :, 2] * x[:, 2:3]
+    return out
+
+
 def hemisphere_continuous(q: FloatArray) -> FloatArray:
     """Quaternions (N, 4) with the sign of each chosen so that consecutive ones have a non-negative dot
     product (q and −q are one attitude; the filter normalises to w ≥ 0, which flips the sign where w
@@ -205,8 +211,8 @@ def _to_vision_clock(
     c = P_td[j]
     v = var_td[j]
     wj = w[j]
-    cw = np.einsum("ni,nj->nij", c, wj)
-    return q_out, P_att[j] + cw + cw.transpose(0, 2, 1) + v[:, None, None] * np.einsum("ni,nj->nij", wj, wj)
+    cw = c[:, :, None] * wj[:, None, :]
+    return q_out, P_att[j] + cw + cw.transpose(0, 2, 1) + v[:, None, None] * (wj[:, :, None] * wj[:, None, :])
 
 
 def _t_ref(imu: ImuTable) -> float:
@@ -345,8 +351,8 @@ def fuse_offline(
         idx = sm.index
         q = sm.q_eb
         b = sm.gyro_bias_rad_s
-        u = gyro[idx] - b - np.einsum("nij,nj->ni", sm.g_sensitivity, accel[idx]) - sm.temp_coeff * dT[idx, None]
-        w = np.einsum("nij,nj->ni", sm.gyro_correction, u)
+        u = gyro[idx] - b - _mat_vec(sm.g_sensitivity, accel[idx]) - sm.temp_coeff * dT[idx, None]
+        w = _mat_vec(sm.gyro_correction, u)
         # + what vision's correlated error leaves in the smoothed estimate (fusion.vision_noise)
         vx_s = rows[idx, fk.O_VX + 3 : fk.O_VX + 6]
         P_att = sm.P_att + vx_s[:, :, None] * np.eye(3)
@@ -359,8 +365,8 @@ def fuse_offline(
         C = sel[:, fk.O_C : fk.O_C + 9].reshape(-1, 3, 3)
         G = sel[:, fk.O_G : fk.O_G + 9].reshape(-1, 3, 3)
         K = sel[:, fk.O_K : fk.O_K + 3]
-        u = gyro[idx] - b - np.einsum("nij,nj->ni", G, accel[idx]) - K * dT[idx, None]
-        w = np.einsum("nij,nj->ni", C, u)
+        u = gyro[idx] - b - _mat_vec(G, accel[idx]) - K * dT[idx, None]
+        w = _mat_vec(C, u)
         P_att = sel[:, fk.O_PATT : fk.O_PATT + 9].reshape(-1, 3, 3)
         vx_f = sel[:, fk.O_VX : fk.O_VX + 3]
         P_att = P_att + vx_f[:, :, None] * np.eye(3)  # vision's correlated error (fusion.vision_noise)
@@ -372,7 +378,7 @@ def fuse_offline(
     q = hemisphere_continuous(q)
     euler = euler_from_quaternion(q)
     W = euler_rate_matrix(euler)
-    rates = np.einsum("nij,nj->ni", W, w)
+    rates = _mat_vec(W, w)
     sigma = euler_sigma_rad(euler, P_att)
     nis = rows[idx, fk.O_NIS]
     b_eff = gyro[idx] - u  # = b + G f + K dT: the gyro offset at the current specific force and temperature
