@@ -21,6 +21,7 @@ non-increasing time.
 from __future__ import annotations
 
 import csv as csv_module
+import io
 import math
 import warnings
 from collections.abc import Iterable, Sequence
@@ -506,36 +507,48 @@ def _write(
     empty_if_nan: Sequence[int] = (),
     t_ns: IntArray | None = None,
 ) -> None:
-    """One line per row, ``fmts`` (printf) per column, as ``numpy.savetxt`` writes them (one format operation per
-    row); NaN in the ``empty_if_nan`` columns is an empty cell; ``t_ns`` given: column 0 written exactly from it."""
+    """One line per row, ``fmts`` (printf) per column (``numpy.savetxt``); NaN in the ``empty_if_nan`` columns is
+    an empty cell; ``t_ns`` given and the times large enough for float64 to lose digits (epoch seconds): column 0
+    written exactly from it."""
     data = np.column_stack(cols) if cols else np.empty((0, 0))
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    line_fmt = ",".join(fmts)
-    rows = data.tolist()
-    if t_ns is not None and rows and np.all(np.abs(t_ns * 1e-9 - data[:, 0]) <= 1e-6):
-        # (the exact stamps only where they are the time column's: a table whose t_s was changed is written as is)
-        line_fmt = ",".join(["%s", *fmts[1:]])
-        for row, ts in zip(rows, _time_text(t_ns), strict=True):
-            row[0] = ts
-    lines = [line_fmt % tuple(r) for r in rows]
     cells = list(empty_if_nan)
-    if data.size and cells:
-        # An undefined value (an Euler 1σ or rate in the gimbal band) is an empty cell in those columns.
-        for i in np.nonzero(np.any(np.isnan(data[:, cells]), axis=1))[0].tolist():
-            parts = lines[i].split(",")
-            for j in cells:
-                if parts[j].lstrip("+-") == "nan":
-                    parts[j] = ""
-            lines[i] = ",".join(parts)
+    exact = (
+        t_ns is not None
+        and data.size > 0
+        and float(np.max(np.abs(data[:, 0]))) >= _EXACT_FLOAT_TIME_S  # (below: the float's %.6f is exact)
+        and bool(np.all(np.abs(t_ns * 1e-9 - data[:, 0]) <= 1e-6))  # (a table whose t_s was changed: as is)
+    )
     with open(p, "w", encoding="utf-8", newline="\n") as fh:
         for c in comments:
             for line in str(c).splitlines():
                 fh.write(f"# {line}\n")
         fh.write(",".join(names) + "\n")
-        if lines:
-            fh.write("\n".join(lines))
-            fh.write("\n")
+        if exact and t_ns is not None:
+            line_fmt = ",".join(["%s", *fmts[1:]])
+            stamps = _time_text(t_ns)
+            for row, ts in zip(data.tolist(), stamps, strict=True):
+                row[0] = ts
+                fh.write(_empty_nan(line_fmt % tuple(row), cells) + "\n")
+        elif data.size and cells and np.any(np.isnan(data[:, cells])):
+            # An undefined value (an Euler 1σ or rate in the gimbal band) is an empty cell in those columns.
+            buf = io.StringIO()
+            np.savetxt(buf, data, fmt=fmts, delimiter=",")
+            for line in buf.getvalue().splitlines():
+                fh.write(_empty_nan(line, cells) + "\n")
+        else:
+            np.savetxt(fh, data, fmt=fmts, delimiter=",")
+
+
+def _empty_nan(line: str, cells: Sequence[int]) -> str:
+    if not cells or "nan" not in line:
+        return line
+    parts = line.split(",")
+    for j in cells:
+        if parts[j].lstrip("+-") == "nan":
+            parts[j] = ""
+    return ",".join(parts)
 
 
 def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterable[str] = ()) -> None:
