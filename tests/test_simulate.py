@@ -18,6 +18,7 @@ from fusion.errors import RigInputError
 from fusion.formats import read_attitude_csv, read_imu_csv, write_imu_csv
 from fusion.motion import make_scenario
 from services.cli import app
+from services.cli.simulate import PNG_BYTES_PER_PIXEL
 from services.io.run_dir import build_rig, simulate_run
 from services.rigfile import dump_rig, load_rig, rig_toml_text
 from vision.aircraft import AircraftModel
@@ -52,6 +53,8 @@ GENERIC_PAINT_TO_BACKGROUND_TEXTURE = 1.5
 """A bare user mesh gets the generic painted-panel texture: sparser than the Hawk's, still above the background."""
 MIN_SPAN_FRACTION = 0.5
 """At 1280×1024 the ≈1 m jet spans at least half the frame width in both views."""
+PNG_SIZE_TOLERANCE = 0.15
+"""The up-front size estimate of `rig simulate` is within this fraction of the frames it writes."""
 
 ROOT = Path(__file__).resolve().parents[1]
 RIG = ROOT / ".venv" / "bin" / "rig"
@@ -275,6 +278,9 @@ def test_full_resolution_frames(tmp_path: Path, _cached_hawk: AircraftModel) -> 
         assert cols[-1] - cols[0] > MIN_SPAN_FRACTION * 1280, cam.name
         inside, outside = _texture_stats(img, mask)
         assert inside > MODEL_TO_BACKGROUND_TEXTURE * outside, (cam.name, inside, outside)
+    # what `rig simulate` says up front about the images' size holds for these frames
+    per_px = sum(p.stat().st_size for p in out.glob("*/0*.png")) / (6 * 1280 * 1024)
+    assert abs(per_px / PNG_BYTES_PER_PIXEL - 1.0) < PNG_SIZE_TOLERANCE, per_px
 
 
 def test_profile_csv_and_overwrite_rules(tmp_path: Path) -> None:

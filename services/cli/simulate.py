@@ -141,8 +141,9 @@ def _simulate_calibration(cfg: Any, board: str, out: Path, seed: int, quiet: boo
         place = [v["board_pose"] for v in truth["views"] if v["kind"] == "place"]
         print(f"rig simulate: calibration photos of {board} → {out / 'calibration'} ({len(truth['views'])} views; "
               f"truth.toml holds the true cameras)" + (f"; place/top.png board pose {place[0]}" if place else ""))
-PNG_BYTES_PER_PIXEL = 0.5
-"""The renderer's 8-bit grayscale PNGs take about 0.48–0.52 bytes per pixel (measured at 640×512 and 1280×1024)."""
+PNG_BYTES_PER_PIXEL = 0.55
+"""The run's 8-bit grayscale PNGs (services.io.png) take about 0.55 bytes per pixel (the sensor noise does not
+compress; measured at 640×512 and 1280×1024 with the tunnel background)."""
 IMU_CSV_BYTES_PER_ROW = 90
 TRUTH_CSV_BYTES_PER_ROW = 150
 

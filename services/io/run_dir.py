@@ -18,7 +18,7 @@ Contents of ``OUT/``::
 Deterministic: the IMU uses ``[imu] seed``, the camera noise of frame ``i`` the seed
 ``vision.sim.render.frame_seed(run.seed, i, 0)`` (the renderer derives one per camera), so the same rig gives
 identical bytes. Rendering is the slow part: the GL thread renders while a small thread pool encodes and
-writes the PNGs (OpenCV releases the GIL), with a bounded queue.
+writes the PNGs (:mod:`services.io.png`, whose compressor releases the GIL), with a bounded queue.
 """
 
 from __future__ import annotations
@@ -58,8 +58,9 @@ __all__ = ["PNG_COMPRESSION", "Progress", "SimulateResult", "build_rig", "frame_
            "simulate_run"]
 
 PNG_COMPRESSION = 1
-"""zlib level of the PNGs. With Huffman-only coding and the AVG row filter (:func:`png_params`) a noisy
-1280×1024 frame encodes in ~12 ms to ~0.63 MB, against ~50 ms / 0.71 MB for OpenCV's default (level 3)."""
+"""zlib level of OpenCV-written PNGs (the calibration photos, :func:`png_params`): with Huffman-only coding and
+the AVG row filter a noisy 1280×1024 frame encodes in about a third of the time of OpenCV's default (level 3).
+The run's frames use the faster writer of :mod:`services.io.png`."""
 _PNG_WRITERS = 2
 """Threads encoding/writing PNGs while the GL thread renders."""
 _MAX_PENDING = 8
@@ -180,11 +181,10 @@ def png_params() -> list[int]:
     return params
 
 
-def _write_png(path: Path, image: np.ndarray, params: list[int]) -> None:
-    import cv2
+def _write_png(path: Path, image: np.ndarray) -> None:
+    from services.io.png import write_png_gray
 
-    if not cv2.imwrite(str(path), image, params):
-        raise RigInputError(f"{path}: cannot write the image")
+    write_png_gray(path, image)
 
 
 def simulate_run(
@@ -333,7 +333,6 @@ def _render_frames(cfg: RigConfig, scenario: Scenario, t_frames: np.ndarray, out
     q = st.q_eb.reshape(n, s, 4)
     p = st.position_e_m.reshape(n, s, 3)
     model = cfg.model
-    params = png_params()
     if progress:
         progress("frames", 0, n)
     with Renderer(model, cfg.cameras, cfg.render) as renderer, ThreadPoolExecutor(_PNG_WRITERS) as pool:
@@ -344,7 +343,7 @@ def _render_frames(cfg: RigConfig, scenario: Scenario, t_frames: np.ndarray, out
             images = renderer.render(q[i] if s > 1 else q[i, 0], p[i] if s > 1 else p[i, 0],
                                      seed=frame_seed(cfg.run.seed, i, 0))
             for rel, image in zip(frame_paths(i), images, strict=True):
-                pending.append(pool.submit(_write_png, out / rel, image, params))
+                pending.append(pool.submit(_write_png, out / rel, image))
             while len(pending) > 2 * _MAX_PENDING:
                 pending.popleft().result()
                 done += 1

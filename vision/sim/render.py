@@ -210,7 +210,8 @@ _SENSOR_FS = """
 // per-fragment and per-fetch overheads dominate, so this is ~3x faster than one pixel per fragment.
 // Compiled in variants (#define USE_MAP, USE_BG, USE_NOISE, COMPOSITE): llvmpipe executes both sides of
 // a branch under a lane mask, so run-time switches would pay for every path on every pixel. The frame is
-// drawn as a background(+noise) pass over the whole image and a COMPOSITE pass scissored to the model's box.
+// drawn as background(+noise) passes scissored to the strips around the model's box and a COMPOSITE pass
+// scissored to the box.
 uniform sampler2D model_tex;   // canvas: premultiplied grey, coverage
 uniform sampler2D map_tex;     // per output pixel: canvas texture coordinates (RG32F)
 uniform sampler2D bg_tex;      // packed background grey, 4 pixels per texel (RGBA8)
@@ -571,10 +572,17 @@ class Renderer:
         oy0, oy1 = max(0, oy0), min(H, oy1)
         boxed = qx1 > qx0 and oy1 > oy0
         whole = boxed and qx0 == 0 and oy0 == 0 and qx1 == (W + 3) // 4 and oy1 == H
-        passes: list[tuple[tuple[bool, bool, bool, bool], tuple[int, int, int, int] | None]] = [
-            ((use_map, use_bg, noise, whole), None)]
+        passes: list[tuple[tuple[bool, bool, bool, bool], tuple[int, int, int, int] | None]] = []
         if boxed and not whole:
+            # Background (+ noise) on the strips around the model's box, the composite inside it: every packed
+            # pixel is computed once, by the same formula as a whole-image background pass under a composite
+            # pass (the frame is identical), without paying twice for the box.
+            qw = (W + 3) // 4
+            strips = [(0, 0, qw, oy0), (0, oy1, qw, H - oy1), (0, oy0, qx0, oy1 - oy0), (qx1, oy0, qw - qx1, oy1 - oy0)]
+            passes += [((use_map, use_bg, noise, False), sc) for sc in strips if sc[2] > 0 and sc[3] > 0]
             passes.append(((use_map, use_bg, noise, True), (qx0, oy0, qx1 - qx0, oy1 - oy0)))
+        else:
+            passes.append(((use_map, use_bg, noise, whole), None))
         for key, scissor in passes:
             prog, vao = self._sensor_prog(key)
             for name, value in values.items():

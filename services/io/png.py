@@ -1,0 +1,61 @@
+"""Fast lossless 8-bit grayscale PNG writer for the simulator's frames.
+
+A noisy rendered frame barely compresses (≈ 0.5 byte per pixel whatever the zlib effort), so the cost of a
+PNG is the encoder's speed. This writer builds the file directly: the PNG "Up" row filter (one vectorised
+subtraction; every row gets filter type 2), one zlib stream from ISA-L (``isal``, level 1: several times
+faster than zlib's Huffman-only mode, which OpenCV's fastest setting uses, and it releases the GIL) and the
+three chunks IHDR, IDAT, IEND. Any PNG reader decodes it (the pixels are exactly the input's).
+
+Measured on a rendered 1280×1024 frame (CPU time of the encoding thread): 6.3 ms and 0.55 byte/pixel, against
+16.5 ms and 0.47 byte/pixel for ``cv2.imencode`` at level 1, Huffman-only, AVG filter.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.errors import RigInputError
+
+__all__ = ["PNG_ZLIB_LEVEL", "encode_png_gray", "write_png_gray"]
+
+PNG_ZLIB_LEVEL = 1
+"""ISA-L compression level (0..3) of the IDAT stream."""
+
+_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_FILTER_UP = 2
+
+
+def _chunk(tag: bytes, data: bytes) -> bytes:
+    crc = zlib.crc32(data, zlib.crc32(tag)) & 0xFFFFFFFF
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", crc)
+
+
+def encode_png_gray(image: NDArray[np.uint8]) -> bytes:
+    """The PNG file (bytes) of an 8-bit grayscale image (H, W) uint8 (lossless; rows "Up"-filtered)."""
+    from isal import isal_zlib
+
+    img = np.ascontiguousarray(image)
+    if img.dtype != np.uint8 or img.ndim != 2 or img.size == 0:
+        raise RigInputError(f"PNG writer: expected a non-empty (H, W) uint8 image, got {img.dtype} {img.shape}")
+    h, w = img.shape
+    raw = np.empty((h, w + 1), dtype=np.uint8)  # each row: filter type byte, then the filtered pixels
+    raw[:, 0] = _FILTER_UP
+    raw[0, 1:] = img[0]
+    np.subtract(img[1:], img[:-1], out=raw[1:, 1:])  # uint8 wraps modulo 256, as the Up filter defines
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)  # 8 bit, grayscale, deflate, adaptive filters, no interlace
+    idat = isal_zlib.compress(raw, PNG_ZLIB_LEVEL)
+    return _SIGNATURE + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", idat) + _chunk(b"IEND", b"")
+
+
+def write_png_gray(path: Path, image: NDArray[np.uint8]) -> None:
+    """Write ``image`` (H, W) uint8 to ``path`` as PNG (:func:`encode_png_gray`); one clear error if it fails."""
+    data = encode_png_gray(image)
+    try:
+        path.write_bytes(data)
+    except OSError as exc:
+        raise RigInputError(f"{path}: cannot write the image ({exc.strerror or exc})") from None
