@@ -29,6 +29,10 @@ FIT_MAX_SIGMAS = 5.0
 SIGMA_RATIO_RANGE = (0.6, 1.6)
 PAPER_SKELETON_PITCH_TOL_DEG = 0.1
 JACOBIAN_TOL = 1e-6
+JACOBIAN_FD_TOL_PX = 1e-5
+"""Pose-fit Jacobian against central differences (pixels per unit step, relative to the largest)."""
+PATCH_SHIFT_TOL_PX = 0.03
+"""A known sub-pixel shift of a textured image is found by the patch alignment within this."""
 SAVGOL_RATE_TOL_RAD_S = 2e-3
 RAY_TOL_PX = 1e-6
 
@@ -188,3 +192,56 @@ def test_surface_patch_warp_follows_a_curved_surface(cams):
         assert quad_err < WARP_TOL_PX
         assert affine_err > AFFINE_BIAS_MIN_PX
         assert affine_err > WARP_GAIN * quad_err
+
+
+@pytest.mark.parametrize("with_position", [True, False])
+def test_pose_fit_jacobian_matches_finite_differences(cams, with_position):
+    from vision.estimators.posefit import _residuals_and_jacobian, rotation_exp
+
+    rng = np.random.default_rng(5)
+    R = matrix_from_euler(np.radians([8.0, -15.0, 40.0]))
+    c = np.array([0.02, -0.01, 0.03])
+    obs = [PoseObservations(cam, rng.uniform(0, 1000, (40, 2)), rng.normal(0, 0.3, (40, 3)), np.ones(40))
+           for cam in cams]
+    r0, J = _residuals_and_jacobian(obs, R, c, with_position)
+    k = 6 if with_position else 3
+    assert J.shape == (len(r0), k)
+    step = 1e-6
+    for i in range(k):
+        d = np.zeros(6)
+        d[i] = step
+        Rp, Rm = rotation_exp(d[:3]) @ R, rotation_exp(-d[:3]) @ R
+        rp, _ = _residuals_and_jacobian(obs, Rp, c + d[3:], with_position)
+        rm, _ = _residuals_and_jacobian(obs, Rm, c - d[3:], with_position)
+        fd = (rp - rm) / (2 * step)
+        assert np.max(np.abs(fd - J[:, i])) < JACOBIAN_FD_TOL_PX * max(1.0, np.max(np.abs(fd))), i
+    # the residual itself is the pinhole projection minus the observation
+    X_c = (obs[0].points_b_m @ R.T + c) @ cams[0].R_ce.T + cams[0].t_ce_m
+    uv = X_c[:, :2] / X_c[:, 2:] @ cams[0].K[:2, :2].T + cams[0].K[:2, 2]
+    assert np.allclose(r0[: 2 * 40].reshape(-1, 2), uv - obs[0].uv_px, atol=1e-9)
+
+
+def test_patch_alignment_with_kept_products_equals_fresh_and_finds_a_shift():
+    from vision.estimators.surface.align import align_templates, sample_templates, template_products
+
+    rng = np.random.default_rng(2)
+    import cv2
+
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (200, 240)).astype(np.float32), (0, 0), 2.0)
+    img = np.clip(img * 3.0 - 250.0, 0, 255).astype(np.uint8)
+    px = np.array([[60.0, 50.0], [120.0, 100.0], [180.0, 140.0], [90.0, 150.0]])
+    shift = np.array([0.37, -0.21])
+    moved = cv2.warpAffine(img, np.array([[1.0, 0.0, shift[0]], [0.0, 1.0, shift[1]]]), (240, 200),
+                           flags=cv2.INTER_LINEAR)
+    half = 7
+    tmpl, grad = sample_templates(img.astype(np.float32), px, half)
+    tmpl, grad = tmpl.astype(np.float32), grad.astype(np.float32)
+    A = np.tile(np.eye(2), (len(px), 1, 1))
+    fresh, ncc_f = align_templates(moved, px, A, tmpl, grad, half, 8)
+    kept, ncc_k = align_templates(moved, px, A, tmpl, grad, half, 8, None, template_products(tmpl, grad, half))
+    assert np.array_equal(fresh, kept) and np.array_equal(ncc_f, ncc_k)
+    assert np.max(np.abs(fresh - (px + shift))) < PATCH_SHIFT_TOL_PX
+    assert np.all(ncc_f > 0.95)
+    # negative control: from the unshifted image the shift is not found
+    still, _ = align_templates(img, px, A, tmpl, grad, half, 8)
+    assert np.min(np.abs(still - (px + shift))) > 0.1

@@ -119,34 +119,47 @@ def _cluster_covariance(obs: Sequence[PoseObservations], J: FloatArray, w: Float
 def _residuals_and_jacobian(
     obs: Sequence[PoseObservations], R_eb: FloatArray, c_e: FloatArray, with_position: bool
 ) -> tuple[FloatArray, FloatArray]:
+    """Residuals (2 N,) ``u − u_obs`` (pixels, x and y per point, cameras concatenated) and their Jacobian
+    (2 N, k) with respect to (δ [, Δc]).
+
+    Per point, with ``X_c = R_ce (R X_b + c) + t_ce``, ``(x, y) = X_c[:2] / z``: ``∂u/∂X_c = K₂ [[1, 0, −x],
+    [0, 1, −y]] / z`` (K₂ the upper-left 2×2 of K), ``∂u/∂X_e = ∂u/∂X_c R_ce``, and ``∂(R X_b)/∂δ = −[R X_b]×``,
+    so each row ``d`` of ``∂u/∂X_e`` gives the rotation row ``−d [X_r]× = X_r × d``. Written out over column
+    arrays: this runs for every Levenberg–Marquardt trial, on a few hundred points."""
     res: list[FloatArray] = []
     jac: list[FloatArray] = []
+    k = 6 if with_position else 3
     for o in obs:
         cam = o.camera
         X_r = o.points_b_m @ R_eb.T  # R_eb X_b (N, 3)
         X_c = (X_r + c_e) @ cam.R_ce.T + cam.t_ce_m
-        z = X_c[:, 2]
-        xn = X_c[:, 0] / z
-        yn = X_c[:, 1] / z
-        K2 = cam.K[:2, :2]
-        uv = np.column_stack([xn, yn]) @ K2.T + cam.K[:2, 2]
-        res.append((uv - o.uv_px).reshape(-1))
-        # d(xn, yn)/dX_c (N, 2, 3)
-        dn = np.zeros((len(z), 2, 3))
-        dn[:, 0, 0] = 1.0 / z
-        dn[:, 0, 2] = -xn / z
-        dn[:, 1, 1] = 1.0 / z
-        dn[:, 1, 2] = -yn / z
-        duv_dXc = np.einsum("ij,njk->nik", K2, dn)  # (N, 2, 3)
-        duv_dXe = duv_dXc @ cam.R_ce  # (N, 2, 3)
-        # d(R X_b)/dδ = −[R X_b]×
-        sk = np.zeros((len(z), 3, 3))
-        sk[:, 0, 1], sk[:, 0, 2] = -X_r[:, 2], X_r[:, 1]
-        sk[:, 1, 0], sk[:, 1, 2] = X_r[:, 2], -X_r[:, 0]
-        sk[:, 2, 0], sk[:, 2, 1] = -X_r[:, 1], X_r[:, 0]
-        J_rot = -np.einsum("nij,njk->nik", duv_dXe, sk)
-        J = np.concatenate([J_rot, duv_dXe], axis=2) if with_position else J_rot
-        jac.append(J.reshape(-1, J.shape[2]))
+        iz = 1.0 / X_c[:, 2]
+        xn = X_c[:, 0] * iz
+        yn = X_c[:, 1] * iz
+        fx, sk, cx = cam.K[0, 0], cam.K[0, 1], cam.K[0, 2]
+        fy, cy = cam.K[1, 1], cam.K[1, 2]
+        n = len(iz)
+        r = np.empty((n, 2))
+        r[:, 0] = fx * xn + sk * yn + cx - o.uv_px[:, 0]
+        r[:, 1] = fy * yn + cy - o.uv_px[:, 1]
+        res.append(r.reshape(-1))
+        # ∂u/∂X_c (N, 2, 3), then ∂u/∂X_e = ∂u/∂X_c R_ce
+        A = np.empty((n, 2, 3))
+        A[:, 0, 0] = fx * iz
+        A[:, 0, 1] = sk * iz
+        A[:, 0, 2] = -(fx * xn + sk * yn) * iz
+        A[:, 1, 0] = 0.0
+        A[:, 1, 1] = fy * iz
+        A[:, 1, 2] = -fy * yn * iz
+        D = (A.reshape(-1, 3) @ cam.R_ce).reshape(n, 2, 3)  # one (2N, 3) product, not N tiny ones
+        J = np.empty((n, 2, k))
+        x0, x1, x2 = X_r[:, 0:1], X_r[:, 1:2], X_r[:, 2:3]
+        J[:, :, 0] = x1 * D[:, :, 2] - x2 * D[:, :, 1]
+        J[:, :, 1] = x2 * D[:, :, 0] - x0 * D[:, :, 2]
+        J[:, :, 2] = x0 * D[:, :, 1] - x1 * D[:, :, 0]
+        if with_position:
+            J[:, :, 3:] = D
+        jac.append(J.reshape(-1, k))
     return np.concatenate(res), np.concatenate(jac, axis=0)
 
 

@@ -24,6 +24,7 @@ __all__ = [
     "patch_offsets",
     "quad_design",
     "sample_templates",
+    "template_products",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -112,6 +113,27 @@ def _project_out(x: NDArray[np.float32], basis: NDArray[np.float32]) -> NDArray[
     return np.asarray(x - (x @ basis.T) @ basis, dtype=np.float32)
 
 
+def template_products(tmpl: NDArray[np.float32], tmpl_grad: NDArray[np.float32],
+                      half: int) -> tuple[NDArray[np.float32], FloatArray]:
+    """What :func:`align_templates` needs of reference patches, whatever the frame: ``V`` (N, 3, P) float32, the
+    patches' x and y gradients and the patches themselves, each with their part in span{1, x, y} removed (the
+    photometric model), and their Gram entries (N, 6) float64 ``[gx·gx, gx·gy, gy·gy, gx·t, gy·t, t·t]``.
+
+    Computed once per point (at detection): the frame's warp only mixes the two gradients with per-point
+    coefficients (``G = ∇T · A⁻¹``), so every per-frame product is a combination of these.
+    """
+    basis = _photometric_basis(half)
+    n, p = tmpl.shape
+    V = np.empty((n, 3, p), dtype=np.float32)
+    V[:, 0] = _project_out(np.ascontiguousarray(tmpl_grad[..., 0], dtype=np.float32), basis)
+    V[:, 1] = _project_out(np.ascontiguousarray(tmpl_grad[..., 1], dtype=np.float32), basis)
+    V[:, 2] = _project_out(np.asarray(tmpl, dtype=np.float32), basis)
+    V64 = V.astype(np.float64)
+    gram = np.stack([np.einsum("np,np->n", V64[:, i], V64[:, j]) for i, j in ((0, 0), (0, 1), (1, 1), (0, 2), (1, 2),
+                                                                               (2, 2))], axis=1)
+    return V, np.asarray(gram, dtype=np.float64)
+
+
 def align_templates(
     img: NDArray[Any],
     start_px: FloatArray,
@@ -121,6 +143,7 @@ def align_templates(
     half: int,
     iterations: int,
     warp_off: FloatArray | None = None,
+    products: tuple[NDArray[np.float32], FloatArray] | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Align reference patches to an image: find p (N, 2) with ``α (I(p + w(δ)) − Ī) ≈ T(δ) − T̄`` (plus a
     photometric ramp), where ``w(δ) = A δ`` or, if given, the warp field ``warp_off`` (N, P, 2).
@@ -132,8 +155,10 @@ def align_templates(
         half: patch half-size; iterations: Gauss–Newton iterations.
         warp_off: (N, P, 2) image offsets (pixels) of each reference-patch pixel from the patch centre (the
             surface-induced warp); None = the affine ``A δ``. ``A`` is its derivative at the centre either way.
+        products: :func:`template_products` of these patches, if kept from detection (else computed here).
     Returns: ``(positions (N, 2), ncc (N,))``. Inverse-compositional: the Jacobian is the template gradient
-    carried to image axes by ``A⁻¹`` (fixed per frame), so each iteration is a single ``cv2.remap``.
+    carried to image axes by ``A⁻¹`` (fixed per frame), so each iteration is a single ``cv2.remap`` and one
+    batched product of the samples with the three fixed vectors of each patch.
     """
     f32 = np.float32
     off = patch_offsets(half).astype(f32)
@@ -141,29 +166,29 @@ def align_templates(
     n = len(p)
     if n == 0:
         return p, np.zeros(0)
+    V, gram = products if products is not None else template_products(tmpl, tmpl_grad, half)
     det_a = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
     with np.errstate(all="ignore"):
         ia = 1.0 / det_a
-    # G = ∇T · A⁻¹ (N, P, 2), written out: einsum is slow for these tiny inner dimensions. float32 throughout
-    # (1e-4 px resolution at 1280 px; cv2.remap interpolates at 1/32 px anyway).
-    gx, gy = tmpl_grad[..., 0], tmpl_grad[..., 1]
-    a00, a01 = (A[:, 1, 1] * ia)[:, None].astype(f32), (-A[:, 0, 1] * ia)[:, None].astype(f32)
-    a10, a11 = (-A[:, 1, 0] * ia)[:, None].astype(f32), (A[:, 0, 0] * ia)[:, None].astype(f32)
-    # Photometric model: gain, offset and a linear intensity ramp (shading across a curved patch changes with
-    # the attitude; a ramp left in would pull the position). Both patches are projected onto the complement
-    # of span{1, x, y}; the Hessian uses the projected gradient images (Gᵀ P r = (PG)ᵀ r for projected r).
-    basis = _photometric_basis(half)
-    G0 = _project_out(gx * a00 + gy * a10, basis)
-    G1 = _project_out(gx * a01 + gy * a11, basis)
-    h00 = np.einsum("np,np->n", G0, G0).astype(np.float64)
-    h01 = np.einsum("np,np->n", G0, G1).astype(np.float64)
-    h11 = np.einsum("np,np->n", G1, G1).astype(np.float64)
-    det = h00 * h11 - h01 * h01
+    # G = ∇T · A⁻¹ (N, P, 2): G0 = a00 gx + a10 gy, G1 = a01 gx + a11 gy (gradients projected off span{1, x, y}:
+    # the photometric model, gain, offset and a linear intensity ramp — shading across a curved patch changes
+    # with the attitude; a ramp left in would pull the position). The Gauss-Newton Hessian and every product
+    # with G follow from the per-patch products of gx, gy and the template (template_products).
+    a00, a01 = A[:, 1, 1] * ia, -A[:, 0, 1] * ia
+    a10, a11 = -A[:, 1, 0] * ia, A[:, 0, 0] * ia
+    gxx, gxy, gyy, gxt, gyt, tt = (gram[:, k] for k in range(6))
+    with np.errstate(all="ignore"):
+        h00 = a00 * a00 * gxx + 2.0 * a00 * a10 * gxy + a10 * a10 * gyy
+        h01 = a00 * a01 * gxx + (a00 * a11 + a10 * a01) * gxy + a10 * a11 * gyy
+        h11 = a01 * a01 * gxx + 2.0 * a01 * a11 * gxy + a11 * a11 * gyy
+        det = h00 * h11 - h01 * h01
     good = np.isfinite(det) & (det > 1e-9)
     safe = np.where(good, det, 1.0)
     i00, i01, i11 = h11 / safe, -h01 / safe, h00 / safe
-    st = _project_out(tmpl, basis)
-    st_norm = np.sqrt(np.einsum("np,np->n", st, st).astype(np.float64))
+    st_norm = np.sqrt(tt)
+    G0st = a00 * gxt + a10 * gyt
+    G1st = a01 * gxt + a11 * gyt
+    basis64 = _photometric_basis(half).astype(np.float64)
     if warp_off is None:
         Af = A.astype(f32)
         wx = Af[:, 0, 0][:, None] * off[None, :, 0] + Af[:, 0, 1][:, None] * off[None, :, 1]
@@ -171,20 +196,23 @@ def align_templates(
     else:
         wx = np.ascontiguousarray(warp_off[..., 0], dtype=f32)
         wy = np.ascontiguousarray(warp_off[..., 1], dtype=f32)
-    G0st = np.einsum("np,np->n", G0, st).astype(np.float64)
-    G1st = np.einsum("np,np->n", G1, st).astype(np.float64)
     ncc = np.zeros(n)
     active = np.arange(n)
+    Va = V
     for _ in range(iterations):
         pa = p[active].astype(f32)
-        samp = _remap_xy(img, pa[:, 0:1] + wx[active], pa[:, 1:2] + wy[active])
-        sc = _project_out(samp, basis)
-        sc_norm2 = np.einsum("np,np->n", sc, sc).astype(np.float64)
-        cross = np.einsum("np,np->n", sc, st[active]).astype(np.float64)
+        full = len(active) == n
+        samp = _remap_xy(img, pa[:, 0:1] + (wx if full else wx[active]), pa[:, 1:2] + (wy if full else wy[active]))
+        # products of the projected sample sc = P samp with the projected vectors: (P v)·sc = (P v)·samp
+        m = np.matmul(Va, samp[:, :, None])[:, :, 0].astype(np.float64)  # (n, 3): gx·s, gy·s, t·s
+        s64 = samp.astype(np.float64)
+        b = s64 @ basis64.T
+        sc_norm2 = np.maximum(np.einsum("np,np->n", s64, s64) - np.einsum("nk,nk->n", b, b), 0.0)
+        cross = m[:, 2]
         alpha = np.where(sc_norm2 > 1e-9, cross / np.maximum(sc_norm2, 1e-9), 0.0)
         # r = α sc − st; g = Gᵀ r, expanded to avoid forming r.
-        g0 = alpha * np.einsum("np,np->n", G0[active], sc) - G0st[active]
-        g1 = alpha * np.einsum("np,np->n", G1[active], sc) - G1st[active]
+        g0 = alpha * (a00[active] * m[:, 0] + a10[active] * m[:, 1]) - G0st[active]
+        g1 = alpha * (a01[active] * m[:, 0] + a11[active] * m[:, 1]) - G1st[active]
         ga = good[active]
         dp = -np.stack([i00[active] * g0 + i01[active] * g1, i01[active] * g0 + i11[active] * g1], axis=1)
         dp = np.clip(np.where(ga[:, None], dp, 0.0), -2.0, 2.0)
@@ -196,6 +224,7 @@ def align_templates(
             break
         if np.mean(moving) < 0.7:
             active = active[moving]
+            Va = V[active]
     ncc = np.where(good, ncc, -1.0)
     return p, ncc
 

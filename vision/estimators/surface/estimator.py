@@ -40,7 +40,7 @@ from vision.estimators.posefit import (
     refit_without_outliers,
     rotation_exp,
 )
-from vision.estimators.surface.align import SurfaceWarp, align_templates, sample_templates
+from vision.estimators.surface.align import SurfaceWarp, align_templates, sample_templates, template_products
 from vision.estimators.surface.raycast import cast_pixels, mesh_mask, unit_vectors
 from vision.estimators.surface.reacquire import KeyframeStore
 from vision.estimators.surface.selfcheck import SelfCheck, SelfCheckSettings, check_measurement
@@ -104,6 +104,8 @@ class _ViewState:
     X_sub_b: FloatArray  # (M, S, 3) body points under the reference patch's sub-grid pixels (mesh ray casts)
     tmpl: NDArray[np.float32]  # (M, P) reference appearance
     tmpl_grad: NDArray[np.float32]  # (M, P, 2)
+    tmpl_vecs: NDArray[np.float32]  # (M, 3, P) gradients and appearance off the photometric span (template_products)
+    tmpl_gram: FloatArray  # (M, 6) their products (template_products)
     last_px: FloatArray  # (M, 2)
     tracked: BoolArray  # (M,) position in the previous frame was measured
     alive: BoolArray  # (M,)
@@ -117,12 +119,13 @@ class _ViewState:
     def empty(cls, p: int, n_sub: int) -> _ViewState:
         z3 = np.zeros((0, 3))
         return cls(z3, z3.copy(), np.zeros((0, n_sub, 3)), np.zeros((0, p), np.float32),
-                   np.zeros((0, p, 2), np.float32), np.zeros((0, 2)), np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
+                   np.zeros((0, p, 2), np.float32), np.zeros((0, 3, p), np.float32), np.zeros((0, 6)),
+                   np.zeros((0, 2)), np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
                    np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
                    np.zeros(0, dtype=np.int64))
 
     def keep(self, sel: BoolArray) -> None:
-        for name in ("X_b", "n_b", "X_sub_b", "tmpl", "tmpl_grad", "last_px", "tracked",
+        for name in ("X_b", "n_b", "X_sub_b", "tmpl", "tmpl_grad", "tmpl_vecs", "tmpl_gram", "last_px", "tracked",
                      "alive", "occluded", "misses", "cluster", "batch"):
             setattr(self, name, getattr(self, name)[sel])
 
@@ -265,6 +268,9 @@ class SurfaceEstimator:
         st.X_sub_b = np.concatenate([st.X_sub_b, X_sub_b[good]])
         st.tmpl = np.concatenate([st.tmpl, tmpl[good]])
         st.tmpl_grad = np.concatenate([st.tmpl_grad, grad[good]])
+        V, gram = template_products(tmpl[good], grad[good], self.half)
+        st.tmpl_vecs = np.concatenate([st.tmpl_vecs, V])
+        st.tmpl_gram = np.concatenate([st.tmpl_gram, gram])
         st.last_px = np.concatenate([st.last_px, px[good]])
         st.tracked = np.concatenate([st.tracked, np.ones(cnt, dtype=bool)])
         st.alive = np.concatenate([st.alive, np.ones(cnt, dtype=bool)])
@@ -299,7 +305,8 @@ class SurfaceEstimator:
         st_tmpl = st.tmpl[idx]
         st_grad = st.tmpl_grad[idx]
         s = self.settings
-        pos, ncc = align_templates(image, start, A, st_tmpl, st_grad, self.half, s.template_iterations, warp_off)
+        pos, ncc = align_templates(image, start, A, st_tmpl, st_grad, self.half, s.template_iterations, warp_off,
+                                   (st.tmpl_vecs[idx], st.tmpl_gram[idx]))
         shift = np.linalg.norm(pos - start, axis=1)
         good = (ncc >= s.min_ncc) & (shift <= s.max_patch_shift_px) & np.all(np.isfinite(pos), axis=1)
         return pos, good
