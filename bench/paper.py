@@ -39,7 +39,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# RIG_BENCH_CODE=DIR imports the package from another checkout (``--baseline``: old code, same harness and frames)
+sys.path.insert(0, os.environ.get("RIG_BENCH_CODE") or str(Path(__file__).resolve().parents[1]))
 
 from fusion.conventions import wrap_angle_rad
 from fusion.motion import MotionState, make_scenario
@@ -221,7 +222,9 @@ def run_method(method: str, run: RunData, cameras: Sequence[Camera], model: Airc
     wall = cpu = 0.0
     for i in range(len(run.t_s)):
         images = [np.asarray(run.frames[i, 0]), np.asarray(run.frames[i, 1])]
-        w0, c0 = time.perf_counter(), time.process_time()
+        # the process CPU clock sums every thread (~0.1-1 ms a call): read it outside the wall-clock window
+        c0 = time.process_time()
+        w0 = time.perf_counter()
         m = est.process(float(run.t_s[i]), images)
         wall += time.perf_counter() - w0
         cpu += time.process_time() - c0
@@ -667,6 +670,22 @@ def _rel(p: Path) -> str:
 # --- main --------------------------------------------------------------------------------------------------
 
 
+def _baseline_throughput(args: argparse.Namespace, scenario: str, n: int, argv: Sequence[str] | None) -> str:
+    """One throughput repeat of the checkout ``args.baseline`` on the same frames (this script in a child process
+    with ``RIG_BENCH_CODE``): its JSON line (fps, cpu_fps, rms, ok)."""
+    import subprocess
+
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--throughput", str(n), "--repeats", "1", "--scenarios",
+           scenario, "--seeds", str(args.seeds).split(",")[0], "--rate", str(args.rate), "--width", str(args.width),
+           "--height", str(args.height), "--duration-pitch", str(args.duration_pitch), "--duration-3dof",
+           str(args.duration_3dof), "--cache", str(args.cache), *[f"--set={kv}" for kv in args.set]]
+    if args.no_cache:
+        cmd.append("--no-cache")
+    env = {**os.environ, "RIG_BENCH_CODE": str(args.baseline.resolve()), "RIG_BENCH_JSON": "1"}
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
+    return [line for line in out.splitlines() if line.startswith("{")][-1]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--scenarios", default="paper-pitch,rig-3dof")
@@ -692,6 +711,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="only measure throughput: the default method on the first N frames of each scenario, "
                          "--repeats times (median and best)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--baseline", type=Path, default=None, metavar="DIR",
+                    help="with --throughput: also run the code of another checkout DIR (e.g. the previous "
+                         "commit's `git archive`) on the same frames with this harness, alternating repeats, "
+                         "and print the ratio")
     ap.add_argument("--update", action="store_true",
                     help="run only --methods and replace their results in the last run's .pkl, then report")
     ap.add_argument("--replot", action="store_true", help="figures and report again from the results of the "
@@ -748,15 +771,33 @@ def main(argv: Sequence[str] | None = None) -> int:
             n = min(args.throughput, len(run.t_s))
             sub = RunData(run.scenario, run.seed, run.t_s[:n], make_scenario(sc).sample(run.t_s[:n]), run.frames[:n],
                           run.render_s)
-            fps, cpu = [], []
+            fps, cpu, base_fps, base_cpu = [], [], [], []
+            r: MethodResult | None = None
+            base_line = ""
             for _ in range(args.repeats):
                 r = run_method(DEFAULT_METHOD, sub, cameras, model, None, overrides)
                 fps.append(r.fps)
                 cpu.append(r.cpu_fps)
+                if args.baseline is not None:
+                    base_line = _baseline_throughput(args, sc, n, argv)
+                    b = json.loads(base_line)
+                    base_fps.append(b["fps"])
+                    base_cpu.append(b["cpu_fps"])
+            assert r is not None
             load = os.getloadavg()
+            if os.environ.get("RIG_BENCH_JSON"):
+                print(json.dumps({"fps": r.fps, "cpu_fps": r.cpu_fps, "rms": r.rms().tolist(), "ok": r.ok_fraction}))
+                return 0
             print(f"throughput {DEFAULT_METHOD} {sc} {n} frame pairs {args.width}x{args.height}: wall median "
                   f"{np.median(fps):.0f} best {max(fps):.0f} pairs/s; CPU {np.median(cpu):.0f} pairs per CPU-s; "
-                  f"load {load[0]:.1f}", flush=True)
+                  f"RMS {_fmt3(r.rms())}° (ok {100 * r.ok_fraction:.0f} %); load {load[0]:.1f}", flush=True)
+            if args.baseline is not None:
+                b = json.loads(base_line)
+                print(f"  baseline {args.baseline}: wall median {np.median(base_fps):.0f} pairs/s, CPU "
+                      f"{np.median(base_cpu):.0f} pairs per CPU-s, RMS {_fmt3(np.array(b['rms']))}° (ok "
+                      f"{100 * b['ok']:.0f} %); ratio this / baseline: wall "
+                      f"{np.median(fps) / np.median(base_fps):.2f}, CPU {np.median(cpu) / np.median(base_cpu):.2f}",
+                      flush=True)
         return 0
     for sc in scenarios:
         dur = args.duration_pitch if sc == "paper-pitch" else args.duration_3dof
