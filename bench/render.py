@@ -133,7 +133,7 @@ def main() -> None:
         "|---|---:|---:|---:|",
         *[f"| {a} | {w[0]:.1f} | {cpu:.1f} | {cores * 1e3 / cpu:.1f} |" for a, w, cpu, _ in rows],
         "",
-        f"PNG size ≈ {mb:.2f} MB per image (lossless: zlib level 1, Huffman-only, AVG filter).",
+        f"PNG size ≈ {mb:.2f} MB per image (lossless: Up filter, ISA-L level 1, services/io/png.py).",
         "",
     ]
     text = "\n".join(lines)
