@@ -5,8 +5,10 @@ Per camera and frame:
 1. **Model pass** (multisample FBO, ``settings.samples`` MSAA): the textured, Lambert + ambient lit mesh,
    z-buffered, drawn with a projection that is *exactly* the camera's ``K`` (OpenCV pixel centres at integer
    coordinates: GL window coordinate = pixel + 0.5; image row 0 = GL window row 0, so no flip), into an
-   undistorted canvas slightly larger than the image when the lens has distortion. Output: premultiplied
-   grey and coverage. Only the model's projected bounding box is cleared and drawn (scissor).
+   undistorted canvas slightly larger than the image when the lens has distortion. The texture is integrated
+   over each pixel (4 × 4 taps, or the lens PSF's n × n: :func:`texture_taps`), not read once at its centre.
+   Output: premultiplied grey and coverage. Only the model's projected bounding box is cleared and drawn
+   (scissor).
 2. **Motion blur** (``exposure_s > 0``): the model pass is repeated for sub-frame poses spread over the exposure
    and averaged in a float accumulation buffer.
 3. **Sensor pass** (image size): each output pixel looks up its undistorted canvas position through a map built
@@ -37,7 +39,7 @@ from vision.aircraft import AircraftModel
 from vision.camera import Camera, distort_normalized, undistort_normalized
 from vision.sim.tunnel import tunnel_mesh, tunnel_textures
 
-__all__ = ["BACKGROUNDS", "RenderError", "RenderSettings", "Renderer", "frame_seed"]
+__all__ = ["BACKGROUNDS", "RenderError", "RenderSettings", "Renderer", "frame_seed", "texture_taps"]
 
 FloatArray = NDArray[np.float64]
 U8Array = NDArray[np.uint8]
@@ -71,8 +73,9 @@ class RenderSettings:
         key_light: gain of the key light (tunnel lights above, forward, starboard).
         fill_light: gain of the fill light (from starboard/east, towards the side camera).
         gain: overall exposure gain (grey = 255 · gain · albedo · shading, clipped).
-        psf_sigma_px: optical blur of the painted texture, Gaussian 1σ in image pixels (lens and sensor MTF;
-            0 = the texture point-sampled at each pixel centre, which aliases its fine detail).
+        psf_sigma_px: optical blur of the painted texture, Gaussian 1σ in image pixels (the lens's PSF; 0 = a
+            perfect lens). The texture is integrated over each pixel's square (convolved with this PSF) by
+            several taps per pixel (:func:`texture_taps`); the outline is anti-aliased by MSAA.
     """
 
     samples: int = 4
@@ -159,29 +162,14 @@ in vec3 v_normal_e;
 in vec2 v_uv;
 in float v_albedo;
 out vec2 frag;             // premultiplied grey, coverage
-#ifdef PSF_SIGMA_PX
-// Optical blur of the texture (lens + sensor MTF): a Gaussian of 1 sigma = PSF_SIGMA_PX pixels, as 4 x 4 taps one
-// sigma apart along the pixel's footprint on the texture, each tap from the mip level of that spacing.
-// Point-sampling the texture at the pixel centre instead aliases its fine detail, so that a surface patch's
-// appearance changes with the sub-pixel phase of the pose.
+// The texture integrated over the pixel, as a sensor does (taps unrolled by _model_source).
 float albedo() {
-    vec2 dx = dFdx(v_uv) * PSF_SIGMA_PX;
-    vec2 dy = dFdy(v_uv) * PSF_SIGMA_PX;
+    vec2 ux = dFdx(v_uv);
+    vec2 uy = dFdy(v_uv);
     float s = 0.0;
-    float wsum = 0.0;
-    for (int i = 0; i < 4; ++i) {
-        for (int j = 0; j < 4; ++j) {
-            vec2 o = vec2(float(i) - 1.5, float(j) - 1.5);
-            float w = exp(-0.5 * dot(o, o));
-            s += w * textureGrad(albedo_tex, v_uv + o.x * dx + o.y * dy, dx, dy).r;
-            wsum += w;
-        }
-    }
-    return s / wsum;
+    ALBEDO_TAPS
+    return s;
 }
-#else
-float albedo() { return texture(albedo_tex, v_uv).r; }
-#endif
 void main() {
     float a = use_texture == 1 ? albedo() : v_albedo;
     vec3 n = normalize(v_normal_e);
@@ -267,12 +255,44 @@ void main() {
 """
 
 
-def _model_source(psf_sigma_px: float) -> str:
-    """The model fragment shader; with the optical blur of ``psf_sigma_px`` (> 0) compiled in."""
+_PIXEL_VARIANCE_PX2 = 1.0 / 12.0
+"""Variance of a square pixel's uniform response (100 % fill factor), px²."""
+
+
+def texture_taps(psf_sigma_px: float) -> tuple[FloatArray, FloatArray, float]:
+    """The texture taps of one pixel: offsets (n², 2) from the pixel centre (pixels), weights (n²,) summing to 1
+    and the footprint of each tap (pixels; it sets the tap's mip level).
+
+    Without optical blur (``psf_sigma_px`` 0) the pixel's square is integrated by 4 × 4 equal taps, each reading
+    the mip level of a quarter-pixel footprint. With blur, the square convolved with the
+    lens's Gaussian PSF is taken as a Gaussian of the same variance (σ² = psf² + 1/12 px²), on n × n taps h
+    apart (h = max(0.3 px, σ/2), n = min(6, ceil(3σ/h))). A single trilinear read at the pixel centre instead
+    filters with the mip level of the whole pixel's footprint, whose blend between two levels follows the
+    foreshortening: a patch's appearance, and so where it is found, then changes with the attitude.
+    """
     if psf_sigma_px <= 0:
-        return _MODEL_FS
-    head, body = _MODEL_FS.split("\n", 2)[1], _MODEL_FS.split("\n", 2)[2]
-    return f"{head}\n#define PSF_SIGMA_PX {psf_sigma_px:.6f}\n{body}"
+        r0 = (np.arange(4) - 1.5) * 0.25
+        gx, gy = np.meshgrid(r0, r0)
+        return np.column_stack([gx.ravel(), gy.ravel()]), np.full(16, 1.0 / 16.0), 0.25
+    sigma = math.sqrt(psf_sigma_px**2 + _PIXEL_VARIANCE_PX2)
+    h = max(0.3, sigma / 2.0)
+    n = max(2, min(6, math.ceil(3.0 * sigma / h)))
+    r = (np.arange(n) - (n - 1) / 2.0) * h
+    ox, oy = np.meshgrid(r, r)
+    offsets = np.column_stack([ox.ravel(), oy.ravel()])
+    w = np.exp(-0.5 * np.sum(offsets**2, axis=1) / sigma**2)
+    return offsets, w / w.sum(), h
+
+
+def _model_source(psf_sigma_px: float) -> str:
+    """The model fragment shader with the texture taps of ``psf_sigma_px`` (:func:`texture_taps`) unrolled."""
+    offsets, weights, h = texture_taps(psf_sigma_px)
+    # Each tap's mip level is that of the pixel's footprint scaled by h (the bias log2 h): the implicit derivatives
+    # of v_uv + const · (ux, uy) are those of v_uv (dFdx is constant over a pixel quad).
+    lines = [f"float b = {math.log2(h):.6f};"]
+    for (ox, oy), w in zip(offsets, weights, strict=True):
+        lines.append(f"    s += {w:.8f} * texture(albedo_tex, v_uv + {ox:.6f} * ux + {oy:.6f} * uy, b).r;")
+    return _MODEL_FS.replace("ALBEDO_TAPS", "\n".join(lines))
 
 
 def _sensor_source(*, use_map: bool, use_bg: bool, use_noise: bool, composite: bool) -> str:

@@ -65,7 +65,16 @@ _MAX_MISSES = 8
 _POOL_FACTOR = 4
 """Retired points are purged when the pool exceeds this multiple of the per-view target."""
 _DETECT_SPACING_PX = 9.0
-"""Minimum spacing of surface features (pixels)."""
+"""Minimum spacing of surface features (pixels) for a model of ``_REF_MODEL_RADIUS_PX`` in the image."""
+_MASK_MARGIN_PX = 3.0
+"""Detected patches keep this much more than their half-size inside the silhouette (pixels, at the reference
+model size)."""
+_REF_MODEL_RADIUS_PX = 210.0
+"""RMS image radius of the model (pixels) for which the detection limits above are given (the default rig's top
+camera at 1280×1024). A smaller model in the image gets proportionally tighter spacing and margin (down to
+``_MIN_PIXEL_SCALE``), so that it still yields enough well-spread points: the pose error is the average of the
+points' own errors, which are the same in pixels at every image size."""
+_MIN_PIXEL_SCALE = 0.5
 _REDETECT_MIN_GAP = 10
 """Frames between re-detection attempts in one view (detection costs tens of milliseconds)."""
 _CLUSTER_CELL_M = 0.10
@@ -93,6 +102,16 @@ def _cluster_ids(X_b: FloatArray) -> NDArray[np.int64]:
     q = np.floor(X_b / _CLUSTER_CELL_M).astype(np.int64) + 512
     return np.asarray((q[:, 0] * 1024 + q[:, 1]) * 1024 + q[:, 2], dtype=np.int64)
 
+
+def _pixel_scale(tri_uv_px: FloatArray) -> float:
+    """Detection limits' scale for a model whose triangles project to ``tri_uv_px`` (F, 3, 2) pixels: its RMS image
+    radius over ``_REF_MODEL_RADIUS_PX``, clipped to [``_MIN_PIXEL_SCALE``, 1]."""
+    uv = tri_uv_px.reshape(-1, 2)
+    uv = uv[np.all(np.isfinite(uv), axis=1)]
+    if len(uv) == 0:
+        return 1.0
+    r_px = float(np.sqrt(np.mean(np.sum((uv - uv.mean(axis=0)) ** 2, axis=1))))
+    return float(np.clip(r_px / _REF_MODEL_RADIUS_PX, _MIN_PIXEL_SCALE, 1.0))
 
 
 @dataclass
@@ -209,17 +228,19 @@ class SurfaceEstimator:
         tri_e = self.tri_b @ R.T + c
         tri_uv = project_pinhole(cam, tri_e.reshape(-1, 3)).reshape(-1, 3, 2)
         mask = mesh_mask(cam, tri_e)
-        k = 2 * (self.half + 3) + 1
+        scale = _pixel_scale(tri_uv)
+        spacing_px = _DETECT_SPACING_PX * scale
+        k = 2 * (self.half + round(_MASK_MARGIN_PX * scale)) + 1
         mask = np.asarray(cv2.erode(mask, np.ones((k, k), dtype=np.uint8)), dtype=np.uint8)
         live = st.alive & st.tracked
         for u, w in st.last_px[live]:
-            cv2.circle(mask, (round(u), round(w)), int(_DETECT_SPACING_PX), 0, -1)
+            cv2.circle(mask, (round(u), round(w)), round(spacing_px), 0, -1)
         if not np.any(mask):
             return 0
         fs = s.features
         from dataclasses import replace
 
-        det_settings = replace(fs, max_corners=int(want * 2), min_distance_px=_DETECT_SPACING_PX,
+        det_settings = replace(fs, max_corners=int(want * 2), min_distance_px=spacing_px,
                                quality_level=0.02)
         px = detect_harris(image, mask, det_settings, use_harris=False)
         if len(px) == 0:
