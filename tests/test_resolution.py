@@ -1,5 +1,5 @@
 """Image size: the renderer's geometry at several sizes, the optical blur option, and vision's attitude-correlated
-error at 640×512 (issue 18, open)."""
+error at 640×512 (see docs/vision.md, "Accuracy and image size")."""
 
 from __future__ import annotations
 
@@ -26,9 +26,16 @@ FIDELITY_MEAN_PX = 0.01
 """The mean offset over all dots (per axis) must be below this: no pixel-centre convention error."""
 MIN_DOTS = 25
 
-SLOPE_SCENARIO, SLOPE_SEED, SLOPE_DURATION_S, SLOPE_RATE_HZ = "paper-pitch", 5, 3.0, 25.0
-SLOPE_MAX_DEG_PER_DEG = 2e-4
-"""|least-squares slope| of the roll error against pitch allowed at 640×512 (error must be noise, not structure)."""
+SLOPE_SEED, SLOPE_DURATION_S, SLOPE_RATE_HZ = 5, 3.0, 25.0
+SLOPE_GOAL_DEG_PER_DEG = 2e-4
+"""|least-squares slope| of an error axis against a moving truth axis wanted at 640×512 (noise, not structure)."""
+SLOPE_MAX_DEG_PER_DEG = {"paper-pitch": 1.0e-3, "rig-3dof": 1.5e-3}
+"""What is reached (measured, 3 s: paper-pitch roll vs pitch 0.00049 °/°, was 0.0018 with a single trilinear
+texture read and pixel-sized detection limits; rig-3dof worst pair 0.0009, was 0.0021)."""
+ROLL_RMS_MAX_DEG = {"paper-pitch": 0.022, "rig-3dof": 0.036}
+"""Roll RMS at 640×512 (measured 0.0164° / 0.0300°; was 0.031° / 0.041° before the fix)."""
+MIN_POINTS_TOP = 60
+"""Tracked points of the top view at 640×512 (detection limits scale with the model's image size; was 37)."""
 
 PSF_SIGMA_PX = 0.7
 PSF_DETAIL_RATIO_MAX = 0.8
@@ -100,27 +107,66 @@ def test_optical_blur_softens_the_texture_not_the_geometry() -> None:
         RenderSettings(psf_sigma_px=5.0)
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 18 (open): at 640×512 the roll error of 'surface' follows pitch")
-def test_vision_error_at_640_is_not_correlated_with_pitch() -> None:
-    scen = make_scenario(SLOPE_SCENARIO)
+def _sweep_640(scenario: str) -> tuple[np.ndarray, np.ndarray, int]:
+    """A 640×512 run of ``scenario`` through ``surface``: vision errors (N, 3) ° and truth Euler angles (N, 3) °
+    of its ok frames, and the top view's tracked points at the end."""
+    scen = make_scenario(scenario)
     t = np.arange(round(SLOPE_DURATION_S * SLOPE_RATE_HZ)) / SLOPE_RATE_HZ
     truth = scen.sample(t)
-    cameras = default_cameras(640, 512)
+    z = scen.sample(np.linspace(0.0, SLOPE_DURATION_S, 602)).position_e_m[:, 2]
+    cameras = default_cameras(640, 512, heave_range_e_m=(float(z.min()), float(z.max())))
     model = default_aircraft()
     e0, p0 = np.degrees(truth.euler_rad[0]), truth.position_e_m[0]
     settings = VisionSettings(reference_euler_deg=(float(e0[0]), float(e0[1]), float(e0[2])),
                               reference_position_m=(float(p0[0]), float(p0[1]), float(p0[2])))
     est = make_estimator("surface", cameras, model, settings)
-    errs, pitch = [], []
+    errs, angles = [], []
     with Renderer(model, cameras) as r:
         for i in range(len(t)):
             imgs = r.render(truth.q_eb[i], truth.position_e_m[i], seed=frame_seed(SLOPE_SEED, i, 0))
             m = est.process(float(t[i]), imgs)
             if m.ok:
                 errs.append(np.degrees(wrap_angle_rad(m.euler_rad - truth.euler_rad[i])))
-                pitch.append(np.degrees(truth.euler_rad[i, 1]))
-    err, p = np.array(errs), np.array(pitch)
-    assert len(err) > 0.9 * len(t)
-    slope = float(np.polyfit(p, err[:, 0], 1)[0])
-    assert abs(slope) < SLOPE_MAX_DEG_PER_DEG, slope
+                angles.append(np.degrees(truth.euler_rad[i]))
+    top_points = int(np.sum(est.views[0].alive))  # type: ignore[attr-defined]
+    return np.array(errs), np.array(angles), top_points
+
+
+_SWEEPS: dict[str, tuple[np.ndarray, np.ndarray, int]] = {}
+
+
+def _sweep_cached(scenario: str) -> tuple[np.ndarray, np.ndarray, int]:
+    if scenario not in _SWEEPS:
+        _SWEEPS[scenario] = _sweep_640(scenario)
+    return _SWEEPS[scenario]
+
+
+def _slopes(err: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """|least-squares slope| (3, 3) of each error axis (rows) against each truth axis that moves > 1° (columns;
+    0 for one that does not)."""
+    out = np.zeros((3, 3))
+    for k in range(3):
+        if np.ptp(angles[:, k]) > 1.0:
+            out[:, k] = np.abs(np.polyfit(angles[:, k], err, 1)[0])
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["paper-pitch", "rig-3dof"])
+def test_vision_error_at_640_follows_the_attitude_less(scenario: str) -> None:
+    err, angles, top_points = _sweep_cached(scenario)
+    assert len(err) > 0.9 * SLOPE_DURATION_S * SLOPE_RATE_HZ
+    assert top_points >= MIN_POINTS_TOP, top_points
+    worst = float(_slopes(err, angles).max())
+    assert worst < SLOPE_MAX_DEG_PER_DEG[scenario], (scenario, worst)
+    roll_rms = float(np.sqrt(np.mean(err[:, 0] ** 2)))
+    assert roll_rms < ROLL_RMS_MAX_DEG[scenario], (scenario, roll_rms)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 18 (open): at 640×512 the roll error still follows pitch by "
+                                       "~5e-4 °/°, from each patch's own attitude-dependent alignment error")
+def test_vision_error_at_640_is_not_correlated_with_pitch() -> None:
+    err, angles, _ = _sweep_cached("paper-pitch")
+    slope = float(np.polyfit(angles[:, 1], err[:, 0], 1)[0])
+    assert abs(slope) < SLOPE_GOAL_DEG_PER_DEG, slope
