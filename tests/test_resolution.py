@@ -93,18 +93,29 @@ def test_optical_blur_softens_the_texture_not_the_geometry() -> None:
         zero = r.render(q, seed=1)
     with Renderer(model, cameras, RenderSettings(**base, psf_sigma_px=PSF_SIGMA_PX)) as r:
         soft = r.render(q, seed=1)
-    for a, b, c in zip(sharp, zero, soft, strict=True):
-        np.testing.assert_array_equal(a, b)  # 0 = the default: point-sampled texture
+    with Renderer(model, cameras, RenderSettings(**base, texture_filter="centre")) as r:
+        centre = r.render(q, seed=1)
+    for a, b, c, d in zip(sharp, zero, soft, centre, strict=True):
+        np.testing.assert_array_equal(a, b)  # 0 = the default: a perfect lens, the pixel integrated
         inner = cv2.erode((a > 12).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
         lap_a = cv2.Laplacian(a.astype(np.float64), cv2.CV_64F)[inner]
         lap_c = cv2.Laplacian(c.astype(np.float64), cv2.CV_64F)[inner]
         assert np.mean(lap_c**2) < PSF_DETAIL_RATIO_MAX * np.mean(lap_a**2)
+        # one trilinear read at the pixel centre takes the mip level of the footprint's longer axis: softer than
+        # the pixel's integral from quarter-pixel taps (measured 0.6× the Laplacian energy)
+        lap_d = cv2.Laplacian(d.astype(np.float64), cv2.CV_64F)[inner]
+        assert np.mean(lap_d**2) < 0.85 * np.mean(lap_a**2)
+        assert np.mean((a > 12) != (d > 12)) < 0.002
         # the outline (coverage) is not blurred: the silhouette stays where it was
         assert np.mean((a > 12) != (c > 12)) < 0.002
     with pytest.raises(RigInputError, match="psf_sigma_px"):
         RenderSettings(psf_sigma_px=-1.0)
     with pytest.raises(RigInputError, match="psf_sigma_px"):
         RenderSettings(psf_sigma_px=5.0)
+    with pytest.raises(RigInputError, match="texture_filter"):
+        RenderSettings(texture_filter="bilinear")
+    with pytest.raises(RigInputError, match="texture_filter"):
+        RenderSettings(texture_filter="centre", psf_sigma_px=0.5)
 
 
 def _sweep_640(scenario: str) -> tuple[np.ndarray, np.ndarray, int]:

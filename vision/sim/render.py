@@ -39,10 +39,15 @@ from vision.aircraft import AircraftModel
 from vision.camera import Camera, distort_normalized, undistort_normalized
 from vision.sim.tunnel import tunnel_mesh, tunnel_textures
 
-__all__ = ["BACKGROUNDS", "RenderError", "RenderSettings", "Renderer", "frame_seed", "texture_taps"]
+__all__ = ["BACKGROUNDS", "TEXTURE_FILTERS", "RenderError", "RenderSettings", "Renderer", "frame_seed", "texture_taps"]
 
 FloatArray = NDArray[np.float64]
 U8Array = NDArray[np.uint8]
+
+TEXTURE_FILTERS = ("pixel", "centre")
+"""``pixel``: the texture integrated over each pixel (:func:`texture_taps`); ``centre``: one trilinear read at the
+pixel centre (16× fewer texture reads; its mip blend follows the foreshortening, so surface patches seem to move
+with the attitude by a few hundredths of a pixel — see docs/vision.md, "Accuracy and image size")."""
 
 BACKGROUNDS = ("tunnel", "none")
 """``tunnel``: textured floor and far wall of the test section; ``none``: black (tests, masks)."""
@@ -76,6 +81,7 @@ class RenderSettings:
         psf_sigma_px: optical blur of the painted texture, Gaussian 1σ in image pixels (the lens's PSF; 0 = a
             perfect lens). The texture is integrated over each pixel's square (convolved with this PSF) by
             several taps per pixel (:func:`texture_taps`); the outline is anti-aliased by MSAA.
+        texture_filter: one of :data:`TEXTURE_FILTERS` (``centre`` only without optical blur).
     """
 
     samples: int = 4
@@ -89,6 +95,7 @@ class RenderSettings:
     fill_light: float = 0.22
     gain: float = 1.0
     psf_sigma_px: float = 0.0
+    texture_filter: str = "pixel"
 
     def __post_init__(self) -> None:
         if self.samples not in (1, 2, 4, 8):
@@ -106,6 +113,12 @@ class RenderSettings:
             raise RigInputError(f"render.exposure_s: expected <= 0.5 s, got {self.exposure_s!r}")
         if not isinstance(self.blur_subframes, int) or not 1 <= self.blur_subframes <= 64:
             raise RigInputError(f"render.blur_subframes: expected an integer 1..64, got {self.blur_subframes!r}")
+        if self.texture_filter not in TEXTURE_FILTERS:
+            raise RigInputError(f"render.texture_filter: expected one of {', '.join(TEXTURE_FILTERS)}, "
+                                f"got {self.texture_filter!r}")
+        if self.texture_filter == "centre" and self.psf_sigma_px > 0:
+            raise RigInputError("render.texture_filter = 'centre' reads the texture once per pixel: it cannot apply "
+                                f"psf_sigma_px = {self.psf_sigma_px!r} (use 'pixel')")
         if self.background not in BACKGROUNDS:
             raise RigInputError(f"render.background: expected one of {', '.join(BACKGROUNDS)}, "
                                 f"got {self.background!r}")
@@ -284,8 +297,11 @@ def texture_taps(psf_sigma_px: float) -> tuple[FloatArray, FloatArray, float]:
     return offsets, w / w.sum(), h
 
 
-def _model_source(psf_sigma_px: float) -> str:
-    """The model fragment shader with the texture taps of ``psf_sigma_px`` (:func:`texture_taps`) unrolled."""
+def _model_source(psf_sigma_px: float, texture_filter: str = "pixel") -> str:
+    """The model fragment shader with the texture taps of ``psf_sigma_px`` (:func:`texture_taps`) unrolled, or
+    (``texture_filter`` ``centre``) one read at the pixel centre."""
+    if texture_filter == "centre":
+        return _MODEL_FS.replace("ALBEDO_TAPS", "s = texture(albedo_tex, v_uv).r;")
     offsets, weights, h = texture_taps(psf_sigma_px)
     # Each tap's mip level is that of the pixel's footprint scaled by h (the bias log2 h): the implicit derivatives
     # of v_uv + const · (ux, uy) are those of v_uv (dFdx is constant over a pixel quad).
@@ -373,7 +389,8 @@ class Renderer:
 
         ctx = self.ctx
         self._model_prog = ctx.program(vertex_shader=_MODEL_VS,
-                                       fragment_shader=_model_source(self.settings.psf_sigma_px))
+                                       fragment_shader=_model_source(self.settings.psf_sigma_px,
+                                                                     self.settings.texture_filter))
         self._accum_prog = ctx.program(vertex_shader=_QUAD_VS, fragment_shader=_ACCUM_FS)
         self._sensor_progs: dict[tuple[bool, bool, bool, bool], tuple[Any, Any]] = {}
         quad = ctx.buffer(np.array([-1, -1, 3, -1, -1, 3], dtype=np.float32).tobytes())
