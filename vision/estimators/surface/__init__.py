@@ -4,7 +4,9 @@ fitted jointly in both cameras.
 Per camera:
 
 1. **Detection** (first frame, and later whenever too few points survive): Shi–Tomasi corners inside the
-   model's silhouette (mesh rasterised at the current pose, eroded away from the outline), sub-pixel refined.
+   model's silhouette (mesh rasterised at the current pose, eroded away from the outline), sub-pixel refined;
+   their spacing and the outline margin scale with the model's size in the image (a smaller image still yields
+   well-spread points).
    The rays of a 5 × 5 sub-grid of each corner's patch are cast onto the mesh at the current pose
    (Möller–Trumbore, faces binned in an 8-px grid): the centre hit gives the point's **body coordinates**,
    all 25 hits the surface under the patch. Patches that are not on one smooth surface facing the camera
