@@ -1,7 +1,8 @@
 """Vision accuracy against image size: the same attitude sweep through the ``surface`` method at several sizes.
 
     .venv/bin/python bench/resolution.py [--scenario paper-pitch] [--sizes 1280x1024,640x512] [--seed 5]
-        [--duration 4] [--rate 25] [--psf SIGMA_PX] [--no-noise] [--set key=value ...]
+        [--duration 4] [--rate 25] [--psf SIGMA_PX] [--texture-filter pixel|centre] [--no-noise]
+        [--set key=value ...]
 
 Per size: renders the scenario in memory with the default cameras for that size (``vision.camera.default_cameras``,
 intrinsics scaled with the image), runs ``surface`` from the scenario's first pose and prints the points tracked
@@ -99,11 +100,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=4.0, help="s")
     ap.add_argument("--rate", type=float, default=25.0, help="camera rate, Hz")
     ap.add_argument("--psf", type=float, default=0.0, help="RenderSettings.psf_sigma_px")
+    ap.add_argument("--texture-filter", default="pixel", help="RenderSettings.texture_filter (pixel, centre)")
     ap.add_argument("--no-noise", action="store_true", help="no sensor noise")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a VisionSettings field")
     a = ap.parse_args(argv)
     noise = {"read_noise_dn": 0.0, "shot_noise_gain": 0.0} if a.no_noise else {}
-    render = RenderSettings(psf_sigma_px=a.psf, **noise)
+    render = RenderSettings(psf_sigma_px=a.psf, texture_filter=a.texture_filter, **noise)
     overrides = _overrides(a.set)
     for text in a.sizes.split(","):
         w, h = _size(text)
