@@ -39,13 +39,13 @@ loaded machine) within the rendered frames."""
 FIRST_TOL_DEG = 0.25
 """A re-acquired first measurement at 640×512 is within this of truth (measured: ≤ 0.18° over the full yaw
 circle, median 0.06°; at 1280×1024 about half)."""
-ABSOLUTE_TOL_DEG = 2.0
-"""Real processes: the first measurement after a (re)start lands on a timing-dependent frame, and at some
-attitudes (frames 275, 276, 279 of this run) one re-acquisition is 1.2–1.4° off while flagged ok — an open
-defect, pinned by :func:`test_reacquisition_is_within_tolerance_at_every_frame`. The process test checks that the
-restarted service reports absolute attitude (a relative one is off by more than ASSUMED_OFF_DEG)."""
-DEFECT_FRAMES = (275, 279)
-"""Frames whose single-frame re-acquisition is 1.4° off (measured)."""
+ABSOLUTE_TOL_DEG = FIRST_TOL_DEG
+"""Real processes: the first measurement after a (re)start lands on a timing-dependent frame; wherever it lands it
+is within the single-frame tolerance."""
+MIRRORED_FRAMES = (275, 276, 279)
+"""Frames (t = 11.00–11.16 s) whose descriptor pose is the near-planar top view's tilt-mirrored PnP solution
+(13–20° off): one tracking pass from it settled 1.2–1.4° off and was published ok; tracked again until it
+reproduces itself it is 0.03–0.07° off (measured)."""
 ASSUMED_OFF_DEG = 5.0
 """Negative control: assuming the model at the reference pose in a late first frame is off by more than this."""
 LATE_FRAMES = (60, 150, 240)
@@ -203,14 +203,29 @@ def test_reference_cli_capture_show_check(run_dir: Path, tmp_path: Path) -> None
     assert r.returncode == 2 and "--attitude" in r.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="open: re-acquisition 1.4° off at some attitudes while flagged ok")
-@pytest.mark.parametrize("k", DEFECT_FRAMES)
-def test_reacquisition_is_within_tolerance_at_every_frame(run_dir: Path, k: int) -> None:
+@pytest.mark.parametrize("k", MIRRORED_FRAMES)
+def test_reacquisition_from_a_mirrored_descriptor_pose(run_dir: Path, k: int) -> None:
     cfg = load_rig(run_dir / "rig.toml")
     ref = load_reference(cfg.reference_dir)
     t, imgs = _frame(run_dir, k)
     m = referenced_estimator(cfg.cameras, cfg.model, ref).process(t, imgs)
-    assert not m.ok or _error_deg(run_dir, t, m.q_eb) < FIRST_TOL_DEG
+    assert m.ok, m.flags
+    assert _error_deg(run_dir, t, m.q_eb) < FIRST_TOL_DEG
+
+
+def test_an_unverified_reacquisition_is_withheld(run_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A re-acquired pose is published ok only once tracking from it reproduces it: allowed a single pass
+    (never verified), the frame is withheld and the next one re-acquired again."""
+    import vision.estimators.surface.estimator as surface_estimator
+
+    cfg = load_rig(run_dir / "rig.toml")
+    ref = load_reference(cfg.reference_dir)
+    monkeypatch.setattr(surface_estimator, "_REACQ_PASSES", 1)
+    est = referenced_estimator(cfg.cameras, cfg.model, ref)
+    for k in (MIRRORED_FRAMES[0], MIRRORED_FRAMES[0] + 1):
+        t, imgs = _frame(run_dir, k)
+        m = est.process(t, imgs)
+        assert not m.ok and "reacquire_unverified" in m.flags, m.flags
 
 
 REGISTER_FRAME = 60

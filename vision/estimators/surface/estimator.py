@@ -88,6 +88,17 @@ _SETTLE_FRAMES = 5
 _REACQ_SIGMA_FACTOR = 2.0
 """...and their 1σ scaled by this factor (the velocity of the prediction and the KLT tracks start afresh)."""
 
+_REACQ_PASSES = 4
+"""A re-acquired frame is tracked at most this many times, each from the previous pass's fit..."""
+_REACQ_FIXED_SIGMA = 1.0
+"""...until a pass moves the attitude by at most this many of its 1σ (its largest, body axes): verified."""
+
+
+def _angle_rad(R_a: FloatArray, R_b: FloatArray) -> float:
+    """Rotation angle (rad) between two attitudes (3, 3)."""
+    return float(np.arccos(np.clip((np.trace(R_a.T @ R_b) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def _cluster_ids(X_b: FloatArray) -> NDArray[np.int64]:
     """Surface-region ids (N,) of body points (N, 3): the body-frame cube of side ``_CLUSTER_CELL_M`` they lie in."""
     q = np.floor(X_b / _CLUSTER_CELL_M).astype(np.int64) + 512
@@ -478,10 +489,7 @@ class SurfaceEstimator:
             pose = self._keyframes.reacquire(imgs, self.c, self._map)
             if pose is None:
                 return self._finish(t_s, self._withheld(t_s, ("not_acquired",)))
-            self._reset_to(pose[0], pose[1])
-            self._anchor_scale = _REACQ_SIGMA_FACTOR**2
-            meas = self._track(t_s, imgs, False, pose)
-            self._force_occlusion = False
+            meas = self._track_reacquired(t_s, imgs, pose)
             reacquired = True
             self._force_reacquire = not meas.ok
             suspect = False
@@ -493,10 +501,7 @@ class SurfaceEstimator:
             pose = self._keyframes.reacquire(imgs, self.c, self._map)
             if pose is not None:
                 self._restore(snap)
-                self._reset_to(pose[0], pose[1])
-                self._anchor_scale = _REACQ_SIGMA_FACTOR**2
-                meas = self._track(t_s, imgs, False, pose)
-                self._force_occlusion = False
+                meas = self._track_reacquired(t_s, imgs, pose)
                 reacquired = True
         if meas.ok and not first and self._settle == 0 and not reacquired and "klt_fallback" not in meas.flags:
             self._keyframes.maybe_add(imgs, self.R, self.c)
@@ -514,6 +519,35 @@ class SurfaceEstimator:
         elif reacquired:
             meas = replace(meas, flags=(*meas.flags, "reacquire_failed"))
         return self._finish(t_s, meas)
+
+    def _track_reacquired(self, t_s: float, imgs: Sequence[NDArray[np.uint8]],
+                          pose: tuple[FloatArray, FloatArray]) -> VisionMeasurement:
+        """Track the frame pair from a re-acquired pose (R_eb (3, 3), centre (3,) m), then again from each fitted
+        pose until one reproduces itself: the measurement, ok only if verified so.
+
+        A descriptor pose can be far off (a near-planar view's PnP has a second, tilt-mirrored solution: 13–20°
+        off), and the patch alignment started there may settle ~1.4° off with most patches still accepted; tracked
+        again from that fit it moves to the true pose. A pose is *verified* when tracking from it moves it by at
+        most ``_REACQ_FIXED_SIGMA`` of its 1σ; none within ``_REACQ_PASSES`` passes → withheld
+        (``reacquire_unverified``)."""
+        meas: VisionMeasurement | None = None
+        for k in range(_REACQ_PASSES):
+            snap = self._snapshot()
+            self._reset_to(pose[0], pose[1])
+            self._anchor_scale = _REACQ_SIGMA_FACTOR**2
+            meas = self._track(t_s, imgs, False, pose)
+            self._force_occlusion = False
+            if not meas.ok:
+                return meas
+            step_rad = _angle_rad(self.R, pose[0])
+            sigma_rad = float(np.sqrt(np.max(np.linalg.eigvalsh(meas.cov_rotvec_rad2))))
+            if k > 0 and step_rad <= _REACQ_FIXED_SIGMA * sigma_rad:
+                return meas
+            if k < _REACQ_PASSES - 1:
+                pose = (self.R.copy(), self.c.copy())
+                self._restore(snap)
+        assert meas is not None
+        return replace(meas, ok=False, flags=(*meas.flags, "reacquire_unverified"))
 
     def _track(self, t_s: float, imgs: Sequence[NDArray[np.uint8]], first: bool,
                pose: tuple[FloatArray, FloatArray] | None = None) -> VisionMeasurement:
