@@ -228,6 +228,28 @@ def test_an_unverified_reacquisition_is_withheld(run_dir: Path, monkeypatch: pyt
         assert not m.ok and "reacquire_unverified" in m.flags, m.flags
 
 
+def test_the_registration_sigma_is_carried_into_the_measurement_sigma(run_dir: Path) -> None:
+    """The registered reference pose's 1σ is an error every measurement inherits (a common bias): it enters each
+    measurement's covariance; the attitude itself is unchanged."""
+    from dataclasses import replace
+
+    from vision.estimators.base import rotvec_sigma_rad
+
+    cfg = load_rig(run_dir / "rig.toml")
+    ref = load_reference(cfg.reference_dir)
+    t, imgs = _frame(run_dir, LATE_FRAMES[0])
+    plain = referenced_estimator(cfg.cameras, cfg.model, ref).process(t, imgs)
+    sigma_reg_deg = 0.2
+    registered = replace(ref, registration={"registered": True, "sigma_rot_deg": [sigma_reg_deg] * 3,
+                                            "sigma_pos_m": [1e-3] * 3})
+    m = referenced_estimator(cfg.cameras, cfg.model, registered).process(t, imgs)
+    assert plain.ok and m.ok, (plain.flags, m.flags)
+    assert np.allclose(m.q_eb, plain.q_eb, atol=1e-12)
+    sig_plain, sig_reg = np.degrees(rotvec_sigma_rad(plain.cov_rotvec_rad2)), np.degrees(rotvec_sigma_rad(
+        m.cov_rotvec_rad2))
+    assert np.all(sig_reg >= sigma_reg_deg) and np.all(sig_plain < 0.5 * sigma_reg_deg), (sig_plain, sig_reg)
+
+
 REGISTER_FRAME = 60
 """A frame where the model is pitched and rolled (registration is weakest for a level model: docs/vision.md)."""
 NOMINAL_OFF_DEG = 2.0

@@ -30,7 +30,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion.conventions import euler_from_quaternion
+from fusion.conventions import euler_from_quaternion, matrix_from_quaternion
 from fusion.errors import RigInputError
 from vision.camera import Camera
 from vision.estimators.base import ModelLike, VisionSettings
@@ -96,6 +96,27 @@ class RigReference:
         """(3,) roll, pitch, yaw (deg) of :attr:`q_eb`."""
         return np.degrees(euler_from_quaternion(self.q_eb))
 
+    def pose_covariance_b(self) -> FloatArray | None:
+        """(6, 6) covariance of the reference pose as registered — rotation (rad², body axes x, y, z), then
+        position (m², body axes) — from the registration's 1σ (taken as uncorrelated); None if not registered."""
+        reg = self.registration
+        if not reg.get("registered"):
+            return None
+        try:
+            sig_rot = np.radians(np.asarray(reg["sigma_rot_deg"], dtype=np.float64).reshape(3))
+            sig_pos = np.asarray(reg["sigma_pos_m"], dtype=np.float64).reshape(3)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RigInputError(f"reference: registration sigma_rot_deg / sigma_pos_m must be 3 numbers each "
+                                f"({exc})") from exc
+        if not (np.all(np.isfinite(sig_rot)) and np.all(np.isfinite(sig_pos))):
+            raise RigInputError(f"reference: registration 1σ not finite ({reg['sigma_rot_deg']}, "
+                                f"{reg['sigma_pos_m']}): recapture the reference")
+        R_eb = matrix_from_quaternion(self.q_eb)
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = np.diag(sig_rot**2)
+        cov[3:, 3:] = R_eb.T @ np.diag(sig_pos**2) @ R_eb  # NED → body axes
+        return cov
+
     def check_against(self, cameras: Sequence[Camera], model: ModelLike, where: str) -> None:
         """Raise :class:`RigInputError` if this reference was captured for other cameras or another model."""
         names = tuple(c.name for c in cameras)
@@ -149,7 +170,7 @@ def referenced_estimator(cameras: Sequence[Camera], model: ModelLike, reference:
     the reference and reports absolute attitude (no assumption about the pose in its first frame)."""
     est = SurfaceEstimator(cameras, model, _settings_at(settings or VisionSettings(), reference.q_eb,
                                                         reference.p_e_m), self_check=self_check)
-    est.start_from_reference(reference.images, reference.keyframe)
+    est.start_from_reference(reference.images, reference.keyframe, reference.pose_covariance_b())
     return est
 
 

@@ -109,7 +109,11 @@ class RegistrationSettings:
         chamfer_scale_px: soft-ℓ1 scale of the chamfer residuals (pixels of the level).
         coarse_iterations: silhouette re-extractions per pyramid level at most.
         sample_step_px: spacing of the silhouette samples (full-resolution pixels; × 2^L on level L).
-        edge_sigma_px: Gaussian smoothing of the image before edges and profiles (pixels).
+        edge_sigma_px: Gaussian smoothing of the image before the coarse stage's edges (pixels).
+        profile_sigma_px: Gaussian smoothing of the image before the fine stage's profiles (pixels): the shading
+            of the surfaces seen edge-on ramps the intensity towards the outline, and the more the image is
+            smoothed the farther inward that ramp moves the gradient peak (measured at a level pose, 1280×1024:
+            roll error 0.22° at 1.5 px, 0.12° at 1 px, 0.04° at 0.5 and 0.3 px).
         search_px: half-length of the fine stage's edge search along each normal (full-resolution pixels).
         max_normal_angle_deg: an edge whose image gradient is further than this from the sample's normal is
             not the silhouette.
@@ -133,6 +137,7 @@ class RegistrationSettings:
     coarse_iterations: int = 3
     sample_step_px: float = 2.0
     edge_sigma_px: float = 1.0
+    profile_sigma_px: float = 0.5
     search_px: float = 4.0
     max_normal_angle_deg: float = 30.0
     min_gradient_dn_px: float = 2.0
@@ -158,8 +163,8 @@ class RegistrationSettings:
             raise RigInputError(f"registration.orientation_bins: expected an integer 1..36, got "
                                 f"{self.orientation_bins!r}")
         for name in ("canny_low", "canny_high", "chamfer_truncation_px", "chamfer_scale_px", "sample_step_px",
-                     "edge_sigma_px", "search_px", "min_gradient_dn_px", "huber_px", "inlier_px", "settle_deg",
-                     "settle_m", "max_rms_px", "max_correction_deg", "max_correction_m", "cluster_px"):
+                     "edge_sigma_px", "profile_sigma_px", "search_px", "min_gradient_dn_px", "huber_px", "inlier_px",
+                     "settle_deg", "settle_m", "max_rms_px", "max_correction_deg", "max_correction_m", "cluster_px"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise RigInputError(f"registration.{name}: expected a finite number > 0, got {v!r}")
@@ -459,7 +464,7 @@ class _FineView:
 
 
 def _fine_view(image: U8Array, s: RegistrationSettings) -> _FineView:
-    sm = _smoothed(image, s.edge_sigma_px)
+    sm = _smoothed(image, s.profile_sigma_px)
     gx = np.asarray(cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3), dtype=np.float32) / 8.0
     gy = np.asarray(cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3), dtype=np.float32) / 8.0
     return _FineView(sm, gx, gy)
@@ -670,16 +675,34 @@ def _fine_fit(cameras: Sequence[Camera], edges: _Edges, views: Sequence[_FineVie
     return _FineResult(R, p, residual, jacobian, samples, settled, step_deg, step_m, offset_px)
 
 
+_SHADING_BINS = 8
+"""The outline's samples fall into this many groups per view by the direction of their outward normal (over
+360°) and by outer / occluding contour: the shading bias of the edges is shared within a group."""
+_MIN_GROUP = 10
+"""Groups with fewer inlier samples do not enter the estimate of the shared bias's variance."""
+
+
 def _covariance(cameras: Sequence[Camera], fine: _FineResult, s: RegistrationSettings) -> FloatArray | None:
-    """Parameter covariance (6, 6) (δ earth rad, δp m): max per parameter of the residual-scaled Gauss–Newton and
-    the cluster-robust covariance (returned as the one with the larger diagonal, entry by entry), or None."""
-    Js, rs, cl = [], [], []
+    """Parameter covariance (6, 6) (δ earth rad, δp m), or None: per parameter the larger of
+
+    * the residual-scaled Gauss–Newton covariance plus a **shared edge bias**: the shading of the surfaces
+      seen edge-on shifts the edges of one side of the outline alike (the light falls on one flank), so
+      samples of one view whose outward normals point the same way (``_SHADING_BINS`` directions, outer and
+      occluding contours apart) share a random offset; its variance is the between-group variance of the
+      groups' mean residuals, and it enters as ``H⁻¹ (Σ_g σ_b² a_g a_gᵀ) H⁻¹`` with ``a_g = Σ_{i∈g} J_i``;
+    * the cluster-robust (sandwich) covariance over ``cluster_px`` image cells;
+
+    returned with the correlations of the first, scaled to those variances."""
+    Js, rs, cl, grp = [], [], [], []
     for vi, (sm, r, J) in enumerate(zip(fine.samples, fine.residual, fine.jacobian, strict=True)):
         inl = np.isfinite(r) & (np.abs(np.nan_to_num(r, nan=1e9)) <= s.inlier_px)
         Js.append(J[inl])
         rs.append(r[inl])
         cell = np.floor(sm.uv_px[inl] / s.cluster_px).astype(np.int64)
         cl.append((cell[:, 0] * 100_003 + cell[:, 1]) * len(cameras) + vi)
+        ang = np.mod(np.arctan2(sm.normal[inl, 1], sm.normal[inl, 0]), 2 * np.pi)
+        b = np.minimum((ang / (2 * np.pi / _SHADING_BINS)).astype(np.int64), _SHADING_BINS - 1)
+        grp.append((vi * 2 + (~sm.outer[inl]).astype(np.int64)) * _SHADING_BINS + b)
     J_all = np.concatenate(Js)
     r_all = np.concatenate(rs)
     n = len(r_all)
@@ -693,18 +716,31 @@ def _covariance(cameras: Sequence[Camera], fine: _FineResult, s: RegistrationSet
         return None
     s2 = float(r_all @ r_all) / (n - k)
     C_gn = s2 * H_inv
+    # the shared edge bias: between-group variance of the mean residuals (each mean's own noise s²/n_g removed)
+    g_all = np.concatenate(grp)
+    A, var_b = [], []
+    for g in np.unique(g_all):
+        sel = g_all == g
+        n_g = int(sel.sum())
+        if n_g >= _MIN_GROUP:
+            var_b.append(float(np.mean(r_all[sel])) ** 2 - s2 / n_g)
+            A.append(J_all[sel].sum(axis=0))
+    sigma_b2 = max(float(np.mean(var_b)), 0.0) if var_b else 0.0
+    C_re = C_gn
+    if A:
+        Am = np.asarray(A)
+        C_re = C_gn + sigma_b2 * (H_inv @ (Am.T @ Am) @ H_inv)
     _, ids = np.unique(np.concatenate(cl), return_inverse=True)
-    g = int(ids.max()) + 1
-    if g >= 2:
-        S = np.zeros((g, k))
+    ng = int(ids.max()) + 1
+    if ng >= 2:
+        S = np.zeros((ng, k))
         np.add.at(S, ids.reshape(-1), J_all * r_all[:, None])
-        C_cl = H_inv @ (S.T @ S) @ H_inv * (g / (g - 1.0))
+        C_cl = H_inv @ (S.T @ S) @ H_inv * (ng / (ng - 1.0))
     else:
-        C_cl = C_gn
-    # the one with the larger variance per parameter, scaled to keep each covariance's correlations
-    d_gn, d_cl = np.sqrt(np.diag(C_gn)), np.sqrt(np.diag(C_cl))
-    d = np.maximum(d_gn, d_cl)
-    corr = C_cl / np.outer(d_cl, d_cl) if np.all(d_cl > 0) else C_gn / np.outer(d_gn, d_gn)
+        C_cl = C_re
+    d_re, d_cl = np.sqrt(np.diag(C_re)), np.sqrt(np.diag(C_cl))
+    d = np.maximum(d_re, d_cl)
+    corr = C_re / np.outer(d_re, d_re)
     return np.asarray((corr * np.outer(d, d))[:6, :6], dtype=np.float64)
 
 

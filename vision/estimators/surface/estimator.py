@@ -432,13 +432,17 @@ class SurfaceEstimator:
             st.prev_image = None
 
     def start_from_reference(self, images: Sequence[NDArray[np.uint8]],
-                             keyframe_views: Sequence[tuple[NDArray[np.float32], FloatArray]] | None = None) -> None:
+                             keyframe_views: Sequence[tuple[NDArray[np.float32], FloatArray]] | None = None,
+                             reference_cov_b: FloatArray | None = None) -> None:
         """Anchor the estimator to a stored reference: the reference frame pair ``images`` (camera order), taken
         with the model at the settings' reference pose, gives the surface points (body coordinates, reference
         appearance) and the first keyframe (its SIFT descriptors and body points per view: ``keyframe_views``
         if stored, else computed at the first re-acquisition). Every later frame is then measured absolutely:
         the first (and any frame until one succeeds) is re-acquired against the keyframes, not assumed to be
-        at the reference pose. Call once, before the first :meth:`process`."""
+        at the reference pose. ``reference_cov_b`` is the covariance of the reference pose itself (6, 6): rotation
+        (rad², body axes) then position (m², body axes), e.g. from the model registration; the surface points
+        inherit it as their anchoring error, so every measurement's 1σ carries it (default: exact). Call once,
+        before the first :meth:`process`."""
         if self.frame != 0:
             raise RigInputError("vision: start_from_reference must come before the first frame")
         check_frame_images(self.cameras, images)
@@ -447,6 +451,12 @@ class SurfaceEstimator:
         if not meas.ok:
             raise RigInputError(f"vision: the reference frame pair does not fit the model at the reference pose "
                                 f"({', '.join(meas.flags) or 'not ok'}): recapture the reference")
+        if reference_cov_b is not None:
+            cov = np.asarray(reference_cov_b, dtype=np.float64)
+            if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+                raise RigInputError(f"vision: the reference pose covariance must be 6 × 6 finite, got shape "
+                                    f"{cov.shape}")
+            self._batch_cov_b[0] = cov[: self._k, : self._k].copy()
         self._keyframes.maybe_add(imgs, self.R, self.c)
         if keyframe_views is not None and len(keyframe_views) == len(self.cameras):
             kf = self._keyframes.keyframes[0]
