@@ -31,13 +31,16 @@ START_ANGLE_DEG = 3.0
 START_SHIFT_M = 0.010
 HOPELESS_ANGLE_DEG = 30.0
 
-# True poses away from level: at level, roll is barely observable from a top and a side silhouette (see
-# docs/vision.md, "Model registration"), and the bench reports those cases separately.
-TRUE_POSES = (((2.0, 20.0, 5.0), (0.003, -0.002, 0.004)), ((-10.0, -8.0, 40.0), (0.0, 0.01, -0.005)))
-ATTITUDE_TOL_DEG = 0.1
-"""Registered attitude error bound on these poses (measured ≈ 0.03–0.05°)."""
+# Two poses away from level and the level one (the hard case: roll barely changes a top and a side silhouette,
+# docs/vision.md "Model registration").
+TRUE_POSES = (((2.0, 20.0, 5.0), (0.003, -0.002, 0.004)), ((-10.0, -8.0, 40.0), (0.0, 0.01, -0.005)),
+              ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+ATTITUDE_TOL_DEG = 0.06
+"""Registered attitude error bound on these poses (measured ≈ 0.02–0.05°, level included)."""
 POSITION_TOL_MM = 1.0
-"""Registered position error bound (measured ≈ 0.3–0.6 mm)."""
+"""Registered position error bound (measured ≈ 0.1–0.6 mm)."""
+COVERAGE_SIGMA = 3.0
+"""Each body axis's attitude error is within this many of its reported 1σ (measured ≤ 1.4σ)."""
 MAX_RESIDUAL_PX = 0.6
 """Outline residual RMS per view at a converged registration (measured ≈ 0.45–0.55 px)."""
 MIN_SIGMA_DEG, MAX_SIGMA_DEG = 1e-3, 0.2
@@ -110,6 +113,8 @@ def test_registration_from_3_deg_10_mm_off_recovers_the_true_pose(
     err_mm = float(1e3 * np.linalg.norm(reg.p_e_m - p_true))
     assert err_deg <= ATTITUDE_TOL_DEG, reg.message
     assert err_mm <= POSITION_TOL_MM, reg.message
+    axis_err_deg = np.degrees(attitude_error_rotvec(reg.q_eb, q_true))
+    assert np.all(np.abs(axis_err_deg) <= COVERAGE_SIGMA * reg.sigma_rot_deg), (axis_err_deg, reg.sigma_rot_deg)
     # the start really was off: the fit moved it
     assert np.degrees(np.linalg.norm(attitude_error_rotvec(q_nom, q_true))) > 10 * err_deg
     assert len(reg.residual_px) == 2 and all(0 < r <= MAX_RESIDUAL_PX for r in reg.residual_px)
