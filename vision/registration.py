@@ -113,7 +113,10 @@ class RegistrationSettings:
         profile_sigma_px: Gaussian smoothing of the image before the fine stage's profiles (pixels): the shading
             of the surfaces seen edge-on ramps the intensity towards the outline, and the more the image is
             smoothed the farther inward that ramp moves the gradient peak (measured at a level pose, 1280×1024:
-            roll error 0.22° at 1.5 px, 0.12° at 1 px, 0.04° at 0.5 and 0.3 px).
+            roll error 0.22° at 1.5 px, 0.12° at 1 px, 0.04° at 0.5 and 0.3 px, ∝ the blur's variance).
+        image_blur_px: the image's own blur (Gaussian 1σ, pixels; a pixel's footprint alone is 0.29): with the
+            profile smoothing, the variance by which an intensity ramp beside an edge moves its gradient peak,
+            which the fine stage corrects.
         search_px: half-length of the fine stage's edge search along each normal (full-resolution pixels).
         max_normal_angle_deg: an edge whose image gradient is further than this from the sample's normal is
             not the silhouette.
@@ -138,13 +141,14 @@ class RegistrationSettings:
     sample_step_px: float = 2.0
     edge_sigma_px: float = 1.0
     profile_sigma_px: float = 0.5
+    image_blur_px: float = 0.29
     search_px: float = 4.0
     max_normal_angle_deg: float = 30.0
     min_gradient_dn_px: float = 2.0
     huber_px: float = 0.5
     inlier_px: float = 1.5
     fine_iterations: int = 10
-    settle_deg: float = 0.01
+    settle_deg: float = 0.02
     settle_m: float = 5e-5
     min_inlier_fraction: float = 0.6
     max_rms_px: float = 0.6
@@ -163,8 +167,9 @@ class RegistrationSettings:
             raise RigInputError(f"registration.orientation_bins: expected an integer 1..36, got "
                                 f"{self.orientation_bins!r}")
         for name in ("canny_low", "canny_high", "chamfer_truncation_px", "chamfer_scale_px", "sample_step_px",
-                     "edge_sigma_px", "profile_sigma_px", "search_px", "min_gradient_dn_px", "huber_px", "inlier_px",
-                     "settle_deg", "settle_m", "max_rms_px", "max_correction_deg", "max_correction_m", "cluster_px"):
+                     "edge_sigma_px", "profile_sigma_px", "image_blur_px", "search_px", "min_gradient_dn_px",
+                     "huber_px", "inlier_px", "settle_deg", "settle_m", "max_rms_px", "max_correction_deg",
+                     "max_correction_m", "cluster_px"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise RigInputError(f"registration.{name}: expected a finite number > 0, got {v!r}")
@@ -509,7 +514,35 @@ def _find_edges(view: _FineView, uv_px: FloatArray, normal: FloatArray, search_p
     g = np.hypot(gx, gy)
     cos = np.abs(gx * normal[:, 0] + gy * normal[:, 1]) / np.maximum(g, 1e-9)
     found &= cos >= math.cos(math.radians(s.max_normal_angle_deg))
-    return offset, found
+    return offset + _ramp_shift(view, at, normal, s), found
+
+
+_RAMP_NEAR_PX, _RAMP_FAR_PX = 1.5, 3.0
+"""The intensity slopes on either side of an edge are measured between these distances from it (pixels)."""
+_MAX_RAMP_SHIFT_PX = 0.5
+"""The ramp correction of one edge is clipped to this (pixels)."""
+
+
+def _ramp_shift(view: _FineView, at: FloatArray, normal: FloatArray, s: RegistrationSettings) -> FloatArray:
+    """Correction (N,) along the normals (pixels) of gradient-peak edges at ``at`` (N, 2) for the intensity ramps
+    beside them. An edge of height h between sides sloping by s_in (inside) and s_out (outside), blurred by a
+    Gaussian of variance σ², has its gradient peak at σ² (s_out − s_in) / h from the true edge: the shading of a
+    surface seen edge-on ramps the intensity towards the outline, and the peak moves by that much (σ² the
+    profile smoothing plus the image's own blur)."""
+    if len(at) == 0:
+        return np.zeros(0)
+    d = np.array([-_RAMP_FAR_PX, -_RAMP_NEAR_PX, _RAMP_NEAR_PX, _RAMP_FAR_PX])
+    pos = at[:, None, :] + d[None, :, None] * normal[:, None, :]
+    prof = cv2.remap(view.image, pos[..., 0].astype(np.float32), pos[..., 1].astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    span = _RAMP_FAR_PX - _RAMP_NEAR_PX
+    s_in = (prof[:, 1] - prof[:, 0]) / span
+    s_out = (prof[:, 3] - prof[:, 2]) / span
+    h = (prof[:, 2] - s_out * _RAMP_NEAR_PX) - (prof[:, 1] + s_in * _RAMP_NEAR_PX)  # the step at the edge
+    var = s.profile_sigma_px**2 + s.image_blur_px**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shift = np.where(np.abs(h) > 1e-6, -var * (s_out - s_in) / h, 0.0)
+    return np.asarray(np.clip(shift, -_MAX_RAMP_SHIFT_PX, _MAX_RAMP_SHIFT_PX), dtype=np.float64)
 
 
 # --- the fit ---------------------------------------------------------------------------------------------------------
