@@ -102,7 +102,8 @@ class RegistrationSettings:
     """Settings of :func:`register_model` (defaults measured on rendered 1280×1024 frames, bench/registration.py).
 
     Attributes:
-        coarse_levels: pyramid levels of the directional-chamfer stage, coarse to fine (level L = 1/2^L size).
+        coarse_levels: pyramid levels of the directional-chamfer stage, coarse to fine (level L = 1/2^L size; at
+            1/8 of 1280×1024 one start in eight at roll −10° ran away 21° in roll).
         orientation_bins: gradient-direction bins (over 180°) of the directional chamfer.
         canny_low, canny_high: Canny hysteresis thresholds (3×3 Sobel of the image blurred by ``edge_sigma_px``).
         chamfer_truncation_px: distance-transform truncation (pixels of the level).
@@ -131,7 +132,7 @@ class RegistrationSettings:
         cluster_px: image cell (pixels) of the cluster-robust covariance.
     """
 
-    coarse_levels: tuple[int, ...] = (3, 2, 1)
+    coarse_levels: tuple[int, ...] = (2, 1)
     orientation_bins: int = 8
     canny_low: float = 20.0
     canny_high: float = 40.0
