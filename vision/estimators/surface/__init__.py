@@ -34,8 +34,8 @@ Per camera:
    PnP pose — and the frame is tracked again from that pose: all points re-anchored to their reference
    appearance, no velocity, no KLT from before the loss; then again from each fit until a pass moves the
    attitude by at most its 1σ — a re-acquired pose that does not reproduce itself so (a PnP's mirrored
-   solution can leave one pass 1–2° off) is withheld (``reacquire_unverified``). The next ``_SETTLE_FRAMES`` ok measurements carry the
-   flag ``reacquired`` and a doubled 1σ; a failed attempt is flagged ``reacquire_failed``.
+   solution can leave one pass 1–2° off) is withheld (``reacquire_unverified``). The next ``_SETTLE_FRAMES`` ok
+   measurements carry the flag ``reacquired`` and a doubled 1σ; a failed attempt is flagged ``reacquire_failed``.
 """
 
 from __future__ import annotations
