@@ -496,10 +496,10 @@ class SurfaceEstimator:
         reacquired = False
         if self._force_reacquire and not first:
             # anchored to a stored reference, not yet acquired: the pose comes from the keyframes alone
-            pose = self._keyframes.reacquire(imgs, self.c, self._map)
-            if pose is None:
+            poses = self._keyframes.reacquire(imgs, self.c, self._map)
+            if not poses:
                 return self._finish(t_s, self._withheld(t_s, ("not_acquired",)))
-            meas = self._track_reacquired(t_s, imgs, pose)
+            meas = self._track_candidates(t_s, imgs, poses)
             reacquired = True
             self._force_reacquire = not meas.ok
             suspect = False
@@ -508,10 +508,10 @@ class SurfaceEstimator:
             meas = self._track(t_s, imgs, first)
             self._force_occlusion = False
         if snap is not None and (not meas.ok or "klt_fallback" in meas.flags):
-            pose = self._keyframes.reacquire(imgs, self.c, self._map)
-            if pose is not None:
+            poses = self._keyframes.reacquire(imgs, self.c, self._map)
+            if poses:
                 self._restore(snap)
-                meas = self._track_reacquired(t_s, imgs, pose)
+                meas = self._track_candidates(t_s, imgs, poses)
                 reacquired = True
         if meas.ok and not first and self._settle == 0 and not reacquired and "klt_fallback" not in meas.flags:
             self._keyframes.maybe_add(imgs, self.R, self.c)
@@ -529,6 +529,21 @@ class SurfaceEstimator:
         elif reacquired:
             meas = replace(meas, flags=(*meas.flags, "reacquire_failed"))
         return self._finish(t_s, meas)
+
+    def _track_candidates(self, t_s: float, imgs: Sequence[NDArray[np.uint8]],
+                          poses: Sequence[tuple[FloatArray, FloatArray]]) -> VisionMeasurement:
+        """Track the frame pair from each candidate re-acquired pose in turn (best first, see
+        :meth:`KeyframeStore.reacquire`) until one is verified (:meth:`_track_reacquired`): its measurement, or
+        the last candidate's."""
+        meas: VisionMeasurement | None = None
+        for i, pose in enumerate(poses):
+            snap = self._snapshot() if i < len(poses) - 1 else None
+            meas = self._track_reacquired(t_s, imgs, pose)
+            if meas.ok or snap is None:
+                return meas
+            self._restore(snap)
+        assert meas is not None
+        return meas
 
     def _track_reacquired(self, t_s: float, imgs: Sequence[NDArray[np.uint8]],
                           pose: tuple[FloatArray, FloatArray]) -> VisionMeasurement:

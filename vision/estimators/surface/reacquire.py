@@ -4,7 +4,9 @@ Keyframes are the reference frame and every well-tracked frame ≥ ``_KEYFRAME_D
 descriptors and their features' body points (a mesh ray cast at the keyframe's pose) are computed lazily, at
 the first re-acquisition, so that tracking never pays for them. A frame pair is re-acquired by matching its
 descriptors to the keyframes' (ratio test), a RANSAC PnP per view, then the joint robust fit of every view's
-matches consistent with the best view's PnP pose.
+matches consistent with the best view's PnP pose — and a second candidate from its tilt-mirrored pose (the top
+view of a near-level model is a near-planar point set seen from afar: both poses fit its matches; the estimator
+tracks from each in turn until one is verified).
 """
 
 from __future__ import annotations
@@ -175,18 +177,20 @@ class KeyframeStore:
         return np.concatenate(uv), np.concatenate(X)
 
     def reacquire(self, imgs: Sequence[NDArray[np.uint8]], c_held_e_m: FloatArray,
-                  view_map: ViewMap) -> tuple[FloatArray, FloatArray] | None:
-        """Absolute pose (R_eb (3, 3), centre c_e (3,) m) of the frame pair ``imgs`` alone, or None: descriptor
-        matches to the keyframes in each view, RANSAC PnP per view, then the joint robust fit of all views'
-        matches consistent with the best view's PnP pose. ``c_held_e_m`` is the centre when the position is
-        held (``settings.fit_position`` False)."""
+                  view_map: ViewMap) -> list[tuple[FloatArray, FloatArray]]:
+        """Candidate absolute poses (R_eb (3, 3), centre c_e (3,) m) of the frame pair ``imgs`` alone, best first
+        (empty if none): descriptor matches to the keyframes in each view, RANSAC PnP per view, then the joint
+        robust fit of all views' matches consistent with the best view's PnP pose — and of those consistent with
+        its tilt-mirrored pose (:func:`_mirrored`): a near-planar set of points seen from afar fits both about
+        equally well, and only the tracking can tell them apart. ``c_held_e_m`` is the centre when the position
+        is held (``settings.fit_position`` False)."""
         if not self.keyframes:
-            return None
+            return []
         self.describe(view_map)
         s = self.settings
         views = range(len(self.cameras))
         matched = view_map(lambda v: self._matches(v, imgs[v]), views)
-        best: tuple[int, FloatArray, FloatArray] | None = None
+        best: tuple[int, FloatArray, FloatArray, list[tuple[FloatArray, FloatArray]]] | None = None
         for v, cam in enumerate(self.cameras):
             uv, X = matched[v]
             if len(uv) < _REACQ_MIN_INLIERS:
@@ -198,15 +202,27 @@ class KeyframeStore:
             if not ok or inl is None or len(inl) < _REACQ_MIN_INLIERS // 2:
                 continue
             if best is None or len(inl) > best[0]:
-                R_cb = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
-                R_eb = cam.R_ce.T @ R_cb
-                c_e = cam.R_ce.T @ (np.asarray(tvec, dtype=np.float64).ravel() - cam.t_ce_m)
-                best = (len(inl), R_eb, c_e)
+                sel = inl.ravel()
+                starts = [(np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64),
+                           np.asarray(tvec, dtype=np.float64).ravel())]
+                mirror = _mirrored(X[sel], uv_i[sel], cam.K, starts[0][0], starts[0][1])
+                if mirror is not None:
+                    starts.append(mirror)
+                poses = [(cam.R_ce.T @ R_cb, cam.R_ce.T @ (t_cb - cam.t_ce_m)) for R_cb, t_cb in starts]
+                best = (len(inl), poses[0][0], poses[0][1], poses)
         if best is None:
-            return None
-        _, R0, c0 = best
-        if not s.fit_position:
-            c0 = c_held_e_m.copy()
+            return []
+        out: list[tuple[FloatArray, FloatArray]] = []
+        for R0, c0 in best[3]:
+            pose = self._joint_fit(matched, R0, c_held_e_m if not s.fit_position else c0)
+            if pose is not None:
+                out.append(pose)
+        return out
+
+    def _joint_fit(self, matched: Sequence[tuple[FloatArray, FloatArray]], R0: FloatArray,
+                   c0: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+        """The joint robust fit of every view's matches within ``_REACQ_GATE_PX`` of the pose (R0, c0), or None."""
+        s = self.settings
         obs: list[PoseObservations] = []
         for v, cam in enumerate(self.cameras):
             uv, X = matched[v]
@@ -225,3 +241,36 @@ class KeyframeStore:
         if refit is None or refit.rms_px > s.max_rms_px:
             return None
         return refit.R_eb, refit.position_e_m
+
+
+_MIRROR_MIN_DEG = 2.0
+"""A PnP pose whose point set's plane is seen within this of face-on has no distinct mirrored pose."""
+
+
+def _mirrored(X_b: FloatArray, uv_px: FloatArray, K: FloatArray, R_cb: FloatArray,
+              t_cb: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+    """The tilt-mirrored pose (R_cb (3, 3), t_cb (3,) m) of a PnP pose of body points X_b (N, 3) seen at ideal
+    pixels uv_px (N, 2): the points' best-fit plane's normal reflected about the line of sight to their centroid
+    (the rotation by twice their angle about the axis normal to both), then refined (Levenberg–Marquardt) — the
+    second solution of a near-planar, weak-perspective view. None if the plane is seen nearly face-on."""
+    if len(X_b) < 6:
+        return None
+    Xm = X_b.mean(axis=0)
+    n_b = np.linalg.svd(X_b - Xm, full_matrices=False)[2][2]
+    Xc0 = R_cb @ Xm + t_cb
+    v = Xc0 / np.linalg.norm(Xc0)
+    n_c = R_cb @ n_b
+    if n_c @ v < 0:
+        n_c = -n_c
+    axis = np.cross(n_c, v)
+    sin = float(np.linalg.norm(axis))
+    theta = float(np.arctan2(sin, float(n_c @ v)))
+    if np.degrees(theta) < _MIRROR_MIN_DEG:
+        return None
+    Q = np.asarray(cv2.Rodrigues((axis / sin * 2.0 * theta).reshape(3, 1))[0], dtype=np.float64)
+    R_m = Q @ R_cb
+    t_m = Xc0 - R_m @ Xm
+    rvec = np.asarray(cv2.Rodrigues(R_m)[0], dtype=np.float64)
+    r_lm, t_lm = cv2.solvePnPRefineLM(np.ascontiguousarray(X_b), np.ascontiguousarray(uv_px), K, None, rvec,
+                                      t_m.reshape(3, 1).copy())
+    return np.asarray(cv2.Rodrigues(r_lm)[0], dtype=np.float64), np.asarray(t_lm, dtype=np.float64).ravel()
