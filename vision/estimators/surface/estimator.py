@@ -97,6 +97,17 @@ _SETTLE_FRAMES = 5
 _REACQ_SIGMA_FACTOR = 2.0
 """...and their 1σ scaled by this factor (the velocity of the prediction and the KLT tracks start afresh)."""
 
+_REACQ_PASSES = 4
+"""A re-acquired frame is tracked at most this many times, each from the previous pass's fit..."""
+_REACQ_FIXED_SIGMA = 1.0
+"""...until a pass moves the attitude by at most this many of its 1σ (its largest, body axes): verified."""
+
+
+def _angle_rad(R_a: FloatArray, R_b: FloatArray) -> float:
+    """Rotation angle (rad) between two attitudes (3, 3)."""
+    return float(np.arccos(np.clip((np.trace(R_a.T @ R_b) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def _cluster_ids(X_b: FloatArray) -> NDArray[np.int64]:
     """Surface-region ids (N,) of body points (N, 3): the body-frame cube of side ``_CLUSTER_CELL_M`` they lie in."""
     q = np.floor(X_b / _CLUSTER_CELL_M).astype(np.int64) + 512
@@ -449,13 +460,17 @@ class SurfaceEstimator:
             st.prev_image = None
 
     def start_from_reference(self, images: Sequence[NDArray[np.uint8]],
-                             keyframe_views: Sequence[tuple[NDArray[np.float32], FloatArray]] | None = None) -> None:
+                             keyframe_views: Sequence[tuple[NDArray[np.float32], FloatArray]] | None = None,
+                             reference_cov_b: FloatArray | None = None) -> None:
         """Anchor the estimator to a stored reference: the reference frame pair ``images`` (camera order), taken
         with the model at the settings' reference pose, gives the surface points (body coordinates, reference
         appearance) and the first keyframe (its SIFT descriptors and body points per view: ``keyframe_views``
         if stored, else computed at the first re-acquisition). Every later frame is then measured absolutely:
         the first (and any frame until one succeeds) is re-acquired against the keyframes, not assumed to be
-        at the reference pose. Call once, before the first :meth:`process`."""
+        at the reference pose. ``reference_cov_b`` is the covariance of the reference pose itself (6, 6): rotation
+        (rad², body axes) then position (m², body axes), e.g. from the model registration; the surface points
+        inherit it as their anchoring error, so every measurement's 1σ carries it (default: exact). Call once,
+        before the first :meth:`process`."""
         if self.frame != 0:
             raise RigInputError("vision: start_from_reference must come before the first frame")
         check_frame_images(self.cameras, images)
@@ -464,6 +479,12 @@ class SurfaceEstimator:
         if not meas.ok:
             raise RigInputError(f"vision: the reference frame pair does not fit the model at the reference pose "
                                 f"({', '.join(meas.flags) or 'not ok'}): recapture the reference")
+        if reference_cov_b is not None:
+            cov = np.asarray(reference_cov_b, dtype=np.float64)
+            if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+                raise RigInputError(f"vision: the reference pose covariance must be 6 × 6 finite, got shape "
+                                    f"{cov.shape}")
+            self._batch_cov_b[0] = cov[: self._k, : self._k].copy()
         self._keyframes.maybe_add(imgs, self.R, self.c)
         if keyframe_views is not None and len(keyframe_views) == len(self.cameras):
             kf = self._keyframes.keyframes[0]
@@ -503,13 +524,10 @@ class SurfaceEstimator:
         reacquired = False
         if self._force_reacquire and not first:
             # anchored to a stored reference, not yet acquired: the pose comes from the keyframes alone
-            pose = self._keyframes.reacquire(imgs, self.c, self._map)
-            if pose is None:
+            poses = self._keyframes.reacquire(imgs, self.c, self._map)
+            if not poses:
                 return self._finish(t_s, self._withheld(t_s, ("not_acquired",)))
-            self._reset_to(pose[0], pose[1])
-            self._anchor_scale = _REACQ_SIGMA_FACTOR**2
-            meas = self._track(t_s, imgs, False, pose)
-            self._force_occlusion = False
+            meas = self._track_candidates(t_s, imgs, poses)
             reacquired = True
             self._force_reacquire = not meas.ok
             suspect = False
@@ -518,13 +536,10 @@ class SurfaceEstimator:
             meas = self._track(t_s, imgs, first)
             self._force_occlusion = False
         if snap is not None and (not meas.ok or "klt_fallback" in meas.flags):
-            pose = self._keyframes.reacquire(imgs, self.c, self._map)
-            if pose is not None:
+            poses = self._keyframes.reacquire(imgs, self.c, self._map)
+            if poses:
                 self._restore(snap)
-                self._reset_to(pose[0], pose[1])
-                self._anchor_scale = _REACQ_SIGMA_FACTOR**2
-                meas = self._track(t_s, imgs, False, pose)
-                self._force_occlusion = False
+                meas = self._track_candidates(t_s, imgs, poses)
                 reacquired = True
         if meas.ok and not first and self._settle == 0 and not reacquired and "klt_fallback" not in meas.flags:
             self._keyframes.maybe_add(imgs, self.R, self.c)
@@ -542,6 +557,50 @@ class SurfaceEstimator:
         elif reacquired:
             meas = replace(meas, flags=(*meas.flags, "reacquire_failed"))
         return self._finish(t_s, meas)
+
+    def _track_candidates(self, t_s: float, imgs: Sequence[NDArray[np.uint8]],
+                          poses: Sequence[tuple[FloatArray, FloatArray]]) -> VisionMeasurement:
+        """Track the frame pair from each candidate re-acquired pose in turn (best first, see
+        :meth:`KeyframeStore.reacquire`) until one is verified (:meth:`_track_reacquired`): its measurement, or
+        the last candidate's."""
+        meas: VisionMeasurement | None = None
+        for i, pose in enumerate(poses):
+            snap = self._snapshot() if i < len(poses) - 1 else None
+            meas = self._track_reacquired(t_s, imgs, pose)
+            if meas.ok or snap is None:
+                return meas
+            self._restore(snap)
+        assert meas is not None
+        return meas
+
+    def _track_reacquired(self, t_s: float, imgs: Sequence[NDArray[np.uint8]],
+                          pose: tuple[FloatArray, FloatArray]) -> VisionMeasurement:
+        """Track the frame pair from a re-acquired pose (R_eb (3, 3), centre (3,) m), then again from each fitted
+        pose until one reproduces itself: the measurement, ok only if verified so.
+
+        A descriptor pose can be far off (a near-planar view's PnP has a second, tilt-mirrored solution: 13–20°
+        off), and the patch alignment started there may settle ~1.4° off with most patches still accepted; tracked
+        again from that fit it moves to the true pose. A pose is *verified* when tracking from it moves it by at
+        most ``_REACQ_FIXED_SIGMA`` of its 1σ; none within ``_REACQ_PASSES`` passes → withheld
+        (``reacquire_unverified``)."""
+        meas: VisionMeasurement | None = None
+        for k in range(_REACQ_PASSES):
+            snap = self._snapshot()
+            self._reset_to(pose[0], pose[1])
+            self._anchor_scale = _REACQ_SIGMA_FACTOR**2
+            meas = self._track(t_s, imgs, False, pose)
+            self._force_occlusion = False
+            if not meas.ok:
+                return meas
+            step_rad = _angle_rad(self.R, pose[0])
+            sigma_rad = float(np.sqrt(np.max(np.linalg.eigvalsh(meas.cov_rotvec_rad2))))
+            if k > 0 and step_rad <= _REACQ_FIXED_SIGMA * sigma_rad:
+                return meas
+            if k < _REACQ_PASSES - 1:
+                pose = (self.R.copy(), self.c.copy())
+                self._restore(snap)
+        assert meas is not None
+        return replace(meas, ok=False, flags=(*meas.flags, "reacquire_unverified"))
 
     def _track(self, t_s: float, imgs: Sequence[NDArray[np.uint8]], first: bool,
                pose: tuple[FloatArray, FloatArray] | None = None) -> VisionMeasurement:
