@@ -231,7 +231,8 @@ def test_an_unverified_reacquisition_is_withheld(run_dir: Path, monkeypatch: pyt
 
 def test_the_registration_sigma_is_carried_into_the_measurement_sigma(run_dir: Path) -> None:
     """The registered reference pose's 1σ is an error every measurement inherits (a common bias): it enters each
-    measurement's covariance; the attitude itself is unchanged."""
+    measurement's covariance. The attitude moves only within the measurement's own 1σ: a re-acquired frame is
+    verified against its 1σ, so a larger one can end its re-tracking a pass earlier (measured 0.0006°)."""
     from dataclasses import replace
 
     from vision.estimators.base import rotvec_sigma_rad
@@ -245,9 +246,10 @@ def test_the_registration_sigma_is_carried_into_the_measurement_sigma(run_dir: P
                                             "sigma_pos_m": [1e-3] * 3})
     m = referenced_estimator(cfg.cameras, cfg.model, registered).process(t, imgs)
     assert plain.ok and m.ok, (plain.flags, m.flags)
-    assert np.allclose(m.q_eb, plain.q_eb, atol=1e-12)
     sig_plain, sig_reg = np.degrees(rotvec_sigma_rad(plain.cov_rotvec_rad2)), np.degrees(rotvec_sigma_rad(
         m.cov_rotvec_rad2))
+    moved_deg = np.degrees(np.linalg.norm(attitude_error_rotvec(m.q_eb, plain.q_eb)))
+    assert moved_deg <= float(np.min(sig_plain)), (moved_deg, sig_plain)
     assert np.all(sig_reg >= sigma_reg_deg) and np.all(sig_plain < 0.5 * sigma_reg_deg), (sig_plain, sig_reg)
 
 
