@@ -23,6 +23,11 @@ from services.runtime.zenoh_config import ZenohSettings
 
 RIG = "replayfuse"
 START_NS = 1_700_000_000_000_000_000  # in the past: fusion refuses samples stamped ahead of its clock
+IMU_TRANSPORT_NS = 5_000_000
+"""Recorded IMU samples arrive 5 ms after their sample time. With vision replayed at its capture time, this is the
+margin by which vision reaches fusion before the IMU sample it precedes (two publishers: zenoh orders neither
+against the other). At 0.5 ms a loaded machine reordered them in the first 0.5 s, while the filter was
+initialising: 0.385° once, and 0.06° before that."""
 VISION_LATENCY_NS = 40_000_000
 """Recorded vision arrives 40 ms after capture (a processing delay)."""
 QUIET_S = 0.5
@@ -74,9 +79,9 @@ def test_replay_into_live_fusion_matches_offline_fuse(
     assert res.returncode == 0, res.stderr
     imu = read_imu_csv(run / "imu.csv")
     vision = _vision_csv(read_attitude_csv(run / "truth.csv"), run / "vision.csv")
-    # the recording: IMU arrives 0.5 ms after its sample time, vision 40 ms after capture
+    # the recording: IMU arrives IMU_TRANSPORT_NS after its sample time, vision latency_ns after capture
     samples = [
-        RecordedSample(f"rig/{RIG}/imu/raw", START_NS + round(t * 1e9) + 500_000,
+        RecordedSample(f"rig/{RIG}/imu/raw", START_NS + round(t * 1e9) + IMU_TRANSPORT_NS,
                        encode(ImuSample(t_ns=START_NS + round(t * 1e9), seq=i, gx_rad_s=g[0], gy_rad_s=g[1],
                                         gz_rad_s=g[2], ax_m_s2=a[0], ay_m_s2=a[1], az_m_s2=a[2])))
         for i, (t, g, a) in enumerate(zip(imu.t_s.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist(),
