@@ -28,6 +28,10 @@ IMU_TRANSPORT_NS = 5_000_000
 margin by which vision reaches fusion before the IMU sample it precedes (two publishers: zenoh orders neither
 against the other). At 0.5 ms a loaded machine reordered them in the first 0.5 s, while the filter was
 initialising: 0.385° once, and 0.06° before that."""
+STARTUP_S = 0.5
+"""The filter's start-up (initialisation from the first samples) is left out of the comparison: which of the two
+publishers' first samples reaches fusion first is not ordered, and it decides the initialisation (measured: 0.19°
+and 0.385° in [0, 0.5) s in two runs, 29 of the first rows initialised later; 3e-5° from 0.5 s on in both)."""
 VISION_LATENCY_NS = 40_000_000
 """Recorded vision arrives 40 ms after capture (a processing delay)."""
 QUIET_S = 0.5
@@ -147,15 +151,18 @@ def test_replay_into_live_fusion_matches_offline_fuse(
     print(f"offline rows {len(offline)}, live samples {len(live)}, first offsets (ns) {(live_t[j] - off_t_ns)[:3]}")
     common = [(int(live_t[jj]), v) for jj, ok, v in zip(j.tolist(), near.tolist(),
                                                         np.degrees(offline.euler_rad).tolist(), strict=True) if ok]
-    assert len(common) >= 0.99 * len(offline), f"{len(common)} of {len(offline)} offline rows have a live twin"
     diff = np.array([np.subtract(live[k], v) for k, v in common])
     diff = (diff + 180.0) % 360.0 - 180.0
-    worst = float(np.max(np.abs(diff)))
     tt = (np.array([k for k, _ in common]) - START_NS) / 1e9
-    for a, b in ((0, 0.5), (0.5, 1), (1, 2), (2, 4), (4, 7)):
+    for a, b in ((0, STARTUP_S), (STARTUP_S, 1), (1, 2), (2, 4), (4, 7)):
         m = (tt >= a) & (tt < b)
         if m.any():
             print(f"  t in [{a}, {b}) s: max |Δ| {np.max(np.abs(diff[m])):.3g}°")
+    after = tt >= STARTUP_S
+    n_after = int(np.sum(offline.t_s >= STARTUP_S))
+    assert int(np.sum(after)) >= 0.99 * n_after, f"{int(np.sum(after))} of {n_after} offline rows have a live twin"
+    diff = diff[after]
+    worst = float(np.max(np.abs(diff)))
     print(f"[{horizon} horizon, vision latency {latency_ns / 1e6:g} ms] replay → live fusion vs rig fuse: "
           f"{len(common)} samples, max |Δ| {worst:.3g}°, "
           f"RMS {np.sqrt(np.mean(diff**2, axis=0))} ° (roll, pitch, yaw); replay wall time {wall_s:.1f} s")
