@@ -25,7 +25,6 @@ import itertools
 import json
 import math
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -40,6 +39,8 @@ import tomli_w
 import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from latency import free_port  # bench/latency.py (this script's folder is on sys.path)
 
 from fusion.conventions import quaternion_from_euler
 from fusion.motion import make_scenario
@@ -56,20 +57,6 @@ VISION_NOISE_DEG = 0.1
 WARMUP_S = 10.0
 """Statistics and the first RSS reading start this long after the first fused message."""
 STARTUP_TIMEOUT_S = 90.0
-
-
-def _free_port() -> int:
-    import socket
-
-    for _ in range(50):
-        port = random.randint(20000, 60000)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError("no free port")
 
 
 def _rss_mb(pid: int) -> float | None:
@@ -94,7 +81,7 @@ def main() -> int:
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="rig-soak-"))
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     doc: dict[str, Any] = {
         "rig": {"name": RIG},
