@@ -2,6 +2,10 @@
 of a short run referenced to the registered pose against the true one.
 
     .venv/bin/python bench/registration.py [--cases 12] [--seed 0] [--width 1280 --height 1024] [--no-vision]
+                                           [--method both|photometric|outline]
+
+``--method both`` (default) registers every case twice, with the outline stages only and with the photometric
+stage after them, from the same nominal pose, and runs the vision comparison with both.
 
 Frames are rendered by vision.sim.render (tunnel background, sensor noise) through the default top/side cameras;
 the nominal pose is the truth rotated 3° about a random axis and moved 10 mm in a random direction.
@@ -32,7 +36,13 @@ from fusion.motion import make_scenario
 from vision.aircraft import AircraftModel, default_aircraft, load_aircraft
 from vision.camera import Camera, default_cameras
 from vision.pipeline import VisionSettings, estimate_run
-from vision.registration import Registration, register_model
+from vision.registration import (
+    AppearancePredictor,
+    Registration,
+    RegistrationSettings,
+    register_model,
+    rendered_appearance,
+)
 from vision.sim.render import Renderer, frame_seed
 
 FloatArray = NDArray[np.float64]
@@ -97,7 +107,8 @@ def errors(reg: Registration, q_true: FloatArray, p_true: FloatArray) -> tuple[f
             float(1e3 * np.linalg.norm(reg.p_e_m - p_true)))
 
 
-def accuracy(model: AircraftModel, cameras: tuple[Camera, Camera], n_cases: int, seed: int, label: str) -> None:
+def accuracy(model: AircraftModel, cameras: tuple[Camera, Camera], n_cases: int, seed: int, label: str,
+             settings: RegistrationSettings, predict: AppearancePredictor | None) -> None:
     pairs = render_pairs(model, cameras, TRUE_POSES, seed)
     rng = np.random.default_rng(seed)
     rows = []
@@ -107,26 +118,31 @@ def accuracy(model: AircraftModel, cameras: tuple[Camera, Camera], n_cases: int,
         q_true, p_true = quaternion_from_euler(np.radians(e)), np.asarray(p, dtype=np.float64)
         q_nom, p_nom = perturbed(q_true, p_true, rng, 3.0, 0.010)
         t0 = time.perf_counter()
-        reg = register_model(cameras, model, pairs[i], q_nom, p_nom)
+        reg = register_model(cameras, model, pairs[i], q_nom, p_nom, settings, appearance=predict)
         dt = time.perf_counter() - t0
         err_deg, err_mm = errors(reg, q_true, p_true)
         axis_err = np.degrees(attitude_error_rotvec(reg.q_eb, q_true))
         z = np.abs(axis_err) / np.maximum(reg.sigma_rot_deg, 1e-12)
-        rows.append((err_deg, err_mm, dt, reg.converged, float(z.max())))
-        print(f"{label} case {k:2d} pose {i}: {'ok ' if reg.converged else 'REF'} attitude error {err_deg:.4f}° "
+        zp = np.abs(reg.p_e_m - p_true) / np.maximum(reg.sigma_pos_m, 1e-15)
+        rows.append((err_deg, err_mm, dt, reg.converged, float(z.max()), float(zp.max())))
+        note = "" if reg.method == "photometric" or not settings.photometric else f" [{reg.message}]"
+        print(f"{label} case {k:2d} pose {i}: {'ok ' if reg.converged else 'REF'} {reg.method:<11} "
+              f"attitude error {err_deg:.4f}° "
               f"(body {', '.join(f'{v:+.4f}' for v in axis_err)}), position {err_mm:.3f} mm, 1σ "
               f"{', '.join(f'{v:.4f}' for v in reg.sigma_rot_deg)}° / "
               f"{', '.join(f'{1e3 * v:.3f}' for v in reg.sigma_pos_m)} mm, residual "
-              f"{', '.join(f'{v:.2f}' for v in reg.residual_px)} px, {dt:.1f} s")
+              f"{', '.join(f'{v:.2f}' for v in reg.residual_px)} px, {dt:.1f} s{note}")
     a = np.array([r[0] for r in rows])
     b = np.array([r[1] for r in rows])
     t = np.array([r[2] for r in rows])
     conv = sum(r[3] for r in rows)
     zmax = np.array([r[4] for r in rows])
+    zpmax = np.array([r[5] for r in rows])
     print(f"{label}: {conv}/{len(rows)} converged; attitude error median {np.median(a):.4f}°, max {a.max():.4f}°, "
           f"within 0.05°: {int((a <= 0.05).sum())}/{len(a)}; position error median {np.median(b):.3f} mm, max "
           f"{b.max():.3f} mm, within 0.5 mm: {int((b <= 0.5).sum())}/{len(b)}; max |error|/1σ per axis "
-          f"median {np.median(zmax):.1f}; time per registration median {np.median(t):.1f} s")
+          f"attitude median {np.median(zmax):.1f} (max {zmax.max():.1f}), position median {np.median(zpmax):.1f} "
+          f"(max {zpmax.max():.1f}); time per registration median {np.median(t):.1f} s")
 
 
 def refusals(model: AircraftModel, cameras: tuple[Camera, Camera], seed: int) -> None:
@@ -150,21 +166,26 @@ def refusals(model: AircraftModel, cameras: tuple[Camera, Camera], seed: int) ->
 
 
 def vision_rms(model: AircraftModel, cameras: tuple[Camera, Camera], seed: int, duration_s: float,
-               rate_hz: float) -> None:
-    """Vision RMS of paper-pitch with the estimator's reference pose = the registered one vs the true one."""
+               rate_hz: float, scenario: str, methods: list[tuple[str, RegistrationSettings]],
+               predict: AppearancePredictor | None) -> None:
+    """Vision RMS of a scenario with the estimator's reference pose = the registered one vs the true one."""
     t = np.arange(0.0, duration_s, 1.0 / rate_hz)
-    truth = make_scenario("paper-pitch").sample(t)
+    truth = make_scenario(scenario).sample(t)
     with Renderer(model, cameras) as r:
         frames = [r.render(truth.q_eb[i], truth.position_e_m[i], seed=frame_seed(seed, i, 0)) for i in range(len(t))]
     rng = np.random.default_rng(seed + 2)
     q0, p0 = truth.q_eb[0], truth.position_e_m[0]
     q_nom, p_nom = perturbed(q0, p0, rng, 3.0, 0.010)
-    t0 = time.perf_counter()
-    reg = register_model(cameras, model, frames[0], q_nom, p_nom)
-    dt = time.perf_counter() - t0
-    err_deg, err_mm = errors(reg, q0, p0)
-    print(f"paper-pitch reference: registration {'converged' if reg.converged else 'REFUSED'} in {dt:.1f} s, "
-          f"error {err_deg:.4f}° / {err_mm:.3f} mm")
+    regs = []
+    for name, settings in methods:
+        t0 = time.perf_counter()
+        reg = register_model(cameras, model, frames[0], q_nom, p_nom, settings, appearance=predict)
+        dt = time.perf_counter() - t0
+        err_deg, err_mm = errors(reg, q0, p0)
+        print(f"{scenario} reference ({name}): registration {'converged' if reg.converged else 'REFUSED'} "
+              f"({reg.method}) in {dt:.1f} s, error {err_deg:.4f}° (body "
+              f"{', '.join(f'{v:+.4f}' for v in np.degrees(attitude_error_rotvec(reg.q_eb, q0)))}) / {err_mm:.3f} mm")
+        regs.append((name, reg))
 
     def run(q_ref: FloatArray, p_ref: FloatArray) -> FloatArray:
         e = np.degrees(euler_from_quaternion(q_ref))
@@ -176,13 +197,13 @@ def vision_rms(model: AircraftModel, cameras: tuple[Camera, Camera], seed: int, 
         return np.asarray(np.sqrt(np.mean(err**2, axis=0)), dtype=np.float64)
 
     rms_true = run(q0, p0)
-    rms_reg = run(reg.q_eb, reg.p_e_m)
-    rms_nom = run(q_nom, p_nom)
-    ratio = rms_reg / np.maximum(rms_true, 1e-12)
-    print(f"paper-pitch {duration_s:g} s at {rate_hz:g} Hz, vision RMS roll/pitch/yaw: true reference "
-          f"{', '.join(f'{v:.4f}' for v in rms_true)}°; registered reference "
-          f"{', '.join(f'{v:.4f}' for v in rms_reg)}° (ratio {', '.join(f'{v:.2f}' for v in ratio)}); "
-          f"nominal (3°/10 mm off, unregistered) {', '.join(f'{v:.3f}' for v in rms_nom)}°")
+    print(f"{scenario} {duration_s:g} s at {rate_hz:g} Hz, vision RMS roll/pitch/yaw: true reference "
+          f"{', '.join(f'{v:.4f}' for v in rms_true)}°")
+    for name, reg in regs:
+        rms_reg = run(reg.q_eb, reg.p_e_m)
+        ratio = rms_reg / np.maximum(rms_true, 1e-12)
+        print(f"  registered reference ({name}) {', '.join(f'{v:.4f}' for v in rms_reg)}° (ratio "
+              f"{', '.join(f'{v:.2f}' for v in ratio)})")
 
 
 def main() -> None:
@@ -194,15 +215,30 @@ def main() -> None:
     ap.add_argument("--no-vision", action="store_true", help="skip the paper-pitch vision run")
     ap.add_argument("--vision-duration", type=float, default=2.0)
     ap.add_argument("--vision-rate", type=float, default=25.0)
+    ap.add_argument("--scenarios", default="paper-pitch,rig-3dof", help="scenarios of the vision comparison")
+    ap.add_argument("--method", choices=("both", "photometric", "outline"), default="both")
+    ap.add_argument("--no-monoplane", action="store_true")
     args = ap.parse_args()
     cameras = default_cameras(args.width, args.height)
     jet = default_aircraft()
-    accuracy(jet, cameras, args.cases, args.seed, "jet")
-    with tempfile.TemporaryDirectory() as tmp:
-        accuracy(user_mesh(Path(tmp)), cameras, max(4, args.cases // 2), args.seed + 10, "monoplane")
-    refusals(jet, cameras, args.seed)
-    if not args.no_vision:
-        vision_rms(jet, cameras, args.seed, args.vision_duration, args.vision_rate)
+    methods = [(m, RegistrationSettings(photometric=m == "photometric"))
+               for m in (("outline", "photometric") if args.method == "both" else (args.method,))]
+    with rendered_appearance(jet, cameras) as predict:
+        for name, settings in methods:
+            if args.cases > 0:
+                accuracy(jet, cameras, args.cases, args.seed, f"jet/{name}", settings, predict)
+        if args.cases > 0:
+            refusals(jet, cameras, args.seed)
+        if not args.no_vision:
+            for sc in args.scenarios.split(","):
+                vision_rms(jet, cameras, args.seed, args.vision_duration, args.vision_rate, sc, methods, predict)
+    if not args.no_monoplane and args.cases > 0:
+        with tempfile.TemporaryDirectory() as tmp:
+            mono = user_mesh(Path(tmp))
+            with rendered_appearance(mono, cameras) as predict:
+                for name, settings in methods:
+                    accuracy(mono, cameras, max(4, args.cases // 2), args.seed + 10, f"monoplane/{name}", settings,
+                             predict)
 
 
 if __name__ == "__main__":

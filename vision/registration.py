@@ -50,7 +50,8 @@ raises :class:`RegistrationError`.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import cv2
@@ -65,7 +66,8 @@ from vision.camera import Camera
 from vision.estimators.geometry import project_pinhole
 from vision.estimators.surface.raycast import cast_pixels, mesh_mask
 
-__all__ = ["Registration", "RegistrationError", "RegistrationSettings", "register_model"]
+__all__ = ["AppearancePredictor", "Registration", "RegistrationError", "RegistrationSettings", "register_model",
+           "rendered_appearance"]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -130,6 +132,20 @@ class RegistrationSettings:
         max_rms_px: refuse when any view's inlier RMS is above this.
         max_correction_deg, max_correction_m: refuse a solution this far from the nominal pose.
         cluster_px: image cell (pixels) of the cluster-robust covariance.
+        photometric: run the photometric stage after the outline stages (needs the model's texture or vertex
+            albedo and an OpenGL context to predict its appearance; without them the outline result is kept).
+        patch_half_px: the stage's patches are (2 half + 1)² pixels.
+        max_patches_per_view: most textured patches per view (strongest corners of the predicted appearance).
+        min_ncc: a patch matches its predicted appearance at this normalised cross-correlation or above (after
+            gain, offset and a linear ramp are taken out).
+        min_patch_fraction: fewer of a view's patches matching → the appearance model does not fit the images:
+            the outline result is kept.
+        max_patch_rms_px: a view's RMS patch reprojection residual above this → the outline result is kept.
+        photometric_iterations: re-renders of the predicted appearance at most.
+        photometric_settle_deg, photometric_settle_m: the stage has settled when a re-render moves the pose less.
+        photometric_gate_sigma: the stage's pose may differ from the outline result by at most this many of the
+            outline result's 1σ per axis (a wrong appearance model must not pull the pose away from the outline).
+        photometric_cluster_px: image cell (pixels) of the stage's cluster-robust covariance.
     """
 
     coarse_levels: tuple[int, ...] = (2, 1)
@@ -156,6 +172,17 @@ class RegistrationSettings:
     max_correction_deg: float = 10.0
     max_correction_m: float = 0.05
     cluster_px: float = 32.0
+    photometric: bool = True
+    patch_half_px: int = 5
+    max_patches_per_view: int = 400
+    min_ncc: float = 0.9
+    min_patch_fraction: float = 0.5
+    max_patch_rms_px: float = 0.25
+    photometric_iterations: int = 6
+    photometric_settle_deg: float = 0.002
+    photometric_settle_m: float = 5e-6
+    photometric_gate_sigma: float = 5.0
+    photometric_cluster_px: float = 128.0
 
     def __post_init__(self) -> None:
         levels = tuple(self.coarse_levels)
@@ -170,7 +197,9 @@ class RegistrationSettings:
         for name in ("canny_low", "canny_high", "chamfer_truncation_px", "chamfer_scale_px", "sample_step_px",
                      "edge_sigma_px", "profile_sigma_px", "image_blur_px", "search_px", "min_gradient_dn_px",
                      "huber_px", "inlier_px", "settle_deg", "settle_m", "max_rms_px", "max_correction_deg",
-                     "max_correction_m", "cluster_px"):
+                     "max_correction_m", "cluster_px", "min_ncc", "min_patch_fraction", "max_patch_rms_px",
+                     "photometric_settle_deg", "photometric_settle_m", "photometric_gate_sigma",
+                     "photometric_cluster_px"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise RigInputError(f"registration.{name}: expected a finite number > 0, got {v!r}")
@@ -183,7 +212,16 @@ class RegistrationSettings:
         if not 0 < self.max_normal_angle_deg < 90:
             raise RigInputError(f"registration.max_normal_angle_deg: expected in (0, 90), got "
                                 f"{self.max_normal_angle_deg!r}")
-        for name in ("coarse_iterations", "fine_iterations"):
+        if not isinstance(self.photometric, bool):
+            raise RigInputError(f"registration.photometric: expected true or false, got {self.photometric!r}")
+        if self.min_ncc >= 1 or self.min_patch_fraction > 1:
+            raise RigInputError(f"registration.min_ncc / min_patch_fraction: expected < 1 / <= 1, got "
+                                f"{self.min_ncc!r} / {self.min_patch_fraction!r}")
+        for name, lo, hi in (("patch_half_px", 2, 15), ("max_patches_per_view", 20, 5000)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise RigInputError(f"registration.{name}: expected an integer {lo}..{hi}, got {v!r}")
+        for name in ("coarse_iterations", "fine_iterations", "photometric_iterations"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 50:
                 raise RigInputError(f"registration.{name}: expected an integer 1..50, got {v!r}")
@@ -206,6 +244,11 @@ class Registration:
         message: what was done, or why it was refused.
         n_samples: silhouette samples per view at the solution.
         inlier_fraction: fraction of each view's samples whose edge was found within ``inlier_px``.
+        method: ``"photometric"`` (the pose of the photometric stage) or ``"outline"`` (the outline stages'
+            pose: the photometric stage was off, could not run, or did not fit — ``message`` says why).
+        patch_residual_px: RMS patch reprojection residual per view of the photometric stage (empty if it did not
+            run).
+        n_patches: matched patches per view of the photometric stage (empty if it did not run).
     """
 
     q_eb: FloatArray
@@ -217,6 +260,9 @@ class Registration:
     message: str
     n_samples: tuple[int, ...] = ()
     inlier_fraction: tuple[float, ...] = ()
+    method: str = "outline"
+    patch_residual_px: tuple[float, ...] = ()
+    n_patches: tuple[int, ...] = ()
 
     def raise_if_failed(self) -> Registration:
         """This registration if it converged, else :class:`RegistrationError` with its message."""
@@ -778,6 +824,195 @@ def _covariance(cameras: Sequence[Camera], fine: _FineResult, s: RegistrationSet
     return np.asarray((corr * np.outer(d, d))[:6, :6], dtype=np.float64)
 
 
+# --- photometric stage: textured patches against the model's predicted appearance ----------------------------------
+
+AppearancePredictor = Callable[[FloatArray, FloatArray], Sequence[NDArray[np.uint8]]]
+"""``predict(R_eb (3, 3), p_e_m (3,))`` → per camera (H, W) uint8: the model's albedo (texture or vertex albedo,
+unlit) as each camera sees it at that pose, background 0."""
+
+_PATCH_MAX_SHIFT_PX = 3.0
+"""A patch found farther than this from its predicted position did not find itself."""
+_PATCH_SMOOTH_COS = math.cos(math.radians(30.0))
+_PATCH_PLANE_M = 0.003
+"""A patch's corners must hit faces within 30° of its centre's and within this (m) of the centre's tangent plane:
+no occluding edge or crease inside the patch (its sides would be lit differently)."""
+_MIN_PATCHES = 20
+"""Fewer textured patches on smooth surface in a view: the photometric stage does not run."""
+_PHOTO_HUBER_PX = 0.1
+"""Huber scale of the patch reprojection residuals (pixels)."""
+
+
+@contextmanager
+def rendered_appearance(model: AircraftModel, cameras: Sequence[Camera]) -> Iterator[AppearancePredictor]:
+    """The model's appearance predicted by rendering its texture unlit (ambient 1, no key or fill light, no
+    noise, no background) through the cameras (:class:`vision.sim.render.Renderer`: OpenGL, the texture
+    integrated over each pixel). Raises :class:`vision.sim.render.RenderError` without an OpenGL context."""
+    from fusion.conventions import quaternion_from_matrix as _q
+    from vision.sim.render import Renderer, RenderSettings
+
+    settings = RenderSettings(read_noise_dn=0.0, shot_noise_gain=0.0, ambient=1.0, key_light=0.0, fill_light=0.0,
+                              background="none")
+    with Renderer(model, cameras, settings) as r:
+        yield lambda R_eb, p_e_m: r.render(_q(R_eb), p_e_m, seed=0)
+
+
+@dataclass(frozen=True)
+class _PhotoResult:
+    R: FloatArray
+    p: FloatArray
+    cov: FloatArray | None  # (6, 6) δ earth rad, δp m
+    rms_px: tuple[float, ...]
+    n_patches: tuple[int, ...]
+    fraction: tuple[float, ...]
+    settled: bool
+    last_step_deg: float
+    last_step_m: float
+    problem: str  # "" = fitted
+
+
+def _patch_centres(cam: Camera, synth: NDArray[np.uint8], tri_e: FloatArray, s: RegistrationSettings) -> FloatArray:
+    """Integer pixels (N, 2) of the strongest corners of the predicted appearance, at least a patch inside the
+    model's silhouette."""
+    half = s.patch_half_px
+    mask = mesh_mask(cam, tri_e)
+    k = 2 * half + 5
+    inner = cv2.erode(mask, np.ones((k, k), np.uint8))
+    corners = cv2.goodFeaturesToTrack(synth, maxCorners=s.max_patches_per_view, qualityLevel=0.02,
+                                      minDistance=half + 1, mask=inner)
+    if corners is None:
+        return np.zeros((0, 2))
+    return np.rint(np.asarray(corners, dtype=np.float64).reshape(-1, 2))
+
+
+def _patch_points(cam: Camera, centres: FloatArray, tri_e: FloatArray, half: int) -> tuple[FloatArray, BoolArray]:
+    """Earth points (N, 3) the patch centres see, and whether each patch lies on one smooth surface (N,)."""
+    n = len(centres)
+    offs = np.array([[0, 0], [-half, -half], [half, -half], [-half, half], [half, half]], dtype=np.float64)
+    pts = (centres[:, None, :] + offs[None]).reshape(-1, 2)
+    tri_uv = project_pinhole(cam, tri_e.reshape(-1, 3)).reshape(-1, 3, 2)
+    hit, face = cast_pixels(cam, pts, tri_e, tri_uv)
+    hit, face = hit.reshape(n, 5, 3), face.reshape(n, 5)
+    nf = np.cross(tri_e[:, 1] - tri_e[:, 0], tri_e[:, 2] - tri_e[:, 0])
+    nf /= np.maximum(np.linalg.norm(nf, axis=1, keepdims=True), 1e-15)
+    ok = np.all(face >= 0, axis=1)
+    fc = np.where(ok[:, None], face, 0)
+    n0 = nf[fc[:, 0]]
+    ok &= np.all(np.abs(np.einsum("nkj,nj->nk", nf[fc], n0)) >= _PATCH_SMOOTH_COS, axis=1)
+    dist = np.einsum("nkj,nj->nk", np.nan_to_num(hit - hit[:, :1], nan=1.0), n0)
+    ok &= np.all(np.abs(dist) < _PATCH_PLANE_M, axis=1)
+    return hit[:, 0], ok
+
+
+def _photo_covariance(J: FloatArray, r: FloatArray, cells: NDArray[np.int64]) -> FloatArray | None:
+    """Per parameter the larger of the residual-scaled Gauss–Newton and the cluster-robust (sandwich, over
+    ``cells`` (N,) of the N 2-vector residuals) covariance (6, 6), with the former's correlations."""
+    n = len(r)
+    if n <= 12:
+        return None
+    H = J.T @ J
+    try:
+        H_inv = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return None
+    C_gn = float(r @ r) / (n - 6) * H_inv
+    _, ids = np.unique(np.repeat(cells, 2), return_inverse=True)
+    ng = int(ids.max()) + 1
+    C = C_gn
+    if ng >= 2:
+        S = np.zeros((ng, 6))
+        np.add.at(S, ids.reshape(-1), J * r[:, None])
+        C_cl = H_inv @ (S.T @ S) @ H_inv * (ng / (ng - 1.0))
+        d_gn, d = np.sqrt(np.diag(C_gn)), np.maximum(np.sqrt(np.diag(C_gn)), np.sqrt(np.diag(C_cl)))
+        C = C_gn / np.outer(d_gn, d_gn) * np.outer(d, d)
+    return np.asarray(C, dtype=np.float64)
+
+
+def _photometric_fit(cameras: Sequence[Camera], model: AircraftModel, images: Sequence[U8Array],
+                     predict: AppearancePredictor, R: FloatArray, p: FloatArray,
+                     s: RegistrationSettings) -> _PhotoResult:
+    """Refine the pose by aligning textured patches of the predicted appearance to the images (module docstring,
+    stage 4)."""
+    from vision.estimators.surface.align import align_templates, sample_templates
+
+    half = s.patch_half_px
+    V, F = model.vertices_b_m, np.asarray(model.faces, dtype=np.int64)
+    imgs = [np.asarray(im, dtype=np.float32) for im in images]
+    nv = len(cameras)
+    centres: list[FloatArray] = []
+    settled = False
+    step_deg = step_m = float("inf")
+    X_b: list[FloatArray] = [np.zeros((0, 3))] * nv
+    found: list[FloatArray] = [np.zeros((0, 2))] * nv
+    cells: list[NDArray[np.int64]] = [np.zeros(0, dtype=np.int64)] * nv
+    counts: list[int] = [0] * nv
+    fraction: list[float] = [0.0] * nv
+
+    def fail(problem: str) -> _PhotoResult:
+        return _PhotoResult(R, p, None, (), tuple(counts), tuple(fraction), False, step_deg, step_m, problem)
+
+    for it in range(s.photometric_iterations):
+        synth = predict(R, p)
+        tri_e = V[F] @ R.T + p
+        if it == 0:
+            centres = [_patch_centres(cam, np.asarray(im, dtype=np.uint8), tri_e, s)
+                       for cam, im in zip(cameras, synth, strict=True)]
+        for v, (cam, sy, img) in enumerate(zip(cameras, synth, imgs, strict=True)):
+            X_e, smooth = _patch_points(cam, centres[v], tri_e, half)
+            c = centres[v][smooth]
+            if len(c) < _MIN_PATCHES:
+                counts[v], fraction[v] = 0, 0.0
+                return fail(f"{cam.name}: {len(c)} textured patches in the predicted appearance")
+            tmpl, grad = sample_templates(np.asarray(sy, dtype=np.float32), c, half)
+            eye = np.broadcast_to(np.eye(2), (len(c), 2, 2)).copy()
+            pos, ncc = align_templates(img, c, eye, tmpl.astype(np.float32), grad.astype(np.float32), half, 30)
+            good = (ncc >= s.min_ncc) & (np.linalg.norm(pos - c, axis=1) < _PATCH_MAX_SHIFT_PX)
+            counts[v], fraction[v] = int(good.sum()), float(good.mean())
+            if fraction[v] < s.min_patch_fraction:
+                return fail(f"{cam.name}: {100 * fraction[v]:.0f} % of {len(c)} patches match the predicted "
+                            f"appearance (< {100 * s.min_patch_fraction:.0f} %)")
+            X_b[v] = (X_e[smooth][good] - p) @ R
+            found[v] = pos[good]
+            cell = np.floor(c[good] / s.photometric_cluster_px).astype(np.int64)
+            cells[v] = (cell[:, 0] * 100_003 + cell[:, 1]) * nv + v
+        R0, p0 = R, p
+
+        def fun(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
+            Rx, px = _apply(R0, p0, x)
+            return np.concatenate([(_project(cam, X_b[v], Rx, px, with_jacobian=False)[0] - found[v]).ravel()
+                                   for v, cam in enumerate(cameras)])
+
+        def jac(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
+            Rx, px = _apply(R0, p0, x)
+            out = []
+            for v, cam in enumerate(cameras):
+                J = _project(cam, X_b[v], Rx, px, with_jacobian=True)[1]
+                assert J is not None
+                out.append(J.reshape(-1, 6))
+            return np.concatenate(out)
+
+        sol = least_squares(fun, np.zeros(6), jac=jac, loss="huber", f_scale=_PHOTO_HUBER_PX,
+                            x_scale=np.full(6, 1e-4), max_nfev=50, method="trf")
+        x = np.asarray(sol.x, dtype=np.float64)
+        R, p = _apply(R0, p0, x)
+        step_deg = math.degrees(float(np.linalg.norm(x[:3])))
+        step_m = float(np.linalg.norm(x[3:]))
+        if step_deg < s.photometric_settle_deg and step_m < s.photometric_settle_m:
+            settled = True
+            break
+    r_all, J_all, rms = [], [], []
+    for v, cam in enumerate(cameras):
+        uv, J, _ = _project(cam, X_b[v], R, p, with_jacobian=True)
+        assert J is not None
+        r = uv - found[v]
+        inl = np.linalg.norm(r, axis=1) <= 10 * _PHOTO_HUBER_PX
+        rms.append(float(np.sqrt(np.mean(np.sum(r[inl] ** 2, axis=1)))) if np.any(inl) else float("nan"))
+        r_all.append(r[inl].ravel())
+        J_all.append(J[inl].reshape(-1, 6))
+        cells[v] = cells[v][inl]
+    cov = _photo_covariance(np.concatenate(J_all), np.concatenate(r_all), np.concatenate(cells))
+    return _PhotoResult(R, p, cov, tuple(rms), tuple(counts), tuple(fraction), settled, step_deg, step_m, "")
+
+
 def register_model(
     cameras: Sequence[Camera],
     model: AircraftModel,
@@ -785,16 +1020,19 @@ def register_model(
     q_eb_nominal: NDArray[np.float64],
     p_e_nominal_m: NDArray[np.float64],
     settings: RegistrationSettings | None = None,
+    appearance: AppearancePredictor | None = None,
 ) -> Registration:
     """Refine the model's pose in one frame pair from a nominal pose a few degrees and millimetres off.
 
     Args:
         cameras: the calibrated cameras (earth NED → OpenCV), one per image.
-        model: the mesh in body FRD metres (texture not used).
+        model: the mesh in body FRD metres; its texture (or vertex albedo) only in the photometric stage.
         images: (H, W) uint8 grey per camera, of the camera's size, showing the model at the pose sought.
         q_eb_nominal: (4,) [w, x, y, z] body → earth, the nominal attitude.
         p_e_nominal_m: (3,) earth NED (m), the nominal position of the model's body origin.
         settings: :class:`RegistrationSettings` (defaults if None).
+        appearance: the photometric stage's appearance prediction (default: :func:`rendered_appearance` of
+            ``model``, opened for this call).
 
     Returns:
         The :class:`Registration`; ``converged=False`` (with the reason) when the fit is not trustworthy.
@@ -856,15 +1094,81 @@ def register_model(
         problems.append("too few matched outline samples for a covariance")
     views = ", ".join(f"{cam.name} {r_v:.2f} px ({100 * f_v:.0f} % of {n_v})"
                       for cam, n_v, f_v, r_v in zip(cameras, counts, frac, rms, strict=True))
+    method = "outline"
+    patch_rms: tuple[float, ...] = ()
+    n_patches: tuple[int, ...] = ()
+    photo_note = ""
     if problems:
         message = ("not converged (is the nominal pose within a few degrees and centimetres, and does every "
                    f"image show the model?): {'; '.join(problems)}. Outline residuals: {views}")
     else:
-        message = (f"converged: moved {moved_deg:.3f}° / {1e3 * moved_m:.2f} mm from the nominal pose; 1σ "
-                   f"{', '.join(f'{v:.4f}' for v in sig_rot)}° (body x, y, z), "
-                   f"{', '.join(f'{1e3 * v:.3f}' for v in sig_pos)} mm (N, E, D); outline residuals: {views}")
+        outline = (f"outline stage moved {moved_deg:.3f}° / {1e3 * moved_m:.2f} mm from the nominal pose, 1σ "
+                   f"{', '.join(f'{v:.4f}' for v in sig_rot)}° / {', '.join(f'{1e3 * v:.3f}' for v in sig_pos)} mm, "
+                   f"residuals {views}")
+        if s.photometric:
+            photo = _photometric_stage(cameras, model, imgs, R, p, sig_rot, sig_pos, s, appearance)
+            if isinstance(photo, str):
+                photo_note = f"; photometric stage not used ({photo}): the outline pose is kept"
+            else:
+                method = "photometric"
+                R, p, sig_rot, sig_pos, patch_rms, n_patches, photo_note = photo
+                q = quaternion_from_matrix(R)
+        sig_txt = (f"1σ {', '.join(f'{v:.4f}' for v in sig_rot)}° (body x, y, z), "
+                   f"{', '.join(f'{1e3 * v:.3f}' for v in sig_pos)} mm (N, E, D)")
+        message = f"converged ({method}): {sig_txt}; {outline}{photo_note}"
     return Registration(
         q_eb=q, p_e_m=np.asarray(p, dtype=np.float64), sigma_rot_deg=np.asarray(sig_rot, dtype=np.float64),
         sigma_pos_m=np.asarray(sig_pos, dtype=np.float64), residual_px=tuple(rms), converged=not problems,
-        message=message, n_samples=tuple(counts), inlier_fraction=tuple(frac),
+        message=message, n_samples=tuple(counts), inlier_fraction=tuple(frac), method=method,
+        patch_residual_px=patch_rms, n_patches=n_patches,
     )
+
+
+def _photometric_stage(cameras: Sequence[Camera], model: AircraftModel, imgs: Sequence[U8Array], R: FloatArray,
+                       p: FloatArray, sig_rot_deg: FloatArray, sig_pos_m: FloatArray, s: RegistrationSettings,
+                       appearance: AppearancePredictor | None
+                       ) -> str | tuple[FloatArray, FloatArray, FloatArray, FloatArray, tuple[float, ...],
+                                        tuple[int, ...], str]:
+    """The photometric stage from the outline pose: its (R, p, 1σ rotation deg, 1σ position m, patch RMS per
+    view, patches per view, note), or why it is not used (a string)."""
+    if model.texture is None and model.vertex_albedo is None:
+        return "the model has no texture or vertex albedo"
+    if appearance is None:
+        from vision.sim.render import RenderError
+
+        try:
+            with rendered_appearance(model, cameras) as predict:
+                return _photometric_stage(cameras, model, imgs, R, p, sig_rot_deg, sig_pos_m, s, predict)
+        except RenderError as exc:
+            return f"cannot render the appearance model: {exc}"
+    ph = _photometric_fit(cameras, model, imgs, appearance, R, p, s)
+    if ph.problem:
+        return ph.problem
+    problems = []
+    if not ph.settled:
+        problems.append(f"did not settle in {s.photometric_iterations} renders (last step {ph.last_step_deg:.4f}° / "
+                        f"{1e3 * ph.last_step_m:.4f} mm)")
+    for cam, r_v in zip(cameras, ph.rms_px, strict=True):
+        if not r_v <= s.max_patch_rms_px:
+            problems.append(f"{cam.name}: patch residual RMS {r_v:.3f} px > {s.max_patch_rms_px:g} px")
+    if ph.cov is None:
+        problems.append("too few patches for a covariance")
+    d_rot_b = np.degrees(cv2.Rodrigues(R.T @ ph.R)[0].reshape(3))  # right-multiplied: body axes
+    d_pos = ph.p - p
+    z = np.concatenate([np.abs(d_rot_b) / np.maximum(sig_rot_deg, 1e-12), np.abs(d_pos) / np.maximum(sig_pos_m,
+                                                                                                      1e-15)])
+    if not np.all(z <= s.photometric_gate_sigma):
+        problems.append(f"it moved {', '.join(f'{v:+.4f}' for v in d_rot_b)}° / "
+                        f"{', '.join(f'{1e3 * v:+.3f}' for v in d_pos)} mm from the outline pose, up to "
+                        f"{float(z.max()):.1f} of its 1σ (> {s.photometric_gate_sigma:g})")
+    patches = ", ".join(f"{cam.name} {r_v:.3f} px ({n_v} patches, {100 * f_v:.0f} % matched)"
+                        for cam, r_v, n_v, f_v in zip(cameras, ph.rms_px, ph.n_patches, ph.fraction, strict=True))
+    if problems:
+        return f"{'; '.join(problems)}; patch residuals {patches}"
+    assert ph.cov is not None
+    C_rot_b = ph.R.T @ ph.cov[:3, :3] @ ph.R
+    sig_r = np.degrees(np.sqrt(np.maximum(np.diag(C_rot_b), 0.0)))
+    sig_p = np.sqrt(np.maximum(np.diag(ph.cov[3:, 3:]), 0.0))
+    note = (f"; photometric stage moved {', '.join(f'{v:+.4f}' for v in d_rot_b)}° / "
+            f"{', '.join(f'{1e3 * v:+.3f}' for v in d_pos)} mm from it, patch residuals {patches}")
+    return ph.R, ph.p, sig_r, sig_p, ph.rms_px, ph.n_patches, note
