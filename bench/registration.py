@@ -184,7 +184,8 @@ def vision_rms(model: AircraftModel, cameras: tuple[Camera, Camera], seed: int, 
         err_deg, err_mm = errors(reg, q0, p0)
         print(f"{scenario} reference ({name}): registration {'converged' if reg.converged else 'REFUSED'} "
               f"({reg.method}) in {dt:.1f} s, error {err_deg:.4f}° (body "
-              f"{', '.join(f'{v:+.4f}' for v in np.degrees(attitude_error_rotvec(reg.q_eb, q0)))}) / {err_mm:.3f} mm")
+              f"{', '.join(f'{v:+.4f}' for v in np.degrees(attitude_error_rotvec(reg.q_eb, q0)))}) / {err_mm:.3f} mm"
+              + ("" if reg.method == "photometric" or not settings.photometric else f" [{reg.message}]"))
         regs.append((name, reg))
 
     def run(q_ref: FloatArray, p_ref: FloatArray) -> FloatArray:

@@ -1,5 +1,8 @@
 """Model registration (vision.registration) on rendered 1280×1024 frame pairs, tunnel background on.
 
+The outline stages, then the photometric stage against the model's unlit rendered appearance; a wrong texture
+must leave the outline result as it is.
+
 Seeded: the true poses are fixed, the nominal poses are the truth rotated 3° about a seeded random axis and moved
 10 mm in a seeded random direction. bench/registration.py measures the same over more cases and the vision RMS of a
 run referenced to the registered pose.
@@ -7,6 +10,8 @@ run referenced to the registered pose.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +27,13 @@ from fusion.conventions import (
 from fusion.errors import RigInputError
 from vision.aircraft import AircraftModel, default_aircraft, load_aircraft
 from vision.camera import Camera, default_cameras
-from vision.registration import RegistrationError, RegistrationSettings, register_model
+from vision.registration import (
+    AppearancePredictor,
+    RegistrationError,
+    RegistrationSettings,
+    register_model,
+    rendered_appearance,
+)
 from vision.sim.render import Renderer, frame_seed
 
 W, H = 1280, 1024
@@ -35,15 +46,16 @@ HOPELESS_ANGLE_DEG = 30.0
 # docs/vision.md "Model registration").
 TRUE_POSES = (((2.0, 20.0, 5.0), (0.003, -0.002, 0.004)), ((-10.0, -8.0, 40.0), (0.0, 0.01, -0.005)),
               ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
-ATTITUDE_TOL_DEG = 0.06
-"""Registered attitude error bound on these poses (measured ≈ 0.02–0.05°, level included)."""
-POSITION_TOL_MM = 1.0
-"""Registered position error bound (measured ≈ 0.1–0.6 mm)."""
+ATTITUDE_TOL_DEG = 0.015
+"""Registered attitude error bound on these poses (photometric stage; measured ≈ 0.002–0.008°, level included;
+the outline stages alone: 0.02–0.04°)."""
+POSITION_TOL_MM = 0.06
+"""Registered position error bound (measured ≈ 0.006–0.021 mm; outline stages alone: 0.06–0.52 mm)."""
 COVERAGE_SIGMA = 3.0
-"""Each body axis's attitude error is within this many of its reported 1σ (measured ≤ 1.4σ)."""
+"""Each body axis's attitude and position error is within this many of its reported 1σ."""
 MAX_RESIDUAL_PX = 0.6
 """Outline residual RMS per view at a converged registration (measured ≈ 0.45–0.55 px)."""
-MIN_SIGMA_DEG, MAX_SIGMA_DEG = 1e-3, 0.2
+MIN_SIGMA_DEG, MAX_SIGMA_DEG = 1e-4, 0.2
 """The reported attitude 1σ is positive and small."""
 USER_ATTITUDE_TOL_DEG = 0.1
 USER_POSITION_TOL_MM = 2.0
@@ -76,6 +88,13 @@ def jet() -> AircraftModel:
 
 
 @pytest.fixture(scope="module")
+def jet_appearance(jet: AircraftModel, cameras: tuple[Camera, Camera]) -> Iterator[AppearancePredictor]:
+    """One unlit renderer of the jet's appearance for the module (opening one costs seconds)."""
+    with rendered_appearance(jet, cameras) as predict:
+        yield predict
+
+
+@pytest.fixture(scope="module")
 def jet_images(jet: AircraftModel, cameras: tuple[Camera, Camera]) -> list[list[NDArray[np.uint8]]]:
     """Per true pose, the (top, side) pair; the last entry: the tunnel without the model in view."""
     with Renderer(jet, cameras) as r:
@@ -104,24 +123,49 @@ def _monoplane(tmp: Path) -> AircraftModel:
 @pytest.mark.parametrize("i", range(len(TRUE_POSES)))
 def test_registration_from_3_deg_10_mm_off_recovers_the_true_pose(
         i: int, jet: AircraftModel, cameras: tuple[Camera, Camera],
-        jet_images: list[list[NDArray[np.uint8]]]) -> None:
+        jet_images: list[list[NDArray[np.uint8]]], jet_appearance: AppearancePredictor) -> None:
     q_true, p_true = _truth(i)
     q_nom, p_nom = _nominal(q_true, p_true, np.random.default_rng(SEED + i), START_ANGLE_DEG)
-    reg = register_model(cameras, jet, jet_images[i], q_nom, p_nom)
+    reg = register_model(cameras, jet, jet_images[i], q_nom, p_nom, appearance=jet_appearance)
     assert reg.converged, reg.message
+    assert reg.method == "photometric", reg.message
+    assert len(reg.n_patches) == 2 and min(reg.n_patches) >= 50, reg.message
+    assert all(0 < r <= 0.1 for r in reg.patch_residual_px), reg.message
     err_deg = float(np.degrees(np.linalg.norm(attitude_error_rotvec(reg.q_eb, q_true))))
     err_mm = float(1e3 * np.linalg.norm(reg.p_e_m - p_true))
     assert err_deg <= ATTITUDE_TOL_DEG, reg.message
     assert err_mm <= POSITION_TOL_MM, reg.message
     axis_err_deg = np.degrees(attitude_error_rotvec(reg.q_eb, q_true))
     assert np.all(np.abs(axis_err_deg) <= COVERAGE_SIGMA * reg.sigma_rot_deg), (axis_err_deg, reg.sigma_rot_deg)
+    assert np.all(np.abs(reg.p_e_m - p_true) <= COVERAGE_SIGMA * reg.sigma_pos_m), (reg.p_e_m - p_true,
+                                                                                     reg.sigma_pos_m)
     # the start really was off: the fit moved it
     assert np.degrees(np.linalg.norm(attitude_error_rotvec(q_nom, q_true))) > 10 * err_deg
     assert len(reg.residual_px) == 2 and all(0 < r <= MAX_RESIDUAL_PX for r in reg.residual_px)
     assert np.all((reg.sigma_rot_deg > MIN_SIGMA_DEG) & (reg.sigma_rot_deg < MAX_SIGMA_DEG))
-    assert np.all((reg.sigma_pos_m > 0) & (reg.sigma_pos_m < 0.005))
+    assert np.all((reg.sigma_pos_m > 0) & (reg.sigma_pos_m < 0.001))
     assert reg.q_eb.shape == (4,) and reg.p_e_m.shape == (3,) and reg.q_eb[0] >= 0
     assert reg.raise_if_failed() is reg
+
+
+def test_a_wrong_texture_keeps_the_outline_result(jet: AircraftModel, cameras: tuple[Camera, Camera],
+                                                  jet_images: list[list[NDArray[np.uint8]]]) -> None:
+    """The photometric stage with a mirrored texture (the images show the right one) does not fit: the
+    registration says so and returns exactly the outline stages' pose, never a worse one."""
+    q_true, p_true = _truth(2)  # level
+    q_nom, p_nom = _nominal(q_true, p_true, np.random.default_rng(SEED + 2), START_ANGLE_DEG)
+    outline = register_model(cameras, jet, jet_images[2], q_nom, p_nom, RegistrationSettings(photometric=False))
+    assert outline.converged and outline.method == "outline", outline.message
+    assert jet.texture is not None
+    mirrored = replace(jet, texture=np.ascontiguousarray(jet.texture[:, ::-1]))
+    with rendered_appearance(mirrored, cameras) as predict:
+        reg = register_model(cameras, mirrored, jet_images[2], q_nom, p_nom, appearance=predict)
+    assert reg.converged, reg.message
+    assert reg.method == "outline", reg.message
+    assert "photometric stage not used" in reg.message and "match the predicted appearance" in reg.message
+    np.testing.assert_array_equal(reg.q_eb, outline.q_eb)
+    np.testing.assert_array_equal(reg.p_e_m, outline.p_e_m)
+    np.testing.assert_array_equal(reg.sigma_rot_deg, outline.sigma_rot_deg)
 
 
 def test_a_hopeless_start_is_refused(jet: AircraftModel, cameras: tuple[Camera, Camera],
@@ -150,8 +194,9 @@ def test_a_user_mesh_registers(tmp_path: Path, cameras: tuple[Camera, Camera]) -
     with Renderer(model, cameras) as r:
         images = r.render(q_true, p_true, seed=frame_seed(SEED, 7, 0))
     q_nom, p_nom = _nominal(q_true, p_true, np.random.default_rng(SEED + 300), START_ANGLE_DEG)
-    reg = register_model(cameras, model, images, q_nom, p_nom)
+    reg = register_model(cameras, model, images, q_nom, p_nom)  # opens its own appearance renderer
     assert reg.converged, reg.message
+    assert reg.method == "photometric", reg.message
     assert np.degrees(np.linalg.norm(attitude_error_rotvec(reg.q_eb, q_true))) <= USER_ATTITUDE_TOL_DEG
     assert 1e3 * np.linalg.norm(reg.p_e_m - p_true) <= USER_POSITION_TOL_MM
 

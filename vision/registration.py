@@ -146,6 +146,11 @@ class RegistrationSettings:
         photometric_gate_sigma: the stage's pose may differ from the outline result by at most this many of the
             outline result's 1σ per axis (a wrong appearance model must not pull the pose away from the outline).
         photometric_cluster_px: image cell (pixels) of the stage's cluster-robust covariance.
+        patch_bias_px: 1σ of a shift shared by all patches of one view (pixels, along u and along v), in the
+            stage's covariance: the predicted appearance and the image differ in ways a per-patch gain, offset and
+            ramp do not take out (lighting across a curved patch, the lens's and the renderer's pixel footprints),
+            alike over a view. Measured on rendered 1280×1024 frames (bench/registration.py): the errors of 8
+            starts on 4 poses correspond to 0.01–0.02 px.
     """
 
     coarse_levels: tuple[int, ...] = (2, 1)
@@ -178,11 +183,13 @@ class RegistrationSettings:
     min_ncc: float = 0.9
     min_patch_fraction: float = 0.5
     max_patch_rms_px: float = 0.25
-    photometric_iterations: int = 6
-    photometric_settle_deg: float = 0.002
-    photometric_settle_m: float = 5e-6
+    photometric_iterations: int = 12
+    photometric_settle_deg: float = 0.0005
+    photometric_settle_m: float = 2e-6
     photometric_gate_sigma: float = 5.0
     photometric_cluster_px: float = 128.0
+    patch_bias_px: float = 0.015
+    patch_quality: float = 0.02
 
     def __post_init__(self) -> None:
         levels = tuple(self.coarse_levels)
@@ -199,7 +206,7 @@ class RegistrationSettings:
                      "huber_px", "inlier_px", "settle_deg", "settle_m", "max_rms_px", "max_correction_deg",
                      "max_correction_m", "cluster_px", "min_ncc", "min_patch_fraction", "max_patch_rms_px",
                      "photometric_settle_deg", "photometric_settle_m", "photometric_gate_sigma",
-                     "photometric_cluster_px"):
+                     "photometric_cluster_px", "patch_bias_px"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise RigInputError(f"registration.{name}: expected a finite number > 0, got {v!r}")
@@ -836,6 +843,8 @@ _PATCH_SMOOTH_COS = math.cos(math.radians(30.0))
 _PATCH_PLANE_M = 0.003
 """A patch's corners must hit faces within 30° of its centre's and within this (m) of the centre's tangent plane:
 no occluding edge or crease inside the patch (its sides would be lit differently)."""
+import os
+_DEBUG = bool(os.environ.get("REG_DEBUG"))
 _MIN_PATCHES = 20
 """Fewer textured patches on smooth surface in a view: the photometric stage does not run."""
 _PHOTO_HUBER_PX = 0.1
@@ -877,7 +886,7 @@ def _patch_centres(cam: Camera, synth: NDArray[np.uint8], tri_e: FloatArray, s: 
     mask = mesh_mask(cam, tri_e)
     k = 2 * half + 5
     inner = cv2.erode(mask, np.ones((k, k), np.uint8))
-    corners = cv2.goodFeaturesToTrack(synth, maxCorners=s.max_patches_per_view, qualityLevel=0.02,
+    corners = cv2.goodFeaturesToTrack(synth, maxCorners=s.max_patches_per_view, qualityLevel=s.patch_quality,
                                       minDistance=half + 1, mask=inner)
     if corners is None:
         return np.zeros((0, 2))
@@ -903,9 +912,13 @@ def _patch_points(cam: Camera, centres: FloatArray, tri_e: FloatArray, half: int
     return hit[:, 0], ok
 
 
-def _photo_covariance(J: FloatArray, r: FloatArray, cells: NDArray[np.int64]) -> FloatArray | None:
-    """Per parameter the larger of the residual-scaled Gauss–Newton and the cluster-robust (sandwich, over
-    ``cells`` (N,) of the N 2-vector residuals) covariance (6, 6), with the former's correlations."""
+def _photo_covariance(J: FloatArray, r: FloatArray, cells: NDArray[np.int64], view: NDArray[np.int64],
+                      bias_px: float) -> FloatArray | None:
+    """Covariance (6, 6) of the photometric stage from its Jacobian (2N, 6) and residuals (2N,) (u, v per patch):
+    per parameter the larger of the residual-scaled Gauss–Newton and the cluster-robust (sandwich, over ``cells``
+    (N,) of the patches) covariance, with the former's correlations; plus a **shared shift** of all patches of
+    one view (``view`` (N,)) along u and along v, of 1σ ``bias_px``: ``H⁻¹ (Σ b² a aᵀ) H⁻¹``, ``a`` the sum of
+    that view's u (or v) Jacobian rows."""
     n = len(r)
     if n <= 12:
         return None
@@ -924,6 +937,10 @@ def _photo_covariance(J: FloatArray, r: FloatArray, cells: NDArray[np.int64]) ->
         C_cl = H_inv @ (S.T @ S) @ H_inv * (ng / (ng - 1.0))
         d_gn, d = np.sqrt(np.diag(C_gn)), np.maximum(np.sqrt(np.diag(C_gn)), np.sqrt(np.diag(C_cl)))
         C = C_gn / np.outer(d_gn, d_gn) * np.outer(d, d)
+    rows_view = np.repeat(view, 2)
+    rows_axis = np.tile(np.array([0, 1]), len(view))
+    A = np.array([J[(rows_view == v) & (rows_axis == ax)].sum(axis=0) for v in np.unique(view) for ax in (0, 1)])
+    C = C + bias_px**2 * (H_inv @ (A.T @ A) @ H_inv)
     return np.asarray(C, dtype=np.float64)
 
 
@@ -996,6 +1013,8 @@ def _photometric_fit(cameras: Sequence[Camera], model: AircraftModel, images: Se
         R, p = _apply(R0, p0, x)
         step_deg = math.degrees(float(np.linalg.norm(x[:3])))
         step_m = float(np.linalg.norm(x[3:]))
+        if _DEBUG:
+            print(f"photometric it {it}: step {step_deg:.5f}° {1e3 * step_m:.4f} mm, patches {counts}")
         if step_deg < s.photometric_settle_deg and step_m < s.photometric_settle_m:
             settled = True
             break
@@ -1009,7 +1028,9 @@ def _photometric_fit(cameras: Sequence[Camera], model: AircraftModel, images: Se
         r_all.append(r[inl].ravel())
         J_all.append(J[inl].reshape(-1, 6))
         cells[v] = cells[v][inl]
-    cov = _photo_covariance(np.concatenate(J_all), np.concatenate(r_all), np.concatenate(cells))
+    view_ids = np.concatenate([np.full(len(c_), v, dtype=np.int64) for v, c_ in enumerate(cells)])
+    cov = _photo_covariance(np.concatenate(J_all), np.concatenate(r_all), np.concatenate(cells), view_ids,
+                            s.patch_bias_px)
     return _PhotoResult(R, p, cov, tuple(rms), tuple(counts), tuple(fraction), settled, step_deg, step_m, "")
 
 

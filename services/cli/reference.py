@@ -78,7 +78,7 @@ def add_reference_table(rig_path: Path, reference_path: str) -> bool:
 
 def capture(*, rig: Path, attitude_deg: NDArray[np.float64], position_m: NDArray[np.float64],
             run: Path | None = None, frame: int = 0, images: Sequence[Path] | None = None,
-            out: Path | None = None, register_pose: bool = True) -> tuple[Path, Any]:
+            out: Path | None = None, register_pose: bool = True, photometric: bool = True) -> tuple[Path, Any]:
     """Implementation of `rig reference capture`: (reference.json path, the reference)."""
     from fusion.conventions import quaternion_from_euler
     from services.rigfile import load_rig
@@ -90,16 +90,19 @@ def capture(*, rig: Path, attitude_deg: NDArray[np.float64], position_m: NDArray
     q, p = q_nominal, position_m
     registration: dict[str, Any] = {"registered": False, "message": "not run (--no-register)"}
     if register_pose:
-        from vision.registration import register_model
+        from vision.registration import RegistrationSettings, register_model
 
-        reg = register_model(rigfile.cameras, rigfile.model, imgs, q_nominal, position_m)
+        reg = register_model(rigfile.cameras, rigfile.model, imgs, q_nominal, position_m,
+                             RegistrationSettings(photometric=photometric))
         if not reg.converged:
             raise RigInputError(f"model registration did not converge: {reg.message} (check the attitude and "
                                 f"position given, or capture with --no-register)")
         q, p = np.asarray(reg.q_eb, dtype=np.float64), np.asarray(reg.p_e_m, dtype=np.float64)
         registration = {"registered": True, "sigma_rot_deg": np.asarray(reg.sigma_rot_deg).tolist(),
                         "sigma_pos_m": np.asarray(reg.sigma_pos_m).tolist(),
-                        "residual_px": np.asarray(reg.residual_px).tolist(), "message": str(reg.message)}
+                        "residual_px": np.asarray(reg.residual_px).tolist(), "method": reg.method,
+                        "patch_residual_px": list(reg.patch_residual_px), "n_patches": list(reg.n_patches),
+                        "message": str(reg.message)}
     ref = capture_reference(rigfile.cameras, rigfile.model, imgs, q, p, given_attitude_deg=attitude_deg,
                             registration=registration, source=source)
     if out is not None:
@@ -128,8 +131,11 @@ def _show(ref: Any, ref_dir: Path) -> None:
           f"{', '.join(f'{x:+.4f}' for x in ref.p_e_m)} m (NED)")
     reg = ref.registration
     if reg.get("registered"):
-        print(f"  registration      1σ rotation {reg.get('sigma_rot_deg')} deg, position {reg.get('sigma_pos_m')} m, "
-              f"residual {reg.get('residual_px')} px")
+        print(f"  registration      {reg.get('method', 'outline')}: 1σ rotation {reg.get('sigma_rot_deg')} deg, "
+              f"position {reg.get('sigma_pos_m')} m, outline residual {reg.get('residual_px')} px"
+              + (f", patch residual {reg.get('patch_residual_px')} px" if reg.get("patch_residual_px") else ""))
+        if reg.get("method") != "photometric" and "photometric stage not used" in str(reg.get("message", "")):
+            print(f"                    {reg['message'].split('; photometric stage not used ', 1)[1]}")
     else:
         print(f"  registration      none ({reg.get('message', 'pose as given')})")
     for name, (X, _), (d, _) in zip(ref.camera_names, ref.points, ref.keyframe, strict=True):
@@ -159,12 +165,15 @@ def register(app: typer.Typer) -> None:
         register_pose: Annotated[bool, typer.Option(
             "--register/--no-register", help="Refine the model's 6-DOF pose by registering the mesh's outline "
                                              "to both views (docs/vision.md, Model registration).")] = True,
+        photometric: Annotated[bool, typer.Option(
+            "--photometric/--outline-only", help="After the outline, refine the pose against the model's "
+                                                 "textured appearance (kept only where it fits the images).")] = True,
     ) -> None:
         """Capture the rig reference from one frame pair at a known attitude: reference images, model pose,
         surface points with body coordinates, re-acquisition keyframe."""
         path, ref = capture(rig=rig, attitude_deg=_triplet(attitude, "--attitude"),
                             position_m=_triplet(position, "--position"), run=run, frame=frame, images=image,
-                            out=out, register_pose=register_pose)
+                            out=out, register_pose=register_pose, photometric=photometric)
         _show(ref, path.parent)
 
     @ref_app.command("show")
