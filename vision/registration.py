@@ -1,4 +1,5 @@
-"""Model registration: the 6-DOF pose of the model's mesh in a reference frame pair, from its silhouette.
+"""Model registration: the 6-DOF pose of the model's mesh in a reference frame pair, from its silhouette, then
+from its textured appearance.
 
 The CAD mesh's pose at the reference is never known exactly; a nominal pose (from an inclinometer, the sting's
 drawing) may be a few degrees and millimetres off. :func:`register_model` refines it by aligning the mesh's
@@ -42,6 +43,22 @@ Method (per camera; all cameras fitted jointly, ``scipy.optimize.least_squares``
        ``max_rms_px``, the solution moved more than ``max_correction_deg`` / ``max_correction_m`` from the
        nominal pose, or the fine iterations did not settle — a start too far off, images that do not show the
        model, or cameras that do not match.
+    6. **Photometric stage** (``photometric``; from the converged outline pose). The model's appearance — its
+       texture or vertex albedo, unlit, as each camera sees it at the current pose (:func:`rendered_appearance`,
+       or the caller's :data:`AppearancePredictor`) — gives up to ``max_patches_per_view`` textured patches per
+       view (the strongest corners, a patch inside the silhouette and on one smooth surface: no occluding edge
+       or crease in it). Each is aligned to the image with the ``surface`` tracker's template alignment
+       (translation; gain, offset and a linear ramp taken out: the light is not part of the prediction), and the
+       body point under its centre (ray cast) and where it was found give a reprojection residual; the 6-DOF pose
+       by Huber least squares over both views, the appearance re-rendered at the new pose until the pose settles
+       (``photometric_settle_deg`` / ``photometric_settle_m``). The texture's many edges constrain the pose far
+       better than the outline (about ten times in attitude, twenty in position on rendered frames). Its 1σ:
+       the larger of the residual-scaled Gauss–Newton and the cluster-robust covariance, plus a shift shared by
+       all patches of a view (``patch_bias_px``). The stage's pose is **used only if it fits**: in every view at
+       least ``min_patch_fraction`` of the patches match (NCC ≥ ``min_ncc``), the patch residual RMS is at most
+       ``max_patch_rms_px``, it settled, and it lies within ``photometric_gate_sigma`` of the outline pose's 1σ
+       on every axis. Otherwise (a wrong or mirrored texture, no texture, no OpenGL) the outline pose and 1σ are
+       returned unchanged, ``method = "outline"``, and ``message`` says why.
 
 Bad input (image sizes, counts, a non-finite or non-unit pose, a model out of every view at the nominal pose)
 raises :class:`RegistrationError`.
@@ -843,8 +860,6 @@ _PATCH_SMOOTH_COS = math.cos(math.radians(30.0))
 _PATCH_PLANE_M = 0.003
 """A patch's corners must hit faces within 30° of its centre's and within this (m) of the centre's tangent plane:
 no occluding edge or crease inside the patch (its sides would be lit differently)."""
-import os
-_DEBUG = bool(os.environ.get("REG_DEBUG"))
 _MIN_PATCHES = 20
 """Fewer textured patches on smooth surface in a view: the photometric stage does not run."""
 _PHOTO_HUBER_PX = 0.1
@@ -948,7 +963,7 @@ def _photometric_fit(cameras: Sequence[Camera], model: AircraftModel, images: Se
                      predict: AppearancePredictor, R: FloatArray, p: FloatArray,
                      s: RegistrationSettings) -> _PhotoResult:
     """Refine the pose by aligning textured patches of the predicted appearance to the images (module docstring,
-    stage 4)."""
+    stage 6)."""
     from vision.estimators.surface.align import align_templates, sample_templates
 
     half = s.patch_half_px
@@ -1013,8 +1028,6 @@ def _photometric_fit(cameras: Sequence[Camera], model: AircraftModel, images: Se
         R, p = _apply(R0, p0, x)
         step_deg = math.degrees(float(np.linalg.norm(x[:3])))
         step_m = float(np.linalg.norm(x[3:]))
-        if _DEBUG:
-            print(f"photometric it {it}: step {step_deg:.5f}° {1e3 * step_m:.4f} mm, patches {counts}")
         if step_deg < s.photometric_settle_deg and step_m < s.photometric_settle_m:
             settled = True
             break
