@@ -220,3 +220,21 @@ def test_bad_input_raises_one_clear_error(jet: AircraftModel, cameras: tuple[Cam
         RegistrationSettings(coarse_levels=(1, 2))
     with pytest.raises(RigInputError, match=r"registration\.huber_px"):
         RegistrationSettings(huber_px=0.0)
+
+
+def test_the_appearance_renderer_survives_another_renderer(jet: AircraftModel) -> None:
+    """Each renderer draws in its own OpenGL context, whichever was opened last (the appearance renderer of a
+    registration is opened beside the simulator's)."""
+    cams = default_cameras(320, 256)
+    R, p = np.eye(3), np.zeros(3)
+    with rendered_appearance(jet, cams) as predict:
+        before = predict(R, p)
+        with Renderer(jet, cams) as other:
+            lit = other.render(quaternion_from_euler(np.zeros(3)), p, seed=1)
+            during = predict(R, p)
+            lit_again = other.render(quaternion_from_euler(np.zeros(3)), p, seed=1)
+    for a, b in zip(before, during, strict=True):
+        assert a.mean() > 1.0
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(lit, lit_again, strict=True):
+        np.testing.assert_array_equal(a, b)
