@@ -43,21 +43,22 @@ Method (per camera; all cameras fitted jointly, ``scipy.optimize.least_squares``
        ``max_rms_px``, the solution moved more than ``max_correction_deg`` / ``max_correction_m`` from the
        nominal pose, or the fine iterations did not settle — a start too far off, images that do not show the
        model, or cameras that do not match.
-    6. **Photometric stage** (``photometric``; from the converged outline pose). The model's appearance — its
-       texture or vertex albedo, unlit, as each camera sees it at the current pose (:func:`rendered_appearance`,
-       or the caller's :data:`AppearancePredictor`) — gives up to ``max_patches_per_view`` textured patches per
-       view (the strongest corners, a patch inside the silhouette and on one smooth surface: no occluding edge
-       or crease in it). Each is aligned to the image with the ``surface`` tracker's template alignment
-       (translation; gain, offset and a linear ramp taken out: the light is not part of the prediction), and the
-       body point under its centre (ray cast) and where it was found give a reprojection residual; the 6-DOF pose
-       by Huber least squares over both views, the appearance re-rendered at the new pose until the pose settles
+    6. **Photometric stage** (``photometric``; from the converged outline pose). The model's appearance — its texture
+       or vertex albedo, unlit, as each camera sees it at the current pose (:func:`rendered_appearance`, or the
+       caller's :data:`AppearancePredictor`) — gives up to ``max_patches_per_view`` textured patches per view (the
+       strongest corners, a patch inside the silhouette and on one smooth surface: no occluding edge or crease in
+       it). Each is aligned to the image with the ``surface`` tracker's template alignment (translation; gain, offset
+       and a linear ramp taken out: the light is not part of the prediction), and the body point under its centre
+       (ray cast) and where it was found give a reprojection residual, weighted by the patch's alignment information
+       (its 2 × 2 gradient matrix: a patch along one painted line counts across it only); the 6-DOF pose by Huber
+       least squares over both views, the appearance re-rendered at the new pose until the pose settles
        (``photometric_settle_deg`` / ``photometric_settle_m``). The texture's many edges constrain the pose far
-       better than the outline (about ten times in attitude, twenty in position on rendered frames). Its 1σ:
-       the larger of the residual-scaled Gauss–Newton and the cluster-robust covariance, plus a shift shared by
-       all patches of a view (``patch_bias_px``). The stage's pose is **used only if it fits**: in every view at
-       least ``min_patch_fraction`` of the patches match (NCC ≥ ``min_ncc``), the patch residual RMS is at most
-       ``max_patch_rms_px``, it settled, and it lies within ``photometric_gate_sigma`` of the outline pose's 1σ
-       on every axis. Otherwise (a wrong or mirrored texture, no texture, no OpenGL) the outline pose and 1σ are
+       better than the outline (about ten times in attitude, twenty in position on rendered frames). Its 1σ: the
+       larger of the residual-scaled Gauss–Newton and the cluster-robust covariance, plus a shift shared by all
+       patches of a view (``patch_bias_px``). The stage's pose is **used only if it fits**: in every view at least
+       ``min_patch_fraction`` of the patches match (NCC ≥ ``min_ncc``), the patch residual RMS is at most
+       ``max_patch_rms_px``, it settled, and it lies within ``photometric_gate_sigma`` of the outline pose's 1σ on
+       every axis. Otherwise (a wrong or mirrored texture, no texture, no OpenGL) the outline pose and 1σ are
        returned unchanged, ``method = "outline"``, and ``message`` says why.
 
 Bad input (image sizes, counts, a non-finite or non-unit pose, a model out of every view at the nominal pose)
@@ -151,7 +152,9 @@ class RegistrationSettings:
         cluster_px: image cell (pixels) of the cluster-robust covariance.
         photometric: run the photometric stage after the outline stages (needs the model's texture or vertex
             albedo and an OpenGL context to predict its appearance; without them the outline result is kept).
-        patch_half_px: the stage's patches are (2 half + 1)² pixels.
+        patch_half_px: the stage's patches are (2 half + 1)² pixels, half = this at an image 1024 px high, scaled
+            with the camera's height, at least 3 (measured: at 1280×1024 half 4 beat 3 and 5, at 640×512 half 3
+            beat 4 and 5).
         max_patches_per_view: most textured patches per view (strongest corners of the predicted appearance).
         min_ncc: a patch matches its predicted appearance at this normalised cross-correlation or above (after
             gain, offset and a linear ramp are taken out).
@@ -195,7 +198,7 @@ class RegistrationSettings:
     max_correction_m: float = 0.05
     cluster_px: float = 32.0
     photometric: bool = True
-    patch_half_px: int = 5
+    patch_half_px: int = 4
     max_patches_per_view: int = 400
     min_ncc: float = 0.9
     min_patch_fraction: float = 0.5
@@ -270,8 +273,8 @@ class Registration:
         inlier_fraction: fraction of each view's samples whose edge was found within ``inlier_px``.
         method: ``"photometric"`` (the pose of the photometric stage) or ``"outline"`` (the outline stages'
             pose: the photometric stage was off, could not run, or did not fit — ``message`` says why).
-        patch_residual_px: RMS patch reprojection residual per view of the photometric stage (empty if it did not
-            run).
+        patch_residual_px: RMS patch reprojection residual per view of the photometric stage, information-weighted
+            (pixels for a patch of median texture; empty if it did not run).
         n_patches: matched patches per view of the photometric stage (empty if it did not run).
     """
 
@@ -862,6 +865,8 @@ _PATCH_PLANE_M = 0.003
 no occluding edge or crease inside the patch (its sides would be lit differently)."""
 _MIN_PATCHES = 20
 """Fewer textured patches on smooth surface in a view: the photometric stage does not run."""
+_PHOTO_RELAX = 0.7
+"""Fraction of each photometric step after the first that is applied."""
 _PHOTO_HUBER_PX = 0.1
 """Huber scale of the patch reprojection residuals (pixels)."""
 
@@ -894,10 +899,15 @@ class _PhotoResult:
     problem: str  # "" = fitted
 
 
-def _patch_centres(cam: Camera, synth: NDArray[np.uint8], tri_e: FloatArray, s: RegistrationSettings) -> FloatArray:
+def _patch_half(cam: Camera, s: RegistrationSettings) -> int:
+    """Patch half-size (pixels) in ``cam``: ``patch_half_px`` at 1024 px image height, scaled, at least 3."""
+    return max(3, round(s.patch_half_px * cam.height / 1024))
+
+
+def _patch_centres(cam: Camera, synth: NDArray[np.uint8], tri_e: FloatArray, half: int,
+                   s: RegistrationSettings) -> FloatArray:
     """Integer pixels (N, 2) of the strongest corners of the predicted appearance, at least a patch inside the
     model's silhouette."""
-    half = s.patch_half_px
     mask = mesh_mask(cam, tri_e)
     k = 2 * half + 5
     inner = cv2.erode(mask, np.ones((k, k), np.uint8))
@@ -964,9 +974,9 @@ def _photometric_fit(cameras: Sequence[Camera], model: AircraftModel, images: Se
                      s: RegistrationSettings) -> _PhotoResult:
     """Refine the pose by aligning textured patches of the predicted appearance to the images (module docstring,
     stage 6)."""
-    from vision.estimators.surface.align import align_templates, sample_templates
+    from vision.estimators.surface.align import align_templates, sample_templates, template_products
 
-    half = s.patch_half_px
+    halves = [_patch_half(cam, s) for cam in cameras]
     V, F = model.vertices_b_m, np.asarray(model.faces, dtype=np.int64)
     imgs = [np.asarray(im, dtype=np.float32) for im in images]
     nv = len(cameras)
@@ -976,6 +986,7 @@ def _photometric_fit(cameras: Sequence[Camera], model: AircraftModel, images: Se
     X_b: list[FloatArray] = [np.zeros((0, 3))] * nv
     found: list[FloatArray] = [np.zeros((0, 2))] * nv
     cells: list[NDArray[np.int64]] = [np.zeros(0, dtype=np.int64)] * nv
+    weights: list[FloatArray] = [np.zeros((0, 2, 2))] * nv
     counts: list[int] = [0] * nv
     fraction: list[float] = [0.0] * nv
 
@@ -986,9 +997,10 @@ def _photometric_fit(cameras: Sequence[Camera], model: AircraftModel, images: Se
         synth = predict(R, p)
         tri_e = V[F] @ R.T + p
         if it == 0:
-            centres = [_patch_centres(cam, np.asarray(im, dtype=np.uint8), tri_e, s)
-                       for cam, im in zip(cameras, synth, strict=True)]
+            centres = [_patch_centres(cam, np.asarray(im, dtype=np.uint8), tri_e, h, s)
+                       for cam, im, h in zip(cameras, synth, halves, strict=True)]
         for v, (cam, sy, img) in enumerate(zip(cameras, synth, imgs, strict=True)):
+            half = halves[v]
             X_e, smooth = _patch_points(cam, centres[v], tri_e, half)
             c = centres[v][smooth]
             if len(c) < _MIN_PATCHES:
@@ -1004,14 +1016,23 @@ def _photometric_fit(cameras: Sequence[Camera], model: AircraftModel, images: Se
                             f"appearance (< {100 * s.min_patch_fraction:.0f} %)")
             X_b[v] = (X_e[smooth][good] - p) @ R
             found[v] = pos[good]
+            # each patch's residual weighted by its alignment's information (the 2 × 2 Gauss–Newton matrix of its
+            # gradients off the photometric span, normalised to the median patch): a patch along one painted line
+            # locates it across the line only
+            _, gram = template_products(tmpl[good].astype(np.float32), grad[good].astype(np.float32), half)
+            Hp = np.stack([np.stack([gram[:, 0], gram[:, 1]], -1), np.stack([gram[:, 1], gram[:, 2]], -1)], -2)
+            Hp /= max(float(np.median(gram[:, 0] + gram[:, 2])) / 2.0, 1e-12)
+            Hp += 1e-6 * np.eye(2)
+            weights[v] = np.transpose(np.linalg.cholesky(Hp), (0, 2, 1))  # whitened residual Lᵀ r, H = L Lᵀ
             cell = np.floor(c[good] / s.photometric_cluster_px).astype(np.int64)
             cells[v] = (cell[:, 0] * 100_003 + cell[:, 1]) * nv + v
         R0, p0 = R, p
 
         def fun(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
             Rx, px = _apply(R0, p0, x)
-            return np.concatenate([(_project(cam, X_b[v], Rx, px, with_jacobian=False)[0] - found[v]).ravel()
-                                   for v, cam in enumerate(cameras)])
+            return np.concatenate([np.einsum("nij,nj->ni", weights[v], _project(cam, X_b[v], Rx, px,
+                                                                                with_jacobian=False)[0] - found[v])
+                                   .ravel() for v, cam in enumerate(cameras)])
 
         def jac(x: FloatArray, R0: FloatArray = R0, p0: FloatArray = p0) -> FloatArray:
             Rx, px = _apply(R0, p0, x)
@@ -1019,12 +1040,16 @@ def _photometric_fit(cameras: Sequence[Camera], model: AircraftModel, images: Se
             for v, cam in enumerate(cameras):
                 J = _project(cam, X_b[v], Rx, px, with_jacobian=True)[1]
                 assert J is not None
-                out.append(J.reshape(-1, 6))
+                out.append(np.einsum("nij,njk->nik", weights[v], J).reshape(-1, 6))
             return np.concatenate(out)
 
         sol = least_squares(fun, np.zeros(6), jac=jac, loss="huber", f_scale=_PHOTO_HUBER_PX,
                             x_scale=np.full(6, 1e-4), max_nfev=50, method="trf")
         x = np.asarray(sol.x, dtype=np.float64)
+        if it > 0:
+            # re-rendered at the new pose, the patches' shifts overshoot (the steps alternate in sign, each about
+            # half the last): damped, the iteration settles in a few renders
+            x = _PHOTO_RELAX * x
         R, p = _apply(R0, p0, x)
         step_deg = math.degrees(float(np.linalg.norm(x[:3])))
         step_m = float(np.linalg.norm(x[3:]))
@@ -1035,7 +1060,8 @@ def _photometric_fit(cameras: Sequence[Camera], model: AircraftModel, images: Se
     for v, cam in enumerate(cameras):
         uv, J, _ = _project(cam, X_b[v], R, p, with_jacobian=True)
         assert J is not None
-        r = uv - found[v]
+        r = np.einsum("nij,nj->ni", weights[v], uv - found[v])
+        J = np.einsum("nij,njk->nik", weights[v], J)
         inl = np.linalg.norm(r, axis=1) <= 10 * _PHOTO_HUBER_PX
         rms.append(float(np.sqrt(np.mean(np.sum(r[inl] ** 2, axis=1)))) if np.any(inl) else float("nan"))
         r_all.append(r[inl].ravel())
