@@ -259,6 +259,8 @@ NOMINAL_OFF_DEG = 2.0
 """The attitude given to ``rig reference capture`` is this far off the truth, in every axis."""
 REGISTERED_GAIN = 3.0
 """Registration brings the stored attitude at least this many times closer to the truth than the nominal one."""
+PHOTOMETRIC_TOL_DEG = 0.03
+"""...and, with the photometric stage against the model's texture, within this of the truth at 640×512."""
 
 
 @pytest.mark.slow
@@ -280,6 +282,8 @@ def test_reference_cli_capture_registers_the_model(run_dir: Path, tmp_path: Path
     off_nominal = np.degrees(np.linalg.norm(attitude_error_rotvec(quaternion_from_euler(np.radians(nominal)), q_true)))
     off_registered = np.degrees(np.linalg.norm(attitude_error_rotvec(ref.q_eb, q_true)))
     assert off_registered * REGISTERED_GAIN < off_nominal, (off_registered, off_nominal)
+    assert ref.registration["method"] == "photometric", ref.registration["message"]
+    assert off_registered <= PHOTOMETRIC_TOL_DEG, ref.registration["message"]
 
 
 # --- real processes: late start and restart of the vision service ---------------------------------------
