@@ -47,10 +47,10 @@ HOPELESS_ANGLE_DEG = 30.0
 TRUE_POSES = (((2.0, 20.0, 5.0), (0.003, -0.002, 0.004)), ((-10.0, -8.0, 40.0), (0.0, 0.01, -0.005)),
               ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
 ATTITUDE_TOL_DEG = 0.015
-"""Registered attitude error bound on these poses (photometric stage; measured ≈ 0.002–0.008°, level included;
-the outline stages alone: 0.02–0.04°)."""
+"""Registered attitude error bound on these poses (photometric stage; bench/registration.py measures
+0.0006–0.0034° on its four poses, level included; the outline stages alone: 0.017–0.036°)."""
 POSITION_TOL_MM = 0.06
-"""Registered position error bound (measured ≈ 0.006–0.021 mm; outline stages alone: 0.06–0.52 mm)."""
+"""Registered position error bound (bench: 0.005–0.013 mm; outline stages alone: 0.06–0.52 mm)."""
 COVERAGE_SIGMA = 3.0
 """Each body axis's attitude and position error is within this many of its reported 1σ."""
 MAX_RESIDUAL_PX = 0.6
