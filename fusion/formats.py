@@ -27,6 +27,7 @@ import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -498,6 +499,11 @@ def _time_text(t_ns: IntArray) -> list[str]:
     ]
 
 
+_COMPILED_MIN_CELLS = 200_000
+"""Tables from this many cells on are formatted by the compiled writer (:mod:`fusion.csv_kernels`, the same
+text); smaller ones by ``numpy.savetxt`` (no numba import for them)."""
+
+
 def _write(
     path: str | Path,
     names: list[str],
@@ -506,10 +512,13 @@ def _write(
     comments: Iterable[str],
     empty_if_nan: Sequence[int] = (),
     t_ns: IntArray | None = None,
+    *,
+    compiled: bool | None = None,
 ) -> None:
-    """One line per row, ``fmts`` (printf) per column (``numpy.savetxt``); NaN in the ``empty_if_nan`` columns is
-    an empty cell; ``t_ns`` given and the times large enough for float64 to lose digits (epoch seconds): column 0
-    written exactly from it."""
+    """One line per row, ``fmts`` (printf) per column (``numpy.savetxt``'s text); NaN in the ``empty_if_nan``
+    columns is an empty cell; ``t_ns`` given and the times large enough for float64 to lose digits (epoch
+    seconds): column 0 written exactly from it. ``compiled``: the compiled writer (byte-identical), None: for
+    tables from :data:`_COMPILED_MIN_CELLS` cells on."""
     data = np.column_stack(cols) if cols else np.empty((0, 0))
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -520,12 +529,17 @@ def _write(
         and float(np.max(np.abs(data[:, 0]))) >= _EXACT_FLOAT_TIME_S  # (below: the float's %.6f is exact)
         and bool(np.all(np.abs(t_ns * 1e-9 - data[:, 0]) <= 1e-6))  # (a table whose t_s was changed: as is)
     )
+    specs = [_FMT_SPEC.get(f) for f in fmts]
+    if compiled is None:
+        compiled = data.size >= _COMPILED_MIN_CELLS
     with open(p, "w", encoding="utf-8", newline="\n") as fh:
         for c in comments:
             for line in str(c).splitlines():
                 fh.write(f"# {line}\n")
         fh.write(",".join(names) + "\n")
-        if exact and t_ns is not None:
+        if compiled and data.size and all(s is not None for s in specs):
+            _write_compiled(fh, data, fmts, specs, cells, t_ns if exact else None)
+        elif exact and t_ns is not None:
             line_fmt = ",".join(["%s", *fmts[1:]])
             stamps = _time_text(t_ns)
             for row, ts in zip(data.tolist(), stamps, strict=True):
@@ -539,6 +553,48 @@ def _write(
                 fh.write(_empty_nan(line, cells) + "\n")
         else:
             np.savetxt(fh, data, fmt=fmts, delimiter=",")
+
+
+_FMT_SPEC: dict[str, tuple[int, int]] = {
+    **{f"%.{n}f": (0, n) for n in range(18)},
+    **{f"%.{n}g": (1, n) for n in range(16)},  # (up to 15 significant digits: below 2^52, exact)
+}
+"""printf formats the compiled writer takes: ``%.Nf`` → (0, N), ``%.Ng`` → (1, N)."""
+
+
+def _write_compiled(
+    fh: io.TextIOWrapper,
+    data: FloatArray,
+    fmts: list[str],
+    specs: list[tuple[int, int] | None],
+    cells: list[int],
+    t_ns: IntArray | None,
+) -> None:
+    """The rows' text by :func:`fusion.csv_kernels.format_rows`; the few rows outside its exact range (huge
+    values, infinities) by Python's ``%``, as the other paths."""
+    from fusion.csv_kernels import format_rows
+
+    us = None if t_ns is None else (t_ns + 500) // 1000
+    kinds = [s[0] for s in specs if s is not None]
+    precs = [s[1] for s in specs if s is not None]
+    buf, ends = format_rows(data, kinds, precs, cells, us)
+    bad = np.flatnonzero(ends < 0)
+    fh.flush()
+    raw = cast(io.BufferedWriter, fh.buffer)
+    text = buf.data
+    line_fmt = ",".join(["%s" if t_ns is not None else fmts[0], *fmts[1:]])
+    stamps = _time_text(t_ns[bad]) if t_ns is not None else []
+    start = 0
+    for k, i in enumerate(bad.tolist()):
+        at = -1 - int(ends[i])
+        raw.write(text[start:at])
+        row = data[i].tolist()
+        if t_ns is not None:
+            row[0] = stamps[k]
+        raw.write((_empty_nan(line_fmt % tuple(row), cells) + "\n").encode())
+        start = at
+    good = ends[ends >= 0]
+    raw.write(text[start : max(start, int(good[-1]) if good.size else 0)])
 
 
 def _empty_nan(line: str, cells: Sequence[int]) -> str:

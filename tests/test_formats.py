@@ -123,3 +123,64 @@ def test_files_of_other_tools_bom_crlf_quoted_header(tmp_path: Path) -> None:
     att = tmp_path / "att.csv"
     att.write_bytes(b"\xef\xbb\xbft_s,roll_deg,pitch_deg,yaw_deg\r\n0,1,2,3\r\n0.5,1,2,3\r\n")
     np.testing.assert_allclose(read_attitude_csv(att).euler_deg[1], [1.0, 2.0, 3.0])
+
+
+def _awkward_values(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n,) values over 30 decades with both signs, plus the cases printf rounding is easy to get wrong."""
+    v = rng.standard_normal(n) * 10.0 ** rng.integers(-16, 12, n)
+    special = [0.0, -0.0, 0.5, 1.5, 2.5, 0.0078125, -0.0078125, 999999.5, 9.9999995, 0.00001, 1e-5 / 3,
+               -1e-9, 123456789.0, 1e22, 1e300, -1e-300, 5e-324, np.inf, -np.inf, np.nan, 1.0, 100.0, 0.1, 2.0**52,
+               2.0**53 + 2, 4.35e15, 0.0001234565, 1e-4, 9.99999e-5, 12345678.9, 1234567.5]  # fmt: skip
+    v[: len(special)] = special
+    round_decimals = rng.integers(-10**7, 10**7, n // 4) / 10.0 ** rng.integers(0, 10, n // 4)
+    v[len(special) : len(special) + round_decimals.size] = round_decimals  # as read from other files
+    return v
+
+
+def test_compiled_writer_writes_what_printf_writes(tmp_path: Path) -> None:
+    """The compiled writer (big tables) and numpy.savetxt (Python's % per cell) write identical bytes: every
+    format of the attitude and IMU writers, empty cells for NaN in the gimbal-band columns, the exact epoch time
+    column from t_ns, and the rows it leaves to Python (infinities, huge values)."""
+    from fusion import formats
+
+    rng = np.random.default_rng(7)
+    n = 4000
+    cols = [rng.permutation(_awkward_values(rng, n)) for _ in range(14)]
+    fmts = ["%.6f", "%.6f", "%.6g", "%.9f", "%.8f", "%.6g", "%.9g", "%.3f", "%.0f", "%.1g", "%.12g", "%.15f",
+            "%.15g", "%.2f"]  # fmt: skip
+    names = [f"c{j}" for j in range(len(cols))]
+    for empty in ((), (2, 5)):
+        a, b = tmp_path / "compiled.csv", tmp_path / "printf.csv"
+        formats._write(a, names, cols, fmts, ["c"], empty, compiled=True)
+        formats._write(b, names, cols, fmts, ["c"], empty, compiled=False)
+        assert a.read_bytes() == b.read_bytes()
+    # exact epoch stamps from integer nanoseconds (column 0)
+    t_ns = 1_765_000_000_000_000_000 + np.cumsum(rng.integers(1, 3_000_000, n))
+    t_ns[5] = t_ns[4] + 500  # a half microsecond: rounded up
+    cols[0] = t_ns * 1e-9
+    for flag in (True, False):
+        formats._write(tmp_path / f"epoch_{flag}.csv", names, cols, fmts, [], (2,), t_ns, compiled=flag)
+    assert (tmp_path / "epoch_True.csv").read_bytes() == (tmp_path / "epoch_False.csv").read_bytes()
+    # a whole fused-looking table through the public writer, and back to the same numbers
+    table = _table(3000)
+    sig = table.sigma_rad.copy()
+    sig[100:110] = np.nan
+    A = rng.normal(size=(3000, 3, 3)) * 1e-4
+    cov = np.einsum("nij,nkj->nik", A, A)
+    table = AttitudeTable(table.t_s, table.euler_rad, table.euler_rate_rad_s, sig, table.q_eb,
+                          table.body_rate_rad_s, cov, table.extra)  # fmt: skip
+    real_write = formats._write
+
+    def writer(flag: bool):  # type: ignore[no-untyped-def]
+        return lambda *a, **k: real_write(*a, **k, compiled=flag)
+
+    for flag in (True, False):
+        formats._write = writer(flag)
+        try:
+            write_attitude_csv(tmp_path / f"att_{flag}.csv", table)
+        finally:
+            formats._write = real_write
+    assert (tmp_path / "att_True.csv").read_bytes() == (tmp_path / "att_False.csv").read_bytes()
+    back = read_attitude_csv(tmp_path / "att_True.csv")
+    assert back.sigma_rad is not None and np.all(np.isnan(back.sigma_rad[100:110]))
+    np.testing.assert_allclose(np.rad2deg(back.euler_rad), np.rad2deg(table.euler_rad), atol=DEG_RESOLUTION)

@@ -1,0 +1,292 @@
+"""Compiled (numba) CSV text formatting: the printf formats of :mod:`fusion.formats`, written byte for byte.
+
+:func:`format_rows` writes whole tables of ``%.Nf`` and ``%.Ng`` cells into one byte buffer, the same text as
+Python's ``%`` operator (``numpy.savetxt``) writes: the decimal digits are the exactly rounded ones (round half to
+even on exact ties, as Python's correctly rounded formatting does). Exactness comes from an error-free product:
+``x · 10^k`` (10^k exact in float64 for k ≤ 22) is split into ``p + e`` exactly (Dekker's product), and the
+rounding decision compares that exact sum with the half-integer. A cell outside the exact range (``|x · 10^N|``
+≥ 2^52 for ``f``, a power of ten beyond 10^22 or a negative one for ``g``, infinities) marks its row: the caller
+formats those rows with Python's ``%`` (:mod:`fusion.formats`).
+
+NaN is ``nan`` (Python never writes ``-nan``), or an empty cell in the columns that allow it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.filter_kernels import _jit
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _inline(fn: F) -> F:
+    """A helper compiled into its callers (numba ``inline="always"``: per-cell calls would cost as much as the
+    cell's arithmetic)."""
+    import numba
+
+    return cast(F, numba.njit(inline="always")(fn))
+
+__all__ = ["KIND_F", "KIND_G", "format_rows"]
+
+KIND_F = 0
+"""``%.Nf``"""
+KIND_G = 1
+"""``%.Ng``"""
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+_SPLIT = 134217729.0  # 2^27 + 1 (Dekker's split of a float64 into two 26-bit halves)
+_P10 = np.array([10.0**k for k in range(23)])  # exact in float64
+_I10 = np.array([10**k for k in range(19)], dtype=np.int64)
+_DIGIT_PAIRS = np.frombuffer("".join(f"{i:02d}" for i in range(100)).encode(), dtype=np.uint8).copy()
+_MAX_F = 4503599627370496.0  # 2^52: below it, x·10^N's integer and fractional parts are exact in float64
+
+
+@_inline
+def _two_prod(a: float, b: float) -> tuple[float, float]:
+    """(p, e) with p = fl(a·b) and p + e = a·b exactly (Dekker; no overflow or underflow in range)."""
+    p = a * b
+    t = _SPLIT * a
+    ah = t - (t - a)
+    al = a - ah
+    t = _SPLIT * b
+    bh = t - (t - b)
+    bl = b - bh
+    e = ((ah * bh - p) + ah * bl + al * bh) + al * bl
+    return p, e
+
+
+@_inline
+def _round_scaled(ax: float, k: int) -> int:
+    """round-half-even(ax · 10^k) exactly, for ax ≥ 0, 0 ≤ k ≤ 22 and ax · 10^k < 2^52."""
+    p = ax * _P10[k]
+    f = math.floor(p)
+    d = p - f  # exact; the exact product is f + d + e with |e| ≤ ulp(p)/2 ≤ 2^-53 p
+    if abs(d - 0.5) > p * 2.3e-16:  # far from the half-integer: the rounded product decides
+        return int(f) + 1 if d > 0.5 else int(f)
+    p, e = _two_prod(ax, _P10[k])  # (the same p)
+    t = d - 0.5  # exact (Sterbenz, d ≥ 1/4 here): d + e − 1/2 = t + e, compared exactly with 0
+    if t > -e:
+        return int(f) + 1
+    if t < -e:
+        return int(f)
+    fi = int(f)
+    return fi + 1 if fi % 2 == 1 else fi  # an exact tie: to even
+
+
+@_inline
+def _n_digits(v: int) -> int:
+    """Decimal digits of v ≥ 0 (1 for 0)."""
+    n = 1
+    while n < 19 and v >= _I10[n]:
+        n += 1
+    return n
+
+
+@_inline
+def _put_digits(buf: Any, pos: int, v: int, n: int) -> int:
+    """The last ``n`` decimal digits of v ≥ 0 (zero-padded) at ``pos``, two at a time; returns the new position."""
+    u = np.uint64(v)
+    i = pos + n
+    while i - pos >= 2:
+        q = u // np.uint64(100)
+        r = u - q * np.uint64(100)
+        buf[i - 1] = _DIGIT_PAIRS[2 * r + 1]
+        buf[i - 2] = _DIGIT_PAIRS[2 * r]
+        u = q
+        i -= 2
+    if i > pos:
+        buf[i - 1] = np.uint8(48 + u)
+    return pos + n
+
+
+@_inline
+def _put_uint(buf: Any, pos: int, v: int, width: int) -> int:
+    """Decimal digits of v ≥ 0, zero-padded to ``width`` (at least one digit); returns the new position."""
+    return _put_digits(buf, pos, v, max(_n_digits(v), width))
+
+
+@_inline
+def _cell_f(buf: Any, pos: int, x: float, prec: int) -> int:
+    """``%.{prec}f`` of finite x; −1: outside the exact range."""
+    ax = abs(x)
+    if ax * _P10[prec] >= _MAX_F:
+        return -1
+    D = _round_scaled(ax, prec)
+    if math.copysign(1.0, x) < 0.0:
+        buf[pos] = 45  # '-' (also for −0 and values rounding to 0, as printf)
+        pos += 1
+    ip = D // _I10[prec]
+    pos = _put_uint(buf, pos, ip, 1)
+    if prec > 0:
+        buf[pos] = 46
+        pos += 1
+        pos = _put_digits(buf, pos, D - ip * _I10[prec], prec)
+    return pos
+
+
+@_inline
+def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
+    """``%.{prec}g`` of finite x; −1: outside the exact range."""
+    if prec == 0:
+        prec = 1
+    if prec > 15:  # (the significant digits would not stay below 2^52)
+        return -1
+    neg = math.copysign(1.0, x) < 0.0
+    ax = abs(x)
+    if ax == 0.0:
+        if neg:
+            buf[pos] = 45
+            pos += 1
+        buf[pos] = 48
+        return pos + 1
+    X = math.floor(math.log10(ax))  # (corrected below where the rounding carries or log10 is off by one)
+    lo, hi = _I10[prec - 1], _I10[prec]
+    D = 0
+    for _ in range(4):
+        k = prec - 1 - X
+        if k < 0 or k > 22:
+            return -1
+        D = _round_scaled(ax, k)
+        if hi <= D:
+            X += 1
+        elif lo > D:
+            X -= 1
+        else:
+            break
+    else:
+        return -1
+    if neg:
+        buf[pos] = 45
+        pos += 1
+    # significant digits, trailing zeros dropped
+    nd = prec
+    while nd > 1 and D % 10 == 0:
+        D //= 10
+        nd -= 1
+    if -4 <= X < prec:
+        if X >= 0:
+            n_int = X + 1
+            if nd <= n_int:  # an integer
+                pos = _put_uint(buf, pos, D * _I10[n_int - nd], 1)
+            else:
+                scale = _I10[nd - n_int]
+                pos = _put_uint(buf, pos, D // scale, 1)
+                buf[pos] = 46
+                pos += 1
+                pos = _put_digits(buf, pos, D % scale, nd - n_int)
+        else:
+            buf[pos] = 48
+            buf[pos + 1] = 46
+            pos += 2
+            for _ in range(-X - 1):
+                buf[pos] = 48
+                pos += 1
+            pos = _put_uint(buf, pos, D, nd)
+    else:
+        scale = _I10[nd - 1]
+        lead = D // scale
+        buf[pos] = 48 + lead
+        pos += 1
+        if nd > 1:
+            buf[pos] = 46
+            pos += 1
+            pos = _put_digits(buf, pos, D - lead * scale, nd - 1)
+        buf[pos] = 101  # 'e'
+        buf[pos + 1] = 45 if X < 0 else 43
+        pos = _put_uint(buf, pos + 2, abs(X), 2)
+    return pos
+
+
+@_jit
+def _format_rows_k(
+    data: FloatArray,
+    kind: IntArray,
+    prec: IntArray,
+    empty_nan: IntArray,
+    us: IntArray,
+    use_us: bool,
+    buf: Any,
+    ends: IntArray,
+) -> int:
+    """Rows of ``data`` (n, m) as text lines into ``buf``; ``ends[i]`` the end of row i (a row outside the exact
+    range is left empty, its ``ends`` negative). ``use_us``: column 0 from the integer microseconds ``us``.
+    Returns the number of rows left to the caller."""
+    n, m = data.shape
+    pos = 0
+    bad = 0
+    for i in range(n):
+        start = pos
+        ok = True
+        for j in range(m):
+            if j > 0:
+                buf[pos] = 44
+                pos += 1
+            if j == 0 and use_us:
+                u = us[i]
+                if u < 0:
+                    buf[pos] = 45
+                    pos += 1
+                    u = -u
+                pos = _put_uint(buf, pos, u // 1_000_000, 1)
+                buf[pos] = 46
+                pos = _put_digits(buf, pos + 1, u % 1_000_000, 6)
+                continue
+            x = data[i, j]
+            if math.isnan(x):
+                if empty_nan[j] == 0:
+                    buf[pos] = 110
+                    buf[pos + 1] = 97
+                    buf[pos + 2] = 110
+                    pos += 3
+                continue
+            if math.isinf(x):
+                ok = False
+                break
+            r = _cell_f(buf, pos, x, prec[j]) if kind[j] == KIND_F else _cell_g(buf, pos, x, prec[j])
+            if r < 0:
+                ok = False
+                break
+            pos = r
+        if ok:
+            buf[pos] = 10
+            pos += 1
+            ends[i] = pos
+        else:
+            pos = start
+            ends[i] = -1 - pos
+            bad += 1
+    return bad
+
+
+def format_rows(
+    data: FloatArray, kinds: list[int], precs: list[int], empty_nan: list[int], us: IntArray | None
+) -> tuple[NDArray[np.uint8], IntArray]:
+    """Text of every row of ``data`` (n, m) (``kinds``/``precs`` per column, ``empty_nan`` the column indices
+    whose NaN is an empty cell, ``us`` integer microseconds for column 0 or None): (bytes buffer, ends) with
+    ``ends[i]`` the end of row i's line (newline included) in the buffer, or ``-1 - start`` for a row to be
+    formatted by the caller (nothing written for it)."""
+    n, m = data.shape
+    width = 1 + sum(pr + 19 if kd == KIND_F else pr + 10 for kd, pr in zip(kinds, precs, strict=True))
+    buf = np.empty(n * width + 1, dtype=np.uint8)
+    ends = np.empty(n, dtype=np.int64)
+    en = np.zeros(m, dtype=np.int64)
+    en[list(empty_nan)] = 1
+    _format_rows_k(
+        np.ascontiguousarray(data, dtype=np.float64),
+        np.asarray(kinds, dtype=np.int64),
+        np.asarray(precs, dtype=np.int64),
+        en,
+        np.zeros(1, dtype=np.int64) if us is None else np.ascontiguousarray(us, dtype=np.int64),
+        us is not None,
+        buf,
+        ends,
+    )
+    return buf, ends
