@@ -34,11 +34,15 @@ Attitude error
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation, Slerp
 
 from fusion.errors import RigInputError
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
 
 __all__ = [
     "GRAVITY_E_M_S2",
@@ -142,6 +146,8 @@ def quaternion_multiply(a: ArrayLike, b: ArrayLike) -> FloatArray:
 
 
 def _rotation(q: ArrayLike) -> Rotation:
+    from scipy.spatial.transform import Rotation  # (imported where used: ~0.5 s of start-up)
+
     return Rotation.from_quat(quaternion_normalize(q), scalar_first=True)
 
 
@@ -172,6 +178,8 @@ def quaternion_from_matrix(R_eb: ArrayLike) -> FloatArray:
     """``q_eb`` (..., 4), canonical sign, from a rotation matrix ``R_eb`` (..., 3, 3)."""
     Ra = _f64(R_eb)
     flat = Ra.reshape(-1, 3, 3)
+    from scipy.spatial.transform import Rotation
+
     q = _quat(Rotation.from_matrix(flat))
     return q.reshape((*Ra.shape[:-2], 4))
 
@@ -324,5 +332,7 @@ def interpolate_quaternions(t_src_s: ArrayLike, q_src: ArrayLike, t_query_s: Arr
     ``t_query_s`` (M,); query times outside the source span are clamped to its ends."""
     t_src = _f64(t_src_s)
     t_q = np.clip(_f64(t_query_s), t_src[0], t_src[-1])
+    from scipy.spatial.transform import Slerp
+
     slerp = Slerp(t_src, _rotation(q_src))
     return _quat(slerp(t_q))

@@ -15,8 +15,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from scipy.stats import chi2
-
 from fusion.errors import RigInputError
 
 __all__ = ["CALIBRATION_MODES", "KERNELS", "KERNELS_ENV", "OUTPUT_CLOCKS", "FilterSettings", "resolve_kernels"]
@@ -44,6 +42,45 @@ CALIBRATION_MODES = ("full", "scale", "none")
 ``scale`` = diagonal only (9 states), ``none`` = attitude and bias only (6 states)."""
 
 _DEG = math.pi / 180.0
+
+
+def _chi2_3dof_log_tails(x: float) -> tuple[float, float]:
+    """(log P(X ≤ x), log P(X > x)) of the chi-square distribution with 3 degrees of freedom, x > 0."""
+    y = 0.5 * x
+    if y < 2.0:  # the lower tail by its series, P(3/2, y) = y^1.5 e^−y / Γ(5/2) Σ yⁿ / ((5/2)(7/2)…)
+        term, total, n = 1.0, 1.0, 1
+        while term > 1e-17 * total:
+            term *= y / (1.5 + n)
+            total += term
+            n += 1
+        lower = y**1.5 * math.exp(-y) / (0.75 * math.sqrt(math.pi)) * total
+        return math.log(lower), math.log1p(-lower)
+    upper = math.erfc(math.sqrt(y)) + math.sqrt(2.0 * x / math.pi) * math.exp(-y)  # closed form for 3 dof
+    return math.log1p(-upper), math.log(upper)
+
+
+def chi2_3dof_quantile(p: float) -> float:
+    """The p-quantile of the chi-square distribution with 3 degrees of freedom (0 < p < 1), to round-off.
+
+    Newton's method on the logarithm of the smaller tail (closed forms for 3 dof): no scipy.stats import (about a
+    second of start-up) for two gate thresholds."""
+    if not 0.0 < p < 1.0:
+        raise RigInputError(f"chi-square quantile: probability must be in (0, 1), got {p}")
+    lower_tail = p < 0.5
+    target = math.log(p) if lower_tail else math.log1p(-p)
+    x = 2.366 if lower_tail else max(3.0 - 2.0 * target, 2.366)  # (the median; above it for the usual gates)
+    for _ in range(200):
+        log_lo, log_hi = _chi2_3dof_log_tails(x)
+        dens = math.sqrt(x / (2.0 * math.pi)) * math.exp(-0.5 * x)
+        if lower_tail:  # Newton on log F(x) = log p (dF/dx = density) ...
+            step = (target - log_lo) * math.exp(log_lo) / dens
+        else:  # ... or on log Q(x) = log(1 − p) (dQ/dx = −density)
+            step = (log_hi - target) * math.exp(log_hi) / dens
+        x_new = min(max(x + step, 0.5 * x), 2.0 * x)
+        if abs(x_new - x) <= 1e-15 * x:
+            return x_new
+        x = x_new
+    return x
 
 
 @dataclass(frozen=True)
@@ -305,12 +342,12 @@ class FilterSettings:
     @property
     def vision_gate_nis(self) -> float:
         """NIS threshold of the vision gate (chi-square, 3 dof)."""
-        return float(chi2.ppf(self.vision_gate_probability, 3))
+        return chi2_3dof_quantile(self.vision_gate_probability)
 
     @property
     def gravity_gate_nis(self) -> float:
         """NIS threshold of the gravity gate (chi-square, 3 dof)."""
-        return float(chi2.ppf(self.gravity_gate_probability, 3))
+        return chi2_3dof_quantile(self.gravity_gate_probability)
 
     @property
     def n_calibration_states(self) -> int:

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from fusion.ekf import FilterSettings
-from imu.model import ImuModel, flicker_weights
+from imu.model import LOWPASS_MAX_FRACTION_OF_RATE, ImuModel, flicker_weights
 
 __all__ = ["BIAS_TRACKING_TIME_S", "settings_for_imu_model"]
 
@@ -65,13 +67,34 @@ def settings_for_imu_model(model: ImuModel, rate_hz: float, base: FilterSettings
 
 
 def _lowpass_delay_s(bandwidth_hz: float, rate_hz: float) -> float:
-    """Low-frequency group delay (s) of the simulator's 2nd-order Butterworth gyro low-pass (0 when off)."""
-    from scipy.signal import butter, group_delay
+    """Low-frequency group delay (s) of the simulator's 2nd-order Butterworth gyro low-pass (0 when off).
 
-    from imu.simulator import LOWPASS_MAX_FRACTION_OF_RATE
-
+    The same operations as ``scipy.signal.butter(2, f_c / (f_s / 2))`` (prototype poles, pre-warped low-pass,
+    bilinear transform, polynomial expansion) and ``scipy.signal.group_delay`` at 1e-3 rad/sample, in numpy:
+    the same float64 result without importing scipy.signal (over a second of ``rig fuse``'s start-up)."""
     if not 0.0 < bandwidth_hz < LOWPASS_MAX_FRACTION_OF_RATE * rate_hz:
         return 0.0
-    b, a = butter(2, bandwidth_hz / (0.5 * rate_hz))
-    _, gd = group_delay((b, a), w=[1e-3])
-    return float(gd[0]) / rate_hz
+    wn = bandwidth_hz / (0.5 * rate_hz)
+    warped = float(2 * 2.0 * np.tan(np.pi * wn / 2.0))
+    poles = warped * -np.exp(1j * np.pi * np.arange(-1, 2, 2, dtype=np.float64) / 4)  # 2nd order
+    k = 1.0 * warped**2
+    p_z = (4.0 + poles) / (4.0 - poles)
+    k_z = k * np.real(1.0 / np.prod(4.0 - poles))
+    b = np.multiply(np.atleast_1d(np.asarray(k_z)), _poly(-np.ones(2)))
+    a = _poly(p_z)
+    c = np.convolve(b, np.conjugate(a[::-1]))
+    z = np.exp(-1j * (2 * np.pi * np.atleast_1d(1e-3) / (2 * np.pi)))
+    num = np.polyval((c * np.arange(c.size))[::-1], z)
+    den = np.polyval(c[::-1], z)
+    return float(np.real(num / den)[0] - a.size + 1) / rate_hz
+
+
+def _poly(zeros: np.ndarray) -> np.ndarray:
+    """Polynomial coefficients from roots, as scipy.signal's (real where the roots are conjugate pairs)."""
+    a = np.ones((1,), dtype=zeros.dtype)
+    one = np.ones_like(zeros[0])
+    for zero in zeros:
+        a = np.convolve(a, np.stack((one, -zero)), mode="full")
+    if np.iscomplexobj(a) and np.all(np.sort(np.imag(zeros)) == np.sort(np.imag(np.conj(zeros)))):
+        a = np.array(np.real(a), copy=True)
+    return a

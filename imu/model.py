@@ -40,7 +40,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import nnls
 
 from fusion.errors import RigInputError
 
@@ -61,6 +60,9 @@ DEG = math.pi / 180.0
 DEG_H = DEG / 3600.0
 """One degree per hour in rad/s."""
 
+LOWPASS_MAX_FRACTION_OF_RATE = 0.45
+"""A gyro low-pass cut-off at or above this fraction of the sample rate is not applied (it would be above
+Nyquist): :mod:`imu.simulator` and the filter presets' delay."""
 FLICKER_FLOOR_FACTOR = 0.664
 """Allan floor of a flicker (bias-instability) process: σ_min = 0.664·B (IEEE Std 952-1997, Annex C)."""
 
@@ -108,6 +110,8 @@ def flicker_weights(times_s: tuple[float, ...], bias_instability: float) -> NDAr
     lo, hi = 2.0 * times_s[0], times_s[-1]
     taus = np.geomspace(lo, max(hi, 1.01 * lo), 80)
     A = np.stack([gauss_markov_avar(taus, T, 1.0) for T in times_s], axis=1)
+    from scipy.optimize import nnls  # (imported where used: start-up of every command)
+
     w, _ = nnls(A, np.ones(taus.size))
     return np.asarray(w * (FLICKER_FLOOR_FACTOR * bias_instability) ** 2, dtype=np.float64)
 

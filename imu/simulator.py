@@ -23,7 +23,7 @@ from fusion.errors import RigInputError
 from fusion.formats import ImuTable
 from fusion.motion import Scenario
 from imu.faults import BiasStep, DropoutBurst, Fault, SaturationBurst, StuckAxis
-from imu.model import ImuModel, flicker_weights
+from imu.model import LOWPASS_MAX_FRACTION_OF_RATE, ImuModel, flicker_weights
 
 __all__ = ["DeviceErrors", "ImuChunk", "ImuSimulator", "simulate_imu"]
 
@@ -31,8 +31,6 @@ FloatArray = NDArray[np.float64]
 
 MAX_CHUNK_SAMPLES = 1 << 18
 """Internal block size (samples): bounds memory on long runs; output does not depend on it."""
-LOWPASS_MAX_FRACTION_OF_RATE = 0.45
-"""A low-pass cut-off at or above this fraction of the sample rate is not applied (it would be above Nyquist)."""
 JITTER_CLIP_PERIODS = 0.45
 """Timestamp jitter is clipped to ± this many sample periods, so reported time stays increasing."""
 

@@ -145,3 +145,41 @@ def test_fuse_imu_file_from_elsewhere_says_which_settings_and_what_to_give(run_d
     accepted = int(res.stderr.split("vision: ")[1].split(" accepted")[0])
     rejected = int(res.stderr.split("accepted, ")[1].split(" rejected")[0])
     assert (rejected > accepted) == ("--imu-preset (rig imu presets)" in res.stderr), res.stderr
+
+
+def test_fuse_start_up_imports_only_what_it_uses() -> None:
+    """`rig fuse` (a batch tool timed start-up included) does not import zenoh, the renderer, OpenCV, matplotlib or
+    scipy's statistics / signal / interpolation modules; what it computes without them — the simulator low-pass's
+    group delay and the chi-square gate thresholds — equals scipy's to the last bit."""
+    code = (
+        "import sys, json\n"
+        "from services.cli import build_app\n"
+        "build_app(('fuse',))\n"
+        "from fusion.offline import fuse_offline\n"
+        "from imu.filter_presets import settings_for_imu_model, _lowpass_delay_s\n"
+        "from imu.presets import get_preset\n"
+        "s = settings_for_imu_model(get_preset('mpu6050'), 1000.0)\n"
+        "out = [s.vision_gate_nis, s.gravity_gate_nis, s.imu_delay_s, _lowpass_delay_s(5.0, 1000.0)]\n"
+        "heavy = ('zenoh', 'cv2', 'moderngl', 'matplotlib', 'scipy.stats', 'scipy.signal', 'scipy.interpolate')\n"
+        "print(json.dumps([out, sorted(m for m in heavy if m in sys.modules)]))\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    import json
+
+    (nis_v, nis_g, delay, delay5), loaded = json.loads(res.stdout)
+    assert loaded == []
+    from scipy.signal import butter, group_delay
+    from scipy.stats import chi2
+
+    from imu.filter_presets import settings_for_imu_model
+
+    s = settings_for_imu_model(get_preset("mpu6050"), 1000.0)
+    assert nis_v == float(chi2.ppf(s.vision_gate_probability, 3))
+    assert nis_g == float(chi2.ppf(s.gravity_gate_probability, 3))
+    for got, fc in ((delay, get_preset("mpu6050").gyro.bandwidth_hz), (delay5, 5.0)):
+        b, a = butter(2, fc / 500.0)
+        assert got == float(group_delay((b, a), w=[1e-3])[1][0]) / 1000.0
+    from fusion.filter_settings import chi2_3dof_quantile
+
+    p = np.array([1e-6, 0.01, 0.3, 0.5, 0.9, 0.99, 0.9995, 1 - 1e-9])
+    np.testing.assert_allclose([chi2_3dof_quantile(float(v)) for v in p], chi2.ppf(p, 3), rtol=1e-13)

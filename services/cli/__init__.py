@@ -8,26 +8,60 @@ exit code 2, never a traceback.
 
 from __future__ import annotations
 
+import importlib
 import sys
 from typing import Any
 
 import typer
 
 from fusion.errors import RigInputError
-from services.cli import calibrate, certs, evaluate, fuse, imu, net, record, reference, simulate, vision
 
-__all__ = ["app", "main"]
+__all__ = ["app", "build_app", "main"]
 
-app = typer.Typer(
-    name="rig",
-    help="attitude-rig: vision + IMU attitude fusion for dynamic wind-tunnel rigs, over Eclipse Zenoh.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
+_MODULES = ("net", "record", "simulate", "vision", "reference", "fuse", "evaluate", "imu", "calibrate", "certs")
+"""The command modules, in the order of `rig --help`."""
+_ONLY_MODULE = {
+    "simulate": "simulate",
+    "vision": "vision",
+    "reference": "reference",
+    "fuse": "fuse",
+    "evaluate": "evaluate",
+    "imu": "imu",
+    "calibrate": "calibrate",
+    "certs": "certs",
+}
+"""Commands (or groups) registered by one module alone: ``rig <command>`` imports only that module (a batch
+tool such as ``rig fuse`` should not pay the start-up of zenoh, the renderer or scipy it never uses)."""
 
-for _module in (net, record, simulate, vision, reference, fuse, evaluate, imu, calibrate, certs):
-    _module.register(app)
+
+def build_app(modules: tuple[str, ...] = _MODULES) -> typer.Typer:
+    """The `rig` typer app with the commands of ``modules`` (``services.cli.<name>``) registered."""
+    rig = typer.Typer(
+        name="rig",
+        help="attitude-rig: vision + IMU attitude fusion for dynamic wind-tunnel rigs, over Eclipse Zenoh.",
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+    )
+    for name in modules:
+        importlib.import_module(f"services.cli.{name}").register(rig)
+    if len(modules) == 1:
+        # (typer runs a lone command without its name; a group callback keeps `rig <command> ...`)
+        rig.callback()(lambda: None)
+    return rig
+
+
+_APP: typer.Typer | None = None
+
+
+def __getattr__(name: str) -> Any:
+    """``app``: every command (built on first use)."""
+    global _APP  # noqa: PLW0603
+    if name != "app":
+        raise AttributeError(f"module 'services.cli' has no attribute {name!r}")
+    if _APP is None:
+        _APP = build_app()
+    return _APP
 
 
 def _flags_without_type() -> None:
@@ -54,7 +88,9 @@ def main() -> None:
 
     die_with_parent()  # a child of `rig up` must not outlive it
     try:
-        rc = app(standalone_mode=False)
+        command = sys.argv[1] if len(sys.argv) > 1 else ""
+        rig = build_app((_ONLY_MODULE[command],)) if command in _ONLY_MODULE else build_app()
+        rc = rig(standalone_mode=False)
     except typer.TyperException as exc:  # bad option / missing argument (typer's click usage errors)
         message = exc.format_message()
         if not message.strip() or "\n" in message:  # `rig`, or a group without a command: typer shows the help
