@@ -226,14 +226,20 @@ def _load_fast(p: str, text: str) -> _Csv | None:
     header = [c.strip() for c in line.split(",")]
     if len(set(header)) != len(header):
         return None
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")  # (loadtxt warns on an empty body)
-            data = np.loadtxt(
-                p, delimiter=",", dtype=np.float64, ndmin=2, comments=None, skiprows=lineno, encoding="utf-8-sig"
-            )
-    except (ValueError, UserWarning):
-        return None
+    data = None
+    if len(body) >= _COMPILED_MIN_BYTES:  # (the compiled parse: the same float64 values, several times faster)
+        from fusion.csv_kernels import parse_rows
+
+        data = parse_rows(body.encode(), len(header))
+    if data is None:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")  # (loadtxt warns on an empty body)
+                data = np.loadtxt(
+                    p, delimiter=",", dtype=np.float64, ndmin=2, comments=None, skiprows=lineno, encoding="utf-8-sig"
+                )
+        except (ValueError, UserWarning):
+            return None
     if data.shape[0] == 0 or data.shape[1] != len(header):
         return None
     return _Csv(p, header, lineno, [], [], data, body)
@@ -499,6 +505,9 @@ def _time_text(t_ns: IntArray) -> list[str]:
     ]
 
 
+_COMPILED_MIN_BYTES = 2_000_000
+"""Files from this many bytes of data rows on are parsed by the compiled reader (:mod:`fusion.csv_kernels`, the
+same values) when every cell is a plain decimal; smaller ones by ``numpy.loadtxt``."""
 _COMPILED_MIN_CELLS = 200_000
 """Tables from this many cells on are formatted by the compiled writer (:mod:`fusion.csv_kernels`, the same
 text); smaller ones by ``numpy.savetxt`` (no numba import for them)."""

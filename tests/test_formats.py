@@ -184,3 +184,36 @@ def test_compiled_writer_writes_what_printf_writes(tmp_path: Path) -> None:
     back = read_attitude_csv(tmp_path / "att_True.csv")
     assert back.sigma_rad is not None and np.all(np.isnan(back.sigma_rad[100:110]))
     np.testing.assert_allclose(np.rad2deg(back.euler_rad), np.rad2deg(table.euler_rad), atol=DEG_RESOLUTION)
+
+
+def test_compiled_reader_parses_what_numpy_parses(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled reader (big plain files) gives the same float64 bits as numpy.loadtxt for decimals of every
+    length, exponents, nan/inf; any other cell form (more digits than 2^53, exponents past ±22, spaces, NaN
+    spelled otherwise) makes it hand the file to loadtxt, with the same result."""
+    from fusion import formats
+    from fusion.csv_kernels import parse_rows
+
+    rng = np.random.default_rng(11)
+    v = _awkward_values(rng, 3000)
+    v = v[np.isfinite(v) & (np.abs(v) < 1e7) & ((np.abs(v) > 1e-7) | (v == 0.0))]  # (15 digits: 10^±22)
+    cells = np.array([[f"{x:.6f}", f"{x:.9g}", f"{x:.6g}", f"{x:.3e}", f"{x:.15g}", f"{x:.1f}"] for x in v])
+    cells[::50, 1] = "nan"
+    cells[1::50, 2] = "-inf"
+    cells[2::50, 3] = "+12"
+    body = "\n".join(",".join(row) for row in cells) + "\n"
+    got = parse_rows(body.encode(), cells.shape[1])
+    ref = np.loadtxt(body.splitlines(), delimiter=",", ndmin=2)
+    assert got is not None and got.view(np.int64).tolist() == ref.view(np.int64).tolist()
+    for odd in ("1.2345678901234567891", "1e-30", " 1.5", "NaN", "0x10", "1.5e", "", "1,2"):
+        assert parse_rows(f"1.0,2.0\n{odd},3.0\n".encode(), 2) is None, odd
+    # through the public reader, compiled (threshold 0) and not, on a file with one cell beyond the exact form
+    path = tmp_path / "imu.csv"
+    n = 500
+    t = np.arange(n) / 1000.0
+    rows = [f"{t[i]:.6f},{v[i]:.17g},{v[i + 1]:.9g},0.1,0.2,0.3,-9.8" for i in range(n)]
+    path.write_text("t_s,gx_rad_s,gy_rad_s,gz_rad_s,ax_m_s2,ay_m_s2,az_m_s2\n" + "\n".join(rows) + "\n")
+    monkeypatch.setattr(formats, "_COMPILED_MIN_BYTES", 0)
+    a = read_imu_csv(path)
+    monkeypatch.setattr(formats, "_COMPILED_MIN_BYTES", 10**12)
+    b = read_imu_csv(path)
+    assert a.gyro_rad_s.tobytes() == b.gyro_rad_s.tobytes() and a.t_s.tobytes() == b.t_s.tobytes()
