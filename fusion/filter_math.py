@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fusion.conventions import body_rates_from_euler_rates, euler_rates_from_body_rates
+from fusion.conventions import body_rates_from_euler_rates
 
 __all__ = [
     "Quat",
@@ -127,30 +127,40 @@ def euler_rate_rows(e: tuple[float, float, float]) -> tuple[float, ...] | None:
     return (1.0, sf * tt, cf * tt, 0.0, cf, -sf, 0.0, sf / ct, cf / ct)
 
 
-def euler_sigma_rad(euler_rad: ArrayLike, P_att: ArrayLike) -> FloatArray:
+def euler_sigma_rad(euler_rad: ArrayLike, P_att: ArrayLike, W: FloatArray | None = None) -> FloatArray:
     """1σ of roll, pitch, yaw (..., 3) from the body-axis attitude-error covariance ``P_att`` (..., 3, 3).
 
     ``δe = W(e) δθ`` with ``W`` the Euler-rate matrix (:func:`fusion.conventions.euler_rates_from_body_rates`
-    applied to the unit vectors); NaN at gimbal lock.
+    applied to the unit vectors; ``W``: :func:`euler_rate_matrix` of ``euler_rad`` when the caller has it);
+    NaN at gimbal lock.
     """
     e = np.asarray(euler_rad, dtype=np.float64)
     P = np.asarray(P_att, dtype=np.float64)
-    W = euler_rate_matrix(e)
+    if W is None:
+        W = euler_rate_matrix(e)
     var = np.einsum("...ij,...jk,...ik->...i", W, P, W)
     return np.asarray(np.sqrt(np.maximum(var, 0.0)), dtype=np.float64)
 
 
 def euler_rate_matrix(e: FloatArray) -> FloatArray:
-    """``W`` (..., 3, 3) with ``ė = W ω``; NaN rows at gimbal lock."""
+    """``W`` (..., 3, 3) with ``ė = W ω``; NaN rows at gimbal lock. Column j is
+    :func:`fusion.conventions.euler_rates_from_body_rates` of the unit vector j, the same operations (and bits)
+    with the trigonometric functions evaluated once."""
     flat = e.reshape(-1, 3)
     out = np.full((flat.shape[0], 3, 3), np.nan)
     ok = np.abs(np.cos(flat[:, 1])) >= 1e-6
     if np.any(ok):
         ee = flat[ok]
+        phi, theta = ee[:, 0], ee[:, 1]
+        sf, cf, ct = np.sin(phi), np.cos(phi), np.cos(theta)
+        tt = np.tan(theta)
+        cols = np.empty((ee.shape[0], 3, 3))
         for j in range(3):
-            unit = np.zeros_like(ee)
-            unit[:, j] = 1.0
-            out[ok, :, j] = euler_rates_from_body_rates(ee, unit)
+            p, q, r = (1.0 if j == 0 else 0.0), (1.0 if j == 1 else 0.0), (1.0 if j == 2 else 0.0)
+            cols[:, 0, j] = p + (q * sf + r * cf) * tt
+            cols[:, 1, j] = q * cf - r * sf
+            cols[:, 2, j] = (q * sf + r * cf) / ct
+        out[ok] = cols
     return out.reshape((*e.shape[:-1], 3, 3))
 
 

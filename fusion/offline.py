@@ -379,7 +379,7 @@ def fuse_offline(
     euler = euler_from_quaternion(q)
     W = euler_rate_matrix(euler)
     rates = _mat_vec(W, w)
-    sigma = euler_sigma_rad(euler, P_att)
+    sigma = euler_sigma_rad(euler, P_att, W)
     nis = rows[idx, fk.O_NIS]
     b_eff = gyro[idx] - u  # = b + G f + K dT: the gyro offset at the current specific force and temperature
     extra = {
