@@ -809,9 +809,15 @@ def _live_rate(imu: ImuTable, vis_t: FloatArray, vis_q: FloatArray, sig: FloatAr
     return len(tl) / wall, len(tl) / cpu, np.array(q_out)
 
 
-def speed_study(duration_s: float, live_s: float, compile_check: bool) -> list[str]:
+def speed_study(
+    duration_s: float, live_s: float, compile_check: bool, baseline: Path | None = None, repeat: int = 1
+) -> list[str]:
     """`rig fuse` (a real subprocess, start-up and I/O included) vs imufusion per sample on one data set, the
-    live per-sample API with the compiled kernels vs the numpy reference, import and compile times."""
+    live per-sample API with the compiled kernels vs the numpy reference, import and compile times.
+
+    ``baseline``: a source tree of other code (e.g. ``git archive`` of an earlier commit) whose `rig fuse` and
+    live API run on the same data, alternately with this tree's (best of ``repeat`` each: the load of other jobs
+    shifts between runs)."""
     import tempfile
 
     from fusion.conventions import euler_from_quaternion
@@ -851,9 +857,23 @@ def speed_study(duration_s: float, live_s: float, compile_check: bool) -> list[s
     # rig fuse, compiled (default) and with the numpy reference
     fuse = [*_rig_exe(), "fuse", "--imu", str(imu_csv), "--vision", str(vis_csv), "--imu-preset", model.name]
     out_nb, out_np = out_dir / "speed_fused_numba.csv", out_dir / "speed_fused_numpy.csv"
-    w_nb, c_nb, _ = _timed_subprocess([*fuse, "--out", str(out_nb)])
+    base_env = {"PYTHONPATH": str(baseline)} if baseline is not None else None
+    runs: dict[str, list[tuple[float, float]]] = {"new": [], "base": []}
+    for _ in range(max(repeat, 1)):
+        runs["new"].append(_timed_subprocess([*fuse, "--out", str(out_nb)])[:2])
+        if base_env is not None:
+            runs["base"].append(_timed_subprocess([*fuse, "--out", str(out_dir / "base.csv")], base_env)[:2])
+    w_nb, c_nb = min(runs["new"])
     w_np, c_np, _ = _timed_subprocess([*fuse, "--out", str(out_np)], {"RIG_FUSION_KERNELS": "numpy"})
     w_help, _, _ = _timed_subprocess([*_rig_exe(), "fuse", "--help"])
+    if base_env is not None:
+        w_b, c_b = min(runs["base"])
+        same = (out_dir / "base.csv").read_bytes() == out_nb.read_bytes()
+        lines.append(
+            f"rig fuse of {baseline} (same data, alternating with this tree's, best of {len(runs['base'])}):"
+            f" {w_b:.2f} s wall -> {n / w_b:,.0f} samples/s ({n / c_b:,.0f} per CPU s); this tree x{w_b / w_nb:.2f}"
+            f" wall, x{c_b / c_nb:.2f} CPU; fused CSV {'byte-identical' if same else 'DIFFERENT'}"
+        )
     a, b = read_attitude_csv(out_nb), read_attitude_csv(out_np)
     diff = max(
         float(np.max(np.abs(a.euler_rad - b.euler_rad))),
@@ -867,7 +887,8 @@ def speed_study(duration_s: float, live_s: float, compile_check: bool) -> list[s
     w_if, c_if = time.perf_counter() - w0, time.process_time() - c0
     r_nb, r_np, r_if = n / w_nb, n / w_np, n / w_if
     lines += [
-        f"rig fuse (compiled kernels): {w_nb:.2f} s wall -> {r_nb:,.0f} samples/s ({n / c_nb:,.0f} per CPU s)",
+        f"rig fuse (compiled kernels, best of {len(runs['new'])}): {w_nb:.2f} s wall -> {r_nb:,.0f} samples/s"
+        f" ({n / c_nb:,.0f} per CPU s; {c_nb:.2f} CPU s)",
         f"rig fuse (RIG_FUSION_KERNELS=numpy, the reference): {w_np:.2f} s wall -> {r_np:,.0f} samples/s"
         f" ({n / c_np:,.0f} per CPU s); speed-up x{w_np / w_nb:.1f}",
         f"rig fuse --help (start-up alone): {w_help:.2f} s wall",
@@ -886,6 +907,8 @@ def speed_study(duration_s: float, live_s: float, compile_check: bool) -> list[s
                settings, "numba")  # (kernels loaded)  # fmt: skip
     lw_nb, lc_nb, q_nb = _live_rate(imu_live, vis.t_s, vis.q_eb, sig, settings, "numba")
     lw_np, lc_np, q_np = _live_rate(imu_live, vis.t_s, vis.q_eb, sig, settings, "numpy")
+    if baseline is not None:
+        lines.append(_baseline_live(baseline, live_s, duration_s))
     ok = lw_nb >= TARGET_LIVE_SAMPLES_PER_S
     lines += [
         f"live per-sample API ({int(k.sum())} samples): compiled kernels {lw_nb:,.0f} samples/s ({lc_nb:,.0f} per CPU"
@@ -893,6 +916,53 @@ def speed_study(duration_s: float, live_s: float, compile_check: bool) -> list[s
         f" {'PASS' if ok else 'MISS'}; max |q difference| {float(np.max(np.abs(q_nb - q_np))):.2e}",
     ]
     return lines
+
+
+def _baseline_live(baseline: Path, live_s: float, duration_s: float) -> str:
+    """The live per-sample API of the ``baseline`` tree on the same data (a subprocess importing that tree)."""
+    import json
+    import subprocess
+
+    here = Path(__file__).resolve()
+    # the baseline's packages first (their submodules then resolve inside that tree), then this module's study
+    code = (
+        "import sys, json, importlib.util as u\n"
+        "import fusion, imu\n"
+        f"spec = u.spec_from_file_location('bench_speed', {str(here)!r}); bf = u.module_from_spec(spec)\n"
+        "sys.modules['bench_speed'] = bf; spec.loader.exec_module(bf)\n"
+        "assert fusion.__file__.startswith(sys.argv[1]), fusion.__file__\n"
+        f"print(json.dumps(bf._live_only({live_s!r}, {duration_s!r})))\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code, str(baseline)], cwd=baseline, capture_output=True, text=True,
+                         check=False)  # fmt: skip
+    if res.returncode != 0:
+        return f"live API of {baseline}: failed ({res.stderr.strip().splitlines()[-1:]})"
+    r = json.loads(res.stdout.strip().splitlines()[-1])
+    return (
+        f"live per-sample API of {baseline} (same data): compiled kernels {r['numba'][0]:,.0f} samples/s"
+        f" ({r['numba'][1]:,.0f} per CPU s), numpy reference {r['numpy'][0]:,.0f} ({r['numpy'][1]:,.0f} per CPU s)"
+    )
+
+
+def _live_only(live_s: float, duration_s: float) -> dict[str, tuple[float, float]]:
+    """The live API rates of the code this module imports, on the speed study's data (for ``--baseline``)."""
+    model = low_cost_mems()
+    settings = settings_for_imu_model(model, SPEED_IMU_HZ)
+    sc = make_scenario("rig-3dof")
+    sim = ImuSimulator(sc, model, SPEED_IMU_HZ, (0.0, 0.0, 0.0), 0, ())
+    imu = sim.next_chunk(min(live_s, duration_s)).table
+    vis = simulate_vision(sc, rate_hz=SPEED_VISION_HZ, duration_s=duration_s, sigma_rad=VISION_SIGMA_RAD,
+                          seed=10_000, t0_s=0.0021)  # fmt: skip
+    sig = np.full((vis.t_s.size, 3), VISION_SIGMA_RAD)
+    k = imu.t_s < live_s
+    imu_live = ImuTable(imu.t_s[k], imu.gyro_rad_s[k], imu.accel_m_s2[k], None if imu.temp_c is None else imu.temp_c[k])
+    _live_rate(ImuTable(imu.t_s[:200], imu.gyro_rad_s[:200], imu.accel_m_s2[:200]), vis.t_s, vis.q_eb, sig,
+               settings, "numba")  # fmt: skip
+    out = {}
+    for kern in ("numba", "numpy"):
+        w, c, _ = _live_rate(imu_live, vis.t_s, vis.q_eb, sig, settings, kern)
+        out[kern] = (w, c)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -920,9 +990,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed-duration", type=float, default=300.0, help="speed study data length, s (default 300)")
     ap.add_argument("--speed-live", type=float, default=30.0, help="live API timing over the first S s (default 30)")
     ap.add_argument("--no-compile-check", action="store_true", help="speed study: skip the cold-cache compile")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="speed study: a source tree of other code (git archive of a commit) run on the same data")
+    ap.add_argument("--speed-repeat", type=int, default=3, help="speed study: best of N rig fuse runs (default 3)")
     args = ap.parse_args(argv)
     if args.speed:
-        lines = speed_study(args.speed_duration, args.speed_live, not args.no_compile_check)
+        lines = speed_study(args.speed_duration, args.speed_live, not args.no_compile_check, args.baseline,
+                            args.speed_repeat)  # fmt: skip
         print("\n".join(lines))
         return 0
     if args.offsets:
