@@ -212,7 +212,14 @@ def _to_vision_clock(
     v = var_td[j]
     wj = w[j]
     cw = c[:, :, None] * wj[:, None, :]
-    return q_out, P_att[j] + cw + cw.transpose(0, 2, 1) + v[:, None, None] * (wj[:, :, None] * wj[:, None, :])
+    # ((P + cw) + cwᵀ) + σ² ω ωᵀ, summed in place (the same operations in the same order as the expression)
+    P_out = P_att[j]
+    P_out += cw
+    P_out += cw.transpose(0, 2, 1)
+    ww = wj[:, :, None] * wj[:, None, :]
+    ww *= v[:, None, None]
+    P_out += ww
+    return q_out, P_out
 
 
 def _t_ref(imu: ImuTable) -> float:
