@@ -14,23 +14,13 @@ NaN is ``nan`` (Python never writes ``-nan``), or an empty cell in the columns t
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from typing import Any, TypeVar, cast
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion.filter_kernels import _jit
-
-F = TypeVar("F", bound=Callable[..., Any])
-
-
-def _inline(fn: F) -> F:
-    """A helper compiled into its callers (numba ``inline="always"``: per-cell calls would cost as much as the
-    cell's arithmetic)."""
-    import numba
-
-    return cast(F, numba.njit(inline="always")(fn))
+if TYPE_CHECKING:
+    from types import ModuleType
 
 __all__ = ["KIND_F", "KIND_G", "format_rows"]
 
@@ -49,7 +39,6 @@ _DIGIT_PAIRS = np.frombuffer("".join(f"{i:02d}" for i in range(100)).encode(), d
 _MAX_F = 4503599627370496.0  # 2^52: below it, x·10^N's integer and fractional parts are exact in float64
 
 
-@_inline
 def _two_prod(a: float, b: float) -> tuple[float, float]:
     """(p, e) with p = fl(a·b) and p + e = a·b exactly (Dekker; no overflow or underflow in range)."""
     p = a * b
@@ -63,7 +52,6 @@ def _two_prod(a: float, b: float) -> tuple[float, float]:
     return p, e
 
 
-@_inline
 def _round_scaled(ax: float, k: int) -> int:
     """round-half-even(ax · 10^k) exactly, for ax ≥ 0, 0 ≤ k ≤ 22 and ax · 10^k < 2^52."""
     p = ax * _P10[k]
@@ -81,7 +69,6 @@ def _round_scaled(ax: float, k: int) -> int:
     return fi + 1 if fi % 2 == 1 else fi  # an exact tie: to even
 
 
-@_inline
 def _n_digits(v: int) -> int:
     """Decimal digits of v ≥ 0 (1 for 0)."""
     n = 1
@@ -90,7 +77,6 @@ def _n_digits(v: int) -> int:
     return n
 
 
-@_inline
 def _put_digits(buf: Any, pos: int, v: int, n: int) -> int:
     """The last ``n`` decimal digits of v ≥ 0 (zero-padded) at ``pos``, two at a time; returns the new position."""
     u = np.uint64(v)
@@ -107,13 +93,11 @@ def _put_digits(buf: Any, pos: int, v: int, n: int) -> int:
     return pos + n
 
 
-@_inline
 def _put_uint(buf: Any, pos: int, v: int, width: int) -> int:
     """Decimal digits of v ≥ 0, zero-padded to ``width`` (at least one digit); returns the new position."""
     return _put_digits(buf, pos, v, max(_n_digits(v), width))
 
 
-@_inline
 def _cell_f(buf: Any, pos: int, x: float, prec: int) -> int:
     """``%.{prec}f`` of finite x; −1: outside the exact range."""
     ax = abs(x)
@@ -132,7 +116,6 @@ def _cell_f(buf: Any, pos: int, x: float, prec: int) -> int:
     return pos
 
 
-@_inline
 def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
     """``%.{prec}g`` of finite x; −1: outside the exact range."""
     if prec == 0:
@@ -205,7 +188,6 @@ def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
     return pos
 
 
-@_jit
 def _format_rows_k(
     data: FloatArray,
     kind: IntArray,
@@ -266,6 +248,39 @@ def _format_rows_k(
     return bad
 
 
+_INLINE = ("_two_prod", "_round_scaled", "_n_digits", "_put_digits", "_put_uint", "_cell_f", "_cell_g")
+_BOUND: list[bool] = []
+
+
+def _bind() -> None:
+    """Bind the helpers (numba ``inline="always"``: per-cell calls would cost as much as the cell's arithmetic)
+    and the two kernels to numba's JIT (once per process; numba's disk cache)."""
+    if _BOUND:
+        return
+    import numba
+
+    from fusion.filter_kernels import _jit
+
+    g = globals()
+    for name in _INLINE:
+        g[name] = numba.njit(inline="always")(g[name])
+    g["_format_rows_nb"] = _jit(_format_rows_k)
+    g["_parse_rows_nb"] = _jit(_parse_rows_k)
+    _BOUND.append(True)
+
+
+def _kernel(name: str) -> Any:
+    """The compiled kernel ``name`` (``format_rows`` / ``parse_rows``): ahead of time (:mod:`fusion.kernels_aot`)
+    where built, else numba's JIT."""
+    from fusion.kernels_aot import load
+
+    aot: ModuleType | None = load()
+    if aot is not None:
+        return getattr(aot, name)
+    _bind()
+    return globals()[f"_{name}_nb"]
+
+
 def format_rows(
     data: FloatArray, kinds: list[int], precs: list[int], empty_nan: list[int], us: IntArray | None
 ) -> tuple[NDArray[np.uint8], IntArray]:
@@ -279,7 +294,7 @@ def format_rows(
     ends = np.empty(n, dtype=np.int64)
     en = np.zeros(m, dtype=np.int64)
     en[list(empty_nan)] = 1
-    _format_rows_k(
+    _kernel("format_rows")(
         np.ascontiguousarray(data, dtype=np.float64),
         np.asarray(kinds, dtype=np.int64),
         np.asarray(precs, dtype=np.int64),
@@ -297,7 +312,6 @@ def format_rows(
 _MAX_EXACT_INT = 9007199254740992  # 2^53: integers up to it are exact in float64
 
 
-@_jit
 def _parse_rows_k(text: Any, out: FloatArray) -> int:
     """Cells of ``text`` (uint8: rows of ``out.shape[1]`` comma-separated decimals, LF line ends) into ``out``.
 
@@ -393,4 +407,4 @@ def parse_rows(text: bytes, n_columns: int) -> FloatArray | None:
     raw = np.frombuffer(text, dtype=np.uint8)
     n = int(np.count_nonzero(raw == 10)) + (1 if raw.size and raw[-1] != 10 else 0)
     out = np.empty((n, n_columns))
-    return out if _parse_rows_k(raw, out) == n else None
+    return out if _kernel("parse_rows")(raw, out) == n else None

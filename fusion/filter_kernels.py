@@ -266,10 +266,13 @@ def _reset_k(P: FloatArray, d0: float, d1: float, d2: float) -> None:
             P[r, c] = top[r, 0] * G3[c, 0] + top[r, 1] * G3[c, 1] + top[r, 2] * G3[c, 2]
 
 
-_propagate_cov_nb = _jit(_propagate_cov_k)
-_inv3_nb = _jit(_inv3_k)
-_joseph_nb = _jit(_joseph_k)
-_reset_nb = _jit(_reset_k)
+# The compiled versions, bound on first use by _bind() (numba's import and its cache load cost ~0.7 s of start-up:
+# a process that uses the ahead-of-time module, fusion.kernels_aot, never pays them).
+_propagate_cov_nb: Any = None
+_inv3_nb: Any = None
+_joseph_nb: Any = None
+_reset_nb: Any = None
+_run_batch_nb: Any = None
 _NONE3 = np.zeros(3)
 _NONE33 = np.zeros((3, 3))
 
@@ -287,6 +290,7 @@ def propagate_cov(
     """Compiled :func:`fusion.filter_math.propagate_cov` (a new array; ``P0`` left alone)."""
     # (C-contiguous float64 arrays and plain scalars: the one signature the cache holds, never a compile mid-run)
     P = np.array(P0, dtype=np.float64, order="C")
+    _bind()
     _propagate_cov_nb(
         P, _c(T), _c(q_diag_rate), float(dt), float(gap_var_rate), int(gm_from), float(gm_phi), float(gm_var)
     )
@@ -306,6 +310,7 @@ def joseph_update_att(
     n = P.shape[0]
     dx = np.zeros(n)
     P_post = np.empty((n, n))
+    _bind()
     nis = _joseph_nb(
         _c(P),
         _c(z),
@@ -327,6 +332,7 @@ def reset_attitude_cov(P: FloatArray, dth: tuple[float, float, float]) -> None:
     """Compiled :func:`fusion.filter_math.reset_attitude_cov` (in place)."""
     if not (P.flags.c_contiguous and P.dtype == np.float64):
         raise ValueError("reset_attitude_cov: P must be a C-contiguous float64 array (it is updated in place)")
+    _bind()
     _reset_nb(P, float(dth[0]), float(dth[1]), float(dth[2]))
 
 
@@ -952,11 +958,53 @@ _HELPERS: tuple[Callable[..., Any], ...] = (
     _propagate_nominal, _cov_step, _flush, _accumulate, _inject, _kalman, _excess, _vision, _body_rate, _gravity,
     _output_row,
 )  # fmt: skip
-for _f in _HELPERS:
-    # numba resolves the helpers' names when it compiles a caller: bind them to their compiled versions
-    globals()[getattr(_f, "__name__")] = _jit(_f)  # noqa: B009
-run_batch = _jit(_run_batch_k)
-"""Compiled :func:`_run_batch_k` (the kernel of :mod:`fusion.filter_batch`)."""
+_BOUND: list[bool] = []
+
+
+def _bind() -> None:
+    """Bind every kernel and helper name of this module to its numba dispatcher (once per process; compiled on
+    first call or loaded from numba's cache). numba resolves the helpers' names when it compiles a caller."""
+    if _BOUND:
+        return
+    g = globals()
+    for f in _HELPERS:
+        g[f.__name__] = _jit(f)
+    for name in ("propagate_cov", "inv3", "joseph", "reset"):  # (the drop-ins are helpers of the batch kernel too)
+        g[f"_{name}_nb"] = g[f"_{name}_k"]
+    g["_run_batch_nb"] = _jit(_run_batch_k)
+    _BOUND.append(True)
+
+
+def run_batch(
+    t_imu: FloatArray,
+    gyro: FloatArray,
+    accel: FloatArray,
+    temp: FloatArray,
+    tv: FloatArray,
+    qv: FloatArray,
+    Rv: FloatArray,
+    x: FloatArray,
+    P: FloatArray,
+    cf: FloatArray,
+    ci: IntArray,
+    qd: FloatArray,
+    qdh: FloatArray,
+    cnt: IntArray,
+    out: FloatArray,
+    pos: IntArray,
+    i_end: int,
+    imu_delay_s: float,
+) -> int:
+    """Compiled :func:`_run_batch_k` (the kernel of :mod:`fusion.filter_batch`): the ahead-of-time module where it
+    is built and current (:mod:`fusion.kernels_aot`), else numba's JIT (cached)."""
+    from fusion.kernels_aot import load
+
+    args = (t_imu, gyro, accel, temp, tv, qv, Rv, x, P, cf, ci, qd, qdh, cnt, out, pos, int(i_end), float(imu_delay_s))
+    aot = load()
+    if aot is not None:
+        return int(aot.run_batch(*args))
+    _bind()
+    return int(_run_batch_nb(*args))
 
 
 def warm_up() -> dict[str, float]:
@@ -992,7 +1040,8 @@ def warm_up() -> dict[str, float]:
     ci[_CI_NTD] = 1
     m = 4
     pos = np.array([1, 0, 0], dtype=np.int64)
-    run_batch(
+    _bind()  # (numba's JIT, also where the ahead-of-time module exists: this warms numba's cache)
+    _run_batch_nb(
         np.arange(m, dtype=np.float64) * 0.01, np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m), np.array([0.015]),
         np.array([[1.0, 0.0, 0.0, 0.0]]), R[None], x, P, cf, ci, qd, qd, np.zeros(len(CNT_NAMES), dtype=np.int64),
         np.zeros((m, NO)), pos, m, 0.0,

@@ -183,7 +183,48 @@ def test_kernels_compile_without_a_writable_cache(tmp_path: object) -> None:
         "numba.njit = lambda *a, **k: refuse() if k.get('cache') else real(*a, **k)\n"
         "from fusion import filter_kernels as fk\n"
         "import numpy as np\n"
+        "fk._bind()\n"
         "print(fk.reset_attitude_cov.__module__, fk._reset_nb._cache.__class__.__name__)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert "NullCache" in out.stdout
+
+
+def test_ahead_of_time_kernels_equal_the_jit_and_load_without_numba(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The ahead-of-time module (``make`` builds it) gives the JIT's results bit for bit, is ignored once the
+    kernels' source changes, and spares a process numba's import."""
+    from pathlib import Path
+
+    from fusion import kernels_aot
+
+    if not list(Path(kernels_aot.__file__).parent.glob(f"{kernels_aot.MODULE}*.so")):
+        pytest.skip("the ahead-of-time module is not built (python -m fusion.kernels_aot; make builds it)")
+    assert kernels_aot.load() is not None, "built from other sources: rebuild with python -m fusion.kernels_aot"
+    imu, vis = _data(1)
+    s = _settings()
+    a = fuse_offline(imu, vis, s, kernels="numba")
+    monkeypatch.setattr(kernels_aot, "_LOADED", [None])  # the JIT
+    b = fuse_offline(imu, vis, s, kernels="numba")
+    assert fk._BOUND and fk._run_batch_nb is not None  # (the JIT did run)
+    for name in ("t_s", "euler_rad", "euler_rate_rad_s", "sigma_rad", "q_eb", "body_rate_rad_s", "cov_rotvec_rad2"):
+        assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
+    assert all(a.extra[k].tobytes() == b.extra[k].tobytes() for k in a.extra)
+    monkeypatch.setattr(kernels_aot, "_LOADED", [])
+    monkeypatch.setattr(kernels_aot, "source_hash", lambda: 12345)
+    assert kernels_aot.load() is None  # stale: the JIT compiles the current source
+    here = str(Path(__file__).resolve().parent)
+    code = (
+        f"import sys; sys.path.insert(0, {here!r})\n"
+        "import numpy as np\n"
+        "from test_filter_kernels import _data, _settings\n"
+        "from fusion.offline import fuse_offline\n"
+        "from fusion.csv_kernels import format_rows, parse_rows\n"
+        "imu, vis = _data(1)\n"
+        "assert len(fuse_offline(imu, vis, _settings(), kernels='numba')) > 0\n"
+        "assert parse_rows(b'1.5,2\\n', 2).tolist() == [[1.5, 2.0]]\n"
+        "buf, ends = format_rows(np.array([[1.5, 2.0]]), [0, 1], [3, 6], [], None)\n"
+        "assert bytes(buf[: ends[-1]]) == b'1.500,2\\n'\n"
+        "print('numba' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "False"

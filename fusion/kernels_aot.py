@@ -1,0 +1,100 @@
+"""The offline kernels compiled ahead of time (numba's ``pycc``) into one extension module, ``fusion/_kernels_aot``.
+
+A process that loads it never imports numba: numba's import and the first use of its JIT (loading the target and
+the cached kernels) cost about 0.7 s of CPU, more than the whole 300,000-sample fused pass of ``rig fuse``.
+``make`` builds it after installing (``python -m fusion.kernels_aot``, about a minute of CPU, a C compiler
+needed); without it, or after an edit of the kernels' source (the module records a hash of it), the same kernels
+run through numba's JIT with its disk cache. ``RIG_FUSION_AOT=0`` ignores the module.
+
+Exported (the same functions as the JIT runs, with fixed argument types): :func:`fusion.filter_kernels.run_batch`
+and the CSV kernels of :mod:`fusion.csv_kernels`.
+"""
+
+from __future__ import annotations
+
+import os
+import zlib
+from pathlib import Path
+from types import ModuleType
+
+__all__ = ["AOT_ENV", "MODULE", "build", "load", "source_hash"]
+
+AOT_ENV = "RIG_FUSION_AOT"
+MODULE = "_kernels_aot"
+_HERE = Path(__file__).resolve().parent
+_SOURCES = ("filter_kernels.py", "csv_kernels.py")
+
+_F1, _F2, _F3, _I1, _U1 = "float64[::1]", "float64[:, ::1]", "float64[:, :, ::1]", "int64[::1]", "uint8[::1]"
+SIGNATURES = {
+    "run_batch": (
+        "_run_batch_k",
+        f"int64({_F1}, {_F2}, {_F2}, {_F1}, {_F1}, {_F2}, {_F3}, {_F1}, {_F2}, {_F1}, {_I1}, {_F1}, {_F1}, {_I1},"
+        f" {_F2}, {_I1}, int64, float64)",
+    ),
+    "format_rows": ("_format_rows_k", f"int64({_F2}, {_I1}, {_I1}, {_I1}, {_I1}, boolean, {_U1}, {_I1})"),
+    "parse_rows": ("_parse_rows_k", f"int64({_U1}, {_F2})"),
+}
+"""Exported name → (kernel in its module, numba signature)."""
+
+
+def source_hash() -> int:
+    """CRC-32 of the kernels' source files (the module is used only when it was built from these)."""
+    crc = 0
+    for name in _SOURCES:
+        crc = zlib.crc32((_HERE / name).read_bytes(), crc)
+    return crc
+
+
+_LOADED: list[ModuleType | None] = []
+
+
+def load() -> ModuleType | None:
+    """The ahead-of-time module if it is built from the current sources (and not disabled), else None (once per
+    process)."""
+    if _LOADED:
+        return _LOADED[0]
+    mod: ModuleType | None = None
+    if os.environ.get(AOT_ENV, "1") != "0":
+        try:
+            import importlib
+
+            mod = importlib.import_module(f"fusion.{MODULE}")
+            if int(mod.source_hash()) != source_hash():
+                mod = None  # built from other sources: the JIT compiles the current ones
+        except (ImportError, OSError, AttributeError):
+            mod = None
+    _LOADED.append(mod)
+    return mod
+
+
+def build(out_dir: Path = _HERE) -> Path:
+    """Compile the exported kernels into ``out_dir/_kernels_aot*.so`` (for this machine's CPU); returns its path."""
+    from numba.pycc import CC  # type: ignore[attr-defined]
+
+    from fusion import csv_kernels, filter_kernels
+
+    filter_kernels._bind()  # (the helpers' names bound to their compiled versions, as the JIT has them)
+    csv_kernels._bind()
+    cc = CC(MODULE)  # type: ignore[no-untyped-call]
+    cc.output_dir = str(out_dir)
+    cc.target_cpu = "host"
+    cc.verbose = False
+    for name, (kernel, sig) in SIGNATURES.items():
+        module = filter_kernels if hasattr(filter_kernels, kernel) else csv_kernels
+        cc.export(name, sig)(getattr(module, kernel))  # type: ignore[no-untyped-call]
+    crc = source_hash()
+
+    def _source_hash() -> int:
+        return crc
+
+    cc.export("source_hash", "int64()")(_source_hash)  # type: ignore[no-untyped-call]
+    cc.compile()
+    return next(out_dir.glob(f"{MODULE}*.so"))
+
+
+if __name__ == "__main__":
+    import time
+
+    t0 = time.process_time()
+    path = build()
+    print(f"{path}: {time.process_time() - t0:.1f} s of CPU")
