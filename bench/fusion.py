@@ -22,7 +22,9 @@ with the time offset) and 100 Hz vision as CSV files; ``rig fuse`` as a real sub
 included) with the compiled kernels and with ``RIG_FUSION_KERNELS=numpy`` (the reference), imufusion driven per
 sample from Python on the same IMU samples, the live per-sample API (``AttitudeFilter``, estimate after every
 sample) with either kernel set; import, first-call compile (empty numba cache) and cached-load times. Wall time
-and per-CPU-second rates (the latter robust to other jobs on the machine).
+and per-CPU-second rates (the latter robust to other jobs on the machine). ``--baseline DIR`` (a source tree of
+other code, e.g. ``git archive <commit> | tar -x -C DIR``) runs that tree's ``rig fuse`` (alternating with this
+tree's, best of ``--speed-repeat``; the fused files compared byte for byte) and live API on the same data.
 
 Run: ``.venv/bin/python bench/fusion.py [--seeds N] [--duration S] [--quick] [--no-peers] [--ablation]``
 (20 seeds × 40 s: about 10 min on 2 cores; ``--quick``: 3 seeds × 32 s, about a minute).
@@ -846,7 +848,7 @@ def speed_study(
     # import and compile times (subprocesses: a fresh interpreter each)
     w, c, _ = _timed_subprocess([sys.executable, "-c", "import fusion.filter_kernels"])
     w0, c0, _ = _timed_subprocess([sys.executable, "-c", "import fusion.filter_settings"])
-    lines.append(f"import fusion.filter_kernels (numba): {w:.2f} s wall, {c:.2f} s CPU"
+    lines.append(f"import fusion.filter_kernels (numba bound on first use): {w:.2f} s wall, {c:.2f} s CPU"
                  f" (vs fusion.filter_settings alone {w0:.2f} s / {c0:.2f} s)")  # fmt: skip
     if compile_check:
         with tempfile.TemporaryDirectory() as cache:
@@ -867,6 +869,8 @@ def speed_study(
     w_np, c_np, _ = _timed_subprocess([*fuse, "--out", str(out_np)], {"RIG_FUSION_KERNELS": "numpy"})
     w_help, _, _ = _timed_subprocess([*_rig_exe(), "fuse", "--help"])
     if base_env is not None:
+        w_bh, _, _ = _timed_subprocess([*_rig_exe(), "fuse", "--help"], base_env)
+        lines.append(f"rig fuse --help of {baseline}: {w_bh:.2f} s wall")
         w_b, c_b = min(runs["base"])
         same = (out_dir / "base.csv").read_bytes() == out_nb.read_bytes()
         lines.append(
