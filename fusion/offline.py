@@ -169,6 +169,14 @@ def _mat_vec(A: FloatArray, x: FloatArray) -> FloatArray:
     return out
 
 
+def _as_slice(idx: NDArray[np.intp]) -> NDArray[np.intp] | slice:
+    """The indices as a slice where they are one contiguous run (the usual case: every row from initialisation on),
+    so that the (N, 54) output rows are viewed, not copied."""
+    if idx.size and int(idx[-1]) - int(idx[0]) + 1 == idx.size:
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
 def hemisphere_continuous(q: FloatArray) -> FloatArray:
     """Quaternions (N, 4) with the sign of each chosen so that consecutive ones have a non-negative dot
     product (q and −q are one attitude; the filter normalises to w ≥ 0, which flips the sign where w
@@ -352,6 +360,7 @@ def fuse_offline(
             "fuse: the filter never initialised (no usable vision attitude and no static accelerometer window)"
         )
     dT = rows[:, fk.O_DT]  # temperature − the filter's reference, °C
+    idx: NDArray[np.intp] | slice
     if smooth:
         assert rec is not None
         sm = rts_smooth(rec)
@@ -365,7 +374,7 @@ def fuse_offline(
         P_att = sm.P_att + vx_s[:, :, None] * np.eye(3)
         P_td = np.zeros((idx.size, 3))
     else:
-        idx = np.nonzero(good)[0]
+        idx = _as_slice(np.nonzero(good)[0])
         sel = rows[idx]
         q = sel[:, fk.O_Q : fk.O_Q + 4]
         b = sel[:, fk.O_B : fk.O_B + 3] + sel[:, fk.O_M : fk.O_M + 3]
