@@ -208,20 +208,26 @@ def _to_vision_clock(
     # From the sample nearest to τ, towards its neighbour on τ's side (forwards or backwards in time).
     k = np.clip(np.searchsorted(t, tau), 1, max(n - 1, 1))
     j = np.where(np.abs(tau - t[k - 1]) <= np.abs(t[np.minimum(k, n - 1)] - tau), k - 1, np.minimum(k, n - 1))
-    h = tau - t[j]
+    # Usually (|t̂_d| below half an IMU interval) every sample is its own nearest: then views instead of gathers.
+    own = bool(np.array_equal(j, np.arange(n)))
+
+    def at_j(a: FloatArray) -> FloatArray:
+        return a if own else a[j]
+
+    tj, wj = at_j(t), at_j(w)
+    h = tau - tj
     jn = np.clip(np.where(h >= 0.0, j + 1, j - 1), 0, n - 1)
-    span = t[jn] - t[j]
+    span = t[jn] - tj
     f = np.divide(h, span, out=np.zeros(n), where=span != 0.0)
     # ∫ of the rate from t_j over h with the rate linear between t_j and its neighbour: h (w_j + f/2 (w_n − w_j))
-    rot = h[:, None] * (w[j] + 0.5 * f[:, None] * (w[jn] - w[j]))
-    q_out = quaternion_normalize(quaternion_multiply(q[j], quaternion_from_rotvec(rot)))
+    rot = h[:, None] * (wj + 0.5 * f[:, None] * (w[jn] - wj))
+    q_out = quaternion_normalize(quaternion_multiply(at_j(q), quaternion_from_rotvec(rot)))
     # All from sample j, whose attitude is carried: H P_j Hᵀ with H = [I ω_j] (positive semi-definite).
-    c = P_td[j]
-    v = var_td[j]
-    wj = w[j]
+    c = at_j(P_td)
+    v = at_j(var_td)
     cw = c[:, :, None] * wj[:, None, :]
     # ((P + cw) + cwᵀ) + σ² ω ωᵀ, summed in place (the same operations in the same order as the expression)
-    P_out = P_att[j]
+    P_out = P_att.copy() if own else P_att[j]
     P_out += cw
     P_out += cw.transpose(0, 2, 1)
     ww = wj[:, :, None] * wj[:, None, :]

@@ -179,3 +179,26 @@ def test_live_fusion_reproduces_offline_with_the_time_offset_state(delivery: str
     else:
         assert rewinds > 0, "no measurement was due in the past: the case does not test the causal difference"
         assert float(err_deg[offline.t_s >= CAUSAL_WINDOW_S].max()) <= LIVE_OFFLINE_MAX_DEG
+
+
+def test_vision_clock_outputs_from_views_equal_the_gathered_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where every sample is its own nearest (|t̂_d| below half an IMU interval) the vision-clock outputs are built
+    from views: bit for bit what the general path (gathering the nearest samples) gives."""
+    from fusion import offline
+    from fusion.conventions import quaternion_normalize
+
+    rng = np.random.default_rng(3)
+    n = 2000
+    t = np.cumsum(rng.uniform(0.9e-3, 1.1e-3, n))
+    q = quaternion_normalize(rng.normal(size=(n, 4)))
+    w = rng.normal(size=(n, 3))
+    A = rng.normal(size=(n, 3, 3)) * 1e-3
+    P = np.einsum("nij,nkj->nik", A, A)
+    c, v = rng.normal(size=(n, 3)) * 1e-6, rng.uniform(1e-8, 1e-6, n)
+    for td in (np.full(n, 2e-5), np.full(n, -7.3e-3)):  # own nearest; ~7 samples away (the general path)
+        own = offline._to_vision_clock(t, q, w, td, P, c, v)
+        with monkeypatch.context() as m:
+            m.setattr(offline.np, "array_equal", lambda *_a, **_k: False)
+            gathered = offline._to_vision_clock(t, q, w, td, P, c, v)
+        assert own[0].tobytes() == gathered[0].tobytes() and own[1].tobytes() == gathered[1].tobytes()
+    assert P.tobytes() == np.einsum("nij,nkj->nik", A, A).tobytes()  # the input covariance is left alone
