@@ -107,12 +107,17 @@ def _cell_f(buf: Any, pos: int, x: float, prec: int) -> int:
     if math.copysign(1.0, x) < 0.0:
         buf[pos] = 45  # '-' (also for −0 and values rounding to 0, as printf)
         pos += 1
-    ip = D // _I10[prec]
+    scale = _I10[prec]
+    ip = int(ax)  # (the integer part without a division by the variable scale; + 1 where the rounding carried)
+    frac = D - ip * scale
+    if frac >= scale:
+        ip += 1
+        frac -= scale
     pos = _put_uint(buf, pos, ip, 1)
     if prec > 0:
         buf[pos] = 46
         pos += 1
-        pos = _put_digits(buf, pos, D - ip * _I10[prec], prec)
+        pos = _put_digits(buf, pos, frac, prec)
     return pos
 
 
@@ -130,7 +135,10 @@ def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
             pos += 1
         buf[pos] = 48
         return pos + 1
-    X = math.floor(math.log10(ax))  # (corrected below where the rounding carries or log10 is off by one)
+    # ⌊log10 ax⌋ from the binary exponent (one low at most; corrected below, as where the rounding carries)
+    X = math.floor((math.frexp(ax)[1] - 1) * 0.30102999566398120)
+    if X + 1 <= 22 and (ax >= _P10[X + 1] if X + 1 >= 0 else -X - 1 <= 22 and ax * _P10[-X - 1] >= 1.0):
+        X += 1
     lo, hi = _I10[prec - 1], _I10[prec]
     D = 0
     for _ in range(4):
@@ -154,17 +162,20 @@ def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
     while nd > 1 and D % 10 == 0:
         D //= 10
         nd -= 1
+    # D has nd digits: written once, then the decimal point moved in (no division by a variable power of ten)
     if -4 <= X < prec:
         if X >= 0:
             n_int = X + 1
-            if nd <= n_int:  # an integer
-                pos = _put_uint(buf, pos, D * _I10[n_int - nd], 1)
+            pos = _put_digits(buf, pos, D, nd)
+            if nd <= n_int:  # an integer: zeros up to the units
+                for _ in range(n_int - nd):
+                    buf[pos] = 48
+                    pos += 1
             else:
-                scale = _I10[nd - n_int]
-                pos = _put_uint(buf, pos, D // scale, 1)
-                buf[pos] = 46
+                for i in range(nd - n_int):  # the fraction digits one place right, the point before them
+                    buf[pos - i] = buf[pos - i - 1]
+                buf[pos - (nd - n_int)] = 46
                 pos += 1
-                pos = _put_digits(buf, pos, D % scale, nd - n_int)
         else:
             buf[pos] = 48
             buf[pos + 1] = 46
@@ -172,16 +183,15 @@ def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
             for _ in range(-X - 1):
                 buf[pos] = 48
                 pos += 1
-            pos = _put_uint(buf, pos, D, nd)
+            pos = _put_digits(buf, pos, D, nd)
     else:
-        scale = _I10[nd - 1]
-        lead = D // scale
-        buf[pos] = 48 + lead
-        pos += 1
+        pos = _put_digits(buf, pos + 1, D, nd)  # (one place free for the leading digit)
+        start = pos - nd - 1
+        buf[start] = buf[start + 1]
         if nd > 1:
-            buf[pos] = 46
-            pos += 1
-            pos = _put_digits(buf, pos, D - lead * scale, nd - 1)
+            buf[start + 1] = 46
+        else:
+            pos -= 1
         buf[pos] = 101  # 'e'
         buf[pos + 1] = 45 if X < 0 else 43
         pos = _put_uint(buf, pos + 2, abs(X), 2)
