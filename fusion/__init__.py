@@ -42,11 +42,14 @@ _MODULE_OF = {name: module for module, names in _HOME.items() for name in names}
 def __getattr__(name: str) -> Any:
     """The package's names are imported on first use (a command such as ``rig fuse`` then does not pay for
     scipy's interpolation and statistics modules it never calls)."""
+    import importlib
+    import importlib.util
+
     module = _MODULE_OF.get(name)
     if module is None:
-        raise AttributeError(f"module 'fusion' has no attribute {name!r}")
-    import importlib
-
+        if name.startswith("_") or importlib.util.find_spec(f"fusion.{name}") is None:
+            raise AttributeError(f"module 'fusion' has no attribute {name!r}")
+        return importlib.import_module(f"fusion.{name}")  # a submodule (as the eager imports had loaded them)
     value = getattr(importlib.import_module(f"fusion.{module}"), name)
     globals()[name] = value
     return value
