@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
 	$(BIN)/python -m fusion.filter_kernels  # compile the numba kernels into their cache once (~40 s of CPU)
-	$(BIN)/python -m fusion.kernels_aot  # the offline kernels ahead of time (~40 s of CPU): rig fuse loads no numba
+	$(BIN)/python -m fusion.kernels_aot || echo "offline kernels not built ahead of time (a C compiler?): numba's JIT runs them"  # (~40 s of CPU; rig fuse then loads no numba)
 	touch $(STAMP)
 
 demo: $(STAMP)
