@@ -169,6 +169,14 @@ def _mat_vec(A: FloatArray, x: FloatArray) -> FloatArray:
     return out
 
 
+def _as_slice(idx: NDArray[np.intp]) -> NDArray[np.intp] | slice:
+    """The indices as a slice where they are one contiguous run (the usual case: every row from initialisation on),
+    so that the (N, 54) output rows are viewed, not copied."""
+    if idx.size and int(idx[-1]) - int(idx[0]) + 1 == idx.size:
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
 def hemisphere_continuous(q: FloatArray) -> FloatArray:
     """Quaternions (N, 4) with the sign of each chosen so that consecutive ones have a non-negative dot
     product (q and −q are one attitude; the filter normalises to w ≥ 0, which flips the sign where w
@@ -200,19 +208,32 @@ def _to_vision_clock(
     # From the sample nearest to τ, towards its neighbour on τ's side (forwards or backwards in time).
     k = np.clip(np.searchsorted(t, tau), 1, max(n - 1, 1))
     j = np.where(np.abs(tau - t[k - 1]) <= np.abs(t[np.minimum(k, n - 1)] - tau), k - 1, np.minimum(k, n - 1))
-    h = tau - t[j]
+    # Usually (|t̂_d| below half an IMU interval) every sample is its own nearest: then views instead of gathers.
+    own = bool(np.array_equal(j, np.arange(n)))
+
+    def at_j(a: FloatArray) -> FloatArray:
+        return a if own else a[j]
+
+    tj, wj = at_j(t), at_j(w)
+    h = tau - tj
     jn = np.clip(np.where(h >= 0.0, j + 1, j - 1), 0, n - 1)
-    span = t[jn] - t[j]
+    span = t[jn] - tj
     f = np.divide(h, span, out=np.zeros(n), where=span != 0.0)
     # ∫ of the rate from t_j over h with the rate linear between t_j and its neighbour: h (w_j + f/2 (w_n − w_j))
-    rot = h[:, None] * (w[j] + 0.5 * f[:, None] * (w[jn] - w[j]))
-    q_out = quaternion_normalize(quaternion_multiply(q[j], quaternion_from_rotvec(rot)))
+    rot = h[:, None] * (wj + 0.5 * f[:, None] * (w[jn] - wj))
+    q_out = quaternion_normalize(quaternion_multiply(at_j(q), quaternion_from_rotvec(rot)))
     # All from sample j, whose attitude is carried: H P_j Hᵀ with H = [I ω_j] (positive semi-definite).
-    c = P_td[j]
-    v = var_td[j]
-    wj = w[j]
+    c = at_j(P_td)
+    v = at_j(var_td)
     cw = c[:, :, None] * wj[:, None, :]
-    return q_out, P_att[j] + cw + cw.transpose(0, 2, 1) + v[:, None, None] * (wj[:, :, None] * wj[:, None, :])
+    # ((P + cw) + cwᵀ) + σ² ω ωᵀ, summed in place (the same operations in the same order as the expression)
+    P_out = P_att.copy() if own else P_att[j]
+    P_out += cw
+    P_out += cw.transpose(0, 2, 1)
+    ww = wj[:, :, None] * wj[:, None, :]
+    ww *= v[:, None, None]
+    P_out += ww
+    return q_out, P_out
 
 
 def _t_ref(imu: ImuTable) -> float:
@@ -345,6 +366,7 @@ def fuse_offline(
             "fuse: the filter never initialised (no usable vision attitude and no static accelerometer window)"
         )
     dT = rows[:, fk.O_DT]  # temperature − the filter's reference, °C
+    idx: NDArray[np.intp] | slice
     if smooth:
         assert rec is not None
         sm = rts_smooth(rec)
@@ -358,7 +380,7 @@ def fuse_offline(
         P_att = sm.P_att + vx_s[:, :, None] * np.eye(3)
         P_td = np.zeros((idx.size, 3))
     else:
-        idx = np.nonzero(good)[0]
+        idx = _as_slice(np.nonzero(good)[0])
         sel = rows[idx]
         q = sel[:, fk.O_Q : fk.O_Q + 4]
         b = sel[:, fk.O_B : fk.O_B + 3] + sel[:, fk.O_M : fk.O_M + 3]
@@ -379,7 +401,7 @@ def fuse_offline(
     euler = euler_from_quaternion(q)
     W = euler_rate_matrix(euler)
     rates = _mat_vec(W, w)
-    sigma = euler_sigma_rad(euler, P_att)
+    sigma = euler_sigma_rad(euler, P_att, W)
     nis = rows[idx, fk.O_NIS]
     b_eff = gyro[idx] - u  # = b + G f + K dT: the gyro offset at the current specific force and temperature
     extra = {

@@ -123,3 +123,97 @@ def test_files_of_other_tools_bom_crlf_quoted_header(tmp_path: Path) -> None:
     att = tmp_path / "att.csv"
     att.write_bytes(b"\xef\xbb\xbft_s,roll_deg,pitch_deg,yaw_deg\r\n0,1,2,3\r\n0.5,1,2,3\r\n")
     np.testing.assert_allclose(read_attitude_csv(att).euler_deg[1], [1.0, 2.0, 3.0])
+
+
+def _awkward_values(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n,) values over 30 decades with both signs, plus the cases printf rounding is easy to get wrong."""
+    v = rng.standard_normal(n) * 10.0 ** rng.integers(-16, 12, n)
+    special = [0.0, -0.0, 0.5, 1.5, 2.5, 0.0078125, -0.0078125, 999999.5, 9.9999995, 0.00001, 1e-5 / 3,
+               -1e-9, 123456789.0, 1e22, 1e300, -1e-300, 5e-324, np.inf, -np.inf, np.nan, 1.0, 100.0, 0.1, 2.0**52,
+               2.0**53 + 2, 4.35e15, 0.0001234565, 1e-4, 9.99999e-5, 12345678.9, 1234567.5]  # fmt: skip
+    v[: len(special)] = special
+    round_decimals = rng.integers(-10**7, 10**7, n // 4) / 10.0 ** rng.integers(0, 10, n // 4)
+    v[len(special) : len(special) + round_decimals.size] = round_decimals  # as read from other files
+    return v
+
+
+def test_compiled_writer_writes_what_printf_writes(tmp_path: Path) -> None:
+    """The compiled writer (big tables) and numpy.savetxt (Python's % per cell) write identical bytes: every
+    format of the attitude and IMU writers, empty cells for NaN in the gimbal-band columns, the exact epoch time
+    column from t_ns, and the rows it leaves to Python (infinities, huge values)."""
+    from fusion import formats
+
+    rng = np.random.default_rng(7)
+    n = 4000
+    cols = [rng.permutation(_awkward_values(rng, n)) for _ in range(14)]
+    fmts = ["%.6f", "%.6f", "%.6g", "%.9f", "%.8f", "%.6g", "%.9g", "%.3f", "%.0f", "%.1g", "%.12g", "%.15f",
+            "%.15g", "%.2f"]  # fmt: skip
+    names = [f"c{j}" for j in range(len(cols))]
+    for empty in ((), (2, 5)):
+        a, b = tmp_path / "compiled.csv", tmp_path / "printf.csv"
+        formats._write(a, names, cols, fmts, ["c"], empty, compiled=True)
+        formats._write(b, names, cols, fmts, ["c"], empty, compiled=False)
+        assert a.read_bytes() == b.read_bytes()
+    # exact epoch stamps from integer nanoseconds (column 0)
+    t_ns = 1_765_000_000_000_000_000 + np.cumsum(rng.integers(1, 3_000_000, n))
+    t_ns[5] = t_ns[4] + 500  # a half microsecond: rounded up
+    cols[0] = t_ns * 1e-9
+    for flag in (True, False):
+        formats._write(tmp_path / f"epoch_{flag}.csv", names, cols, fmts, [], (2,), t_ns, compiled=flag)
+    assert (tmp_path / "epoch_True.csv").read_bytes() == (tmp_path / "epoch_False.csv").read_bytes()
+    # a whole fused-looking table through the public writer, and back to the same numbers
+    table = _table(3000)
+    sig = table.sigma_rad.copy()
+    sig[100:110] = np.nan
+    A = rng.normal(size=(3000, 3, 3)) * 1e-4
+    cov = np.einsum("nij,nkj->nik", A, A)
+    table = AttitudeTable(table.t_s, table.euler_rad, table.euler_rate_rad_s, sig, table.q_eb,
+                          table.body_rate_rad_s, cov, table.extra)  # fmt: skip
+    real_write = formats._write
+
+    def writer(flag: bool):  # type: ignore[no-untyped-def]
+        return lambda *a, **k: real_write(*a, **k, compiled=flag)
+
+    for flag in (True, False):
+        formats._write = writer(flag)
+        try:
+            write_attitude_csv(tmp_path / f"att_{flag}.csv", table)
+        finally:
+            formats._write = real_write
+    assert (tmp_path / "att_True.csv").read_bytes() == (tmp_path / "att_False.csv").read_bytes()
+    back = read_attitude_csv(tmp_path / "att_True.csv")
+    assert back.sigma_rad is not None and np.all(np.isnan(back.sigma_rad[100:110]))
+    np.testing.assert_allclose(np.rad2deg(back.euler_rad), np.rad2deg(table.euler_rad), atol=DEG_RESOLUTION)
+
+
+def test_compiled_reader_parses_what_numpy_parses(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled reader (big plain files) gives the same float64 bits as numpy.loadtxt for decimals of every
+    length, exponents, nan/inf; any other cell form (more digits than 2^53, exponents past ±22, spaces, NaN
+    spelled otherwise) makes it hand the file to loadtxt, with the same result."""
+    from fusion import formats
+    from fusion.csv_kernels import parse_rows
+
+    rng = np.random.default_rng(11)
+    v = _awkward_values(rng, 3000)
+    v = v[np.isfinite(v) & (np.abs(v) < 1e7) & ((np.abs(v) > 1e-7) | (v == 0.0))]  # (15 digits: 10^±22)
+    cells = np.array([[f"{x:.6f}", f"{x:.9g}", f"{x:.6g}", f"{x:.3e}", f"{x:.15g}", f"{x:.1f}"] for x in v])
+    cells[::50, 1] = "nan"
+    cells[1::50, 2] = "-inf"
+    cells[2::50, 3] = "+12"
+    body = "\n".join(",".join(row) for row in cells) + "\n"
+    got = parse_rows(body.encode(), cells.shape[1])
+    ref = np.loadtxt(body.splitlines(), delimiter=",", ndmin=2)
+    assert got is not None and got.view(np.int64).tolist() == ref.view(np.int64).tolist()
+    for odd in ("1.2345678901234567891", "1e-30", " 1.5", "NaN", "0x10", "1.5e", "", "1,2"):
+        assert parse_rows(f"1.0,2.0\n{odd},3.0\n".encode(), 2) is None, odd
+    # through the public reader, compiled (threshold 0) and not, on a file with one cell beyond the exact form
+    path = tmp_path / "imu.csv"
+    n = 500
+    t = np.arange(n) / 1000.0
+    rows = [f"{t[i]:.6f},{v[i]:.17g},{v[i + 1]:.9g},0.1,0.2,0.3,-9.8" for i in range(n)]
+    path.write_text("t_s,gx_rad_s,gy_rad_s,gz_rad_s,ax_m_s2,ay_m_s2,az_m_s2\n" + "\n".join(rows) + "\n")
+    monkeypatch.setattr(formats, "_COMPILED_MIN_BYTES", 0)
+    a = read_imu_csv(path)
+    monkeypatch.setattr(formats, "_COMPILED_MIN_BYTES", 10**12)
+    b = read_imu_csv(path)
+    assert a.gyro_rad_s.tobytes() == b.gyro_rad_s.tobytes() and a.t_s.tobytes() == b.t_s.tobytes()
