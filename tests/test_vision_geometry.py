@@ -245,3 +245,49 @@ def test_patch_alignment_with_kept_products_equals_fresh_and_finds_a_shift():
     # negative control: from the unshifted image the shift is not found
     still, _ = align_templates(img, px, A, tmpl, grad, half, 8)
     assert np.min(np.abs(still - (px + shift))) > 0.1
+
+
+KERNEL_POSE_TOL_RAD = 1e-9
+KERNEL_PATCH_TOL_PX = 1e-4
+"""The compiled kernels against their numpy references: equal to round-off (sums in another order; the
+alignment's float32 products summed in float64)."""
+
+
+def test_compiled_fit_and_alignment_equal_the_numpy_references(cams, monkeypatch):
+    from vision.estimators import posefit
+    from vision.estimators.surface import align
+
+    rng = np.random.default_rng(11)
+    pts_b = rng.uniform(-0.35, 0.35, (60, 3))
+    _, _, uv = _project(cams, pts_b, (5.0, -10.0, 30.0), c=(0.01, 0.0, -0.05))
+    # a few gross outliers exercise the Huber weights; prior weights and clusters vary
+    obs = [PoseObservations(cam, undistort_to_ideal_pixels(cam, u + rng.normal(0, 0.3, u.shape)
+                                                          + (rng.uniform(size=u.shape) < 0.05) * 8.0),
+                            pts_b, rng.uniform(0.5, 1.5, len(pts_b)), rng.integers(0, 6, len(pts_b)))
+           for cam, u in zip(cams, uv, strict=True)]
+    R0 = matrix_from_euler(np.radians([7.0, -8.0, 31.0]))
+    fits = {}
+    for kernels in ("numba", "numpy"):
+        monkeypatch.setattr(posefit, "KERNELS", kernels)
+        fits[kernels] = [fit_pose(obs, R0, np.zeros(3), huber_px=1.0),
+                         fit_pose(obs[:1], R0, np.zeros(3), fit_position=False, huber_px=1.0)]
+    for a, b in zip(fits["numba"], fits["numpy"], strict=True):
+        assert a.converged == b.converged and a.iterations == b.iterations
+        assert np.max(np.abs(a.R_eb - b.R_eb)) < KERNEL_POSE_TOL_RAD
+        assert np.allclose(a.cov, b.cov, rtol=1e-6, atol=0) and np.allclose(a.residual_px, b.residual_px, atol=1e-7)
+    import cv2
+
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (200, 240)).astype(np.float32), (0, 0), 2.0)
+    img = np.clip(img * 3.0 - 250.0, 0, 255).astype(np.uint8)
+    px = rng.uniform(40, 160, (12, 2))
+    tmpl, grad = align.sample_templates(img.astype(np.float32), px, 7)
+    tmpl, grad = tmpl.astype(np.float32), grad.astype(np.float32)
+    A = np.tile(np.array([[1.02, 0.05], [-0.03, 0.97]]), (len(px), 1, 1))
+    moved = cv2.warpAffine(img, np.array([[1.0, 0.0, 0.6], [0.0, 1.0, -0.4]]), (240, 200), flags=cv2.INTER_LINEAR)
+    out = {}
+    for kernels in ("numba", "numpy"):
+        monkeypatch.setattr(align, "KERNELS", kernels)
+        out[kernels] = align.align_templates(moved, px, A, tmpl, grad, 7, 8)
+    assert np.max(np.abs(out["numba"][0] - out["numpy"][0])) < KERNEL_PATCH_TOL_PX
+    assert np.max(np.abs(out["numba"][1] - out["numpy"][1])) < 1e-5
+    assert np.max(np.abs(out["numba"][0] - px)) > 0.3  # the patches moved

@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from fusion.conventions import euler_from_matrix, skew
 from vision.camera import Camera
+from vision.estimators.kernels import KERNELS, lm_fit
 
 __all__ = [
     "OUTLIER_PX",
@@ -163,29 +164,11 @@ def _residuals_and_jacobian(
     return np.concatenate(res), np.concatenate(jac, axis=0)
 
 
-def fit_pose(
-    obs: Sequence[PoseObservations],
-    R0_eb: FloatArray,
-    c0_e_m: FloatArray,
-    *,
-    fit_position: bool = True,
-    huber_px: float = 1.0,
-    max_iterations: int = 15,
-    tol_step: float = 1e-8,
-    min_residual_px: float = 0.0,
-) -> PoseFit:
-    """Robust joint fit of attitude (and position) to all cameras' observations, warm-started at
-    ``(R0_eb (3, 3), c0_e_m (3,))``.
-
-    Levenberg–Marquardt with Huber IRLS weights on each point's 2D residual norm (``huber_px``).
-    ``min_residual_px`` floors the residual scale σ̂ of the covariance (a fit to points measured at the very pose
-    they were defined at has no residual, but is not exact).
-    """
-    R = np.asarray(R0_eb, dtype=np.float64).copy()
-    c = np.asarray(c0_e_m, dtype=np.float64).copy()
-    w_prior = np.concatenate([np.repeat(o.weights, 2) for o in obs]) if obs else np.zeros(0)
-    n_pts = int(sum(len(o.uv_px) for o in obs))
-    k = 6 if fit_position else 3
+def _lm_numpy(obs: Sequence[PoseObservations], R: FloatArray, c: FloatArray, w_prior: FloatArray,
+              fit_position: bool, huber_px: float, max_iterations: int,
+              tol_step: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, int, bool]:
+    """The Levenberg–Marquardt loop of :func:`fit_pose` in numpy (the reference of
+    :func:`vision.estimators.kernels.lm_fit`): ``(R, c, r, J, iterations, converged)``."""
     lam = 1e-3
     converged = False
     it = 0
@@ -227,6 +210,51 @@ def fit_pose(
         if not step_ok or float(np.max(np.abs(dx))) < tol_step:
             converged = True
             break
+    return R, c, r, J, it, converged
+
+
+def fit_pose(
+    obs: Sequence[PoseObservations],
+    R0_eb: FloatArray,
+    c0_e_m: FloatArray,
+    *,
+    fit_position: bool = True,
+    huber_px: float = 1.0,
+    max_iterations: int = 15,
+    tol_step: float = 1e-8,
+    min_residual_px: float = 0.0,
+) -> PoseFit:
+    """Robust joint fit of attitude (and position) to all cameras' observations, warm-started at
+    ``(R0_eb (3, 3), c0_e_m (3,))``.
+
+    Levenberg–Marquardt with Huber IRLS weights on each point's 2D residual norm (``huber_px``).
+    ``min_residual_px`` floors the residual scale σ̂ of the covariance (a fit to points measured at the very pose
+    they were defined at has no residual, but is not exact).
+    """
+    R = np.asarray(R0_eb, dtype=np.float64).copy()
+    c = np.asarray(c0_e_m, dtype=np.float64).copy()
+    w_prior = np.concatenate([np.repeat(o.weights, 2) for o in obs]) if obs else np.zeros(0)
+    n_pts = int(sum(len(o.uv_px) for o in obs))
+    k = 6 if fit_position else 3
+    if n_pts and KERNELS == "numba":
+        off = np.zeros(len(obs) + 1, dtype=np.int64)
+        off[1:] = np.cumsum([len(o.uv_px) for o in obs])
+        R, c, r, J, it, converged = lm_fit(
+            np.ascontiguousarray(np.concatenate([o.points_b_m for o in obs]), dtype=np.float64),
+            np.ascontiguousarray(np.concatenate([o.uv_px for o in obs]), dtype=np.float64), off,
+            np.ascontiguousarray([o.camera.R_ce for o in obs], dtype=np.float64),
+            np.ascontiguousarray([o.camera.t_ce_m for o in obs], dtype=np.float64),
+            np.ascontiguousarray([o.camera.K for o in obs], dtype=np.float64),
+            np.ascontiguousarray(w_prior[0::2]), R, c, fit_position, float(huber_px), int(max_iterations),
+            float(tol_step))
+    else:
+        R, c, r, J, it, converged = _lm_numpy(obs, R, c, w_prior, fit_position, huber_px, max_iterations, tol_step)
+
+    def robust_w(res: FloatArray) -> FloatArray:
+        norm = np.sqrt(res[0::2] ** 2 + res[1::2] ** 2)
+        wr = np.where(norm <= huber_px, 1.0, huber_px / np.maximum(norm, 1e-12))
+        return np.asarray(np.repeat(wr, 2) * w_prior, dtype=np.float64)
+
     # Re-orthonormalise: repeated left-multiplication accumulates round-off.
     U, _, Vt = np.linalg.svd(R)
     R = U @ Vt

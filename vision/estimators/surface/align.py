@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vision.camera import Camera, distort_normalized
+from vision.estimators.kernels import KERNELS, align_coords, align_step
 
 __all__ = [
     "SUBGRID",
@@ -198,6 +199,21 @@ def align_templates(
         wy = np.ascontiguousarray(warp_off[..., 1], dtype=f32)
     ncc = np.zeros(n)
     active = np.arange(n)
+    if KERNELS == "numba" and img.ndim == 2 and len(wx[0]) < 32767:
+        coef = np.ascontiguousarray(np.column_stack([a00, a01, a10, a11, i00, i01, i11, G0st, G1st, st_norm]),
+                                    dtype=np.float64)
+        Vc = np.ascontiguousarray(V, dtype=f32)
+        basis_c = np.ascontiguousarray(basis64)
+        for _ in range(iterations):
+            mx, my = align_coords(p, active, wx, wy, len(active) == n)
+            samp = np.asarray(cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE),
+                              dtype=f32)
+            moving = align_step(samp, Vc, active, basis_c, coef, good, p, ncc)
+            if not np.any(moving):
+                break
+            if np.mean(moving) < 0.7:
+                active = active[moving]
+        return p, np.where(good, ncc, -1.0)
     Va = V
     for _ in range(iterations):
         pa = p[active].astype(f32)

@@ -689,7 +689,7 @@ class SurfaceEstimator:
             # Each measurement checks itself against the model (appearance, each camera, the two cameras'
             # agreement); one that fails is withheld, never published as ok.
             self.last_check = check_measurement(obs, fit, n_cand, settings=self.self_check, huber_px=s.huber_px,
-                                                min_residual_px=_MIN_RESIDUAL_PX)
+                                                min_residual_px=_MIN_RESIDUAL_PX, view_map=self._map)
             if not self.last_check.ok:
                 flags.extend(self.last_check.flags)
                 ok = False

@@ -18,8 +18,9 @@ Three independent checks, each against what the model and the measurement itself
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,10 +28,13 @@ from numpy.typing import NDArray
 from fusion.conventions import quaternion_from_matrix, rotvec_from_quaternion
 from fusion.errors import RigInputError
 from vision.estimators.posefit import PoseFit, PoseObservations, fit_pose
+from vision.estimators.surface.reacquire import ViewMap
 
 __all__ = ["SelfCheck", "SelfCheckSettings", "check_measurement"]
 
 FloatArray = NDArray[np.float64]
+_T = TypeVar("_T")
+_R = TypeVar("_R")
 
 
 @dataclass(frozen=True)
@@ -86,6 +90,10 @@ class SelfCheck:
         return not self.flags
 
 
+def _serial(fn: Callable[[_T], _R], items: Iterable[_T]) -> list[_R]:
+    return [fn(x) for x in items]
+
+
 def _rotation_cov(fit: PoseFit) -> FloatArray:
     cov = fit.cov[:3, :3]
     if fit.cov_cluster is not None and np.trace(fit.cov_cluster[:3, :3]) > np.trace(cov):
@@ -94,9 +102,12 @@ def _rotation_cov(fit: PoseFit) -> FloatArray:
 
 
 def check_measurement(obs: Sequence[PoseObservations], fit: PoseFit, n_candidates: int, *,
-                      settings: SelfCheckSettings, huber_px: float, min_residual_px: float) -> SelfCheck:
+                      settings: SelfCheckSettings, huber_px: float, min_residual_px: float,
+                      view_map: ViewMap | None = None) -> SelfCheck:
     """Self-checks of the joint fit ``fit`` of the observations ``obs`` (one entry per camera with points, the
-    order of ``fit.residual_px``) out of ``n_candidates`` candidate points (see the module docstring)."""
+    order of ``fit.residual_px``) out of ``n_candidates`` candidate points (see the module docstring).
+    ``view_map`` runs the two single-view fits (``map``-like: e.g. on a thread pool; the compiled fit releases
+    the GIL); None = one after the other."""
     s = settings
     flags: list[str] = []
     n_obs = sum(len(o.uv_px) for o in obs)
@@ -114,8 +125,11 @@ def check_measurement(obs: Sequence[PoseObservations], fit: PoseFit, n_candidate
     big = [o for o in obs if len(o.uv_px) >= s.min_view_points]
     dis_deg = dis_sigma = float("nan")
     if len(big) >= 2:
-        singles = [fit_pose([o], fit.R_eb, fit.position_e_m, fit_position=False, huber_px=huber_px,
-                            min_residual_px=min_residual_px) for o in big[:2]]
+        def single(o: PoseObservations) -> PoseFit:
+            return fit_pose([o], fit.R_eb, fit.position_e_m, fit_position=False, huber_px=huber_px,
+                            min_residual_px=min_residual_px)
+
+        singles = (view_map or _serial)(single, big[:2])
         R_a, R_b = singles[0].R_eb, singles[1].R_eb
         delta = rotvec_from_quaternion(quaternion_from_matrix(R_a @ R_b.T))
         cov = _rotation_cov(singles[0]) + _rotation_cov(singles[1])
