@@ -291,3 +291,20 @@ def test_compiled_fit_and_alignment_equal_the_numpy_references(cams, monkeypatch
     assert np.max(np.abs(out["numba"][0] - out["numpy"][0])) < KERNEL_PATCH_TOL_PX
     assert np.max(np.abs(out["numba"][1] - out["numpy"][1])) < 1e-5
     assert np.max(np.abs(out["numba"][0] - px)) > 0.3  # the patches moved
+    # the surface warp (compiled) equals the numpy warp to round-off; the undistortion bit for bit
+    from vision.estimators import geometry
+
+    warp = align.SurfaceWarp(7)
+    X_sub = rng.uniform(-0.3, 0.3, (20, 1, 3)) + rng.uniform(-0.01, 0.01, (20, len(warp.sub_offsets_px), 3))
+    R = matrix_from_euler(np.radians([3.0, 5.0, -2.0]))
+    uv = rng.uniform(0, 1000, (50, 2))
+    res = {}
+    for kernels in ("numba", "numpy"):
+        monkeypatch.setattr(align, "KERNELS", kernels)
+        monkeypatch.setattr(geometry, "KERNELS", kernels)
+        res[kernels] = (warp.warp_xy(cams[0], X_sub, R, np.zeros(3)), undistort_to_ideal_pixels(cams[1], uv))
+    (A_a, (wx_a, wy_a), c_a), (A_b, (wx_b, wy_b), c_b) = res["numba"][0], res["numpy"][0]
+    assert np.allclose(A_a, A_b, rtol=1e-12, atol=1e-12) and np.allclose(c_a, c_b, rtol=0, atol=1e-9)
+    assert np.max(np.abs(wx_a - wx_b)) < 1e-5 and np.max(np.abs(wy_a - wy_b)) < 1e-5
+    assert np.max(np.abs(wx_a)) > 1.0  # a real warp
+    assert np.array_equal(res["numba"][1], res["numpy"][1]) and np.max(np.abs(res["numba"][1] - uv)) > 0.1

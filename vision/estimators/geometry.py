@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from vision.camera import Camera
+from vision.estimators.kernels import KERNELS, undistort_newton
 
 __all__ = [
     "back_project_at_depth",
@@ -43,7 +44,11 @@ def undistort_to_ideal_pixels(camera: Camera, uv_px: ArrayLike) -> FloatArray:
     uv = _f64(uv_px).reshape(-1, 2)
     if not camera.has_distortion or len(uv) == 0:
         return uv.copy()
-    xy = camera.normalized_from_pixels(uv)
+    if KERNELS == "numba":  # camera.normalized_from_pixels, its Newton loop compiled (equal bit for bit)
+        xy_d = (uv - camera.K[:2, 2]) @ np.linalg.inv(camera.K[:2, :2]).T
+        xy = undistort_newton(np.ascontiguousarray(xy_d), np.asarray(camera.dist, dtype=np.float64), 30)
+    else:
+        xy = camera.normalized_from_pixels(uv)
     return np.asarray(xy @ camera.K[:2, :2].T + camera.K[:2, 2], dtype=np.float64)
 
 

@@ -21,7 +21,7 @@ from typing import Any, TypeVar, cast
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["KERNELS", "align_coords", "align_step", "lm_fit"]
+__all__ = ["KERNELS", "align_coords", "align_step", "lm_fit", "surface_warp", "undistort_newton"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -287,3 +287,118 @@ def align_step(samp: NDArray[np.float32], V: NDArray[np.float32], active: IntArr
         ncc[a] = m2 / max(math.sqrt(sc_norm2) * coef[a, 9], 1e-9)
         moving[i] = max(abs(d0), abs(d1)) >= 1e-3
     return moving
+
+
+@_jit
+def undistort_newton(target: FloatArray, dist: FloatArray, iterations: int) -> FloatArray:
+    """:func:`vision.camera.undistort_normalized` over scalars (the same operations in the same order: equal bit
+    for bit): undistorted normalised coordinates (N, 2) of distorted ones ``target`` (N, 2)."""
+    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    n = target.shape[0]
+    xy = target.copy()
+    s0 = np.empty(n)
+    s1 = np.empty(n)
+    for _ in range(iterations):
+        big = 0.0
+        nan = False
+        for i in range(n):
+            x, y = xy[i, 0], xy[i, 1]
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            g = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)
+            xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+            yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+            res0 = xd - target[i, 0]
+            res1 = yd - target[i, 1]
+            j11 = radial + g * x * x + 2.0 * p1 * y + 6.0 * p2 * x
+            j12 = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+            j22 = radial + g * y * y + 6.0 * p1 * y + 2.0 * p2 * x
+            det = j11 * j22 - j12 * j12
+            s0[i] = (j22 * res0 - j12 * res1) / det
+            s1[i] = (j11 * res1 - j12 * res0) / det
+            for s in (s0[i], s1[i]):
+                if math.isnan(s):
+                    nan = True
+                elif abs(s) > big:
+                    big = abs(s)
+        for i in range(n):
+            xy[i, 0] -= s0[i]
+            xy[i, 1] -= s1[i]
+        if not nan and big < 1e-15:
+            break
+    return xy
+
+
+@_jit
+def surface_warp(X_sub_b: FloatArray, R: FloatArray, c: FloatArray, R_ce: FloatArray, t_ce: FloatArray,
+                 K: FloatArray, dist: FloatArray, distorted: bool, q_sub_pinv: FloatArray, q_full: FloatArray,
+                 centre_index: int, half: int) -> tuple[FloatArray, NDArray[np.float32], NDArray[np.float32],
+                                                          FloatArray]:
+    """:meth:`vision.estimators.surface.align.SurfaceWarp.warp` over scalars: ``(A (K, 2, 2), warp offsets x and
+    y (K, P) float32, centre pixels (K, 2))`` of the patches' sub-grid body points ``X_sub_b`` (K, S, 3)."""
+    nk, ns = X_sub_b.shape[0], X_sub_b.shape[1]
+    npix = q_full.shape[0]
+    A = np.empty((nk, 2, 2))
+    wx_out = np.empty((nk, npix), dtype=np.float32)
+    wy_out = np.empty((nk, npix), dtype=np.float32)
+    uv_c = np.empty((nk, 2))
+    xs = np.empty(ns)
+    ys = np.empty(ns)
+    cx = np.empty(6)
+    cy = np.empty(6)
+    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    for q in range(nk):
+        for s in range(ns):
+            p0, p1_, p2_ = X_sub_b[q, s, 0], X_sub_b[q, s, 1], X_sub_b[q, s, 2]
+            e0 = p0 * R[0, 0] + p1_ * R[0, 1] + p2_ * R[0, 2] + c[0]
+            e1 = p0 * R[1, 0] + p1_ * R[1, 1] + p2_ * R[1, 2] + c[1]
+            e2 = p0 * R[2, 0] + p1_ * R[2, 1] + p2_ * R[2, 2] + c[2]
+            X0 = e0 * R_ce[0, 0] + e1 * R_ce[0, 1] + e2 * R_ce[0, 2] + t_ce[0]
+            X1 = e0 * R_ce[1, 0] + e1 * R_ce[1, 1] + e2 * R_ce[1, 2] + t_ce[1]
+            X2 = e0 * R_ce[2, 0] + e1 * R_ce[2, 1] + e2 * R_ce[2, 2] + t_ce[2]
+            xs[s] = X0 / X2
+            ys[s] = X1 / X2
+        for j in range(6):
+            ax = 0.0
+            ay = 0.0
+            for s in range(ns):
+                ax += xs[s] * q_sub_pinv[j, s]
+                ay += ys[s] * q_sub_pinv[j, s]
+            cx[j] = ax
+            cy[j] = ay
+        x, y = xs[centre_index], ys[centre_index]
+        if distorted:
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            g = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)
+            j11 = radial + g * x * x + 2.0 * p1 * y + 6.0 * p2 * x
+            j12 = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+            j22 = radial + g * y * y + 6.0 * p1 * y + 2.0 * p2 * x
+            xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+            yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        else:
+            j11, j12, j22 = 1.0, 0.0, 1.0
+            xd, yd = x, y
+        # D = K₂ · ∂(distorted)/∂(ideal)
+        d00 = K[0, 0] * j11 + K[0, 1] * j12
+        d01 = K[0, 0] * j12 + K[0, 1] * j22
+        d10 = K[1, 0] * j11 + K[1, 1] * j12
+        d11 = K[1, 0] * j12 + K[1, 1] * j22
+        for pix in range(npix):
+            wxn = 0.0
+            wyn = 0.0
+            for j in range(1, 6):
+                wxn += cx[j] * q_full[pix, j]
+                wyn += cy[j] * q_full[pix, j]
+            wx_out[q, pix] = np.float32(d00 * wxn + d01 * wyn)
+            wy_out[q, pix] = np.float32(d10 * wxn + d11 * wyn)
+        # A = D A_n, A_n = [[cx1, cx2], [cy1, cy2]] / half
+        n00, n01 = cx[1] / half, cx[2] / half
+        n10, n11 = cy[1] / half, cy[2] / half
+        A[q, 0, 0] = d00 * n00 + d01 * n10
+        A[q, 0, 1] = d00 * n01 + d01 * n11
+        A[q, 1, 0] = d10 * n00 + d11 * n10
+        A[q, 1, 1] = d10 * n01 + d11 * n11
+        uv_c[q, 0] = xd * K[0, 0] + yd * K[0, 1] + K[0, 2]
+        uv_c[q, 1] = xd * K[1, 0] + yd * K[1, 1] + K[1, 2]
+    return A, wx_out, wy_out, uv_c

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vision.camera import Camera, distort_normalized
-from vision.estimators.kernels import KERNELS, align_coords, align_step
+from vision.estimators.kernels import KERNELS, align_coords, align_step, surface_warp
 
 __all__ = [
     "SUBGRID",
@@ -143,7 +143,7 @@ def align_templates(
     tmpl_grad: NDArray[np.float32],
     half: int,
     iterations: int,
-    warp_off: FloatArray | None = None,
+    warp_off: FloatArray | tuple[NDArray[np.float32], NDArray[np.float32]] | None = None,
     products: tuple[NDArray[np.float32], FloatArray] | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Align reference patches to an image: find p (N, 2) with ``α (I(p + w(δ)) − Ī) ≈ T(δ) − T̄`` (plus a
@@ -155,7 +155,8 @@ def align_templates(
         tmpl: (N, P) reference patches; tmpl_grad: (N, P, 2) their gradients (reference pixels).
         half: patch half-size; iterations: Gauss–Newton iterations.
         warp_off: (N, P, 2) image offsets (pixels) of each reference-patch pixel from the patch centre (the
-            surface-induced warp); None = the affine ``A δ``. ``A`` is its derivative at the centre either way.
+            surface-induced warp), or its x and y parts (N, P) float32 (:meth:`SurfaceWarp.warp_xy`); None = the
+            affine ``A δ``. ``A`` is its derivative at the centre either way.
         products: :func:`template_products` of these patches, if kept from detection (else computed here).
     Returns: ``(positions (N, 2), ncc (N,))``. Inverse-compositional: the Jacobian is the template gradient
     carried to image axes by ``A⁻¹`` (fixed per frame), so each iteration is a single ``cv2.remap`` and one
@@ -194,6 +195,8 @@ def align_templates(
         Af = A.astype(f32)
         wx = Af[:, 0, 0][:, None] * off[None, :, 0] + Af[:, 0, 1][:, None] * off[None, :, 1]
         wy = Af[:, 1, 0][:, None] * off[None, :, 0] + Af[:, 1, 1][:, None] * off[None, :, 1]
+    elif isinstance(warp_off, tuple):
+        wx, wy = np.ascontiguousarray(warp_off[0], dtype=f32), np.ascontiguousarray(warp_off[1], dtype=f32)
     else:
         wx = np.ascontiguousarray(warp_off[..., 0], dtype=f32)
         wy = np.ascontiguousarray(warp_off[..., 1], dtype=f32)
@@ -273,8 +276,22 @@ class SurfaceWarp:
         self.sub_offsets_px = np.column_stack([gx.ravel(), gy.ravel()])
         self.centre_index = int(np.argmin(np.linalg.norm(self.sub_offsets_px, axis=1)))
         self.q_sub = quad_design(self.sub_offsets_px, half)
-        self.q_sub_pinv = np.linalg.pinv(self.q_sub)  # (6, S)
+        self.q_sub_pinv: FloatArray = np.asarray(np.linalg.pinv(self.q_sub), dtype=np.float64)  # (6, S)
         self.q_full = quad_design(patch_offsets(half), half)  # (P, 6)
+
+    def warp_xy(self, cam: Camera, X_sub_b: FloatArray, R: FloatArray, c: FloatArray
+                ) -> tuple[FloatArray, tuple[NDArray[np.float32], NDArray[np.float32]], FloatArray]:
+        """:meth:`warp` with the offsets split into their x and y parts (K, P) float32 (what
+        :func:`align_templates` reads), compiled (:func:`vision.estimators.kernels.surface_warp`)."""
+        if KERNELS == "numba":
+            A, wx, wy, uv_c = surface_warp(np.ascontiguousarray(X_sub_b, dtype=np.float64), R, c, cam.R_ce,
+                                           cam.t_ce_m, cam.K, np.asarray(cam.dist, dtype=np.float64),
+                                           cam.has_distortion, self.q_sub_pinv, self.q_full, self.centre_index,
+                                           self.half)
+            return A, (wx, wy), uv_c
+        A, off, uv_c = self.warp(cam, X_sub_b, R, c)
+        return A, (np.ascontiguousarray(off[..., 0], dtype=np.float32),
+                   np.ascontiguousarray(off[..., 1], dtype=np.float32)), uv_c
 
     def warp(self, cam: Camera, X_sub_b: FloatArray, R: FloatArray,
              c: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:

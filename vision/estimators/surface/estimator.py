@@ -331,14 +331,14 @@ class SurfaceEstimator:
         st.occluded[idx] = np.isfinite(d_hit) & (d_hit < d_pt - 2e-3)
 
     def _align(self, st: _ViewState, image: NDArray[np.uint8], start: FloatArray, A: FloatArray,
-               warp_off: FloatArray, idx: NDArray[np.int64]) -> tuple[FloatArray, BoolArray]:
-        """Reference-patch alignment of view points ``idx`` from ``start`` (K, 2) with the warp (K, P, 2) and its
-        centre derivative A (K, 2, 2): positions and acceptance."""
-        st_tmpl = st.tmpl[idx]
-        st_grad = st.tmpl_grad[idx]
+               warp_off: tuple[NDArray[np.float32], NDArray[np.float32]],
+               idx: NDArray[np.int64]) -> tuple[FloatArray, BoolArray]:
+        """Reference-patch alignment of view points ``idx`` from ``start`` (K, 2) with the warp (x and y offsets
+        (K, P)) and its centre derivative A (K, 2, 2): positions and acceptance."""
         s = self.settings
-        pos, ncc = align_templates(image, start, A, st_tmpl, st_grad, self.half, s.template_iterations, warp_off,
-                                   (st.tmpl_vecs[idx], st.tmpl_gram[idx]))
+        # the kept products stand for the patches and their gradients (not read when products are given)
+        pos, ncc = align_templates(image, start, A, st.tmpl[:0], st.tmpl_grad[:0], self.half, s.template_iterations,
+                                   warp_off, (st.tmpl_vecs[idx], st.tmpl_gram[idx]))
         shift = np.linalg.norm(pos - start, axis=1)
         good = (ncc >= s.min_ncc) & (shift <= s.max_patch_shift_px) & np.all(np.isfinite(pos), axis=1)
         return pos, good
@@ -369,7 +369,7 @@ class SurfaceEstimator:
         idx = np.nonzero(cand)[0]
         if len(idx) == 0:
             return idx, np.zeros((0, 2)), 0
-        A, warp_off, uv_c = self._surface_warp.warp(cam, st.X_sub_b[idx], R_p, c_p)
+        A, warp_off, uv_c = self._surface_warp.warp_xy(cam, st.X_sub_b[idx], R_p, c_p)
         start = uv_c
         pos, good = self._align(st, image, start, A, warp_off, idx)
         use_klt = self.use_klt
