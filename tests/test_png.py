@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fusion.errors import RigInputError
-from services.io.png import encode_png_gray, write_png_gray
+from services.io.png import decode_png_gray, encode_png_gray, read_png_gray, write_png_gray
 
 
 @pytest.mark.parametrize("shape", [(1, 1), (3, 7), (64, 80), (513, 641)])
@@ -27,6 +27,24 @@ def test_round_trip_is_exact(shape: tuple[int, int], tmp_path: Path) -> None:
 
     with Image.open(path) as im:
         assert im.mode == "L" and np.array_equal(np.asarray(im), img)
+    # and the fast reader
+    fast = decode_png_gray(path.read_bytes())
+    assert fast is not None and np.array_equal(fast, img)
+
+
+def test_fast_reader_leaves_other_pngs_to_opencv(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (40, 50), dtype=np.uint8)
+    path = tmp_path / "cv.png"
+    assert cv2.imwrite(str(path), img)  # adaptive filters: not the fast reader's
+    assert decode_png_gray(path.read_bytes()) is None
+    back = read_png_gray(path)
+    assert back is not None and np.array_equal(back, img)
+    colour = tmp_path / "rgb.png"
+    assert cv2.imwrite(str(colour), np.dstack([img, img, img]))
+    assert decode_png_gray(colour.read_bytes()) is None and np.array_equal(read_png_gray(colour), img)
+    assert read_png_gray(tmp_path / "missing.png") is None
+    assert decode_png_gray(encode_png_gray(img)[:-40]) is None  # truncated
 
 
 def test_a_changed_pixel_changes_the_file() -> None:

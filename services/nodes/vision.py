@@ -63,7 +63,8 @@ class RunDirFrames:
     """The frames of a run directory (``frames.csv``: ``index, t_s, <camera>...``), decoded ahead by a thread.
 
     Iterating yields ``(t_s, loader)``; the thread keeps the next :data:`PREFETCH_FRAMES` frames after the
-    iteration position decoded (``cv2.imread`` releases the GIL), so ``loader()`` normally returns at once.
+    iteration position decoded (:func:`services.io.png.read_png_gray`: the simulator's PNGs by one GIL-free
+    inflate, others by OpenCV), so ``loader()`` normally returns at once.
     A missing or unreadable image comes back as ``None`` (counted in :attr:`unreadable`)."""
 
     def __init__(self, run_dir: Path, camera_names: Sequence[str], *, ahead: int = PREFETCH_FRAMES) -> None:
@@ -83,13 +84,9 @@ class RunDirFrames:
         return len(self.rows)
 
     def _decode(self, i: int) -> Images:
-        import cv2
+        from services.io.png import read_png_gray
 
-        out: list[NDArray[np.uint8] | None] = []
-        for path in self.rows[i][1]:
-            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
-            out.append(None if img is None else np.asarray(img, dtype=np.uint8))
-        return out
+        return [read_png_gray(path) for path in self.rows[i][1]]
 
     def _worker(self) -> None:
         nxt = 0
