@@ -33,6 +33,7 @@ from vision.estimators.base import (
     rotvec_sigma_rad,
 )
 from vision.estimators.geometry import project_pinhole, undistort_to_ideal_pixels
+from vision.estimators.kernels import KERNELS
 from vision.estimators.posefit import (
     PoseFit,
     PoseObservations,
@@ -213,6 +214,31 @@ class SurfaceEstimator:
         self._force_occlusion = False
         self._anchor_scale = 1.0
         self._force_reacquire = False
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run the compiled kernels once on a few synthetic points of each camera, so that loading (or compiling)
+        them happens here, before the stream starts, not on its first frames (~1 s)."""
+        if KERNELS != "numba":
+            return
+        R = np.asarray(self.R, dtype=np.float64)
+        c = np.asarray(self.c, dtype=np.float64)
+        X_b = self.tri_b[:8, 0]
+        X_sub = np.repeat(X_b[:, None, :], len(self._surface_warp.sub_offsets_px), axis=1)
+        obs = []
+        for cam in self.cameras:
+            _, warp_xy, uv_c = self._surface_warp.warp_xy(cam, X_sub, R, c)
+            obs.append(PoseObservations(cam, undistort_to_ideal_pixels(cam, uv_c), X_b, np.ones(len(X_b)),
+                                        np.arange(len(X_b))))
+            img = np.full((4 * self.half, 4 * self.half), 128, dtype=np.uint8)
+            ctr = np.full((1, 2), 2.0 * self.half)
+            P = (2 * self.half + 1) ** 2
+            tmpl = np.full((1, P), 128.0, dtype=np.float32)
+            grad = np.zeros((1, P, 2), dtype=np.float32)
+            align_templates(img, ctr, np.eye(2)[None], tmpl, grad, self.half, 2, (warp_xy[0][:1], warp_xy[1][:1]),
+                            template_products(tmpl, grad, self.half))
+        fit_pose(obs, R, c, fit_position=self.settings.fit_position, max_iterations=1)
+        fit_pose(obs[:1], R, c, fit_position=False, max_iterations=1)
 
     @property
     def method(self) -> str:
