@@ -33,6 +33,7 @@ from vision.estimators.base import (
     rotvec_sigma_rad,
 )
 from vision.estimators.geometry import project_pinhole, undistort_to_ideal_pixels
+from vision.estimators.kernels import KERNELS
 from vision.estimators.posefit import (
     PoseFit,
     PoseObservations,
@@ -213,6 +214,31 @@ class SurfaceEstimator:
         self._force_occlusion = False
         self._anchor_scale = 1.0
         self._force_reacquire = False
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run the compiled kernels once on a few synthetic points of each camera, so that loading (or compiling)
+        them happens here, before the stream starts, not on its first frames (~1 s)."""
+        if KERNELS != "numba":
+            return
+        R = np.asarray(self.R, dtype=np.float64)
+        c = np.asarray(self.c, dtype=np.float64)
+        X_b = self.tri_b[:8, 0]
+        X_sub = np.repeat(X_b[:, None, :], len(self._surface_warp.sub_offsets_px), axis=1)
+        obs = []
+        for cam in self.cameras:
+            _, warp_xy, uv_c = self._surface_warp.warp_xy(cam, X_sub, R, c)
+            obs.append(PoseObservations(cam, undistort_to_ideal_pixels(cam, uv_c), X_b, np.ones(len(X_b)),
+                                        np.arange(len(X_b))))
+            img = np.full((4 * self.half, 4 * self.half), 128, dtype=np.uint8)
+            ctr = np.full((1, 2), 2.0 * self.half)
+            P = (2 * self.half + 1) ** 2
+            tmpl = np.full((1, P), 128.0, dtype=np.float32)
+            grad = np.zeros((1, P, 2), dtype=np.float32)
+            align_templates(img, ctr, np.eye(2)[None], tmpl, grad, self.half, 2, (warp_xy[0][:1], warp_xy[1][:1]),
+                            template_products(tmpl, grad, self.half))
+        fit_pose(obs, R, c, fit_position=self.settings.fit_position, max_iterations=1)
+        fit_pose(obs[:1], R, c, fit_position=False, max_iterations=1)
 
     @property
     def method(self) -> str:
@@ -331,14 +357,14 @@ class SurfaceEstimator:
         st.occluded[idx] = np.isfinite(d_hit) & (d_hit < d_pt - 2e-3)
 
     def _align(self, st: _ViewState, image: NDArray[np.uint8], start: FloatArray, A: FloatArray,
-               warp_off: FloatArray, idx: NDArray[np.int64]) -> tuple[FloatArray, BoolArray]:
-        """Reference-patch alignment of view points ``idx`` from ``start`` (K, 2) with the warp (K, P, 2) and its
-        centre derivative A (K, 2, 2): positions and acceptance."""
-        st_tmpl = st.tmpl[idx]
-        st_grad = st.tmpl_grad[idx]
+               warp_off: tuple[NDArray[np.float32], NDArray[np.float32]],
+               idx: NDArray[np.int64]) -> tuple[FloatArray, BoolArray]:
+        """Reference-patch alignment of view points ``idx`` from ``start`` (K, 2) with the warp (x and y offsets
+        (K, P)) and its centre derivative A (K, 2, 2): positions and acceptance."""
         s = self.settings
-        pos, ncc = align_templates(image, start, A, st_tmpl, st_grad, self.half, s.template_iterations, warp_off,
-                                   (st.tmpl_vecs[idx], st.tmpl_gram[idx]))
+        # the kept products stand for the patches and their gradients (not read when products are given)
+        pos, ncc = align_templates(image, start, A, st.tmpl[:0], st.tmpl_grad[:0], self.half, s.template_iterations,
+                                   warp_off, (st.tmpl_vecs[idx], st.tmpl_gram[idx]))
         shift = np.linalg.norm(pos - start, axis=1)
         good = (ncc >= s.min_ncc) & (shift <= s.max_patch_shift_px) & np.all(np.isfinite(pos), axis=1)
         return pos, good
@@ -369,7 +395,7 @@ class SurfaceEstimator:
         idx = np.nonzero(cand)[0]
         if len(idx) == 0:
             return idx, np.zeros((0, 2)), 0
-        A, warp_off, uv_c = self._surface_warp.warp(cam, st.X_sub_b[idx], R_p, c_p)
+        A, warp_off, uv_c = self._surface_warp.warp_xy(cam, st.X_sub_b[idx], R_p, c_p)
         start = uv_c
         pos, good = self._align(st, image, start, A, warp_off, idx)
         use_klt = self.use_klt
@@ -689,7 +715,7 @@ class SurfaceEstimator:
             # Each measurement checks itself against the model (appearance, each camera, the two cameras'
             # agreement); one that fails is withheld, never published as ok.
             self.last_check = check_measurement(obs, fit, n_cand, settings=self.self_check, huber_px=s.huber_px,
-                                                min_residual_px=_MIN_RESIDUAL_PX)
+                                                min_residual_px=_MIN_RESIDUAL_PX, view_map=self._map)
             if not self.last_check.ok:
                 flags.extend(self.last_check.flags)
                 ok = False
