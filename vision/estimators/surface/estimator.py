@@ -808,3 +808,12 @@ class SurfaceEstimator:
         return VisionMeasurement(meas.t_s, meas.q_eb, meas.euler_rad, meas.sigma_rad, meas.ok, meas.quality,
                                  meas.n_points, meas.flags, rate, meas.position_e_m, meas.rms_px,
                                  meas.cov_rotvec_rad2)
+
+
+def compile_kernels() -> None:
+    """Compile (or load from numba's cache) the estimator's kernels on the default rig, so that the first vision
+    process after installing does not spend ~16 s of CPU compiling (``make`` runs this once)."""
+    from vision.aircraft import default_aircraft
+    from vision.camera import default_cameras
+
+    SurfaceEstimator(default_cameras(), default_aircraft(), VisionSettings())
