@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/resolution.py [--scenario paper-pitch] [--sizes 1280x1024,640x512] [--seed 5]
         [--duration 4] [--rate 25] [--psf SIGMA_PX] [--texture-filter pixel|centre] [--no-noise]
-        [--set key=value ...]
+        [--set key=value ...] [--render key=value ...]
 
 Per size: renders the scenario in memory with the default cameras for that size (``vision.camera.default_cameras``,
 intrinsics scaled with the image), runs ``surface`` from the scenario's first pose and prints the points tracked
@@ -50,6 +50,17 @@ def _overrides(items: list[str]) -> dict[str, Any]:
             raise SystemExit(f"--set {item}: no VisionSettings field {key!r}")
         kind = types[key]
         out[key] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
+    return out
+
+
+def _render_overrides(items: list[str]) -> dict[str, Any]:
+    types = {f.name: type(getattr(RenderSettings(), f.name)) for f in fields(RenderSettings)}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in types:
+            raise SystemExit(f"--render {item}: no RenderSettings field {key!r}")
+        out[key] = types[key](value)
     return out
 
 
@@ -103,9 +114,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--texture-filter", default="pixel", help="RenderSettings.texture_filter (pixel, centre)")
     ap.add_argument("--no-noise", action="store_true", help="no sensor noise")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a VisionSettings field")
+    ap.add_argument("--render", action="append", default=[], metavar="KEY=VALUE",
+                    help="a RenderSettings field (e.g. key_light=0 fill_light=0 ambient=1: no shading)")
     a = ap.parse_args(argv)
     noise = {"read_noise_dn": 0.0, "shot_noise_gain": 0.0} if a.no_noise else {}
-    render = RenderSettings(psf_sigma_px=a.psf, texture_filter=a.texture_filter, **noise)
+    render = RenderSettings(**{"psf_sigma_px": a.psf, "texture_filter": a.texture_filter, **noise,
+                               **_render_overrides(a.render)})
     overrides = _overrides(a.set)
     for text in a.sizes.split(","):
         w, h = _size(text)

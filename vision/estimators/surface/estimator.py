@@ -92,6 +92,10 @@ are partly common to all points of a view (shading and blur change with attitude
 away. The rotation covariance gets ``(floor_px / r_px)²`` rad² per axis, ``r_px`` the RMS image radius of the
 largest view's observed points (measured: 3σ coverage of pitch 0.91 without it at 1280×1024 on rig-3dof, pitch
 errors ~2× the 1σ at 640×512)."""
+_REWARP_MIN_RAD = float(np.radians(0.01))
+"""When the fitted attitude is farther than this from the predicted one, the patches are warped again at the fit
+and re-aligned (the warp's shape at a pose 0.3° off moves where a patch aligns by ~0.01 px: 640×512 paper-pitch
+roll-vs-pitch slope 0.00036 °/° warped at the prediction, 0.00015 at the truth)."""
 _SETTLE_FRAMES = 5
 """Measurements of this many ok frames from a re-acquisition on carry the flag ``reacquired``..."""
 _REACQ_SIGMA_FACTOR = 2.0
@@ -396,6 +400,42 @@ class SurfaceEstimator:
         st.last_px[not_cand] = uv_pred[not_cand]
         return idx[good], pos[good], len(idx)
 
+    def _fit(self, obs: list[PoseObservations], per_view: list[tuple[NDArray[np.int64], FloatArray]], R0: FloatArray,
+             c0: FloatArray) -> tuple[PoseFit | None, list[PoseObservations]]:
+        """Robust pose fit of ``obs`` from (R0, c0), gross outliers dropped and refitted once: the fit (None: too
+        few points left) and the kept observations; ``per_view`` (the views' point indices and pixels, one entry
+        per camera) loses the outliers, which count as misses."""
+        s = self.settings
+        fit = fit_pose(obs, R0, c0, fit_position=s.fit_position, huber_px=s.huber_px, min_residual_px=_MIN_RESIDUAL_PX)
+        fit_out, kept, keeps = refit_without_outliers(obs, fit, min_points=max(s.min_points, 4),
+                                                      fit_position=s.fit_position, huber_px=s.huber_px,
+                                                      min_residual_px=_MIN_RESIDUAL_PX)
+        kept_views = iter(keeps)  # obs (and keeps) have one entry per view with points, in view order
+        for v, (idx, px) in enumerate(per_view):
+            if len(idx) == 0:
+                continue
+            kk = next(kept_views)
+            bad = idx[~kk]
+            self.views[v].tracked[bad] = False
+            self.views[v].misses[bad] += 1
+            per_view[v] = (idx[kk], px[kk])
+        return fit_out, kept
+
+    def _realign(self, v: int, image: NDArray[np.uint8], R: FloatArray, c: FloatArray,
+                 found: tuple[NDArray[np.int64], FloatArray]) -> tuple[NDArray[np.int64], FloatArray]:
+        """View v's points ``found`` (indices (K,), pixels (K, 2)) aligned again from there with the surface warp at
+        pose (R, c): the indices and pixels of those still accepted (the others count as misses)."""
+        idx, px = found
+        if len(idx) == 0:
+            return found
+        st = self.views[v]
+        A, warp_off, _ = self._surface_warp.warp(self.cameras[v], st.X_sub_b[idx], R, c)
+        pos, good = self._align(st, image, px, A, warp_off, idx)
+        bad = idx[~good]
+        st.tracked[bad] = False
+        st.misses[bad] += 1
+        return idx[good], pos[good]
+
     def _map(self, fn: Callable[[_T], _R], items: Iterable[_T]) -> list[_R]:
         """``[fn(x) for x in items]``, the cameras' work on the thread pool when there is more than one item
         (OpenCV and numpy release the GIL in their inner loops; each call touches only its own view state)."""
@@ -634,21 +674,25 @@ class SurfaceEstimator:
         flags: list[str] = ["klt_fallback"] if self._klt_fallback else []
         fit: PoseFit | None = None
         if n_obs >= max(s.min_points, 4):
-            fit = fit_pose(obs, R_p, c_p, fit_position=s.fit_position, huber_px=s.huber_px,
-                           min_residual_px=_MIN_RESIDUAL_PX)
-            # Drop gross outliers and refit once.
-            fit, obs, keeps = refit_without_outliers(obs, fit, min_points=max(s.min_points, 4),
-                                                     fit_position=s.fit_position, huber_px=s.huber_px,
-                                                     min_residual_px=_MIN_RESIDUAL_PX)
-            kept_views = iter(keeps)  # obs (and keeps) have one entry per view with points, in view order
-            for v, (idx, px) in enumerate(per_view):
-                if len(idx) == 0:
-                    continue
-                kk = next(kept_views)
-                bad = idx[~kk]
-                self.views[v].tracked[bad] = False
-                self.views[v].misses[bad] += 1
-                per_view[v] = (idx[kk], px[kk])
+            fit, obs = self._fit(obs, per_view, R_p, c_p)
+            if fit is not None and not first and _angle_rad(fit.R_eb, R_p) > _REWARP_MIN_RAD:
+                # The patches were warped by the surface at the predicted pose; its error (the prediction misses
+                # the angular acceleration: ∝ −attitude on a sinusoid) biases where they align. Warp them again
+                # at the fitted pose, re-align from where they were found and fit again.
+                fit_1 = fit
+                R_f, c_f = fit.R_eb, fit.position_e_m
+                realigned = self._map(lambda v: self._realign(v, imgs[v], R_f, c_f, per_view[v]), views)
+                obs = []
+                for v, cam in enumerate(self.cameras):
+                    per_view[v] = realigned[v]
+                    idx, px = realigned[v]
+                    if len(idx):
+                        obs.append(PoseObservations(cam, undistort_to_ideal_pixels(cam, px), self.views[v].X_b[idx],
+                                                    np.ones(len(idx)), self.views[v].cluster[idx]))
+                if sum(len(o.uv_px) for o in obs) >= max(s.min_points, 4):
+                    fit, obs = self._fit(obs, per_view, fit_1.R_eb, fit_1.position_e_m)
+                else:
+                    fit = None
             n_obs = sum(len(o.uv_px) for o in obs)
         for v, (idx, px) in enumerate(per_view):
             st = self.views[v]
