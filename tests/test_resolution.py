@@ -24,35 +24,43 @@ FIDELITY_MAX_PX = 0.1
 """A rendered dot's centroid must be within this of where cv2.projectPoints puts it (worst dot)."""
 FIDELITY_MEAN_PX = 0.01
 """The mean offset over all dots (per axis) must be below this: no pixel-centre convention error."""
+FIDELITY_ATTITUDE_MEAN_PX = 0.03
+"""The mean offset of one attitude's dots (per axis, 7–12 dots each) must be below this (measured at most 0.020 px
+at 640×512, 0.011 at 800×600, 0.007 at 1001×777, 0.010 at 1920×1200; one dot scatters by ~0.02 px RMS)."""
 MIN_DOTS = 25
 
 SLOPE_SEED, SLOPE_DURATION_S, SLOPE_RATE_HZ = 5, 3.0, 25.0
 SLOPE_GOAL_DEG_PER_DEG = 2e-4
 """|least-squares slope| of an error axis against a moving truth axis wanted at 640×512 (noise, not structure)."""
-SLOPE_MAX_DEG_PER_DEG = {"paper-pitch": 1.0e-3, "rig-3dof": 1.5e-3}
-"""What is reached (measured, 3 s: paper-pitch roll vs pitch 0.00049 °/°, was 0.0018 with a single trilinear
-texture read and pixel-sized detection limits; rig-3dof worst pair 0.0009, was 0.0021)."""
-ROLL_RMS_MAX_DEG = {"paper-pitch": 0.022, "rig-3dof": 0.036}
-"""Roll RMS at 640×512 (measured 0.0164° / 0.0300°; was 0.031° / 0.041° before the fix)."""
+SLOPE_MAX_DEG_PER_DEG = {"paper-pitch": 3.5e-4, "rig-3dof": 1.2e-3}
+"""What is reached with sensor noise (measured, 3 s: paper-pitch roll vs pitch 0.00025 °/°, 0.00049 with the patches
+warped at the predicted pose only, 0.0018 with a single trilinear texture read and pixel-sized detection limits;
+rig-3dof worst pair 0.0008, was 0.0009 and 0.0021). The rest is mostly the reference frame's noise, frozen into the
+reference patches (docs/vision.md, "Accuracy and image size")."""
+ROLL_RMS_MAX_DEG = {"paper-pitch": 0.019, "rig-3dof": 0.024}
+"""Roll RMS at 640×512 (measured 0.0153° / 0.0178°; 0.0164° / 0.0300° warped at the prediction only, 0.031° /
+0.041° before that)."""
 MIN_POINTS_TOP = 60
 """Tracked points of the top view at 640×512 (detection limits scale with the model's image size; was 37)."""
+NOISE_FREE = RenderSettings(read_noise_dn=0.0, shot_noise_gain=0.0)
 
 PSF_SIGMA_PX = 0.7
 PSF_DETAIL_RATIO_MAX = 0.8
 """With the optical blur on, the jet's fine detail (Laplacian energy) must drop at least to this fraction."""
 
 
-def _dot_offsets(width: int, height: int) -> np.ndarray:
-    """Rendered − projected centroids (N, 2) px of flat round dots at several attitudes, both views."""
+def _dot_offsets(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rendered − projected centroids (N, 2) px of flat round dots at several attitudes, both views, and the index
+    (N,) of each dot's attitude in ``ATTITUDES_DEG``."""
     cameras = default_cameras(width, height)
     scale = width / REF_WIDTH_PX
     half = max(6, round(28 * scale))
-    offsets = []
+    offsets, which = [], []
     for cam_index, normal_axis in ((0, 2), (1, 1)):
         model, discs = _marker_model(normal_axis)
         cam = cameras[cam_index]
         with Renderer(model, cameras, FLAT) as renderer:
-            for att in ATTITUDES_DEG:
+            for k, att in enumerate(ATTITUDES_DEG):
                 q = quaternion_from_euler(np.deg2rad(att))
                 img = renderer.render(q, seed=0)[cam_index].astype(np.float64)
                 R = matrix_from_quaternion(q)
@@ -67,17 +75,21 @@ def _dot_offsets(width: int, height: int) -> np.ndarray:
                     vv, uu = np.mgrid[c[1] - half:c[1] + half + 1, c[0] - half:c[0] + half + 1]
                     measured = np.array([(uu * win).sum(), (vv * win).sum()]) / win.sum()
                     offsets.append(measured - e)
-    return np.array(offsets)
+                    which.append(k)
+    return np.array(offsets), np.array(which)
 
 
 @pytest.mark.parametrize(("width", "height"), SIZES)
 def test_rendered_points_match_projectpoints_at_every_size(width: int, height: int) -> None:
-    off = _dot_offsets(width, height)
+    off, which = _dot_offsets(width, height)
     assert len(off) >= MIN_DOTS, len(off)
     worst = float(np.hypot(*off.T).max())
     mean = np.abs(off.mean(axis=0))
     assert worst < FIDELITY_MAX_PX, (width, height, worst)
     assert np.all(mean < FIDELITY_MEAN_PX), (width, height, mean)
+    # no attitude-dependent offset either: the mean over each attitude's dots
+    per_attitude = np.array([off[which == k].mean(axis=0) for k in np.unique(which)])
+    assert np.all(np.abs(per_attitude) < FIDELITY_ATTITUDE_MEAN_PX), (width, height, per_attitude)
 
 
 def test_optical_blur_softens_the_texture_not_the_geometry() -> None:
@@ -118,9 +130,10 @@ def test_optical_blur_softens_the_texture_not_the_geometry() -> None:
         RenderSettings(texture_filter="centre", psf_sigma_px=0.5)
 
 
-def _sweep_640(scenario: str) -> tuple[np.ndarray, np.ndarray, int]:
-    """A 640×512 run of ``scenario`` through ``surface``: vision errors (N, 3) ° and truth Euler angles (N, 3) °
-    of its ok frames, and the top view's tracked points at the end."""
+def _sweep_640(scenario: str, render: RenderSettings | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """A 640×512 run of ``scenario`` through ``surface`` (rendered with ``render``, default the simulator's):
+    vision errors (N, 3) ° and truth Euler angles (N, 3) ° of its ok frames, and the top view's tracked points at the
+    end."""
     scen = make_scenario(scenario)
     t = np.arange(round(SLOPE_DURATION_S * SLOPE_RATE_HZ)) / SLOPE_RATE_HZ
     truth = scen.sample(t)
@@ -132,7 +145,7 @@ def _sweep_640(scenario: str) -> tuple[np.ndarray, np.ndarray, int]:
                               reference_position_m=(float(p0[0]), float(p0[1]), float(p0[2])))
     est = make_estimator("surface", cameras, model, settings)
     errs, angles = [], []
-    with Renderer(model, cameras) as r:
+    with Renderer(model, cameras, render) as r:
         for i in range(len(t)):
             imgs = r.render(truth.q_eb[i], truth.position_e_m[i], seed=frame_seed(SLOPE_SEED, i, 0))
             m = est.process(float(t[i]), imgs)
@@ -175,9 +188,12 @@ def test_vision_error_at_640_follows_the_attitude_less(scenario: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 18 (open): at 640×512 the roll error still follows pitch by "
-                                       "~5e-4 °/°, from each patch's own attitude-dependent alignment error")
-def test_vision_error_at_640_is_not_correlated_with_pitch() -> None:
-    err, angles, _ = _sweep_cached("paper-pitch")
-    slope = float(np.polyfit(angles[:, 1], err[:, 0], 1)[0])
-    assert abs(slope) < SLOPE_GOAL_DEG_PER_DEG, slope
+def test_vision_error_at_640_is_not_correlated_with_the_attitude_without_sensor_noise() -> None:
+    # Without sensor noise the chain (renderer, patch warp and alignment, pose fit) leaves no attitude-correlated
+    # error at 640×512 (measured 3 s: largest |slope| 0.00012 °/°, roll vs pitch 0.00011; 0.00032 with the
+    # patches warped at the predicted pose only). With noise, the reference frame's noise frozen into the reference
+    # patches adds a per-run structure (the test above).
+    err, angles, _ = _sweep_640("paper-pitch", NOISE_FREE)
+    assert len(err) > 0.9 * SLOPE_DURATION_S * SLOPE_RATE_HZ
+    worst = float(_slopes(err, angles).max())
+    assert worst < SLOPE_GOAL_DEG_PER_DEG, worst

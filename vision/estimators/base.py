@@ -59,6 +59,9 @@ class VisionSettings:
         surface_points_per_view: target number of tracked surface points per camera ("surface").
         surface_klt: always move "surface" points by KLT before the patch alignment; False starts the alignment
             at the predicted position and uses KLT only when too few points align (faster, as accurate).
+        surface_rewarp: warp the "surface" patches again at the fitted pose, re-align and refit when the fit is
+            more than 0.01° from the prediction (the warp's shape at the prediction biases the alignment; ~1.4×
+            the tracking CPU time). False: one alignment, warped at the prediction.
         template_half_px: half-size of the reference-appearance patches ("surface").
         template_iterations: Gauss–Newton iterations of the patch alignment.
         min_ncc: patches correlating less with their reference appearance are not used.
@@ -82,6 +85,7 @@ class VisionSettings:
     fit_position: bool = True
     surface_points_per_view: int = 160
     surface_klt: bool = False
+    surface_rewarp: bool = True
     template_half_px: int = 7
     template_iterations: int = 4
     min_ncc: float = 0.9

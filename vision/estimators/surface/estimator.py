@@ -94,8 +94,15 @@ largest view's observed points (measured: 3σ coverage of pitch 0.91 without it 
 errors ~2× the 1σ at 640×512)."""
 _REWARP_MIN_RAD = float(np.radians(0.01))
 """When the fitted attitude is farther than this from the predicted one, the patches are warped again at the fit
-and re-aligned (the warp's shape at a pose 0.3° off moves where a patch aligns by ~0.01 px: 640×512 paper-pitch
-roll-vs-pitch slope 0.00036 °/° warped at the prediction, 0.00015 at the truth)."""
+and re-aligned (``VisionSettings.surface_rewarp``). The constant-velocity prediction misses the angular
+acceleration (paper-pitch: up to 0.3° at 25 Hz, ∝ −pitch), and a patch warped at a pose that far off aligns
+hundredths of a pixel away: 640×512 paper-pitch without noise, roll-vs-pitch slope 0.00035 °/° warped at the
+prediction, 0.00015 warped at the truth and started at the prediction, 0.00012 warped and started at the truth."""
+_REWARP_ITERATIONS = 2
+"""Gauss–Newton steps of that re-alignment (it starts at the converged positions; the warp's change moves them by
+hundredths of a pixel)..."""
+_REWARP_FIT_ITERATIONS = 3
+"""...and Levenberg–Marquardt steps of the fit after it (from the first fit)."""
 _SETTLE_FRAMES = 5
 """Measurements of this many ok frames from a re-acquisition on carry the flag ``reacquired``..."""
 _REACQ_SIGMA_FACTOR = 2.0
@@ -335,13 +342,16 @@ class SurfaceEstimator:
         st.occluded[idx] = np.isfinite(d_hit) & (d_hit < d_pt - 2e-3)
 
     def _align(self, st: _ViewState, image: NDArray[np.uint8], start: FloatArray, A: FloatArray,
-               warp_off: FloatArray, idx: NDArray[np.int64]) -> tuple[FloatArray, BoolArray]:
+               warp_off: FloatArray, idx: NDArray[np.int64],
+               iterations: int | None = None) -> tuple[FloatArray, BoolArray]:
         """Reference-patch alignment of view points ``idx`` from ``start`` (K, 2) with the warp (K, P, 2) and its
-        centre derivative A (K, 2, 2): positions and acceptance."""
+        centre derivative A (K, 2, 2), ``iterations`` Gauss–Newton steps (default the settings'): positions and
+        acceptance."""
         st_tmpl = st.tmpl[idx]
         st_grad = st.tmpl_grad[idx]
         s = self.settings
-        pos, ncc = align_templates(image, start, A, st_tmpl, st_grad, self.half, s.template_iterations, warp_off,
+        n_iter = s.template_iterations if iterations is None else iterations
+        pos, ncc = align_templates(image, start, A, st_tmpl, st_grad, self.half, n_iter, warp_off,
                                    (st.tmpl_vecs[idx], st.tmpl_gram[idx]))
         shift = np.linalg.norm(pos - start, axis=1)
         good = (ncc >= s.min_ncc) & (shift <= s.max_patch_shift_px) & np.all(np.isfinite(pos), axis=1)
@@ -430,7 +440,7 @@ class SurfaceEstimator:
             return found
         st = self.views[v]
         A, warp_off, _ = self._surface_warp.warp(self.cameras[v], st.X_sub_b[idx], R, c)
-        pos, good = self._align(st, image, px, A, warp_off, idx)
+        pos, good = self._align(st, image, px, A, warp_off, idx, _REWARP_ITERATIONS)
         bad = idx[~good]
         st.tracked[bad] = False
         st.misses[bad] += 1
@@ -675,7 +685,7 @@ class SurfaceEstimator:
         fit: PoseFit | None = None
         if n_obs >= max(s.min_points, 4):
             fit, obs = self._fit(obs, per_view, R_p, c_p)
-            if fit is not None and not first and _angle_rad(fit.R_eb, R_p) > _REWARP_MIN_RAD:
+            if fit is not None and s.surface_rewarp and not first and _angle_rad(fit.R_eb, R_p) > _REWARP_MIN_RAD:
                 # The patches were warped by the surface at the predicted pose; its error (the prediction misses
                 # the angular acceleration: ∝ −attitude on a sinusoid) biases where they align. Warp them again
                 # at the fitted pose, re-align from where they were found and fit again.
@@ -690,7 +700,10 @@ class SurfaceEstimator:
                         obs.append(PoseObservations(cam, undistort_to_ideal_pixels(cam, px), self.views[v].X_b[idx],
                                                     np.ones(len(idx)), self.views[v].cluster[idx]))
                 if sum(len(o.uv_px) for o in obs) >= max(s.min_points, 4):
-                    fit, obs = self._fit(obs, per_view, fit_1.R_eb, fit_1.position_e_m)
+                    # the gross outliers are gone and the points moved by hundredths of a pixel: a few steps
+                    fit = fit_pose(obs, fit_1.R_eb, fit_1.position_e_m, fit_position=s.fit_position,
+                                   huber_px=s.huber_px, min_residual_px=_MIN_RESIDUAL_PX,
+                                   max_iterations=_REWARP_FIT_ITERATIONS)
                 else:
                     fit = None
             n_obs = sum(len(o.uv_px) for o in obs)
