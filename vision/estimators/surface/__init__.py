@@ -22,7 +22,9 @@ Per camera:
    appearance; a patch that no longer matches (low NCC, large correction) is not used. KLT (pyramidal, with
    a forward–backward check) moves the points first only when too few align from the prediction.
 4. **Pose**: robust joint reprojection fit over both cameras (:func:`vision.estimators.posefit.fit_pose`),
-   warm-started at the prediction; gross outliers dropped and refitted.
+   warm-started at the prediction; gross outliers dropped and refitted. When the fit moved from the prediction,
+   the patches are warped again at the fitted pose, re-aligned from where they were found and the pose refitted
+   (a warp at the prediction, which misses the angular acceleration, biases where a patch aligns).
 5. **1σ**: the larger of the fit covariance and its cluster-robust (sandwich) version over 10-cm surface
    regions (neighbouring points share shading/curvature errors), plus the **anchoring covariance**: points
    detected after the first frame inherit the pose error of the moment they were detected (their body
