@@ -60,8 +60,8 @@ class VisionSettings:
         surface_klt: always move "surface" points by KLT before the patch alignment; False starts the alignment
             at the predicted position and uses KLT only when too few points align (faster, as accurate).
         surface_rewarp: warp the "surface" patches again at the fitted pose, re-align and refit when the fit is
-            more than 0.01° from the prediction (the warp's shape at the prediction biases the alignment; ~1.4×
-            the tracking CPU time). False: one alignment, warped at the prediction.
+            more than 0.05° from the prediction (the warp's shape at the prediction biases the alignment; such
+            frames cost ~1.5× the tracking CPU time). False: one alignment, warped at the prediction.
         template_half_px: half-size of the reference-appearance patches ("surface").
         template_iterations: Gauss–Newton iterations of the patch alignment.
         min_ncc: patches correlating less with their reference appearance are not used.

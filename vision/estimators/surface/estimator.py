@@ -92,12 +92,14 @@ are partly common to all points of a view (shading and blur change with attitude
 away. The rotation covariance gets ``(floor_px / r_px)²`` rad² per axis, ``r_px`` the RMS image radius of the
 largest view's observed points (measured: 3σ coverage of pitch 0.91 without it at 1280×1024 on rig-3dof, pitch
 errors ~2× the 1σ at 640×512)."""
-_REWARP_MIN_RAD = float(np.radians(0.01))
+_REWARP_MIN_RAD = float(np.radians(0.05))
 """When the fitted attitude is farther than this from the predicted one, the patches are warped again at the fit
 and re-aligned (``VisionSettings.surface_rewarp``). The constant-velocity prediction misses the angular
-acceleration (paper-pitch: up to 0.3° at 25 Hz, ∝ −pitch), and a patch warped at a pose that far off aligns
-hundredths of a pixel away: 640×512 paper-pitch without noise, roll-vs-pitch slope 0.00035 °/° warped at the
-prediction, 0.00015 warped at the truth and started at the prediction, 0.00012 warped and started at the truth."""
+acceleration (paper-pitch: up to 0.3° at 25 Hz, ∝ −pitch; 0.02° at 100 Hz), and a patch warped at a pose that far
+off aligns hundredths of a pixel away: 640×512 paper-pitch without noise, roll-vs-pitch slope 0.00035 °/° warped
+at the prediction, 0.00015 warped at the truth and started at the prediction, 0.00012 warped and started at the
+truth. The bias grows with the miss, so below this one it is under ~0.00004 °/°, and a frame that close to its
+prediction (most frames at 100 Hz) is not paid twice."""
 _REWARP_ITERATIONS = 2
 """Gauss–Newton steps of that re-alignment (it starts at the converged positions; the warp's change moves them by
 hundredths of a pixel)..."""
