@@ -98,6 +98,33 @@ def gauss_markov_avar(tau_s: NDArray[np.float64], time_constant_s: float, varian
     return np.asarray(variance * time_constant_s**2 / tau_s**2 * (2 * u - 3 + 4 * np.exp(-u) - np.exp(-2 * u)))
 
 
+def _nnls_small(A: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """argmin ‖A x − b‖ subject to x ≥ 0 for a few columns (A (M, K), K ≤ 12; b (M,)), exactly: the optimum is
+    the unconstrained least-squares solution on its own support, so every support is tried and the best
+    non-negative one kept (2^K small solves). The same minimiser as ``scipy.optimize.nnls`` (Lawson–Hanson) to
+    rounding, without importing scipy.optimize (half a second of every command's start-up); more columns use it."""
+    k = A.shape[1]
+    if k > 12:
+        from scipy.optimize import nnls  # (imported where used)
+
+        return np.asarray(nnls(A, b)[0], dtype=np.float64)
+    best = np.zeros(k)
+    best_r = float(b @ b)
+    for mask in range(1, 1 << k):
+        cols = [c for c in range(k) if mask >> c & 1]
+        sub = A[:, cols]
+        x, *_ = np.linalg.lstsq(sub, b, rcond=None)
+        if np.any(x < 0.0):
+            continue
+        r = b - sub @ x
+        rr = float(r @ r)
+        if rr < best_r:
+            best_r = rr
+            best = np.zeros(k)
+            best[cols] = x
+    return best
+
+
 def flicker_weights(times_s: tuple[float, ...], bias_instability: float) -> NDArray[np.float64]:
     """Stationary variances (unit²) of the Gauss–Markov processes with ``times_s`` whose summed Allan deviation
     is flat at ``0.664·bias_instability`` for τ in [2·min(T), max(T)] (non-negative least squares)."""
@@ -110,9 +137,7 @@ def flicker_weights(times_s: tuple[float, ...], bias_instability: float) -> NDAr
     lo, hi = 2.0 * times_s[0], times_s[-1]
     taus = np.geomspace(lo, max(hi, 1.01 * lo), 80)
     A = np.stack([gauss_markov_avar(taus, T, 1.0) for T in times_s], axis=1)
-    from scipy.optimize import nnls  # (imported where used: start-up of every command)
-
-    w, _ = nnls(A, np.ones(taus.size))
+    w = _nnls_small(A, np.ones(taus.size))
     return np.asarray(w * (FLICKER_FLOOR_FACTOR * bias_instability) ** 2, dtype=np.float64)
 
 

@@ -159,3 +159,23 @@ def test_model_adev_matches_a_simulated_curve_and_the_plan_rejects_bad_targets()
         static_run_plan(model, "gyro", target="everything")
     with pytest.raises(RigInputError, match="sensor"):
         sensor_terms(model, "magnetometer")
+
+
+def test_flicker_weights_nnls_matches_scipy() -> None:
+    """The exact small non-negative least squares (every support tried) that replaced scipy.optimize.nnls in the
+    start-up path finds scipy's minimiser, here on random designs where some weights are active at 0."""
+    from scipy.optimize import nnls
+
+    from imu.model import _nnls_small
+
+    rng = np.random.default_rng(3)
+    clipped = 0
+    for k in range(1, 7):
+        for _ in range(10):
+            A = rng.normal(size=(40, k))
+            b = rng.normal(size=40)
+            x_ref = nnls(A, b)[0]
+            x = _nnls_small(A, b)
+            clipped += int(np.sum(x_ref == 0.0))
+            np.testing.assert_allclose(x, x_ref, rtol=0.0, atol=1e-12 * max(1.0, float(np.max(np.abs(x_ref)))))
+    assert clipped > 0  # the constraint was active somewhere
