@@ -34,7 +34,10 @@ from fusion.filter_settings import FilterSettings, resolve_kernels
 from fusion.filter_state import EMPTY_BLOCK, IDENTITY_C, FilterState, HistoryRecord, Vec3
 from fusion.vision_noise import correlated_excess_variance, frame_correlation
 
-__all__ = ["ErrorStateCore"]
+__all__ = ["COV_BLOCK_TOL_S", "ErrorStateCore"]
+
+COV_BLOCK_TOL_S = 1e-9
+"""A covariance block within this of ``covariance_interval_s`` (s) is complete (float sums of whole intervals)."""
 
 _INIT, _VIS_OK, _COAST, _GRAV, _VIS_REJ, _REINIT, _GAP, _YAW_UNOBS = (
     FLAG_BITS[k]
@@ -108,7 +111,11 @@ class ErrorStateCore:
         self._q_diag_rate_hold[3:6] += s.gyro_temp_drift_rw_rad_s2_rthz**2
         if not self._nk:
             self._q_diag_rate = self._q_diag_rate_hold
-        self._cov_interval_s = s.covariance_interval_s
+        # A block is complete once Σdt reaches the interval less 1 ns: Σdt of whole IMU intervals equals the
+        # interval exactly in real arithmetic (10 × 1 ms), and the float sum's last bit would otherwise decide
+        # whether the block ends at this sample or the next (a one-ulp change of imu_delay_s moved every later
+        # block and the start-up covariance by ~0.1 %).
+        self._cov_interval_s = s.covariance_interval_s - COV_BLOCK_TOL_S
         self._T = np.zeros((3, self._n))  # scratch: the attitude rows of the error transition
         self._gate_vision = s.vision_gate_nis
         self._gate_gravity = s.gravity_gate_nis
