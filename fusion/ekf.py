@@ -138,15 +138,25 @@ def _as3(v: Any, what: str) -> Vec3:
     return (x, y, z)
 
 
-def _vision_clock_cov(w_b: Vec3, p_att: list[float], P: FloatArray) -> list[float]:
+def _vision_clock_cov(w_b: Vec3, p_att: list[float], c: Vec3, v: float) -> list[float]:
     """Attitude covariance (row-major 9) of an output stamped in the vision clock (``t_imu − t̂_d``): its error is
-    ``δθ + ω δt_d``, so ``P_att + ω P_td,θ + P_θ,td ωᵀ + σ_td² ω ωᵀ`` (``P`` the full covariance, the time offset
-    last; ``w_b`` rad/s)."""
-    # Scalar form (per output sample: numpy's per-call overhead on 3-vectors would dominate).
-    c0, c1, c2 = P[:3, -1].tolist()
-    v = float(P[-1, -1])
-    c, w = (c0, c1, c2), w_b
-    return [p_att[3 * i + j] + (c[i] * w[j] + w[i] * c[j] + v * w[i] * w[j]) for i in range(3) for j in range(3)]
+    ``δθ + ω δt_d``, so ``P_att + ω P_td,θ + P_θ,td ωᵀ + σ_td² ω ωᵀ`` (``c`` = P_θ,td (3,), ``v`` = σ_td², s²;
+    ``w_b`` rad/s)."""
+    # Scalar form, unrolled (per output sample: numpy's per-call overhead on 3-vectors would dominate).
+    c0, c1, c2 = c
+    w0, w1, w2 = w_b
+    vw0, vw1, vw2 = v * w0, v * w1, v * w2
+    return [
+        p_att[0] + (c0 * w0 + w0 * c0 + vw0 * w0),
+        p_att[1] + (c0 * w1 + w0 * c1 + vw0 * w1),
+        p_att[2] + (c0 * w2 + w0 * c2 + vw0 * w2),
+        p_att[3] + (c1 * w0 + w1 * c0 + vw1 * w0),
+        p_att[4] + (c1 * w1 + w1 * c1 + vw1 * w1),
+        p_att[5] + (c1 * w2 + w1 * c2 + vw1 * w2),
+        p_att[6] + (c2 * w0 + w2 * c0 + vw2 * w0),
+        p_att[7] + (c2 * w1 + w2 * c1 + vw2 * w1),
+        p_att[8] + (c2 * w2 + w2 * c2 + vw2 * w2),
+    ]
 
 
 class AttitudeFilter:
@@ -173,6 +183,7 @@ class AttitudeFilter:
         self._horizon_s = s.delay_horizon_s
         self._history_s = s.history_s
         self._vision_clock = s.time_offset_state and s.time_offset_output_clock == "vision"
+        self._td_out = s.time_offset_state
         self.reset()
 
     # --- public API -----------------------------------------------------------------------------------------
@@ -414,7 +425,9 @@ class AttitudeFilter:
         rate = core.corrected_rate(self._newest_g, bias)
         vx = core.vis_excess
         # + the variance vision's frame-to-frame correlated error leaves in the estimate (fusion.vision_noise)
-        p = st.P[:3, :3].ravel().tolist()
+        # (nested tolist of the 3×3 view: ravel() of the strided block would copy first)
+        r0, r1, r2 = st.P[:3, :3].tolist()
+        p = [r0[0], r0[1], r0[2], r1[0], r1[1], r1[2], r2[0], r2[1], r2[2]]
         p[0] += vx[0]
         p[4] += vx[1]
         p[8] += vx[2]
@@ -437,7 +450,8 @@ class AttitudeFilter:
             else:
                 assert self._last_out_t is not None
                 t = self._last_out_t
-            p = _vision_clock_cov(rate, p, st.P)
+            c0, c1, c2 = st.P[:3, -1].tolist()
+            p = _vision_clock_cov(rate, p, (c0, c1, c2), float(st.P[-1, -1]))
         return t, q, rate, p, bias
 
     def estimate(self) -> FusedEstimate | None:
@@ -471,10 +485,14 @@ class AttitudeFilter:
                     + c * (a * p[6] + b * p[7] + c * p[8])
                 )
             sigma = tuple(math.sqrt(max(v, 0.0)) for v in var)
-        # one array for the vectors (views into it): one numpy call instead of six per sample
-        v = np.array((*qt, *e, *rates, *wt, *sigma, *bias), dtype=np.float64)
+        # one array for the vectors and matrices (views into it): one numpy call instead of eight per sample
+        st = core.st
+        v = np.array((*qt, *e, *rates, *wt, *sigma, *bias, *p, *st.C), dtype=np.float64)
+        if self._td_out:
+            td, td_sigma = st.td, math.sqrt(max(float(st.P[-1, -1]), 0.0))
+        else:
+            td = td_sigma = math.nan
         return FusedEstimate(
-            cov_rotvec_rad2=np.array(p, dtype=np.float64).reshape(3, 3),
             t_s=t,
             q_eb=v[0:4],
             euler_rad=v[4:7],
@@ -482,10 +500,12 @@ class AttitudeFilter:
             body_rate_rad_s=v[10:13],
             sigma_rad=v[13:16],
             gyro_bias_rad_s=v[16:19],
-            nis=core.st.nis,
+            nis=st.nis,
             flags=FusionFlags.from_bits(core.output_bits()),
-            gyro_correction=core.c_matrix(),
-            **self._time_offset(),
+            gyro_correction=v[28:37].reshape(3, 3),
+            cov_rotvec_rad2=v[19:28].reshape(3, 3),
+            time_offset_s=td,
+            time_offset_sigma_s=td_sigma,
         )
 
     def _time_offset(self) -> dict[str, float]:
