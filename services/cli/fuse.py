@@ -5,13 +5,13 @@ The filter's noise settings for an :mod:`imu` preset come from :func:`imu.filter
 
 from __future__ import annotations
 
+import sys
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 import typer
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from fusion.ekf import FLAG_BITS, FilterSettings
 from fusion.errors import RigInputError
@@ -89,24 +89,28 @@ def register(app: typer.Typer) -> None:
                 learned.append("no still stretch (>= 2 s): gyro white noise left at the default")
         if config is not None:
             settings = load_filter_config(config, settings)
-        n = len(imu_table)
-        with Progress(
-            TextColumn("fuse"),
-            BarColumn(),
-            TextColumn("{task.completed}/{task.total} IMU samples"),
-            TimeRemainingColumn(),
-            transient=True,
-            console=_stderr_console(),
-        ) as bar:
-            task = bar.add_task("fuse", total=n)
+        counters: dict[str, int] = {}
+        if not sys.stderr.isatty():  # no terminal, no bar (and no rich.progress import: ~0.1 s of start-up)
+            table = fuse_offline(imu_table, vision_table, settings, smooth=smooth, counters_out=counters)
+        else:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-            def progress(done: int, total: int) -> None:
-                bar.update(task, completed=done, total=total)
+            with Progress(
+                TextColumn("fuse"),
+                BarColumn(),
+                TextColumn("{task.completed}/{task.total} IMU samples"),
+                TimeRemainingColumn(),
+                transient=True,
+                console=_stderr_console(),
+            ) as bar:
+                task = bar.add_task("fuse", total=len(imu_table))
 
-            counters: dict[str, int] = {}
-            table = fuse_offline(
-                imu_table, vision_table, settings, smooth=smooth, progress=progress, counters_out=counters
-            )
+                def progress(done: int, total: int) -> None:
+                    bar.update(task, completed=done, total=total)
+
+                table = fuse_offline(
+                    imu_table, vision_table, settings, smooth=smooth, progress=progress, counters_out=counters
+                )
         comments = [
             f"rig fuse --imu {imu}"
             + (f" --vision {vision}" if vision else "")
@@ -134,7 +138,7 @@ def register(app: typer.Typer) -> None:
                 err=True,
             )
         typer.echo(
-            f"fused {len(table)} of {n} IMU samples -> {out}"
+            f"fused {len(table)} of {len(imu_table)} IMU samples -> {out}"
             f" ({'smoothed' if smooth else 'forward filter'}; {coasting} samples coasting on IMU only)",
             err=True,
         )
