@@ -208,11 +208,20 @@ def _to_vision_clock(
     # From the sample nearest to τ, towards its neighbour on τ's side (forwards or backwards in time).
     k = np.clip(np.searchsorted(t, tau), 1, max(n - 1, 1))
     j = np.where(np.abs(tau - t[k - 1]) <= np.abs(t[np.minimum(k, n - 1)] - tau), k - 1, np.minimum(k, n - 1))
-    # Usually (|t̂_d| below half an IMU interval) every sample is its own nearest: then views instead of gathers.
-    own = bool(np.array_equal(j, np.arange(n)))
+    # Usually (|t̂_d| below half an IMU interval) every sample is its own nearest: then views instead of gathers;
+    # where only a few are not (a start-up transient of t̂_d), copies with those rows gathered.
+    moved = np.flatnonzero(j != np.arange(n))
+    own = moved.size == 0
+    few = moved.size <= n // 8
 
     def at_j(a: FloatArray) -> FloatArray:
-        return a if own else a[j]
+        if own:
+            return a
+        if not few:
+            return a[j]
+        out = a.copy()
+        out[moved] = a[j[moved]]
+        return out
 
     tj, wj = at_j(t), at_j(w)
     h = tau - tj
@@ -227,7 +236,7 @@ def _to_vision_clock(
     v = at_j(var_td)
     cw = c[:, :, None] * wj[:, None, :]
     # ((P + cw) + cwᵀ) + σ² ω ωᵀ, summed in place (the same operations in the same order as the expression)
-    P_out = P_att.copy() if own else P_att[j]
+    P_out = P_att.copy() if own else at_j(P_att)
     P_out += cw
     P_out += cw.transpose(0, 2, 1)
     ww = wj[:, :, None] * wj[:, None, :]
