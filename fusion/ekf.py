@@ -88,6 +88,7 @@ from fusion.filter_records import (
     FusionFlags,
     UpdateResult,
     VisionMeasurement,
+    fused_estimate_from_fields,
 )
 from fusion.filter_settings import CALIBRATION_MODES, FilterSettings
 from fusion.filter_state import FilterState, HistoryRecord, Vec3
@@ -492,20 +493,22 @@ class AttitudeFilter:
             td, td_sigma = st.td, math.sqrt(max(float(st.P[-1, -1]), 0.0))
         else:
             td = td_sigma = math.nan
-        return FusedEstimate(
-            t_s=t,
-            q_eb=v[0:4],
-            euler_rad=v[4:7],
-            euler_rate_rad_s=v[7:10],
-            body_rate_rad_s=v[10:13],
-            sigma_rad=v[13:16],
-            gyro_bias_rad_s=v[16:19],
-            nis=st.nis,
-            flags=FusionFlags.from_bits(core.output_bits()),
-            gyro_correction=v[28:37].reshape(3, 3),
-            cov_rotvec_rad2=v[19:28].reshape(3, 3),
-            time_offset_s=td,
-            time_offset_sigma_s=td_sigma,
+        return fused_estimate_from_fields(
+            {
+                "t_s": t,
+                "q_eb": v[0:4],
+                "euler_rad": v[4:7],
+                "euler_rate_rad_s": v[7:10],
+                "body_rate_rad_s": v[10:13],
+                "sigma_rad": v[13:16],
+                "gyro_bias_rad_s": v[16:19],
+                "nis": st.nis,
+                "flags": FusionFlags.from_bits(core.output_bits()),
+                "gyro_correction": v[28:37].reshape(3, 3),
+                "cov_rotvec_rad2": v[19:28].reshape(3, 3),
+                "time_offset_s": td,
+                "time_offset_sigma_s": td_sigma,
+            }
         )
 
     def _time_offset(self) -> dict[str, float]:

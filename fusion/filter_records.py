@@ -22,6 +22,7 @@ __all__ = [
     "FusionFlags",
     "UpdateResult",
     "VisionMeasurement",
+    "fused_estimate_from_fields",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -111,6 +112,15 @@ class FusedEstimate:
     """Camera-to-IMU time offset estimate t̂_d, s (``t_imu = t_cam + t_d``; NaN unless estimated)."""
     time_offset_sigma_s: float = math.nan
     """Its 1σ, s."""
+
+
+def fused_estimate_from_fields(values: dict[str, object]) -> FusedEstimate:
+    """A :class:`FusedEstimate` from ``values``, every field by name, without the frozen dataclass's ``__init__``
+    (one ``object.__setattr__`` per field: the live API builds a record per IMU sample and that was ~5 % of it).
+    The caller passes every field (tests check the names)."""
+    est = object.__new__(FusedEstimate)
+    est.__dict__.update(values)
+    return est
 
 
 @dataclass(frozen=True)

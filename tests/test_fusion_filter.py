@@ -794,3 +794,22 @@ def test_missing_temperature_samples_hold_the_last_one() -> None:
     assert not filt.state.temp_hold
     est = filt.estimate()
     assert est is not None and np.all(np.isfinite(est.gyro_bias_rad_s))
+
+
+def test_live_estimate_record_has_every_field() -> None:
+    """The live estimate is built without the dataclass's __init__ (speed): it must carry exactly its fields, and
+    compare equal to one built through __init__."""
+    f = AttitudeFilter(FilterSettings(time_offset_state=True))
+    est = None
+    for i in range(60):
+        if i == 5:
+            f.add_vision(i * 0.005, (1.0, 0.0, 0.0, 0.0), (0.01, 0.01, 0.01))
+        est = f.add_imu(i * 0.005, (0.01, 0.0, 0.0), (0.0, 0.0, -9.80665)) or est
+    assert est is not None
+    names = [fl.name for fl in dataclasses.fields(FusedEstimate)]
+    assert sorted(vars(est)) == sorted(names)
+    again = FusedEstimate(**{n: getattr(est, n) for n in names})
+    assert all(np.array_equal(getattr(again, n), getattr(est, n), equal_nan=True) for n in names if n != "flags")
+    assert again.flags == est.flags and np.isfinite(est.time_offset_s)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        est.t_s = 0.0  # type: ignore[misc]
