@@ -148,8 +148,9 @@ def test_fuse_imu_file_from_elsewhere_says_which_settings_and_what_to_give(run_d
 
 
 def test_fuse_start_up_imports_only_what_it_uses() -> None:
-    """`rig fuse` (a batch tool timed start-up included) does not import zenoh, the renderer, OpenCV, matplotlib or
-    scipy's statistics / signal / interpolation modules; what it computes without them — the simulator low-pass's
+    """`rig fuse` (a batch tool timed start-up included) does not import zenoh, the renderer, OpenCV, matplotlib,
+    scipy's statistics / signal / interpolation / optimisation modules or rich's progress bar (its module; the bar
+    is imported on a terminal only); what it computes without them — the simulator low-pass's
     group delay and the chi-square gate thresholds — equals scipy's to the last bit."""
     code = (
         "import sys, json\n"
@@ -160,7 +161,8 @@ def test_fuse_start_up_imports_only_what_it_uses() -> None:
         "from imu.presets import get_preset\n"
         "s = settings_for_imu_model(get_preset('mpu6050'), 1000.0)\n"
         "out = [s.vision_gate_nis, s.gravity_gate_nis, s.imu_delay_s, _lowpass_delay_s(5.0, 1000.0)]\n"
-        "heavy = ('zenoh', 'cv2', 'moderngl', 'matplotlib', 'scipy.stats', 'scipy.signal', 'scipy.interpolate')\n"
+        "heavy = ('zenoh', 'cv2', 'moderngl', 'matplotlib', 'scipy.stats', 'scipy.signal', 'scipy.interpolate',"
+        " 'scipy.optimize', 'rich.progress')\n"
         "print(json.dumps([out, sorted(m for m in heavy if m in sys.modules)]))\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
