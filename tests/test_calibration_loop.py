@@ -30,7 +30,11 @@ FOCAL_TOL_PCT = 0.1
 PRINCIPAL_TOL_PX = 1.5
 ROTATION_TOL_DEG = 0.15
 CENTRE_TOL_MM = 10.0
-VISION_RATIO_MAX = 1.25
+CAMERA_ERROR_MAX_DEG = 0.025
+"""What the cameras may add to vision's total-angle RMS, as the root of the difference of squares against the run
+with the true cameras (measured: calibrated 0.008°, and 0.020° with the vision of the previous release, which then
+had 0.034° with the true cameras; the negative control's 0.1° turn of one camera adds 0.042–0.052°). An additive
+figure, so that a better vision does not make calibrated cameras fail a ratio to its smaller error."""
 """Vision RMS with calibrated cameras / with the true cameras."""
 
 
@@ -101,11 +105,16 @@ def test_other_tables_of_the_rig_file_are_kept(loop: dict[str, object]) -> None:
     assert cal_t["cameras"]["top"]["K"] != run_t["cameras"]["top"]["K"]
 
 
+def _excess_deg(rms_deg: float, rms_true_deg: float) -> float:
+    """The RMS the cameras add: √(rms² − rms_true²), 0 if the run is no worse than with the true cameras."""
+    return float(np.sqrt(max(rms_deg**2 - rms_true_deg**2, 0.0)))
+
+
 def test_vision_with_calibrated_cameras(loop: dict[str, object]) -> None:
     run, cal, base = loop["run"], loop["cal"], loop["base"]
     rms_true = _vision_rms(run, run / "rig.toml", "vision_true.csv")  # type: ignore[operator, arg-type]
     rms_cal = _vision_rms(run, cal, "vision_cal.csv")  # type: ignore[arg-type]
-    assert rms_cal / rms_true <= VISION_RATIO_MAX, (rms_cal, rms_true)
+    assert _excess_deg(rms_cal, rms_true) <= CAMERA_ERROR_MAX_DEG, (rms_cal, rms_true)
     # negative control: the side camera turned by 0.1° about north must fail the same check (the vision
     # estimate is insensitive to focal length but not to the cameras' relative rotation)
     import cv2
@@ -119,7 +128,7 @@ def test_vision_with_calibrated_cameras(loop: dict[str, object]) -> None:
     side["t_ce_m"] = (dR @ np.array(side["t_ce_m"])).tolist()
     bad.write_text(tomli_w.dumps(data))
     rms_bad = _vision_rms(run, bad, "vision_bad.csv")  # type: ignore[arg-type]
-    assert rms_bad / rms_true > VISION_RATIO_MAX, (rms_bad, rms_true)
+    assert _excess_deg(rms_bad, rms_true) > CAMERA_ERROR_MAX_DEG, (rms_bad, rms_true)
 
 
 def test_relative_keeps_pairs_in_step_when_a_photo_is_unreadable(loop: dict[str, object]) -> None:

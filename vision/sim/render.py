@@ -645,11 +645,12 @@ class Renderer:
             raise RenderError(f"render: need matching finite poses, got q {q.shape}, position {p.shape}")
         R = matrix_from_quaternion(q).reshape(-1, 3, 3)
         images = []
-        # this renderer's context made current: another renderer opened since leaves its own current, and drawing
-        # here would go into it
-        with self.ctx:
-            for ci, view in enumerate(self._views):
-                images.append(self._render_view(view, R, p, frame_seed(seed, 0, ci)))
+        # This renderer's context made current: another renderer opened since leaves its own current, and drawing
+        # here would go into it. Entered only, never exited: moderngl's exit restores the context current before
+        # (none, for a standalone context), and a renderer built later on this shared context would then have none.
+        self.ctx.__enter__()
+        for ci, view in enumerate(self._views):
+            images.append(self._render_view(view, R, p, frame_seed(seed, 0, ci)))
         return images
 
     def _render_view(self, view: _View, R: FloatArray, p: FloatArray, seed: int) -> U8Array:
