@@ -340,68 +340,59 @@ def _parse_rows_k(text: Any, out: FloatArray) -> int:
                 neg = text[pos] == 45
                 pos += 1
             if pos + 2 < size and text[pos] == 110 and text[pos + 1] == 97 and text[pos + 2] == 110 and not neg:
-                out[i, j] = math.nan  # "nan" (as Python and numpy write it)
+                v = math.nan  # "nan" (as Python and numpy write it)
                 pos += 3
-                if pos < size and text[pos] == (44 if j < m - 1 else 10):
-                    pos += 1
-                elif not (j == m - 1 and pos == size):
-                    return -1 - i
-                continue
-            if pos + 2 < size and text[pos] == 105 and text[pos + 1] == 110 and text[pos + 2] == 102:
-                out[i, j] = -math.inf if neg else math.inf  # "inf", "-inf"
+            elif pos + 2 < size and text[pos] == 105 and text[pos + 1] == 110 and text[pos + 2] == 102:
+                v = math.inf  # "inf", "-inf"
                 pos += 3
-                if pos < size and text[pos] == (44 if j < m - 1 else 10):
-                    pos += 1
-                elif not (j == m - 1 and pos == size):
-                    return -1 - i
-                continue
-            mant = 0
-            digits = 0
-            exp10 = 0
-            while pos < size and 48 <= text[pos] <= 57:
-                if mant > 0 or text[pos] != 48:
-                    if mant >= 100_000_000_000_000_000:  # (more digits than an int64 holds: not exact here)
-                        return -1 - i
-                    mant = mant * 10 + (text[pos] - 48)
-                digits += 1
-                pos += 1
-            if pos < size and text[pos] == 46:
-                pos += 1
+            else:
+                mant = 0
+                digits = 0
+                exp10 = 0
                 while pos < size and 48 <= text[pos] <= 57:
                     if mant > 0 or text[pos] != 48:
-                        if mant >= 100_000_000_000_000_000:
+                        if mant >= 100_000_000_000_000_000:  # (more digits than an int64 holds: not exact here)
                             return -1 - i
                         mant = mant * 10 + (text[pos] - 48)
-                    exp10 -= 1
                     digits += 1
                     pos += 1
-            if digits == 0:
-                return -1 - i
-            if pos < size and (text[pos] == 101 or text[pos] == 69):
-                pos += 1
-                eneg = False
-                if pos < size and (text[pos] == 45 or text[pos] == 43):
-                    eneg = text[pos] == 45
+                if pos < size and text[pos] == 46:
                     pos += 1
-                e = 0
-                ed = 0
-                while pos < size and 48 <= text[pos] <= 57 and ed < 6:
-                    e = e * 10 + (text[pos] - 48)
-                    ed += 1
-                    pos += 1
-                if ed == 0:
+                    while pos < size and 48 <= text[pos] <= 57:
+                        if mant > 0 or text[pos] != 48:
+                            if mant >= 100_000_000_000_000_000:
+                                return -1 - i
+                            mant = mant * 10 + (text[pos] - 48)
+                        exp10 -= 1
+                        digits += 1
+                        pos += 1
+                if digits == 0:
                     return -1 - i
-                exp10 += -e if eneg else e
-            if mant > _MAX_EXACT_INT:
-                return -1 - i
-            if mant == 0:
-                v = 0.0
-            elif 0 <= exp10 <= 22:
-                v = float(mant) * _P10[exp10]
-            elif -22 <= exp10 < 0:
-                v = float(mant) / _P10[-exp10]
-            else:
-                return -1 - i
+                if pos < size and (text[pos] == 101 or text[pos] == 69):
+                    pos += 1
+                    eneg = False
+                    if pos < size and (text[pos] == 45 or text[pos] == 43):
+                        eneg = text[pos] == 45
+                        pos += 1
+                    e = 0
+                    ed = 0
+                    while pos < size and 48 <= text[pos] <= 57 and ed < 6:
+                        e = e * 10 + (text[pos] - 48)
+                        ed += 1
+                        pos += 1
+                    if ed == 0:
+                        return -1 - i
+                    exp10 += -e if eneg else e
+                if mant > _MAX_EXACT_INT:
+                    return -1 - i
+                if mant == 0:
+                    v = 0.0
+                elif 0 <= exp10 <= 22:
+                    v = float(mant) * _P10[exp10]
+                elif -22 <= exp10 < 0:
+                    v = float(mant) / _P10[-exp10]
+                else:
+                    return -1 - i
             out[i, j] = -v if neg else v
             want = 44 if j < m - 1 else 10
             if pos < size and text[pos] == want:
