@@ -71,6 +71,7 @@ import math
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -837,18 +838,32 @@ def _covariance(cameras: Sequence[Camera], fine: _FineResult, s: RegistrationSet
     if A:
         Am = np.asarray(A)
         C_re = C_gn + sigma_b2 * (H_inv @ (Am.T @ Am) @ H_inv)
-    _, ids = np.unique(np.concatenate(cl), return_inverse=True)
+    C = _widened(C_re, _cluster_sandwich(J_all, r_all, np.concatenate(cl), H_inv))
+    return np.asarray(C[:6, :6], dtype=np.float64)
+
+
+def _cluster_sandwich(J: FloatArray, r: FloatArray, clusters: NDArray[np.int64],
+                      H_inv: NDArray[np.floating[Any]]) -> FloatArray | None:
+    """Cluster-robust (sandwich) covariance of a least-squares fit with Jacobian J (n, k), residuals r (n,) and
+    (JᵀJ)⁻¹ ``H_inv``, the rows grouped by the labels ``clusters`` (n,): ``H⁻¹ (Σ_g s_g s_gᵀ) H⁻¹ · g/(g−1)`` with
+    ``s_g`` the sum of the group's ``J_i r_i``. None with fewer than two groups."""
+    _, ids = np.unique(clusters, return_inverse=True)
     ng = int(ids.max()) + 1
-    if ng >= 2:
-        S = np.zeros((ng, k))
-        np.add.at(S, ids.reshape(-1), J_all * r_all[:, None])
-        C_cl = H_inv @ (S.T @ S) @ H_inv * (ng / (ng - 1.0))
-    else:
-        C_cl = C_re
-    d_re, d_cl = np.sqrt(np.diag(C_re)), np.sqrt(np.diag(C_cl))
-    d = np.maximum(d_re, d_cl)
-    corr = C_re / np.outer(d_re, d_re)
-    return np.asarray((corr * np.outer(d, d))[:6, :6], dtype=np.float64)
+    if ng < 2:
+        return None
+    S = np.zeros((ng, J.shape[1]))
+    np.add.at(S, ids.reshape(-1), J * r[:, None])
+    return np.asarray(H_inv @ (S.T @ S) @ H_inv * (ng / (ng - 1.0)), dtype=np.float64)
+
+
+def _widened(C: NDArray[np.floating[Any]], C_other: FloatArray | None) -> FloatArray:
+    """``C`` with each parameter's 1σ raised to ``C_other``'s where that is larger, keeping ``C``'s
+    correlations (``C`` itself if there is no ``C_other``)."""
+    if C_other is None:
+        return np.asarray(C, dtype=np.float64)
+    d_c = np.sqrt(np.diag(C))
+    d = np.maximum(d_c, np.sqrt(np.diag(C_other)))
+    return np.asarray(C / np.outer(d_c, d_c) * np.outer(d, d), dtype=np.float64)
 
 
 # --- photometric stage: textured patches against the model's predicted appearance ----------------------------------
@@ -953,15 +968,7 @@ def _photo_covariance(J: FloatArray, r: FloatArray, cells: NDArray[np.int64], vi
     except np.linalg.LinAlgError:
         return None
     C_gn = float(r @ r) / (n - 6) * H_inv
-    _, ids = np.unique(np.repeat(cells, 2), return_inverse=True)
-    ng = int(ids.max()) + 1
-    C = C_gn
-    if ng >= 2:
-        S = np.zeros((ng, 6))
-        np.add.at(S, ids.reshape(-1), J * r[:, None])
-        C_cl = H_inv @ (S.T @ S) @ H_inv * (ng / (ng - 1.0))
-        d_gn, d = np.sqrt(np.diag(C_gn)), np.maximum(np.sqrt(np.diag(C_gn)), np.sqrt(np.diag(C_cl)))
-        C = C_gn / np.outer(d_gn, d_gn) * np.outer(d, d)
+    C = _widened(C_gn, _cluster_sandwich(J, r, np.repeat(cells, 2), H_inv))
     rows_view = np.repeat(view, 2)
     rows_axis = np.tile(np.array([0, 1]), len(view))
     A = np.array([J[(rows_view == v) & (rows_axis == ax)].sum(axis=0) for v in np.unique(view) for ax in (0, 1)])
