@@ -20,18 +20,10 @@ __all__ = ["app", "build_app", "main"]
 
 _MODULES = ("net", "record", "simulate", "vision", "reference", "fuse", "evaluate", "imu", "calibrate", "certs")
 """The command modules, in the order of `rig --help`."""
-_ONLY_MODULE = {
-    "simulate": "simulate",
-    "vision": "vision",
-    "reference": "reference",
-    "fuse": "fuse",
-    "evaluate": "evaluate",
-    "imu": "imu",
-    "calibrate": "calibrate",
-    "certs": "certs",
-}
-"""Commands (or groups) registered by one module alone: ``rig <command>`` imports only that module (a batch
-tool such as ``rig fuse`` should not pay the start-up of zenoh, the renderer or scipy it never uses)."""
+_ONLY_MODULE = frozenset({"simulate", "vision", "reference", "fuse", "evaluate", "imu", "calibrate", "certs"})
+"""Commands (or groups) registered by the module of the same name alone: ``rig <command>`` imports only that
+module (a batch tool such as ``rig fuse`` should not pay the start-up of zenoh, the renderer or scipy it never
+uses)."""
 
 
 def build_app(modules: tuple[str, ...] = _MODULES) -> typer.Typer:
@@ -89,7 +81,7 @@ def main() -> None:
     die_with_parent()  # a child of `rig up` must not outlive it
     try:
         command = sys.argv[1] if len(sys.argv) > 1 else ""
-        rig = build_app((_ONLY_MODULE[command],)) if command in _ONLY_MODULE else build_app()
+        rig = build_app((command,)) if command in _ONLY_MODULE else build_app()
         rc = rig(standalone_mode=False)
     except typer.TyperException as exc:  # bad option / missing argument (typer's click usage errors)
         message = exc.format_message()
