@@ -10,8 +10,8 @@ Measured on a rendered 1280×1024 frame (CPU time of the encoding thread): 6.3 m
 16.5 ms and 0.47 byte/pixel for ``cv2.imencode`` at level 1, Huffman-only, AVG filter.
 
 The reader (:func:`read_png_gray`) decodes the files of this writer (and any 8-bit grayscale, non-interlaced
-PNG whose rows are all "Up"- or all un-filtered) with one ISA-L inflate (GIL released) and one vectorised
-running sum; any other PNG is read by OpenCV.
+PNG whose rows are all "Up"- or all un-filtered) with one ISA-L inflate (GIL released) and the Up filter
+undone row by row (one vectorised add per row); any other PNG is read by OpenCV.
 """
 
 from __future__ import annotations
