@@ -56,9 +56,10 @@ ACCEL_NOISE_M_S2 = 0.02
 
 
 def free_port() -> int:
-    """A free TCP port in a random high range (tests of several engineers run at once)."""
+    """A free TCP port in a random range below Linux's ephemeral ports (32768 up), where no outgoing
+    connection can take it before the router binds it (tests of several engineers run at once)."""
     for _ in range(50):
-        port = random.randint(20000, 60000)
+        port = random.randint(20000, 32000)
         with socket.socket() as s:
             try:
                 s.bind(("127.0.0.1", port))

@@ -44,10 +44,22 @@ def wait_until(
             time.sleep(POLL_S)
 
 
+def _ephemeral_low() -> int:
+    """The lowest port the kernel hands out as a connection's local port (Linux: 32768 by default)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_port() -> int:
-    """A free TCP port from a random high range (other engineers' tests run concurrently)."""
+    """A free TCP port from a random range below the kernel's ephemeral ports (other engineers' tests run
+    concurrently). Inside the ephemeral range a port can be taken between this check and the router's bind by
+    any outgoing connection, and a probe of it can connect to itself (TCP simultaneous open) and report a
+    listener that is not there: CI once saw a zenoh session refused by a "listening" router that way."""
+    high = max(_ephemeral_low() - 1, 11000)
     for _ in range(100):
-        port = random.randint(21000, 59000)
+        port = random.randint(high - 10000, high)
         with socket.socket() as s:
             try:
                 s.bind(("127.0.0.1", port))
@@ -59,7 +71,8 @@ def free_port() -> int:
 
 def _listening(port: int) -> bool:
     with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) == 0
+        # a connection whose local port is the target's is the socket connected to itself, not a listener
+        return s.connect_ex(("127.0.0.1", port)) == 0 and s.getsockname()[1] != port
 
 
 def wait_port(port: int, timeout_s: float = ROUTER_START_TIMEOUT_S) -> None:
@@ -112,9 +125,12 @@ def router(tmp_path: Path) -> Iterator[str]:
     """A real `rig router` on a free loopback port; yields its endpoint."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    proc = spawn(["router", "--listen", endpoint], tmp_path / "router.log")
+    log = tmp_path / "router.log"
+    proc = spawn(["router", "--listen", endpoint], log)
     try:
         wait_port(port)
+        if proc.poll() is not None:
+            raise AssertionError(f"rig router exited ({proc.returncode}): {log.read_text()}")
         yield endpoint
     finally:
         stop(proc)
