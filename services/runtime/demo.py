@@ -171,7 +171,7 @@ def _port_free(port: int) -> bool:
     """Nothing listens on 127.0.0.1:``port`` (a socket of a just-finished run in TIME_WAIT does not count)."""
     with socket.socket() as sock:
         sock.settimeout(1.0)
-        if sock.connect_ex(("127.0.0.1", port)) == 0:
+        if sock.connect_ex(("127.0.0.1", port)) == 0 and sock.getsockname()[1] != port:  # not connected to itself
             return False
     with socket.socket() as sock:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

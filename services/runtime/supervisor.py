@@ -238,7 +238,9 @@ class Supervisor:
                 self.check()  # reports it (a configuration error stops the rig)
                 return not self.stop_event.is_set()
             with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", child.spec.ready_port)) == 0:
+                # a socket whose local port is the target's has connected to itself (TCP simultaneous open)
+                if (s.connect_ex(("127.0.0.1", child.spec.ready_port)) == 0
+                        and s.getsockname()[1] != child.spec.ready_port):
                     return True
             if time.monotonic() > deadline:
                 self.fail(f"{child.spec.name} did not accept connections on port {child.spec.ready_port} "
