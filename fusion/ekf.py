@@ -185,6 +185,12 @@ class AttitudeFilter:
         self._history_s = s.history_s
         self._vision_clock = s.time_offset_state and s.time_offset_output_clock == "vision"
         self._td_out = s.time_offset_state
+        self._est_k: Any = None
+        """The compiled estimate (:mod:`fusion.live_kernels`) with the compiled kernels, else None (the Python)."""
+        if self._core.kernels == "numba":
+            from fusion import live_kernels
+
+            self._est_k, self._est_out = live_kernels.estimator(), live_kernels.EST_OUT
         self.reset()
 
     # --- public API -----------------------------------------------------------------------------------------
@@ -202,6 +208,8 @@ class AttitudeFilter:
         self._last_out_t: float | None = None  # vision clock: the latest output stamp ...
         self._last_out_key: float | None = None  # ... and the sample it belongs to
         self._newest_a: Vec3 = (0.0, 0.0, -GRAVITY_M_S2)
+        self._p_cache: tuple[Any, ...] | None = None  # _p_att's, keyed by the covariance array
+        self._cal_cache: tuple[Any, ...] | None = None  # the compiled estimate's calibration vector, by its tuples
         self.counters = dict.fromkeys(_COUNTERS, 0)
         core.counters = self.counters
         if core.recorder is not None:
@@ -414,6 +422,22 @@ class AttitudeFilter:
 
     # --- outputs --------------------------------------------------------------------------------------------
 
+    def _p_att(self) -> tuple[list[float], float, float, float, float]:
+        """The attitude covariance (row-major 9) plus vision's correlated excess, ``P_θ,td`` (3) and ``σ_td²``:
+        derived once per covariance array (the core replaces ``st.P`` by a fresh array whenever it changes, so
+        the array's identity keys the cache; likewise the excess tuple's)."""
+        st = self._core.st
+        P, vx = st.P, self._core.vis_excess
+        c = self._p_cache
+        if c is None or c[0] is not P or c[1] is not vx:
+            # + the variance vision's frame-to-frame correlated error leaves in the estimate (fusion.vision_noise)
+            # (nested tolist of the 3×3 view: ravel() of the strided block would copy first)
+            r0, r1, r2 = P[:3, :3].tolist()
+            p = [r0[0] + vx[0], r0[1], r0[2], r1[0], r1[1] + vx[1], r1[2], r2[0], r2[1], r2[2] + vx[2]]
+            c0, c1, c2 = P[:3, -1].tolist() if self._vision_clock else (0.0, 0.0, 0.0)
+            c = self._p_cache = (P, vx, p, c0, c1, c2, float(P[-1, -1]))
+        return c[2], c[3], c[4], c[5], c[6]
+
     def _predicted(self) -> tuple[float, Quat, Vec3, list[float], Vec3]:
         """Newest-sample time, attitude, corrected body rate, attitude covariance (row-major 9) and effective gyro
         bias (output predictor)."""
@@ -424,78 +448,134 @@ class AttitudeFilter:
         q = quat_normalize(quat_mul(st.q, self._dq_window))
         bias = core.effective_bias(self._newest_a)
         rate = core.corrected_rate(self._newest_g, bias)
-        vx = core.vis_excess
-        # + the variance vision's frame-to-frame correlated error leaves in the estimate (fusion.vision_noise)
-        # (nested tolist of the 3×3 view: ravel() of the strided block would copy first)
-        r0, r1, r2 = st.P[:3, :3].tolist()
-        p = [r0[0], r0[1], r0[2], r1[0], r1[1], r1[2], r2[0], r2[1], r2[2]]
-        p[0] += vx[0]
-        p[4] += vx[1]
-        p[8] += vx[2]
+        p_base, c0, c1, c2, v_td = self._p_att()
+        p = p_base.copy()
         lag = self._newest_t - (core.t - st.acc[0])  # P is at the start of the pending block
         if lag > 0.0:
             grow = self._gyro_var_rate * lag
             p[0] += grow
             p[4] += grow
             p[8] += grow
-        t = self._newest_t
+        t = self._output_t()
         if self._vision_clock:
-            # The attitude at IMU time t is the one at vision-clock time t − t̂_d (exact: a relabelling, as
-            # imu_delay_s), kept strictly increasing while t̂_d converges.
-            if self._last_out_key != t:
-                key, t = t, t - st.td
-                last = self._last_out_t
-                if last is not None and t <= last:
-                    t = last + 1e-6
-                self._last_out_t, self._last_out_key = t, key
-            else:
-                assert self._last_out_t is not None
-                t = self._last_out_t
-            c0, c1, c2 = st.P[:3, -1].tolist()
-            p = _vision_clock_cov(rate, p, (c0, c1, c2), float(st.P[-1, -1]))
+            p = _vision_clock_cov(rate, p, (c0, c1, c2), v_td)
         return t, q, rate, p, bias
+
+    def _output_t(self) -> float:
+        """The output's time stamp at the newest sample (s): its IMU time, or in the vision clock ``t − t̂_d`` (exact:
+        a relabelling, as imu_delay_s), kept strictly increasing while t̂_d converges."""
+        t = self._newest_t
+        assert t is not None
+        if not self._vision_clock:
+            return t
+        if self._last_out_key != t:
+            key, t = t, t - self._core.st.td
+            last = self._last_out_t
+            if last is not None and t <= last:
+                t = last + 1e-6
+            self._last_out_t, self._last_out_key = t, key
+            return t
+        assert self._last_out_t is not None
+        return self._last_out_t
 
     def estimate(self) -> FusedEstimate | None:
         """The fused estimate at the newest IMU sample (None until initialised)."""
         core = self._core
-        if not core.st.initialised or core.t is None:
+        st = core.st
+        if not st.initialised or core.t is None:
             return None
+        if self._est_k is not None:
+            return self._estimate_compiled()
         t, qt, wt, p, bias = self._predicted()
         # Scalar forms of fusion.conventions' Euler angles / rates (pinned by tests): numpy's per-call
         # overhead on one sample would cost more than the filter step.
         e = euler_from_quat(qt)
         W = euler_rate_rows(e)
-        rates: tuple[float, ...]
-        sigma: tuple[float, ...]
         if W is None:
-            rates = (math.nan, math.nan, math.nan)
-            sigma = (math.nan, math.nan, math.nan)
+            r0 = r1 = r2 = s0 = s1 = s2 = math.nan
         else:
             wx, wy, wz = wt
-            rates = (
-                W[0] * wx + W[1] * wy + W[2] * wz,
-                W[3] * wx + W[4] * wy + W[5] * wz,
-                W[6] * wx + W[7] * wy + W[8] * wz,
-            )
-            var = []
-            for i in (0, 3, 6):
-                a, b, c = W[i], W[i + 1], W[i + 2]
-                var.append(
-                    a * (a * p[0] + b * p[1] + c * p[2])
-                    + b * (a * p[3] + b * p[4] + c * p[5])
-                    + c * (a * p[6] + b * p[7] + c * p[8])
+            W0, W1, W2, W3, W4, W5, W6, W7, W8 = W
+            r0 = W0 * wx + W1 * wy + W2 * wz
+            r1 = W3 * wx + W4 * wy + W5 * wz
+            r2 = W6 * wx + W7 * wy + W8 * wz
+            p0, p1, p2, p3, p4, p5, p6, p7, p8 = p
+            s0 = math.sqrt(
+                max(
+                    W0 * (W0 * p0 + W1 * p1 + W2 * p2)
+                    + W1 * (W0 * p3 + W1 * p4 + W2 * p5)
+                    + W2 * (W0 * p6 + W1 * p7 + W2 * p8),
+                    0.0,
                 )
-            sigma = tuple(math.sqrt(max(v, 0.0)) for v in var)
+            )
+            s1 = math.sqrt(
+                max(
+                    W3 * (W3 * p0 + W4 * p1 + W5 * p2)
+                    + W4 * (W3 * p3 + W4 * p4 + W5 * p5)
+                    + W5 * (W3 * p6 + W4 * p7 + W5 * p8),
+                    0.0,
+                )
+            )
+            s2 = math.sqrt(
+                max(
+                    W6 * (W6 * p0 + W7 * p1 + W8 * p2)
+                    + W7 * (W6 * p3 + W7 * p4 + W8 * p5)
+                    + W8 * (W6 * p6 + W7 * p7 + W8 * p8),
+                    0.0,
+                )
+            )
         # one array for the vectors and matrices (views into it): one numpy call instead of eight per sample
-        st = core.st
-        v = np.array((*qt, *e, *rates, *wt, *sigma, *bias, *p, *st.C), dtype=np.float64)
+        v = np.array((*qt, *e, r0, r1, r2, *wt, s0, s1, s2, *bias, *p, *st.C), dtype=np.float64)
         if self._td_out:
-            td, td_sigma = st.td, math.sqrt(max(float(st.P[-1, -1]), 0.0))
+            td, td_sigma = st.td, math.sqrt(max(self._p_att()[4], 0.0))
         else:
             td = td_sigma = math.nan
         return fused_estimate_from_fields(
             {
                 "t_s": t,
+                "q_eb": v[0:4],
+                "euler_rad": v[4:7],
+                "euler_rate_rad_s": v[7:10],
+                "body_rate_rad_s": v[10:13],
+                "sigma_rad": v[13:16],
+                "gyro_bias_rad_s": v[16:19],
+                "nis": st.nis,
+                "flags": FusionFlags.from_bits(core.output_bits()),
+                "gyro_correction": v[28:37].reshape(3, 3),
+                "cov_rotvec_rad2": v[19:28].reshape(3, 3),
+                "time_offset_s": td,
+                "time_offset_sigma_s": td_sigma,
+            }
+        )
+
+    def _estimate_compiled(self) -> FusedEstimate:
+        """:meth:`estimate` with its numbers from one compiled call (:mod:`fusion.live_kernels`; equal to the
+        Python above to round-off, tests pin them)."""
+        core = self._core
+        st = core.st
+        assert self._newest_t is not None
+        assert core.t is not None
+        b, m, G, K, C = st.b, st.m, st.G, st.K, st.C
+        cal = self._cal_cache
+        if cal is None or cal[0] is not b or cal[1] is not m or cal[2] is not G or cal[3] is not K or cal[4] is not C:
+            cal = self._cal_cache = (b, m, G, K, C, np.array((*b, *m, *G, *K, *C), dtype=np.float64))
+        vx = core.vis_excess
+        x = np.array(
+            (
+                *st.q, *self._dq_window, *self._newest_g, *self._newest_a, st.temp_offset_c, vx[0], vx[1], vx[2],
+                self._newest_t - (core.t - st.acc[0]), self._gyro_var_rate, self._vision_clock,
+            ),
+            dtype=np.float64,
+        )  # fmt: skip
+        v = np.empty(self._est_out)
+        self._est_k(x, cal[5], st.P, v)
+        if self._td_out:
+            td, td_sigma = st.td, math.sqrt(max(float(v[37]), 0.0))
+        else:
+            td = td_sigma = math.nan
+        return fused_estimate_from_fields(
+            {
+                "t_s": self._output_t(),
                 "q_eb": v[0:4],
                 "euler_rad": v[4:7],
                 "euler_rate_rad_s": v[7:10],

@@ -153,11 +153,67 @@ def test_smoother_and_live_paths_equal_the_reference() -> None:
                 filt.add_vision(float(tv[j]), qv[j], sv[j])
                 j += 1
             e = filt.add_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i], None if imu.temp_c is None else imu.temp_c[i])
-            if e is not None:
-                est.append(np.concatenate([e.q_eb, e.cov_rotvec_rad2.ravel(), [e.time_offset_s or 0.0]]))
+            if e is not None:  # every field of the estimate (the compiled one is built by fusion.live_kernels)
+                est.append(np.concatenate([
+                    [e.t_s, e.nis, e.flags.to_bits(), e.time_offset_s, e.time_offset_sigma_s], e.q_eb, e.euler_rad,
+                    e.euler_rate_rad_s, e.body_rate_rad_s, e.sigma_rad, e.gyro_bias_rad_s, e.gyro_correction.ravel(),
+                    e.cov_rotvec_rad2.ravel(),
+                ]))  # fmt: skip
         out[k] = (np.array(est), dict(filt.counters))
     assert out["numba"][1] == out["numpy"][1]
-    assert np.max(np.abs(out["numba"][0] - out["numpy"][0])) <= EQUAL_TOL
+    a, b = out["numba"][0], out["numpy"][0]
+    assert a.shape == b.shape and a.shape[1] == 5 + 4 + 5 * 3 + 2 * 9
+    np.testing.assert_allclose(a[:, 1], b[:, 1], rtol=NIS_REL_TOL, atol=0.0)  # NIS
+    a[:, 1] = b[:, 1] = 0.0
+    assert np.max(np.abs(a - b)) <= EQUAL_TOL
+
+
+def _estimate_row(e: object) -> np.ndarray:
+    return np.concatenate([np.atleast_1d(np.asarray(getattr(e, f.name), dtype=np.float64)).ravel()
+                           for f in dataclasses.fields(e) if f.name != "flags"])  # type: ignore[arg-type]  # fmt: skip
+
+
+@pytest.mark.parametrize("clock", ["vision", "imu"])
+def test_compiled_estimate_equals_the_python_one_through_gimbal_lock(clock: str) -> None:
+    """The live estimate from one compiled call (fusion.live_kernels) against the Python one on the same state:
+    random calibration, covariance, lag and attitudes, pitch through ±90° (NaN Euler rates and 1σ there)."""
+    s = dataclasses.replace(_settings(), time_offset_output_clock=clock)
+    filt = AttitudeFilter(s, kernels="numba")
+    imu, vis = _data(4)
+    assert vis.q_eb is not None
+    filt.add_vision(float(imu.t_s[0]), vis.q_eb[0])
+    for i in range(60):
+        filt.add_imu(float(imu.t_s[i]), imu.gyro_rad_s[i], imu.accel_m_s2[i], 25.0)
+    assert filt.initialised and filt._est_k is not None
+    core, st = filt._core, filt._core.st
+    rng = np.random.default_rng(5)
+    n = st.P.shape[0]
+    checked_nan = 0
+    for k in range(40):
+        pitch = math.pi / 2 * (1.0 - 10.0 ** -rng.uniform(0.0, 9.0)) * rng.choice([-1.0, 1.0])
+        q = quaternion_from_rotvec(np.array([rng.uniform(-3, 3), 0.0, rng.uniform(-3, 3)]))
+        q = quaternion_multiply(quaternion_from_rotvec(np.array([0.0, pitch, 0.0])), q) if k % 2 else q
+        st.q = tuple(float(c) for c in q)  # type: ignore[assignment]
+        st.b, st.m, st.K = (tuple(rng.normal(0, 1e-3, 3).tolist()) for _ in range(3))  # type: ignore[assignment]
+        st.G = tuple(rng.normal(0, 1e-4, 9).tolist())
+        st.C = tuple((np.eye(3) + rng.normal(0, 1e-2, (3, 3))).ravel().tolist())
+        st.temp_offset_c, st.td = float(rng.normal(0, 3)), float(rng.normal(0, 5e-3))
+        st.P = _random_cov(rng, n) * 1e-3
+        core.vis_excess = tuple((rng.random(6) * 1e-6).tolist())
+        filt._dq_window = tuple(float(c) for c in quaternion_from_rotvec(rng.normal(0, 0.02, 3)))
+        filt._newest_t = float(core.t) + rng.uniform(-0.01, 0.05)  # type: ignore[operator]
+        filt._last_out_key = filt._last_out_t = None
+        a = filt.estimate()
+        kern, filt._est_k = filt._est_k, None
+        filt._last_out_key = filt._last_out_t = None
+        b = filt.estimate()
+        filt._est_k = kern
+        assert a is not None and b is not None and a.flags == b.flags
+        ra, rb = _estimate_row(a), _estimate_row(b)
+        np.testing.assert_array_equal(np.isnan(ra), np.isnan(rb))
+        checked_nan += int(np.isnan(rb).any())
+        assert np.nanmax(np.abs(ra - rb)) <= EQUAL_TOL
+    assert checked_nan > 0  # the gimbal-lock branch ran
 
 
 def test_kernel_selection(monkeypatch: pytest.MonkeyPatch) -> None:
