@@ -348,14 +348,31 @@ class AttitudeFilter:
             _, _, _, wx, wy, wz = core.rate_terms(pg, g1, fm)
             dt = t1 - newest
             dq = quat_exp(wx * dt, wy * dt, wz * dt)
-            self._dq_window = quat_mul(self._dq_window, dq)
+            c, dx, dy, dz = dq
+            w1, x1, y1, z1 = self._dq_window
+            self._dq_window = (  # quat_mul(Δq, dq), written out (every sample)
+                w1 * c - x1 * dx - y1 * dy - z1 * dz,
+                w1 * dx + x1 * c + y1 * dz - z1 * dy,
+                w1 * dy - x1 * dz + y1 * c + z1 * dx,
+                w1 * dz + x1 * dy - y1 * dx + z1 * c,
+            )
         self._queue.append((t1, g1, a1, dq, temp_c))
         self._newest_t, self._newest_g, self._newest_a = t1, g1, a1
         limit = t1 - self._horizon_s
         queue = self._queue
         while queue and queue[0][0] <= limit:
-            tq, gq, aq, dq0, temp = queue.popleft()
-            self._dq_window = quat_normalize(quat_mul((dq0[0], -dq0[1], -dq0[2], -dq0[3]), self._dq_window))
+            tq, gq, aq, (w1, x1, y1, z1), temp = queue.popleft()
+            x1, y1, z1 = -x1, -y1, -z1
+            w2, x2, y2, z2 = self._dq_window
+            # quat_normalize(quat_mul(conj(dq0), Δq)), written out (every sample)
+            qw = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+            qx = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+            qy = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+            qz = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+            nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            if qw < 0.0:
+                nq = -nq
+            self._dq_window = (qw / nq, qx / nq, qy / nq, qz / nq)
             process(tq, gq, aq, temp)
         return core.st.initialised
 

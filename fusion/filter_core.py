@@ -231,10 +231,46 @@ class ErrorStateCore:
         if not meas and not exact and st.initialised:
             # The common case (no measurement inside the interval): one rate and one increment serve the
             # nominal attitude and the covariance block.
+            # (quat_exp, quat_mul, quat_normalize and _accumulate written out: this runs at every IMU sample)
             ux, uy, uz, wx, wy, wz = self.rate_terms(g0, g1, fm)
-            dq = quat_exp(wx * span, wy * span, wz * span)
-            st.q = quat_normalize(quat_mul(st.q, dq))
-            self._accumulate(span, ux, uy, uz, fm, dq)
+            vx, vy, vz = wx * span, wy * span, wz * span
+            a2 = vx * vx + vy * vy + vz * vz
+            if a2 < 1e-12:
+                c = 1.0 - a2 / 8.0
+                h = 0.5 - a2 / 48.0
+            else:
+                ang = math.sqrt(a2)
+                c = math.cos(0.5 * ang)
+                h = math.sin(0.5 * ang) / ang
+            dx, dy, dz = h * vx, h * vy, h * vz
+            w1, x1, y1, z1 = st.q
+            qw = w1 * c - x1 * dx - y1 * dy - z1 * dz
+            qx = w1 * dx + x1 * c + y1 * dz - z1 * dy
+            qy = w1 * dy - x1 * dz + y1 * c + z1 * dx
+            qz = w1 * dz + x1 * dy - y1 * dx + z1 * c
+            nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            if qw < 0.0:
+                nq = -nq
+            st.q = (qw / nq, qx / nq, qy / nq, qz / nq)
+            n, sux, suy, suz, sfx, sfy, sfz, (w1, x1, y1, z1) = st.acc
+            n += span
+            st.acc = (
+                n,
+                sux + ux * span,
+                suy + uy * span,
+                suz + uz * span,
+                sfx + fm[0] * span,
+                sfy + fm[1] * span,
+                sfz + fm[2] * span,
+                (
+                    w1 * c - x1 * dx - y1 * dy - z1 * dz,
+                    w1 * dx + x1 * c + y1 * dz - z1 * dy,
+                    w1 * dy - x1 * dz + y1 * c + z1 * dx,
+                    w1 * dz + x1 * dy - y1 * dx + z1 * c,
+                ),
+            )
+            if n >= self._cov_interval_s:
+                self.flush_cov()
             tc = tcov = t1
         for m in meas:
             f = (m.t - t0) / span
