@@ -185,12 +185,9 @@ class AttitudeFilter:
         self._history_s = s.history_s
         self._vision_clock = s.time_offset_state and s.time_offset_output_clock == "vision"
         self._td_out = s.time_offset_state
-        self._est_k: Any = None
-        """The compiled estimate (:mod:`fusion.live_kernels`) with the compiled kernels, else None (the Python)."""
-        if self._core.kernels == "numba":
-            from fusion import live_kernels
-
-            self._est_k, self._est_out = live_kernels.estimator(), live_kernels.EST_OUT
+        self._est_compiled = self._core.kernels == "numba"
+        """The estimate's numbers from the compiled kernel (:mod:`fusion.live_kernels`), else from the Python."""
+        self._est_k: Any = None  # that kernel, bound at the first estimate (a batch run builds none: no numba import)
         self.reset()
 
     # --- public API -----------------------------------------------------------------------------------------
@@ -501,7 +498,7 @@ class AttitudeFilter:
         st = core.st
         if not st.initialised or core.t is None:
             return None
-        if self._est_k is not None:
+        if self._est_compiled:
             return self._estimate_compiled()
         t, qt, wt, p, bias = self._predicted()
         # Scalar forms of fusion.conventions' Euler angles / rates (pinned by tests): numpy's per-call
@@ -584,8 +581,13 @@ class AttitudeFilter:
             ),
             dtype=np.float64,
         )  # fmt: skip
-        v = np.empty(self._est_out)
-        self._est_k(x, cal[5], st.P, v)
+        k = self._est_k
+        if k is None:
+            from fusion import live_kernels
+
+            k = self._est_k = live_kernels.estimator()
+        v = np.empty(38)  # (live_kernels.EST_OUT)
+        k(x, cal[5], st.P, v)
         if self._td_out:
             td, td_sigma = st.td, math.sqrt(max(float(v[37]), 0.0))
         else:

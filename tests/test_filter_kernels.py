@@ -184,7 +184,8 @@ def test_compiled_estimate_equals_the_python_one_through_gimbal_lock(clock: str)
     filt.add_vision(float(imu.t_s[0]), vis.q_eb[0])
     for i in range(60):
         filt.add_imu(float(imu.t_s[i]), imu.gyro_rad_s[i], imu.accel_m_s2[i], 25.0)
-    assert filt.initialised and filt._est_k is not None
+    assert filt.initialised
+    assert filt._est_compiled
     core, st = filt._core, filt._core.st
     rng = np.random.default_rng(5)
     n = st.P.shape[0]
@@ -204,10 +205,10 @@ def test_compiled_estimate_equals_the_python_one_through_gimbal_lock(clock: str)
         filt._newest_t = float(core.t) + rng.uniform(-0.01, 0.05)  # type: ignore[operator]
         filt._last_out_key = filt._last_out_t = None
         a = filt.estimate()
-        kern, filt._est_k = filt._est_k, None
+        filt._est_compiled = False
         filt._last_out_key = filt._last_out_t = None
         b = filt.estimate()
-        filt._est_k = kern
+        filt._est_compiled = True
         assert a is not None and b is not None and a.flags == b.flags
         ra, rb = _estimate_row(a), _estimate_row(b)
         np.testing.assert_array_equal(np.isnan(ra), np.isnan(rb))
