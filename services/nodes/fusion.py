@@ -34,6 +34,7 @@ import zenoh
 
 from fusion.conventions import body_rates_from_euler_rates
 from fusion.errors import RigInputError
+from fusion.filter_records import FusionFlags
 from fusion.plausibility import INT64_MAX, SensorLimits, check_attitude_deg, imu_sample_problem
 from fusion.vision_only import VisionOnlyTracker
 from services.runtime.messages import FusedAttitude, ImuSample, VisionAttitude, cov_from_wire, cov_to_wire
@@ -140,10 +141,25 @@ def _ms(t_s: float) -> float | None:
     return round(float(t_s) * 1e3, 4) if math.isfinite(float(t_s)) else None
 
 
+def _floats(x: Any, n: int) -> list[float]:
+    """The ``n`` values of an array-like (any shape) as Python floats, row-major."""
+    values: list[float] = np.asarray(x, dtype=np.float64).reshape(n).tolist()
+    return values
+
+
+_FLAG_NAMES: dict[int, tuple[FusionFlags, list[str]]] = {}
+"""_flag_names of each FusionFlags instance seen (the filter shares one instance per bit mask)."""
+
+
 def _flag_names(flags: Any) -> list[str]:
     """FusionFlags (dataclass of bools, an enum.Flag, or a sequence of names) → sorted list of set names."""
     if flags is None:
         return []
+    if type(flags) is FusionFlags:  # frozen: its names once per instance (a fresh list each call)
+        hit = _FLAG_NAMES.get(id(flags))
+        if hit is None or hit[0] is not flags:
+            hit = _FLAG_NAMES[id(flags)] = (flags, [k for k in flags.__dataclass_fields__ if getattr(flags, k) is True])
+        return list(hit[1])
     if isinstance(flags, list | tuple | set | frozenset):
         return sorted(str(f) for f in flags)
     if hasattr(flags, "__dataclass_fields__"):
@@ -178,7 +194,7 @@ class FusionService:
         self.filter = AttitudeFilter(filter_settings)
         self.vision_latency_s: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.t_ref_ns: int | None = None
-        self._last_q: np.ndarray | None = None  # the latest published quaternion (hemisphere continuity)
+        self._last_q: Any = None  # the latest published quaternion (4,) (hemisphere continuity)
         self.last_imu_t_ns: int | None = None
         self.last_imu_arrival_ns: int | None = None
         """``clock`` time of the newest accepted IMU sample's arrival, ns."""
@@ -343,22 +359,34 @@ class FusionService:
 
     # ------------------------------------------------------------------ outputs
     def _publish_estimate(self, est: Any, t_ns: int) -> None:
-        e_deg = np.degrees(np.asarray(est.euler_rad, dtype=np.float64))
-        de_deg = np.degrees(np.asarray(est.euler_rate_rad_s, dtype=np.float64))
+        # Per published sample: scalar arithmetic on the estimate's floats (math.degrees is numpy's degrees, the
+        # same product) instead of a dozen numpy calls on 3-vectors.
+        deg = math.degrees
+        e0, e1, e2 = _floats(est.euler_rad, 3)
+        e_deg = [deg(e0), deg(e1), deg(e2)]
+        r0, r1, r2 = _floats(est.euler_rate_rad_s, 3)
+        de_deg = [deg(r0), deg(r1), deg(r2)]
         extra_flags = []
-        if not np.all(np.isfinite(de_deg)):  # gimbal lock: Euler rates undefined (body rates still valid)
-            de_deg = np.nan_to_num(de_deg, nan=0.0, posinf=0.0, neginf=0.0)
+        if not (math.isfinite(de_deg[0]) and math.isfinite(de_deg[1]) and math.isfinite(de_deg[2])):
+            # gimbal lock: Euler rates undefined (body rates still valid)
+            de_deg = [v if math.isfinite(v) else 0.0 for v in de_deg]
             extra_flags.append("euler_rates_undefined")
-        s_deg = np.degrees(np.asarray(est.sigma_rad, dtype=np.float64))  # NaN in the gimbal band → null
+        s0, s1, s2 = _floats(est.sigma_rad, 3)
+        s_deg = [deg(s0), deg(s1), deg(s2)]  # NaN in the gimbal band → null
         cov = getattr(est, "cov_rotvec_rad2", None)
-        cov_wire = cov_to_wire(cov) if cov is not None and np.all(np.isfinite(cov)) else None
+        cov_wire = None
+        if cov is not None:
+            c = _floats(cov, 9)
+            if all(map(math.isfinite, c)):
+                cov_wire = cov_to_wire([c[0:3], c[3:6], c[6:9]])
         self.last_estimate = (t_ns, np.radians(e_deg), np.radians(de_deg), np.radians(s_deg))
-        q = np.asarray(est.q_eb, dtype=np.float64)
-        if self._last_q is not None and float(q @ self._last_q) < 0.0:
-            q = -q  # hemisphere continuity: q and −q are one attitude; no sign flip when w crosses 0
+        q = _floats(est.q_eb, 4)
+        last_q = self._last_q
+        if last_q is not None and q[0] * last_q[0] + q[1] * last_q[1] + q[2] * last_q[2] + q[3] * last_q[3] < 0.0:
+            q = [-q[0], -q[1], -q[2], -q[3]]  # hemisphere continuity: q and −q are one attitude (w crossing 0)
         self._last_q = q
-        w = np.asarray(est.body_rate_rad_s, dtype=np.float64)
-        b = np.asarray(est.gyro_bias_rad_s, dtype=np.float64)
+        w = _floats(est.body_rate_rad_s, 3)
+        b = _floats(est.gyro_bias_rad_s, 3)
         flags = _flag_names(getattr(est, "flags", None)) + extra_flags
         coasting = "coasting" in flags
         self.mode = "imu_only" if coasting else "fused"
@@ -429,7 +457,7 @@ class FusionService:
             pqr = np.zeros(3)
         q = np.asarray(quaternion_from_euler(e), dtype=np.float64)
         e_deg = np.degrees(e)
-        if self._last_q is not None and float(q @ self._last_q) < 0.0:
+        if self._last_q is not None and float(q @ np.asarray(self._last_q, dtype=np.float64)) < 0.0:
             q = -q
         self._last_q = q
         self.mode = "vision_only"
