@@ -410,7 +410,12 @@ class AttitudeFilter:
         self.counters["vision_received"] += 1
         if cov_rotvec_rad2 is not None:
             C = np.asarray(cov_rotvec_rad2, dtype=np.float64)
-            if C.shape != (3, 3) or not np.all(np.isfinite(C)) or np.any(np.diag(C) < 0.0):
+            c = C.tolist() if C.shape == (3, 3) else None  # (scalar checks: numpy's per-call cost on 9 values)
+            if (
+                c is None
+                or not all(map(math.isfinite, (*c[0], *c[1], *c[2])))
+                or not min(c[0][0], c[1][1], c[2][2]) >= 0.0
+            ):
                 raise RigInputError(
                     "vision cov_rotvec_rad2 must be a finite (3, 3) covariance (diagonal >= 0), "
                     f"got {cov_rotvec_rad2!r}"
@@ -421,15 +426,19 @@ class AttitudeFilter:
             R = self._R_vision_default
         else:
             sig = np.asarray(sigma_rad, dtype=np.float64).reshape(-1)
-            if sig.shape != (3,) or not np.all(np.isfinite(sig)) or np.any(sig < 0.0):
+            if sig.shape != (3,):
                 raise RigInputError(f"vision sigma_rad must be 3 finite numbers >= 0, got {sigma_rad!r}")
-            sig = np.maximum(sig * self.settings.vision_sigma_scale, self.settings.vision_sigma_floor_rad)
+            s0, s1, s2 = sig.tolist()  # (scalar checks and floor: numpy's per-call cost on 3 values)
+            if not (math.isfinite(s0) and math.isfinite(s1) and math.isfinite(s2) and min(s0, s1, s2) >= 0.0):
+                raise RigInputError(f"vision sigma_rad must be 3 finite numbers >= 0, got {sigma_rad!r}")
+            k, lo = self.settings.vision_sigma_scale, self.settings.vision_sigma_floor_rad
+            s0, s1, s2 = max(s0 * k, lo), max(s1 * k, lo), max(s2 * k, lo)
             # W⁻¹ (ω = W⁻¹ ė, fusion.filter_math.body_from_euler_matrix) in scalar form: per measurement, the
             # array conversions of fusion.conventions cost more than the filter update
             roll, pitch, _ = euler_from_quat(q)
             sf, cf, st, ct = math.sin(roll), math.cos(roll), math.sin(pitch), math.cos(pitch)
             Winv = np.array([[1.0, 0.0, -st], [0.0, cf, sf * ct], [0.0, -sf, cf * ct]])
-            R = (Winv * (sig * sig)) @ Winv.T
+            R = (Winv * np.array((s0 * s0, s1 * s1, s2 * s2))) @ Winv.T
         # t_imu = t_cam + t_d: the measurement is applied at IMU time t_cam + t̂_d (the estimate now).
         m = VisionMeasurement(t + self._core.st.td, q, R, t)
         return self._buffer.add_vision(m, self._newest_t, self.settings.max_future_s)
