@@ -76,7 +76,6 @@ from fusion.filter_math import (
     euler_rate_matrix,
     euler_rate_rows,
     euler_sigma_rad,
-    quat_exp,
     quat_mul,
     quat_normalize,
 )
@@ -344,10 +343,20 @@ class AttitudeFilter:
             fm = (0.5 * (pa[0] + a1[0]), 0.5 * (pa[1] + a1[1]), 0.5 * (pa[2] + a1[2]))
             _, _, _, wx, wy, wz = core.rate_terms(pg, g1, fm)
             dt = t1 - newest
-            dq = quat_exp(wx * dt, wy * dt, wz * dt)
-            c, dx, dy, dz = dq
+            # dq = quat_exp(ω dt); Δq ← Δq ⊗ dq (written out: every sample)
+            vx, vy, vz = wx * dt, wy * dt, wz * dt
+            a2 = vx * vx + vy * vy + vz * vz
+            if a2 < 1e-12:
+                c = 1.0 - a2 / 8.0
+                h = 0.5 - a2 / 48.0
+            else:
+                ang = math.sqrt(a2)
+                c = math.cos(0.5 * ang)
+                h = math.sin(0.5 * ang) / ang
+            dx, dy, dz = h * vx, h * vy, h * vz
+            dq = (c, dx, dy, dz)
             w1, x1, y1, z1 = self._dq_window
-            self._dq_window = (  # quat_mul(Δq, dq), written out (every sample)
+            self._dq_window = (
                 w1 * c - x1 * dx - y1 * dy - z1 * dz,
                 w1 * dx + x1 * c + y1 * dz - z1 * dy,
                 w1 * dy - x1 * dz + y1 * c + z1 * dx,
