@@ -294,8 +294,8 @@ class FusionService:
         self.last_imu_t_ns = msg.t_ns
         est = self.filter.add_imu(
             self._t_s(msg.t_ns),
-            np.array([msg.gx_rad_s, msg.gy_rad_s, msg.gz_rad_s]),
-            np.array([msg.ax_m_s2, msg.ay_m_s2, msg.az_m_s2]),
+            (msg.gx_rad_s, msg.gy_rad_s, msg.gz_rad_s),  # (finite floats: checked above)
+            (msg.ax_m_s2, msg.ay_m_s2, msg.az_m_s2),
             msg.temp_c,  # drives the filter's gyro temperature-coefficient states (None: held)
         )
         self.counters["imu_used"] += 1
