@@ -523,12 +523,14 @@ def _write(
     t_ns: IntArray | None = None,
     *,
     compiled: bool | None = None,
+    data: FloatArray | None = None,
 ) -> None:
     """One line per row, ``fmts`` (printf) per column (``numpy.savetxt``'s text); NaN in the ``empty_if_nan``
     columns is an empty cell; ``t_ns`` given and the times large enough for float64 to lose digits (epoch
     seconds): column 0 written exactly from it. ``compiled``: the compiled writer (byte-identical), None: for
-    tables from :data:`_COMPILED_MIN_CELLS` cells on."""
-    data = np.column_stack(cols) if cols else np.empty((0, 0))
+    tables from :data:`_COMPILED_MIN_CELLS` cells on. ``data``: the rows (N, columns) instead of ``cols``."""
+    if data is None:
+        data = np.column_stack(cols) if cols else np.empty((0, 0))
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     cells = list(empty_if_nan)
@@ -619,8 +621,9 @@ def _empty_nan(line: str, cells: Sequence[int]) -> str:
 def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterable[str] = ()) -> None:
     """Write an :class:`AttitudeTable` as an attitude CSV (degrees); ``extra`` columns appended."""
     names = list(ATTITUDE_COLUMNS)
-    cols: list[FloatArray] = [table.t_s, *np.rad2deg(table.euler_rad).T]
     fmts = ["%.6f"] + ["%.6f"] * 3
+    # (array, its columns, scale to the file's unit) in the file's column order
+    pieces: list[tuple[FloatArray, int, float]] = [(table.t_s, 1, 1.0), (table.euler_rad, 3, 180.0 / math.pi)]
     undefined_ok: list[int] = []  # columns whose NaN (gimbal band, beside the covariance) is an empty cell
     for group, arr, scale, fmt in (
         (_RATE_COLUMNS, table.euler_rate_rad_s, 180.0 / math.pi, "%.6f"),
@@ -632,17 +635,81 @@ def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterabl
             if table.cov_rotvec_rad2 is not None and group in (_RATE_COLUMNS, _SIGMA_COLUMNS):
                 undefined_ok.extend(range(len(names), len(names) + len(group)))
             names.extend(group)
-            cols.extend((arr * scale).T)
+            pieces.append((arr, len(group), scale))
             fmts.extend([fmt] * len(group))
+    cov_at = len(names)
     if table.cov_rotvec_rad2 is not None:
         names.extend(COV_ROTVEC_COLUMNS)
-        cols.extend(table.cov_rotvec_rad2[:, a, b] for a, b in _TRIU)
         fmts.extend(["%.6g"] * len(COV_ROTVEC_COLUMNS))
-    for name, col in table.extra.items():
+    extra_at = len(names)
+    for name in table.extra:
         names.append(name)
-        cols.append(col)
         fmts.append("%.9g")
+    data = _rows_of(table, pieces, cov_at, extra_at, len(names))
+    if data is not None:
+        _write(path, names, [], fmts, comments, undefined_ok, table.t_ns, data=data)
+        return
+    cols: list[FloatArray] = []
+    for arr, width, scale in pieces:
+        if width == 1:
+            cols.append(arr)
+        elif arr is table.euler_rad:
+            cols.extend(np.rad2deg(arr).T)
+        else:
+            cols.extend((arr * scale).T)
+    if table.cov_rotvec_rad2 is not None:
+        cols.extend(table.cov_rotvec_rad2[:, a, b] for a, b in _TRIU)
+    cols.extend(table.extra.values())
     _write(path, names, cols, fmts, comments, undefined_ok, table.t_ns)
+
+
+def _rows_of(
+    table: AttitudeTable, pieces: list[tuple[FloatArray, int, float]], cov_at: int, extra_at: int, width: int
+) -> FloatArray | None:
+    """The file's rows (N, ``width``) in one copy, when every column of ``table`` is a view of one row-major array
+    in the file's column order (as :func:`fusion.offline.fuse_offline` makes them), with the covariance's upper
+    triangle at ``cov_at`` (the same bits as ``cov_rotvec_rad2``); else None (the columns are stacked)."""
+    base = table.t_s.base
+    if not isinstance(base, np.ndarray) or base.ndim != 2 or base.shape[1] != width or not base.flags.c_contiguous:
+        return None
+    n = len(table)
+    if base.shape[0] != n or base.dtype != np.float64:
+        return None
+    start = base.__array_interface__["data"][0]
+    row_bytes = base.strides[0]
+
+    def at(arr: FloatArray, col: int, w: int) -> bool:
+        shape = (n,) if w == 1 and arr.ndim == 1 else (n, w)
+        return (
+            arr.base is base
+            and arr.shape == shape
+            and arr.strides[0] == row_bytes
+            and arr.__array_interface__["data"][0] == start + 8 * col
+        )
+
+    col = 0
+    for arr, w, _ in pieces:
+        if not at(arr, col, w):
+            return None
+        col += w
+    if col != (cov_at if table.cov_rotvec_rad2 is not None else extra_at):
+        return None
+    if table.cov_rotvec_rad2 is not None:
+        cov = table.cov_rotvec_rad2
+        for k, (a, b) in enumerate(_TRIU):
+            if not np.array_equal(base[:, cov_at + k].view(np.int64), cov[:, a, b].view(np.int64)):
+                return None
+    for k, c in enumerate(table.extra.values()):
+        if not at(c, extra_at + k, 1):
+            return None
+    data = base.copy()
+    col = 0
+    for _, w, scale in pieces:
+        if scale != 1.0:
+            block = data[:, col : col + w]
+            np.multiply(block, scale, out=block)  # (np.rad2deg is the same product)
+        col += w
+    return data
 
 
 def write_imu_csv(path: str | Path, table: ImuTable, comments: Iterable[str] = ()) -> None:

@@ -6,8 +6,8 @@ the cached kernels) cost about 0.7 s of CPU, more than the whole 300,000-sample 
 needed); without it, or after an edit of the kernels' source (the module records a hash of it), the same kernels
 run through numba's JIT with its disk cache. ``RIG_FUSION_AOT=0`` ignores the module.
 
-Exported (the same functions as the JIT runs, with fixed argument types): :func:`fusion.filter_kernels.run_batch`
-and the CSV kernels of :mod:`fusion.csv_kernels`.
+Exported (the same functions as the JIT runs, with fixed argument types): :func:`fusion.filter_kernels.run_batch`,
+the CSV kernels of :mod:`fusion.csv_kernels` and the output rows of :mod:`fusion.output_kernels`.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ __all__ = ["AOT_ENV", "MODULE", "build", "load", "source_hash"]
 AOT_ENV = "RIG_FUSION_AOT"
 MODULE = "_kernels_aot"
 _HERE = Path(__file__).resolve().parent
-_SOURCES = ("filter_kernels.py", "csv_kernels.py")
+_SOURCES = ("filter_kernels.py", "csv_kernels.py", "output_kernels.py")
 
 _F1, _F2, _F3, _I1, _U1 = "float64[::1]", "float64[:, ::1]", "float64[:, :, ::1]", "int64[::1]", "uint8[::1]"
 SIGNATURES = {
@@ -33,6 +33,10 @@ SIGNATURES = {
     ),
     "format_rows": ("_format_rows_k", f"int64({_F2}, {_I1}, {_I1}, {_I1}, {_I1}, boolean, {_U1}, {_I1})"),
     "parse_rows": ("_parse_rows_k", f"int64({_U1}, {_F2})"),
+    "fused_rows": (
+        "_fused_rows_k",
+        f"int64({_F2}, int64, int64, {_F1}, float64, {_F2}, {_F2}, boolean, float64, {_F2}, {_F3}, {_F2}, {_F3})",
+    ),
 }
 """Exported name → (kernel in its module, numba signature)."""
 
@@ -71,16 +75,17 @@ def build(out_dir: Path = _HERE) -> Path:
     """Compile the exported kernels into ``out_dir/_kernels_aot*.so`` (for this machine's CPU); returns its path."""
     from numba.pycc import CC  # type: ignore[attr-defined]
 
-    from fusion import csv_kernels, filter_kernels
+    from fusion import csv_kernels, filter_kernels, output_kernels
 
     filter_kernels._bind()  # (the helpers' names bound to their compiled versions, as the JIT has them)
     csv_kernels._bind()
+    output_kernels._bind()
     cc = CC(MODULE)  # type: ignore[no-untyped-call]
     cc.output_dir = str(out_dir)
     cc.target_cpu = "host"
     cc.verbose = False
     for name, (kernel, sig) in SIGNATURES.items():
-        module = filter_kernels if hasattr(filter_kernels, kernel) else csv_kernels
+        module = next(m for m in (filter_kernels, csv_kernels, output_kernels) if hasattr(m, kernel))
         cc.export(name, sig)(getattr(module, kernel))  # type: ignore[no-untyped-call]
     crc = source_hash()
 

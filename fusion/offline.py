@@ -331,6 +331,59 @@ def run_forward(
     return filt, rec
 
 
+def _compiled_table(
+    imu: ImuTable,
+    filt: AttitudeFilter,
+    rows: FloatArray,
+    good: NDArray[np.bool_],
+    t: FloatArray,
+    t_ref: float,
+    gyro: FloatArray,
+    accel: FloatArray,
+) -> AttitudeTable | None:
+    """:func:`fuse_offline`'s forward-pass table by the compiled conversions (:mod:`fusion.output_kernels`, the
+    same values as the numpy code below them): its columns are views of one row-major array in the fused CSV's
+    order, which :func:`fusion.formats.write_attitude_csv` writes without stacking them. None where the rows
+    from initialisation on are not one run, or a quaternion is degenerate (the numpy path then takes them)."""
+    from fusion import output_kernels as ok
+    from fusion.conventions import GIMBAL_LOCK_MIN_COS_PITCH
+
+    sl = _as_slice(np.nonzero(good)[0])
+    if not isinstance(sl, slice):
+        return None
+    s = filt.settings
+    res = ok.fused_rows(
+        rows, sl, t, t_ref, gyro, accel,
+        time_offset=s.time_offset_state,
+        to_vision=s.time_offset_state and s.time_offset_output_clock == "vision",
+        min_cos=GIMBAL_LOCK_MIN_COS_PITCH,
+    )  # fmt: skip
+    if res is None:
+        return None
+    out, cov = res
+    extra = {
+        EXTRA_COLUMNS[0]: out[:, ok.C_BIAS],
+        EXTRA_COLUMNS[1]: out[:, ok.C_BIAS + 1],
+        EXTRA_COLUMNS[2]: out[:, ok.C_BIAS + 2],
+        "nis": out[:, ok.C_NIS],
+        "flags": out[:, ok.C_FLAGS],
+    }
+    if s.time_offset_state:
+        extra[TIME_OFFSET_COLUMNS[0]] = out[:, ok.C_TD]
+        extra[TIME_OFFSET_COLUMNS[1]] = out[:, ok.C_TD_SIGMA]
+    return AttitudeTable(
+        t_s=out[:, ok.C_T],
+        t_ns=None if imu.t_ns is None else imu.t_ns[0] + np.rint(t[sl] * 1e9).astype(np.int64),
+        euler_rad=out[:, ok.C_EULER : ok.C_EULER + 3],
+        euler_rate_rad_s=out[:, ok.C_RATE : ok.C_RATE + 3],
+        sigma_rad=out[:, ok.C_SIGMA : ok.C_SIGMA + 3],
+        q_eb=out[:, ok.C_Q : ok.C_Q + 4],
+        body_rate_rad_s=out[:, ok.C_W : ok.C_W + 3],
+        cov_rotvec_rad2=cov,
+        extra=extra,
+    )
+
+
 def fuse_offline(
     imu: ImuTable,
     vision: AttitudeTable | None,
@@ -374,6 +427,12 @@ def fuse_offline(
         raise RigInputError(
             "fuse: the filter never initialised (no usable vision attitude and no static accelerometer window)"
         )
+    if res is not None:
+        table = _compiled_table(imu, filt, rows, good, t, t_ref, gyro, accel)
+        if table is not None:
+            if counters_out is not None:
+                counters_out.update(filt.counters)
+            return table
     dT = rows[:, fk.O_DT]  # temperature − the filter's reference, °C
     idx: NDArray[np.intp] | slice
     if smooth:
