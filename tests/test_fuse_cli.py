@@ -185,3 +185,36 @@ def test_fuse_start_up_imports_only_what_it_uses() -> None:
 
     p = np.array([1e-6, 0.01, 0.3, 0.5, 0.9, 0.99, 0.9995, 1 - 1e-9])
     np.testing.assert_allclose([chi2_3dof_quantile(float(v)) for v in p], chi2.ppf(p, 3), rtol=1e-13)
+
+
+def test_fuse_plain_options_skip_typer_with_the_values_typer_gives(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`rig fuse` with plain options runs without typer's parse: the same values as typer passes; anything else
+    (help, unknown, repeated or missing options, values like options) is left to typer."""
+    from services.cli import build_app
+    from services.cli import fuse as fuse_cli
+
+    got: list[dict[str, object]] = []
+    monkeypatch.setattr(fuse_cli, "run", lambda *a: got.append(dict(zip(("imu", "out", "vision", "smooth", "config",
+                                                                          "imu_preset"), a, strict=True))))  # fmt: skip
+    app = build_app(("fuse",))
+    for argv in (
+        ["--imu", "a.csv", "--out", "o.csv"],
+        ["--out=o.csv", "--imu", "d/a.csv", "--vision", "v.csv", "--smooth", "--config", "c.toml"],
+        ["--imu", "a.csv", "--imu-preset", "mpu6050", "--out", "./x/o.csv", "--vision=v.csv"],
+    ):
+        app(["fuse", *argv], standalone_mode=False)
+        fast = fuse_cli.fast_args(argv)
+        assert fast is not None
+        assert {"vision": None, "smooth": False, "config": None, "imu_preset": None, **fast} == got[-1], argv
+    for argv in (
+        ["--imu", "a.csv"],
+        ["--imu", "a.csv", "--out", "o.csv", "--help"],
+        ["--imu", "a.csv", "--out", "o.csv", "--out", "p.csv"],
+        ["--imu", "a.csv", "--out", "-o.csv"],
+        ["--imu", "a.csv", "--out="],
+        ["--imu", "a.csv", "--out", "o.csv", "--smooth", "--smooth"],
+        ["--imu", "a.csv", "--out", "o.csv", "--imu-pre", "x"],
+        ["--imu", "a.csv", "--out", "o.csv", "extra"],
+        ["--imu", "a.csv", "--out"],
+    ):
+        assert fuse_cli.fast_args(argv) is None, argv

@@ -74,6 +74,35 @@ def _flags_without_type() -> None:
 _flags_without_type()
 
 
+def _run_fuse_directly(argv: list[str]) -> int | None:
+    """`rig fuse` with plain options (:func:`services.cli.fuse.fast_args`) run without typer's parse (its pydantic
+    validators cost more start-up than the options need), the exit code as typer's runner would give; None: typer
+    parses (help, every message)."""
+    import errno
+
+    from services.cli import fuse
+
+    kw = fuse.fast_args(argv)
+    if kw is None:
+        return None
+    try:  # (what typer's runner does with these)
+        fuse.run(**kw)
+    except EOFError as exc:
+        typer.echo(file=sys.stderr)
+        raise typer.Abort() from exc
+    except KeyboardInterrupt:
+        return 130
+    except OSError as exc:
+        if exc.errno != errno.EPIPE:
+            raise
+        from typer._click.utils import PacifyFlushWrapper
+
+        sys.stdout = PacifyFlushWrapper(sys.stdout)
+        sys.stderr = PacifyFlushWrapper(sys.stderr)
+        return 1
+    return 0
+
+
 def main() -> None:
     """Console entry point `rig`."""
     from services.runtime.parent import die_with_parent
@@ -81,8 +110,10 @@ def main() -> None:
     die_with_parent()  # a child of `rig up` must not outlive it
     try:
         command = sys.argv[1] if len(sys.argv) > 1 else ""
-        rig = build_app((command,)) if command in _ONLY_MODULE else build_app()
-        rc = rig(standalone_mode=False)
+        rc = _run_fuse_directly(sys.argv[2:]) if command == "fuse" else None
+        if rc is None:
+            rig = build_app((command,)) if command in _ONLY_MODULE else build_app()
+            rc = rig(standalone_mode=False)
     except typer.TyperException as exc:  # bad option / missing argument (typer's click usage errors)
         message = exc.format_message()
         if not message.strip() or "\n" in message:  # `rig`, or a group without a command: typer shows the help

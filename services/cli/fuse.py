@@ -19,7 +19,7 @@ from fusion.formats import read_attitude_csv, read_imu_csv, write_attitude_csv
 from fusion.offline import fuse_offline, still_segment
 from imu.filter_presets import settings_for_imu_model
 
-__all__ = ["load_filter_config", "register"]
+__all__ = ["fast_args", "load_filter_config", "register", "run"]
 
 def load_filter_config(path: Path, base: FilterSettings | None = None) -> FilterSettings:
     """FilterSettings from a TOML file: fields at top level or in a ``[fusion]`` table, over ``base``."""
@@ -68,101 +68,152 @@ def register(app: typer.Typer) -> None:
         (latest vision NIS) and flags (bit mask: initialised=1, vision_ok=2, coasting=4, gravity_used=8,
         vision_rejected=16, reinitialised=32, imu_gap=64, yaw_unobserved=128).
         """
-        imu_table = read_imu_csv(imu)
-        vision_table = read_attitude_csv(vision) if vision is not None else None
-        rate_hz = 1.0 / float(np.median(np.diff(imu_table.t_s))) if len(imu_table) > 1 else 200.0
-        settings, source, preset = _base_settings(imu, imu_preset, rate_hz)
-        for warning in _check_inputs(imu, imu_table, vision, vision_table, preset):
-            typer.echo(f"rig fuse: warning: {warning}", err=True)
-        learned: list[str] = []
-        if source == _DEFAULTS_NOTE:
-            # No preset: learn what the data can tell. The time offset (sample-time convention, filter and
-            # transport delays) is estimated by the filter itself; the gyro white noise from a still stretch.
-            seg = still_segment(imu_table)
-            if seg is not None:
-                settings = settings.replace(gyro_noise_density_rad_s_rthz=seg.gyro_noise_density_rad_s_rthz)
-                learned.append(
-                    f"gyro white noise {np.degrees(seg.gyro_noise_density_rad_s_rthz):.5f} deg/s/rtHz from the still"
-                    f" stretch {seg.t0_s:.2f}-{seg.t1_s:.2f} s"
-                )
-            else:
-                learned.append("no still stretch (>= 2 s): gyro white noise left at the default")
-        if config is not None:
-            settings = load_filter_config(config, settings)
-        counters: dict[str, int] = {}
-        if not sys.stderr.isatty():  # no terminal, no bar (and no rich.progress import: ~0.1 s of start-up)
-            table = fuse_offline(imu_table, vision_table, settings, smooth=smooth, counters_out=counters)
+        run(imu, out, vision, smooth, config, imu_preset)
+
+
+def run(
+    imu: Path,
+    out: Path,
+    vision: Path | None = None,
+    smooth: bool = False,
+    config: Path | None = None,
+    imu_preset: str | None = None,
+) -> None:
+    """The `rig fuse` command's work (its options, parsed by typer or by :func:`fast_args`)."""
+    imu_table = read_imu_csv(imu)
+    vision_table = read_attitude_csv(vision) if vision is not None else None
+    rate_hz = 1.0 / float(np.median(np.diff(imu_table.t_s))) if len(imu_table) > 1 else 200.0
+    settings, source, preset = _base_settings(imu, imu_preset, rate_hz)
+    for warning in _check_inputs(imu, imu_table, vision, vision_table, preset):
+        typer.echo(f"rig fuse: warning: {warning}", err=True)
+    learned: list[str] = []
+    if source == _DEFAULTS_NOTE:
+        # No preset: learn what the data can tell. The time offset (sample-time convention, filter and
+        # transport delays) is estimated by the filter itself; the gyro white noise from a still stretch.
+        seg = still_segment(imu_table)
+        if seg is not None:
+            settings = settings.replace(gyro_noise_density_rad_s_rthz=seg.gyro_noise_density_rad_s_rthz)
+            learned.append(
+                f"gyro white noise {np.degrees(seg.gyro_noise_density_rad_s_rthz):.5f} deg/s/rtHz from the still"
+                f" stretch {seg.t0_s:.2f}-{seg.t1_s:.2f} s"
+            )
         else:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+            learned.append("no still stretch (>= 2 s): gyro white noise left at the default")
+    if config is not None:
+        settings = load_filter_config(config, settings)
+    counters: dict[str, int] = {}
+    if not sys.stderr.isatty():  # no terminal, no bar (and no rich.progress import: ~0.1 s of start-up)
+        table = fuse_offline(imu_table, vision_table, settings, smooth=smooth, counters_out=counters)
+    else:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-            with Progress(
-                TextColumn("fuse"),
-                BarColumn(),
-                TextColumn("{task.completed}/{task.total} IMU samples"),
-                TimeRemainingColumn(),
-                transient=True,
-                console=_stderr_console(),
-            ) as bar:
-                task = bar.add_task("fuse", total=len(imu_table))
+        with Progress(
+            TextColumn("fuse"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} IMU samples"),
+            TimeRemainingColumn(),
+            transient=True,
+            console=_stderr_console(),
+        ) as bar:
+            task = bar.add_task("fuse", total=len(imu_table))
 
-                def progress(done: int, total: int) -> None:
-                    bar.update(task, completed=done, total=total)
+            def progress(done: int, total: int) -> None:
+                bar.update(task, completed=done, total=total)
 
-                table = fuse_offline(
-                    imu_table, vision_table, settings, smooth=smooth, progress=progress, counters_out=counters
-                )
-        comments = [
-            f"rig fuse --imu {imu}"
-            + (f" --vision {vision}" if vision else "")
-            + (" --smooth" if smooth else "")
-            + (f" --config {config}" if config else "")
-            + (f" --imu-preset {imu_preset}" if imu_preset else ""),
-            "flags bits: " + ", ".join(f"{k}={v}" for k, v in FLAG_BITS.items()),
-            f"filter settings: {settings.to_dict()}",
-        ]
-        write_attitude_csv(out, table, comments=comments)
-        flags = table.extra["flags"].astype(np.int64)
-        coasting = int(np.count_nonzero(flags & FLAG_BITS["coasting"]))
-        if source:
-            typer.echo(f"filter noise model: {source}", err=True)
-        if source == _DEFAULTS_NOTE:
-            d = FilterSettings()
-            typer.echo(
-                "defaults used: gyro white noise"
-                f" {np.degrees(d.gyro_noise_density_rad_s_rthz):.4f} deg/s/rtHz, turn-on bias prior"
-                f" {np.degrees(d.gyro_bias_sigma_rad_s):.1f} deg/s, scale/misalignment priors"
-                f" {d.scale_sigma * 100:.1f} %,"
-                f" vision {np.degrees(d.vision_sigma_rad):.2f} deg where a row has no sigma, IMU samples taken as"
-                f" instants with no delay, camera-to-IMU time offset prior {d.time_offset_sigma_s * 1e3:.0f} ms (1σ)"
-                " estimated; learned from the data: " + "; ".join(learned),
-                err=True,
+            table = fuse_offline(
+                imu_table, vision_table, settings, smooth=smooth, progress=progress, counters_out=counters
             )
+    comments = [
+        f"rig fuse --imu {imu}"
+        + (f" --vision {vision}" if vision else "")
+        + (" --smooth" if smooth else "")
+        + (f" --config {config}" if config else "")
+        + (f" --imu-preset {imu_preset}" if imu_preset else ""),
+        "flags bits: " + ", ".join(f"{k}={v}" for k, v in FLAG_BITS.items()),
+        f"filter settings: {settings.to_dict()}",
+    ]
+    write_attitude_csv(out, table, comments=comments)
+    flags = table.extra["flags"].astype(np.int64)
+    coasting = int(np.count_nonzero(flags & FLAG_BITS["coasting"]))
+    if source:
+        typer.echo(f"filter noise model: {source}", err=True)
+    if source == _DEFAULTS_NOTE:
+        d = FilterSettings()
         typer.echo(
-            f"fused {len(table)} of {len(imu_table)} IMU samples -> {out}"
-            f" ({'smoothed' if smooth else 'forward filter'}; {coasting} samples coasting on IMU only)",
+            "defaults used: gyro white noise"
+            f" {np.degrees(d.gyro_noise_density_rad_s_rthz):.4f} deg/s/rtHz, turn-on bias prior"
+            f" {np.degrees(d.gyro_bias_sigma_rad_s):.1f} deg/s, scale/misalignment priors"
+            f" {d.scale_sigma * 100:.1f} %,"
+            f" vision {np.degrees(d.vision_sigma_rad):.2f} deg where a row has no sigma, IMU samples taken as"
+            f" instants with no delay, camera-to-IMU time offset prior {d.time_offset_sigma_s * 1e3:.0f} ms (1σ)"
+            " estimated; learned from the data: " + "; ".join(learned),
             err=True,
         )
+    typer.echo(
+        f"fused {len(table)} of {len(imu_table)} IMU samples -> {out}"
+        f" ({'smoothed' if smooth else 'forward filter'}; {coasting} samples coasting on IMU only)",
+        err=True,
+    )
+    typer.echo(
+        "vision: {vision_accepted} accepted, {vision_rejected} rejected by the NIS gate, {vision_too_old} too old,"
+        " {vision_duplicate} duplicates; {reinitialisations} re-initialisations; gravity: {gravity_accepted}"
+        " accepted, {gravity_rejected} rejected".format(**counters),
+        err=True,
+    )
+    if "time_offset_s" in table.extra and len(table):
+        td_ms, sd_ms = table.extra["time_offset_s"][-1] * 1e3, table.extra["time_offset_sigma_s"][-1] * 1e3
         typer.echo(
-            "vision: {vision_accepted} accepted, {vision_rejected} rejected by the NIS gate, {vision_too_old} too old,"
-            " {vision_duplicate} duplicates; {reinitialisations} re-initialisations; gravity: {gravity_accepted}"
-            " accepted, {gravity_rejected} rejected".format(**counters),
+            f"camera-to-IMU time offset t_d (t_imu = t_cam + t_d): {td_ms:+.3f} ms ± {sd_ms:.3f} ms (1σ) at the"
+            f" end; outputs stamped in the {settings.time_offset_output_clock} clock",
             err=True,
         )
-        if "time_offset_s" in table.extra and len(table):
-            td_ms, sd_ms = table.extra["time_offset_s"][-1] * 1e3, table.extra["time_offset_sigma_s"][-1] * 1e3
-            typer.echo(
-                f"camera-to-IMU time offset t_d (t_imu = t_cam + t_d): {td_ms:+.3f} ms ± {sd_ms:.3f} ms (1σ) at the"
-                f" end; outputs stamped in the {settings.time_offset_output_clock} clock",
-                err=True,
-            )
-        if source == _DEFAULTS_NOTE and counters["vision_rejected"] > counters["vision_accepted"]:
-            # the defaults' gyro priors (turn-on bias 1σ 0.6 °/s, no low-pass delay) do not fit a MEMS part
-            # such as the MPU-6050 (several °/s of turn-on bias): the filter then rejects correct vision
-            typer.echo(
-                "rig fuse: most vision was rejected with the FilterSettings defaults: give the IMU's --imu-preset"
-                " (rig imu presets) or its noise, bias and delay in --config",
-                err=True,
-            )
+    if source == _DEFAULTS_NOTE and counters["vision_rejected"] > counters["vision_accepted"]:
+        # the defaults' gyro priors (turn-on bias 1σ 0.6 °/s, no low-pass delay) do not fit a MEMS part
+        # such as the MPU-6050 (several °/s of turn-on bias): the filter then rejects correct vision
+        typer.echo(
+            "rig fuse: most vision was rejected with the FilterSettings defaults: give the IMU's --imu-preset"
+            " (rig imu presets) or its noise, bias and delay in --config",
+            err=True,
+        )
+
+
+_VALUE_OPTIONS = {
+    "--imu": "imu", "--out": "out", "--vision": "vision", "--config": "config", "--imu-preset": "imu_preset"
+}
+_PATH_OPTIONS = frozenset({"imu", "out", "vision", "config"})
+
+
+def fast_args(argv: list[str]) -> dict[str, Any] | None:
+    """`rig fuse`'s options (the arguments after ``fuse``) as :func:`run`'s keywords, the values typer gives, for
+    the plain forms only: ``--name value`` or ``--name=value`` of each option at most once, a value neither empty
+    nor starting with ``-``, ``--smooth``, ``--imu`` and ``--out`` given. None for anything else (``--help``, an
+    unknown or repeated option, a missing value...): typer then parses, with its help and its messages. (typer
+    builds a pydantic validator per option: ~0.1 s of start-up in a batch tool timed start-up included.)"""
+    kw: dict[str, Any] = {}
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        i += 1
+        if arg == "--smooth":
+            if "smooth" in kw:
+                return None
+            kw["smooth"] = True
+            continue
+        name, eq, value = arg.partition("=")
+        key = _VALUE_OPTIONS.get(name)
+        if key is None or key in kw:
+            return None
+        if not eq:
+            if i >= len(argv):
+                return None
+            value = argv[i]
+            i += 1
+        if not value or value.startswith("-"):
+            return None
+        kw[key] = Path(value) if key in _PATH_OPTIONS else value
+    if "imu" not in kw or "out" not in kw:
+        return None
+    return kw
 
 
 def _base_settings(
