@@ -292,15 +292,23 @@ def _kernel(name: str) -> Any:
 
 
 def format_rows(
-    data: FloatArray, kinds: list[int], precs: list[int], empty_nan: list[int], us: IntArray | None
+    data: FloatArray,
+    kinds: list[int],
+    precs: list[int],
+    empty_nan: list[int],
+    us: IntArray | None,
+    *,
+    buf: NDArray[np.uint8] | None = None,
 ) -> tuple[NDArray[np.uint8], IntArray]:
     """Text of every row of ``data`` (n, m) (``kinds``/``precs`` per column, ``empty_nan`` the column indices
     whose NaN is an empty cell, ``us`` integer microseconds for column 0 or None): (bytes buffer, ends) with
     ``ends[i]`` the end of row i's line (newline included) in the buffer, or ``-1 - start`` for a row to be
-    formatted by the caller (nothing written for it)."""
+    formatted by the caller (nothing written for it). ``buf``: a buffer to reuse when large enough (the one
+    returned by an earlier call)."""
     n, m = data.shape
     width = 1 + sum(pr + 19 if kd == KIND_F else pr + 10 for kd, pr in zip(kinds, precs, strict=True))
-    buf = np.empty(n * width + 1, dtype=np.uint8)
+    if buf is None or buf.size < n * width + 1:
+        buf = np.empty(n * width + 1, dtype=np.uint8)
     ends = np.empty(n, dtype=np.int64)
     en = np.zeros(m, dtype=np.int64)
     en[list(empty_nan)] = 1
@@ -402,10 +410,10 @@ def _parse_rows_k(text: Any, out: FloatArray) -> int:
     return n
 
 
-def parse_rows(text: bytes, n_columns: int) -> FloatArray | None:
-    """(rows, ``n_columns``) of the decimals in ``text`` (:func:`_parse_rows_k`'s form), or None where a cell has
-    another form, or a row another width."""
-    raw = np.frombuffer(text, dtype=np.uint8)
-    n = int(np.count_nonzero(raw == 10)) + (1 if raw.size and raw[-1] != 10 else 0)
+def parse_rows(text: bytes, n_columns: int, *, start: int = 0) -> FloatArray | None:
+    """(rows, ``n_columns``) of the decimals in ``text[start:]`` (:func:`_parse_rows_k`'s form), or None where a cell
+    has another form, or a row another width."""
+    raw = np.frombuffer(text, dtype=np.uint8, offset=min(start, len(text)))
+    n = text.count(b"\n", start) + (1 if raw.size and raw[-1] != 10 else 0)
     out = np.empty((n, n_columns))
     return out if _kernel("parse_rows")(raw, out) == n else None

@@ -172,8 +172,10 @@ class _Csv:
     data: FloatArray | None = None
     """Fast path: every cell parsed at once (N, width); ``rows`` / ``row_lines`` are then empty, and any check that
     fails is repeated on the row-by-row parse, which names the line."""
-    body: str = ""
-    """Fast path: the text after the header row."""
+    raw: bytes = b""
+    """Fast path: the file's bytes (byte-order mark removed) ..."""
+    body_start: int = 0
+    """... and where the rows after the header row start in them."""
 
     def col(self, name: str) -> int:
         return self.header.index(name)
@@ -186,7 +188,8 @@ class _Csv:
         """The cells of column ``j`` as written."""
         if self.data is None:
             return [row[j] for row in self.rows]
-        lines = [ln for ln in self.body.split("\n") if ln.strip()]
+        body = self.raw[self.body_start :].decode("utf-8")
+        lines = [ln for ln in body.split("\n") if ln.strip()]
         if j == 0:
             return [ln.split(",", 1)[0].strip() for ln in lines]
         return [ln.split(",")[j].strip() for ln in lines]
@@ -205,33 +208,52 @@ def _read_text(p: str) -> str:
         raise FormatError(f"{p}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from exc
 
 
-def _load_fast(p: str, text: str) -> _Csv | None:
+_BOM = b"\xef\xbb\xbf"
+
+
+def _read_ascii(p: str) -> bytes | None:
+    """The file's bytes after an optional byte-order mark if they are all ASCII (then they are its text), else None."""
+    with open(p, "rb") as fh:
+        raw = fh.read()
+    if raw.startswith(_BOM):
+        raw = raw[len(_BOM) :]
+    return raw if raw.isascii() else None
+
+
+def _load_fast(p: str, raw: bytes) -> _Csv | None:
     """Plain numeric files (no quotes, no comment or blank lines after the header, LF line ends, every cell a
-    number): all cells in one vectorised parse. None: anything else (the row-by-row parse takes it)."""
-    pos, lineno, end = 0, 0, len(text)
+    number): all cells in one vectorised parse. ``raw``: the file's UTF-8 bytes without a byte-order mark. None:
+    anything else (the row-by-row parse takes it)."""
+    pos, lineno, end = 0, 0, len(raw)
     line = ""
     while pos < end:
-        nl = text.find("\n", pos)
+        nl = raw.find(b"\n", pos)
         stop = end if nl < 0 else nl
         lineno += 1
-        line = text[pos:stop].strip()
+        line = raw[pos:stop].decode("utf-8").strip()
         pos = stop + 1
         if line and not line.startswith("#"):
             break
     else:
         return None
-    body = text[pos:]
-    if '"' in line or '"' in body or "#" in body or "\r" in text or "\n\n" in body:
+    if '"' in line or raw.find(b"\r", 0, pos) >= 0:
         return None
     header = [c.strip() for c in line.split(",")]
     if len(set(header)) != len(header):
         return None
     data = None
-    if len(body) >= _COMPILED_MIN_BYTES:  # (the compiled parse: the same float64 values, several times faster)
+    if end - pos >= _COMPILED_MIN_BYTES:  # (the compiled parse: the same float64 values, several times faster)
         from fusion.csv_kernels import parse_rows
 
-        data = parse_rows(body.encode(), len(header))
+        data = parse_rows(raw, len(header), start=pos)  # (None for a quote, "#", CR or an empty line too)
     if data is None:
+        if (
+            raw.find(b'"', pos) >= 0
+            or raw.find(b"#", pos) >= 0
+            or raw.find(b"\r", pos) >= 0
+            or raw.find(b"\n\n", pos) >= 0
+        ):
+            return None
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("error")  # (loadtxt warns on an empty body)
@@ -242,7 +264,7 @@ def _load_fast(p: str, text: str) -> _Csv | None:
             return None
     if data.shape[0] == 0 or data.shape[1] != len(header):
         return None
-    return _Csv(p, header, lineno, [], [], data, body)
+    return _Csv(p, header, lineno, [], [], data, raw, min(pos, end))
 
 
 _EXACT_FLOAT_TIME_S = 1e6
@@ -270,11 +292,19 @@ def _ns_from_text(cells: list[str]) -> IntArray | None:
 
 def _load(path: str | Path, *, fast: bool = True) -> _Csv:
     p = str(path)
-    text = _read_text(p)
+    text: str | None = None
+    blob = _read_ascii(p) if fast else None  # (an ASCII file's bytes are its text: no decoding for the fast parse)
     if fast:
-        csv = _load_fast(p, text)
+        if blob is None:
+            text = _read_text(p)
+            blob = text.encode("utf-8")
+        csv = _load_fast(p, blob)
         if csv is not None:
             return csv
+        if text is None:
+            text = blob.decode("ascii")
+    if text is None:
+        text = _read_text(p)
     header: list[str] | None = None
     header_line = 0
     rows: list[list[str]] = []
@@ -524,11 +554,13 @@ def _write(
     *,
     compiled: bool | None = None,
     data: FloatArray | None = None,
+    scales: FloatArray | None = None,
 ) -> None:
     """One line per row, ``fmts`` (printf) per column (``numpy.savetxt``'s text); NaN in the ``empty_if_nan``
     columns is an empty cell; ``t_ns`` given and the times large enough for float64 to lose digits (epoch
     seconds): column 0 written exactly from it. ``compiled``: the compiled writer (byte-identical), None: for
-    tables from :data:`_COMPILED_MIN_CELLS` cells on. ``data``: the rows (N, columns) instead of ``cols``."""
+    tables from :data:`_COMPILED_MIN_CELLS` cells on. ``data``: the rows (N, columns) instead of ``cols``, each
+    column multiplied by ``scales`` (columns,) when given (block by block on the compiled path)."""
     if data is None:
         data = np.column_stack(cols) if cols else np.empty((0, 0))
     p = Path(path)
@@ -543,13 +575,16 @@ def _write(
     specs = [_FMT_SPEC.get(f) for f in fmts]
     if compiled is None:
         compiled = data.size >= _COMPILED_MIN_CELLS
+    if scales is not None and not (compiled and data.size and all(s is not None for s in specs)):
+        data = data * scales  # (x · 1.0 is x)
+        scales = None
     with open(p, "w", encoding="utf-8", newline="\n") as fh:
         for c in comments:
             for line in str(c).splitlines():
                 fh.write(f"# {line}\n")
         fh.write(",".join(names) + "\n")
         if compiled and data.size and all(s is not None for s in specs):
-            _write_compiled(fh, data, fmts, specs, cells, t_ns if exact else None)
+            _write_compiled(fh, data, fmts, specs, cells, t_ns if exact else None, scales)
         elif exact and t_ns is not None:
             line_fmt = ",".join(["%s", *fmts[1:]])
             stamps = _time_text(t_ns)
@@ -573,6 +608,11 @@ _FMT_SPEC: dict[str, tuple[int, int]] = {
 """printf formats the compiled writer takes: ``%.Nf`` → (0, N), ``%.Ng`` → (1, N)."""
 
 
+_BLOCK_ROWS = 4096
+"""Rows formatted per call of the compiled writer (its text buffer, ~2 MB, reused: a buffer for the whole table
+would cost a page fault per 4 kB written)."""
+
+
 def _write_compiled(
     fh: io.TextIOWrapper,
     data: FloatArray,
@@ -580,32 +620,41 @@ def _write_compiled(
     specs: list[tuple[int, int] | None],
     cells: list[int],
     t_ns: IntArray | None,
+    scales: FloatArray | None = None,
 ) -> None:
-    """The rows' text by :func:`fusion.csv_kernels.format_rows`; the few rows outside its exact range (huge
-    values, infinities) by Python's ``%``, as the other paths."""
+    """The rows' text by :func:`fusion.csv_kernels.format_rows`, block by block (each column times ``scales`` when
+    given); the few rows outside its exact range (huge values, infinities) by Python's ``%``, as the other paths."""
     from fusion.csv_kernels import format_rows
 
     us = None if t_ns is None else (t_ns + 500) // 1000
     kinds = [s[0] for s in specs if s is not None]
     precs = [s[1] for s in specs if s is not None]
-    buf, ends = format_rows(data, kinds, precs, cells, us)
-    bad = np.flatnonzero(ends < 0)
     fh.flush()
     raw = cast(io.BufferedWriter, fh.buffer)
-    text = buf.data
     line_fmt = ",".join(["%s" if t_ns is not None else fmts[0], *fmts[1:]])
-    stamps = _time_text(t_ns[bad]) if t_ns is not None else []
-    start = 0
-    for k, i in enumerate(bad.tolist()):
-        at = -1 - int(ends[i])
-        raw.write(text[start:at])
-        row = data[i].tolist()
-        if t_ns is not None:
-            row[0] = stamps[k]
-        raw.write((_empty_nan(line_fmt % tuple(row), cells) + "\n").encode())
-        start = at
-    good = ends[ends >= 0]
-    raw.write(text[start : max(start, int(good[-1]) if good.size else 0)])
+    n = data.shape[0]
+    scaled = None if scales is None else np.empty((min(n, _BLOCK_ROWS), data.shape[1]))
+    text_buf: NDArray[np.uint8] | None = None
+    for i0 in range(0, n, _BLOCK_ROWS):
+        i1 = min(n, i0 + _BLOCK_ROWS)
+        block = data[i0:i1]
+        if scaled is not None and scales is not None:
+            block = np.multiply(block, scales, out=scaled[: i1 - i0])
+        text_buf, ends = format_rows(block, kinds, precs, cells, None if us is None else us[i0:i1], buf=text_buf)
+        bad = np.flatnonzero(ends < 0)
+        text = text_buf.data
+        stamps = _time_text(t_ns[i0:i1][bad]) if t_ns is not None else []
+        start = 0
+        for k, i in enumerate(bad.tolist()):
+            at = -1 - int(ends[i])
+            raw.write(text[start:at])
+            row = block[i].tolist()
+            if t_ns is not None:
+                row[0] = stamps[k]
+            raw.write((_empty_nan(line_fmt % tuple(row), cells) + "\n").encode())
+            start = at
+        good = ends[ends >= 0]
+        raw.write(text[start : max(start, int(good[-1]) if good.size else 0)])
 
 
 def _empty_nan(line: str, cells: Sequence[int]) -> str:
@@ -645,9 +694,9 @@ def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterabl
     for name in table.extra:
         names.append(name)
         fmts.append("%.9g")
-    data = _rows_of(table, pieces, cov_at, extra_at, len(names))
-    if data is not None:
-        _write(path, names, [], fmts, comments, undefined_ok, table.t_ns, data=data)
+    rows = _rows_of(table, pieces, cov_at, extra_at, len(names))
+    if rows is not None:
+        _write(path, names, [], fmts, comments, undefined_ok, table.t_ns, data=rows[0], scales=rows[1])
         return
     cols: list[FloatArray] = []
     for arr, width, scale in pieces:
@@ -665,10 +714,11 @@ def write_attitude_csv(path: str | Path, table: AttitudeTable, comments: Iterabl
 
 def _rows_of(
     table: AttitudeTable, pieces: list[tuple[FloatArray, int, float]], cov_at: int, extra_at: int, width: int
-) -> FloatArray | None:
-    """The file's rows (N, ``width``) in one copy, when every column of ``table`` is a view of one row-major array
-    in the file's column order (as :func:`fusion.offline.fuse_offline` makes them), with the covariance's upper
-    triangle at ``cov_at`` (the same bits as ``cov_rotvec_rad2``); else None (the columns are stacked)."""
+) -> tuple[FloatArray, FloatArray] | None:
+    """The file's rows (N, ``width``) before the unit scaling and the scale of each column, when every column of
+    ``table`` is a view of one row-major array in the file's column order (as :func:`fusion.offline.fuse_offline`
+    makes them), with the covariance's upper triangle at ``cov_at`` (the same bits as ``cov_rotvec_rad2``); else
+    None (the columns are stacked)."""
     base = table.t_s.base
     if not isinstance(base, np.ndarray) or base.ndim != 2 or base.shape[1] != width or not base.flags.c_contiguous:
         return None
@@ -702,14 +752,12 @@ def _rows_of(
     for k, c in enumerate(table.extra.values()):
         if not at(c, extra_at + k, 1):
             return None
-    data = base.copy()
+    scales = np.ones(width)
     col = 0
     for _, w, scale in pieces:
-        if scale != 1.0:
-            block = data[:, col : col + w]
-            np.multiply(block, scale, out=block)  # (np.rad2deg is the same product)
+        scales[col : col + w] = scale  # (np.rad2deg is the same product)
         col += w
-    return data
+    return base, scales
 
 
 def write_imu_csv(path: str | Path, table: ImuTable, comments: Iterable[str] = ()) -> None:

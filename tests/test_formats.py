@@ -217,3 +217,32 @@ def test_compiled_reader_parses_what_numpy_parses(tmp_path: Path, monkeypatch: p
     monkeypatch.setattr(formats, "_COMPILED_MIN_BYTES", 10**12)
     b = read_imu_csv(path)
     assert a.gyro_rad_s.tobytes() == b.gyro_rad_s.tobytes() and a.t_s.tobytes() == b.t_s.tobytes()
+
+
+def test_fast_reader_leaves_every_other_file_form_to_the_row_parser(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Comments between rows, CRLF, quotes, blank lines, a byte-order mark, non-ASCII text: the same table whether
+    the compiled parse is tried (threshold 0) or not."""
+    from fusion import formats
+
+    head = "t_s,gx_rad_s,gy_rad_s,gz_rad_s,ax_m_s2,ay_m_s2,az_m_s2"
+    rows = [f"{i / 100:.6f},0.{i:03d},0.2,0.3,0.1,0.2,-9.8" for i in range(40)]
+    variants = {
+        "comment": "# made by hand\n" + head + "\n" + "\n".join(rows[:20]) + "\n# mid\n" + "\n".join(rows[20:]) + "\n",
+        "crlf": (head + "\n" + "\n".join(rows) + "\n").replace("\n", "\r\n"),
+        "quotes": '"t_s","gx_rad_s","gy_rad_s","gz_rad_s","ax_m_s2","ay_m_s2","az_m_s2"\n' + "\n".join(rows) + "\n",
+        "blank": head + "\n" + "\n".join(rows[:20]) + "\n\n" + "\n".join(rows[20:]) + "\n",
+        "bom": "\ufeff" + head + "\n" + "\n".join(rows) + "\n",
+        "utf8": "# température ±0.5 °C\n" + head + "\n" + "\n".join(rows) + "\n",
+        "plain": head + "\n" + "\n".join(rows),
+    }
+    for name, text in variants.items():
+        path = tmp_path / f"{name}.csv"
+        path.write_bytes(text.encode("utf-8"))
+        monkeypatch.setattr(formats, "_COMPILED_MIN_BYTES", 0)
+        a = read_imu_csv(path)
+        monkeypatch.setattr(formats, "_COMPILED_MIN_BYTES", 10**12)
+        b = read_imu_csv(path)
+        assert len(a) == 40, name
+        assert a.t_s.tobytes() == b.t_s.tobytes() and a.gyro_rad_s.tobytes() == b.gyro_rad_s.tobytes(), name
