@@ -35,7 +35,7 @@ SIGNATURES = {
     "parse_rows": ("_parse_rows_k", f"int64({_U1}, {_F2})"),
     "fused_rows": (
         "_fused_rows_k",
-        f"int64({_F2}, int64, int64, {_F1}, float64, {_F2}, {_F2}, boolean, float64, {_F2}, {_F3}, {_F2}, {_F3})",
+        f"int64({_F2}, int64, int64, {_F1}, float64, {_F2}, {_F2}, boolean, float64, {_F2}, {_F3}, {_F2})",
     ),
 }
 """Exported name → (kernel in its module, numba signature)."""

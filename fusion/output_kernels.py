@@ -59,17 +59,16 @@ def _fused_rows_k(
     out: FloatArray,
     cov: Any,
     w_s: FloatArray,
-    p_s: Any,
 ) -> int:
     """Rows ``i0:i1`` of the batch kernel's ``rows`` into ``out`` (n, m) and ``cov`` (n, 3, 3); ``t`` (N,) relative
     sample times (s, the IMU delay taken off), ``t_ref`` added back; ``to_vision``: outputs in the vision clock
-    (``fusion.offline._to_vision_clock``); ``min_cos`` the gimbal-lock bound of the Euler angles. ``w_s`` (n, 3)
-    and ``p_s`` (n, 3, 3) scratch. Returns 0, or −1 where a quaternion has a zero or non-finite norm (the numpy
+    (``fusion.offline._to_vision_clock``); ``min_cos`` the gimbal-lock bound of the Euler angles; ``w_s`` (n, 3)
+    scratch. Returns 0, or −1 where a quaternion has a zero or non-finite norm (the numpy
     path then reports it)."""
     n = i1 - i0
     m = out.shape[1]
     td_cols = m >= N_COLUMNS_TD
-    # pass 1: corrected body rate w = C u with u = g − (b + m) − G f − K dT, the effective offset g − u, P_att + vx I
+    # pass 1: corrected body rate w = C u with u = g − (b + m) − G f − K dT, the effective offset g − u
     for r in range(n):
         i = i0 + r
         dT = rows[i, O_DT]
@@ -90,9 +89,7 @@ def _fused_rows_k(
                 u2 = u
         for a in range(3):
             w_s[r, a] = (rows[i, O_C + 3 * a] * u0 + rows[i, O_C + 3 * a + 1] * u1) + rows[i, O_C + 3 * a + 2] * u2
-            for c in range(3):
-                p_s[r, a, c] = rows[i, O_PATT + 3 * a + c] + rows[i, O_VX + a] * (1.0 if a == c else 0.0)
-    # pass 2: the attitude (in the vision clock), hemisphere, Euler angles, rates, 1σ
+    # pass 2: the attitude and P_att + vx I (in the vision clock), hemisphere, Euler angles, rates, 1σ
     pw = 0.0
     px = 0.0
     py = 0.0
@@ -157,11 +154,12 @@ def _fused_rows_k(
                 for c in range(3):
                     cc = c0 if c == 0 else (c1 if c == 1 else c2)
                     wc = wj0 if c == 0 else (wj1 if c == 1 else wj2)
-                    cov[r, a, c] = ((p_s[j, a, c] + ca * wc) + cc * wa) + wa * wc * v
+                    pj = rows[i0 + j, O_PATT + 3 * a + c] + rows[i0 + j, O_VX + a] * (1.0 if a == c else 0.0)
+                    cov[r, a, c] = ((pj + ca * wc) + cc * wa) + wa * wc * v
         else:
             for a in range(3):
                 for c in range(3):
-                    cov[r, a, c] = p_s[r, a, c]
+                    cov[r, a, c] = rows[i, O_PATT + 3 * a + c] + rows[i, O_VX + a] * (1.0 if a == c else 0.0)
         # hemisphere continuity: the sign flips where consecutive (unflipped) quaternions have a negative dot product
         if r > 0 and ((qw * pw + qx * px) + qy * py) + qz * pz < 0.0:
             negative = not negative
@@ -300,6 +298,5 @@ def fused_rows(
         out,
         cov,
         np.empty((n, 3)),
-        np.empty((n, 3, 3)),
     )
     return None if code != 0 else (out, cov)
