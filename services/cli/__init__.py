@@ -79,11 +79,18 @@ def _run_fuse_directly(argv: list[str]) -> int | None:
     validators cost more start-up than the options need), the exit code as typer's runner would give; None: typer
     parses (help, every message)."""
     import errno
+    import gc
 
+    # A batch run that exits when done: Python's cyclic collector would re-scan the imported modules' and the
+    # filter's objects ~60 times (~0.03 s of CPU) to free next to nothing.
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
     from services.cli import fuse
 
     kw = fuse.fast_args(argv)
     if kw is None:
+        if gc_was_enabled:
+            gc.enable()
         return None
     try:  # (what typer's runner does with these)
         fuse.run(**kw)
