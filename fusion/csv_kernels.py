@@ -282,9 +282,9 @@ def _bind() -> None:
 def _kernel(name: str) -> Any:
     """The compiled kernel ``name`` (``format_rows`` / ``parse_rows``): ahead of time (:mod:`fusion.kernels_aot`)
     where built, else numba's JIT."""
-    from fusion.kernels_aot import load
+    from fusion.kernels_aot import PLAIN, load, load_plain
 
-    aot: ModuleType | None = load()
+    aot: ModuleType | None = load_plain() if name in PLAIN else load()
     if aot is not None:
         return getattr(aot, name)
     _bind()

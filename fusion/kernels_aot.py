@@ -7,7 +7,8 @@ needed); without it, or after an edit of the kernels' source (the module records
 run through numba's JIT with its disk cache. ``RIG_FUSION_AOT=0`` ignores the module.
 
 Exported (the same functions as the JIT runs, with fixed argument types): :func:`fusion.filter_kernels.run_batch`,
-the CSV kernels of :mod:`fusion.csv_kernels` and the output rows of :mod:`fusion.output_kernels`.
+the CSV kernels of :mod:`fusion.csv_kernels` and the output rows of :mod:`fusion.output_kernels`; the CSV writer in
+a second module without numba's reference counting (:data:`PLAIN_MODULE`).
 """
 
 from __future__ import annotations
@@ -17,10 +18,14 @@ import zlib
 from pathlib import Path
 from types import ModuleType
 
-__all__ = ["AOT_ENV", "MODULE", "build", "load", "source_hash"]
+__all__ = ["AOT_ENV", "MODULE", "PLAIN_MODULE", "build", "load", "load_plain", "source_hash"]
 
 AOT_ENV = "RIG_FUSION_AOT"
 MODULE = "_kernels_aot"
+PLAIN_MODULE = "_kernels_aot_plain"
+"""A second module, built without numba's reference counting (NRT), for :data:`PLAIN` kernels: they allocate
+nothing, and the counting of their buffer through the inlined helpers costs the CSV writer ~13 % of its time."""
+PLAIN = ("format_rows",)
 _HERE = Path(__file__).resolve().parent
 _SOURCES = ("filter_kernels.py", "csv_kernels.py", "output_kernels.py")
 
@@ -71,8 +76,24 @@ def load() -> ModuleType | None:
     return mod
 
 
+def load_plain() -> ModuleType | None:
+    """The module of the :data:`PLAIN` kernels, where :func:`load` gives the main one and it is built from the same
+    sources; else None."""
+    main = load()
+    if main is None:
+        return None
+    try:
+        import importlib
+
+        mod = importlib.import_module(f"fusion.{PLAIN_MODULE}")
+        return mod if int(mod.source_hash()) == int(main.source_hash()) else None
+    except (ImportError, OSError, AttributeError):
+        return None
+
+
 def build(out_dir: Path = _HERE) -> Path:
-    """Compile the exported kernels into ``out_dir/_kernels_aot*.so`` (for this machine's CPU); returns its path."""
+    """Compile the exported kernels into ``out_dir/_kernels_aot*.so`` and the :data:`PLAIN` ones into
+    ``out_dir/_kernels_aot_plain*.so`` (for this machine's CPU); returns the first's path."""
     from numba.pycc import CC  # type: ignore[attr-defined]
 
     from fusion import csv_kernels, filter_kernels, output_kernels
@@ -80,21 +101,27 @@ def build(out_dir: Path = _HERE) -> Path:
     filter_kernels._bind()  # (the helpers' names bound to their compiled versions, as the JIT has them)
     csv_kernels._bind()
     output_kernels._bind()
-    cc = CC(MODULE)  # type: ignore[no-untyped-call]
-    cc.output_dir = str(out_dir)
-    cc.target_cpu = "host"
-    cc.verbose = False
-    for name, (kernel, sig) in SIGNATURES.items():
-        module = next(m for m in (filter_kernels, csv_kernels, output_kernels) if hasattr(m, kernel))
-        cc.export(name, sig)(getattr(module, kernel))  # type: ignore[no-untyped-call]
     crc = source_hash()
 
     def _source_hash() -> int:
         return crc
 
-    cc.export("source_hash", "int64()")(_source_hash)  # type: ignore[no-untyped-call]
-    cc.compile()
-    return next(out_dir.glob(f"{MODULE}*.so"))
+    for module_name, names, nrt in (
+        (PLAIN_MODULE, PLAIN, False),  # (first: a process loads the main one only when both are current)
+        (MODULE, tuple(n for n in SIGNATURES if n not in PLAIN), True),
+    ):
+        cc = CC(module_name)  # type: ignore[no-untyped-call]
+        cc.output_dir = str(out_dir)
+        cc.target_cpu = "host"
+        cc.verbose = False
+        cc.use_nrt = nrt
+        for name in names:
+            kernel, sig = SIGNATURES[name]
+            module = next(m for m in (filter_kernels, csv_kernels, output_kernels) if hasattr(m, kernel))
+            cc.export(name, sig)(getattr(module, kernel))  # type: ignore[no-untyped-call]
+        cc.export("source_hash", "int64()")(_source_hash)  # type: ignore[no-untyped-call]
+        cc.compile()
+    return next(out_dir.glob(f"{MODULE}.*so"))
 
 
 if __name__ == "__main__":

@@ -200,6 +200,7 @@ def test_ahead_of_time_kernels_equal_the_jit_and_load_without_numba(monkeypatch:
     if not list(Path(kernels_aot.__file__).parent.glob(f"{kernels_aot.MODULE}*.so")):
         pytest.skip("the ahead-of-time module is not built (python -m fusion.kernels_aot; make builds it)")
     assert kernels_aot.load() is not None, "built from other sources: rebuild with python -m fusion.kernels_aot"
+    assert kernels_aot.load_plain() is not None  # (the CSV writer's module, built without reference counting)
     imu, vis = _data(1)
     s = _settings()
     a = fuse_offline(imu, vis, s, kernels="numba")
@@ -211,7 +212,7 @@ def test_ahead_of_time_kernels_equal_the_jit_and_load_without_numba(monkeypatch:
     assert all(a.extra[k].tobytes() == b.extra[k].tobytes() for k in a.extra)
     monkeypatch.setattr(kernels_aot, "_LOADED", [])
     monkeypatch.setattr(kernels_aot, "source_hash", lambda: 12345)
-    assert kernels_aot.load() is None  # stale: the JIT compiles the current source
+    assert kernels_aot.load() is None and kernels_aot.load_plain() is None  # stale: the JIT compiles the current source
     here = str(Path(__file__).resolve().parent)
     code = (
         f"import sys; sys.path.insert(0, {here!r})\n"
