@@ -6,8 +6,9 @@ the cached kernels) cost about 0.7 s of CPU, more than the whole 300,000-sample 
 needed); without it, or after an edit of the kernels' source (the module records a hash of it), the same kernels
 run through numba's JIT with its disk cache. ``RIG_FUSION_AOT=0`` ignores the module.
 
-Exported (the same functions as the JIT runs, with fixed argument types): :func:`fusion.filter_kernels.run_batch`
-and the CSV kernels of :mod:`fusion.csv_kernels`.
+Exported (the same functions as the JIT runs, with fixed argument types): :func:`fusion.filter_kernels.run_batch`,
+the CSV kernels of :mod:`fusion.csv_kernels` and the output rows of :mod:`fusion.output_kernels`; the CSV writer in
+a second module without numba's reference counting (:data:`PLAIN_MODULE`).
 """
 
 from __future__ import annotations
@@ -17,12 +18,16 @@ import zlib
 from pathlib import Path
 from types import ModuleType
 
-__all__ = ["AOT_ENV", "MODULE", "build", "load", "source_hash"]
+__all__ = ["AOT_ENV", "MODULE", "PLAIN_MODULE", "build", "load", "load_plain", "source_hash"]
 
 AOT_ENV = "RIG_FUSION_AOT"
 MODULE = "_kernels_aot"
+PLAIN_MODULE = "_kernels_aot_plain"
+"""A second module, built without numba's reference counting (NRT), for :data:`PLAIN` kernels: they allocate
+nothing, and the counting of their buffer through the inlined helpers costs the CSV writer ~13 % of its time."""
+PLAIN = ("format_rows",)
 _HERE = Path(__file__).resolve().parent
-_SOURCES = ("filter_kernels.py", "csv_kernels.py")
+_SOURCES = ("filter_kernels.py", "csv_kernels.py", "output_kernels.py")
 
 _F1, _F2, _F3, _I1, _U1 = "float64[::1]", "float64[:, ::1]", "float64[:, :, ::1]", "int64[::1]", "uint8[::1]"
 SIGNATURES = {
@@ -33,6 +38,10 @@ SIGNATURES = {
     ),
     "format_rows": ("_format_rows_k", f"int64({_F2}, {_I1}, {_I1}, {_I1}, {_I1}, boolean, {_U1}, {_I1})"),
     "parse_rows": ("_parse_rows_k", f"int64({_U1}, {_F2})"),
+    "fused_rows": (
+        "_fused_rows_k",
+        f"int64({_F2}, int64, int64, {_F1}, float64, {_F2}, {_F2}, boolean, float64, {_F2}, {_F3}, {_F2})",
+    ),
 }
 """Exported name → (kernel in its module, numba signature)."""
 
@@ -67,29 +76,52 @@ def load() -> ModuleType | None:
     return mod
 
 
+def load_plain() -> ModuleType | None:
+    """The module of the :data:`PLAIN` kernels, where :func:`load` gives the main one and it is built from the same
+    sources; else None."""
+    main = load()
+    if main is None:
+        return None
+    try:
+        import importlib
+
+        mod = importlib.import_module(f"fusion.{PLAIN_MODULE}")
+        return mod if int(mod.source_hash()) == int(main.source_hash()) else None
+    except (ImportError, OSError, AttributeError):
+        return None
+
+
 def build(out_dir: Path = _HERE) -> Path:
-    """Compile the exported kernels into ``out_dir/_kernels_aot*.so`` (for this machine's CPU); returns its path."""
+    """Compile the exported kernels into ``out_dir/_kernels_aot*.so`` and the :data:`PLAIN` ones into
+    ``out_dir/_kernels_aot_plain*.so`` (for this machine's CPU); returns the first's path."""
     from numba.pycc import CC  # type: ignore[attr-defined]
 
-    from fusion import csv_kernels, filter_kernels
+    from fusion import csv_kernels, filter_kernels, output_kernels
 
     filter_kernels._bind()  # (the helpers' names bound to their compiled versions, as the JIT has them)
     csv_kernels._bind()
-    cc = CC(MODULE)  # type: ignore[no-untyped-call]
-    cc.output_dir = str(out_dir)
-    cc.target_cpu = "host"
-    cc.verbose = False
-    for name, (kernel, sig) in SIGNATURES.items():
-        module = filter_kernels if hasattr(filter_kernels, kernel) else csv_kernels
-        cc.export(name, sig)(getattr(module, kernel))  # type: ignore[no-untyped-call]
+    output_kernels._bind()
     crc = source_hash()
 
     def _source_hash() -> int:
         return crc
 
-    cc.export("source_hash", "int64()")(_source_hash)  # type: ignore[no-untyped-call]
-    cc.compile()
-    return next(out_dir.glob(f"{MODULE}*.so"))
+    for module_name, names, nrt in (
+        (PLAIN_MODULE, PLAIN, False),  # (first: a process loads the main one only when both are current)
+        (MODULE, tuple(n for n in SIGNATURES if n not in PLAIN), True),
+    ):
+        cc = CC(module_name)  # type: ignore[no-untyped-call]
+        cc.output_dir = str(out_dir)
+        cc.target_cpu = "host"
+        cc.verbose = False
+        cc.use_nrt = nrt
+        for name in names:
+            kernel, sig = SIGNATURES[name]
+            module = next(m for m in (filter_kernels, csv_kernels, output_kernels) if hasattr(m, kernel))
+            cc.export(name, sig)(getattr(module, kernel))  # type: ignore[no-untyped-call]
+        cc.export("source_hash", "int64()")(_source_hash)  # type: ignore[no-untyped-call]
+        cc.compile()
+    return next(out_dir.glob(f"{MODULE}.*so"))
 
 
 if __name__ == "__main__":
