@@ -304,11 +304,14 @@ def _model_source(psf_sigma_px: float, texture_filter: str = "pixel") -> str:
     if texture_filter == "centre":
         return _MODEL_FS.replace("ALBEDO_TAPS", "s = texture(albedo_tex, v_uv).r;")
     offsets, weights, h = texture_taps(psf_sigma_px)
-    # Each tap's mip level is that of the pixel's footprint scaled by h (the bias log2 h): the implicit derivatives
-    # of v_uv + const · (ux, uy) are those of v_uv (dFdx is constant over a pixel quad).
-    lines = [f"float b = {math.log2(h):.6f};"]
+    # Each tap's mip level is that of the pixel's footprint scaled by h: the level OpenGL gives v_uv (log2 of the
+    # longer footprint axis in texels) plus log2 h. It is the same for every tap (the implicit derivatives of
+    # v_uv + const · (ux, uy) are those of v_uv: dFdx is constant over a pixel quad), so it is computed once and
+    # passed explicitly: llvmpipe then skips a derivative and level computation per tap (~20 % of the pass).
+    lines = ["vec2 ts = vec2(textureSize(albedo_tex, 0));",
+             f"    float lod = log2(max(length(ux * ts), length(uy * ts))) + {math.log2(h):.6f};"]
     for (ox, oy), w in zip(offsets, weights, strict=True):
-        lines.append(f"    s += {w:.8f} * texture(albedo_tex, v_uv + {ox:.6f} * ux + {oy:.6f} * uy, b).r;")
+        lines.append(f"    s += {w:.8f} * textureLod(albedo_tex, v_uv + {ox:.6f} * ux + {oy:.6f} * uy, lod).r;")
     return _MODEL_FS.replace("ALBEDO_TAPS", "\n".join(lines))
 
 
