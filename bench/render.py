@@ -1,6 +1,12 @@
 """Rendering speed of the simulator at 1280×1024 per view (target ≥ 30 frames/s per view on 2 cores).
 
     .venv/bin/python bench/render.py [--frames N] [--width W --height H] [--write-figures]
+    .venv/bin/python bench/render.py --baseline DIR [--frames N] [--repeats R]   # beside another tree
+
+With ``--baseline DIR`` (a source tree of this project, e.g. ``git archive <commit> | tar -x -C DIR``) it measures
+only the ``rig simulate`` frame loop (render + PNG write into a temporary directory) of this tree and of DIR, each in
+its own process, alternating ``--repeats`` times, and prints frames/s per view (wall and CPU-bound) and the ratio:
+machines and their load differ, so a speed-up is a ratio measured in one run.
 
 Measures, for the default rig (procedural Hawk, top + side cameras, tunnel background, 4× MSAA, noise) over
 the ``paper-pitch`` scenario:
@@ -66,6 +72,50 @@ def _simulate_fps(model: object, width: int, height: int, n: int) -> tuple[float
     return res.frames_per_s, res.render_cpu_s / res.n_frames * 1e3, size
 
 
+_LOOP_CHILD = """
+import json, sys, tempfile
+sys.path.insert(0, sys.argv[1])
+from services.io.run_dir import build_rig, simulate_run
+n, w, h = int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+cfg = build_rig(scenario="paper-pitch", duration_s=n / 100.0, width=w, height=h)
+with tempfile.TemporaryDirectory(prefix="bench-render-") as tmp:
+    res = simulate_run(cfg, tmp, force=True)
+print(json.dumps({"pairs": res.n_frames, "wall_s": res.render_s, "cpu_s": res.render_cpu_s}))
+"""
+
+
+def _loop_in(tree: Path, n: int, width: int, height: int) -> tuple[float, float]:
+    """(frame pairs/s wall, CPU s per pair) of ``simulate_run``'s frame loop of the source tree ``tree`` (a child
+    process: the two trees' modules cannot share one)."""
+    import json
+    import subprocess
+
+    out = subprocess.run([sys.executable, "-c", _LOOP_CHILD, str(tree), str(n), str(width), str(height)],
+                         capture_output=True, text=True, check=True, cwd=tree).stdout
+    r = json.loads(out.strip().splitlines()[-1])
+    return r["pairs"] / r["wall_s"], r["cpu_s"] / r["pairs"]
+
+
+def compare_trees(baseline: Path, n: int, width: int, height: int, repeats: int) -> str:
+    """The frame loop of this tree beside ``baseline``'s, alternating; a markdown table with the ratio."""
+    trees = {"baseline": baseline.resolve(), "this tree": ROOT}
+    runs: dict[str, list[tuple[float, float]]] = {k: [] for k in trees}
+    for _ in range(repeats):
+        for name, tree in trees.items():
+            runs[name].append(_loop_in(tree, n, width, height))
+    cores = os.cpu_count() or 1
+    best = {k: (max(w for w, _ in v), min(c for _, c in v)) for k, v in runs.items()}
+    lines = [f"# `rig simulate` frame loop beside {baseline} ({width}×{height}, {n} frame pairs, best of {repeats})",
+             "", "| tree | frames/s per view (wall) | CPU ms per frame pair | frames/s per view, CPU-bound |",
+             "|---|---:|---:|---:|"]
+    for name, (w, c) in best.items():
+        lines.append(f"| {name} | {w:.1f} | {c * 1e3:.1f} | {cores / c:.1f} |")
+    (wb, cb), (wn, cn) = best["baseline"], best["this tree"]
+    lines += ["", f"Ratio this tree / baseline: wall {wn / wb:.2f}×, CPU-bound {cb / cn:.2f}×. Load average "
+              f"{os.getloadavg()[0]:.1f} (wall figures fall when other processes share the {cores} cores).", ""]
+    return "\n".join(lines)
+
+
 def write_figures(model: object, out_dir: Path) -> list[Path]:
     """README pictures: one paper-pitch frame (t = FIGURE_T_S) per view, rendered at 1280×1024."""
     import cv2
@@ -91,7 +141,12 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=1024)
     ap.add_argument("--write-figures", action="store_true", help="write docs/img/top.png and docs/img/side.png")
+    ap.add_argument("--baseline", type=Path, help="another source tree: time both trees' frame loops, give the ratio")
+    ap.add_argument("--repeats", type=int, default=2, help="alternations with --baseline (default 2; best kept)")
     args = ap.parse_args()
+    if args.baseline is not None:
+        print(compare_trees(args.baseline, args.frames, args.width, args.height, args.repeats))
+        return
 
     t0 = time.perf_counter()
     model = default_aircraft()

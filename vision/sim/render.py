@@ -277,8 +277,9 @@ def texture_taps(psf_sigma_px: float) -> tuple[FloatArray, FloatArray, float]:
     """The texture taps of one pixel: offsets (n², 2) from the pixel centre (pixels), weights (n²,) summing to 1
     and the footprint of each tap (pixels; it sets the tap's mip level).
 
-    Without optical blur (``psf_sigma_px`` 0) the pixel's square is integrated by 4 × 4 equal taps, each reading
-    the mip level of a quarter-pixel footprint. With blur, the square convolved with the
+    Without optical blur (``psf_sigma_px`` 0) the pixel's square is integrated by up to 4 × 4 equal taps, each
+    reading the mip level of its share of the footprint (returned here: the 4 × 4 grid; the shader thins it to
+    n_x × n_y, :data:`_PIXEL_TAPS_GLSL`). With blur, the square convolved with the
     lens's Gaussian PSF is taken as a Gaussian of the same variance (σ² = psf² + 1/12 px²), on n × n taps h
     apart (h = max(0.3 px, σ/2), n = min(6, ceil(3σ/h))). A single trilinear read at the pixel centre instead
     filters with the mip level of the whole pixel's footprint, whose blend between two levels follows the
@@ -298,11 +299,35 @@ def texture_taps(psf_sigma_px: float) -> tuple[FloatArray, FloatArray, float]:
     return offsets, w / w.sum(), h
 
 
+_PIXEL_TAPS_GLSL = """vec2 ts = vec2(textureSize(albedo_tex, 0));
+    vec2 len = vec2(length(ux * ts), length(uy * ts));  // footprint of the pixel's two axes, texels
+    ivec2 n = ivec2(clamp(ceil(len - 1e-3), 2.0, 4.0));
+    vec2 inv_n = 1.0 / vec2(n);
+    float lod = log2(max(len.x * inv_n.x, len.y * inv_n.y));
+    for (int i = 0; i < n.x; ++i) {
+        float a = (float(i) - 0.5 * float(n.x - 1)) * inv_n.x;
+        for (int j = 0; j < n.y; ++j) {
+            float b = (float(j) - 0.5 * float(n.y - 1)) * inv_n.y;
+            s += textureLod(albedo_tex, v_uv + a * ux + b * uy, lod).r;
+        }
+    }
+    s *= inv_n.x * inv_n.y;"""
+"""The pixel's square integrated over the texture without optical blur: an n_x × n_y grid of equal taps along the
+pixel's two footprint axes, n = ceil(footprint in texels) clamped to 2..4, each reading the mip level of its share
+of the footprint. Where a pixel spans up to 4 texels, every tap is then a bilinear read of the full-resolution
+texture less than a texel from the next (the texture is sampled finely enough for its bilinear interpolant to be
+integrated; measured at 1280×1024: 0.16 DN mean from the 4 × 4 grid); a wider footprint takes the full 4 × 4
+grid, reading the mip level of a quarter of it. Taps are the cost of the model pass on a CPU rasteriser: at
+1280×1024 the default jet is ~1.4 texels per pixel, so most pixels take 2 × 2."""
+
+
 def _model_source(psf_sigma_px: float, texture_filter: str = "pixel") -> str:
-    """The model fragment shader with the texture taps of ``psf_sigma_px`` (:func:`texture_taps`) unrolled, or
-    (``texture_filter`` ``centre``) one read at the pixel centre."""
+    """The model fragment shader with the texture taps of ``psf_sigma_px`` (:func:`texture_taps`; without blur
+    :data:`_PIXEL_TAPS_GLSL`) unrolled, or (``texture_filter`` ``centre``) one read at the pixel centre."""
     if texture_filter == "centre":
         return _MODEL_FS.replace("ALBEDO_TAPS", "s = texture(albedo_tex, v_uv).r;")
+    if psf_sigma_px <= 0:
+        return _MODEL_FS.replace("ALBEDO_TAPS", _PIXEL_TAPS_GLSL)
     offsets, weights, h = texture_taps(psf_sigma_px)
     # Each tap's mip level is that of the pixel's footprint scaled by h: the level OpenGL gives v_uv (log2 of the
     # longer footprint axis in texels) plus log2 h. It is the same for every tap (the implicit derivatives of
