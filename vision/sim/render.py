@@ -301,7 +301,7 @@ def texture_taps(psf_sigma_px: float) -> tuple[FloatArray, FloatArray, float]:
 
 _PIXEL_TAPS_GLSL = """vec2 ts = vec2(textureSize(albedo_tex, 0));
     vec2 len = vec2(length(ux * ts), length(uy * ts));  // footprint of the pixel's two axes, texels
-    ivec2 n = ivec2(clamp(ceil(len - 1e-3), 2.0, 4.0));
+    ivec2 n = ivec2(mix(vec2(4.0), vec2(2.0), lessThanEqual(len, vec2(2.0))));
     vec2 inv_n = 1.0 / vec2(n);
     float lod = log2(max(len.x * inv_n.x, len.y * inv_n.y));
     for (int i = 0; i < n.x; ++i) {
@@ -313,12 +313,14 @@ _PIXEL_TAPS_GLSL = """vec2 ts = vec2(textureSize(albedo_tex, 0));
     }
     s *= inv_n.x * inv_n.y;"""
 """The pixel's square integrated over the texture without optical blur: an n_x × n_y grid of equal taps along the
-pixel's two footprint axes, n = ceil(footprint in texels) clamped to 2..4, each reading the mip level of its share
-of the footprint. Where a pixel spans up to 4 texels, every tap is then a bilinear read of the full-resolution
-texture less than a texel from the next (the texture is sampled finely enough for its bilinear interpolant to be
-integrated; measured at 1280×1024: 0.16 DN mean from the 4 × 4 grid); a wider footprint takes the full 4 × 4
-grid, reading the mip level of a quarter of it. Taps are the cost of the model pass on a CPU rasteriser: at
-1280×1024 the default jet is ~1.4 texels per pixel, so most pixels take 2 × 2."""
+pixel's two footprint axes, each reading the mip level of its share of the footprint. n = 2 along an axis whose
+footprint is at most 2 texels (every tap is then a bilinear read of the full-resolution texture at most a texel
+from the next: the texture is sampled finely enough for its bilinear interpolant to be integrated; measured at
+1280×1024: 0.14 DN mean from the 4 × 4 grid), else 4 (a quarter of the footprint per tap, as a wider footprint
+needs). Taps are the cost of the model pass on a CPU rasteriser: at 1280×1024 the default jet is ~1.4 texels per
+pixel, so most pixels take 2 × 2. The one switch (2 → 4 at 2 texels) rather than n = ceil(footprint) keeps the
+filter from changing with the foreshortening at 640×512 (~2.7 texels per pixel), where a switch at every texel
+made vision's error follow the attitude measurably more (tests/test_resolution.py)."""
 
 
 def _model_source(psf_sigma_px: float, texture_filter: str = "pixel") -> str:
