@@ -6,7 +6,8 @@ Per camera and frame:
    z-buffered, drawn with a projection that is *exactly* the camera's ``K`` (OpenCV pixel centres at integer
    coordinates: GL window coordinate = pixel + 0.5; image row 0 = GL window row 0, so no flip), into an
    undistorted canvas slightly larger than the image when the lens has distortion. The texture is integrated
-   over each pixel (4 × 4 taps, or the lens PSF's n × n: :func:`texture_taps`), not read once at its centre.
+   over each pixel (2 × 2 to 4 × 4 taps by its footprint in texels, or the lens PSF's n × n:
+   :func:`texture_taps`), not read once at its centre.
    Output: premultiplied grey and coverage. Only the model's projected bounding box is cleared and drawn
    (scissor).
 2. **Motion blur** (``exposure_s > 0``): the model pass is repeated for sub-frame poses spread over the exposure
