@@ -6,8 +6,7 @@ Per camera and frame:
    z-buffered, drawn with a projection that is *exactly* the camera's ``K`` (OpenCV pixel centres at integer
    coordinates: GL window coordinate = pixel + 0.5; image row 0 = GL window row 0, so no flip), into an
    undistorted canvas slightly larger than the image when the lens has distortion. The texture is integrated
-   over each pixel (2 × 2 to 4 × 4 taps by its footprint in texels, or the lens PSF's n × n:
-   :func:`texture_taps`), not read once at its centre.
+   over each pixel (4 × 4 taps, or the lens PSF's n × n: :func:`texture_taps`), not read once at its centre.
    Output: premultiplied grey and coverage. Only the model's projected bounding box is cleared and drawn
    (scissor).
 2. **Motion blur** (``exposure_s > 0``): the model pass is repeated for sub-frame poses spread over the exposure
@@ -278,9 +277,8 @@ def texture_taps(psf_sigma_px: float) -> tuple[FloatArray, FloatArray, float]:
     """The texture taps of one pixel: offsets (n², 2) from the pixel centre (pixels), weights (n²,) summing to 1
     and the footprint of each tap (pixels; it sets the tap's mip level).
 
-    Without optical blur (``psf_sigma_px`` 0) the pixel's square is integrated by up to 4 × 4 equal taps, each
-    reading the mip level of its share of the footprint (returned here: the 4 × 4 grid; the shader thins it to
-    n_x × n_y, :data:`_PIXEL_TAPS_GLSL`). With blur, the square convolved with the
+    Without optical blur (``psf_sigma_px`` 0) the pixel's square is integrated by 4 × 4 equal taps, each reading
+    the mip level of a quarter-pixel footprint. With blur, the square convolved with the
     lens's Gaussian PSF is taken as a Gaussian of the same variance (σ² = psf² + 1/12 px²), on n × n taps h
     apart (h = max(0.3 px, σ/2), n = min(6, ceil(3σ/h))). A single trilinear read at the pixel centre instead
     filters with the mip level of the whole pixel's footprint, whose blend between two levels follows the
@@ -300,46 +298,17 @@ def texture_taps(psf_sigma_px: float) -> tuple[FloatArray, FloatArray, float]:
     return offsets, w / w.sum(), h
 
 
-_PIXEL_TAPS_GLSL = """vec2 ts = vec2(textureSize(albedo_tex, 0));
-    vec2 len = vec2(length(ux * ts), length(uy * ts));  // footprint of the pixel's two axes, texels
-    ivec2 n = ivec2(mix(vec2(4.0), vec2(2.0), lessThanEqual(len, vec2(2.0))));
-    vec2 inv_n = 1.0 / vec2(n);
-    float lod = log2(max(len.x * inv_n.x, len.y * inv_n.y));
-    for (int i = 0; i < n.x; ++i) {
-        float a = (float(i) - 0.5 * float(n.x - 1)) * inv_n.x;
-        for (int j = 0; j < n.y; ++j) {
-            float b = (float(j) - 0.5 * float(n.y - 1)) * inv_n.y;
-            s += textureLod(albedo_tex, v_uv + a * ux + b * uy, lod).r;
-        }
-    }
-    s *= inv_n.x * inv_n.y;"""
-"""The pixel's square integrated over the texture without optical blur: an n_x × n_y grid of equal taps along the
-pixel's two footprint axes, each reading the mip level of its share of the footprint. n = 2 along an axis whose
-footprint is at most 2 texels (every tap is then a bilinear read of the full-resolution texture at most a texel
-from the next: the texture is sampled finely enough for its bilinear interpolant to be integrated; measured at
-1280×1024: 0.14 DN mean from the 4 × 4 grid), else 4 (a quarter of the footprint per tap, as a wider footprint
-needs). Taps are the cost of the model pass on a CPU rasteriser: at 1280×1024 the default jet is ~1.4 texels per
-pixel, so most pixels take 2 × 2. The one switch (2 → 4 at 2 texels) rather than n = ceil(footprint) keeps the
-filter from changing with the foreshortening at 640×512 (~2.7 texels per pixel), where a switch at every texel
-made vision's error follow the attitude measurably more (tests/test_resolution.py)."""
-
-
 def _model_source(psf_sigma_px: float, texture_filter: str = "pixel") -> str:
-    """The model fragment shader with the texture taps of ``psf_sigma_px`` (:func:`texture_taps`; without blur
-    :data:`_PIXEL_TAPS_GLSL`) unrolled, or (``texture_filter`` ``centre``) one read at the pixel centre."""
+    """The model fragment shader with the texture taps of ``psf_sigma_px`` (:func:`texture_taps`) unrolled, or
+    (``texture_filter`` ``centre``) one read at the pixel centre."""
     if texture_filter == "centre":
         return _MODEL_FS.replace("ALBEDO_TAPS", "s = texture(albedo_tex, v_uv).r;")
-    if psf_sigma_px <= 0:
-        return _MODEL_FS.replace("ALBEDO_TAPS", _PIXEL_TAPS_GLSL)
     offsets, weights, h = texture_taps(psf_sigma_px)
-    # Each tap's mip level is that of the pixel's footprint scaled by h: the level OpenGL gives v_uv (log2 of the
-    # longer footprint axis in texels) plus log2 h. It is the same for every tap (the implicit derivatives of
-    # v_uv + const · (ux, uy) are those of v_uv: dFdx is constant over a pixel quad), so it is computed once and
-    # passed explicitly: llvmpipe then skips a derivative and level computation per tap (~20 % of the pass).
-    lines = ["vec2 ts = vec2(textureSize(albedo_tex, 0));",
-             f"    float lod = log2(max(length(ux * ts), length(uy * ts))) + {math.log2(h):.6f};"]
+    # Each tap's mip level is that of the pixel's footprint scaled by h (the bias log2 h): the implicit derivatives
+    # of v_uv + const · (ux, uy) are those of v_uv (dFdx is constant over a pixel quad).
+    lines = [f"float b = {math.log2(h):.6f};"]
     for (ox, oy), w in zip(offsets, weights, strict=True):
-        lines.append(f"    s += {w:.8f} * textureLod(albedo_tex, v_uv + {ox:.6f} * ux + {oy:.6f} * uy, lod).r;")
+        lines.append(f"    s += {w:.8f} * texture(albedo_tex, v_uv + {ox:.6f} * ux + {oy:.6f} * uy, b).r;")
     return _MODEL_FS.replace("ALBEDO_TAPS", "\n".join(lines))
 
 
