@@ -62,6 +62,10 @@ class VisionSettings:
         surface_rewarp: warp the "surface" patches again at the fitted pose, re-align and refit when the fit is
             more than 0.05° from the prediction (the warp's shape at the prediction biases the alignment; such
             frames cost ~1.5× the tracking CPU time). False: one alignment, warped at the prediction.
+        surface_refine_points: learn each "surface" point's constant offset over the run (the mean of its
+            residuals at the fitted poses, in reference-patch pixels) and take it off its later observations: the
+            reference frame's sensor noise frozen into a patch, or any other fixed error of a point, then averages
+            away instead of acting as an error of its body point. False: every point as detected.
         template_half_px: half-size of the reference-appearance patches ("surface").
         template_iterations: Gauss–Newton iterations of the patch alignment.
         min_ncc: patches correlating less with their reference appearance are not used.
@@ -86,6 +90,7 @@ class VisionSettings:
     surface_points_per_view: int = 160
     surface_klt: bool = False
     surface_rewarp: bool = True
+    surface_refine_points: bool = True
     template_half_px: int = 7
     template_iterations: int = 4
     min_ncc: float = 0.9

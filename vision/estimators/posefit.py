@@ -28,6 +28,7 @@ __all__ = [
     "PoseObservations",
     "euler_covariance",
     "fit_pose",
+    "pose_jacobian",
     "refit_without_outliers",
     "rotation_exp",
 ]
@@ -162,6 +163,13 @@ def _residuals_and_jacobian(
             J[:, :, 3:] = D
         jac.append(J.reshape(-1, k))
     return np.concatenate(res), np.concatenate(jac, axis=0)
+
+
+def pose_jacobian(obs: Sequence[PoseObservations], R_eb: FloatArray, c_e: FloatArray,
+                  with_position: bool) -> FloatArray:
+    """Jacobian (2 N, k) of the ideal pixels of ``obs``'s points (x and y per point, cameras concatenated) with
+    respect to the pose perturbation (δ earth-axes rotation vector, rad [, Δc m]) at (R_eb, c_e)."""
+    return _residuals_and_jacobian(obs, R_eb, c_e, with_position)[1]
 
 
 def _lm_numpy(obs: Sequence[PoseObservations], R: FloatArray, c: FloatArray, w_prior: FloatArray,

@@ -38,6 +38,7 @@ from vision.estimators.posefit import (
     PoseFit,
     PoseObservations,
     fit_pose,
+    pose_jacobian,
     refit_without_outliers,
     rotation_exp,
 )
@@ -87,12 +88,14 @@ _GAP_FRAMES = 3
 """A run of at least this many missing frame pairs makes the next frame suspect (the prediction is stale)."""
 _GAP_DT_FACTOR = 2.5
 """A frame more than this many shortest frame intervals after the previous one is suspect (frames skipped)."""
-_SIGMA_FLOOR_PX = 0.025
+_SIGMA_FLOOR_PX = 0.018
 """Error floor of the attitude (pixels at the model's image radius): the patch alignment's errors of one frame
 are partly common to all points of a view (shading and blur change with attitude), which no point count averages
 away. The rotation covariance gets ``(floor_px / r_px)²`` rad² per axis, ``r_px`` the RMS image radius of the
 largest view's observed points (measured: 3σ coverage of pitch 0.91 without it at 1280×1024 on rig-3dof, pitch
-errors ~2× the 1σ at 640×512)."""
+errors ~2× the 1σ at 640×512). With the points' constant offsets learnt (``VisionSettings.surface_refine_points``)
+less of the error is common to a frame: 0.025 px left the yaw 1σ inflated (rig-3dof 640×512, RMS of error/σ 0.26;
+0.35 at 0.018 px)."""
 _REWARP_MIN_RAD = float(np.radians(0.05))
 """When the fitted attitude is farther than this from the predicted one, the patches are warped again at the fit
 and re-aligned (``VisionSettings.surface_rewarp``). The constant-velocity prediction misses the angular
@@ -106,6 +109,12 @@ _REWARP_ITERATIONS = 2
 hundredths of a pixel)..."""
 _REWARP_FIT_ITERATIONS = 3
 """...and Levenberg–Marquardt steps of the fit after it (from the first fit)."""
+_OFFSET_PRIOR_FRAMES = 3.0
+"""A point's learnt offset (``VisionSettings.surface_refine_points``) is the sum of its residuals over the frames
+seen plus this many frames of zero: shrunk towards 0 while few frames hold it (one frame's residual, ~0.03 px, is
+about twice the offset the reference frame's noise leaves, ~0.015 px)."""
+_OFFSET_MAX_PX = 0.5
+"""A residual beyond this (reference-patch pixels) is not folded into a point's offset (an outlier frame)."""
 _SETTLE_FRAMES = 5
 """Measurements of this many ok frames from a re-acquisition on carry the flag ``reacquired``..."""
 _REACQ_SIGMA_FACTOR = 2.0
@@ -157,21 +166,33 @@ class _ViewState:
     misses: NDArray[np.int64]  # (M,) consecutive failures while facing
     cluster: NDArray[np.int64]  # (M,) surface-region id (body-frame cell) for the cluster-robust covariance
     batch: NDArray[np.int64]  # (M,) detection batch (body coordinates inherit the pose error of that moment)
+    offset_sum_px: FloatArray  # (M, 2) sum of the residuals at the fitted poses, reference-patch pixels
+    offset_n: FloatArray  # (M,) how many frames that sum holds
+    warp_jac: FloatArray  # (M, 2, 2) reference-patch → image derivative of the last alignment
+    pose_jac: FloatArray  # (M, 2, k) image Jacobian of the point w.r.t. the pose perturbation at its detection
+    offset_mean_px: FloatArray  # (M, 2) the learnt offsets in use (reference-patch pixels, :meth:`_refresh_offsets`)
     prev_image: NDArray[np.uint8] | None = None
 
     @classmethod
-    def empty(cls, p: int, n_sub: int) -> _ViewState:
+    def empty(cls, p: int, n_sub: int, k: int) -> _ViewState:
         z3 = np.zeros((0, 3))
         return cls(z3, z3.copy(), np.zeros((0, n_sub, 3)), np.zeros((0, p), np.float32),
                    np.zeros((0, p, 2), np.float32), np.zeros((0, 3, p), np.float32), np.zeros((0, 6)),
                    np.zeros((0, 2)), np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
                    np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
-                   np.zeros(0, dtype=np.int64))
+                   np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2, 2)),
+                   np.zeros((0, 2, k)), np.zeros((0, 2)))
 
     def keep(self, sel: BoolArray) -> None:
         for name in ("X_b", "n_b", "X_sub_b", "tmpl", "tmpl_grad", "tmpl_vecs", "tmpl_gram", "last_px", "tracked",
-                     "alive", "occluded", "misses", "cluster", "batch"):
+                     "alive", "occluded", "misses", "cluster", "batch", "offset_sum_px", "offset_n",
+                     "warp_jac", "pose_jac", "offset_mean_px"):
             setattr(self, name, getattr(self, name)[sel])
+
+    def offset_px(self, idx: NDArray[np.int64]) -> FloatArray:
+        """Learnt constant offsets (K, 2) of points ``idx`` in image pixels (through the last alignment's
+        derivative)."""
+        return np.asarray(np.einsum("kij,kj->ki", self.warp_jac[idx], self.offset_mean_px[idx]), dtype=np.float64)
 
 
 class SurfaceEstimator:
@@ -198,7 +219,8 @@ class SurfaceEstimator:
         self.half = settings.template_half_px
         P = (2 * self.half + 1) ** 2
         self._surface_warp = SurfaceWarp(self.half)
-        self.views = [_ViewState.empty(P, len(self._surface_warp.sub_offsets_px)) for _ in cameras]
+        self._k = 6 if settings.fit_position else 3
+        self.views = [_ViewState.empty(P, len(self._surface_warp.sub_offsets_px), self._k) for _ in cameras]
         self._last_detect = [0 for _ in cameras]
         self._after_detect = [settings.surface_points_per_view for _ in cameras]
         self.R = np.asarray(np.eye(3))
@@ -214,7 +236,6 @@ class SurfaceEstimator:
         self.last_euler: FloatArray | None = None
         self.last_euler_t: float | None = None
         self._pool: ThreadPoolExecutor | None = None
-        self._k = 6 if settings.fit_position else 3
         self._batch_cov_b: dict[int, FloatArray] = {}
         self._next_batch = 0
         # Re-acquisition (loss of lock): keyframes (pose R, c; the frame's images until their SIFT descriptors and
@@ -349,6 +370,13 @@ class SurfaceEstimator:
         st.misses = np.concatenate([st.misses, np.zeros(cnt, dtype=np.int64)])
         st.cluster = np.concatenate([st.cluster, _cluster_ids(X_b[good])])
         st.batch = np.concatenate([st.batch, np.full(cnt, batch, dtype=np.int64)])
+        st.offset_sum_px = np.concatenate([st.offset_sum_px, np.zeros((cnt, 2))])
+        st.offset_n = np.concatenate([st.offset_n, np.zeros(cnt)])
+        st.warp_jac = np.concatenate([st.warp_jac, np.broadcast_to(np.eye(2), (cnt, 2, 2))])
+        J = pose_jacobian([PoseObservations(cam, undistort_to_ideal_pixels(cam, px[good]), X_b[good],
+                                                         np.ones(cnt))], R, c, self._k == 6)
+        st.pose_jac = np.concatenate([st.pose_jac, J.reshape(cnt, 2, self._k)])
+        st.offset_mean_px = np.concatenate([st.offset_mean_px, np.zeros((cnt, 2))])
         return cnt
 
     def _occlusion(self, v: int, R: FloatArray, c: FloatArray, sel: BoolArray) -> None:
@@ -411,6 +439,7 @@ class SurfaceEstimator:
         if len(idx) == 0:
             return idx, np.zeros((0, 2)), 0
         A, warp_off, uv_c = self._surface_warp.warp_xy(cam, st.X_sub_b[idx], R_p, c_p)
+        st.warp_jac[idx] = A
         start = uv_c
         pos, good = self._align(st, image, start, A, warp_off, idx)
         use_klt = self.use_klt
@@ -458,6 +487,61 @@ class SurfaceEstimator:
             per_view[v] = (idx[kk], px[kk])
         return fit_out, kept
 
+    def _observations(self, v: int, idx: NDArray[np.int64], px: FloatArray) -> PoseObservations:
+        """The pose fit's observations of view v's points ``idx`` aligned at pixels ``px`` (K, 2): less their learnt
+        constant offsets (``VisionSettings.surface_refine_points``), undistorted."""
+        st = self.views[v]
+        cam = self.cameras[v]
+        if self.settings.surface_refine_points:
+            px = px - st.offset_px(idx)
+        return PoseObservations(cam, undistort_to_ideal_pixels(cam, px), st.X_b[idx], np.ones(len(idx)),
+                                st.cluster[idx])
+
+    def _learn_offsets(self, v: int, idx: NDArray[np.int64], px: FloatArray, R: FloatArray, c: FloatArray) -> None:
+        """Fold one verified frame into the constant offsets of view v's points ``idx``, aligned at pixels ``px``
+        (K, 2), the pose fitted at (R, c): each point's residual (aligned − projected) carried back to its
+        reference patch by the alignment's derivative. The fit leaves the residuals without any rigid-motion part
+        (least squares), so the offsets learn no pose and the absolute reference stays where it was."""
+        if len(idx) == 0:
+            return
+        st = self.views[v]
+        resid = px - self.cameras[v].project(st.X_b[idx] @ R.T + c)
+        A = st.warp_jac[idx]
+        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+        good = np.isfinite(det) & (np.abs(det) > 1e-6)
+        safe = np.where(good, det, 1.0)
+        ref = np.stack([A[:, 1, 1] * resid[:, 0] - A[:, 0, 1] * resid[:, 1],
+                        A[:, 0, 0] * resid[:, 1] - A[:, 1, 0] * resid[:, 0]], axis=1) / safe[:, None]
+        good &= np.all(np.isfinite(ref), axis=1) & (np.hypot(ref[:, 0], ref[:, 1]) <= _OFFSET_MAX_PX)
+        st.offset_sum_px[idx[good]] += ref[good]
+        st.offset_n[idx[good]] += 1.0
+
+    def _refresh_offsets(self) -> None:
+        """The learnt offsets in use: each point's mean residual (reference-patch pixels), shrunk towards 0 by
+        ``_OFFSET_PRIOR_FRAMES``, less the part that would move the pose at the detection of its batch (least
+        squares over the batch's points, every view). That part is a rigid error of the batch — its anchoring,
+        which no residual observes (each fit takes the rigid part out of its residuals) — and, left in, what the
+        residuals' changing geometry leaks into it drifts the attitude (measured 1280×1024 paper-pitch: pitch
+        −0.0004° mean, RMS 0.0006 → 0.0009°)."""
+        means = [st.offset_sum_px / (st.offset_n + _OFFSET_PRIOR_FRAMES)[:, None] for st in self.views]
+        batches = np.unique(np.concatenate([st.batch for st in self.views]))
+        for b in batches:
+            sel = [(st.batch == b) & (st.offset_n > 0) for st in self.views]
+            J = np.concatenate([st.pose_jac[m].reshape(-1, self._k) for st, m in zip(self.views, sel, strict=True)])
+            if len(J) == 0:
+                continue
+            y = np.concatenate([mean[m].reshape(-1) for mean, m in zip(means, sel, strict=True)])
+            if len(J) >= 2 * self._k:
+                coef, *_ = np.linalg.lstsq(J, y, rcond=1e-6)
+                y = y - J @ coef
+            at = 0
+            for mean, m in zip(means, sel, strict=True):
+                n = 2 * int(np.sum(m))
+                mean[m] = y[at:at + n].reshape(-1, 2)
+                at += n
+        for st, mean in zip(self.views, means, strict=True):
+            st.offset_mean_px = mean
+
     def _realign(self, v: int, image: NDArray[np.uint8], R: FloatArray, c: FloatArray,
                  found: tuple[NDArray[np.int64], FloatArray]) -> tuple[NDArray[np.int64], FloatArray]:
         """View v's points ``found`` (indices (K,), pixels (K, 2)) aligned again from there with the surface warp at
@@ -467,6 +551,7 @@ class SurfaceEstimator:
             return found
         st = self.views[v]
         A, warp_off, _ = self._surface_warp.warp_xy(self.cameras[v], st.X_sub_b[idx], R, c)
+        st.warp_jac[idx] = A
         pos, good = self._align(st, image, px, A, warp_off, idx, _REWARP_ITERATIONS)
         bad = idx[~good]
         st.tracked[bad] = False
@@ -506,7 +591,7 @@ class SurfaceEstimator:
         views = []
         for st in self.views:
             c = copy.copy(st)
-            for name in ("last_px", "tracked", "alive", "occluded", "misses"):
+            for name in ("last_px", "tracked", "alive", "occluded", "misses", "offset_sum_px", "offset_n", "warp_jac"):
                 setattr(c, name, getattr(st, name).copy())
             views.append(c)
         keys = ("frame", "R", "c", "R_prev", "c_prev", "t_last", "t_prev", "_next_batch")
@@ -696,17 +781,18 @@ class SurfaceEstimator:
             R_p, c_p = pose[0].copy(), pose[1].copy()
         else:
             R_p, c_p = self._predict(t_s)
+        if s.surface_refine_points and not first:
+            self._refresh_offsets()
         obs: list[PoseObservations] = []
         per_view: list[tuple[NDArray[np.int64], FloatArray]] = []
         n_cand = 0
         observed = self._map(lambda v: self._observe(v, imgs[v], R_p, c_p, first), views)
-        for v, cam in enumerate(self.cameras):
+        for v in views:
             idx, px, nc = observed[v]
             n_cand += nc
             per_view.append((idx, px))
             if len(idx):
-                obs.append(PoseObservations(cam, undistort_to_ideal_pixels(cam, px), self.views[v].X_b[idx],
-                                            np.ones(len(idx)), self.views[v].cluster[idx]))
+                obs.append(self._observations(v, idx, px))
         n_obs = sum(len(o.uv_px) for o in obs)
         flags: list[str] = ["klt_fallback"] if self._klt_fallback else []
         fit: PoseFit | None = None
@@ -720,12 +806,11 @@ class SurfaceEstimator:
                 R_f, c_f = fit.R_eb, fit.position_e_m
                 realigned = self._map(lambda v: self._realign(v, imgs[v], R_f, c_f, per_view[v]), views)
                 obs = []
-                for v, cam in enumerate(self.cameras):
+                for v in views:
                     per_view[v] = realigned[v]
                     idx, px = realigned[v]
                     if len(idx):
-                        obs.append(PoseObservations(cam, undistort_to_ideal_pixels(cam, px), self.views[v].X_b[idx],
-                                                    np.ones(len(idx)), self.views[v].cluster[idx]))
+                        obs.append(self._observations(v, idx, px))
                 if sum(len(o.uv_px) for o in obs) >= max(s.min_points, 4):
                     # the gross outliers are gone and the points moved by hundredths of a pixel: a few steps
                     fit = fit_pose(obs, fit_1.R_eb, fit_1.position_e_m, fit_position=s.fit_position,
@@ -778,6 +863,9 @@ class SurfaceEstimator:
                 flags.extend(self.last_check.flags)
                 ok = False
         self._advance(t_s, fit.R_eb if ok else R_p, fit.position_e_m if ok else c_p)
+        if ok and not first and s.surface_refine_points:
+            for v, (idx, px) in enumerate(per_view):
+                self._learn_offsets(v, idx, px, fit.R_eb, fit.position_e_m)
         # Keep enough points: re-detect at the fitted pose where too few survive.
         if ok:
             due_views: list[tuple[int, int, int]] = []
