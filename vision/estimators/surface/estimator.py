@@ -113,6 +113,8 @@ _OFFSET_PRIOR_FRAMES = 3.0
 """A point's learnt offset (``VisionSettings.surface_refine_points``) is the sum of its residuals over the frames
 seen plus this many frames of zero: shrunk towards 0 while few frames hold it (one frame's residual, ~0.03 px, is
 about twice the offset the reference frame's noise leaves, ~0.015 px)."""
+_OFFSET_REFRESH_FRAMES = 4
+"""The offsets in use are recomputed from their sums every this many frames (they change by ~1/n a frame)."""
 _OFFSET_MAX_PX = 0.5
 """A residual beyond this (reference-patch pixels) is not folded into a point's offset (an outlier frame)."""
 _SETTLE_FRAMES = 5
@@ -521,12 +523,14 @@ class SurfaceEstimator:
         ``_OFFSET_PRIOR_FRAMES``, less the part that would move the pose at the detection of its batch (least
         squares over the batch's points, every view). That part is a rigid error of the batch — its anchoring,
         which no residual observes (each fit takes the rigid part out of its residuals) — and, left in, what the
-        residuals' changing geometry leaks into it drifts the attitude (measured 1280×1024 paper-pitch: pitch
-        −0.0004° mean, RMS 0.0006 → 0.0009°)."""
+        residuals' changing geometry leaks into it drifts the attitude (measured 1280×1024 paper-pitch at 25 Hz:
+        roll RMS 0.0037 → 0.0027° with it taken out; rig-3dof, whose large attitudes do observe part of it, loses:
+        roll 0.0063 → 0.0085° at 25 Hz, a +0.004° offset over the first two seconds)."""
         means = [st.offset_sum_px / (st.offset_n + _OFFSET_PRIOR_FRAMES)[:, None] for st in self.views]
-        batches = np.unique(np.concatenate([st.batch for st in self.views]))
+        seen = [st.offset_n > 0 for st in self.views]
+        batches = np.unique(np.concatenate([st.batch[m] for st, m in zip(self.views, seen, strict=True)]))
         for b in batches:
-            sel = [(st.batch == b) & (st.offset_n > 0) for st in self.views]
+            sel = [(st.batch == b) & m for st, m in zip(self.views, seen, strict=True)]
             J = np.concatenate([st.pose_jac[m].reshape(-1, self._k) for st, m in zip(self.views, sel, strict=True)])
             if len(J) == 0:
                 continue
@@ -781,7 +785,7 @@ class SurfaceEstimator:
             R_p, c_p = pose[0].copy(), pose[1].copy()
         else:
             R_p, c_p = self._predict(t_s)
-        if s.surface_refine_points and not first:
+        if s.surface_refine_points and not first and self.frame % _OFFSET_REFRESH_FRAMES == 0:
             self._refresh_offsets()
         obs: list[PoseObservations] = []
         per_view: list[tuple[NDArray[np.int64], FloatArray]] = []
