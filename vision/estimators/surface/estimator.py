@@ -171,7 +171,9 @@ class _ViewState:
     offset_sum_px: FloatArray  # (M, 2) sum of the residuals at the fitted poses, reference-patch pixels
     offset_n: FloatArray  # (M,) how many frames that sum holds
     warp_jac: FloatArray  # (M, 2, 2) reference-patch → image derivative of the last alignment
-    pose_jac: FloatArray  # (M, 2, k) image Jacobian of the point w.r.t. the pose perturbation at its detection
+    pose_jac: FloatArray  # (M, 2, k) sum of the point's reference-patch Jacobians w.r.t. a body-axes pose error,
+    # over its detection and jac_n of the frames learnt from (:meth:`_refresh_offsets`)
+    jac_n: FloatArray  # (M,)
     offset_mean_px: FloatArray  # (M, 2) the learnt offsets in use (reference-patch pixels, :meth:`_refresh_offsets`)
     prev_image: NDArray[np.uint8] | None = None
 
@@ -183,12 +185,12 @@ class _ViewState:
                    np.zeros((0, 2)), np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
                    np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
                    np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2, 2)),
-                   np.zeros((0, 2, k)), np.zeros((0, 2)))
+                   np.zeros((0, 2, k)), np.zeros(0), np.zeros((0, 2)))
 
     def keep(self, sel: BoolArray) -> None:
         for name in ("X_b", "n_b", "X_sub_b", "tmpl", "tmpl_grad", "tmpl_vecs", "tmpl_gram", "last_px", "tracked",
                      "alive", "occluded", "misses", "cluster", "batch", "offset_sum_px", "offset_n",
-                     "warp_jac", "pose_jac", "offset_mean_px"):
+                     "warp_jac", "pose_jac", "jac_n", "offset_mean_px"):
             setattr(self, name, getattr(self, name)[sel])
 
     def offset_px(self, idx: NDArray[np.int64]) -> FloatArray:
@@ -377,7 +379,9 @@ class SurfaceEstimator:
         st.warp_jac = np.concatenate([st.warp_jac, np.broadcast_to(np.eye(2), (cnt, 2, 2))])
         J = pose_jacobian([PoseObservations(cam, undistort_to_ideal_pixels(cam, px[good]), X_b[good],
                                                          np.ones(cnt))], R, c, self._k == 6)
-        st.pose_jac = np.concatenate([st.pose_jac, J.reshape(cnt, 2, self._k)])
+        J = J.reshape(cnt, 2, self._k) @ self._rot_blocks(R)  # body-axes perturbations
+        st.pose_jac = np.concatenate([st.pose_jac, J])
+        st.jac_n = np.concatenate([st.jac_n, np.zeros(cnt)])
         st.offset_mean_px = np.concatenate([st.offset_mean_px, np.zeros((cnt, 2))])
         return cnt
 
@@ -516,6 +520,15 @@ class SurfaceEstimator:
                         A[:, 0, 0] * resid[:, 1] - A[:, 1, 0] * resid[:, 0]], axis=1) / safe[:, None]
         good &= np.all(np.isfinite(ref), axis=1) & (np.hypot(ref[:, 0], ref[:, 1]) <= _OFFSET_MAX_PX)
         st.offset_sum_px[idx[good]] += ref[good]
+        if np.any(good) and self.frame % _OFFSET_REFRESH_FRAMES == 0:
+            cam = self.cameras[v]
+            J = pose_jacobian([PoseObservations(cam, px[good], st.X_b[idx[good]], np.ones(int(good.sum())))], R, c,
+                              self._k == 6).reshape(-1, 2, self._k) @ self._rot_blocks(R)
+            Ag = A[good]
+            inv = np.stack([np.stack([Ag[:, 1, 1], -Ag[:, 0, 1]], 1), np.stack([-Ag[:, 1, 0], Ag[:, 0, 0]], 1)],
+                           1) / det[good][:, None, None]
+            st.pose_jac[idx[good]] += inv @ J
+            st.jac_n[idx[good]] += 1.0
         st.offset_n[idx[good]] += 1.0
 
     def _refresh_offsets(self) -> None:
@@ -531,7 +544,8 @@ class SurfaceEstimator:
         batches = np.unique(np.concatenate([st.batch[m] for st, m in zip(self.views, seen, strict=True)]))
         for b in batches:
             sel = [(st.batch == b) & m for st, m in zip(self.views, seen, strict=True)]
-            J = np.concatenate([st.pose_jac[m].reshape(-1, self._k) for st, m in zip(self.views, sel, strict=True)])
+            J = np.concatenate([(st.pose_jac[m] / (st.jac_n[m] + 1.0)[:, None, None]).reshape(-1, self._k)
+                                for st, m in zip(self.views, sel, strict=True)])
             if len(J) == 0:
                 continue
             y = np.concatenate([mean[m].reshape(-1) for mean, m in zip(means, sel, strict=True)])
@@ -595,7 +609,8 @@ class SurfaceEstimator:
         views = []
         for st in self.views:
             c = copy.copy(st)
-            for name in ("last_px", "tracked", "alive", "occluded", "misses", "offset_sum_px", "offset_n", "warp_jac"):
+            for name in ("last_px", "tracked", "alive", "occluded", "misses", "offset_sum_px", "offset_n", "warp_jac",
+                         "pose_jac", "jac_n"):
                 setattr(c, name, getattr(st, name).copy())
             views.append(c)
         keys = ("frame", "R", "c", "R_prev", "c_prev", "t_last", "t_prev", "_next_batch")
