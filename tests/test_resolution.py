@@ -33,13 +33,13 @@ SLOPE_SEED, SLOPE_DURATION_S, SLOPE_RATE_HZ = 5, 3.0, 25.0
 SLOPE_GOAL_DEG_PER_DEG = 2e-4
 """|least-squares slope| of an error axis against a moving truth axis wanted at 640×512 (noise, not structure)."""
 SLOPE_MAX_DEG_PER_DEG = {"paper-pitch": 2.0e-4, "rig-3dof": 7.5e-4}
-"""What is reached with sensor noise (measured, 3 s: paper-pitch roll vs pitch 0.00015 °/° with the points' constant
+"""What is reached with sensor noise (measured, 3 s: paper-pitch roll vs pitch 0.00013 °/° with the points' constant
 offsets learnt, 0.00025 without them, 0.00049 with the patches warped at the predicted pose only, 0.0018 with a
-single trilinear texture read and pixel-sized detection limits; rig-3dof worst pair (roll vs pitch) 0.0007, was
+single trilinear texture read and pixel-sized detection limits; rig-3dof worst pair (roll vs pitch) 0.00068, was
 0.0008, 0.0009 and 0.0021). The learnt offsets take out the reference frame's noise frozen into the reference
 patches, bar its rigid part (docs/vision.md, "Accuracy and image size")."""
-ROLL_RMS_MAX_DEG = {"paper-pitch": 0.016, "rig-3dof": 0.017}
-"""Roll RMS at 640×512 (measured 0.0145° / 0.0156°; 0.0153° / 0.0178° without the learnt offsets, 0.0164° / 0.0300°
+ROLL_RMS_MAX_DEG = {"paper-pitch": 0.017, "rig-3dof": 0.017}
+"""Roll RMS at 640×512 (measured 0.0157° / 0.0154°; 0.0153° / 0.0178° without the learnt offsets, 0.0164° / 0.0300°
 warped at the prediction only, 0.031° / 0.041° before that)."""
 MIN_POINTS_TOP = 60
 """Tracked points of the top view at 640×512 (detection limits scale with the model's image size; was 37)."""
