@@ -506,8 +506,8 @@ class SurfaceEstimator:
     def _learn_offsets(self, v: int, idx: NDArray[np.int64], px: FloatArray, R: FloatArray, c: FloatArray) -> None:
         """Fold one verified frame into the constant offsets of view v's points ``idx``, aligned at pixels ``px``
         (K, 2), the pose fitted at (R, c): each point's residual (aligned − projected) carried back to its
-        reference patch by the alignment's derivative. The fit leaves the residuals without any rigid-motion part
-        (least squares), so the offsets learn no pose and the absolute reference stays where it was."""
+        reference patch by the alignment's derivative; every ``_OFFSET_REFRESH_FRAMES`` frames also the points'
+        reference-patch Jacobians w.r.t. a body-axes pose error (their rigid part, :meth:`_refresh_offsets`)."""
         if len(idx) == 0:
             return
         st = self.views[v]
@@ -533,12 +533,13 @@ class SurfaceEstimator:
 
     def _refresh_offsets(self) -> None:
         """The learnt offsets in use: each point's mean residual (reference-patch pixels), shrunk towards 0 by
-        ``_OFFSET_PRIOR_FRAMES``, less the part that would move the pose at the detection of its batch (least
-        squares over the batch's points, every view). That part is a rigid error of the batch — its anchoring,
-        which no residual observes (each fit takes the rigid part out of its residuals) — and, left in, what the
-        residuals' changing geometry leaks into it drifts the attitude (measured 1280×1024 paper-pitch at 25 Hz:
-        roll RMS 0.0037 → 0.0027° with it taken out; rig-3dof, whose large attitudes do observe part of it, loses:
-        roll 0.0063 → 0.0085° at 25 Hz, a +0.004° offset over the first two seconds)."""
+        ``_OFFSET_PRIOR_FRAMES``, less its batch's rigid part: a body-axes pose error of the batch through each
+        point's Jacobian averaged over its detection and the frames learnt from, by least squares over the batch's
+        points in every view. That part is the batch's anchoring, which no residual observes (each fit takes the
+        rigid part out of its residuals); left in, what the residuals' changing geometry leaks into it drifts the
+        attitude (measured 1280×1024 paper-pitch at 25 Hz: roll RMS 0.0037 → 0.0031° with it taken out). Through
+        the detection's Jacobian alone it costs rig-3dof, whose large attitudes do observe part of it (roll
+        0.0085° against 0.0062° averaged)."""
         means = [st.offset_sum_px / (st.offset_n + _OFFSET_PRIOR_FRAMES)[:, None] for st in self.views]
         seen = [st.offset_n > 0 for st in self.views]
         batches = np.unique(np.concatenate([st.batch[m] for st, m in zip(self.views, seen, strict=True)]))
