@@ -124,7 +124,12 @@ class DelayBuffer:
         t = core.t
         assert t is not None
         hist.append(HistoryRecord(t, core.g, core.a, core.st.copy(), core.temp_in))
-        limit = t - self._history_s
+        self.trim()
+
+    def trim(self) -> None:
+        """Drop the records older than the history (at least two kept) and the measurements before the oldest."""
+        hist = self.history
+        limit = hist[-1].t_s - self._history_s
         while len(hist) > 2 and hist[0].t_s < limit:
             hist.popleft()
         applied = self._applied

@@ -187,6 +187,9 @@ class AttitudeFilter:
         self._est_compiled = self._core.kernels == "numba"
         """The estimate's numbers from the compiled kernel (:mod:`fusion.live_kernels`), else from the Python."""
         self._est_k: Any = None  # that kernel, bound at the first estimate (a batch run builds none: no numba import)
+        self._fast_ok = self._est_compiled and s.delay_horizon_s > 0.0
+        """IMU samples through the steady-sample fast path (:mod:`fusion.live_fast`: one compiled call per sample)."""
+        self._fast: Any = None  # its arrays (fusion.live_fast.LiveFast), made at the first sample
         self.reset()
 
     # --- public API -----------------------------------------------------------------------------------------
@@ -196,6 +199,7 @@ class AttitudeFilter:
         core = self._core
         core.reset()
         self._buffer.clear()
+        self._fast = None
         # output predictor: IMU samples not yet in the state, and the product of their increments
         self._queue: deque[tuple[float, Vec3, Vec3, Quat, float | None]] = deque()
         self._dq_window: Quat = (1.0, 0.0, 0.0, 0.0)
@@ -213,6 +217,7 @@ class AttitudeFilter:
 
     def record(self, *, smoother: bool = False) -> ForwardRecord:
         """Start keeping every epoch (for batch outputs; with ``smoother`` also Φ and predicted P)."""
+        self._sync()
         s = self.settings
         self._core.recorder = ForwardRecord(
             smoother=smoother,
@@ -250,16 +255,19 @@ class AttitudeFilter:
     @property
     def state(self) -> FilterState:
         """The filter state at its state time :attr:`state_t_s` (read-only: a live view)."""
+        self._sync()
         return self._core.st
 
     @property
     def state_t_s(self) -> float | None:
         """Time of the filter state, s (behind the newest sample by up to ``delay_horizon_s``)."""
+        self._sync()
         return self._core.t
 
     @property
     def history(self) -> Sequence[HistoryRecord]:
         """The retained history, oldest first, one record per integrated IMU sample (read-only)."""
+        self._sync()
         return self._buffer.history
 
     @property
@@ -308,6 +316,8 @@ class AttitudeFilter:
         temperature states (``settings.gyro_temp_states``). A sample not later than the previous one is
         counted (``imu_out_of_order``) and ignored (None). The estimate is stamped ``t_s − settings.imu_delay_s``.
         """
+        if self._fast_ok:
+            return self._add_imu_fast(t_s, gyro_rad_s, accel_m_s2, temp_c, True)
         newest = self._newest_t
         if not self.advance_imu(t_s, gyro_rad_s, accel_m_s2, temp_c) or self._newest_t == newest:
             return None
@@ -321,6 +331,9 @@ class AttitudeFilter:
         The sample joins the queue of the output predictor; queued samples older than the newest by more
         than ``delay_horizon_s`` are integrated into the filter state.
         """
+        if self._fast_ok:
+            self._add_imu_fast(t_s, gyro_rad_s, accel_m_s2, temp_c, False)
+            return self._core.st.initialised
         t1 = float(t_s) - self._imu_delay_s
         g1 = _as3(gyro_rad_s, "gyro_rad_s")
         a1 = _as3(accel_m_s2, "accel_m_s2")
@@ -385,6 +398,12 @@ class AttitudeFilter:
 
     def flush(self) -> None:
         """Integrate every queued IMU sample into the filter state (end of a batch run)."""
+        lf = self._fast
+        if lf is not None:
+            self._sync()
+            while lf.queued():
+                self._buffer.process_imu(*lf.pop())
+            lf.F[lf.pr + 7 : lf.pr + 11] = (1.0, 0.0, 0.0, 0.0)  # (live_kernels.F_DQW)
         while self._queue:
             tq, gq, aq, _, temp = self._queue.popleft()
             self._buffer.process_imu(tq, gq, aq, temp)
@@ -407,6 +426,7 @@ class AttitudeFilter:
         settings' default. Late (t_s before the latest IMU sample), out-of-order and duplicated measurements are
         handled; see :class:`UpdateResult` for the outcomes.
         """
+        self._sync()
         t = float(t_s)
         try:
             qw, qx, qy, qz = (float(c) for c in q_eb)  # type: ignore[union-attr,arg-type]
@@ -513,6 +533,7 @@ class AttitudeFilter:
 
     def estimate(self) -> FusedEstimate | None:
         """The fused estimate at the newest IMU sample (None until initialised)."""
+        self._sync()
         core = self._core
         st = core.st
         if not st.initialised or core.t is None:
@@ -629,6 +650,100 @@ class AttitudeFilter:
             }
         )
 
+    # --- the steady-sample fast path (fusion.live_fast) -------------------------------------------------------
+
+    def _sync(self) -> None:
+        """Hand the state back from the fast path to the Python objects (no-op without it)."""
+        lf = self._fast
+        if lf is not None and lf.on:
+            lf.exit()
+            self._dq_window = lf.dq_window()
+
+    def _add_imu_fast(
+        self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike, temp_c: float | None, want: bool
+    ) -> FusedEstimate | None:
+        """:meth:`add_imu` (``want``: build the estimate; else :meth:`advance_imu`) through the fast path: the same
+        input checks, then one compiled call (more only where the Python takes a sample or a block ends)."""
+        t1 = float(t_s) - self._imu_delay_s
+        g1 = _as3(gyro_rad_s, "gyro_rad_s")
+        a1 = _as3(accel_m_s2, "accel_m_s2")
+        if not math.isfinite(t1):
+            raise RigInputError(f"IMU sample time must be finite, got {t_s!r}")
+        newest = self._newest_t
+        if newest is not None and t1 <= newest:
+            self.counters["imu_out_of_order"] += 1
+            return None
+        if temp_c is None:
+            tv, tflag = math.nan, 0.0
+        else:
+            # (queued as a float: what the temperature states read of it, float(temp_c), checked here)
+            try:
+                if isinstance(temp_c, (str, bytes)):
+                    raise TypeError
+                tv, tflag = float(temp_c), 1.0
+            except (TypeError, ValueError):
+                raise RigInputError(f"IMU temp_c must be a number or None, got {temp_c!r}") from None
+        lf = self._fast
+        if lf is None:
+            from fusion.live_fast import LiveFast
+
+            lf = self._fast = LiveFast(self)
+        self._newest_t, self._newest_g, self._newest_a = t1, g1, a1
+        push = newest is not None
+        if not push:
+            lf.first(t1, g1, a1, tv, tflag)
+        elif lf.I[1] >= lf.Q.shape[0] - 1:  # (live_kernels.I_LEN)
+            lf.grow()
+        limit = t1 - self._horizon_s
+        step = lf.step
+        while True:
+            if not lf.on:
+                lf.enter()
+            r = step(lf.x, lf.P, lf.Pn, lf.Q, lf.H, lf.F, lf.I, lf.ci, lf.out, t1, g1[0], g1[1], g1[2], a1[0],
+                     a1[1], a1[2], tv, tflag, push, lf.steady, limit)  # fmt: skip
+            push = False
+            if r >= 4:
+                self.counters["imu_samples"] += r >> 2
+                lf.dirty = True
+            code = r & 3
+            if code == 0:  # (live_kernels.R_DONE)
+                break
+            if code == 2:  # R_SWAP: a covariance block ended
+                lf.swap()
+            elif code == 3:  # R_FULL: the history rows
+                lf.flush_records()
+            else:  # R_PYTHON: the queue's head is for the Python filter
+                lf.exit()
+                self._buffer.process_imu(*lf.pop())
+        if not want:
+            return None
+        if not lf.steady:
+            return self.estimate()
+        v = lf.out
+        lf.out = np.empty(v.shape[0])  # (the estimate's arrays are views into v)
+        st = self._core.st
+        if self._td_out:
+            td, td_sigma = st.td, math.sqrt(max(float(v[37]), 0.0))
+        else:
+            td = td_sigma = math.nan
+        return fused_estimate_from_fields(
+            {
+                "t_s": self._output_t(),
+                "q_eb": v[0:4],
+                "euler_rad": v[4:7],
+                "euler_rate_rad_s": v[7:10],
+                "body_rate_rad_s": v[10:13],
+                "sigma_rad": v[13:16],
+                "gyro_bias_rad_s": v[16:19],
+                "nis": st.nis,
+                "flags": FusionFlags.from_bits(int(v[38])),
+                "gyro_correction": v[28:37].reshape(3, 3),
+                "cov_rotvec_rad2": v[19:28].reshape(3, 3),
+                "time_offset_s": td,
+                "time_offset_sigma_s": td_sigma,
+            }
+        )
+
     def _time_offset(self) -> dict[str, float]:
         st = self._core.st
         if not self.settings.time_offset_state:
@@ -638,6 +753,7 @@ class AttitudeFilter:
     def raw_state(self) -> tuple[float | None, Quat, Vec3, FloatArray, Vec3, int]:
         """Cheap accessor for batch evaluation, at the newest sample: ``(t_s, q_eb, body_rate_rad_s,
         P_att (3, 3), effective gyro bias, flag bits)``; ``t_s`` is None until initialised."""
+        self._sync()
         core = self._core
         st = core.st
         if not st.initialised or core.t is None:
@@ -673,7 +789,7 @@ class AttitudeFilter:
             "flags": None if est is None else {f.name: getattr(est.flags, f.name) for f in fields(est.flags)},
             "pending_vision": self.pending_vision,
             "history_samples": len(self._buffer.history),
-            "queued_imu_samples": len(self._queue),
+            "queued_imu_samples": len(self._queue) if self._fast is None else self._fast.queued(),
             "counters": dict(self.counters),
             "settings": self.settings.to_dict(),
         }

@@ -18,9 +18,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from fusion import filter_kernels as fk
 from fusion.filter_kernels import _jit
+from fusion.filter_records import FLAG_BITS
 
-__all__ = ["EST_IN", "EST_OUT", "N_CAL", "O_PTD", "estimator", "warm_up"]
+__all__ = ["EST_IN", "EST_OUT", "N_CAL", "O_PTD", "estimator", "stepper", "warm_up"]
 
 FloatArray = NDArray[np.float64]
 
@@ -36,6 +38,7 @@ O_PTD = 37
 EST_OUT = 38
 
 _GIMBAL_MIN_COS = 1e-6  # fusion.filter_math._GIMBAL_MIN_COS
+_YAW_UNOBS = FLAG_BITS["yaw_unobserved"]
 
 
 def _estimate_k(x: FloatArray, cal: FloatArray, P: FloatArray, out: FloatArray) -> None:
@@ -130,7 +133,270 @@ def _estimate_k(x: FloatArray, cal: FloatArray, P: FloatArray, out: FloatArray) 
     out[O_PTD] = v
 
 
+# --- the steady-sample step -------------------------------------------------------------------------------------
+#
+# One call per IMU sample of the per-sample filter (fusion.live_fast drives it): the output predictor's push of the
+# new sample, the integration of every queued sample that is due and steady (no measurement due, no IMU gap, no
+# gravity update, a known temperature reference) into the state vector ``x`` (the layout of fusion.filter_kernels:
+# ErrorStateCore.advance's common branch, its covariance blocks and ErrorStateCore.flush_cov), one history row per
+# integrated sample, then the estimate. Anything else stops the call (the Python filter takes that sample).
+
+# queue rows Q (cap, QW): t, g (3), a (3), the predictor increment (4), temp (°C), temp given (1/0)
+QW = 13
+# history rows H (cap, HW): t, g (3), a (3), q (4), covariance block (11), m (3), dT, temp hold, temp, temp given,
+# covariance generation (index into the Python list of the covariance arrays of this stretch)
+HW = 31
+H_T, H_G, H_A, H_Q, H_ACC, H_M, H_DTC, H_HOLD, H_TEMP, H_TFLAG, H_GEN = 0, 1, 4, 7, 11, 22, 25, 26, 27, 28, 29
+# float work vector F: settings (NCF) | q_diag (n) | q_diag hold (n) | T (3n) | r (9) | predictor | estimate scratch
+F_NEW_T, F_NEW_G, F_NEW_A, F_DQW = 0, 1, 4, 7  # offsets in the predictor block: newest t, g, a; Δq (4)
+F_DUE, F_VCLOCK, F_VAR_RATE, F_YAW = 11, 12, 13, 14  # next due measurement time (inf: none); flags and rates
+F_PRED = 15
+# int work vector I: settings (NCI of fusion.filter_kernels) | queue head, queue length, history rows, covariance
+# generation, event bits of the current interval, samples integrated
+I_HEAD, I_LEN, I_NREC, I_GEN, I_BITS = 0, 1, 2, 3, 4
+I_STEPS = 5  # samples integrated by the kernel in all (a count for tests and benchmarks)
+I_LEN_ALL = 6
+# return codes (low 2 bits; the number of samples integrated is the rest, ``r >> 2``)
+R_DONE, R_PYTHON, R_SWAP, R_FULL = 0, 1, 2, 3
+
+
+def f_layout(n: int, ncf: int) -> tuple[int, int, int, int, int, int, int, int]:
+    """Offsets in ``F`` for ``n`` error states: q_diag, q_diag hold, T, r, predictor, estimate input, calibration,
+    total length."""
+    o_qd = ncf
+    o_qdh = o_qd + n
+    o_t = o_qdh + n
+    o_r = o_t + 3 * n
+    o_pred = o_r + 9
+    o_xe = o_pred + F_PRED
+    o_cal = o_xe + EST_IN
+    return o_qd, o_qdh, o_t, o_r, o_pred, o_xe, o_cal, o_cal + N_CAL
+
+
+def _step_k(
+    x: FloatArray,
+    P: FloatArray,
+    Pn: FloatArray,
+    Q: FloatArray,
+    H: FloatArray,
+    F: FloatArray,
+    I: Any,  # (int64 array)
+    ci: Any,
+    out: FloatArray,
+    t1: float,
+    gx: float,
+    gy: float,
+    gz: float,
+    ax: float,
+    ay: float,
+    az: float,
+    temp: float,
+    tflag: float,
+    push: bool,
+    fast: bool,
+    limit: float,
+) -> int:
+    """See the block comment above; ``fast``: ``x``/``P`` are the state (else only the predictor runs)."""
+    n = P.shape[0]
+    ncf = fk.NCF
+    o_qd, o_qdh, o_t, o_r = ncf, ncf + n, ncf + 2 * n, ncf + 5 * n
+    o_pred = o_r + 9
+    o_xe = o_pred + F_PRED
+    o_cal = o_xe + EST_IN
+    cf = F[0:ncf]
+    qd = F[o_qd : o_qd + n]
+    qdh = F[o_qdh : o_qdh + n]
+    T = F[o_t : o_t + 3 * n].reshape((3, n))
+    r = F[o_r : o_r + 9]
+    pr = o_pred
+    cap = Q.shape[0]
+    # --- the output predictor: Δq ← Δq ⊗ exp(ω dt) of the new sample (AttitudeFilter.advance_imu)
+    if push:
+        pg0, pg1, pg2 = F[pr + F_NEW_G], F[pr + F_NEW_G + 1], F[pr + F_NEW_G + 2]
+        fm0 = 0.5 * (F[pr + F_NEW_A] + ax)
+        fm1 = 0.5 * (F[pr + F_NEW_A + 1] + ay)
+        fm2 = 0.5 * (F[pr + F_NEW_A + 2] + az)
+        _, _, _, wx, wy, wz = fk._rate_terms(x, ci, pg0, pg1, pg2, gx, gy, gz, fm0, fm1, fm2)
+        dt = t1 - F[pr + F_NEW_T]
+        vx, vy, vz = wx * dt, wy * dt, wz * dt
+        a2 = vx * vx + vy * vy + vz * vz
+        if a2 < 1e-12:
+            c = 1.0 - a2 / 8.0
+            h = 0.5 - a2 / 48.0
+        else:
+            ang = math.sqrt(a2)
+            c = math.cos(0.5 * ang)
+            h = math.sin(0.5 * ang) / ang
+        dx, dy, dz = h * vx, h * vy, h * vz
+        w1, x1, y1, z1 = F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3]
+        F[pr + F_DQW] = w1 * c - x1 * dx - y1 * dy - z1 * dz
+        F[pr + F_DQW + 1] = w1 * dx + x1 * c + y1 * dz - z1 * dy
+        F[pr + F_DQW + 2] = w1 * dy - x1 * dz + y1 * c + z1 * dx
+        F[pr + F_DQW + 3] = w1 * dz + x1 * dy - y1 * dx + z1 * c
+        k = (I[I_HEAD] + I[I_LEN]) % cap
+        Q[k, 0], Q[k, 1], Q[k, 2], Q[k, 3], Q[k, 4], Q[k, 5], Q[k, 6] = t1, gx, gy, gz, ax, ay, az
+        Q[k, 7], Q[k, 8], Q[k, 9], Q[k, 10], Q[k, 11], Q[k, 12] = c, dx, dy, dz, temp, tflag
+        I[I_LEN] += 1
+        F[pr + F_NEW_T] = t1
+        F[pr + F_NEW_G], F[pr + F_NEW_G + 1], F[pr + F_NEW_G + 2] = gx, gy, gz
+        F[pr + F_NEW_A], F[pr + F_NEW_A + 1], F[pr + F_NEW_A + 2] = ax, ay, az
+    steps = 0
+    # --- the queued samples now older than the horizon, into the state while they are steady
+    while I[I_LEN] > 0 and Q[I[I_HEAD], 0] <= limit:
+        if not fast:
+            return R_PYTHON
+        k = I[I_HEAD]
+        s1 = Q[k, 0]
+        t0 = x[fk._T]
+        span = s1 - t0
+        if span > cf[fk._CF_MAX_GAP] or not F[pr + F_DUE] > s1:
+            return R_PYTHON + 4 * steps
+        if ci[fk._CI_GRAV_ON]:
+            ivl = cf[fk._CF_GRAV_IVL]
+            if math.floor(s1 / ivl) != math.floor(t0 / ivl):
+                lv = x[fk._LVT]
+                if ci[fk._CI_GRAV_WITH_VISION] or math.isnan(lv) or s1 - lv > cf[fk._CF_VIS_TIMEOUT]:
+                    return R_PYTHON + 4 * steps
+        if ci[fk._CI_NK]:
+            if Q[k, 12] != 0.0 and math.isfinite(Q[k, 11]):
+                if math.isnan(x[fk._TREF]):
+                    return R_PYTHON + 4 * steps  # the first temperature: the Python sets the reference
+                x[fk._DTC] = Q[k, 11] - x[fk._TREF]
+                x[fk._HOLD] = 0.0
+            else:
+                x[fk._HOLD] = 1.0
+        if I[I_NREC] >= H.shape[0]:
+            return R_FULL + 4 * steps
+        # pop: Δq ← normalize(conj(dq0) ⊗ Δq)
+        w1, x1, y1, z1 = Q[k, 7], -Q[k, 8], -Q[k, 9], -Q[k, 10]
+        w2, x2, y2, z2 = F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3]
+        qw = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+        qx = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+        qy = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+        qz = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+        nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        if qw < 0.0:
+            nq = -nq
+        F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3] = qw / nq, qx / nq, qy / nq, qz / nq
+        I[I_HEAD] = (k + 1) % cap
+        I[I_LEN] -= 1
+        # ErrorStateCore.advance, the common branch (no measurement in the interval)
+        g1x, g1y, g1z, a1x, a1y, a1z = Q[k, 1], Q[k, 2], Q[k, 3], Q[k, 4], Q[k, 5], Q[k, 6]
+        G0 = fk._G0
+        A0 = fk._A0
+        fmx = 0.5 * (x[A0] + a1x)
+        fmy = 0.5 * (x[A0 + 1] + a1y)
+        fmz = 0.5 * (x[A0 + 2] + a1z)
+        ux, uy, uz, wx, wy, wz = fk._rate_terms(x, ci, x[G0], x[G0 + 1], x[G0 + 2], g1x, g1y, g1z, fmx, fmy, fmz)
+        vx, vy, vz = wx * span, wy * span, wz * span
+        a2 = vx * vx + vy * vy + vz * vz
+        if a2 < 1e-12:
+            c = 1.0 - a2 / 8.0
+            h = 0.5 - a2 / 48.0
+        else:
+            ang = math.sqrt(a2)
+            c = math.cos(0.5 * ang)
+            h = math.sin(0.5 * ang) / ang
+        dx, dy, dz = h * vx, h * vy, h * vz
+        w1, x1, y1, z1 = x[0], x[1], x[2], x[3]
+        qw = w1 * c - x1 * dx - y1 * dy - z1 * dz
+        qx = w1 * dx + x1 * c + y1 * dz - z1 * dy
+        qy = w1 * dy - x1 * dz + y1 * c + z1 * dx
+        qz = w1 * dz + x1 * dy - y1 * dx + z1 * c
+        nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        if qw < 0.0:
+            nq = -nq
+        x[0], x[1], x[2], x[3] = qw / nq, qx / nq, qy / nq, qz / nq
+        o = fk._ACC
+        nb = x[o] + span
+        x[o] = nb
+        x[o + 1] = x[o + 1] + ux * span
+        x[o + 2] = x[o + 2] + uy * span
+        x[o + 3] = x[o + 3] + uz * span
+        x[o + 4] = x[o + 4] + fmx * span
+        x[o + 5] = x[o + 5] + fmy * span
+        x[o + 6] = x[o + 6] + fmz * span
+        w1, x1, y1, z1 = x[o + 7], x[o + 8], x[o + 9], x[o + 10]
+        x[o + 7] = w1 * c - x1 * dx - y1 * dy - z1 * dz
+        x[o + 8] = w1 * dx + x1 * c + y1 * dz - z1 * dy
+        x[o + 9] = w1 * dy - x1 * dz + y1 * c + z1 * dx
+        x[o + 10] = w1 * dz + x1 * dy - y1 * dx + z1 * c
+        swapped = False
+        if nb >= cf[fk._CF_COV_IVL]:
+            # flush_cov into the fresh array Pn (P is shared with the history and stays as it is)
+            Pn[:, :] = P
+            fk._flush(x, Pn, T, r, cf, ci, qd, qdh)
+            I[I_GEN] += 1
+            swapped = True
+        x[fk._T] = s1
+        x[G0], x[G0 + 1], x[G0 + 2] = g1x, g1y, g1z
+        x[A0], x[A0 + 1], x[A0 + 2] = a1x, a1y, a1z
+        I[I_BITS] = 0
+        # the history row (DelayBuffer._push_record; the Python makes the records from the rows)
+        j = I[I_NREC]
+        H[j, H_T] = s1
+        for i in range(3):
+            H[j, H_G + i] = Q[k, 1 + i]
+            H[j, H_A + i] = Q[k, 4 + i]
+            H[j, H_M + i] = x[fk._M + i]
+        for i in range(4):
+            H[j, H_Q + i] = x[i]
+        for i in range(11):
+            H[j, H_ACC + i] = x[o + i]
+        H[j, H_DTC] = x[fk._DTC]
+        H[j, H_HOLD] = x[fk._HOLD]
+        H[j, H_TEMP] = Q[k, 11]
+        H[j, H_TFLAG] = Q[k, 12]
+        H[j, H_GEN] = I[I_GEN]
+        I[I_NREC] = j + 1
+        I[I_STEPS] += 1
+        steps += 1
+        if swapped:
+            return R_SWAP + 4 * steps
+    if not fast:
+        return R_DONE
+    # --- the estimate at the newest sample (AttitudeFilter._estimate_compiled's inputs, then _estimate_k)
+    xe = F[o_xe : o_xe + EST_IN]
+    cal = F[o_cal : o_cal + N_CAL]
+    for i in range(4):
+        xe[I_Q + i] = x[i]
+        xe[I_DQ + i] = F[pr + F_DQW + i]
+    for i in range(3):
+        xe[I_G + i] = F[pr + F_NEW_G + i]
+        xe[I_A + i] = F[pr + F_NEW_A + i]
+        xe[I_VX + i] = x[fk._VX + i]
+        cal[i] = x[fk._B + i]
+        cal[3 + i] = x[fk._M + i]
+        cal[15 + i] = x[fk._K + i]
+    for i in range(9):
+        cal[6 + i] = x[fk._G + i]
+        cal[18 + i] = x[fk._C + i]
+    xe[I_DT] = x[fk._DTC]
+    xe[I_LAG] = F[pr + F_NEW_T] - (x[fk._T] - x[fk._ACC])
+    xe[I_VAR_RATE] = F[pr + F_VAR_RATE]
+    xe[I_VCLOCK] = F[pr + F_VCLOCK]
+    _estimate_nb(xe, cal, P, out)
+    # ErrorStateCore.output_bits
+    t = x[fk._T]
+    b = I[I_BITS] | fk._INIT
+    lv = x[fk._LVT]
+    if not math.isnan(lv) and t - lv <= cf[fk._CF_VIS_TIMEOUT]:
+        b |= fk._VIS_OK
+    else:
+        b |= fk._COAST
+    lg = x[fk._LGT]
+    if not math.isnan(lg) and t - lg <= 2.0 * cf[fk._CF_GRAV_IVL]:
+        b |= fk._GRAV
+    if x[fk._REJ] > 0.0:
+        b |= fk._VIS_REJ
+    if F[pr + F_YAW] != 0.0:
+        b |= _YAW_UNOBS
+    out[EST_OUT] = b
+    return R_DONE + 4 * steps
+
+
 _COMPILED: dict[str, Any] = {}
+_estimate_nb: Any = None  # the compiled _estimate_k (bound by stepper())
 
 
 def estimator() -> Any:
@@ -139,6 +405,16 @@ def estimator() -> Any:
     k = _COMPILED.get("estimate")
     if k is None:
         k = _COMPILED["estimate"] = _jit(_estimate_k)
+    return k
+
+
+def stepper() -> Any:
+    """The compiled :func:`_step_k` (numba's dispatcher; one call per IMU sample, :mod:`fusion.live_fast`)."""
+    k = _COMPILED.get("step")
+    if k is None:
+        fk._bind()  # (the helpers it calls: numba resolves them when it compiles this kernel)
+        globals()["_estimate_nb"] = estimator()
+        k = _COMPILED["step"] = _jit(_step_k)
     return k
 
 

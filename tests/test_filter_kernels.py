@@ -168,6 +168,64 @@ def test_smoother_and_live_paths_equal_the_reference() -> None:
     assert np.max(np.abs(a - b)) <= EQUAL_TOL
 
 
+def _live_run(kernels: str, latency_s: float, reset_at: int | None) -> tuple[np.ndarray, dict[str, int], list[
+        np.ndarray], int]:  # fmt: skip
+    """The live API on ``_data(5)`` (a gap, a dropout with gravity updates, rejections and a re-initialisation),
+    vision ``latency_s`` late in arrival order with one duplicate, an out-of-order IMU sample, every 7th
+    temperature missing and a ``reset()`` before sample ``reset_at``: every estimate field, the counters, the
+    history records at the end and the samples the fast path integrated."""
+    imu, vis = _data(5)
+    tv, qv, sv = vis.t_s, vis.q_eb, vis.sigma_rad
+    assert qv is not None and sv is not None and imu.temp_c is not None
+    filt = AttitudeFilter(_settings(), kernels=kernels)
+    j, est, fast = 0, [], 0
+    for i, t in enumerate(imu.t_s.tolist()):
+        if i == reset_at:
+            fast += filt._fast.kernel_samples() if filt._fast is not None else 0
+            filt.reset()
+            j = int(np.searchsorted(tv, t - 0.2))
+        while j < tv.size and tv[j] + latency_s <= t:
+            filt.add_vision(float(tv[j]), qv[j], sv[j])
+            if j == 300:
+                filt.add_vision(float(tv[j]), qv[j], sv[j])  # a duplicate
+            j += 1
+        if i == 900:
+            assert filt.add_imu(t - 0.02, imu.gyro_rad_s[i], imu.accel_m_s2[i]) is None  # out of order
+        e = filt.add_imu(t, imu.gyro_rad_s[i], imu.accel_m_s2[i], None if i % 7 == 3 else float(imu.temp_c[i]))
+        if e is not None:
+            est.append(np.concatenate([
+                [e.t_s, e.nis, e.flags.to_bits(), e.time_offset_s, e.time_offset_sigma_s], e.q_eb, e.euler_rad,
+                e.euler_rate_rad_s, e.body_rate_rad_s, e.sigma_rad, e.gyro_bias_rad_s, e.gyro_correction.ravel(),
+                e.cov_rotvec_rad2.ravel(),
+            ]))  # fmt: skip
+    if filt._fast is not None:
+        fast += filt._fast.kernel_samples()
+    hist = [np.concatenate([[r.t_s, -1.0 if r.temp_c is None else r.temp_c, r.state.temp_offset_c], r.state.q,
+                            r.state.m, r.state.acc[:7], r.state.acc[7], r.state.P.ravel()])
+            for r in filt.history]  # fmt: skip
+    return np.array(est), dict(filt.counters), hist, fast
+
+
+@pytest.mark.parametrize("latency_s", [0.03, 0.08])
+def test_live_fast_path_hands_over_and_equals_the_reference(latency_s: float) -> None:
+    """The compiled live API's steady-sample fast path (fusion.live_fast) against the numpy reference: vision on
+    time (pending: due in a later sample) and late (0.08 s, past the 0.05 s output horizon: rewinds and replays),
+    an IMU gap, gravity updates, a re-initialisation, a reset, a duplicate, an out-of-order sample."""
+    a, ca, ha, fast = _live_run("numba", latency_s, 500)
+    b, cb, hb, none = _live_run("numpy", latency_s, 500)
+    assert none == 0 and fast > 0.6 * 2400  # most samples went through the kernel
+    assert ca == cb
+    assert cb["imu_gaps"] == 1 and cb["gravity_accepted"] > 0 and cb["reinitialisations"] >= 1
+    assert cb["vision_duplicate"] == 1 and cb["imu_out_of_order"] == 1
+    assert (cb["rewinds"] > 100) == (latency_s > 0.05)
+    assert a.shape == b.shape
+    np.testing.assert_allclose(a[:, 1], b[:, 1], rtol=NIS_REL_TOL, atol=0.0)  # NIS
+    a[:, 1] = b[:, 1] = 0.0
+    assert np.max(np.abs(a - b)) <= EQUAL_TOL
+    assert len(ha) == len(hb) > 50
+    assert max(float(np.max(np.abs(x - y))) for x, y in zip(ha, hb, strict=True)) <= EQUAL_TOL
+
+
 def _estimate_row(e: object) -> np.ndarray:
     return np.concatenate([np.atleast_1d(np.asarray(getattr(e, f.name), dtype=np.float64)).ravel()
                            for f in dataclasses.fields(e) if f.name != "flags"])  # type: ignore[arg-type]  # fmt: skip
@@ -186,7 +244,8 @@ def test_compiled_estimate_equals_the_python_one_through_gimbal_lock(clock: str)
         filt.add_imu(float(imu.t_s[i]), imu.gyro_rad_s[i], imu.accel_m_s2[i], 25.0)
     assert filt.initialised
     assert filt._est_compiled
-    core, st = filt._core, filt._core.st
+    st = filt.state  # (hands the state back from the fast path: the estimate below is the Python filter's)
+    core = filt._core
     rng = np.random.default_rng(5)
     n = st.P.shape[0]
     checked_nan = 0

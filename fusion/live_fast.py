@@ -1,0 +1,230 @@
+"""The per-sample filter's steady-sample fast path (:class:`fusion.ekf.AttitudeFilter` with the compiled kernels):
+one compiled call per IMU sample (:func:`fusion.live_kernels.stepper`) on preallocated arrays that are the filter's
+state while it runs.
+
+While the fast path holds the state (:attr:`LiveFast.on`), the state vector ``x`` (the layout of
+:mod:`fusion.filter_kernels`), the covariance ``P``, the output predictor's queue ``Q`` and Δq, and the history
+rows ``H`` are the truth; the Python state (:class:`fusion.filter_state.FilterState`, the core's sample, the
+history records) is as of the hand-over. The output predictor always lives in the arrays. A sample the kernel
+does not cover — a measurement due in its interval, an IMU gap, a gravity update, the first temperature, the
+filter not initialised or recording — stops the call: :meth:`LiveFast.exit` writes the state back (the history
+records made from the rows), the Python filter (the reference) takes the sample, and :meth:`LiveFast.enter` packs
+the state again for the next call. Every Python reader of the state (``add_vision``, ``estimate``, ``state``,
+``history``, ``snapshot``, ...) calls :meth:`AttitudeFilter._sync` first, which hands the state back.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion import filter_kernels as fk
+from fusion import live_kernels as lk
+from fusion.filter_state import HistoryRecord
+
+if TYPE_CHECKING:
+    from fusion.ekf import AttitudeFilter
+
+__all__ = ["LiveFast"]
+
+FloatArray = NDArray[np.float64]
+
+_QUEUE_ROWS = 256  # initial queue capacity (grows: the horizon / IMU interval decides)
+_HISTORY_ROWS = 1024  # history rows between hand-overs (full: the records are made and the rows reused)
+
+
+def _nan(v: float | None) -> float:
+    return math.nan if v is None else float(v)
+
+
+class LiveFast:
+    """Arrays and hand-over of the fast path for one :class:`~fusion.ekf.AttitudeFilter`."""
+
+    def __init__(self, filt: AttitudeFilter) -> None:
+        from fusion.filter_batch import _Bridge  # (the settings arrays of the batch kernel: the same helpers)
+
+        br = _Bridge(filt)
+        self.filt = filt
+        self.core = filt._core  # the fast path is the filter's friend: it hands the state over exactly
+        self.buffer = filt._buffer
+        n = filt.settings.n_states
+        o_qd, o_qdh, _, _, o_pred, _, _, nf = lk.f_layout(n, fk.NCF)
+        F = np.zeros(nf)
+        F[: fk.NCF] = br.cf
+        F[o_qd : o_qd + n] = br.qd
+        F[o_qdh : o_qdh + n] = br.qdh
+        self.pr = pr = o_pred
+        F[pr + lk.F_DQW] = 1.0
+        F[pr + lk.F_VCLOCK] = 1.0 if filt._vision_clock else 0.0
+        F[pr + lk.F_VAR_RATE] = filt._gyro_var_rate
+        self.F = F
+        self.ci = br.ci
+        self.I = np.zeros(lk.I_LEN_ALL, dtype=np.int64)
+        self.x = np.zeros(fk.NX)
+        self.Q = np.zeros((_QUEUE_ROWS, lk.QW))
+        self.H = np.zeros((_HISTORY_ROWS, lk.HW))
+        self.out = np.empty(lk.EST_OUT + 1)
+        self.P: FloatArray = np.zeros((n, n))
+        self.Pn: FloatArray = np.empty((n, n))
+        self.Ps: list[FloatArray] = []
+        self.on = False
+        """``x``, ``P`` and the history rows are the state (else the Python filter's objects are)."""
+        self.steady = False
+        """... and the kernel may integrate samples (initialised, not recording)."""
+        self.dirty = False  # samples integrated since the hand-over
+        self.temp_in: float | None = None  # the latest integrated sample's temperature as given
+        self.step: Any = lk.stepper()
+
+    # --- the predictor queue ---------------------------------------------------------------------------------
+
+    def first(self, t1: float, g1: tuple[float, float, float], a1: tuple[float, float, float],
+              tv: float, tflag: float) -> None:  # fmt: skip
+        """The first sample: the predictor starts there (Δq = 1)."""
+        F, pr = self.F, self.pr
+        F[pr + lk.F_NEW_T] = t1
+        F[pr + lk.F_NEW_G : pr + lk.F_NEW_G + 3] = g1
+        F[pr + lk.F_NEW_A : pr + lk.F_NEW_A + 3] = a1
+        F[pr + lk.F_DQW : pr + lk.F_DQW + 4] = (1.0, 0.0, 0.0, 0.0)
+        k = (int(self.I[lk.I_HEAD]) + int(self.I[lk.I_LEN])) % self.Q.shape[0]
+        self.Q[k] = (t1, *g1, *a1, 1.0, 0.0, 0.0, 0.0, tv, tflag)
+        self.I[lk.I_LEN] += 1
+
+    def grow(self) -> None:
+        """Double the queue capacity (the rows kept in order from the head)."""
+        Q, cap = self.Q, self.Q.shape[0]
+        h, m = int(self.I[lk.I_HEAD]), int(self.I[lk.I_LEN])
+        rows = np.concatenate((Q[h:], Q[:h]))[:m]
+        self.Q = np.zeros((2 * cap, lk.QW))
+        self.Q[:m] = rows
+        self.I[lk.I_HEAD] = 0
+
+    def pop(self) -> tuple[float, tuple[float, float, float], tuple[float, float, float], float | None]:
+        """Take the queue's head for the Python filter (Δq divided by its increment, as the reference)."""
+        h = int(self.I[lk.I_HEAD])
+        row = self.Q[h].tolist()
+        self.I[lk.I_HEAD] = (h + 1) % self.Q.shape[0]
+        self.I[lk.I_LEN] -= 1
+        F, o = self.F, self.pr + lk.F_DQW
+        w1, x1, y1, z1 = row[7], -row[8], -row[9], -row[10]
+        w2, x2, y2, z2 = F[o : o + 4].tolist()
+        qw = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+        qx = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+        qy = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+        qz = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+        nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        if qw < 0.0:
+            nq = -nq
+        F[o : o + 4] = (qw / nq, qx / nq, qy / nq, qz / nq)
+        return row[0], (row[1], row[2], row[3]), (row[4], row[5], row[6]), (row[11] if row[12] else None)
+
+    def dq_window(self) -> tuple[float, float, float, float]:
+        """The predictor's Δq."""
+        o = self.pr + lk.F_DQW
+        w, x, y, z = self.F[o : o + 4].tolist()
+        return (w, x, y, z)
+
+    def kernel_samples(self) -> int:
+        """Samples the kernel integrated (the rest went through the Python filter)."""
+        return int(self.I[lk.I_STEPS])
+
+    def queued(self) -> int:
+        """Samples in the predictor queue."""
+        return int(self.I[lk.I_LEN])
+
+    # --- hand-over --------------------------------------------------------------------------------------------
+
+    def enter(self) -> None:
+        """Pack the Python state into ``x``/``P`` (the kernel's state from now on)."""
+        core = self.core
+        st = core.st
+        acc = st.acc
+        self.x[:] = (
+            *st.q, *st.b, *st.C, *st.G, *st.K, *st.m, st.temp_offset_c, st.td, *acc[:7], *acc[7], st.nis,
+            _nan(st.last_vision_t), _nan(st.rej_since_t), _nan(st.last_gravity_t), *core.vis_excess,
+            _nan(core.t), *core.g, *core.a, st.rej_count, st.accepted_since_init, 1.0 if st.temp_hold else 0.0,
+            _nan(core.temp_ref_c),
+        )  # fmt: skip
+        P = st.P
+        if not (P.flags.c_contiguous and P.dtype == np.float64):
+            P = st.P = np.ascontiguousarray(P, dtype=np.float64)
+        self.P = P
+        self.Ps = [P]
+        I = self.I
+        I[lk.I_GEN] = 0
+        I[lk.I_NREC] = 0
+        I[lk.I_BITS] = core.bits
+        pend = self.buffer._pending
+        F, pr = self.F, self.pr
+        F[pr + lk.F_DUE] = pend[0].t_cam + st.td if pend else math.inf
+        F[pr + lk.F_YAW] = 1.0 if st.yaw_unobserved else 0.0
+        self.steady = st.initialised and core.t is not None and core.recorder is None and not core.replaying
+        self.on = True
+        self.dirty = False
+
+    def swap(self) -> None:
+        """The kernel propagated the covariance into ``Pn``: it is the state's now (a fresh array each block)."""
+        self.P = self.Pn
+        self.Ps.append(self.Pn)
+        self.Pn = np.empty_like(self.Pn)
+
+    def flush_records(self) -> None:
+        """History records of the rows integrated so far (the ones the history keeps), into the delay buffer."""
+        I = self.I
+        m = int(I[lk.I_NREC])
+        if m == 0:
+            return
+        rows = self.H[:m]
+        limit = float(rows[m - 1, lk.H_T]) - self.buffer._history_s
+        i0 = min(int(np.searchsorted(rows[:, lk.H_T], limit, side="left")), max(m - 2, 0))
+        base = self.core.st
+        Ps = self.Ps
+        hist = self.buffer.history
+        r: list[float] = []
+        for r in rows[i0:].tolist():
+            s = base.copy()
+            s.q = (r[7], r[8], r[9], r[10])
+            s.acc = (r[11], r[12], r[13], r[14], r[15], r[16], r[17], (r[18], r[19], r[20], r[21]))
+            s.m = (r[22], r[23], r[24])
+            s.temp_offset_c = r[25]
+            s.temp_hold = r[26] != 0.0
+            s.P = Ps[round(r[29])]
+            hist.append(HistoryRecord(r[0], (r[1], r[2], r[3]), (r[4], r[5], r[6]), s, r[27] if r[28] else None))
+        last = rows[m - 1].tolist()
+        self.temp_in = last[27] if last[28] else None
+        self.buffer.trim()
+        I[lk.I_NREC] = 0
+        self.Ps = [self.P]
+        I[lk.I_GEN] = 0
+
+    def exit(self) -> None:
+        """Hand the state back to the Python filter (history records made, the fields the kernel changed written)."""
+        if not self.on:
+            return
+        self.flush_records()
+        self.on = False
+        if not self.dirty:
+            return
+        core = self.core
+        st = core.st
+        v = self.x.tolist()
+        st.q = (v[0], v[1], v[2], v[3])
+        o = fk._ACC
+        st.acc = (v[o], v[o + 1], v[o + 2], v[o + 3], v[o + 4], v[o + 5], v[o + 6],
+                  (v[o + 7], v[o + 8], v[o + 9], v[o + 10]))  # fmt: skip
+        o = fk._M
+        st.m = (v[o], v[o + 1], v[o + 2])
+        st.temp_offset_c = v[fk._DTC]
+        st.temp_hold = v[fk._HOLD] != 0.0
+        st.P = self.P
+        core.t = v[fk._T]
+        o = fk._G0
+        core.g = (v[o], v[o + 1], v[o + 2])
+        o = fk._A0
+        core.a = (v[o], v[o + 1], v[o + 2])
+        core.temp_in = self.temp_in
+        core.bits = int(self.I[lk.I_BITS])
+        core._gap_var_rate = 0.0
+        self.dirty = False
