@@ -60,7 +60,7 @@ import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import fields
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -91,6 +91,9 @@ from fusion.filter_records import (
 )
 from fusion.filter_settings import CALIBRATION_MODES, FilterSettings
 from fusion.filter_state import FilterState, HistoryRecord, Vec3
+
+if TYPE_CHECKING:
+    from fusion.live_fast import LiveFast
 
 __all__ = [
     "CALIBRATION_MODES",
@@ -189,7 +192,7 @@ class AttitudeFilter:
         self._est_k: Any = None  # that kernel, bound at the first estimate (a batch run builds none: no numba import)
         self._fast_ok = self._est_compiled and s.delay_horizon_s > 0.0
         """IMU samples through the steady-sample fast path (:mod:`fusion.live_fast`: one compiled call per sample)."""
-        self._fast: Any = None  # its arrays (fusion.live_fast.LiveFast), made at the first sample
+        self._fast: LiveFast | None = None  # its arrays (fusion.live_fast.LiveFast), made at the first sample
         self.reset()
 
     # --- public API -----------------------------------------------------------------------------------------
@@ -426,7 +429,6 @@ class AttitudeFilter:
         settings' default. Late (t_s before the latest IMU sample), out-of-order and duplicated measurements are
         handled; see :class:`UpdateResult` for the outcomes.
         """
-        self._sync()
         t = float(t_s)
         try:
             qw, qx, qy, qz = (float(c) for c in q_eb)  # type: ignore[union-attr,arg-type]
@@ -471,6 +473,13 @@ class AttitudeFilter:
             R = (Winv * np.array((s0 * s0, s1 * s1, s2 * s2))) @ Winv.T
         # t_imu = t_cam + t_d: the measurement is applied at IMU time t_cam + t̂_d (the estimate now).
         m = VisionMeasurement(t + self._core.st.td, q, R, t)
+        lf = self._fast
+        if lf is not None and lf.on:
+            # (t̂_d and the outcome's inputs are the fast path's own: t̂_d does not change there)
+            res = lf.add_pending(m, self._newest_t, self.settings.max_future_s)
+            if res is not None:
+                return res
+            self._sync()
         return self._buffer.add_vision(m, self._newest_t, self.settings.max_future_s)
 
     # --- outputs --------------------------------------------------------------------------------------------

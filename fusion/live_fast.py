@@ -23,7 +23,9 @@ from numpy.typing import NDArray
 
 from fusion import filter_kernels as fk
 from fusion import live_kernels as lk
-from fusion.filter_state import HistoryRecord
+from fusion.delay_buffer import _insert_sorted, _key
+from fusion.filter_records import UpdateResult, VisionMeasurement
+from fusion.filter_state import FilterState, HistoryRecord
 
 if TYPE_CHECKING:
     from fusion.ekf import AttitudeFilter
@@ -38,6 +40,78 @@ _HISTORY_ROWS = 1024  # history rows between hand-overs (full: the records are m
 
 def _nan(v: float | None) -> float:
     return math.nan if v is None else float(v)
+
+
+class _Segment:
+    """The history rows of one stretch of the fast path, the state they share the other fields of and their
+    covariance arrays."""
+
+    __slots__ = ("Ps", "base", "rows")
+
+    def __init__(self, base: FilterState, rows: FloatArray, Ps: list[FloatArray]) -> None:
+        self.base, self.rows, self.Ps = base, rows, Ps
+
+
+class _RowRecord(HistoryRecord):
+    """A history record of the fast path: its time, the rest from its row when read (most records are never
+    read: only a rewind or the ``history`` property reads them)."""
+
+    __slots__ = ("_i", "_seg", "_st")
+
+    _seg: _Segment
+    _i: int
+
+    def _row(self) -> list[float]:
+        r: list[float] = self._seg.rows[self._i].tolist()
+        return r
+
+    @property
+    def state(self) -> FilterState:
+        try:
+            return self._st
+        except AttributeError:
+            pass
+        r = self._row()
+        s = self._seg.base.copy()
+        s.q = (r[7], r[8], r[9], r[10])
+        s.acc = (r[11], r[12], r[13], r[14], r[15], r[16], r[17], (r[18], r[19], r[20], r[21]))
+        s.m = (r[22], r[23], r[24])
+        s.temp_offset_c = r[25]
+        s.temp_hold = r[26] != 0.0
+        s.P = self._seg.Ps[round(r[29])]
+        self._st: FilterState = s
+        return s
+
+    @state.setter
+    def state(self, value: FilterState) -> None:
+        self._st = value
+
+    @property
+    def gyro_rad_s(self) -> tuple[float, float, float]:
+        r = self._row()
+        return (r[1], r[2], r[3])
+
+    @gyro_rad_s.setter
+    def gyro_rad_s(self, value: tuple[float, float, float]) -> None:
+        raise AttributeError("a history record's sample is read-only")
+
+    @property
+    def accel_m_s2(self) -> tuple[float, float, float]:
+        r = self._row()
+        return (r[4], r[5], r[6])
+
+    @accel_m_s2.setter
+    def accel_m_s2(self, value: tuple[float, float, float]) -> None:
+        raise AttributeError("a history record's sample is read-only")
+
+    @property
+    def temp_c(self) -> float | None:
+        r = self._row()
+        return r[27] if r[28] else None
+
+    @temp_c.setter
+    def temp_c(self, value: float | None) -> None:
+        raise AttributeError("a history record's sample is read-only")
 
 
 class LiveFast:
@@ -134,6 +208,25 @@ class LiveFast:
         """Samples in the predictor queue."""
         return int(self.I[lk.I_LEN])
 
+    def add_pending(self, m: VisionMeasurement, newest_t: float | None, max_future_s: float) -> UpdateResult | None:
+        """:meth:`fusion.delay_buffer.DelayBuffer.add_vision` for a measurement stamped after the state time (pending
+        or future) while the fast path holds the state; None: any other (the Python filter takes it, the state
+        handed back first). A time key already present may belong to a measurement the history has dropped since
+        the hand-over (the records are made at the next one): the Python decides that too."""
+        buf = self.buffer
+        key = _key(m.t_cam)
+        t_state = float(self.x[fk._T])
+        td = self.core.st.td
+        if key in buf._keys or not m.t_cam + td > t_state:
+            return None
+        if newest_t is not None and m.t_cam + td > newest_t + max_future_s:
+            buf.core.counters["vision_future"] += 1
+            return UpdateResult(m.t_cam, "future")
+        _insert_sorted(buf._pending, m)
+        buf._keys.add(key)
+        self.F[self.pr + lk.F_DUE] = buf._pending[0].t_cam + td
+        return UpdateResult(m.t_cam, "pending")
+
     # --- hand-over --------------------------------------------------------------------------------------------
 
     def enter(self) -> None:
@@ -171,29 +264,23 @@ class LiveFast:
         self.Pn = np.empty_like(self.Pn)
 
     def flush_records(self) -> None:
-        """History records of the rows integrated so far (the ones the history keeps), into the delay buffer."""
+        """History records of the rows integrated so far, into the delay buffer: each a :class:`_RowRecord`, its
+        state made from its row when read (a rewind, the ``history`` property)."""
         I = self.I
         m = int(I[lk.I_NREC])
         if m == 0:
             return
-        rows = self.H[:m]
-        limit = float(rows[m - 1, lk.H_T]) - self.buffer._history_s
-        i0 = min(int(np.searchsorted(rows[:, lk.H_T], limit, side="left")), max(m - 2, 0))
-        base = self.core.st
-        Ps = self.Ps
+        rows = self.H[:m].copy()
+        seg = _Segment(self.core.st.copy(), rows, self.Ps)
         hist = self.buffer.history
-        r: list[float] = []
-        for r in rows[i0:].tolist():
-            s = base.copy()
-            s.q = (r[7], r[8], r[9], r[10])
-            s.acc = (r[11], r[12], r[13], r[14], r[15], r[16], r[17], (r[18], r[19], r[20], r[21]))
-            s.m = (r[22], r[23], r[24])
-            s.temp_offset_c = r[25]
-            s.temp_hold = r[26] != 0.0
-            s.P = Ps[round(r[29])]
-            hist.append(HistoryRecord(r[0], (r[1], r[2], r[3]), (r[4], r[5], r[6]), s, r[27] if r[28] else None))
-        last = rows[m - 1].tolist()
-        self.temp_in = last[27] if last[28] else None
+        new = object.__new__
+        for i, t in enumerate(rows[:, lk.H_T].tolist()):
+            r = new(_RowRecord)
+            r.t_s = t
+            r._seg = seg
+            r._i = i
+            hist.append(r)
+        self.temp_in = float(rows[m - 1, lk.H_TEMP]) if rows[m - 1, lk.H_TFLAG] else None
         self.buffer.trim()
         I[lk.I_NREC] = 0
         self.Ps = [self.P]
