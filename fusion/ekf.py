@@ -711,16 +711,18 @@ class AttitudeFilter:
             r = step(lf.x, lf.P, lf.Pn, lf.Q, lf.H, lf.F, lf.I, lf.ci, lf.out, t1, g1[0], g1[1], g1[2], a1[0],
                      a1[1], a1[2], tv, tflag, push, lf.steady, limit)  # fmt: skip
             push = False
-            if r >= 4:
-                self.counters["imu_samples"] += r >> 2
+            if r >= 8:
+                self.counters["imu_samples"] += r >> 3
                 lf.dirty = True
-            code = r & 3
+            code = r & 7
             if code == 0:  # (live_kernels.R_DONE)
                 break
             if code == 2:  # R_SWAP: a covariance block ended
                 lf.swap()
             elif code == 3:  # R_FULL: the history rows
                 lf.flush_records()
+            elif code == 4:  # R_VISION: a sample with a vision update (the state handed back)
+                lf.vision_done()
             else:  # R_PYTHON: the queue's head is for the Python filter
                 lf.exit()
                 self._buffer.process_imu(*lf.pop())

@@ -222,10 +222,71 @@ class LiveFast:
         if newest_t is not None and m.t_cam + td > newest_t + max_future_s:
             buf.core.counters["vision_future"] += 1
             return UpdateResult(m.t_cam, "future")
+        first = buf._pending[0] if buf._pending else None
         _insert_sorted(buf._pending, m)
         buf._keys.add(key)
-        self.F[self.pr + lk.F_DUE] = buf._pending[0].t_cam + td
+        if buf._pending[0] is not first or len(buf._pending) < 3:
+            self.load_pending()
         return UpdateResult(m.t_cam, "pending")
+
+    def load_pending(self) -> None:
+        """The next pending measurement into ``F`` (its due time at t̂_d; the next one's due time)."""
+        pend = self.buffer._pending
+        td = self.core.st.td
+        F, pr = self.F, self.pr
+        if not pend:
+            F[pr + lk.F_DUE] = F[pr + lk.F_DUE2] = math.inf
+            F[pr + lk.F_MOK] = 0.0
+            return
+        m = pend[0]
+        F[pr + lk.F_DUE] = m.t_cam + td
+        F[pr + lk.F_DUE2] = pend[1].t_cam + td if len(pend) > 1 else math.inf
+        F[pr + lk.F_MTCAM : pr + lk.F_MR + 9] = (m.t_cam, *m.q, *m.R.ravel().tolist())
+        F[pr + lk.F_MOK] = 1.0
+
+    def vision_done(self) -> None:
+        """After the kernel applied the next pending measurement in a sample: its bookkeeping (as
+        ErrorStateCore._vision's), the state handed back whole, the sample's history record."""
+        self.P = self.Pn
+        self.Pn = np.empty_like(self.Pn)
+        self.flush_records()  # (the rows before it share the state of the hand-over)
+        core, buf = self.core, self.buffer
+        st = core.st
+        F, pr = self.F, self.pr
+        m = buf._pending.pop(0)
+        m.t = float(F[pr + lk.F_MT])
+        buf._applied.append(m)
+        v = self.x.tolist()
+        st.q = (v[fk._Q], v[fk._Q + 1], v[fk._Q + 2], v[fk._Q + 3])
+        st.b = (v[fk._B], v[fk._B + 1], v[fk._B + 2])
+        st.C = tuple(v[fk._C : fk._C + 9])
+        st.G = tuple(v[fk._G : fk._G + 9])
+        st.K = (v[fk._K], v[fk._K + 1], v[fk._K + 2])
+        st.m = (v[fk._M], v[fk._M + 1], v[fk._M + 2])
+        st.temp_offset_c = v[fk._DTC]
+        st.td = v[fk._TD]
+        a = v[fk._ACC : fk._ACC + 11]
+        st.acc = (a[0], a[1], a[2], a[3], a[4], a[5], a[6], (a[7], a[8], a[9], a[10]))
+        st.nis = nis = v[fk._NIS]
+        st.last_vision_t = None if math.isnan(v[fk._LVT]) else v[fk._LVT]
+        st.rej_since_t = None if math.isnan(v[fk._RST]) else v[fk._RST]
+        core.vis_excess = tuple(v[fk._VX : fk._VX + 6])
+        core.t = v[fk._T]
+        core.g = (v[fk._G0], v[fk._G0 + 1], v[fk._G0 + 2])
+        core.a = (v[fk._A0], v[fk._A0 + 1], v[fk._A0 + 2])
+        st.rej_count = round(v[fk._REJ])
+        st.accepted_since_init = round(v[fk._NACC])
+        st.temp_hold = v[fk._HOLD] != 0.0
+        st.P = self.P
+        core.temp_in = float(F[pr + lk.F_MTEMP]) if F[pr + lk.F_MTFLAG] else None
+        core.bits = int(self.I[lk.I_BITS])
+        core._gap_var_rate = 0.0
+        self.on = self.dirty = False
+        m.nis = nis
+        if core.nis_log is not None:
+            core.nis_log[m.t_cam] = nis
+        core._set_status(m, "accepted" if st.rej_count == 0 else "rejected")
+        buf._push_record()
 
     # --- hand-over --------------------------------------------------------------------------------------------
 
@@ -249,9 +310,8 @@ class LiveFast:
         I[lk.I_GEN] = 0
         I[lk.I_NREC] = 0
         I[lk.I_BITS] = core.bits
-        pend = self.buffer._pending
         F, pr = self.F, self.pr
-        F[pr + lk.F_DUE] = pend[0].t_cam + st.td if pend else math.inf
+        self.load_pending()
         F[pr + lk.F_YAW] = 1.0 if st.yaw_unobserved else 0.0
         self.steady = st.initialised and core.t is not None and core.recorder is None and not core.replaying
         self.on = True

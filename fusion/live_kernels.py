@@ -150,14 +150,17 @@ H_T, H_G, H_A, H_Q, H_ACC, H_M, H_DTC, H_HOLD, H_TEMP, H_TFLAG, H_GEN = 0, 1, 4,
 # float work vector F: settings (NCF) | q_diag (n) | q_diag hold (n) | T (3n) | r (9) | predictor | estimate scratch
 F_NEW_T, F_NEW_G, F_NEW_A, F_DQW = 0, 1, 4, 7  # offsets in the predictor block: newest t, g, a; Δq (4)
 F_DUE, F_VCLOCK, F_VAR_RATE, F_YAW = 11, 12, 13, 14  # next due measurement time (inf: none); flags and rates
-F_PRED = 15
+# the next pending vision measurement (the kernel applies it where it is the only one in its interval): the next
+# one's due time (inf: none), its capture time, q (4), R (9), loaded (1/0); out: its filter time, the sample's temp
+F_DUE2, F_MTCAM, F_MQ, F_MR, F_MOK, F_MT, F_MTEMP, F_MTFLAG = 15, 16, 17, 21, 30, 31, 32, 33
+F_PRED = 34
 # int work vector I: settings (NCI of fusion.filter_kernels) | queue head, queue length, history rows, covariance
 # generation, event bits of the current interval, samples integrated
 I_HEAD, I_LEN, I_NREC, I_GEN, I_BITS = 0, 1, 2, 3, 4
 I_STEPS = 5  # samples integrated by the kernel in all (a count for tests and benchmarks)
 I_LEN_ALL = 6
-# return codes (low 2 bits; the number of samples integrated is the rest, ``r >> 2``)
-R_DONE, R_PYTHON, R_SWAP, R_FULL = 0, 1, 2, 3
+# return codes (low 3 bits; the number of samples integrated is the rest, ``r >> 3``)
+R_DONE, R_PYTHON, R_SWAP, R_FULL, R_VISION = 0, 1, 2, 3, 4
 
 
 def f_layout(n: int, ncf: int) -> tuple[int, int, int, int, int, int, int, int]:
@@ -171,6 +174,93 @@ def f_layout(n: int, ncf: int) -> tuple[int, int, int, int, int, int, int, int]:
     o_xe = o_pred + F_PRED
     o_cal = o_xe + EST_IN
     return o_qd, o_qdh, o_t, o_r, o_pred, o_xe, o_cal, o_cal + N_CAL
+
+
+def _pop_k(Q: FloatArray, F: FloatArray, I: Any, pr: int, k: int) -> None:
+    """The queue's head ``k`` out: Δq ← normalize(conj(dq0) ⊗ Δq) (AttitudeFilter.advance_imu)."""
+    w1, x1, y1, z1 = Q[k, 7], -Q[k, 8], -Q[k, 9], -Q[k, 10]
+    w2, x2, y2, z2 = F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3]
+    qw = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+    qx = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+    qy = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+    qz = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+    nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    if qw < 0.0:
+        nq = -nq
+    F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3] = qw / nq, qx / nq, qy / nq, qz / nq
+    I[I_HEAD] = (k + 1) % Q.shape[0]
+    I[I_LEN] -= 1
+
+
+def _vision_sample(
+    x: FloatArray,
+    P: FloatArray,
+    Pn: FloatArray,
+    Q: FloatArray,
+    F: FloatArray,
+    I: Any,
+    ci: Any,
+    T: FloatArray,
+    r: FloatArray,
+    cf: FloatArray,
+    qd: FloatArray,
+    qdh: FloatArray,
+    pr: int,
+    k: int,
+    t1: float,
+    span: float,
+) -> bool:
+    """ErrorStateCore.advance with one vision measurement in the interval (the batch kernel's helpers: nominal to
+    its stamp, the covariance block flushed, the update, the rest of the interval), the covariance into ``Pn``;
+    False (``x`` restored, nothing else changed): a re-initialisation, for the Python filter."""
+    n = P.shape[0]
+    xs = x.copy()
+    Pn[:, :] = P
+    g0 = np.empty(3)
+    g1 = np.empty(3)
+    gm = np.empty(3)
+    fm = np.empty(3)
+    for i in range(3):
+        g0[i] = x[fk._G0 + i]
+        g1[i] = Q[k, 1 + i]
+        fm[i] = 0.5 * (x[fk._A0 + i] + Q[k, 4 + i])
+    t0 = x[fk._T]
+    tm = F[pr + F_MTCAM] + x[fk._TD]
+    mt = tm if tm > t0 else t0
+    f = (mt - t0) / span
+    for i in range(3):
+        gm[i] = g0[i] + f * (g1[i] - g0[i])
+    if mt > t0:
+        fk._propagate_nominal(x, ci, t0, g0, mt, gm, fm)
+    fk._flush(x, Pn, T, r, cf, ci, qd, qdh)
+    w0 = w1 = w2 = 0.0
+    if ci[fk._CI_NTD]:
+        _, _, _, w0, w1, w2 = fk._rate_terms(x, ci, gm[0], gm[1], gm[2], gm[0], gm[1], gm[2], fm[0], fm[1], fm[2])
+    cnt = np.zeros(8, dtype=np.int64)
+    mq = F[pr + F_MQ : pr + F_MQ + 4]
+    R = F[pr + F_MR : pr + F_MR + 9].reshape((3, 3))
+    code, bits = fk._vision(x, Pn, np.empty((n, n)), np.zeros(n), cf, ci, cnt, mt, mq, R, w0, w1, w2, np.zeros(3),
+                            np.zeros((3, 3)), np.zeros(3))  # fmt: skip
+    if code:
+        x[:] = xs
+        return False
+    if t1 > mt:
+        fk._propagate_nominal(x, ci, mt, gm, t1, g1, fm)
+    ux, uy, uz, wx, wy, wz = fk._rate_terms(x, ci, g0[0], g0[1], g0[2], g1[0], g1[1], g1[2], fm[0], fm[1], fm[2])
+    fk._accumulate(x, Pn, T, r, cf, ci, qd, qdh, span, ux, uy, uz, fm,
+                   fk._qexp(wx * span, wy * span, wz * span))  # fmt: skip
+    x[fk._T] = t1
+    for i in range(3):
+        x[fk._G0 + i] = Q[k, 1 + i]
+        x[fk._A0 + i] = Q[k, 4 + i]
+    I[I_BITS] = bits
+    I[I_STEPS] += 1
+    F[pr + F_MT] = mt
+    F[pr + F_MTEMP] = Q[k, 11]
+    F[pr + F_MTFLAG] = Q[k, 12]
+    F[pr + F_MOK] = 0.0
+    _pop_k(Q, F, I, pr, k)
+    return True
 
 
 def _step_k(
@@ -249,24 +339,31 @@ def _step_k(
         s1 = Q[k, 0]
         t0 = x[fk._T]
         span = s1 - t0
-        if span > cf[fk._CF_MAX_GAP] or not F[pr + F_DUE] > s1:
-            return R_PYTHON + 4 * steps
+        due = not F[pr + F_DUE] > s1
+        if span > cf[fk._CF_MAX_GAP]:
+            return R_PYTHON + 8 * steps
+        if due and (F[pr + F_MOK] == 0.0 or not F[pr + F_DUE2] > s1 or F[pr + F_YAW] != 0.0):
+            return R_PYTHON + 8 * steps
         if ci[fk._CI_GRAV_ON]:
             ivl = cf[fk._CF_GRAV_IVL]
             if math.floor(s1 / ivl) != math.floor(t0 / ivl):
                 lv = x[fk._LVT]
                 if ci[fk._CI_GRAV_WITH_VISION] or math.isnan(lv) or s1 - lv > cf[fk._CF_VIS_TIMEOUT]:
-                    return R_PYTHON + 4 * steps
+                    return R_PYTHON + 8 * steps
         if ci[fk._CI_NK]:
             if Q[k, 12] != 0.0 and math.isfinite(Q[k, 11]):
                 if math.isnan(x[fk._TREF]):
-                    return R_PYTHON + 4 * steps  # the first temperature: the Python sets the reference
+                    return R_PYTHON + 8 * steps  # the first temperature: the Python sets the reference
                 x[fk._DTC] = Q[k, 11] - x[fk._TREF]
                 x[fk._HOLD] = 0.0
             else:
                 x[fk._HOLD] = 1.0
         if I[I_NREC] >= H.shape[0]:
-            return R_FULL + 4 * steps
+            return R_FULL + 8 * steps
+        if due:
+            if _vision_sample(x, P, Pn, Q, F, I, ci, T, r, cf, qd, qdh, pr, k, s1, span):
+                return R_VISION + 8 * (steps + 1)
+            return R_PYTHON + 8 * steps
         # pop: Δq ← normalize(conj(dq0) ⊗ Δq)
         w1, x1, y1, z1 = Q[k, 7], -Q[k, 8], -Q[k, 9], -Q[k, 10]
         w2, x2, y2, z2 = F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3]
@@ -352,7 +449,7 @@ def _step_k(
         I[I_STEPS] += 1
         steps += 1
         if swapped:
-            return R_SWAP + 4 * steps
+            return R_SWAP + 8 * steps
     if not fast:
         return R_DONE
     # --- the estimate at the newest sample (AttitudeFilter._estimate_compiled's inputs, then _estimate_k)
@@ -392,7 +489,7 @@ def _step_k(
     if F[pr + F_YAW] != 0.0:
         b |= _YAW_UNOBS
     out[EST_OUT] = b
-    return R_DONE + 4 * steps
+    return R_DONE + 8 * steps
 
 
 _COMPILED: dict[str, Any] = {}
@@ -414,6 +511,9 @@ def stepper() -> Any:
     if k is None:
         fk._bind()  # (the helpers it calls: numba resolves them when it compiles this kernel)
         globals()["_estimate_nb"] = estimator()
+        g = globals()
+        for f in (_pop_k, _vision_sample):
+            g[f.__name__] = _jit(f)
         k = _COMPILED["step"] = _jit(_step_k)
     return k
 
