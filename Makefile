@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
 	$(BIN)/python -m fusion.filter_kernels  # compile the numba kernels into their cache once (~40 s of CPU)
-	$(BIN)/python -m fusion.live_kernels  # the live API's compiled estimate likewise (~3 s of CPU)
+	$(BIN)/python -m fusion.live_kernels  # the live API's compiled estimate and steady-sample step likewise (~25 s of CPU)
 	$(BIN)/python -c "from vision.estimators.surface.estimator import compile_kernels; compile_kernels()"  # the vision kernels likewise (~16 s of CPU)
 	$(BIN)/python -m fusion.kernels_aot || echo "offline kernels not built ahead of time (a C compiler?): numba's JIT runs them"  # (~40 s of CPU; rig fuse then loads no numba)
 	touch $(STAMP)

@@ -8,6 +8,11 @@ expressions and a dozen Python calls, which one compiled call replaces.
 
 Compiled with ``numba.njit(cache=True)`` on first use (``python -m fusion.live_kernels`` warms the cache;
 ``make`` runs it after installing).
+
+The steady-sample step (:func:`stepper`, driven by :mod:`fusion.live_fast`) is the per-sample filter's whole
+common path in one call: the output predictor, the integration of the due samples (with their covariance
+blocks and a pending vision measurement, by the batch kernel's helpers of :mod:`fusion.filter_kernels`), the
+history rows and the estimate.
 """
 
 from __future__ import annotations
@@ -528,7 +533,18 @@ def warm_up() -> dict[str, float]:
     cal = np.zeros(N_CAL)
     cal[18] = cal[22] = cal[26] = 1.0
     estimator()(x, cal, np.eye(16), np.zeros(EST_OUT))
-    return {"estimate": time.perf_counter() - t0}
+    times = {"estimate": time.perf_counter() - t0}
+    # the steady-sample step, through a short live run (its vision branch too)
+    from fusion.ekf import AttitudeFilter
+
+    t0 = time.perf_counter()
+    filt = AttitudeFilter(kernels="numba")
+    for i in range(120):
+        if i % 10 == 0:
+            filt.add_vision(0.001 * i, (1.0, 0.0, 0.0, 0.0))
+        filt.add_imu(0.001 * i, (0.0, 0.0, 0.0), (0.0, 0.0, -9.80665))
+    times["step"] = time.perf_counter() - t0
+    return times
 
 
 if __name__ == "__main__":
