@@ -705,10 +705,15 @@ class AttitudeFilter:
             lf.grow()
         limit = t1 - self._horizon_s
         step = lf.step
+        i = lf.out_i
+        if i == 256:  # (live_fast._OUT_ROWS)
+            lf.new_out_block()
+            i = 0
+        out = lf.out_rows[i]
         while True:
             if not lf.on:
                 lf.enter()
-            r = step(lf.x, lf.P, lf.Pn, lf.Q, lf.H, lf.F, lf.I, lf.ci, lf.out, t1, g1[0], g1[1], g1[2], a1[0],
+            r = step(lf.x, lf.P, lf.Pn, lf.Q, lf.H, lf.F, lf.I, lf.ci, out, t1, g1[0], g1[1], g1[2], a1[0],
                      a1[1], a1[2], tv, tflag, push, lf.steady, limit)  # fmt: skip
             push = False
             if r >= 8:
@@ -730,26 +735,26 @@ class AttitudeFilter:
             return None
         if not lf.steady:
             return self.estimate()
-        v = lf.out
-        lf.out = np.empty(v.shape[0])  # (the estimate's arrays are views into v)
+        lf.out_i = i + 1  # (the estimate's arrays are views of its row)
+        vq, ve, vr, vw, vs, vb, vP, vC = lf.out_views
         st = self._core.st
         if self._td_out:
-            td, td_sigma = st.td, math.sqrt(max(float(v[37]), 0.0))
+            td, td_sigma = st.td, math.sqrt(max(float(out[37]), 0.0))
         else:
             td = td_sigma = math.nan
         return fused_estimate_from_fields(
             {
                 "t_s": self._output_t(),
-                "q_eb": v[0:4],
-                "euler_rad": v[4:7],
-                "euler_rate_rad_s": v[7:10],
-                "body_rate_rad_s": v[10:13],
-                "sigma_rad": v[13:16],
-                "gyro_bias_rad_s": v[16:19],
+                "q_eb": vq[i],
+                "euler_rad": ve[i],
+                "euler_rate_rad_s": vr[i],
+                "body_rate_rad_s": vw[i],
+                "sigma_rad": vs[i],
+                "gyro_bias_rad_s": vb[i],
                 "nis": st.nis,
-                "flags": FusionFlags.from_bits(int(v[38])),
-                "gyro_correction": v[28:37].reshape(3, 3),
-                "cov_rotvec_rad2": v[19:28].reshape(3, 3),
+                "flags": FusionFlags.from_bits(int(out[38])),
+                "gyro_correction": vC[i],
+                "cov_rotvec_rad2": vP[i],
                 "time_offset_s": td,
                 "time_offset_sigma_s": td_sigma,
             }

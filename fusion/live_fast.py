@@ -35,6 +35,7 @@ __all__ = ["LiveFast"]
 FloatArray = NDArray[np.float64]
 
 _QUEUE_ROWS = 256  # initial queue capacity (grows: the horizon / IMU interval decides)
+_OUT_ROWS = 256  # estimate rows per block
 _HISTORY_ROWS = 1024  # history rows between hand-overs (full: the records are made and the rows reused)
 
 
@@ -140,7 +141,9 @@ class LiveFast:
         self.x = np.zeros(fk.NX)
         self.Q = np.zeros((_QUEUE_ROWS, lk.QW))
         self.H = np.zeros((_HISTORY_ROWS, lk.HW))
-        self.out = np.empty(lk.EST_OUT + 1)
+        self.out_i = _OUT_ROWS  # the estimate's row in the current block (a new block when full)
+        self.out_rows: list[FloatArray] = []
+        self.out_views: tuple[list[FloatArray], ...] = ()
         self.P: FloatArray = np.zeros((n, n))
         self.Pn: FloatArray = np.empty((n, n))
         self.Ps: list[FloatArray] = []
@@ -151,6 +154,19 @@ class LiveFast:
         self.dirty = False  # samples integrated since the hand-over
         self.temp_in: float | None = None  # the latest integrated sample's temperature as given
         self.step: Any = lk.stepper()
+
+    def new_out_block(self) -> None:
+        """A block of estimate rows and the views of each row's fields (made by numpy in bulk: one view at a time
+        cost more than the rest of the estimate's record). An estimate's arrays are views of its own row."""
+        m = _OUT_ROWS
+        blk = np.empty((m, lk.EST_OUT + 1))
+        self.out_rows = list(blk)
+        self.out_views = (
+            *(list(blk[:, a:b]) for a, b in ((0, 4), (4, 7), (7, 10), (10, 13), (13, 16), (16, 19))),
+            list(blk[:, 19:28].reshape(m, 3, 3)),
+            list(blk[:, 28:37].reshape(m, 3, 3)),
+        )
+        self.out_i = 0
 
     # --- the predictor queue ---------------------------------------------------------------------------------
 
