@@ -243,11 +243,11 @@ class AttitudeFilter:
     @property
     def kernels(self) -> str:
         """Numeric kernels in use: ``numpy`` (the reference, :mod:`fusion.filter_math`) or ``numba`` (compiled,
-        :mod:`fusion.filter_kernels`; the estimate's numbers then from one call of :mod:`fusion.live_kernels`),
-        chosen by ``kernels=`` or ``$RIG_FUSION_KERNELS``. The per-sample filter defaults to numpy: per sample most
-        of its cost is the Python around the kernels (compiled ≈ 1.3–1.5× faster per sample, see docs/fusion.md
-        "Speed"), and a live service must not stall compiling where no kernel cache exists; the offline forward
-        pass (:func:`fusion.offline.fuse_offline`) defaults to the compiled one."""
+        :mod:`fusion.filter_kernels`; per IMU sample then one call of the steady-sample fast path,
+        :mod:`fusion.live_fast`), chosen by ``kernels=`` or ``$RIG_FUSION_KERNELS``. The per-sample filter defaults
+        to numpy (compiled ≈ 3× faster per sample, see docs/fusion.md "Speed"): a live service must not stall
+        compiling where no kernel cache exists; the offline forward pass (:func:`fusion.offline.fuse_offline`)
+        defaults to the compiled one."""
         return self._core.kernels
 
     @property
