@@ -60,7 +60,7 @@ import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import fields
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -91,6 +91,9 @@ from fusion.filter_records import (
 )
 from fusion.filter_settings import CALIBRATION_MODES, FilterSettings
 from fusion.filter_state import FilterState, HistoryRecord, Vec3
+
+if TYPE_CHECKING:
+    from fusion.live_fast import LiveFast
 
 __all__ = [
     "CALIBRATION_MODES",
@@ -187,6 +190,9 @@ class AttitudeFilter:
         self._est_compiled = self._core.kernels == "numba"
         """The estimate's numbers from the compiled kernel (:mod:`fusion.live_kernels`), else from the Python."""
         self._est_k: Any = None  # that kernel, bound at the first estimate (a batch run builds none: no numba import)
+        self._fast_ok = self._est_compiled and s.delay_horizon_s > 0.0
+        """IMU samples through the steady-sample fast path (:mod:`fusion.live_fast`: one compiled call per sample)."""
+        self._fast: LiveFast | None = None  # its arrays (fusion.live_fast.LiveFast), made at the first sample
         self.reset()
 
     # --- public API -----------------------------------------------------------------------------------------
@@ -196,6 +202,7 @@ class AttitudeFilter:
         core = self._core
         core.reset()
         self._buffer.clear()
+        self._fast = None
         # output predictor: IMU samples not yet in the state, and the product of their increments
         self._queue: deque[tuple[float, Vec3, Vec3, Quat, float | None]] = deque()
         self._dq_window: Quat = (1.0, 0.0, 0.0, 0.0)
@@ -213,6 +220,7 @@ class AttitudeFilter:
 
     def record(self, *, smoother: bool = False) -> ForwardRecord:
         """Start keeping every epoch (for batch outputs; with ``smoother`` also Φ and predicted P)."""
+        self._sync()
         s = self.settings
         self._core.recorder = ForwardRecord(
             smoother=smoother,
@@ -235,11 +243,11 @@ class AttitudeFilter:
     @property
     def kernels(self) -> str:
         """Numeric kernels in use: ``numpy`` (the reference, :mod:`fusion.filter_math`) or ``numba`` (compiled,
-        :mod:`fusion.filter_kernels`; the estimate's numbers then from one call of :mod:`fusion.live_kernels`),
-        chosen by ``kernels=`` or ``$RIG_FUSION_KERNELS``. The per-sample filter defaults to numpy: per sample most
-        of its cost is the Python around the kernels (compiled ≈ 1.3–1.5× faster per sample, see docs/fusion.md
-        "Speed"), and a live service must not stall compiling where no kernel cache exists; the offline forward
-        pass (:func:`fusion.offline.fuse_offline`) defaults to the compiled one."""
+        :mod:`fusion.filter_kernels`; per IMU sample then one call of the steady-sample fast path,
+        :mod:`fusion.live_fast`), chosen by ``kernels=`` or ``$RIG_FUSION_KERNELS``. The per-sample filter defaults
+        to numpy (compiled ≈ 3× faster per sample, see docs/fusion.md "Speed"): a live service must not stall
+        compiling where no kernel cache exists; the offline forward pass (:func:`fusion.offline.fuse_offline`)
+        defaults to the compiled one."""
         return self._core.kernels
 
     @property
@@ -250,16 +258,19 @@ class AttitudeFilter:
     @property
     def state(self) -> FilterState:
         """The filter state at its state time :attr:`state_t_s` (read-only: a live view)."""
+        self._sync()
         return self._core.st
 
     @property
     def state_t_s(self) -> float | None:
         """Time of the filter state, s (behind the newest sample by up to ``delay_horizon_s``)."""
+        self._sync()
         return self._core.t
 
     @property
     def history(self) -> Sequence[HistoryRecord]:
         """The retained history, oldest first, one record per integrated IMU sample (read-only)."""
+        self._sync()
         return self._buffer.history
 
     @property
@@ -308,6 +319,8 @@ class AttitudeFilter:
         temperature states (``settings.gyro_temp_states``). A sample not later than the previous one is
         counted (``imu_out_of_order``) and ignored (None). The estimate is stamped ``t_s − settings.imu_delay_s``.
         """
+        if self._fast_ok:
+            return self._add_imu_fast(t_s, gyro_rad_s, accel_m_s2, temp_c, True)
         newest = self._newest_t
         if not self.advance_imu(t_s, gyro_rad_s, accel_m_s2, temp_c) or self._newest_t == newest:
             return None
@@ -321,6 +334,9 @@ class AttitudeFilter:
         The sample joins the queue of the output predictor; queued samples older than the newest by more
         than ``delay_horizon_s`` are integrated into the filter state.
         """
+        if self._fast_ok:
+            self._add_imu_fast(t_s, gyro_rad_s, accel_m_s2, temp_c, False)
+            return self._core.st.initialised
         t1 = float(t_s) - self._imu_delay_s
         g1 = _as3(gyro_rad_s, "gyro_rad_s")
         a1 = _as3(accel_m_s2, "accel_m_s2")
@@ -385,6 +401,12 @@ class AttitudeFilter:
 
     def flush(self) -> None:
         """Integrate every queued IMU sample into the filter state (end of a batch run)."""
+        lf = self._fast
+        if lf is not None:
+            self._sync()
+            while lf.queued():
+                self._buffer.process_imu(*lf.pop())
+            lf.F[lf.pr + 7 : lf.pr + 11] = (1.0, 0.0, 0.0, 0.0)  # (live_kernels.F_DQW)
         while self._queue:
             tq, gq, aq, _, temp = self._queue.popleft()
             self._buffer.process_imu(tq, gq, aq, temp)
@@ -451,6 +473,13 @@ class AttitudeFilter:
             R = (Winv * np.array((s0 * s0, s1 * s1, s2 * s2))) @ Winv.T
         # t_imu = t_cam + t_d: the measurement is applied at IMU time t_cam + t̂_d (the estimate now).
         m = VisionMeasurement(t + self._core.st.td, q, R, t)
+        lf = self._fast
+        if lf is not None and lf.on:
+            # (t̂_d and the outcome's inputs are the fast path's own: t̂_d does not change there)
+            res = lf.add_pending(m, self._newest_t, self.settings.max_future_s)
+            if res is not None:
+                return res
+            self._sync()
         return self._buffer.add_vision(m, self._newest_t, self.settings.max_future_s)
 
     # --- outputs --------------------------------------------------------------------------------------------
@@ -513,6 +542,7 @@ class AttitudeFilter:
 
     def estimate(self) -> FusedEstimate | None:
         """The fused estimate at the newest IMU sample (None until initialised)."""
+        self._sync()
         core = self._core
         st = core.st
         if not st.initialised or core.t is None:
@@ -629,6 +659,107 @@ class AttitudeFilter:
             }
         )
 
+    # --- the steady-sample fast path (fusion.live_fast) -------------------------------------------------------
+
+    def _sync(self) -> None:
+        """Hand the state back from the fast path to the Python objects (no-op without it)."""
+        lf = self._fast
+        if lf is not None and lf.on:
+            lf.exit()
+            self._dq_window = lf.dq_window()
+
+    def _add_imu_fast(
+        self, t_s: float, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike, temp_c: float | None, want: bool
+    ) -> FusedEstimate | None:
+        """:meth:`add_imu` (``want``: build the estimate; else :meth:`advance_imu`) through the fast path: the same
+        input checks, then one compiled call (more only where the Python takes a sample or a block ends)."""
+        t1 = float(t_s) - self._imu_delay_s
+        g1 = _as3(gyro_rad_s, "gyro_rad_s")
+        a1 = _as3(accel_m_s2, "accel_m_s2")
+        if not math.isfinite(t1):
+            raise RigInputError(f"IMU sample time must be finite, got {t_s!r}")
+        newest = self._newest_t
+        if newest is not None and t1 <= newest:
+            self.counters["imu_out_of_order"] += 1
+            return None
+        if temp_c is None:
+            tv, tflag = math.nan, 0.0
+        else:
+            # (queued as a float: what the temperature states read of it, float(temp_c), checked here)
+            try:
+                if isinstance(temp_c, (str, bytes)):
+                    raise TypeError
+                tv, tflag = float(temp_c), 1.0
+            except (TypeError, ValueError):
+                raise RigInputError(f"IMU temp_c must be a number or None, got {temp_c!r}") from None
+        lf = self._fast
+        if lf is None:
+            from fusion.live_fast import LiveFast
+
+            lf = self._fast = LiveFast(self)
+        self._newest_t, self._newest_g, self._newest_a = t1, g1, a1
+        push = newest is not None
+        if not push:
+            lf.first(t1, g1, a1, tv, tflag)
+        elif lf.I[1] >= lf.Q.shape[0] - 1:  # (live_kernels.I_LEN)
+            lf.grow()
+        limit = t1 - self._horizon_s
+        step = lf.step
+        i = lf.out_i
+        if i == 256:  # (live_fast._OUT_ROWS)
+            lf.new_out_block()
+            i = 0
+        out = lf.out_rows[i]
+        while True:
+            if not lf.on:
+                lf.enter()
+            r = step(lf.x, lf.P, lf.Pn, lf.Q, lf.H, lf.F, lf.I, lf.ci, out, t1, g1[0], g1[1], g1[2], a1[0],
+                     a1[1], a1[2], tv, tflag, push, lf.steady, limit)  # fmt: skip
+            push = False
+            if r >= 8:
+                self.counters["imu_samples"] += r >> 3
+                lf.dirty = True
+            code = r & 7
+            if code == 0:  # (live_kernels.R_DONE)
+                break
+            if code == 2:  # R_SWAP: a covariance block ended
+                lf.swap()
+            elif code == 3:  # R_FULL: the history rows
+                lf.flush_records()
+            elif code == 4:  # R_VISION: a sample with a vision update (the state handed back)
+                lf.vision_done()
+            else:  # R_PYTHON: the queue's head is for the Python filter
+                lf.exit()
+                self._buffer.process_imu(*lf.pop())
+        if not want:
+            return None
+        if not lf.steady:
+            return self.estimate()
+        lf.out_i = i + 1  # (the estimate's arrays are views of its row)
+        vq, ve, vr, vw, vs, vb, vP, vC = lf.out_views
+        st = self._core.st
+        if self._td_out:
+            td, td_sigma = st.td, math.sqrt(max(float(out[37]), 0.0))
+        else:
+            td = td_sigma = math.nan
+        return fused_estimate_from_fields(
+            {
+                "t_s": self._output_t(),
+                "q_eb": vq[i],
+                "euler_rad": ve[i],
+                "euler_rate_rad_s": vr[i],
+                "body_rate_rad_s": vw[i],
+                "sigma_rad": vs[i],
+                "gyro_bias_rad_s": vb[i],
+                "nis": st.nis,
+                "flags": FusionFlags.from_bits(int(out[38])),
+                "gyro_correction": vC[i],
+                "cov_rotvec_rad2": vP[i],
+                "time_offset_s": td,
+                "time_offset_sigma_s": td_sigma,
+            }
+        )
+
     def _time_offset(self) -> dict[str, float]:
         st = self._core.st
         if not self.settings.time_offset_state:
@@ -638,6 +769,7 @@ class AttitudeFilter:
     def raw_state(self) -> tuple[float | None, Quat, Vec3, FloatArray, Vec3, int]:
         """Cheap accessor for batch evaluation, at the newest sample: ``(t_s, q_eb, body_rate_rad_s,
         P_att (3, 3), effective gyro bias, flag bits)``; ``t_s`` is None until initialised."""
+        self._sync()
         core = self._core
         st = core.st
         if not st.initialised or core.t is None:
@@ -673,7 +805,7 @@ class AttitudeFilter:
             "flags": None if est is None else {f.name: getattr(est.flags, f.name) for f in fields(est.flags)},
             "pending_vision": self.pending_vision,
             "history_samples": len(self._buffer.history),
-            "queued_imu_samples": len(self._queue),
+            "queued_imu_samples": len(self._queue) if self._fast is None else self._fast.queued(),
             "counters": dict(self.counters),
             "settings": self.settings.to_dict(),
         }
