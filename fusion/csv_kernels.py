@@ -39,6 +39,18 @@ _DIGIT_PAIRS = np.frombuffer("".join(f"{i:02d}" for i in range(100)).encode(), d
 _MAX_F = 4503599627370496.0  # 2^52: below it, x·10^N's integer and fractional parts are exact in float64
 
 
+def _g_tables() -> tuple[IntArray, FloatArray]:
+    """Per biased binary exponent ``eb`` (0–2046): ⌊log10 2^(eb−1023)⌋ and the correctly rounded float64 of 10 to
+    one more: ⌊log10 x⌋ = X + (x ≥ T) but where T's rounding differs from the power of ten (subnormals: a low
+    guess, then outside the exact range)."""
+    xs = [math.floor((eb - 1023) * 0.30102999566398120) if eb else -324 for eb in range(2047)]
+    ts = [float(10 ** (v + 1)) if v + 1 >= 0 else 1 / 10 ** -(v + 1) for v in xs]
+    return np.array(xs, dtype=np.int64), np.array(ts)
+
+
+_G_X, _G_T = _g_tables()
+
+
 def _two_prod(a: float, b: float) -> tuple[float, float]:
     """(p, e) with p = fl(a·b) and p + e = a·b exactly (Dekker; no overflow or underflow in range)."""
     p = a * b
@@ -98,8 +110,60 @@ def _put_uint(buf: Any, pos: int, v: int, width: int) -> int:
     return _put_digits(buf, pos, v, max(_n_digits(v), width))
 
 
+def _put_small(buf: Any, pos: int, v: int) -> int:
+    """Decimal digits of v ≥ 0 (no padding; up to 999 without a loop); returns the new position."""
+    if v < 10:
+        buf[pos] = np.uint8(48 + v)
+        return pos + 1
+    if v < 100:
+        buf[pos] = _DIGIT_PAIRS[2 * v]
+        buf[pos + 1] = _DIGIT_PAIRS[2 * v + 1]
+        return pos + 2
+    if v < 1000:
+        q = v // 100
+        r = v - q * 100
+        buf[pos] = np.uint8(48 + q)
+        buf[pos + 1] = _DIGIT_PAIRS[2 * r]
+        buf[pos + 2] = _DIGIT_PAIRS[2 * r + 1]
+        return pos + 3
+    return _put_uint(buf, pos, v, 1)
+
+
+def _cell_f_c(buf: Any, pos: int, x: float, prec: int, scale_f: float, scale_i: int) -> int:
+    """``%.{prec}f`` of finite x for 1 ≤ prec ≤ 22 given as constants with ``scale_f`` = 10.0^prec (exact) and
+    ``scale_i`` = 10^prec (inlined with literals: the loop over the fraction digits unrolled, the division by
+    10^prec a multiplication); −1: outside the exact range."""
+    ax = abs(x)
+    p = ax * scale_f
+    if not p < _MAX_F:
+        return -1
+    f = math.floor(p)
+    d = p - f  # exact; the exact product is f + d + e with |e| ≤ ulp(p)/2 ≤ 2^-53 p
+    # far from the half-integer the rounded product decides; near it, the exact product
+    D = int(f) + (1 if d > 0.5 else 0) if abs(d - 0.5) > p * 2.3e-16 else _round_scaled(ax, prec)
+    buf[pos] = 45  # '-' (also for −0 and values rounding to 0, as printf), kept only for a negative sign
+    pos += 1 if math.copysign(1.0, x) < 0.0 else 0
+    ip = D // scale_i
+    pos = _put_small(buf, pos, ip)
+    buf[pos] = 46
+    return _put_digits(buf, pos + 1, D - ip * scale_i, prec)
+
+
 def _cell_f(buf: Any, pos: int, x: float, prec: int) -> int:
     """``%.{prec}f`` of finite x; −1: outside the exact range."""
+    if prec == 6:
+        return _cell_f_c(buf, pos, x, 6, 1e6, 1_000_000)
+    if prec == 9:
+        return _cell_f_c(buf, pos, x, 9, 1e9, 1_000_000_000)
+    if prec == 8:
+        return _cell_f_c(buf, pos, x, 8, 1e8, 100_000_000)
+    if prec == 3:
+        return _cell_f_c(buf, pos, x, 3, 1e3, 1_000)
+    return _cell_f_any(buf, pos, x, prec)
+
+
+def _cell_f_any(buf: Any, pos: int, x: float, prec: int) -> int:
+    """``%.{prec}f`` of finite x (any precision up to 22); −1: outside the exact range."""
     ax = abs(x)
     if ax * _P10[prec] >= _MAX_F:
         return -1
@@ -123,6 +187,23 @@ def _cell_f(buf: Any, pos: int, x: float, prec: int) -> int:
 
 def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
     """``%.{prec}g`` of finite x; −1: outside the exact range."""
+    if prec == 6:
+        return _cell_g_c(buf, pos, x, 6)
+    if prec == 9:
+        return _cell_g_c(buf, pos, x, 9)
+    return _cell_g_c(buf, pos, x, prec)
+
+
+def _put_sig(buf: Any, pos: int, D: int, nd: int, prec: int) -> int:
+    """The ``nd`` digits of D at ``pos`` (the loop unrolled for the common ``nd == prec``, a constant inlined)."""
+    if nd == prec:
+        return _put_digits(buf, pos, D, prec)
+    return _put_digits(buf, pos, D, nd)
+
+
+def _cell_g_c(buf: Any, pos: int, x: float, prec: int) -> int:
+    """``%.{prec}g`` of finite x (``prec`` a constant where inlined from :func:`_cell_g`); −1: outside the exact
+    range."""
     if prec == 0:
         prec = 1
     if prec > 15:  # (the significant digits would not stay below 2^52)
@@ -135,10 +216,10 @@ def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
             pos += 1
         buf[pos] = 48
         return pos + 1
-    # ⌊log10 ax⌋ from the binary exponent (one low at most; corrected below, as where the rounding carries)
-    X = math.floor((math.frexp(ax)[1] - 1) * 0.30102999566398120)
-    if X + 1 <= 22 and (ax >= _P10[X + 1] if X + 1 >= 0 else -X - 1 <= 22 and ax * _P10[-X - 1] >= 1.0):
-        X += 1
+    # ⌊log10 ax⌋ guessed from the binary exponent and one comparison (exact but at a power of ten's rounding,
+    # which the loop below corrects, as where the rounding carries)
+    eb = np.float64(ax).view(np.int64) >> 52  # (the biased exponent: ax > 0)
+    X = _G_X[eb] + (1 if ax >= _G_T[eb] else 0)
     lo, hi = _I10[prec - 1], _I10[prec]
     D = 0
     for _ in range(4):
@@ -154,9 +235,8 @@ def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
             break
     else:
         return -1
-    if neg:
-        buf[pos] = 45
-        pos += 1
+    buf[pos] = 45
+    pos += 1 if neg else 0
     # significant digits, trailing zeros dropped
     nd = prec
     while nd > 1 and D % 10 == 0:
@@ -166,7 +246,7 @@ def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
     if -4 <= X < prec:
         if X >= 0:
             n_int = X + 1
-            pos = _put_digits(buf, pos, D, nd)
+            pos = _put_sig(buf, pos, D, nd, prec)
             if nd <= n_int:  # an integer: zeros up to the units
                 for _ in range(n_int - nd):
                     buf[pos] = 48
@@ -183,9 +263,9 @@ def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
             for _ in range(-X - 1):
                 buf[pos] = 48
                 pos += 1
-            pos = _put_digits(buf, pos, D, nd)
+            pos = _put_sig(buf, pos, D, nd, prec)
     else:
-        pos = _put_digits(buf, pos + 1, D, nd)  # (one place free for the leading digit)
+        pos = _put_sig(buf, pos + 1, D, nd, prec)  # (one place free for the leading digit)
         start = pos - nd - 1
         buf[start] = buf[start + 1]
         if nd > 1:
@@ -194,7 +274,10 @@ def _cell_g(buf: Any, pos: int, x: float, prec: int) -> int:
             pos -= 1
         buf[pos] = 101  # 'e'
         buf[pos + 1] = 45 if X < 0 else 43
-        pos = _put_uint(buf, pos + 2, abs(X), 2)
+        aX = abs(X)  # (≤ 22 here: k within 0..22)
+        buf[pos + 2] = _DIGIT_PAIRS[2 * aX]
+        buf[pos + 3] = _DIGIT_PAIRS[2 * aX + 1]
+        pos += 4
     return pos
 
 
@@ -258,7 +341,20 @@ def _format_rows_k(
     return bad
 
 
-_INLINE = ("_two_prod", "_round_scaled", "_n_digits", "_put_digits", "_put_uint", "_cell_f", "_cell_g")
+_INLINE = (
+    "_two_prod",
+    "_round_scaled",
+    "_n_digits",
+    "_put_digits",
+    "_put_uint",
+    "_put_small",
+    "_cell_f_c",
+    "_cell_f_any",
+    "_cell_f",
+    "_put_sig",
+    "_cell_g_c",
+    "_cell_g",
+)
 _BOUND: list[bool] = []
 
 

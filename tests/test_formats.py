@@ -246,3 +246,62 @@ def test_fast_reader_leaves_every_other_file_form_to_the_row_parser(
         b = read_imu_csv(path)
         assert len(a) == 40, name
         assert a.t_s.tobytes() == b.t_s.tobytes() and a.gyro_rad_s.tobytes() == b.gyro_rad_s.tobytes(), name
+
+
+def _f_cases(rng: np.random.Generator, prec: int, n: int) -> np.ndarray:
+    """Doubles for ``%.{prec}f``: random magnitudes up to past 2^53 / 10^prec, exact ties (k / 2^(prec+1), k odd:
+    x · 10^prec is an odd multiple of 1/2 exactly), their neighbours a few ulps away, zeros of both signs."""
+    top = 2.0**53 / 10.0**prec
+    mags = np.exp(rng.uniform(np.log(1e-12), np.log(top * 2.0), n))
+    k = 2 * rng.integers(0, 2**40, n // 4) + 1
+    ties = k / 2.0 ** (prec + 1)
+    ties = ties[ties * 10.0**prec < 2.0**53]
+    near = np.concatenate([np.nextafter(ties, np.inf), np.nextafter(ties, -np.inf)])
+    up, down = np.nextafter(near, np.inf), np.nextafter(near, -np.inf)
+    near2 = np.concatenate([np.nextafter(up, np.inf), np.nextafter(down, -np.inf)])
+    small_ties = (2 * np.arange(0, 400) + 1) / 2.0 ** (prec + 1)  # small ones: halves of the last digit
+    edge = np.array([top, top / 2, np.nextafter(top / 2, 0), np.nextafter(top, 0), 0.0, -0.0, 1e-30, 0.5, 1.5, 2.5])
+    x = np.concatenate([mags, ties, near, near2, small_ties, edge])
+    return x * rng.choice([-1.0, 1.0], x.size)
+
+
+def _g_cases(rng: np.random.Generator, prec: int, n: int) -> np.ndarray:
+    """Doubles for ``%.{prec}g``: 60 decades, integers (flags), exact ties of the last significant digit (x in
+    [10^X, 10^(X+1)) with x · 10^(P-1-X) an odd multiple of 1/2) and their neighbours, the values where the
+    exponent form starts."""
+    p = max(prec, 1)
+    x = [np.exp(rng.uniform(np.log(1e-30), np.log(1e30), n)), rng.integers(0, 300, 200).astype(float)]
+    for e in range(-8, 20):
+        s = p - 1 - e
+        if s >= 0:  # k / 2^(s+1), k odd
+            lo, hi = 10.0**e * 2.0 ** (s + 1), 10.0 ** (e + 1) * 2.0 ** (s + 1)
+            if hi >= 2.0**53 or int(hi) // 2 <= int(lo) // 2:
+                continue
+            t = (2 * rng.integers(int(lo) // 2, int(hi) // 2, 50) + 1) / 2.0 ** (s + 1)
+        else:  # (j + 1/2) · 10^-s, an integer
+            t = (rng.integers(10 ** (p - 1), 10**p, 50) + 0.5) * 10.0**-s
+            t = t[t < 2.0**53]
+        x += [t, np.nextafter(t, np.inf), np.nextafter(t, -np.inf)]
+    for b in (1e-4, 1.0, 10.0**p):
+        edge = b * (1 - 0.5 * 10.0**-p)
+        x.append(np.array([edge, np.nextafter(edge, 0), np.nextafter(edge, np.inf), b, 0.0, -0.0]))
+    v = np.concatenate(x)
+    return v * rng.choice([-1.0, 1.0], v.size)
+
+
+def test_compiled_writer_is_printf_on_random_doubles_ties_and_edges(tmp_path: Path) -> None:
+    """Cell by cell against Python's ``%.Nf`` / ``%.Ng`` (round half to even on the exact binary value) for random
+    doubles, exact ties and their neighbours, signed zeros and magnitudes around the exact path's limit (rows past
+    it are left to Python's ``%``): every precision the writer takes."""
+    from fusion import formats
+
+    rng = np.random.default_rng(11)
+    for kind, precs, cases in (("f", range(18), _f_cases), ("g", range(16), _g_cases)):
+        for prec in precs:
+            fmt = f"%.{prec}{kind}"
+            x = cases(rng, prec, 3000)
+            x = x[: x.size // 2 * 2].reshape(-1, 2)  # two columns (a row falls back when either cell does)
+            path = tmp_path / f"{kind}{prec}.csv"
+            formats._write(path, ["a", "b"], [x[:, 0], x[:, 1]], [fmt, fmt], [], compiled=True)
+            want = "a,b\n" + "".join(f"{fmt % a},{fmt % b}\n" for a, b in x.tolist())
+            assert path.read_text() == want, fmt
