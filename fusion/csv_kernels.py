@@ -216,6 +216,10 @@ def _cell_g_c(buf: Any, pos: int, x: float, prec: int) -> int:
             pos += 1
         buf[pos] = 48
         return pos + 1
+    if ax < _P10[prec] and ax == math.floor(ax):  # an integer below 10^prec (a count, flags): its digits
+        buf[pos] = 45
+        pos += 1 if neg else 0
+        return _put_uint(buf, pos, int(ax), 1)
     # ⌊log10 ax⌋ guessed from the binary exponent and one comparison (exact but at a power of ten's rounding,
     # which the loop below corrects, as where the rounding carries)
     eb = np.float64(ax).view(np.int64) >> 52  # (the biased exponent: ax > 0)

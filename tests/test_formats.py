@@ -284,7 +284,7 @@ def _g_cases(rng: np.random.Generator, prec: int, n: int) -> np.ndarray:
         x += [t, np.nextafter(t, np.inf), np.nextafter(t, -np.inf)]
     for b in (1e-4, 1.0, 10.0**p):
         edge = b * (1 - 0.5 * 10.0**-p)
-        x.append(np.array([edge, np.nextafter(edge, 0), np.nextafter(edge, np.inf), b, 0.0, -0.0]))
+        x.append(np.array([edge, np.nextafter(edge, 0), np.nextafter(edge, np.inf), b, b - 1, b + 1, 0.0, -0.0]))
     v = np.concatenate(x)
     return v * rng.choice([-1.0, 1.0], v.size)
 
