@@ -96,8 +96,9 @@ def _put_digits(buf: Any, pos: int, v: int, n: int) -> int:
     while i - pos >= 2:
         q = u // np.uint64(100)
         r = u - q * np.uint64(100)
-        buf[i - 1] = _DIGIT_PAIRS[2 * r + 1]
-        buf[i - 2] = _DIGIT_PAIRS[2 * r]
+        r2 = r + r  # (unsigned: the table index needs no negative-index wrap-around)
+        buf[i - 1] = _DIGIT_PAIRS[r2 + np.uint64(1)]
+        buf[i - 2] = _DIGIT_PAIRS[r2]
         u = q
         i -= 2
     if i > pos:
