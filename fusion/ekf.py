@@ -162,6 +162,31 @@ def _vision_clock_cov(w_b: Vec3, p_att: list[float], c: Vec3, v: float) -> list[
     ]
 
 
+def _estimate_from_vector(
+    t: float, v: FloatArray, nis: float, bits: int, td: float, td_sigma: float
+) -> FusedEstimate:
+    """The fused estimate record whose arrays are views of ``v``, the (37+,) estimate vector laid out as
+    :mod:`fusion.live_kernels` writes it: q (4), Euler (3), Euler rates (3), body rate (3), 1σ (3), bias (3),
+    rotation-vector covariance (9), gyro correction (9)."""
+    return fused_estimate_from_fields(
+        {
+            "t_s": t,
+            "q_eb": v[0:4],
+            "euler_rad": v[4:7],
+            "euler_rate_rad_s": v[7:10],
+            "body_rate_rad_s": v[10:13],
+            "sigma_rad": v[13:16],
+            "gyro_bias_rad_s": v[16:19],
+            "nis": nis,
+            "flags": FusionFlags.from_bits(bits),
+            "gyro_correction": v[28:37].reshape(3, 3),
+            "cov_rotvec_rad2": v[19:28].reshape(3, 3),
+            "time_offset_s": td,
+            "time_offset_sigma_s": td_sigma,
+        }
+    )
+
+
 class AttitudeFilter:
     """The fusion filter; feed it IMU samples and vision attitudes (any order, late is fine).
 
@@ -593,23 +618,7 @@ class AttitudeFilter:
             td, td_sigma = st.td, math.sqrt(max(self._p_att()[4], 0.0))
         else:
             td = td_sigma = math.nan
-        return fused_estimate_from_fields(
-            {
-                "t_s": t,
-                "q_eb": v[0:4],
-                "euler_rad": v[4:7],
-                "euler_rate_rad_s": v[7:10],
-                "body_rate_rad_s": v[10:13],
-                "sigma_rad": v[13:16],
-                "gyro_bias_rad_s": v[16:19],
-                "nis": st.nis,
-                "flags": FusionFlags.from_bits(core.output_bits()),
-                "gyro_correction": v[28:37].reshape(3, 3),
-                "cov_rotvec_rad2": v[19:28].reshape(3, 3),
-                "time_offset_s": td,
-                "time_offset_sigma_s": td_sigma,
-            }
-        )
+        return _estimate_from_vector(t, v, st.nis, core.output_bits(), td, td_sigma)
 
     def _estimate_compiled(self) -> FusedEstimate:
         """:meth:`estimate` with its numbers from one compiled call (:mod:`fusion.live_kernels`; equal to the
@@ -641,23 +650,7 @@ class AttitudeFilter:
             td, td_sigma = st.td, math.sqrt(max(float(v[37]), 0.0))
         else:
             td = td_sigma = math.nan
-        return fused_estimate_from_fields(
-            {
-                "t_s": self._output_t(),
-                "q_eb": v[0:4],
-                "euler_rad": v[4:7],
-                "euler_rate_rad_s": v[7:10],
-                "body_rate_rad_s": v[10:13],
-                "sigma_rad": v[13:16],
-                "gyro_bias_rad_s": v[16:19],
-                "nis": st.nis,
-                "flags": FusionFlags.from_bits(core.output_bits()),
-                "gyro_correction": v[28:37].reshape(3, 3),
-                "cov_rotvec_rad2": v[19:28].reshape(3, 3),
-                "time_offset_s": td,
-                "time_offset_sigma_s": td_sigma,
-            }
-        )
+        return _estimate_from_vector(self._output_t(), v, st.nis, core.output_bits(), td, td_sigma)
 
     # --- the steady-sample fast path (fusion.live_fast) -------------------------------------------------------
 

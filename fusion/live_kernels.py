@@ -369,19 +369,7 @@ def _step_k(
             if _vision_sample(x, P, Pn, Q, F, I, ci, T, r, cf, qd, qdh, pr, k, s1, span):
                 return R_VISION + 8 * (steps + 1)
             return R_PYTHON + 8 * steps
-        # pop: Δq ← normalize(conj(dq0) ⊗ Δq)
-        w1, x1, y1, z1 = Q[k, 7], -Q[k, 8], -Q[k, 9], -Q[k, 10]
-        w2, x2, y2, z2 = F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3]
-        qw = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-        qx = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
-        qy = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
-        qz = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
-        nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        if qw < 0.0:
-            nq = -nq
-        F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3] = qw / nq, qx / nq, qy / nq, qz / nq
-        I[I_HEAD] = (k + 1) % cap
-        I[I_LEN] -= 1
+        _pop_k(Q, F, I, pr, k)
         # ErrorStateCore.advance, the common branch (no measurement in the interval)
         g1x, g1y, g1z, a1x, a1y, a1z = Q[k, 1], Q[k, 2], Q[k, 3], Q[k, 4], Q[k, 5], Q[k, 6]
         G0 = fk._G0
