@@ -3,8 +3,11 @@ arrival, derived FrameTransform channels; live `rig record` and `rig replay` pro
 
 from __future__ import annotations
 
+import errno
 import json
 import math
+import os
+import signal
 import subprocess
 import threading
 import time
@@ -16,7 +19,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 from test_services_helpers import RIG as RIG_CMD
-from test_services_helpers import router, spawn, stop, wait_matched
+from test_services_helpers import router, spawn, stop, wait_matched, wait_until
 
 from fusion.conventions import quaternion_from_euler
 from services.io.mcap_channels import json_schema, schema_name
@@ -173,6 +176,32 @@ def test_live_record_and_replay_timing(tmp_path: Path) -> None:
             print(f"replay speed {speed:g}: median |spacing error| {med * 1e3:.1f} µs, p95 "
                   f"{np.percentile(np.abs(err_ms), 95) * 1e3:.1f} µs over {len(err_ms)} spacings")
             assert med <= SPACING_TOL_MS
+
+
+def _open_writer(fifo: Path) -> int | None:
+    """The FIFO's write end, or None while no process has it open for reading."""
+    try:
+        return os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
+    except OSError as exc:
+        if exc.errno == errno.ENXIO:
+            return None
+        raise
+
+
+def test_a_recorder_stopped_while_it_starts_exits_cleanly(tmp_path: Path) -> None:
+    """SIGTERM before the recorder's node runs (here: while it reads its rig file, a FIFO held open and empty)
+    is a clean stop, exit 0, as SIGTERM while it runs is; it used to kill the process (-15)."""
+    fifo = tmp_path / "rig.toml"
+    os.mkfifo(fifo)
+    rec = spawn(["record", str(tmp_path / "x.mcap"), "--config", str(fifo)], tmp_path / "record.log")
+    fd = wait_until(lambda: _open_writer(fifo), 20.0, "rig record to open its rig file")
+    try:
+        rec.send_signal(signal.SIGTERM)
+        assert rec.wait(10.0) == 0, (tmp_path / "record.log").read_text()
+    finally:
+        os.close(fd)
+        stop(rec)
+    assert not (tmp_path / "x.mcap").exists()
 
 
 def test_camera_frames_at_a_reduced_rate(tmp_path: Path) -> None:

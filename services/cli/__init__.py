@@ -110,13 +110,28 @@ def _run_fuse_directly(argv: list[str]) -> int | None:
     return 0
 
 
+_RUN_UNTIL_STOPPED = frozenset({"router", "listen", "up", "record", "replay", "view", "service"})
+"""Commands that run until stopped, SIGTERM being their normal stop. While one runs, its node (or supervisor)
+handles SIGTERM as a clean stop; :func:`main` makes a SIGTERM before that (imports, start-up) or after it (the
+node closed, the interpreter exiting) a clean exit too, code 0, instead of a kill by the signal (-15): a
+supervisor or a test that stops a process still starting, or one that has just finished, sees the same stop."""
+
+
+def _exit_cleanly(_signum: int, _frame: object) -> None:
+    raise SystemExit(0)
+
+
 def main() -> None:
     """Console entry point `rig`."""
     from services.runtime.parent import die_with_parent
 
+    command = sys.argv[1] if len(sys.argv) > 1 else ""
+    if command in _RUN_UNTIL_STOPPED:
+        import signal
+
+        signal.signal(signal.SIGTERM, _exit_cleanly)
     die_with_parent()  # a child of `rig up` must not outlive it
     try:
-        command = sys.argv[1] if len(sys.argv) > 1 else ""
         rc = _run_fuse_directly(sys.argv[2:]) if command == "fuse" else None
         if rc is None:
             rig = build_app((command,)) if command in _ONLY_MODULE else build_app()
