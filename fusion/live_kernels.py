@@ -51,16 +51,7 @@ def _estimate_k(x: FloatArray, cal: FloatArray, P: FloatArray, out: FloatArray) 
     covariance ``P`` into ``out``
     (NaN Euler rates and 1σ at gimbal lock)."""
     # q = normalize(q_state ⊗ Δq) (filter_math.quat_mul, quat_normalize)
-    w1, x1, y1, z1 = x[0], x[1], x[2], x[3]
-    w2, x2, y2, z2 = x[4], x[5], x[6], x[7]
-    qw = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-    qx = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
-    qy = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
-    qz = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
-    nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    if qw < 0.0:
-        nq = -nq
-    qw, qx, qy, qz = qw / nq, qx / nq, qy / nq, qz / nq
+    qw, qx, qy, qz = fk._qnorm(*fk._qmul(x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7]))
     # effective bias b + m + G f + K dT at the newest specific force, and the corrected rate C (g − bias)
     f0, f1, f2 = x[I_A], x[I_A + 1], x[I_A + 2]
     d = x[I_DT]
@@ -313,21 +304,10 @@ def _step_k(
         fm2 = 0.5 * (F[pr + F_NEW_A + 2] + az)
         _, _, _, wx, wy, wz = fk._rate_terms(x, ci, pg0, pg1, pg2, gx, gy, gz, fm0, fm1, fm2)
         dt = t1 - F[pr + F_NEW_T]
-        vx, vy, vz = wx * dt, wy * dt, wz * dt
-        a2 = vx * vx + vy * vy + vz * vz
-        if a2 < 1e-12:
-            c = 1.0 - a2 / 8.0
-            h = 0.5 - a2 / 48.0
-        else:
-            ang = math.sqrt(a2)
-            c = math.cos(0.5 * ang)
-            h = math.sin(0.5 * ang) / ang
-        dx, dy, dz = h * vx, h * vy, h * vz
-        w1, x1, y1, z1 = F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3]
-        F[pr + F_DQW] = w1 * c - x1 * dx - y1 * dy - z1 * dz
-        F[pr + F_DQW + 1] = w1 * dx + x1 * c + y1 * dz - z1 * dy
-        F[pr + F_DQW + 2] = w1 * dy - x1 * dz + y1 * c + z1 * dx
-        F[pr + F_DQW + 3] = w1 * dz + x1 * dy - y1 * dx + z1 * c
+        c, dx, dy, dz = fk._qexp(wx * dt, wy * dt, wz * dt)
+        F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3] = fk._qmul(
+            F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3], c, dx, dy, dz
+        )
         k = (I[I_HEAD] + I[I_LEN]) % cap
         Q[k, 0], Q[k, 1], Q[k, 2], Q[k, 3], Q[k, 4], Q[k, 5], Q[k, 6] = t1, gx, gy, gz, ax, ay, az
         Q[k, 7], Q[k, 8], Q[k, 9], Q[k, 10], Q[k, 11], Q[k, 12] = c, dx, dy, dz, temp, tflag
@@ -378,25 +358,8 @@ def _step_k(
         fmy = 0.5 * (x[A0 + 1] + a1y)
         fmz = 0.5 * (x[A0 + 2] + a1z)
         ux, uy, uz, wx, wy, wz = fk._rate_terms(x, ci, x[G0], x[G0 + 1], x[G0 + 2], g1x, g1y, g1z, fmx, fmy, fmz)
-        vx, vy, vz = wx * span, wy * span, wz * span
-        a2 = vx * vx + vy * vy + vz * vz
-        if a2 < 1e-12:
-            c = 1.0 - a2 / 8.0
-            h = 0.5 - a2 / 48.0
-        else:
-            ang = math.sqrt(a2)
-            c = math.cos(0.5 * ang)
-            h = math.sin(0.5 * ang) / ang
-        dx, dy, dz = h * vx, h * vy, h * vz
-        w1, x1, y1, z1 = x[0], x[1], x[2], x[3]
-        qw = w1 * c - x1 * dx - y1 * dy - z1 * dz
-        qx = w1 * dx + x1 * c + y1 * dz - z1 * dy
-        qy = w1 * dy - x1 * dz + y1 * c + z1 * dx
-        qz = w1 * dz + x1 * dy - y1 * dx + z1 * c
-        nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        if qw < 0.0:
-            nq = -nq
-        x[0], x[1], x[2], x[3] = qw / nq, qx / nq, qy / nq, qz / nq
+        c, dx, dy, dz = fk._qexp(wx * span, wy * span, wz * span)
+        x[0], x[1], x[2], x[3] = fk._qnorm(*fk._qmul(x[0], x[1], x[2], x[3], c, dx, dy, dz))
         o = fk._ACC
         nb = x[o] + span
         x[o] = nb
@@ -406,11 +369,7 @@ def _step_k(
         x[o + 4] = x[o + 4] + fmx * span
         x[o + 5] = x[o + 5] + fmy * span
         x[o + 6] = x[o + 6] + fmz * span
-        w1, x1, y1, z1 = x[o + 7], x[o + 8], x[o + 9], x[o + 10]
-        x[o + 7] = w1 * c - x1 * dx - y1 * dy - z1 * dz
-        x[o + 8] = w1 * dx + x1 * c + y1 * dz - z1 * dy
-        x[o + 9] = w1 * dy - x1 * dz + y1 * c + z1 * dx
-        x[o + 10] = w1 * dz + x1 * dy - y1 * dx + z1 * c
+        x[o + 7], x[o + 8], x[o + 9], x[o + 10] = fk._qmul(x[o + 7], x[o + 8], x[o + 9], x[o + 10], c, dx, dy, dz)
         swapped = False
         if nb >= cf[fk._CF_COV_IVL]:
             # flush_cov into the fresh array Pn (P is shared with the history and stays as it is)
@@ -494,6 +453,7 @@ def estimator() -> Any:
     ``out`` (EST_OUT,)), numba's dispatcher itself: the filter calls it once per sample."""
     k = _COMPILED.get("estimate")
     if k is None:
+        fk._bind()  # (the quaternion helpers it calls)
         k = _COMPILED["estimate"] = _jit(_estimate_k)
     return k
 
