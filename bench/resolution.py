@@ -7,7 +7,11 @@
 Per size: renders the scenario in memory with the default cameras for that size (``vision.camera.default_cameras``,
 intrinsics scaled with the image), runs ``surface`` from the scenario's first pose and prints the points tracked
 per view, the RMS error per axis and the least-squares slope of each axis's error against each moving truth axis
-(°/°, with R²): an error that is noise has no slope. See docs/vision.md, "Accuracy and image size".
+(°/°, with R² and its chance level p): an error that is noise has no slope. A finite run of coloured noise has one
+all the same; p is the fraction of ``NULL_SHIFTS`` stand-in regressors — the same truth axis taken from other
+stretches of the scenario (same spectrum, no relation to this run's error) — whose |slope| is at least as large:
+p ≲ 0.05 is structure, p ≈ 0.5 is what this error's RMS and spectrum give by chance. See docs/vision.md, "Accuracy
+and image size".
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ from vision.sim.render import Renderer, RenderSettings, frame_seed  # noqa: E402
 AXES = ("roll", "pitch", "yaw")
 MOVING_DEG = 1.0
 """A truth axis whose range is below this (degrees) is not used as a regressor."""
+NULL_SHIFTS_S = 10.0 + 3.7 * np.arange(100)
+"""Time shifts (s) of the stand-in regressors of the slopes' chance level (the scenarios do not repeat)."""
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -86,6 +92,7 @@ def sweep(scenario: str, width: int, height: int, *, seed: int, duration_s: floa
     sel = np.array(ok)
     e = np.array(err)[sel]
     tr = np.degrees(truth.euler_rad)[sel]
+    null_tr = [np.degrees(scen.sample(t + shift).euler_rad)[sel] for shift in NULL_SHIFTS_S]
     rms = np.sqrt(np.mean(e**2, axis=0))
     views = getattr(est, "views", [])
     pts = " + ".join(str(int(np.sum(v.alive))) for v in views) or "-"
@@ -99,7 +106,9 @@ def sweep(scenario: str, width: int, height: int, *, seed: int, duration_s: floa
             coef, *_ = np.linalg.lstsq(A, e[:, j], rcond=None)
             var = float(np.var(e[:, j]))
             r2 = 1.0 - float(np.var(e[:, j] - A @ coef)) / var if var > 0 else 0.0
-            line += f" | {name} err vs {reg}: {coef[0]:+.5f} deg/deg (R2 {r2:.2f})"
+            null = np.array([abs(np.polyfit(nt[:, k], e[:, j], 1)[0]) for nt in null_tr])
+            p = float(np.mean(null >= abs(coef[0])))
+            line += f" | {name} err vs {reg}: {coef[0]:+.5f} deg/deg (R2 {r2:.2f}, p {p:.2f})"
     return line
 
 
