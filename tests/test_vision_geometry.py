@@ -308,37 +308,3 @@ def test_compiled_fit_and_alignment_equal_the_numpy_references(cams, monkeypatch
     assert np.max(np.abs(wx_a - wx_b)) < 1e-5 and np.max(np.abs(wy_a - wy_b)) < 1e-5
     assert np.max(np.abs(wx_a)) > 1.0  # a real warp
     assert np.array_equal(res["numba"][1], res["numpy"][1]) and np.max(np.abs(res["numba"][1] - uv)) > 0.1
-
-
-def _blobs(shape: tuple[int, int], extra_var_px2: tuple[float, float]) -> np.ndarray:
-    """An image (float32) of a few Gaussian blobs placed asymmetrically, each blurred by an extra axis-aligned
-    Gaussian of variance ``extra_var_px2`` (x, y) px² (exactly: the blob's covariance grows by it)."""
-    h, w = shape
-    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
-    img = np.full(shape, 60.0)
-    for cx, cy, s, a in ((30.0, 31.0, 0.8, 160.0), (33.0, 30.0, 2.5, 60.0), (28.0, 34.0, 0.7, -90.0)):
-        vx, vy = s * s + extra_var_px2[0], s * s + extra_var_px2[1]
-        img += a * s * s / np.sqrt(vx * vy) * np.exp(-0.5 * ((x - cx) ** 2 / vx + (y - cy) ** 2 / vy))
-    return img.astype(np.float32)
-
-
-def test_blur_gains_predict_the_alignment_shift_of_an_extra_blur():
-    # An asymmetric patch aligned to the same scene blurred more moves; the first-order prediction −Σ d_k β_k
-    # (align.blur_gains) must match the measured shift, and no prediction (d = 0) must not.
-    from vision.estimators.surface.align import align_templates, blur_gains, sample_templates, template_products
-
-    half = 7
-    ref = _blobs((64, 64), (0.0, 0.0))
-    pt = np.array([[31.3, 31.6]])
-    tmpl, grad = sample_templates(ref, pt, half)
-    products = template_products(tmpl.astype(np.float32), grad.astype(np.float32), half)
-    beta = blur_gains(ref, pt, half, products)[0]  # (3, 2)
-    d = (0.2, 0.0, 0.1)  # extra variance xx, xy, yy (px²)
-    cur = _blobs((64, 64), (d[0], d[2]))
-    pos, ncc = align_templates(cur, pt.copy(), np.eye(2)[None], tmpl.astype(np.float32), grad.astype(np.float32),
-                               half, 30, products=products)
-    measured = pos[0] - pt[0]
-    predicted = -(d[0] * beta[0] + d[1] * beta[1] + d[2] * beta[2])
-    assert ncc[0] > 0.99
-    assert np.linalg.norm(measured) > 0.003, measured
-    assert np.linalg.norm(predicted - measured) < 0.35 * np.linalg.norm(measured), (predicted, measured)

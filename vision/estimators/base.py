@@ -66,10 +66,6 @@ class VisionSettings:
             residuals at the fitted poses, in reference-patch pixels) and take it off its later observations: the
             reference frame's sensor noise frozen into a patch, or any other fixed error of a point, then averages
             away instead of acting as an error of its body point. False: every point as detected.
-        surface_blur_match: correct each "surface" patch's alignment for the image blurring it differently from
-            its reference patch (the pixel's footprint and the bilinear read are fixed in the image, so seen from
-            the reference patch they change with the foreshortening, i.e. with the attitude). Off by default: at
-            640×512 on rig-3dof it takes ≈ 4 % off roll, but pitch goes either way by 6–10 % (docs/vision.md).
         template_half_px: half-size of the reference-appearance patches ("surface").
         template_iterations: Gauss–Newton iterations of the patch alignment.
         min_ncc: patches correlating less with their reference appearance are not used.
@@ -95,7 +91,6 @@ class VisionSettings:
     surface_klt: bool = False
     surface_rewarp: bool = True
     surface_refine_points: bool = True
-    surface_blur_match: bool = False
     template_half_px: int = 7
     template_iterations: int = 4
     min_ncc: float = 0.9

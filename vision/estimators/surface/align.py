@@ -18,20 +18,15 @@ from vision.camera import Camera, distort_normalized
 from vision.estimators.kernels import KERNELS, align_coords, align_step, surface_warp
 
 __all__ = [
-    "PIXEL_BOX_VAR_PX2",
     "SUBGRID",
     "SurfaceWarp",
     "align_templates",
-    "blur_gains",
     "distortion_jacobian",
     "patch_offsets",
     "quad_design",
     "sample_templates",
     "template_products",
 ]
-
-PIXEL_BOX_VAR_PX2 = 1.0 / 12.0
-"""Variance (px², per axis) of a square pixel's footprint: what a pixel-integrating sensor blurs the scene by."""
 
 FloatArray = NDArray[np.float64]
 
@@ -102,46 +97,6 @@ def sample_templates(img_f32: NDArray[np.float32], px: FloatArray, half: int) ->
     tmpl = s[:, 0]
     grad = np.stack([(s[:, 1] - s[:, 2]) * 0.5, (s[:, 3] - s[:, 4]) * 0.5], axis=-1)
     return tmpl, grad
-
-
-def blur_gains(img_f32: NDArray[np.float32], px: FloatArray, half: int,
-               products: tuple[NDArray[np.float32], FloatArray]) -> FloatArray:
-    """How far (reference-patch pixels) each patch would align off if a later image blurred it more than the
-    reference did: (N, 3, 2) rows β_k for the blur-variance difference d = (d_xx, d_xy, d_yy) (px², reference-patch
-    axes), the alignment moving by −Σ_k d_k β_k.
-
-    A small extra blur of covariance d changes a patch by ½ d : ∇²T (the heat equation); the Gauss–Newton step
-    of that change is H⁻¹ Gᵀ ½ d : ∇²T, with G the patch gradients off the photometric span and H = GᵀG
-    (:func:`template_products`), less the share the alignment's gain takes (the change's part along the patch;
-    without it the step had the wrong sign on a test patch). ∇²T by second differences of bilinear samples of the reference image around
-    points ``px`` (N, 2).
-    """
-    off = patch_offsets(half)
-    base = px[:, None, :] + off[None]
-    steps = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0], [1.0, 1.0], [-1.0, 1.0], [1.0, -1.0],
-                      [-1.0, -1.0]])
-    pos = np.concatenate([base[:, None], base[:, None] + steps[None, :, None, :]], axis=1)  # (N, 9, P, 2)
-    s = _remap(img_f32, pos).astype(np.float64)
-    txx = s[:, 1] + s[:, 2] - 2.0 * s[:, 0]
-    tyy = s[:, 3] + s[:, 4] - 2.0 * s[:, 0]
-    txy = (s[:, 5] + s[:, 8] - s[:, 6] - s[:, 7]) * 0.25
-    V, gram = products
-    Vg = V[:, :2].astype(np.float64)  # (N, 2, P)
-    # ½ d : ∇²T = ½ d_xx Txx + d_xy Txy + ½ d_yy Tyy
-    curv = np.stack([0.5 * txx, txy, 0.5 * tyy], axis=1)  # (N, 3, P)
-    gt = np.einsum("nip,nkp->nki", Vg, curv)  # (N, 3, 2) Gᵀ (½ ∂²_k T)
-    # the alignment's gain takes the part of the change along the patch itself
-    Vt = V[:, 2].astype(np.float64)
-    tt = np.maximum(gram[:, 5], 1e-12)
-    tc = np.einsum("np,nkp->nk", Vt, curv) / tt[:, None]  # (N, 3)
-    gt = gt - tc[:, :, None] * gram[:, None, 3:5]
-    gxx, gxy, gyy = gram[:, 0], gram[:, 1], gram[:, 2]
-    det = gxx * gyy - gxy * gxy
-    good = np.isfinite(det) & (det > 1e-9)
-    safe = np.where(good, det, 1.0)
-    inv = np.stack([np.stack([gyy, -gxy], 1), np.stack([-gxy, gxx], 1)], 1) / safe[:, None, None]  # (N, 2, 2)
-    out = np.einsum("nij,nkj->nki", inv, gt)
-    return np.asarray(np.where(good[:, None, None], out, 0.0), dtype=np.float64)
 
 
 @functools.lru_cache(maxsize=8)

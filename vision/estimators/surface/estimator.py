@@ -42,14 +42,7 @@ from vision.estimators.posefit import (
     refit_without_outliers,
     rotation_exp,
 )
-from vision.estimators.surface.align import (
-    PIXEL_BOX_VAR_PX2,
-    SurfaceWarp,
-    align_templates,
-    blur_gains,
-    sample_templates,
-    template_products,
-)
+from vision.estimators.surface.align import SurfaceWarp, align_templates, sample_templates, template_products
 from vision.estimators.surface.raycast import cast_pixels, mesh_mask, unit_vectors
 from vision.estimators.surface.reacquire import KeyframeStore
 from vision.estimators.surface.selfcheck import SelfCheck, SelfCheckSettings, check_measurement
@@ -182,7 +175,6 @@ class _ViewState:
     # over its detection and jac_n of the frames learnt from (:meth:`_refresh_offsets`)
     jac_n: FloatArray  # (M,)
     offset_mean_px: FloatArray  # (M, 2) the learnt offsets in use (reference-patch pixels, :meth:`_refresh_offsets`)
-    blur_gain: FloatArray  # (M, 3, 2) alignment shift per unit of extra blur variance (align.blur_gains)
     prev_image: NDArray[np.uint8] | None = None
 
     @classmethod
@@ -193,12 +185,12 @@ class _ViewState:
                    np.zeros((0, 2)), np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
                    np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
                    np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2, 2)),
-                   np.zeros((0, 2, k)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 3, 2)))
+                   np.zeros((0, 2, k)), np.zeros(0), np.zeros((0, 2)))
 
     def keep(self, sel: BoolArray) -> None:
         for name in ("X_b", "n_b", "X_sub_b", "tmpl", "tmpl_grad", "tmpl_vecs", "tmpl_gram", "last_px", "tracked",
                      "alive", "occluded", "misses", "cluster", "batch", "offset_sum_px", "offset_n",
-                     "warp_jac", "pose_jac", "jac_n", "offset_mean_px", "blur_gain"):
+                     "warp_jac", "pose_jac", "jac_n", "offset_mean_px"):
             setattr(self, name, getattr(self, name)[sel])
 
     def offset_px(self, idx: NDArray[np.int64]) -> FloatArray:
@@ -391,7 +383,6 @@ class SurfaceEstimator:
         st.pose_jac = np.concatenate([st.pose_jac, J])
         st.jac_n = np.concatenate([st.jac_n, np.zeros(cnt)])
         st.offset_mean_px = np.concatenate([st.offset_mean_px, np.zeros((cnt, 2))])
-        st.blur_gain = np.concatenate([st.blur_gain, blur_gains(img_f, px[good], self.half, (V, gram))])
         return cnt
 
     def _occlusion(self, v: int, R: FloatArray, c: FloatArray, sel: BoolArray) -> None:
@@ -425,25 +416,7 @@ class SurfaceEstimator:
                                    warp_off, (st.tmpl_vecs[idx], st.tmpl_gram[idx]))
         shift = np.linalg.norm(pos - start, axis=1)
         good = (ncc >= s.min_ncc) & (shift <= s.max_patch_shift_px) & np.all(np.isfinite(pos), axis=1)
-        if s.surface_blur_match and np.any(good):
-            g = np.nonzero(good)[0]
-            pos[g] -= self._blur_shift(st, idx[g], A[g])
         return pos, good
-
-    @staticmethod
-    def _blur_shift(st: _ViewState, idx: NDArray[np.int64], A: FloatArray) -> FloatArray:
-        """Image shift (K, 2) px that aligning points ``idx`` with the warp derivative A (K, 2, 2) gets from the
-        image blurring them differently from their reference patches: the pixel's footprint (variance 1/12 px² per
-        axis) is fixed in the image, so in reference-patch axes it is A⁻¹ A⁻ᵀ / 12 — it grows, shrinks and turns
-        with the foreshortening, i.e. with the attitude (:func:`align.blur_gains`)."""
-        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
-        inv = np.stack([np.stack([A[:, 1, 1], -A[:, 0, 1]], 1), np.stack([-A[:, 1, 0], A[:, 0, 0]], 1)],
-                       1) / det[:, None, None]
-        sig = np.einsum("kij,klj->kil", inv, inv) * PIXEL_BOX_VAR_PX2  # A⁻¹ A⁻ᵀ / 12
-        d = np.stack([sig[:, 0, 0] - PIXEL_BOX_VAR_PX2, sig[:, 0, 1], sig[:, 1, 1] - PIXEL_BOX_VAR_PX2], axis=1)
-        delta_ref = -np.einsum("kc,kcj->kj", d, st.blur_gain[idx])
-        out = np.einsum("kij,kj->ki", A, delta_ref)
-        return np.asarray(np.where(np.isfinite(out), out, 0.0), dtype=np.float64)
 
     def _observe(self, v: int, image: NDArray[np.uint8], R_p: FloatArray, c_p: FloatArray,
                  first: bool) -> tuple[NDArray[np.int64], FloatArray, int]:
