@@ -375,8 +375,8 @@ def _bind() -> None:
     g = globals()
     for name in _INLINE:
         g[name] = numba.njit(inline="always")(g[name])
-    g["_format_rows_nb"] = _jit(_format_rows_k)
-    g["_parse_rows_nb"] = _jit(_parse_rows_k)
+    g["_format_rows_nb"] = _jit(_format_rows_k, nogil=True)  # (the writer's threads run it side by side)
+    g["_parse_rows_nb"] = _jit(_parse_rows_k, nogil=True)
     _BOUND.append(True)
 
 

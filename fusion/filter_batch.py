@@ -28,6 +28,7 @@ from fusion.filter_math import Quat, body_from_euler_matrix
 from fusion.filter_records import Epoch, VisionMeasurement
 from fusion.filter_settings import FilterSettings
 from fusion.filter_state import HistoryRecord
+from fusion.overlap import PrefaultedTables
 
 __all__ = ["rows_from_epochs", "run_samples"]
 
@@ -247,12 +248,15 @@ def run_samples(
     settings: FilterSettings,
     *,
     progress: ProgressFn | None = None,
+    tables: PrefaultedTables | None = None,
 ) -> tuple[AttitudeFilter, FloatArray] | None:
     """The offline forward pass with the batch kernel: ``(filter, output rows (N, NO))``; None when the data
     need the reference filter throughout (see the module docstring).
 
     ``imu_t_s`` (N,) relative IMU times, s; ``gyro``, ``accel`` (N, 3); ``temp`` (N,) °C or None; vision rows:
     ``tv`` (M,) relative capture times, ``qv`` (M, 4), ``sv`` (M, 3) Euler 1σ or None, ``cv`` (M, 3, 3) or None.
+    ``tables``: zeroed tables whose first, (N, NO), takes the rows (the reference filter's first samples are kept
+    aside until the kernel takes over, so that a helper thread may fill it meanwhile); None: one made here.
     """
     from fusion import filter_kernels as k
 
@@ -268,7 +272,19 @@ def run_samples(
     buf = filt._buffer
     n = imu_t_s.shape[0]
     nv = tv.shape[0]
-    out = np.zeros((n, k.NO))
+    pre = tables if tables is not None else PrefaultedTables([(n, k.NO)])
+    out: FloatArray | None = None  # (the rows table, once the kernel takes over or the run ends)
+    early: dict[int, FloatArray] = {}  # rows of the reference filter's samples before that
+
+    def rows_table() -> FloatArray:
+        nonlocal out
+        if out is None:
+            out = pre.tables()[0]
+            assert out.shape == (n, k.NO)
+            for row_i, row in early.items():
+                out[row_i] = row
+            early.clear()
+        return out
     temp_k = np.full(n, math.nan) if temp is None else np.ascontiguousarray(temp, dtype=np.float64)
     t_list = imu_t_s.tolist()
     tvl = tv.tolist()
@@ -292,7 +308,11 @@ def run_samples(
         if fast_used and [filt.counters[c] for c in history_events] != before:
             return False  # it needed the history the kernel does not keep
         if rec.epochs:  # (the first sample only starts the state: no epoch, its row stays 0 = not initialised)
-            _row_from_epoch(rec.epochs[-1], out[i])
+            if out is None:
+                early[i] = np.zeros(k.NO)
+                _row_from_epoch(rec.epochs[-1], early[i])
+            else:
+                _row_from_epoch(rec.epochs[-1], out[i])
             rec.epochs.clear()
         return True
 
@@ -320,13 +340,14 @@ def run_samples(
         if any(m.t_cam != tvl[jp + c] for c, m in enumerate(pend)):
             return None
         bridge.to_kernel()
+        rows = rows_table()
         pos[0], pos[1], pos[2] = i, j, jp
         cnt[:] = 0
         code = k.DONE
         while pos[0] < n:
             code = k.run_batch(
                 imu_t_s, gyro, accel, temp_k, tv, qn, Rv, bridge.x, bridge.P, bridge.cf, bridge.ci,
-                bridge.qd, bridge.qdh, cnt, out, pos, min(int(pos[0]) + _CHUNK, n), filt._imu_delay_s,
+                bridge.qd, bridge.qdh, cnt, rows, pos, min(int(pos[0]) + _CHUNK, n), filt._imu_delay_s,
             )  # fmt: skip
             if progress is not None:
                 progress(int(pos[0]), n)
@@ -359,4 +380,4 @@ def run_samples(
         add_v(tvl[j], qv[j], None if sv is None else sv[j], None if cv is None else cv[j])
         j += 1
     filt.flush()
-    return filt, out
+    return filt, rows_table()

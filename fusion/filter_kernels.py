@@ -44,14 +44,15 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 F = TypeVar("F", bound=Callable[..., Any])
 
-def _jit(fn: F) -> F:
-    """``numba.njit(cache=True)``; without a writable cache location, compiled in memory (no cache)."""
+def _jit(fn: F, *, nogil: bool = False) -> F:
+    """``numba.njit(cache=True)``; without a writable cache location, compiled in memory (no cache). ``nogil``: the
+    GIL released while it runs (the offline kernels, which other threads may run beside: the CSV writer's)."""
     import numba
 
     try:
-        return cast(F, numba.njit(cache=True)(fn))
+        return cast(F, numba.njit(cache=True, nogil=nogil)(fn))
     except RuntimeError:  # "cannot cache function ...: no locator available" (read-only install, no home)
-        return cast(F, numba.njit(fn))
+        return cast(F, numba.njit(nogil=nogil)(fn))
 
 
 # --- state layout of the batch kernel --------------------------------------------------------------------------

@@ -24,6 +24,7 @@ import csv as csv_module
 import io
 import math
 import warnings
+from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -611,6 +612,27 @@ _FMT_SPEC: dict[str, tuple[int, int]] = {
 _BLOCK_ROWS = 4096
 """Rows formatted per call of the compiled writer (its text buffer, ~2 MB, reused: a buffer for the whole table
 would cost a page fault per 4 kB written)."""
+_SLOTS_PER_THREAD = 2
+"""Blocks in flight per formatting thread (each with its own text and scaled-rows buffers, reused)."""
+
+
+def writer_threads() -> int:
+    """Threads that format the compiled writer's blocks: 2 when this process may run on two CPUs or more (the
+    compiled formatter releases the GIL; the main thread writes the blocks in order meanwhile), else 1 (no thread:
+    the blocks are formatted and written in turn)."""
+    from fusion.overlap import second_cpu
+
+    return 2 if second_cpu() else 1
+
+
+class _Slot:
+    """One block's buffers: the scaled rows and their text (reused by every block this slot formats)."""
+
+    __slots__ = ("scaled", "text")
+
+    def __init__(self, rows: int, width: int, scaled: bool) -> None:
+        self.scaled = np.empty((rows, width)) if scaled else None
+        self.text: NDArray[np.uint8] | None = None
 
 
 def _write_compiled(
@@ -621,9 +643,13 @@ def _write_compiled(
     cells: list[int],
     t_ns: IntArray | None,
     scales: FloatArray | None = None,
+    threads: int | None = None,
 ) -> None:
     """The rows' text by :func:`fusion.csv_kernels.format_rows`, block by block (each column times ``scales`` when
-    given); the few rows outside its exact range (huge values, infinities) by Python's ``%``, as the other paths."""
+    given); the few rows outside its exact range (huge values, infinities) by Python's ``%``, as the other paths.
+    ``threads`` (None: :func:`writer_threads`) format the blocks while this thread writes them in order: the same
+    bytes. An error while formatting a block is raised here, after the blocks before it were written (as the
+    single-threaded writer leaves the file)."""
     from fusion.csv_kernels import format_rows
 
     us = None if t_ns is None else (t_ns + 500) // 1000
@@ -633,17 +659,28 @@ def _write_compiled(
     raw = cast(io.BufferedWriter, fh.buffer)
     line_fmt = ",".join(["%s" if t_ns is not None else fmts[0], *fmts[1:]])
     n = data.shape[0]
-    scaled = None if scales is None else np.empty((min(n, _BLOCK_ROWS), data.shape[1]))
-    text_buf: NDArray[np.uint8] | None = None
-    for i0 in range(0, n, _BLOCK_ROWS):
+    starts = range(0, n, _BLOCK_ROWS)
+    if threads is None:
+        threads = writer_threads() if len(starts) > 1 else 1
+    rows = min(n, _BLOCK_ROWS)
+    slots = [_Slot(rows, data.shape[1], scales is not None) for _ in range(max(threads, 1) * _SLOTS_PER_THREAD)]
+
+    def text_of(i0: int, slot: _Slot) -> tuple[int, FloatArray, NDArray[np.uint8], IntArray]:
         i1 = min(n, i0 + _BLOCK_ROWS)
-        block = data[i0:i1]
-        if scaled is not None and scales is not None:
-            block = np.multiply(block, scales, out=scaled[: i1 - i0])
-        text_buf, ends = format_rows(block, kinds, precs, cells, None if us is None else us[i0:i1], buf=text_buf)
+        try:
+            block = data[i0:i1]
+            if slot.scaled is not None and scales is not None:
+                block = np.multiply(block, scales, out=slot.scaled[: i1 - i0])
+            slot.text, ends = format_rows(block, kinds, precs, cells, None if us is None else us[i0:i1], buf=slot.text)
+        except Exception as exc:
+            exc.add_note(f"(the CSV writer, formatting rows {i0}..{i1 - 1} of {n})")
+            raise
+        return i0, block, slot.text, ends
+
+    def write(i0: int, block: FloatArray, text_buf: NDArray[np.uint8], ends: IntArray) -> None:
         bad = np.flatnonzero(ends < 0)
         text = text_buf.data
-        stamps = _time_text(t_ns[i0:i1][bad]) if t_ns is not None else []
+        stamps = _time_text(t_ns[i0 : i0 + block.shape[0]][bad]) if t_ns is not None else []
         start = 0
         for k, i in enumerate(bad.tolist()):
             at = -1 - int(ends[i])
@@ -655,6 +692,24 @@ def _write_compiled(
             start = at
         good = ends[ends >= 0]
         raw.write(text[start : max(start, int(good[-1]) if good.size else 0)])
+
+    if threads <= 1:
+        for i0 in starts:
+            write(*text_of(i0, slots[0]))
+        return
+    from concurrent.futures import Future, ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="rig-csv-writer")
+    pending: deque[Future[tuple[int, FloatArray, NDArray[np.uint8], IntArray]]] = deque()
+    try:
+        for k, i0 in enumerate(starts):
+            if len(pending) == len(slots):  # (the oldest block's slot is free once it is written)
+                write(*pending.popleft().result())
+            pending.append(pool.submit(text_of, i0, slots[k % len(slots)]))
+        while pending:
+            write(*pending.popleft().result())
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _empty_nan(line: str, cells: Sequence[int]) -> str:
@@ -716,22 +771,26 @@ def _rows_of(
     table: AttitudeTable, pieces: list[tuple[FloatArray, int, float]], cov_at: int, extra_at: int, width: int
 ) -> tuple[FloatArray, FloatArray] | None:
     """The file's rows (N, ``width``) before the unit scaling and the scale of each column, when every column of
-    ``table`` is a view of one row-major array in the file's column order (as :func:`fusion.offline.fuse_offline`
-    makes them), with the covariance's upper triangle at ``cov_at`` (the same bits as ``cov_rotvec_rad2``); else
-    None (the columns are stacked)."""
-    base = table.t_s.base
-    if not isinstance(base, np.ndarray) or base.ndim != 2 or base.shape[1] != width or not base.flags.c_contiguous:
+    ``table`` is a view of N consecutive rows of one row-major array in the file's column order (as
+    :func:`fusion.offline.fuse_offline` makes them), with the covariance's upper triangle at ``cov_at`` (the same
+    bits as ``cov_rotvec_rad2``); else None (the columns are stacked)."""
+    owner = table.t_s.base
+    if not isinstance(owner, np.ndarray) or owner.ndim != 2 or owner.shape[1] != width:
+        return None
+    if not owner.flags.c_contiguous or owner.dtype != np.float64:
         return None
     n = len(table)
-    if base.shape[0] != n or base.dtype != np.float64:
+    row_bytes = owner.strides[0]
+    first, extra = divmod(table.t_s.__array_interface__["data"][0] - owner.__array_interface__["data"][0], row_bytes)
+    if extra != 0 or not 0 <= first <= owner.shape[0] - n:
         return None
+    base = owner[first : first + n]  # (the table's rows of a larger array: fuse_offline's, sized for every sample)
     start = base.__array_interface__["data"][0]
-    row_bytes = base.strides[0]
 
     def at(arr: FloatArray, col: int, w: int) -> bool:
         shape = (n,) if w == 1 and arr.ndim == 1 else (n, w)
         return (
-            arr.base is base
+            arr.base is owner
             and arr.shape == shape
             and arr.strides[0] == row_bytes
             and arr.__array_interface__["data"][0] == start + 8 * col

@@ -8,15 +8,19 @@ run through numba's JIT with its disk cache. ``RIG_FUSION_AOT=0`` ignores the mo
 
 Exported (the same functions as the JIT runs, with fixed argument types): :func:`fusion.filter_kernels.run_batch`,
 the CSV kernels of :mod:`fusion.csv_kernels` and the output rows of :mod:`fusion.output_kernels`; the CSV writer in
-a second module without numba's reference counting (:data:`PLAIN_MODULE`).
+a second module without numba's reference counting (:data:`PLAIN_MODULE`). Every exported function releases the
+GIL while it runs (the CSV writer formats on two threads).
 """
 
 from __future__ import annotations
 
 import os
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 __all__ = ["AOT_ENV", "MODULE", "PLAIN_MODULE", "build", "load", "load_plain", "source_hash"]
 
@@ -94,8 +98,6 @@ def load_plain() -> ModuleType | None:
 def build(out_dir: Path = _HERE) -> Path:
     """Compile the exported kernels into ``out_dir/_kernels_aot*.so`` and the :data:`PLAIN` ones into
     ``out_dir/_kernels_aot_plain*.so`` (for this machine's CPU); returns the first's path."""
-    from numba.pycc import CC  # type: ignore[attr-defined]
-
     from fusion import csv_kernels, filter_kernels, output_kernels
 
     filter_kernels._bind()  # (the helpers' names bound to their compiled versions, as the JIT has them)
@@ -106,22 +108,53 @@ def build(out_dir: Path = _HERE) -> Path:
     def _source_hash() -> int:
         return crc
 
-    for module_name, names, nrt in (
-        (PLAIN_MODULE, PLAIN, False),  # (first: a process loads the main one only when both are current)
-        (MODULE, tuple(n for n in SIGNATURES if n not in PLAIN), True),
-    ):
-        cc = CC(module_name)  # type: ignore[no-untyped-call]
-        cc.output_dir = str(out_dir)
-        cc.target_cpu = "host"
-        cc.verbose = False
-        cc.use_nrt = nrt
-        for name in names:
-            kernel, sig = SIGNATURES[name]
-            module = next(m for m in (filter_kernels, csv_kernels, output_kernels) if hasattr(m, kernel))
-            cc.export(name, sig)(getattr(module, kernel))  # type: ignore[no-untyped-call]
-        cc.export("source_hash", "int64()")(_source_hash)  # type: ignore[no-untyped-call]
-        cc.compile()
+    with _gil_released():
+        for module_name, names, nrt in (
+            (PLAIN_MODULE, PLAIN, False),  # (first: a process loads the main one only when both are current)
+            (MODULE, tuple(n for n in SIGNATURES if n not in PLAIN), True),
+        ):
+            _compile(module_name, names, nrt, out_dir, _source_hash)
     return next(out_dir.glob(f"{MODULE}.*so"))
+
+
+@contextmanager
+def _gil_released() -> Iterator[None]:
+    """pycc's compile flags with ``release_gil`` set while the modules are built: every exported function releases
+    the GIL while it runs (none touches a Python object), so that the CSV writer's threads format side by side.
+    (pycc has no option for it: its module compiler builds its ``Flags`` itself.)"""
+    import numba.pycc.compiler as pycc_compiler
+
+    base = pycc_compiler.Flags  # type: ignore[attr-defined]
+
+    class _NoGilFlags(base):  # type: ignore[misc,valid-type]
+        def __init__(self, *args: Any) -> None:  # (numba copies flags as type(flags)(flags))
+            super().__init__(*args)
+            self.release_gil = True
+
+    pycc_compiler.Flags = _NoGilFlags  # type: ignore[attr-defined]
+    try:
+        yield
+    finally:
+        pycc_compiler.Flags = base  # type: ignore[attr-defined]
+
+
+def _compile(module_name: str, names: tuple[str, ...], nrt: bool, out_dir: Path, source_hash_fn: Any) -> None:
+    """One extension module ``module_name`` of the exported kernels ``names`` (numba's reference counting ``nrt``)."""
+    from numba.pycc import CC  # type: ignore[attr-defined]
+
+    from fusion import csv_kernels, filter_kernels, output_kernels
+
+    cc = CC(module_name)  # type: ignore[no-untyped-call]
+    cc.output_dir = str(out_dir)
+    cc.target_cpu = "host"
+    cc.verbose = False
+    cc.use_nrt = nrt
+    for name in names:
+        kernel, sig = SIGNATURES[name]
+        module = next(m for m in (filter_kernels, csv_kernels, output_kernels) if hasattr(m, kernel))
+        cc.export(name, sig)(getattr(module, kernel))  # type: ignore[no-untyped-call]
+    cc.export("source_hash", "int64()")(source_hash_fn)  # type: ignore[no-untyped-call]
+    cc.compile()
 
 
 if __name__ == "__main__":

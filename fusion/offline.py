@@ -36,6 +36,7 @@ from fusion.filter_math import euler_rate_matrix, euler_sigma_rad
 from fusion.filter_records import Epoch, ForwardRecord
 from fusion.filter_settings import FilterSettings, resolve_kernels
 from fusion.formats import AttitudeTable, ImuTable
+from fusion.overlap import PrefaultedTables
 from fusion.smoother import rts_smooth
 
 __all__ = [
@@ -255,16 +256,25 @@ def _run_batch(
     vision: AttitudeTable | None,
     settings: FilterSettings | None,
     progress: ProgressFn | None,
-) -> tuple[AttitudeFilter, FloatArray] | None:
-    """The compiled forward pass (:func:`fusion.filter_batch.run_samples`), fed as :func:`run_forward` feeds."""
+) -> tuple[tuple[AttitudeFilter, FloatArray] | None, PrefaultedTables]:
+    """The compiled forward pass (:func:`fusion.filter_batch.run_samples`), fed as :func:`run_forward` feeds; with
+    the tables it and :func:`_compiled_table` fill (rows; fused table, covariance and rate scratch, sized for every
+    sample), zeroed by a helper thread while the reference filter takes the first samples
+    (:class:`fusion.overlap.PrefaultedTables`)."""
+    from fusion import output_kernels as ok
     from fusion.filter_batch import run_samples
+    from fusion.filter_kernels import NO
 
+    s = settings or FilterSettings()
+    n = len(imu)
+    width = ok.N_COLUMNS_TD if s.time_offset_state else ok.N_COLUMNS
+    tables = PrefaultedTables([(n, NO), (n, width), (n, 3, 3), (n, 3)])
     t_imu, tv_all = _relative_times(imu, vision)
     if vision is not None:
         tv, qv, sv, cv = _vision_arrays(vision, tv_all)
     else:
         tv, qv, sv, cv = np.zeros(0), np.zeros((0, 4)), None, None
-    return run_samples(
+    res = run_samples(
         t_imu,
         np.ascontiguousarray(imu.gyro_rad_s, dtype=np.float64),
         np.ascontiguousarray(imu.accel_m_s2, dtype=np.float64),
@@ -273,9 +283,11 @@ def _run_batch(
         np.ascontiguousarray(qv, dtype=np.float64),
         sv,
         cv,
-        settings or FilterSettings(),
+        s,
         progress=progress,
+        tables=tables,
     )
+    return res, tables
 
 
 def run_forward(
@@ -340,6 +352,7 @@ def _compiled_table(
     t_ref: float,
     gyro: FloatArray,
     accel: FloatArray,
+    tables: PrefaultedTables | None = None,
 ) -> AttitudeTable | None:
     """:func:`fuse_offline`'s forward-pass table by the compiled conversions (:mod:`fusion.output_kernels`, the
     same values as the numpy code below them): its columns are views of one row-major array in the fused CSV's
@@ -352,11 +365,13 @@ def _compiled_table(
     if not isinstance(sl, slice):
         return None
     s = filt.settings
+    buffers = None if tables is None else tables.tables()[1:]
     res = ok.fused_rows(
         rows, sl, t, t_ref, gyro, accel,
         time_offset=s.time_offset_state,
         to_vision=s.time_offset_state and s.time_offset_output_clock == "vision",
         min_cos=GIMBAL_LOCK_MIN_COS_PITCH,
+        buffers=None if buffers is None else (buffers[0], buffers[1], buffers[2]),
     )  # fmt: skip
     if res is None:
         return None
@@ -407,7 +422,7 @@ def fuse_offline(
     from fusion import filter_kernels as fk  # the output-row layout (numba is imported on first kernel use)
 
     kern = resolve_kernels(kernels)
-    res = None if smooth or kern == "numpy" else _run_batch(imu, vision, settings, progress)
+    res, tables = (None, None) if smooth or kern == "numpy" else _run_batch(imu, vision, settings, progress)
     rec: ForwardRecord | None = None
     if res is None:
         filt, rec = run_forward(imu, vision, settings, smoother=smooth, progress=progress, kernels=kern)
@@ -428,7 +443,7 @@ def fuse_offline(
             "fuse: the filter never initialised (no usable vision attitude and no static accelerometer window)"
         )
     if res is not None:
-        table = _compiled_table(imu, filt, rows, good, t, t_ref, gyro, accel)
+        table = _compiled_table(imu, filt, rows, good, t, t_ref, gyro, accel, tables)
         if table is not None:
             if counters_out is not None:
                 counters_out.update(filt.counters)

@@ -253,7 +253,7 @@ def _bind() -> None:
 
     g = globals()
     g["_norm4"] = numba.njit(inline="always")(_norm4)
-    g["_fused_rows_nb"] = _jit(_fused_rows_k)
+    g["_fused_rows_nb"] = _jit(_fused_rows_k, nogil=True)
     _BOUND.append(True)
 
 
@@ -278,13 +278,21 @@ def fused_rows(
     time_offset: bool,
     to_vision: bool,
     min_cos: float,
+    buffers: tuple[FloatArray, FloatArray, FloatArray] | None = None,
 ) -> tuple[FloatArray, FloatArray] | None:
     """The fused table (n, :data:`N_COLUMNS_TD` with ``time_offset`` else :data:`N_COLUMNS`) and the covariance
-    (n, 3, 3) of the batch kernel's ``rows[sl]`` (see :func:`_fused_rows_k`); None where a quaternion is degenerate."""
+    (n, 3, 3) of the batch kernel's ``rows[sl]`` (see :func:`_fused_rows_k`); None where a quaternion is degenerate.
+    ``buffers``: (table, covariance, rate scratch (·, 3)) of at least n rows to fill (the results are their first n
+    rows) instead of new arrays."""
     i0, i1 = int(sl.start), int(sl.stop)
     n = i1 - i0
-    out = np.empty((n, N_COLUMNS_TD if time_offset else N_COLUMNS))
-    cov = np.empty((n, 3, 3))
+    width = N_COLUMNS_TD if time_offset else N_COLUMNS
+    if buffers is None:
+        out, cov, w_s = np.empty((n, width)), np.empty((n, 3, 3)), np.empty((n, 3))
+    else:
+        out, cov, w_s = buffers[0][:n], buffers[1][:n], buffers[2][:n]
+        if out.shape != (n, width) or cov.shape != (n, 3, 3) or w_s.shape != (n, 3):
+            raise ValueError(f"fused_rows: buffers of shapes {[b.shape for b in buffers]} for {n} rows of {width}")
     code = _kernel()(
         np.ascontiguousarray(rows, dtype=np.float64),
         i0,
@@ -297,6 +305,6 @@ def fused_rows(
         float(min_cos),
         out,
         cov,
-        np.empty((n, 3)),
+        w_s,
     )
     return None if code != 0 else (out, cov)

@@ -305,3 +305,91 @@ def test_compiled_writer_is_printf_on_random_doubles_ties_and_edges(tmp_path: Pa
             formats._write(path, ["a", "b"], [x[:, 0], x[:, 1]], [fmt, fmt], [], compiled=True)
             want = "a,b\n" + "".join(f"{fmt % a},{fmt % b}\n" for a, b in x.tolist())
             assert path.read_text() == want, fmt
+
+
+def _row_major_table(owner: np.ndarray, n: int) -> AttitudeTable:
+    """An AttitudeTable whose columns are views of ``owner``'s first ``n`` rows in the fused file's order (as
+    fuse_offline's compiled path makes it: 30 columns, the covariance's upper triangle at 17)."""
+    out = owner[:n]
+    cov = np.empty((n, 3, 3))
+    for k, (a, b) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        cov[:, a, b] = cov[:, b, a] = out[:, 17 + k]
+    extra = {name: out[:, 23 + k] for k, name in enumerate(("bx", "by", "bz", "nis", "flags", "td", "td_sigma"))}
+    return AttitudeTable(
+        t_s=out[:, 0], euler_rad=out[:, 1:4], euler_rate_rad_s=out[:, 4:7], sigma_rad=out[:, 7:10],
+        q_eb=out[:, 10:14], body_rate_rad_s=out[:, 14:17], cov_rotvec_rad2=cov, extra=extra,
+    )  # fmt: skip
+
+
+def test_threaded_writer_writes_the_single_threads_bytes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled writer's blocks formatted on two threads (written in order by the caller) give the bytes of one
+    thread and of Python's %: many blocks, rows left to Python (infinities, huge values), empty NaN cells, epoch
+    stamps, and a fused-layout table (rows of a larger array, scaled to degrees block by block)."""
+    from fusion import formats
+
+    monkeypatch.setattr(formats, "_BLOCK_ROWS", 97)  # (43 blocks)
+    rng = np.random.default_rng(5)
+    n = 4100
+    cols = [rng.permutation(_awkward_values(rng, n)) for _ in range(6)]
+    fmts = ["%.6f", "%.6f", "%.6g", "%.9f", "%.8f", "%.9g"]
+    names = [f"c{j}" for j in range(len(cols))]
+    t_ns = 1_765_000_000_000_000_000 + np.cumsum(rng.integers(1, 3_000_000, n))
+    for stamps in (None, t_ns):
+        if stamps is not None:
+            cols[0] = stamps * 1e-9
+        files = []
+        for threads in (1, 2):
+            monkeypatch.setattr(formats, "writer_threads", lambda threads=threads: threads)
+            files.append(tmp_path / f"t{threads}.csv")
+            formats._write(files[-1], names, cols, fmts, ["c"], (2,), stamps, compiled=True)
+        formats._write(tmp_path / "printf.csv", names, cols, fmts, ["c"], (2,), stamps, compiled=False)
+        want = (tmp_path / "printf.csv").read_bytes()
+        assert files[0].read_bytes() == want and files[1].read_bytes() == want
+    owner = rng.normal(size=(n + 5, 30))
+    owner[50:60, 7:10] = np.nan
+    owner[70, 1] = np.inf
+    table = _row_major_table(owner, n)
+    real_rows_of = formats._rows_of
+    seen: list[tuple[np.ndarray, np.ndarray] | None] = []
+    monkeypatch.setattr(formats, "_rows_of", lambda *a: seen.append(real_rows_of(*a)) or seen[-1])
+    written = []
+    for threads in (1, 2):
+        monkeypatch.setattr(formats, "writer_threads", lambda threads=threads: threads)
+        written.append(tmp_path / f"fused{threads}.csv")
+        write_attitude_csv(written[-1], table)
+    stacked = AttitudeTable(
+        table.t_s.copy(), table.euler_rad.copy(), table.euler_rate_rad_s.copy(), table.sigma_rad.copy(),
+        table.q_eb.copy(), table.body_rate_rad_s.copy(), table.cov_rotvec_rad2,
+        {k: v.copy() for k, v in table.extra.items()},
+    )  # fmt: skip
+    write_attitude_csv(tmp_path / "stacked.csv", stacked)
+    # the fused layout's rows were written as one array (n of the owner's n + 5 rows); the copies were stacked
+    assert seen[0] is not None and seen[0][0].shape == (n, 30) and seen[-1] is None
+    want = (tmp_path / "stacked.csv").read_bytes()
+    assert written[0].read_bytes() == want and written[1].read_bytes() == want
+
+
+def test_threaded_writer_raises_a_formatting_error_after_the_blocks_before_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An error in the formatting thread is raised in the caller's thread, naming the rows, with the file holding
+    the blocks before the failing one (as the single-threaded writer leaves it)."""
+    from fusion import csv_kernels, formats
+
+    monkeypatch.setattr(formats, "_BLOCK_ROWS", 100)
+    real = csv_kernels.format_rows
+
+    def failing(data, *args, **kwargs):  # type: ignore[no-untyped-def]
+        if data[0, 0] == 700.0:  # (block 7: rows 700..799)
+            raise MemoryError("no buffer")
+        return real(data, *args, **kwargs)
+
+    monkeypatch.setattr(csv_kernels, "format_rows", failing)
+    x = np.arange(1000.0)
+    for threads in (1, 2):
+        monkeypatch.setattr(formats, "writer_threads", lambda threads=threads: threads)
+        path = tmp_path / f"t{threads}.csv"
+        with pytest.raises(MemoryError, match="no buffer") as info:
+            formats._write(path, ["a", "b"], [x, x], ["%.3f", "%.1f"], [], compiled=True)
+        assert any("rows 700..799 of 1000" in note for note in info.value.__notes__)
+        assert path.read_text() == "a,b\n" + "".join(f"{v:.3f},{v:.1f}\n" for v in x[:700])
