@@ -218,3 +218,22 @@ def test_fuse_plain_options_skip_typer_with_the_values_typer_gives(monkeypatch: 
         ["--imu", "a.csv", "--out"],
     ):
         assert fuse_cli.fast_args(argv) is None, argv
+
+
+def test_fuse_with_plain_options_imports_no_typer(run_dir: Path, tmp_path: Path) -> None:
+    """`rig fuse` with plain options runs and prints without typer (nor click, pydantic): ~0.06 s of start-up; its
+    stderr lines are the ones typer's path prints (the same run through typer's parse, `--out=` spelling)."""
+    code = (
+        "import sys\n"
+        "from services.cli import _run_fuse_directly\n"
+        "rc = _run_fuse_directly(sys.argv[1:])\n"
+        "print(rc, sorted(m for m in ('typer', 'click', 'pydantic') if m in sys.modules))\n"
+    )
+    args = ["--imu", str(run_dir / "imu.csv"), "--vision", str(run_dir / "vision.csv")]
+    fast = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / "a.csv")],
+                          capture_output=True, text=True, timeout=120, check=True)  # fmt: skip
+    assert fast.stdout.split("\n")[0] == "0 []", fast.stdout + fast.stderr
+    typed = _run("fuse", *args, "--out", "-", "--out", str(tmp_path / "b.csv"))  # (repeated: typer parses, last wins)
+    assert typed.returncode == 0, typed.stderr
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
+    assert fast.stderr.replace(str(tmp_path / "a.csv"), "OUT") == typed.stderr.replace(str(tmp_path / "b.csv"), "OUT")

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import importlib
 import sys
-from typing import Any
-
-import typer
+from typing import TYPE_CHECKING, Any
 
 from fusion.errors import RigInputError
+
+if TYPE_CHECKING:
+    import typer
 
 __all__ = ["app", "build_app", "main"]
 
@@ -28,6 +29,9 @@ uses)."""
 
 def build_app(modules: tuple[str, ...] = _MODULES) -> typer.Typer:
     """The `rig` typer app with the commands of ``modules`` (``services.cli.<name>``) registered."""
+    import typer
+
+    _flags_without_type()
     rig = typer.Typer(
         name="rig",
         help="attitude-rig: vision + IMU attitude fusion for dynamic wind-tunnel rigs, over Eclipse Zenoh.",
@@ -56,9 +60,16 @@ def __getattr__(name: str) -> Any:
     return _APP
 
 
+_FLAGS_ADJUSTED: list[bool] = []
+
+
 def _flags_without_type() -> None:
     """typer's help shows a value type after every option, ``<bool>`` also after on/off flags, which take no
-    value: show nothing there (options with a value keep ``<float>``, ``<path>``, ...)."""
+    value: show nothing there (options with a value keep ``<float>``, ``<path>``, ...). Once, when an app is built
+    (`rig fuse` with plain options imports no typer: :func:`_run_fuse_directly`)."""
+    if _FLAGS_ADJUSTED:
+        return
+    _FLAGS_ADJUSTED.append(True)
     from typer.core import TyperOption
 
     if not hasattr(TyperOption, "display_type_rich"):  # another typer: nothing to adjust
@@ -71,13 +82,10 @@ def _flags_without_type() -> None:
     TyperOption.display_type_rich = display_type_rich  # type: ignore[method-assign]
 
 
-_flags_without_type()
-
-
 def _run_fuse_directly(argv: list[str]) -> int | None:
-    """`rig fuse` with plain options (:func:`services.cli.fuse.fast_args`) run without typer's parse (its pydantic
-    validators cost more start-up than the options need), the exit code as typer's runner would give; None: typer
-    parses (help, every message)."""
+    """`rig fuse` with plain options (:func:`services.cli.fuse.fast_args`) run without typer (its import and its
+    parse's pydantic validators cost more start-up than the options need), the exit code as typer's runner would
+    give; None: typer parses (help, every message)."""
     import errno
     import gc
 
@@ -95,6 +103,8 @@ def _run_fuse_directly(argv: list[str]) -> int | None:
     try:  # (what typer's runner does with these)
         fuse.run(**kw)
     except EOFError as exc:
+        import typer
+
         typer.echo(file=sys.stderr)
         raise typer.Abort() from exc
     except KeyboardInterrupt:
@@ -136,7 +146,27 @@ def main() -> None:
         if rc is None:
             rig = build_app((command,)) if command in _ONLY_MODULE else build_app()
             rc = rig(standalone_mode=False)
-    except typer.TyperException as exc:  # bad option / missing argument (typer's click usage errors)
+    except RigInputError as exc:
+        print(f"rig: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        print(f"rig: error: {exc.strerror}: {exc.filename}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        sys.exit(130)
+    except Exception as exc:
+        _exit_on_typer_error(exc)  # (typer's exceptions exist only once typer is imported)
+        raise
+    sys.exit(rc if isinstance(rc, int) else 0)
+
+
+def _exit_on_typer_error(exc: Exception) -> None:
+    """Exit as `rig` does on typer's usage errors (bad option, missing argument: one ``rig: error:`` line, or the
+    help for a group without a command; code 2) and on its abort (130); anything else returns."""
+    typer = sys.modules.get("typer")
+    if typer is None:
+        return
+    if isinstance(exc, typer.TyperException):  # bad option / missing argument (typer's click usage errors)
         message = exc.format_message()
         if not message.strip() or "\n" in message:  # `rig`, or a group without a command: typer shows the help
             if message.strip():
@@ -146,14 +176,5 @@ def main() -> None:
             where = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
             print(f"rig: error: {message}{where}", file=sys.stderr)
         sys.exit(2)
-    except typer.Abort:
+    if isinstance(exc, typer.Abort):
         sys.exit(130)
-    except RigInputError as exc:
-        print(f"rig: error: {exc}", file=sys.stderr)
-        sys.exit(2)
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
-        print(f"rig: error: {exc.strerror}: {exc.filename}", file=sys.stderr)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        sys.exit(130)
-    sys.exit(rc if isinstance(rc, int) else 0)

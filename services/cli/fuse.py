@@ -8,16 +8,18 @@ from __future__ import annotations
 import sys
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
-import typer
 
 from fusion.ekf import FLAG_BITS, FilterSettings
 from fusion.errors import RigInputError
 from fusion.formats import read_attitude_csv, read_imu_csv, write_attitude_csv
 from fusion.offline import fuse_offline, still_segment
 from imu.filter_presets import settings_for_imu_model
+
+if TYPE_CHECKING:
+    import typer
 
 __all__ = ["fast_args", "load_filter_config", "register", "run"]
 
@@ -36,7 +38,10 @@ def load_filter_config(path: Path, base: FilterSettings | None = None) -> Filter
 
 
 def register(app: typer.Typer) -> None:
-    """Add `rig fuse`."""
+    """Add `rig fuse`. (typer is imported here, not by :func:`run`: `rig fuse` with plain options runs without it;
+    the command's annotations name it, so typer resolves them in this module's namespace.)"""
+    global typer  # noqa: PLW0603
+    import typer
 
     @app.command("fuse")
     def fuse(
@@ -85,7 +90,7 @@ def run(
     rate_hz = 1.0 / float(np.median(np.diff(imu_table.t_s))) if len(imu_table) > 1 else 200.0
     settings, source, preset = _base_settings(imu, imu_preset, rate_hz)
     for warning in _check_inputs(imu, imu_table, vision, vision_table, preset):
-        typer.echo(f"rig fuse: warning: {warning}", err=True)
+        _say(f"rig fuse: warning: {warning}")
     learned: list[str] = []
     if source == _DEFAULTS_NOTE:
         # No preset: learn what the data can tell. The time offset (sample-time convention, filter and
@@ -136,44 +141,39 @@ def run(
     flags = table.extra["flags"].astype(np.int64)
     coasting = int(np.count_nonzero(flags & FLAG_BITS["coasting"]))
     if source:
-        typer.echo(f"filter noise model: {source}", err=True)
+        _say(f"filter noise model: {source}")
     if source == _DEFAULTS_NOTE:
         d = FilterSettings()
-        typer.echo(
+        _say(
             "defaults used: gyro white noise"
             f" {np.degrees(d.gyro_noise_density_rad_s_rthz):.4f} deg/s/rtHz, turn-on bias prior"
             f" {np.degrees(d.gyro_bias_sigma_rad_s):.1f} deg/s, scale/misalignment priors"
             f" {d.scale_sigma * 100:.1f} %,"
             f" vision {np.degrees(d.vision_sigma_rad):.2f} deg where a row has no sigma, IMU samples taken as"
             f" instants with no delay, camera-to-IMU time offset prior {d.time_offset_sigma_s * 1e3:.0f} ms (1σ)"
-            " estimated; learned from the data: " + "; ".join(learned),
-            err=True,
+            " estimated; learned from the data: " + "; ".join(learned)
         )
-    typer.echo(
+    _say(
         f"fused {len(table)} of {len(imu_table)} IMU samples -> {out}"
-        f" ({'smoothed' if smooth else 'forward filter'}; {coasting} samples coasting on IMU only)",
-        err=True,
+        f" ({'smoothed' if smooth else 'forward filter'}; {coasting} samples coasting on IMU only)"
     )
-    typer.echo(
+    _say(
         "vision: {vision_accepted} accepted, {vision_rejected} rejected by the NIS gate, {vision_too_old} too old,"
         " {vision_duplicate} duplicates; {reinitialisations} re-initialisations; gravity: {gravity_accepted}"
-        " accepted, {gravity_rejected} rejected".format(**counters),
-        err=True,
+        " accepted, {gravity_rejected} rejected".format(**counters)
     )
     if "time_offset_s" in table.extra and len(table):
         td_ms, sd_ms = table.extra["time_offset_s"][-1] * 1e3, table.extra["time_offset_sigma_s"][-1] * 1e3
-        typer.echo(
+        _say(
             f"camera-to-IMU time offset t_d (t_imu = t_cam + t_d): {td_ms:+.3f} ms ± {sd_ms:.3f} ms (1σ) at the"
-            f" end; outputs stamped in the {settings.time_offset_output_clock} clock",
-            err=True,
+            f" end; outputs stamped in the {settings.time_offset_output_clock} clock"
         )
     if source == _DEFAULTS_NOTE and counters["vision_rejected"] > counters["vision_accepted"]:
         # the defaults' gyro priors (turn-on bias 1σ 0.6 °/s, no low-pass delay) do not fit a MEMS part
         # such as the MPU-6050 (several °/s of turn-on bias): the filter then rejects correct vision
-        typer.echo(
+        _say(
             "rig fuse: most vision was rejected with the FilterSettings defaults: give the IMU's --imu-preset"
-            " (rig imu presets) or its noise, bias and delay in --config",
-            err=True,
+            " (rig imu presets) or its noise, bias and delay in --config"
         )
 
 
@@ -253,6 +253,11 @@ def _check_inputs(
 
 
 _DEFAULTS_NOTE = "FilterSettings defaults (no --imu-preset, no rig.toml beside the IMU file)"
+
+
+def _say(message: str) -> None:
+    """One line to stderr (what ``typer.echo(message, err=True)`` writes)."""
+    print(message, file=sys.stderr, flush=True)
 
 
 def _stderr_console() -> Any:
