@@ -279,7 +279,7 @@ def run_samples(
     def rows_table() -> FloatArray:
         nonlocal out
         if out is None:
-            out = pre.tables()[0]
+            out = pre.table(0)
             assert out.shape == (n, k.NO)
             for row_i, row in early.items():
                 out[row_i] = row

@@ -259,7 +259,7 @@ def _run_batch(
 ) -> tuple[tuple[AttitudeFilter, FloatArray] | None, PrefaultedTables]:
     """The compiled forward pass (:func:`fusion.filter_batch.run_samples`), fed as :func:`run_forward` feeds; with
     the tables it and :func:`_compiled_table` fill (rows; fused table, covariance and rate scratch, sized for every
-    sample), zeroed by a helper thread while the reference filter takes the first samples
+    sample), zeroed by a helper thread while the reference filter takes the first samples and the kernel the rest
     (:class:`fusion.overlap.PrefaultedTables`)."""
     from fusion import output_kernels as ok
     from fusion.filter_batch import run_samples
@@ -365,13 +365,13 @@ def _compiled_table(
     if not isinstance(sl, slice):
         return None
     s = filt.settings
-    buffers = None if tables is None else tables.tables()[1:]
+    buffers = None if tables is None else (tables.table(1), tables.table(2), tables.table(3))
     res = ok.fused_rows(
         rows, sl, t, t_ref, gyro, accel,
         time_offset=s.time_offset_state,
         to_vision=s.time_offset_state and s.time_offset_output_clock == "vision",
         min_cos=GIMBAL_LOCK_MIN_COS_PITCH,
-        buffers=None if buffers is None else (buffers[0], buffers[1], buffers[2]),
+        buffers=buffers,
     )  # fmt: skip
     if res is None:
         return None
