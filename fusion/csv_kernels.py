@@ -511,10 +511,32 @@ def _parse_rows_k(text: Any, out: FloatArray) -> int:
     return n
 
 
-def parse_rows(text: bytes, n_columns: int, *, start: int = 0) -> FloatArray | None:
+_PARSE_SPLIT_MIN_BYTES = 4_000_000
+"""Texts from this size on are parsed in two halves side by side where a second CPU is available (the compiled
+parse releases the GIL); the halves are split at a line end, each row parsed as in one pass: the same values."""
+
+
+def parse_rows(text: bytes, n_columns: int, *, start: int = 0, threads: int | None = None) -> FloatArray | None:
     """(rows, ``n_columns``) of the decimals in ``text[start:]`` (:func:`_parse_rows_k`'s form), or None where a cell
-    has another form, or a row another width."""
+    has another form, or a row another width. ``threads``: 2 parses the second half of the lines on a helper thread
+    (None: 2 for texts from :data:`_PARSE_SPLIT_MIN_BYTES` with a second CPU, else 1)."""
     raw = np.frombuffer(text, dtype=np.uint8, offset=min(start, len(text)))
-    n = text.count(b"\n", start) + (1 if raw.size and raw[-1] != 10 else 0)
+    kernel = _kernel("parse_rows")
+    if threads is None:
+        from fusion.overlap import second_cpu
+
+        threads = 2 if raw.size >= _PARSE_SPLIT_MIN_BYTES and second_cpu() else 1
+    mid = text.find(b"\n", start + raw.size // 2) if threads > 1 else -1  # (the line end nearest past the middle)
+    if mid < 0 or mid + 1 >= len(text):
+        n = text.count(b"\n", start) + (1 if raw.size and raw[-1] != 10 else 0)
+        out = np.empty((n, n_columns))
+        return out if kernel(raw, out) == n else None
+    k = text.count(b"\n", start, mid + 1)  # rows of the first half (each ends with its line end)
+    n = k + text.count(b"\n", mid + 1) + (1 if raw[-1] != 10 else 0)
     out = np.empty((n, n_columns))
-    return out if _kernel("parse_rows")(raw, out) == n else None
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="rig-csv-reader") as pool:
+        second = pool.submit(kernel, raw[mid + 1 - start :], out[k:])
+        first = kernel(raw[: mid + 1 - start], out[:k])
+        return out if first == k and second.result() == n - k else None

@@ -393,3 +393,26 @@ def test_threaded_writer_raises_a_formatting_error_after_the_blocks_before_it(
             formats._write(path, ["a", "b"], [x, x], ["%.3f", "%.1f"], [], compiled=True)
         assert any("rows 700..799 of 1000" in note for note in info.value.__notes__)
         assert path.read_text() == "a,b\n" + "".join(f"{v:.3f},{v:.1f}\n" for v in x[:700])
+
+
+def test_reader_parses_two_halves_side_by_side_as_one() -> None:
+    """The compiled reader's split parse (the second half of the lines on a helper thread) gives one pass's values,
+    with or without a last line end, and None for a cell of another form in either half."""
+    from fusion.csv_kernels import parse_rows
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(2001, 4)) * 10.0 ** rng.integers(-4, 6, (2001, 4))
+    body = "".join(f"{a:.9g},{b:.6f},{c:.3f},{d:.12g}\n" for a, b, c, d in x.tolist()).encode()
+    head = b"a,b,c,d\n"
+    three = b"\n".join(body.split(b"\n")[:3]) + b"\n"
+    for text in (head + body, head + body[:-1], head + three, head + three[:-1]):
+        one, two = parse_rows(text, 4, start=len(head), threads=1), parse_rows(text, 4, start=len(head), threads=2)
+        assert one is not None and two is not None and one.shape[0] in (2001, 3)
+        assert np.array_equal(one.view(np.int64), two.view(np.int64))
+    lines = body.split(b"\n")
+    for bad_row in (10, 1990):  # (first half, second half)
+        bad = lines.copy()
+        bad[bad_row] = bad[bad_row].replace(b",", b";", 1)
+        text = head + b"\n".join(bad)
+        assert parse_rows(text, 4, start=len(head), threads=1) is None
+        assert parse_rows(text, 4, start=len(head), threads=2) is None

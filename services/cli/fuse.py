@@ -14,7 +14,7 @@ import numpy as np
 
 from fusion.ekf import FLAG_BITS, FilterSettings
 from fusion.errors import RigInputError
-from fusion.formats import read_attitude_csv, read_imu_csv, write_attitude_csv
+from fusion.formats import AttitudeTable, ImuTable, read_attitude_csv, read_imu_csv, write_attitude_csv
 from fusion.offline import fuse_offline, still_segment
 from imu.filter_presets import settings_for_imu_model
 
@@ -85,8 +85,7 @@ def run(
     imu_preset: str | None = None,
 ) -> None:
     """The `rig fuse` command's work (its options, parsed by typer or by :func:`fast_args`)."""
-    imu_table = read_imu_csv(imu)
-    vision_table = read_attitude_csv(vision) if vision is not None else None
+    imu_table, vision_table = _read_inputs(imu, vision)
     rate_hz = 1.0 / float(np.median(np.diff(imu_table.t_s))) if len(imu_table) > 1 else 200.0
     settings, source, preset = _base_settings(imu, imu_preset, rate_hz)
     for warning in _check_inputs(imu, imu_table, vision, vision_table, preset):
@@ -214,6 +213,28 @@ def fast_args(argv: list[str]) -> dict[str, Any] | None:
     if "imu" not in kw or "out" not in kw:
         return None
     return kw
+
+
+def _read_inputs(imu: Path, vision: Path | None) -> tuple[ImuTable, AttitudeTable | None]:
+    """The IMU table and the vision table; with a second CPU the vision file is read on a helper thread meanwhile
+    (the compiled parse releases the GIL). An unreadable IMU file is reported first, as when read in turn."""
+    from fusion.overlap import second_cpu
+
+    if vision is None:
+        return read_imu_csv(imu), None
+    if not second_cpu():
+        imu_table = read_imu_csv(imu)
+        return imu_table, read_attitude_csv(vision)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="rig-fuse-vision") as pool:
+        vision_read = pool.submit(read_attitude_csv, vision)
+        try:
+            imu_table = read_imu_csv(imu)
+        except BaseException:
+            vision_read.cancel()
+            raise
+        return imu_table, vision_read.result()
 
 
 def _base_settings(
