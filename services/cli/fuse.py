@@ -8,16 +8,18 @@ from __future__ import annotations
 import sys
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
-import typer
 
 from fusion.ekf import FLAG_BITS, FilterSettings
 from fusion.errors import RigInputError
-from fusion.formats import read_attitude_csv, read_imu_csv, write_attitude_csv
+from fusion.formats import AttitudeTable, ImuTable, read_attitude_csv, read_imu_csv, write_attitude_csv
 from fusion.offline import fuse_offline, still_segment
 from imu.filter_presets import settings_for_imu_model
+
+if TYPE_CHECKING:
+    import typer
 
 __all__ = ["fast_args", "load_filter_config", "register", "run"]
 
@@ -36,7 +38,10 @@ def load_filter_config(path: Path, base: FilterSettings | None = None) -> Filter
 
 
 def register(app: typer.Typer) -> None:
-    """Add `rig fuse`."""
+    """Add `rig fuse`. (typer is imported here, not by :func:`run`: `rig fuse` with plain options runs without it;
+    the command's annotations name it, so typer resolves them in this module's namespace.)"""
+    global typer  # noqa: PLW0603
+    import typer
 
     @app.command("fuse")
     def fuse(
@@ -80,12 +85,11 @@ def run(
     imu_preset: str | None = None,
 ) -> None:
     """The `rig fuse` command's work (its options, parsed by typer or by :func:`fast_args`)."""
-    imu_table = read_imu_csv(imu)
-    vision_table = read_attitude_csv(vision) if vision is not None else None
+    imu_table, vision_table = _read_inputs(imu, vision)
     rate_hz = 1.0 / float(np.median(np.diff(imu_table.t_s))) if len(imu_table) > 1 else 200.0
     settings, source, preset = _base_settings(imu, imu_preset, rate_hz)
     for warning in _check_inputs(imu, imu_table, vision, vision_table, preset):
-        typer.echo(f"rig fuse: warning: {warning}", err=True)
+        _say(f"rig fuse: warning: {warning}")
     learned: list[str] = []
     if source == _DEFAULTS_NOTE:
         # No preset: learn what the data can tell. The time offset (sample-time convention, filter and
@@ -136,44 +140,39 @@ def run(
     flags = table.extra["flags"].astype(np.int64)
     coasting = int(np.count_nonzero(flags & FLAG_BITS["coasting"]))
     if source:
-        typer.echo(f"filter noise model: {source}", err=True)
+        _say(f"filter noise model: {source}")
     if source == _DEFAULTS_NOTE:
         d = FilterSettings()
-        typer.echo(
+        _say(
             "defaults used: gyro white noise"
             f" {np.degrees(d.gyro_noise_density_rad_s_rthz):.4f} deg/s/rtHz, turn-on bias prior"
             f" {np.degrees(d.gyro_bias_sigma_rad_s):.1f} deg/s, scale/misalignment priors"
             f" {d.scale_sigma * 100:.1f} %,"
             f" vision {np.degrees(d.vision_sigma_rad):.2f} deg where a row has no sigma, IMU samples taken as"
             f" instants with no delay, camera-to-IMU time offset prior {d.time_offset_sigma_s * 1e3:.0f} ms (1σ)"
-            " estimated; learned from the data: " + "; ".join(learned),
-            err=True,
+            " estimated; learned from the data: " + "; ".join(learned)
         )
-    typer.echo(
+    _say(
         f"fused {len(table)} of {len(imu_table)} IMU samples -> {out}"
-        f" ({'smoothed' if smooth else 'forward filter'}; {coasting} samples coasting on IMU only)",
-        err=True,
+        f" ({'smoothed' if smooth else 'forward filter'}; {coasting} samples coasting on IMU only)"
     )
-    typer.echo(
+    _say(
         "vision: {vision_accepted} accepted, {vision_rejected} rejected by the NIS gate, {vision_too_old} too old,"
         " {vision_duplicate} duplicates; {reinitialisations} re-initialisations; gravity: {gravity_accepted}"
-        " accepted, {gravity_rejected} rejected".format(**counters),
-        err=True,
+        " accepted, {gravity_rejected} rejected".format(**counters)
     )
     if "time_offset_s" in table.extra and len(table):
         td_ms, sd_ms = table.extra["time_offset_s"][-1] * 1e3, table.extra["time_offset_sigma_s"][-1] * 1e3
-        typer.echo(
+        _say(
             f"camera-to-IMU time offset t_d (t_imu = t_cam + t_d): {td_ms:+.3f} ms ± {sd_ms:.3f} ms (1σ) at the"
-            f" end; outputs stamped in the {settings.time_offset_output_clock} clock",
-            err=True,
+            f" end; outputs stamped in the {settings.time_offset_output_clock} clock"
         )
     if source == _DEFAULTS_NOTE and counters["vision_rejected"] > counters["vision_accepted"]:
         # the defaults' gyro priors (turn-on bias 1σ 0.6 °/s, no low-pass delay) do not fit a MEMS part
         # such as the MPU-6050 (several °/s of turn-on bias): the filter then rejects correct vision
-        typer.echo(
+        _say(
             "rig fuse: most vision was rejected with the FilterSettings defaults: give the IMU's --imu-preset"
-            " (rig imu presets) or its noise, bias and delay in --config",
-            err=True,
+            " (rig imu presets) or its noise, bias and delay in --config"
         )
 
 
@@ -216,6 +215,28 @@ def fast_args(argv: list[str]) -> dict[str, Any] | None:
     return kw
 
 
+def _read_inputs(imu: Path, vision: Path | None) -> tuple[ImuTable, AttitudeTable | None]:
+    """The IMU table and the vision table; with a second CPU the vision file is read on a helper thread meanwhile
+    (the compiled parse releases the GIL). An unreadable IMU file is reported first, as when read in turn."""
+    from fusion.overlap import second_cpu
+
+    if vision is None:
+        return read_imu_csv(imu), None
+    if not second_cpu():
+        imu_table = read_imu_csv(imu)
+        return imu_table, read_attitude_csv(vision)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="rig-fuse-vision") as pool:
+        vision_read = pool.submit(read_attitude_csv, vision)
+        try:
+            imu_table = read_imu_csv(imu)
+        except BaseException:
+            vision_read.cancel()
+            raise
+        return imu_table, vision_read.result()
+
+
 def _base_settings(
     imu: Path, imu_preset: str | None, rate_hz: float
 ) -> tuple[FilterSettings, str, str | None]:
@@ -253,6 +274,11 @@ def _check_inputs(
 
 
 _DEFAULTS_NOTE = "FilterSettings defaults (no --imu-preset, no rig.toml beside the IMU file)"
+
+
+def _say(message: str) -> None:
+    """One line to stderr (what ``typer.echo(message, err=True)`` writes)."""
+    print(message, file=sys.stderr, flush=True)
 
 
 def _stderr_console() -> Any:
