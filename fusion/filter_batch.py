@@ -78,14 +78,6 @@ def _quat(q: FloatArray) -> Quat:
     return (w, x, y, z)
 
 
-def _nan(v: float | None) -> float:
-    return math.nan if v is None else float(v)
-
-
-def _none(v: float) -> float | None:
-    return None if math.isnan(v) else float(v)
-
-
 class _Bridge:
     """The reference filter's state ↔ the kernel's state vector, covariance and settings arrays."""
 
@@ -132,59 +124,14 @@ class _Bridge:
 
     def to_kernel(self) -> None:
         k, core = self.k, self.filt._core
-        st, x = core.st, self.x
         assert core.t is not None
-        x[k._Q : k._Q + 4] = st.q
-        x[k._B : k._B + 3] = st.b
-        x[k._C : k._C + 9] = st.C
-        x[k._G : k._G + 9] = st.G
-        x[k._K : k._K + 3] = st.K
-        x[k._M : k._M + 3] = st.m
-        x[k._DTC] = st.temp_offset_c
-        x[k._TD] = st.td
-        acc = st.acc
-        x[k._ACC : k._ACC + 7] = acc[:7]
-        x[k._ACC + 7 : k._ACC + 11] = acc[7]
-        x[k._NIS] = st.nis
-        x[k._LVT] = _nan(st.last_vision_t)
-        x[k._RST] = _nan(st.rej_since_t)
-        x[k._LGT] = _nan(st.last_gravity_t)
-        x[k._VX : k._VX + 6] = core.vis_excess
-        x[k._T] = core.t
-        x[k._G0 : k._G0 + 3] = core.g
-        x[k._A0 : k._A0 + 3] = core.a
-        x[k._REJ] = st.rej_count
-        x[k._NACC] = st.accepted_since_init
-        x[k._HOLD] = 1.0 if st.temp_hold else 0.0
-        x[k._TREF] = _nan(core.temp_ref_c)
-        self.P[:, :] = st.P
+        self.x[:] = k.state_vector(core)
+        self.P[:, :] = core.st.P
 
     def from_kernel(self, temp_in: float | None) -> None:
         k, core = self.k, self.filt._core
-        v = self.x.tolist()
+        k.load_state_vector(core, self.x.tolist())
         st = core.st
-        st.q = (v[k._Q], v[k._Q + 1], v[k._Q + 2], v[k._Q + 3])
-        st.b = (v[k._B], v[k._B + 1], v[k._B + 2])
-        st.C = tuple(v[k._C : k._C + 9])
-        st.G = tuple(v[k._G : k._G + 9])
-        st.K = (v[k._K], v[k._K + 1], v[k._K + 2])
-        st.m = (v[k._M], v[k._M + 1], v[k._M + 2])
-        st.temp_offset_c = v[k._DTC]
-        st.td = v[k._TD]
-        a = v[k._ACC : k._ACC + 11]
-        st.acc = (a[0], a[1], a[2], a[3], a[4], a[5], a[6], (a[7], a[8], a[9], a[10]))
-        st.nis = v[k._NIS]
-        st.last_vision_t = _none(v[k._LVT])
-        st.rej_since_t = _none(v[k._RST])
-        st.last_gravity_t = _none(v[k._LGT])
-        core.vis_excess = tuple(v[k._VX : k._VX + 6])
-        core.t = v[k._T]
-        core.g = (v[k._G0], v[k._G0 + 1], v[k._G0 + 2])
-        core.a = (v[k._A0], v[k._A0 + 1], v[k._A0 + 2])
-        st.rej_count = round(v[k._REJ])
-        st.accepted_since_init = round(v[k._NACC])
-        st.temp_hold = v[k._HOLD] != 0.0
-        core.temp_ref_c = _none(v[k._TREF])
         core.temp_in = temp_in
         st.P = self.P.copy()
         # the façade's newest sample (offline: no output predictor, the state is at the newest sample)

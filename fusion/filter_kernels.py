@@ -26,10 +26,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, TypeVar, cast
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from fusion.filter_core import ErrorStateCore
 
 __all__ = [
     "NO",
@@ -67,6 +70,55 @@ _T, _G0, _A0 = 54, 55, 58  # state time, raw gyro and accelerometer sample there
 _REJ, _NACC, _HOLD, _TREF = 61, 62, 63, 64  # rejections in a row, accepted since init, temp hold, T_ref (NaN)
 NX = 65
 """Length of the batch kernel's state vector."""
+
+
+def state_vector(core: ErrorStateCore) -> tuple[float, ...]:
+    """The kernels' state vector ``x`` (:data:`NX` values, the layout above) of the Python filter's ``core``
+    (None as NaN); :func:`load_state_vector` is its inverse."""
+    st = core.st
+    acc = st.acc
+    return (
+        *st.q, *st.b, *st.C, *st.G, *st.K, *st.m, st.temp_offset_c, st.td, *acc[:7], *acc[7], st.nis,
+        _nan(st.last_vision_t), _nan(st.rej_since_t), _nan(st.last_gravity_t), *core.vis_excess,
+        _nan(core.t), *core.g, *core.a, st.rej_count, st.accepted_since_init, 1.0 if st.temp_hold else 0.0,
+        _nan(core.temp_ref_c),
+    )  # fmt: skip
+
+
+def load_state_vector(core: ErrorStateCore, v: list[float]) -> None:
+    """The Python filter's ``core`` from the kernels' state vector ``v`` (``x.tolist()``; NaN as None): every field
+    :func:`state_vector` packs. The covariance and the core's other fields are the caller's."""
+    st = core.st
+    st.q = (v[_Q], v[_Q + 1], v[_Q + 2], v[_Q + 3])
+    st.b = (v[_B], v[_B + 1], v[_B + 2])
+    st.C = tuple(v[_C : _C + 9])
+    st.G = tuple(v[_G : _G + 9])
+    st.K = (v[_K], v[_K + 1], v[_K + 2])
+    st.m = (v[_M], v[_M + 1], v[_M + 2])
+    st.temp_offset_c = v[_DTC]
+    st.td = v[_TD]
+    a = v[_ACC : _ACC + 11]
+    st.acc = (a[0], a[1], a[2], a[3], a[4], a[5], a[6], (a[7], a[8], a[9], a[10]))
+    st.nis = v[_NIS]
+    st.last_vision_t = _none(v[_LVT])
+    st.rej_since_t = _none(v[_RST])
+    st.last_gravity_t = _none(v[_LGT])
+    core.vis_excess = tuple(v[_VX : _VX + 6])
+    core.t = v[_T]
+    core.g = (v[_G0], v[_G0 + 1], v[_G0 + 2])
+    core.a = (v[_A0], v[_A0 + 1], v[_A0 + 2])
+    st.rej_count = round(v[_REJ])
+    st.accepted_since_init = round(v[_NACC])
+    st.temp_hold = v[_HOLD] != 0.0
+    core.temp_ref_c = _none(v[_TREF])
+
+
+def _nan(v: float | None) -> float:
+    return math.nan if v is None else float(v)
+
+
+def _none(v: float) -> float | None:
+    return None if math.isnan(v) else float(v)
 
 # cf (float settings)
 _CF_TD_MAX, _CF_TD_MIN_RATE2, _CF_GM_TAU, _CF_GM_VAR, _CF_COV_IVL, _CF_GATE_V, _CF_GATE_G, _CF_RGRAV = range(8)

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from fusion import filter_kernels as fk
 from fusion import live_kernels as lk
 from fusion.delay_buffer import _insert_sorted, _key
+from fusion.filter_math import quat_mul, quat_normalize
 from fusion.filter_records import UpdateResult, VisionMeasurement
 from fusion.filter_state import FilterState, HistoryRecord
 
@@ -37,10 +38,6 @@ FloatArray = NDArray[np.float64]
 _QUEUE_ROWS = 256  # initial queue capacity (grows: the horizon / IMU interval decides)
 _OUT_ROWS = 256  # estimate rows per block
 _HISTORY_ROWS = 1024  # history rows between hand-overs (full: the records are made and the rows reused)
-
-
-def _nan(v: float | None) -> float:
-    return math.nan if v is None else float(v)
 
 
 class _Segment:
@@ -198,16 +195,8 @@ class LiveFast:
         self.I[lk.I_HEAD] = (h + 1) % self.Q.shape[0]
         self.I[lk.I_LEN] -= 1
         F, o = self.F, self.pr + lk.F_DQW
-        w1, x1, y1, z1 = row[7], -row[8], -row[9], -row[10]
         w2, x2, y2, z2 = F[o : o + 4].tolist()
-        qw = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-        qx = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
-        qy = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
-        qz = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
-        nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        if qw < 0.0:
-            nq = -nq
-        F[o : o + 4] = (qw / nq, qx / nq, qy / nq, qz / nq)
+        F[o : o + 4] = quat_normalize(quat_mul((row[7], -row[8], -row[9], -row[10]), (w2, x2, y2, z2)))
         return row[0], (row[1], row[2], row[3]), (row[4], row[5], row[6]), (row[11] if row[12] else None)
 
     def dq_window(self) -> tuple[float, float, float, float]:
@@ -272,27 +261,8 @@ class LiveFast:
         m = buf._pending.pop(0)
         m.t = float(F[pr + lk.F_MT])
         buf._applied.append(m)
-        v = self.x.tolist()
-        st.q = (v[fk._Q], v[fk._Q + 1], v[fk._Q + 2], v[fk._Q + 3])
-        st.b = (v[fk._B], v[fk._B + 1], v[fk._B + 2])
-        st.C = tuple(v[fk._C : fk._C + 9])
-        st.G = tuple(v[fk._G : fk._G + 9])
-        st.K = (v[fk._K], v[fk._K + 1], v[fk._K + 2])
-        st.m = (v[fk._M], v[fk._M + 1], v[fk._M + 2])
-        st.temp_offset_c = v[fk._DTC]
-        st.td = v[fk._TD]
-        a = v[fk._ACC : fk._ACC + 11]
-        st.acc = (a[0], a[1], a[2], a[3], a[4], a[5], a[6], (a[7], a[8], a[9], a[10]))
-        st.nis = nis = v[fk._NIS]
-        st.last_vision_t = None if math.isnan(v[fk._LVT]) else v[fk._LVT]
-        st.rej_since_t = None if math.isnan(v[fk._RST]) else v[fk._RST]
-        core.vis_excess = tuple(v[fk._VX : fk._VX + 6])
-        core.t = v[fk._T]
-        core.g = (v[fk._G0], v[fk._G0 + 1], v[fk._G0 + 2])
-        core.a = (v[fk._A0], v[fk._A0 + 1], v[fk._A0 + 2])
-        st.rej_count = round(v[fk._REJ])
-        st.accepted_since_init = round(v[fk._NACC])
-        st.temp_hold = v[fk._HOLD] != 0.0
+        fk.load_state_vector(core, self.x.tolist())
+        nis = st.nis
         st.P = self.P
         core.temp_in = float(F[pr + lk.F_MTEMP]) if F[pr + lk.F_MTFLAG] else None
         core.bits = int(self.I[lk.I_BITS])
@@ -310,13 +280,7 @@ class LiveFast:
         """Pack the Python state into ``x``/``P`` (the kernel's state from now on)."""
         core = self.core
         st = core.st
-        acc = st.acc
-        self.x[:] = (
-            *st.q, *st.b, *st.C, *st.G, *st.K, *st.m, st.temp_offset_c, st.td, *acc[:7], *acc[7], st.nis,
-            _nan(st.last_vision_t), _nan(st.rej_since_t), _nan(st.last_gravity_t), *core.vis_excess,
-            _nan(core.t), *core.g, *core.a, st.rej_count, st.accepted_since_init, 1.0 if st.temp_hold else 0.0,
-            _nan(core.temp_ref_c),
-        )  # fmt: skip
+        self.x[:] = fk.state_vector(core)
         P = st.P
         if not (P.flags.c_contiguous and P.dtype == np.float64):
             P = st.P = np.ascontiguousarray(P, dtype=np.float64)

@@ -174,16 +174,10 @@ def f_layout(n: int, ncf: int) -> tuple[int, int, int, int, int, int, int, int]:
 
 def _pop_k(Q: FloatArray, F: FloatArray, I: Any, pr: int, k: int) -> None:
     """The queue's head ``k`` out: Δq ← normalize(conj(dq0) ⊗ Δq) (AttitudeFilter.advance_imu)."""
-    w1, x1, y1, z1 = Q[k, 7], -Q[k, 8], -Q[k, 9], -Q[k, 10]
-    w2, x2, y2, z2 = F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3]
-    qw = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-    qx = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
-    qy = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
-    qz = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
-    nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    if qw < 0.0:
-        nq = -nq
-    F[pr + F_DQW], F[pr + F_DQW + 1], F[pr + F_DQW + 2], F[pr + F_DQW + 3] = qw / nq, qx / nq, qy / nq, qz / nq
+    o = pr + F_DQW
+    F[o], F[o + 1], F[o + 2], F[o + 3] = fk._qnorm(
+        *fk._qmul(Q[k, 7], -Q[k, 8], -Q[k, 9], -Q[k, 10], F[o], F[o + 1], F[o + 2], F[o + 3])
+    )
     I[I_HEAD] = (k + 1) % Q.shape[0]
     I[I_LEN] -= 1
 
