@@ -2,11 +2,17 @@
 
     .venv/bin/python bench/render.py [--frames N] [--width W --height H] [--write-figures]
     .venv/bin/python bench/render.py --baseline DIR [--frames N] [--repeats R]   # beside another tree
+    .venv/bin/python bench/render.py --stages [--frames N] [--scenario NAME]     # where a frame pair's CPU goes
 
 With ``--baseline DIR`` (a source tree of this project, e.g. ``git archive <commit> | tar -x -C DIR``) it measures
 only the ``rig simulate`` frame loop (render + PNG write into a temporary directory) of this tree and of DIR, each in
 its own process, alternating ``--repeats`` times, and prints frames/s per view (wall and CPU-bound) and the ratio:
 machines and their load differ, so a speed-up is a ratio measured in one run.
+
+With ``--stages`` it renders the frames one stage at a time (the GL work finished after each: model pass = MSAA
+clear + draw, MSAA resolve, sensor pass = background, composite and noise, readback; then the PNG encoding and the
+file write of each image, on this thread) and prints the process CPU per frame pair of each stage: what the two
+cores must do per frame pair whatever the overlap.
 
 Measures, for the default rig (procedural Hawk, top + side cameras, tunnel background, 4× MSAA, noise) over
 the ``paper-pitch`` scenario:
@@ -116,6 +122,49 @@ def compare_trees(baseline: Path, n: int, width: int, height: int, repeats: int)
     return "\n".join(lines)
 
 
+def stage_profile(n: int, width: int, height: int, scenario: str) -> str:
+    """CPU (all threads) and wall per frame pair of each stage of the ``rig simulate`` frame loop; markdown."""
+    from services.io.png import encode_png_gray
+    from services.io.run_dir import build_rig
+
+    cfg = build_rig(scenario=scenario, duration_s=1.0, width=width, height=height)
+    st = make_scenario(scenario).sample(np.arange(n + WARMUP_FRAMES) / 100.0)
+    cpu: dict[str, float] = {}
+    wall: dict[str, float] = {}
+    clock = [0.0, 0.0]
+
+    def mark(stage: str) -> None:
+        w, c = time.perf_counter(), time.process_time()
+        cpu[stage] = cpu.get(stage, 0.0) + c - clock[1]
+        wall[stage] = wall.get(stage, 0.0) + w - clock[0]
+        clock[0], clock[1] = w, c
+
+    load0 = os.getloadavg()[0]
+    with Renderer(cfg.model, cfg.cameras, cfg.render) as r, tempfile.TemporaryDirectory(prefix="bench-stages-") as tmp:
+        for i in range(n + WARMUP_FRAMES):
+            if i == WARMUP_FRAMES:
+                cpu.clear()
+                wall.clear()
+            clock[0], clock[1] = time.perf_counter(), time.process_time()
+            images = r.render(st.q_eb[i], st.position_e_m[i], seed=frame_seed(1, i, 0), stage_done=mark)
+            for ci, image in enumerate(images):
+                clock[0], clock[1] = time.perf_counter(), time.process_time()
+                data = encode_png_gray(image)
+                mark("PNG encode")
+                (Path(tmp) / f"{ci}.png").write_bytes(data)
+                mark("file write")
+    cores = os.cpu_count() or 1
+    total = sum(cpu.values())
+    lines = [f"# Where a frame pair's CPU goes ({width}×{height}, {scenario}, {n} frame pairs, stages one at a time)",
+             "", "| stage | CPU ms per frame pair | share | wall ms per frame pair |", "|---|---:|---:|---:|"]
+    for stage, c in cpu.items():
+        lines.append(f"| {stage} | {c / n * 1e3:.1f} | {c / total:.0%} | {wall[stage] / n * 1e3:.1f} |")
+    lines += [f"| total | {total / n * 1e3:.1f} | | {sum(wall.values()) / n * 1e3:.1f} |", "",
+              f"At most {cores * n / total:.1f} frames/s per view on {cores} idle cores ({cores} / CPU s per pair). "
+              f"Load average {load0:.1f} → {os.getloadavg()[0]:.1f}.", ""]
+    return "\n".join(lines)
+
+
 def write_figures(model: object, out_dir: Path) -> list[Path]:
     """README pictures: one paper-pitch frame (t = FIGURE_T_S) per view, rendered at 1280×1024."""
     import cv2
@@ -143,7 +192,12 @@ def main() -> None:
     ap.add_argument("--write-figures", action="store_true", help="write docs/img/top.png and docs/img/side.png")
     ap.add_argument("--baseline", type=Path, help="another source tree: time both trees' frame loops, give the ratio")
     ap.add_argument("--repeats", type=int, default=2, help="alternations with --baseline (default 2; best kept)")
+    ap.add_argument("--stages", action="store_true", help="CPU per frame pair of each stage of the frame loop")
+    ap.add_argument("--scenario", default="paper-pitch", help="scenario of --stages (default paper-pitch)")
     args = ap.parse_args()
+    if args.stages:
+        print(stage_profile(args.frames, args.width, args.height, args.scenario))
+        return
     if args.baseline is not None:
         print(compare_trees(args.baseline, args.frames, args.width, args.height, args.repeats))
         return

@@ -168,6 +168,25 @@ def test_deterministic_for_a_seed_and_noise_statistics() -> None:
     assert abs(diff[sel].mean()) < 0.2
 
 
+def test_stage_profile_hook_leaves_the_images_alone() -> None:
+    """bench/render.py --stages: the hook sees every stage of every view in order, the frames stay the same
+    (odd width: the packed readback is cut to the image), with and without motion blur."""
+    model = default_aircraft()
+    cameras = default_cameras(322, 256)
+    q = quaternion_from_euler(np.deg2rad([3, -4, 10]))
+    for st, q_frame, per_view in ((RenderSettings(), q, ["model", "resolve", "sensor", "readback"]),
+                                  (RenderSettings(exposure_s=0.01, blur_subframes=2), np.vstack([q, q]),
+                                   ["model", "resolve", "blur"] * 2 + ["sensor", "readback"])):
+        seen: list[str] = []
+        with Renderer(model, cameras, st) as r:
+            plain = r.render(q_frame, seed=3)
+            hooked = r.render(q_frame, seed=3, stage_done=seen.append)
+        assert seen == per_view * len(cameras)
+        for a, b in zip(plain, hooked, strict=True):
+            assert a.shape == (256, 322) and a.flags.c_contiguous and a.flags.writeable
+            np.testing.assert_array_equal(a, b)
+
+
 def test_motion_blur_smears_along_the_motion() -> None:
     model = default_aircraft()
     cameras = default_cameras(640, 512)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
@@ -629,13 +629,17 @@ class Renderer:
             vao.render(mode=_triangles())
         ctx.scissor = None
 
-    def render(self, q_eb: ArrayLike, position_e_m: ArrayLike = (0.0, 0.0, 0.0), *, seed: int) -> list[U8Array]:
+    def render(self, q_eb: ArrayLike, position_e_m: ArrayLike = (0.0, 0.0, 0.0), *, seed: int,
+               stage_done: Callable[[str], None] | None = None) -> list[U8Array]:
         """One image per camera (same order), each (H, W) uint8 grey.
 
         Args:
             q_eb: (4,) attitude quaternion body → earth, or (S, 4) sub-frame attitudes to average (motion blur).
             position_e_m: (3,) centre of rotation in earth NED metres, or (S, 3) per sub-frame.
             seed: noise seed of this frame (see :func:`frame_seed`); the same seed gives the same image.
+            stage_done: profiling only (bench/render.py ``--stages``): called with ``"model"``, ``"resolve"``,
+                ``"blur"`` (sub-frame accumulation), ``"sensor"`` and ``"readback"`` as each stage of a view
+                ends, the GL work finished first (which serialises the driver's threads; the images are the same).
         """
         q = np.asarray(q_eb, dtype=np.float64).reshape(-1, 4)
         p = np.asarray(position_e_m, dtype=np.float64).reshape(-1, 3)
@@ -650,11 +654,18 @@ class Renderer:
         # (none, for a standalone context), and a renderer built later on this shared context would then have none.
         self.ctx.__enter__()
         for ci, view in enumerate(self._views):
-            images.append(self._render_view(view, R, p, frame_seed(seed, 0, ci)))
+            images.append(self._render_view(view, R, p, frame_seed(seed, 0, ci), stage_done))
         return images
 
-    def _render_view(self, view: _View, R: FloatArray, p: FloatArray, seed: int) -> U8Array:
+    def _render_view(self, view: _View, R: FloatArray, p: FloatArray, seed: int,
+                     stage_done: Callable[[str], None] | None = None) -> U8Array:
         ctx = self.ctx
+
+        def done(stage: str) -> None:
+            if stage_done is not None:
+                ctx.finish()
+                stage_done(stage)
+
         boxes = [self._bbox(view, R[k], p[k]) for k in range(len(R))]
         bb = (min(b[0] for b in boxes), min(b[1] for b in boxes), max(b[2] for b in boxes), max(b[3] for b in boxes))
         model_tex = view.resolve_tex
@@ -673,11 +684,13 @@ class Renderer:
                     ctx.enable(_cull_flag())
                 self._draw(view, self._model_vao, self._model_tex, R[k], p[k], use_texture=True)
                 ctx.disable(_cull_flag())
+                done("model")
                 # the blit honours the scissor: resolve only the model's box
                 view.resolve.use()
                 ctx.scissor = vp
                 ctx.copy_framebuffer(view.resolve, view.msaa)
                 ctx.scissor = None
+                done("resolve")
                 if len(R) > 1:
                     if view.accum is None:
                         raise RenderError("render: sub-frame poses given but settings.exposure_s is 0")
@@ -692,12 +705,19 @@ class Renderer:
                     self._quad_accum.render(mode=_triangles())
                     ctx.scissor = None
                     ctx.disable(_blend_flag())
+                    done("blur")
             if blur:
                 model_tex = view.accum_tex
         self._sensor(view, view.out, model_tex, bb, use_bg=True, seed=seed)
+        done("sensor")
         W, H = view.camera.width, view.camera.height
-        data = view.out.read(components=4, alignment=1)
-        return np.frombuffer(data, dtype=np.uint8).reshape(H, -1)[:, :W].copy()
+        # read into a fresh writable buffer: the packed rows are the image's when W is a multiple of 4 (no copy)
+        buf = bytearray(4 * ((W + 3) // 4) * H)
+        view.out.read_into(buf, components=4, alignment=1)
+        packed = np.frombuffer(buf, dtype=np.uint8).reshape(H, -1)
+        image = packed if packed.shape[1] == W else packed[:, :W].copy()
+        done("readback")
+        return image
 
     # --- lifetime ---------------------------------------------------------------------------------------------
 
