@@ -23,6 +23,7 @@ from services.io.run_dir import build_rig, simulate_run
 from services.rigfile import dump_rig, load_rig, rig_toml_text
 from vision.aircraft import AircraftModel
 from vision.camera import default_cameras
+from vision.sim.render import RenderSettings
 
 W, H = 320, 256
 """Image size of the small runs (speed); one test renders 1280×1024."""
@@ -280,7 +281,14 @@ def test_full_resolution_frames(tmp_path: Path, _cached_hawk: AircraftModel) -> 
         assert inside > MODEL_TO_BACKGROUND_TEXTURE * outside, (cam.name, inside, outside)
     # what `rig simulate` says up front about the images' size holds for these frames
     per_px = sum(p.stat().st_size for p in out.glob("*/0*.png")) / (6 * 1280 * 1024)
-    assert abs(per_px / PNG_BYTES_PER_PIXEL - 1.0) < PNG_SIZE_TOLERANCE, per_px
+    assert abs(per_px / PNG_BYTES_PER_PIXEL["tunnel"] - 1.0) < PNG_SIZE_TOLERANCE, per_px
+    # ... and without the tunnel (the noise clipped at black compresses): one frame pair
+    dark = tmp_path / "dark"
+    cfg = build_rig(scenario="paper-pitch", duration_s=0.01, camera_rate_hz=100.0,
+                    render=RenderSettings(background="none"))
+    simulate_run(cfg, dark)
+    per_px = sum(p.stat().st_size for p in dark.glob("*/0*.png")) / (2 * 1280 * 1024)
+    assert abs(per_px / PNG_BYTES_PER_PIXEL["none"] - 1.0) < PNG_SIZE_TOLERANCE, per_px
 
 
 def test_profile_csv_and_overwrite_rules(tmp_path: Path) -> None:

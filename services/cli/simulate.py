@@ -141,9 +141,10 @@ def _simulate_calibration(cfg: Any, board: str, out: Path, seed: int, quiet: boo
         place = [v["board_pose"] for v in truth["views"] if v["kind"] == "place"]
         print(f"rig simulate: calibration photos of {board} → {out / 'calibration'} ({len(truth['views'])} views; "
               f"truth.toml holds the true cameras)" + (f"; place/top.png board pose {place[0]}" if place else ""))
-PNG_BYTES_PER_PIXEL = 0.55
-"""The run's 8-bit grayscale PNGs (services.io.png) take about 0.55 bytes per pixel (the sensor noise does not
-compress; measured at 640×512 and 1280×1024 with the tunnel background)."""
+PNG_BYTES_PER_PIXEL = {"tunnel": 0.55, "none": 0.42}
+"""Bytes per pixel of the run's 8-bit grayscale PNGs (services.io.png) by ``--background``: the sensor noise does
+not compress (tunnel measured at 640×512 and 1280×1024: 0.55; 1280×1024 rig-3dof frames 0.548 tunnel, 0.424 none,
+where the noise is clipped at black around the model)."""
 IMU_CSV_BYTES_PER_ROW = 90
 TRUTH_CSV_BYTES_PER_ROW = 150
 
@@ -156,7 +157,7 @@ def _expected_size(cfg: Any) -> str:
     what = f"{n_imu} IMU samples, "
     if cfg.run.images:
         n_images = n_frames * len(cfg.cameras)
-        total += round(n_images * cfg.run.width * cfg.run.height * PNG_BYTES_PER_PIXEL)
+        total += round(n_images * cfg.run.width * cfg.run.height * PNG_BYTES_PER_PIXEL[cfg.render.background])
         what += f"{n_images} images ({n_frames} frames × {len(cfg.cameras)} views at {cfg.run.width}×{cfg.run.height})"
     else:
         what += f"truth at {n_frames} frame times, no images"
