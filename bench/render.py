@@ -122,12 +122,12 @@ def compare_trees(baseline: Path, n: int, width: int, height: int, repeats: int)
     return "\n".join(lines)
 
 
-def stage_profile(n: int, width: int, height: int, scenario: str) -> str:
+def stage_profile(n: int, width: int, height: int, scenario: str, settings: RenderSettings) -> str:
     """CPU (all threads) and wall per frame pair of each stage of the ``rig simulate`` frame loop; markdown."""
     from services.io.png import encode_png_gray
     from services.io.run_dir import build_rig
 
-    cfg = build_rig(scenario=scenario, duration_s=1.0, width=width, height=height)
+    cfg = build_rig(scenario=scenario, duration_s=1.0, width=width, height=height, render=settings)
     st = make_scenario(scenario).sample(np.arange(n + WARMUP_FRAMES) / 100.0)
     cpu: dict[str, float] = {}
     wall: dict[str, float] = {}
@@ -155,7 +155,8 @@ def stage_profile(n: int, width: int, height: int, scenario: str) -> str:
                 mark("file write")
     cores = os.cpu_count() or 1
     total = sum(cpu.values())
-    lines = [f"# Where a frame pair's CPU goes ({width}×{height}, {scenario}, {n} frame pairs, stages one at a time)",
+    lines = [f"# Where a frame pair's CPU goes ({width}×{height}, {scenario}, {n} frame pairs, stages one at a time, "
+             f"{settings.samples}× MSAA, texture_filter {settings.texture_filter})",
              "", "| stage | CPU ms per frame pair | share | wall ms per frame pair |", "|---|---:|---:|---:|"]
     for stage, c in cpu.items():
         lines.append(f"| {stage} | {c / n * 1e3:.1f} | {c / total:.0%} | {wall[stage] / n * 1e3:.1f} |")
@@ -194,9 +195,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2, help="alternations with --baseline (default 2; best kept)")
     ap.add_argument("--stages", action="store_true", help="CPU per frame pair of each stage of the frame loop")
     ap.add_argument("--scenario", default="paper-pitch", help="scenario of --stages (default paper-pitch)")
+    ap.add_argument("--samples", type=int, default=RenderSettings.samples, help="MSAA samples of --stages")
+    ap.add_argument("--texture-filter", default=RenderSettings.texture_filter, help="texture_filter of --stages")
     args = ap.parse_args()
     if args.stages:
-        print(stage_profile(args.frames, args.width, args.height, args.scenario))
+        settings = RenderSettings(samples=args.samples, texture_filter=args.texture_filter)
+        print(stage_profile(args.frames, args.width, args.height, args.scenario, settings))
         return
     if args.baseline is not None:
         print(compare_trees(args.baseline, args.frames, args.width, args.height, args.repeats))
