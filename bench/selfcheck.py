@@ -75,7 +75,7 @@ def run(run_dir: Path, fault: str | None = None, every: int = 1, gate: bool = Tr
         ref = load_reference(cfg.reference_dir)
     else:
         ref = capture_reference(cams, model, images(0), truth.q_eb[0], np.zeros(3))
-    sc = None if gate else SelfCheckSettings(min_accept_fraction=0.0, max_view_rms_px=1e9,
+    sc = None if gate else SelfCheckSettings(min_accept_fraction=0.0, max_view_rms_px=1e9, max_view_noise_ratio=1e9,
                                              max_disagreement_sigma=1e9)
     est = referenced_estimator(cams, model, ref, self_check=sc)
     out: list[dict[str, Any]] = []
@@ -91,7 +91,8 @@ def run(run_dir: Path, fault: str | None = None, every: int = 1, gate: bool = Tr
                     "accept": None if c is None else c.accept_fraction,
                     "view_rms": None if c is None else list(c.view_rms_px),
                     "dis_deg": None if c is None else c.disagreement_deg,
-                    "dis_sigma": None if c is None else c.disagreement_sigma})
+                    "dis_sigma": None if c is None else c.disagreement_sigma,
+                    "noise_ratio": None if c is None else list(c.view_noise_ratio)})
     return summarize(out)
 
 

@@ -247,6 +247,48 @@ def test_patch_alignment_with_kept_products_equals_fresh_and_finds_a_shift():
     assert np.min(np.abs(still - (px + shift))) > 0.1
 
 
+
+ALIGN_VARIANCE_RATIO = (0.35, 1.2)
+"""The alignment's own expected variance against the scatter of its positions over white-noise realisations
+(patches at fractional positions, noise in the reference patch and in the image): within this ratio. It is a
+lower bound (measured 0.47–0.56 here, 0.66–0.90 at whole-pixel positions): bilinear sampling correlates
+neighbouring samples' noise and the reference patch's noise enters its gradient; the ratio is far inside the
+3×-of-noise margin the self-check leaves, and the 9× change of the noise variance must show in it."""
+
+
+def test_alignment_variance_predicts_the_scatter_of_aligned_positions():
+    import cv2
+
+    from vision.estimators.surface.align import (
+        align_templates,
+        alignment_variance,
+        sample_templates,
+        template_products,
+    )
+
+    rng = np.random.default_rng(5)
+    clean = cv2.GaussianBlur(rng.uniform(0, 255, (260, 300)).astype(np.float32), (0, 0), 2.0)
+    clean = np.clip((clean - 128.0) * 3.0 + 128.0, 10, 245)
+    px = np.column_stack([rng.uniform(30, 270, 40), rng.uniform(30, 230, 40)])
+    half = 7
+    A = np.tile(np.eye(2), (len(px), 1, 1))
+    for noise in (2.0, 6.0):  # DN: the prediction follows the noise level
+        found, predicted = [], []
+        for _ in range(120):
+            ref = np.clip(clean + rng.normal(0, noise, clean.shape), 0, 255).astype(np.float32)
+            img = np.clip(clean + rng.normal(0, noise, clean.shape), 0, 255).astype(np.float32)
+            tmpl, grad = sample_templates(ref, px, half)
+            tmpl, grad = tmpl.astype(np.float32), grad.astype(np.float32)
+            prods = template_products(tmpl, grad, half)
+            pos, ncc = align_templates(img, px, A, tmpl, grad, half, 10, None, prods)
+            found.append(pos - px)
+            predicted.append(alignment_variance(A, prods[1], ncc, half))
+        scatter = np.var(np.asarray(found), axis=0).sum(axis=1)  # per patch, x + y (px²)
+        ratio = float(np.mean(np.asarray(predicted)) / np.mean(scatter))
+        print(f"noise {noise} DN: predicted / actual variance {ratio:.2f}")
+        assert ALIGN_VARIANCE_RATIO[0] < ratio < ALIGN_VARIANCE_RATIO[1]
+
+
 KERNEL_POSE_TOL_RAD = 1e-9
 KERNEL_PATCH_TOL_PX = 1e-4
 """The compiled kernels against their numpy references: equal to round-off (sums in another order; the

@@ -123,7 +123,8 @@ def test_a_faulty_model_is_never_published_as_ok(seq: Sequence_, world: str, fau
 def test_the_gallery_fails_without_the_self_checks(seq: Sequence_) -> None:
     """Negative control: with the self-checks off, the wrong mesh and the wrong cameras publish measurements
     more than 5σ off as ok."""
-    off = SelfCheckSettings(min_accept_fraction=0.0, max_view_rms_px=1e9, max_disagreement_sigma=1e9)
+    off = SelfCheckSettings(min_accept_fraction=0.0, max_view_rms_px=1e9, max_view_noise_ratio=1e9,
+                            max_disagreement_sigma=1e9)
     published_bad = 0
     for world, fault in (("true", "wrong_mesh"), ("true", "wrong_extrinsics")):
         rows = _run(seq, world, fault, off)
@@ -138,3 +139,41 @@ def test_good_frames_are_not_withheld(seq: Sequence_) -> None:
     bad = _bad(rows)
     print(f"true/none: {len(withheld)}/{len(rows)} withheld; {sum(bad)} bad")
     assert len(withheld) <= GOOD_WITHHELD_MAX * len(rows) + 0.5, withheld
+
+
+NOISE_RATIO_GOOD_MAX = 1.5
+"""A right model's residuals at white noise of the stated level: the noise ratio stays near 1."""
+
+
+@pytest.mark.parametrize("view", [0, 1])
+def test_one_camera_alone_shows_a_wrong_mesh_in_its_noise_ratio(view: int) -> None:
+    """A measurement only one camera supports has no agreement check: its residuals must show a wrong mesh.
+    The model's points are where the reference rays meet a 3 % larger surface (as a reference captured with the
+    wrong mesh places them); at 640×512 their RMS stays under the absolute 0.6 px limit, the noise ratio does
+    not."""
+    from fusion.conventions import quaternion_from_matrix, rotvec_from_quaternion
+    from vision.estimators.geometry import undistort_to_ideal_pixels
+    from vision.estimators.posefit import PoseObservations, fit_pose
+    from vision.estimators.surface.selfcheck import check_measurement
+
+    cam = default_cameras(WIDTH, HEIGHT)[view]
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-0.35, 0.35, (200, 3)) * np.array([1.0, 1.0, 0.3])
+    ray = (pts - cam.center_e_m) / np.linalg.norm(pts - cam.center_e_m, axis=1, keepdims=True)
+    wrong = pts - 0.03 * np.linalg.norm(pts, axis=1, keepdims=True) * ray  # same reference pixel, larger surface
+    R, c = matrix_from_euler(np.radians([10.0, -8.0, 25.0])), np.array([0.01, 0.0, -0.02])
+    sigma_px = 0.015
+    uv = undistort_to_ideal_pixels(cam, cam.project(pts @ R.T + c) + rng.normal(0, sigma_px, (len(pts), 2)))
+    found = {}
+    for name, model in (("right", pts), ("wrong", wrong)):
+        obs = [PoseObservations(cam, uv, model, np.ones(len(pts)))]
+        fit = fit_pose(obs, R, c, huber_px=1.0)
+        check = check_measurement(obs, fit, len(pts), settings=SelfCheckSettings(), huber_px=1.0,
+                                  min_residual_px=0.0, expected_var_px2=[np.full(len(pts), 2 * sigma_px**2)])
+        err = float(np.degrees(np.linalg.norm(rotvec_from_quaternion(quaternion_from_matrix(fit.R_eb @ R.T)))))
+        found[name] = check
+        print(f"view {view} {name} mesh: RMS {check.view_rms_px[0]:.3f} px, noise ratio "
+              f"{check.view_noise_ratio[0]:.2f}, flags {check.flags}, attitude error {err:.3f}°")
+    assert found["right"].ok and found["right"].view_noise_ratio[0] < NOISE_RATIO_GOOD_MAX
+    assert found["wrong"].view_rms_px[0] < SelfCheckSettings().max_view_rms_px  # the absolute limit alone passes it
+    assert "view_residual" in found["wrong"].flags

@@ -21,6 +21,7 @@ __all__ = [
     "SUBGRID",
     "SurfaceWarp",
     "align_templates",
+    "alignment_variance",
     "distortion_jacobian",
     "patch_offsets",
     "quad_design",
@@ -135,6 +136,46 @@ def template_products(tmpl: NDArray[np.float32], tmpl_grad: NDArray[np.float32],
     return V, np.asarray(gram, dtype=np.float64)
 
 
+_Four = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
+_Three = tuple[FloatArray, FloatArray, FloatArray]
+
+
+def _inverse_hessian(A: FloatArray, gram: FloatArray) -> tuple[_Four, _Three, NDArray[np.bool_]]:
+    """Of the alignment of patches with Gram entries ``gram`` (N, 6) (:func:`template_products`) through the
+    reference-patch → image maps ``A`` (N, 2, 2): A⁻¹'s entries ``(a00, a01, a10, a11)`` (as they mix the
+    template gradients: ``G = ∇T · A⁻¹``), the Gauss–Newton inverse Hessian ``(GᵀG)⁻¹`` in image axes
+    ``(i00, i01, i11)`` and where it is defined (N,)."""
+    det_a = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+    with np.errstate(all="ignore"):
+        ia = 1.0 / det_a
+    a00, a01 = A[:, 1, 1] * ia, -A[:, 0, 1] * ia
+    a10, a11 = -A[:, 1, 0] * ia, A[:, 0, 0] * ia
+    gxx, gxy, gyy = gram[:, 0], gram[:, 1], gram[:, 2]
+    with np.errstate(all="ignore"):
+        h00 = a00 * a00 * gxx + 2.0 * a00 * a10 * gxy + a10 * a10 * gyy
+        h01 = a00 * a01 * gxx + (a00 * a11 + a10 * a01) * gxy + a10 * a11 * gyy
+        h11 = a01 * a01 * gxx + 2.0 * a01 * a11 * gxy + a11 * a11 * gyy
+        det = h00 * h11 - h01 * h01
+    good = np.isfinite(det) & (det > 1e-9)
+    safe = np.where(good, det, 1.0)
+    return (a00, a01, a10, a11), (h11 / safe, -h01 / safe, h00 / safe), good
+
+
+def alignment_variance(A: FloatArray, gram: FloatArray, ncc: FloatArray, half: int) -> FloatArray:
+    """Expected variance (px², the trace of the 2 × 2 covariance) (N,) of each position found by
+    :func:`align_templates`, from the alignment itself: its photometric residual per pixel
+    ``tt (1 − ncc²) / (P − 5)`` (template units; 3 photometric and 2 position parameters) through its
+    Gauss–Newton inverse Hessian: the white-noise figure at the noise level the patch shows, at any image size.
+    A lower bound of the real scatter (0.5–0.9 of it on white noise: bilinear sampling correlates neighbouring
+    samples and the reference patch's own noise enters its gradient). NaN where the Hessian is undefined or the
+    match failed (ncc ≤ 0)."""
+    _, (i00, _, i11), good = _inverse_hessian(A, gram)
+    p = (2 * half + 1) ** 2
+    resid = gram[:, 5] * np.clip(1.0 - ncc * ncc, 0.0, 1.0) / max(p - 5, 1)
+    ok = good & (ncc > 0.0)
+    return np.asarray(np.where(ok, resid * (i00 + i11), np.nan), dtype=np.float64)
+
+
 def align_templates(
     img: NDArray[Any],
     start_px: FloatArray,
@@ -169,24 +210,12 @@ def align_templates(
     if n == 0:
         return p, np.zeros(0)
     V, gram = products if products is not None else template_products(tmpl, tmpl_grad, half)
-    det_a = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
-    with np.errstate(all="ignore"):
-        ia = 1.0 / det_a
     # G = ∇T · A⁻¹ (N, P, 2): G0 = a00 gx + a10 gy, G1 = a01 gx + a11 gy (gradients projected off span{1, x, y}:
     # the photometric model, gain, offset and a linear intensity ramp — shading across a curved patch changes
     # with the attitude; a ramp left in would pull the position). The Gauss-Newton Hessian and every product
     # with G follow from the per-patch products of gx, gy and the template (template_products).
-    a00, a01 = A[:, 1, 1] * ia, -A[:, 0, 1] * ia
-    a10, a11 = -A[:, 1, 0] * ia, A[:, 0, 0] * ia
-    gxx, gxy, gyy, gxt, gyt, tt = (gram[:, k] for k in range(6))
-    with np.errstate(all="ignore"):
-        h00 = a00 * a00 * gxx + 2.0 * a00 * a10 * gxy + a10 * a10 * gyy
-        h01 = a00 * a01 * gxx + (a00 * a11 + a10 * a01) * gxy + a10 * a11 * gyy
-        h11 = a01 * a01 * gxx + 2.0 * a01 * a11 * gxy + a11 * a11 * gyy
-        det = h00 * h11 - h01 * h01
-    good = np.isfinite(det) & (det > 1e-9)
-    safe = np.where(good, det, 1.0)
-    i00, i01, i11 = h11 / safe, -h01 / safe, h00 / safe
+    (a00, a01, a10, a11), (i00, i01, i11), good = _inverse_hessian(A, gram)
+    gxt, gyt, tt = gram[:, 3], gram[:, 4], gram[:, 5]
     st_norm = np.sqrt(tt)
     G0st = a00 * gxt + a10 * gyt
     G1st = a01 * gxt + a11 * gyt

@@ -42,7 +42,13 @@ from vision.estimators.posefit import (
     refit_without_outliers,
     rotation_exp,
 )
-from vision.estimators.surface.align import SurfaceWarp, align_templates, sample_templates, template_products
+from vision.estimators.surface.align import (
+    SurfaceWarp,
+    align_templates,
+    alignment_variance,
+    sample_templates,
+    template_products,
+)
 from vision.estimators.surface.raycast import cast_pixels, mesh_mask, unit_vectors
 from vision.estimators.surface.reacquire import KeyframeStore
 from vision.estimators.surface.selfcheck import SelfCheck, SelfCheckSettings, check_measurement
@@ -175,6 +181,7 @@ class _ViewState:
     # over its detection and jac_n of the frames learnt from (:meth:`_refresh_offsets`)
     jac_n: FloatArray  # (M,)
     offset_mean_px: FloatArray  # (M, 2) the learnt offsets in use (reference-patch pixels, :meth:`_refresh_offsets`)
+    align_var_px2: FloatArray  # (M,) expected variance of the last alignment (px², :func:`alignment_variance`)
     prev_image: NDArray[np.uint8] | None = None
 
     @classmethod
@@ -185,12 +192,12 @@ class _ViewState:
                    np.zeros((0, 2)), np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
                    np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
                    np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2, 2)),
-                   np.zeros((0, 2, k)), np.zeros(0), np.zeros((0, 2)))
+                   np.zeros((0, 2, k)), np.zeros(0), np.zeros((0, 2)), np.zeros(0))
 
     def keep(self, sel: BoolArray) -> None:
         for name in ("X_b", "n_b", "X_sub_b", "tmpl", "tmpl_grad", "tmpl_vecs", "tmpl_gram", "last_px", "tracked",
                      "alive", "occluded", "misses", "cluster", "batch", "offset_sum_px", "offset_n",
-                     "warp_jac", "pose_jac", "jac_n", "offset_mean_px"):
+                     "warp_jac", "pose_jac", "jac_n", "offset_mean_px", "align_var_px2"):
             setattr(self, name, getattr(self, name)[sel])
 
     def offset_px(self, idx: NDArray[np.int64]) -> FloatArray:
@@ -383,6 +390,7 @@ class SurfaceEstimator:
         st.pose_jac = np.concatenate([st.pose_jac, J])
         st.jac_n = np.concatenate([st.jac_n, np.zeros(cnt)])
         st.offset_mean_px = np.concatenate([st.offset_mean_px, np.zeros((cnt, 2))])
+        st.align_var_px2 = np.concatenate([st.align_var_px2, np.full(cnt, np.nan)])
         return cnt
 
     def _occlusion(self, v: int, R: FloatArray, c: FloatArray, sel: BoolArray) -> None:
@@ -414,6 +422,7 @@ class SurfaceEstimator:
         # the kept products stand for the patches and their gradients (not read when products are given)
         pos, ncc = align_templates(image, start, A, st.tmpl[:0], st.tmpl_grad[:0], self.half, n_iter,
                                    warp_off, (st.tmpl_vecs[idx], st.tmpl_gram[idx]))
+        st.align_var_px2[idx] = alignment_variance(A, st.tmpl_gram[idx], ncc, self.half)
         shift = np.linalg.norm(pos - start, axis=1)
         good = (ncc >= s.min_ncc) & (shift <= s.max_patch_shift_px) & np.all(np.isfinite(pos), axis=1)
         return pos, good
@@ -611,7 +620,7 @@ class SurfaceEstimator:
         for st in self.views:
             c = copy.copy(st)
             for name in ("last_px", "tracked", "alive", "occluded", "misses", "offset_sum_px", "offset_n", "warp_jac",
-                         "pose_jac", "jac_n"):
+                         "pose_jac", "jac_n", "align_var_px2"):
                 setattr(c, name, getattr(st, name).copy())
             views.append(c)
         keys = ("frame", "R", "c", "R_prev", "c_prev", "t_last", "t_prev", "_next_batch")
@@ -877,8 +886,10 @@ class SurfaceEstimator:
         if ok and not first:
             # Each measurement checks itself against the model (appearance, each camera, the two cameras'
             # agreement); one that fails is withheld, never published as ok.
+            expected = [self.views[v].align_var_px2[idx] for v, (idx, _) in enumerate(per_view) if len(idx)]
             self.last_check = check_measurement(obs, fit, n_cand, settings=self.self_check, huber_px=s.huber_px,
-                                                min_residual_px=_MIN_RESIDUAL_PX, view_map=self._map)
+                                                min_residual_px=_MIN_RESIDUAL_PX, view_map=self._map,
+                                                expected_var_px2=expected)
             if not self.last_check.ok:
                 flags.extend(self.last_check.flags)
                 ok = False
