@@ -14,9 +14,11 @@ the nominal pose is the truth rotated 3° about a random axis and moved 10 mm in
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -165,46 +167,124 @@ def refusals(model: AircraftModel, cameras: tuple[Camera, Camera], seed: int) ->
     print(f"no model in the images: converged={reg.converged}: {reg.message}")
 
 
-def vision_rms(model: AircraftModel, cameras: tuple[Camera, Camera], seed: int, duration_s: float,
+NULL_ANGLE_DEG = 1e-4
+"""The null perturbations of the vision comparison: the true reference rotated by this much about random axes. A
+run's RMS moves under them as much as the estimator's own threshold decisions (re-detection, self-checks) let it:
+the spread a registered reference's ratio must be judged against."""
+
+
+def _encoded(frames: list[list[NDArray[np.uint8]]]) -> list[list[bytes]]:
+    import cv2
+
+    return [[cv2.imencode(".png", im)[1].tobytes() for im in pair] for pair in frames]
+
+
+def _decoded(t: FloatArray, encoded: list[list[bytes]]) -> Iterator[tuple[float, list[NDArray[np.uint8]]]]:
+    import cv2
+
+    for ti, pair in zip(t, encoded, strict=True):
+        yield float(ti), [np.asarray(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_GRAYSCALE)) for b in pair]
+
+
+def _rms(err_deg: FloatArray) -> FloatArray:
+    return np.asarray(np.sqrt(np.mean(err_deg**2, axis=0)), dtype=np.float64)
+
+
+def _fmt(v: FloatArray, digits: int = 4) -> str:
+    return ", ".join(f"{x:.{digits}f}" for x in v)
+
+
+def _run(cameras: tuple[Camera, Camera], model: AircraftModel, t: FloatArray, frames: list[list[bytes]],
+         truth_euler_rad: FloatArray, q_ref: FloatArray,
+         p_ref: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
+    """A ``surface`` run over ``frames`` with the estimator's reference pose (q_ref, p_ref): (Euler errors deg (K, 3),
+    output attitudes (K, 4), frame indices (K,)) of its ok frames."""
+    e = np.degrees(euler_from_quaternion(q_ref))
+    s = VisionSettings(reference_euler_deg=(float(e[0]), float(e[1]), float(e[2])),
+                       reference_position_m=(float(p_ref[0]), float(p_ref[1]), float(p_ref[2])))
+    table = estimate_run(cameras, model, _decoded(t, frames), settings=s)
+    idx = np.searchsorted(t, table.t_s)
+    err = np.degrees(wrap_angle_rad(table.euler_rad - truth_euler_rad[idx]))
+    assert table.q_eb is not None
+    return err, table.q_eb, idx
+
+
+def vision_rms(model: AircraftModel, cameras: tuple[Camera, Camera], seeds: list[int], duration_s: float,
                rate_hz: float, scenario: str, methods: list[tuple[str, RegistrationSettings]],
-               predict: AppearancePredictor | None) -> None:
-    """Vision RMS of a scenario with the estimator's reference pose = the registered one vs the true one."""
+               predict: AppearancePredictor | None, n_null: int) -> None:
+    """Vision RMS of a scenario with the estimator's reference pose = the registered one vs the true one, per
+    sensor-noise seed, beside what the registration's error alone costs (the true-reference run's output turned by
+    that error: a constant rotation, what a reference error should do) and beside ``n_null`` runs whose reference
+    is the true one turned by ``NULL_ANGLE_DEG`` (the run-to-run spread of the estimator: any change of the
+    reference, however small, may flip its threshold decisions)."""
     t = np.arange(0.0, duration_s, 1.0 / rate_hz)
     truth = make_scenario(scenario).sample(t)
-    with Renderer(model, cameras) as r:
-        frames = [r.render(truth.q_eb[i], truth.position_e_m[i], seed=frame_seed(seed, i, 0)) for i in range(len(t))]
-    rng = np.random.default_rng(seed + 2)
-    q0, p0 = truth.q_eb[0], truth.position_e_m[0]
-    q_nom, p_nom = perturbed(q0, p0, rng, 3.0, 0.010)
-    regs = []
-    for name, settings in methods:
-        t0 = time.perf_counter()
-        reg = register_model(cameras, model, frames[0], q_nom, p_nom, settings, appearance=predict)
-        dt = time.perf_counter() - t0
-        err_deg, err_mm = errors(reg, q0, p0)
-        print(f"{scenario} reference ({name}): registration {'converged' if reg.converged else 'REFUSED'} "
-              f"({reg.method}) in {dt:.1f} s, error {err_deg:.4f}° (body "
-              f"{', '.join(f'{v:+.4f}' for v in np.degrees(attitude_error_rotvec(reg.q_eb, q0)))}) / {err_mm:.3f} mm"
-              + ("" if reg.method == "photometric" or not settings.photometric else f" [{reg.message}]"))
-        regs.append((name, reg))
+    ratios: dict[str, list[FloatArray]] = {}
+    sums: dict[str, FloatArray] = {}
 
-    def run(q_ref: FloatArray, p_ref: FloatArray) -> FloatArray:
-        e = np.degrees(euler_from_quaternion(q_ref))
-        s = VisionSettings(reference_euler_deg=(float(e[0]), float(e[1]), float(e[2])),
-                           reference_position_m=(float(p_ref[0]), float(p_ref[1]), float(p_ref[2])))
-        table = estimate_run(cameras, model, zip(t, frames, strict=True), settings=s)
-        idx = np.searchsorted(t, table.t_s)
-        err = np.degrees(wrap_angle_rad(table.euler_rad - truth.euler_rad[idx]))
-        return np.asarray(np.sqrt(np.mean(err**2, axis=0)), dtype=np.float64)
+    def add(key: str, rms: FloatArray, rms_true: FloatArray) -> FloatArray:
+        ratio = rms / np.maximum(rms_true, 1e-12)
+        ratios.setdefault(key, []).append(ratio)
+        sums[key] = sums.get(key, np.zeros(3)) + rms**2
+        return ratio
 
-    rms_true = run(q0, p0)
-    print(f"{scenario} {duration_s:g} s at {rate_hz:g} Hz, vision RMS roll/pitch/yaw: true reference "
-          f"{', '.join(f'{v:.4f}' for v in rms_true)}°")
-    for name, reg in regs:
-        rms_reg = run(reg.q_eb, reg.p_e_m)
-        ratio = rms_reg / np.maximum(rms_true, 1e-12)
-        print(f"  registered reference ({name}) {', '.join(f'{v:.4f}' for v in rms_reg)}° (ratio "
-              f"{', '.join(f'{v:.2f}' for v in ratio)})")
+    for seed in seeds:
+        with Renderer(model, cameras) as r:
+            frames = _encoded([r.render(truth.q_eb[i], truth.position_e_m[i], seed=frame_seed(seed, i, 0))
+                               for i in range(len(t))])
+        rng = np.random.default_rng(seed + 2)
+        q0, p0 = truth.q_eb[0], truth.position_e_m[0]
+        q_nom, p_nom = perturbed(q0, p0, rng, 3.0, 0.010)
+        first = next(_decoded(t[:1], frames[:1]))[1]
+        regs = []
+        for name, settings in methods:
+            t0 = time.perf_counter()
+            reg = register_model(cameras, model, first, q_nom, p_nom, settings, appearance=predict)
+            dt = time.perf_counter() - t0
+            err_deg, err_mm = errors(reg, q0, p0)
+            print(f"{scenario} seed {seed} reference ({name}): registration "
+                  f"{'converged' if reg.converged else 'REFUSED'} ({reg.method}) in {dt:.1f} s, error {err_deg:.4f}° "
+                  f"(body {', '.join(f'{v:+.4f}' for v in np.degrees(attitude_error_rotvec(reg.q_eb, q0)))}) / "
+                  f"{err_mm:.3f} mm" + ("" if reg.method == "photometric" or not settings.photometric
+                                          else f" [{reg.message}]"))
+            regs.append((name, reg))
+
+        run = functools.partial(_run, cameras, model, t, frames, truth.euler_rad)
+        err_true, q_out, idx_true = run(q0, p0)
+        rms_true = _rms(err_true)
+        sums["true"] = sums.get("true", np.zeros(3)) + rms_true**2
+        print(f"{scenario} seed {seed}, {duration_s:g} s at {rate_hz:g} Hz, vision RMS roll/pitch/yaw: true reference "
+              f"{_fmt(rms_true)}° ({len(idx_true)}/{len(t)} frames ok)")
+        for k in range(n_null):
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            err, _, idx = run(quaternion_multiply(q0, quaternion_from_rotvec(np.radians(NULL_ANGLE_DEG) * axis)), p0)
+            ratio = add("null", _rms(err), rms_true)
+            print(f"  true reference turned {NULL_ANGLE_DEG:g}° ({k + 1}/{n_null}) {_fmt(_rms(err))}° (ratio "
+                  f"{_fmt(ratio, 2)}; {len(idx)} ok)")
+        for name, reg in regs:
+            # what the registration's error alone does: the true-reference output turned by it (body axes)
+            delta = attitude_error_rotvec(reg.q_eb, q0)
+            q_turned = quaternion_multiply(q_out, quaternion_from_rotvec(delta))
+            err_own = np.degrees(wrap_angle_rad(euler_from_quaternion(q_turned) - truth.euler_rad[idx_true]))
+            own = add(f"{name} own", _rms(err_own), rms_true)
+            err, _, idx = run(reg.q_eb, reg.p_e_m)
+            ratio = add(name, _rms(err), rms_true)
+            print(f"  registered reference ({name}) {_fmt(_rms(err))}° (ratio {_fmt(ratio, 2)}; {len(idx)} ok); its "
+                  f"error alone {_fmt(_rms(err_own))}° (ratio {_fmt(own, 2)})")
+    n = len(seeds)
+    print(f"{scenario}, {n} seed{'s' if n > 1 else ''} × {duration_s:g} s, RMS ratio to the true reference per axis "
+          f"(roll, pitch, yaw): pooled [min–max over seeds]")
+    for key in ["null"] + [k for name, _ in methods for k in (f"{name} own", name)]:
+        if key not in ratios:
+            continue
+        v = np.array(ratios[key])
+        pooled = np.sqrt(sums[key] / (len(v) / n)) / np.sqrt(sums["true"])
+        label = {"null": f"true turned {NULL_ANGLE_DEG:g}° (spread)"}.get(key, key.replace(" own", ": its error alone")
+                                                                          if key.endswith(" own")
+                                                                          else f"{key}-registered")
+        print(f"  {label:<34} " + ", ".join(f"{pooled[a]:.2f} [{v[:, a].min():.2f}–{v[:, a].max():.2f}]"
+                                               for a in range(3)))
 
 
 def main() -> None:
@@ -213,8 +293,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=1024)
-    ap.add_argument("--no-vision", action="store_true", help="skip the paper-pitch vision run")
-    ap.add_argument("--vision-duration", type=float, default=2.0)
+    ap.add_argument("--no-vision", action="store_true", help="skip the vision comparison")
+    ap.add_argument("--vision-duration", type=float, default=8.0)
+    ap.add_argument("--vision-seeds", default="0,1,2", help="sensor-noise seeds of the vision comparison")
+    ap.add_argument("--vision-null", type=int, default=2,
+                    help=f"runs per seed with the true reference turned {NULL_ANGLE_DEG:g}° (the estimator's spread)")
     ap.add_argument("--vision-rate", type=float, default=25.0)
     ap.add_argument("--scenarios", default="paper-pitch,rig-3dof", help="scenarios of the vision comparison")
     ap.add_argument("--method", choices=("both", "photometric", "outline"), default="both")
@@ -232,7 +315,8 @@ def main() -> None:
             refusals(jet, cameras, args.seed)
         if not args.no_vision:
             for sc in args.scenarios.split(","):
-                vision_rms(jet, cameras, args.seed, args.vision_duration, args.vision_rate, sc, methods, predict)
+                vision_rms(jet, cameras, [int(x) for x in args.vision_seeds.split(",")], args.vision_duration,
+                           args.vision_rate, sc, methods, predict, args.vision_null)
     if not args.no_monoplane and args.cases > 0:
         with tempfile.TemporaryDirectory() as tmp:
             mono = user_mesh(Path(tmp))

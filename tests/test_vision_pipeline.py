@@ -15,7 +15,13 @@ import pytest
 from typer.testing import CliRunner
 
 import vision.aircraft
-from fusion.conventions import wrap_angle_rad
+from fusion.conventions import (
+    attitude_error_rotvec,
+    euler_from_quaternion,
+    quaternion_from_rotvec,
+    quaternion_multiply,
+    wrap_angle_rad,
+)
 from fusion.formats import read_attitude_csv
 from fusion.motion import MotionState, make_scenario
 from vision.aircraft import AircraftModel
@@ -133,6 +139,41 @@ def test_sigma_is_honest_on_rig_3dof(model, cameras) -> None:
     nees = np.sqrt(np.mean((err / sigma) ** 2, axis=0))
     assert np.all(nees >= NEES_RANGE[0]), nees
     assert np.all(nees <= NEES_RANGE[1]), nees
+
+
+REF_ERROR_DEG = 0.02
+"""A reference attitude error (body axes) well above the estimator's run-to-run spread (~0.002° at 640×512: any
+change of the reference flips some threshold decision — a re-detection, an outlier — within a few frames)..."""
+REF_ERROR_GAIN_MAX = 1.3
+"""...must leave every measurement of a run off by at most this multiple of itself from the run with the true
+reference: a reference error is at most a constant rotation of the output, not amplified by the model's motion
+(measured here, 0.02° about body x / y / z: 1.00 / 1.16 / 1.00 at most, 0.51 / 0.98 / 0.82 of it on average
+along its axis — the surface points lie on the mesh wherever the mesh was put, so the motion takes part of a roll
+error out — and a pitch error adds 0.16 of itself in roll)."""
+
+
+def test_a_reference_error_is_not_amplified(model, cameras) -> None:
+    t = np.arange(40) / 25.0
+    truth, frames = _render(model, cameras, "rig-3dof", t, seed=7)
+
+    def run(q_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        e = np.degrees(euler_from_quaternion(q_ref))
+        p0 = truth.position_e_m[0]
+        s = VisionSettings(reference_euler_deg=(float(e[0]), float(e[1]), float(e[2])),
+                           reference_position_m=(float(p0[0]), float(p0[1]), float(p0[2])))
+        table = estimate_run(cameras, model, zip(t, frames, strict=True), settings=s)
+        assert table.q_eb is not None
+        return np.searchsorted(t, table.t_s), table.q_eb
+
+    idx_true, q_true = run(truth.q_eb[0])
+    assert len(idx_true) == len(t)
+    for axis in np.eye(3):
+        delta = np.radians(REF_ERROR_DEG) * axis
+        idx, q = run(quaternion_multiply(truth.q_eb[0], quaternion_from_rotvec(delta)))
+        assert np.array_equal(idx, idx_true)
+        diff = np.degrees(np.linalg.norm(attitude_error_rotvec(q, q_true), axis=-1))
+        assert diff[0] == pytest.approx(REF_ERROR_DEG, rel=1e-3)  # the reference frame itself: the error as given
+        assert np.max(diff) <= REF_ERROR_GAIN_MAX * REF_ERROR_DEG, (axis, np.max(diff))
 
 
 @pytest.mark.parametrize("method", METHODS)
