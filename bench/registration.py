@@ -1,8 +1,15 @@
 """Model registration on rendered frames: accuracy from a nominal pose 3° / 10 mm off, refusals, and the vision RMS
-of a short run referenced to the registered pose against the true one.
+of runs referenced to the registered pose against the true one.
 
     .venv/bin/python bench/registration.py [--cases 12] [--seed 0] [--width 1280 --height 1024] [--no-vision]
-                                           [--method both|photometric|outline]
+                                           [--method both|photometric|outline] [--vision-duration 8]
+                                           [--vision-seeds 0,1,2] [--vision-null 2]
+
+The vision comparison registers the first frame pair of each sensor-noise seed's run and reports, per axis, the
+RMS ratio registered / true reference beside two references: the true-reference output turned by the registration
+error (what that error alone does: a constant rotation) and runs with the true reference turned 1e-4° (the
+estimator's own run-to-run spread, which any change of the reference may show). Ratios are pooled over the seeds
+(RMS of the seeds' RMS) with their per-seed range; ``--cases 0`` runs the comparison alone.
 
 ``--method both`` (default) registers every case twice, with the outline stages only and with the photometric
 stage after them, from the same nominal pose, and runs the vision comparison with both.
