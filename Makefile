@@ -12,6 +12,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/python -m compileall -q fusion imu vision services  # our modules' bytecode: an editable install writes none, and where PYTHONDONTWRITEBYTECODE is set every process would compile them again (~0.05 s a start)
 	$(BIN)/python -m fusion.filter_kernels  # compile the numba kernels into their cache once (~40 s of CPU)
 	$(BIN)/python -m fusion.live_kernels  # the live API's compiled estimate and steady-sample step likewise (~25 s of CPU)
 	$(BIN)/python -c "from vision.estimators.surface.estimator import compile_kernels; compile_kernels()"  # the vision kernels likewise (~16 s of CPU)

@@ -125,8 +125,8 @@ def check_imu_arrays(
             ), warnings
     if len(gyro) == 0:
         return None, warnings
-    f_norm = np.linalg.norm(accel, axis=1)
-    rest = np.linalg.norm(gyro, axis=1) < REST_GYRO_RAD_S
+    f_norm = np.sqrt(np.einsum("ij,ij->i", accel, accel))  # (norm(axis=1) takes 3× as long on 300k rows)
+    rest = np.einsum("ij,ij->i", gyro, gyro) < REST_GYRO_RAD_S**2
     sample = f_norm[rest] if np.count_nonzero(rest) >= REST_MIN_SAMPLES else f_norm
     median_g = float(np.median(sample)) / G_M_S2
     where = "at rest" if sample is not f_norm else "over the file"

@@ -8,7 +8,9 @@ exit code 2, never a traceback.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import os
 import sys
 from typing import TYPE_CHECKING, Any
 
@@ -143,7 +145,14 @@ def main() -> None:
     die_with_parent()  # a child of `rig up` must not outlive it
     try:
         rc = _run_fuse_directly(sys.argv[2:]) if command == "fuse" else None
-        if rc is None:
+        if rc is not None:
+            # A batch run that is done (its files written and closed): exit without tearing the interpreter
+            # down — freeing the ~250 MB of tables and every module object costs ~0.05 s of a ~1 s run.
+            for stream in (sys.stdout, sys.stderr):
+                with contextlib.suppress(OSError):
+                    stream.flush()
+            os._exit(rc)
+        else:
             rig = build_app((command,)) if command in _ONLY_MODULE else build_app()
             rc = rig(standalone_mode=False)
     except RigInputError as exc:
