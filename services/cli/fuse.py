@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import sys
 import tomllib
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -107,7 +106,6 @@ def run(
     if config is not None:
         settings = load_filter_config(config, settings)
     counters: dict[str, int] = {}
-    emptied = _empty_old_output(out)
     if not sys.stderr.isatty():  # no terminal, no bar (and no rich.progress import: ~0.1 s of start-up)
         table = fuse_offline(imu_table, vision_table, settings, smooth=smooth, counters_out=counters)
     else:
@@ -138,7 +136,6 @@ def run(
         "flags bits: " + ", ".join(f"{k}={v}" for k, v in FLAG_BITS.items()),
         f"filter settings: {settings.to_dict()}",
     ]
-    emptied()
     write_attitude_csv(out, table, comments=comments)
     flags = table.extra["flags"].astype(np.int64)
     coasting = int(np.count_nonzero(flags & FLAG_BITS["coasting"]))
@@ -277,40 +274,6 @@ def _check_inputs(
 
 
 _DEFAULTS_NOTE = "FilterSettings defaults (no --imu-preset, no rig.toml beside the IMU file)"
-
-
-_EMPTY_AHEAD_MIN_BYTES = 16 << 20
-"""The previous output is emptied ahead of writing from this size on (below, truncating it costs next to
-nothing)."""
-
-
-def _empty_old_output(out: Path) -> Callable[[], None]:
-    """Empty a previous output file on a helper thread while the filter runs — the inputs are checked by now and
-    the file is to be replaced, as a shell's ``>`` would from the start: freeing a written 100-MB file's blocks
-    takes ~0.045 s on ext4, which opening it for writing would otherwise spend on the main thread at the end.
-    Returns the wait for it. Nothing to do (an immediate return) without a second CPU, for a small file, or for
-    anything but a regular file; a failure is left to the write, which reports it."""
-    import os
-    import stat
-
-    from fusion.overlap import second_cpu
-
-    try:
-        st = os.stat(out)
-    except OSError:
-        return lambda: None
-    if not stat.S_ISREG(st.st_mode) or st.st_size < _EMPTY_AHEAD_MIN_BYTES or not second_cpu():
-        return lambda: None
-    import contextlib
-    import threading
-
-    def empty() -> None:
-        with contextlib.suppress(OSError):
-            os.truncate(out, 0)
-
-    worker = threading.Thread(target=empty, name="rig-fuse-empty-output", daemon=True)
-    worker.start()
-    return worker.join
 
 
 def _say(message: str) -> None:
