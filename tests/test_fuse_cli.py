@@ -237,3 +237,23 @@ def test_fuse_with_plain_options_imports_no_typer(run_dir: Path, tmp_path: Path)
     assert typed.returncode == 0, typed.stderr
     assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
     assert fast.stderr.replace(str(tmp_path / "a.csv"), "OUT") == typed.stderr.replace(str(tmp_path / "b.csv"), "OUT")
+
+
+def test_a_large_previous_output_is_replaced_whole(run_dir: Path, tmp_path: Path) -> None:
+    """A previous (large) output file: a refused input leaves it as it was; a run replaces it whole — the new file
+    holds the new run only, no tail of the old one, and equals a fresh run's."""
+    fresh, old = tmp_path / "fresh.csv", tmp_path / "old.csv"
+    args = ["fuse", "--imu", str(run_dir / "imu.csv"), "--vision", str(run_dir / "vision.csv")]
+    res = _run(*args, "--out", str(fresh))
+    assert res.returncode == 0, res.stderr
+    stale = b"# an old run\n" + b"9" * (17 << 20)
+    old.write_bytes(stale)
+    bad = tmp_path / "bad_imu.csv"
+    bad.write_text((run_dir / "imu.csv").read_text().replace("\n0.010000,", "\n0.001000,", 1))  # time goes back
+    res = _run("fuse", "--imu", str(bad), "--vision", str(run_dir / "vision.csv"), "--imu-preset", "mpu6050",
+               "--out", str(old))
+    assert res.returncode == 2, res.stderr
+    assert old.read_bytes() == stale  # refused: the old output untouched
+    res = _run(*args, "--out", str(old))
+    assert res.returncode == 0, res.stderr
+    assert old.read_bytes() == fresh.read_bytes()
