@@ -92,7 +92,9 @@ def run(run_dir: Path, fault: str | None = None, every: int = 1, gate: bool = Tr
                     "view_rms": None if c is None else list(c.view_rms_px),
                     "dis_deg": None if c is None else c.disagreement_deg,
                     "dis_sigma": None if c is None else c.disagreement_sigma,
-                    "noise_ratio": None if c is None else list(c.view_noise_ratio)})
+                    "noise_ratio": None if c is None else list(c.view_noise_ratio),
+                    "views": None if c is None else len(c.view_rms_px), "n_points": int(m.n_points),
+                    "pos_m": np.asarray(m.position_e_m).tolist()})
     return summarize(out)
 
 

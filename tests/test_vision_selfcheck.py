@@ -141,6 +141,43 @@ def test_good_frames_are_not_withheld(seq: Sequence_) -> None:
     assert len(withheld) <= GOOD_WITHHELD_MAX * len(rows) + 0.5, withheld
 
 
+TURNED_AWAY = range(116, 134)
+"""Frames (t = 4.64–5.32 s) of rig-3dof where the side camera sees too little of the model for the two-camera
+agreement check (fewer than ``min_view_points`` points); with a 3 % wrong mesh, a reference captured at frame 0
+and every frame processed, 9 of them were published 5–10σ off at 640×512 (``bench/selfcheck.py``)."""
+
+
+def test_one_camera_frames_are_withheld_after_the_cameras_disagreed(seq: Sequence_) -> None:
+    """One camera alone does not see a model 3 % too large (it reads as the right one 3 % nearer): a measurement
+    only it supports is withheld while the last two-camera check failed. The sequence's first frames (where the
+    cameras disagree), then a gap (frames the service skipped) to a stretch the side camera barely sees."""
+    from vision.aircraft import default_aircraft
+    from vision.sim.render import Renderer, frame_seed
+
+    first = 8
+    st = make_scenario("rig-3dof").sample(np.asarray(TURNED_AWAY, dtype=np.float64) / RATE_HZ)
+    with Renderer(default_aircraft(), seq.cameras) as r:
+        later = [r.render(st.q_eb[i], st.position_e_m[i], seed=frame_seed(1, k, 0)) for i, k in enumerate(TURNED_AWAY)]
+    t = np.r_[seq.t_s[:first], np.asarray(TURNED_AWAY) / RATE_HZ]
+    euler = np.r_[seq.euler_rad[:first], st.euler_rad]
+    frames = seq.frames["true"][:first] + later
+    cams, model = _belief(seq, "wrong_mesh")
+    est = referenced_estimator(cams, model, capture_reference(cams, model, frames[0], seq.q_eb[0], np.zeros(3)))
+    rows = []
+    for i in range(len(t)):
+        m = est.process(float(t[i]), frames[i])
+        rows.append((bool(m.ok), np.degrees(np.abs(euler_error_rad(m.euler_rad, euler[i]))),
+                     np.degrees(m.sigma_rad), m.flags))
+    bad = _bad(rows)
+    latched = [i for i, r in enumerate(rows) if "one_view_unverified" in r[3]]
+    ok_bad = [(i, rows[i]) for i, b in enumerate(bad) if b and rows[i][0]]
+    print(f"wrong mesh, side camera turned away: {sum(bad)} bad, {len(ok_bad)} published; one_view_unverified on "
+          f"{len(latched)} of {len(rows)}")
+    assert any(not r[0] and "views_disagree" in r[3] for r in rows[:first])
+    assert latched and min(latched) >= first
+    assert len(ok_bad) <= (1.0 - BAD_WITHHELD_MIN) * max(sum(bad), 1), ok_bad
+
+
 NOISE_RATIO_GOOD_MAX = 1.5
 """A right model's residuals at white noise of the stated level: the noise ratio stays near 1."""
 

@@ -29,7 +29,9 @@ Per camera:
    regions (neighbouring points share shading/curvature errors), plus the **anchoring covariance**: points
    detected after the first frame inherit the pose error of the moment they were detected (their body
    coordinates came from that pose); each detection batch carries that covariance (in body axes) and passes
-   on its share of the fit's information. Poor fits (high residual, high σ, too few points) are ``ok=False``.
+   on its share of the fit's information. Poor fits (high residual, high σ, too few points) are ``ok=False``,
+   and so is a measurement that fails a self-check (:mod:`vision.estimators.surface.selfcheck`) or that only
+   one camera supports while the last two-camera check failed (``one_view_unverified``).
 6. **Re-acquisition** (loss of lock): a frame after a not-ok frame, a run of missing frames or a jump in time
    is *suspect*; if tracking from the prediction fails there (or needs the KLT fallback), the pose is found from
    that frame pair alone — SIFT descriptors matched (ratio test) to **keyframes** (the reference frame, and

@@ -259,6 +259,9 @@ class SurfaceEstimator:
         self._force_occlusion = False
         self._anchor_scale = 1.0
         self._force_reacquire = False
+        # The outcome of the last self-check that compared both cameras (None: none yet). A measurement that only
+        # one camera could check is withheld while it is False.
+        self._views_verified: bool | None = None
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -747,7 +750,24 @@ class SurfaceEstimator:
                            cov_rotvec_rad2=meas.cov_rotvec_rad2 * _REACQ_SIGMA_FACTOR**2)
         elif reacquired:
             meas = replace(meas, flags=(*meas.flags, "reacquire_failed"))
-        return self._finish(t_s, meas)
+        return self._finish(t_s, self._verify_views(meas, first))
+
+    def _verify_views(self, meas: VisionMeasurement, first: bool) -> VisionMeasurement:
+        """Withhold (``one_view_unverified``) a measurement whose self-check could not compare the two cameras
+        (one has fewer than ``min_view_points``) when the last check that did compare them failed.
+
+        One camera does not see its own extrinsic error, nor a model a few per cent too large (it reads as the
+        right one nearer), so its residuals pass; the faults it cannot see persist, and the two-camera check
+        before it shows them. Until this process has compared the cameras once (a fresh start where one camera
+        sees too little of the model) a one-camera measurement stands on its own checks: withholding it would
+        leave a restart without output for as long as the model stays turned away from one camera."""
+        chk = self.last_check
+        both = chk is not None and bool(np.isfinite(chk.disagreement_deg))
+        if both and chk is not None:
+            self._views_verified = chk.ok
+        if meas.ok and not first and not both and self._views_verified is False:
+            return replace(meas, ok=False, flags=(*meas.flags, "one_view_unverified"))
+        return meas
 
     def _track_candidates(self, t_s: float, imgs: Sequence[NDArray[np.uint8]],
                           poses: Sequence[tuple[FloatArray, FloatArray]]) -> VisionMeasurement:
@@ -799,6 +819,7 @@ class SurfaceEstimator:
         Euler rate not yet set)."""
         s = self.settings
         self._klt_fallback = False
+        self.last_check = None
         views = range(len(self.cameras))
         if first:
             R_p, c_p = self.R.copy(), self.c.copy()
@@ -882,7 +903,6 @@ class SurfaceEstimator:
             ok = False
         if not fit.converged:
             flags.append("not_converged")
-        self.last_check = None
         if ok and not first:
             # Each measurement checks itself against the model (appearance, each camera, the two cameras'
             # agreement); one that fails is withheld, never published as ok.
