@@ -214,3 +214,37 @@ def test_one_camera_alone_shows_a_wrong_mesh_in_its_noise_ratio(view: int) -> No
     assert found["right"].ok and found["right"].view_noise_ratio[0] < NOISE_RATIO_GOOD_MAX
     assert found["wrong"].view_rms_px[0] < SelfCheckSettings().max_view_rms_px  # the absolute limit alone passes it
     assert "view_residual" in found["wrong"].flags
+
+
+MONOPLANE_FRAMES = 50
+"""2 s of rig-3dof at 25 Hz: the monoplane's reference error reads as roll 0.1–0.25° off from the second frame."""
+
+
+def test_a_reference_locked_to_the_pixel_grid_carries_its_error_in_the_1sigma(tmp_path: Any) -> None:
+    """The monoplane's generic texture is a grid of 0.42-px panel lines (640×512, perfect lens) that at the level
+    reference lies along the pixel rows: every reference patch on a line shares one sub-pixel error (pixel
+    locking), a rigid error of the reference batch that no residual shows. Its size is that of the learnt
+    offsets' spread: carried as the batch's anchoring covariance, no measurement is published more than 5σ off
+    (34 of 50 were, with 1σ 0.014–0.02° and roll 0.1–0.25° off)."""
+    from test_registration import _monoplane
+
+    from vision.sim.render import Renderer, frame_seed
+
+    model = _monoplane(tmp_path)
+    cams = tuple(default_cameras(WIDTH, HEIGHT))
+    t = np.arange(MONOPLANE_FRAMES) / RATE_HZ
+    st = make_scenario("rig-3dof").sample(t)
+    with Renderer(model, cams) as r:
+        frames = [r.render(st.q_eb[i], st.position_e_m[i], seed=frame_seed(1, i, 0)) for i in range(len(t))]
+    est = referenced_estimator(cams, model, capture_reference(cams, model, frames[0], st.q_eb[0], st.position_e_m[0]))
+    rows = []
+    for i in range(len(t)):
+        m = est.process(float(t[i]), frames[i])
+        rows.append((bool(m.ok), np.degrees(np.abs(euler_error_rad(m.euler_rad, st.euler_rad[i]))),
+                     np.degrees(m.sigma_rad), m.flags))
+    bad_ok = [(i, rows[i][1].round(3), rows[i][2].round(3)) for i, b in enumerate(_bad(rows)) if b and rows[i][0]]
+    roll = [r[1][0] for r in rows if r[0]]
+    print(f"monoplane: {sum(r[0] for r in rows)}/{len(rows)} ok, roll error up to {max(roll):.3f}°, "
+          f"{len(bad_ok)} published > 5σ")
+    assert max(roll) > 0.1  # the reference error is there: this checks its 1σ, not its absence
+    assert not bad_ok, bad_ok

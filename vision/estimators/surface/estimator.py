@@ -88,6 +88,11 @@ _REDETECT_MIN_GAP = 10
 _CLUSTER_CELL_M = 0.10
 """Points within one body-frame cube of this side share a cluster: their errors (shading, curvature, outline)
 are taken as correlated by the cluster-robust covariance of the pose fit."""
+_OFFSET_CLUSTER_CELL_M = 0.20
+"""Cells of the learnt offsets' cluster-robust spread (:meth:`SurfaceEstimator._refresh_offsets`): an error of the
+reference appearance is coherent along the texture's pattern (a panel line across the span), over more than the
+shading and curvature scale of ``_CLUSTER_CELL_M`` (monoplane 640×512 roll 3σ coverage 0.85 with 0.2 m, 0.82 with
+0.1 m, with shrunk offsets; measured, docs/vision.md)."""
 _KLT_FALLBACK_FRACTION = 0.5
 """If fewer than this fraction of a view's points align from the predicted pose, KLT tracks them first."""
 _GAP_FRAMES = 3
@@ -139,9 +144,26 @@ def _angle_rad(R_a: FloatArray, R_b: FloatArray) -> float:
     return float(np.arccos(np.clip((np.trace(R_a.T @ R_b) - 1.0) / 2.0, -1.0, 1.0)))
 
 
-def _cluster_ids(X_b: FloatArray) -> NDArray[np.int64]:
-    """Surface-region ids (N,) of body points (N, 3): the body-frame cube of side ``_CLUSTER_CELL_M`` they lie in."""
-    q = np.floor(X_b / _CLUSTER_CELL_M).astype(np.int64) + 512
+def _cluster_sandwich(J: FloatArray, e: FloatArray, groups: NDArray[np.int64]) -> FloatArray:
+    """Cluster-robust covariance ``(JᵀJ)⁻¹ (G/(G−1) Σ_g J_gᵀ e_g e_gᵀ J_g) (JᵀJ)⁻¹`` of a least-squares fit of
+    rows J (n, k) with residuals e (n,) in clusters ``groups`` (n,); zeros if JᵀJ is singular or G < 2."""
+    k = J.shape[1]
+    uniq, inv = np.unique(groups, return_inverse=True)
+    if len(uniq) < 2:
+        return np.zeros((k, k))
+    scores = np.zeros((len(uniq), k))
+    np.add.at(scores, inv, J * e[:, None])
+    try:
+        bread = np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return np.zeros((k, k))
+    meat = scores.T @ scores * (len(uniq) / (len(uniq) - 1.0))
+    return np.asarray(bread @ meat @ bread, dtype=np.float64)
+
+
+def _cluster_ids(X_b: FloatArray, cell_m: float = _CLUSTER_CELL_M) -> NDArray[np.int64]:
+    """Surface-region ids (N,) of body points (N, 3): the body-frame cube of side ``cell_m`` they lie in."""
+    q = np.floor(X_b / cell_m).astype(np.int64) + 512
     return np.asarray((q[:, 0] * 1024 + q[:, 1]) * 1024 + q[:, 2], dtype=np.int64)
 
 
@@ -248,6 +270,8 @@ class SurfaceEstimator:
         self.last_euler_t: float | None = None
         self._pool: ThreadPoolExecutor | None = None
         self._batch_cov_b: dict[int, FloatArray] = {}
+        # Per batch, the covariance (body axes) of the rigid part its learnt offsets leave unknown (_refresh_offsets).
+        self._batch_offset_cov_b: dict[int, FloatArray] = {}
         self._next_batch = 0
         # Re-acquisition (loss of lock): keyframes (pose R, c; the frame's images until their SIFT descriptors and
         # body points per view are computed — lazily, at the first re-acquisition, so that tracking never pays).
@@ -551,7 +575,16 @@ class SurfaceEstimator:
         rigid part out of its residuals); left in, what the residuals' changing geometry leaks into it drifts the
         attitude (measured 1280×1024 paper-pitch at 25 Hz: roll RMS 0.0037 → 0.0031° with it taken out). Through
         the detection's Jacobian alone it costs rig-3dof, whose large attitudes do observe part of it (roll
-        0.0085° against 0.0062° averaged)."""
+        0.0085° against 0.0062° averaged).
+
+        Setting the rigid part to zero does not make it zero: a batch whose points carry a common error of their
+        reference appearance (one sub-pixel phase shared by every point of a thin line that lies along the pixel
+        rows at the reference: pixel locking) is anchored off by it, and no later frame shows it. Its size is
+        unknown, but the errors it comes from are not: the offsets left after the rigid part is taken out are the
+        same kind of error. Their cluster-robust sandwich through the batch's Jacobian (cells of
+        ``_OFFSET_CLUSTER_CELL_M``; the offsets as measured, not shrunk) — the covariance the rigid part would
+        have if it were drawn like them — is the batch's offset anchoring covariance
+        (``_batch_offset_cov_b``), carried into every measurement like the detection's (:meth:`_anchor_covariance`)."""
         means = [st.offset_sum_px / (st.offset_n + _OFFSET_PRIOR_FRAMES)[:, None] for st in self.views]
         seen = [st.offset_n > 0 for st in self.views]
         batches = np.unique(np.concatenate([st.batch[m] for st, m in zip(self.views, seen, strict=True)]))
@@ -565,6 +598,13 @@ class SurfaceEstimator:
             if len(J) >= 2 * self._k:
                 coef, *_ = np.linalg.lstsq(J, y, rcond=1e-6)
                 y = y - J @ coef
+                # the spread of the offsets as measured (not shrunk: early on, their noise is what is known)
+                raw = np.concatenate([(st.offset_sum_px[m] / st.offset_n[m][:, None]).reshape(-1)
+                                      for st, m in zip(self.views, sel, strict=True)])
+                coef_raw, *_ = np.linalg.lstsq(J, raw, rcond=1e-6)
+                X = np.concatenate([st.X_b[m] for st, m in zip(self.views, sel, strict=True)])
+                groups = np.repeat(_cluster_ids(X, _OFFSET_CLUSTER_CELL_M), 2)
+                self._batch_offset_cov_b[int(b)] = _cluster_sandwich(J, raw - J @ coef_raw, groups)
             at = 0
             for mean, m in zip(means, sel, strict=True):
                 n = 2 * int(np.sum(m))
@@ -632,6 +672,7 @@ class SurfaceEstimator:
         out["_last_detect"] = list(self._last_detect)
         out["_after_detect"] = list(self._after_detect)
         out["_batch_cov_b"] = dict(self._batch_cov_b)
+        out["_batch_offset_cov_b"] = dict(self._batch_offset_cov_b)
         return out
 
     def _restore(self, snap: dict[str, Any]) -> None:
@@ -942,6 +983,8 @@ class SurfaceEstimator:
             live = {int(b) for st in self.views for b in np.unique(st.batch)}
             for b in [b for b in self._batch_cov_b if b not in live]:
                 del self._batch_cov_b[b]
+            for b in [b for b in self._batch_offset_cov_b if b not in live]:
+                del self._batch_offset_cov_b[b]
         quality = float((n_obs / max(n_cand, 1)) * np.exp(-0.5 * (fit.rms_px / s.max_rms_px) ** 2))
         return VisionMeasurement(t_s, quaternion_from_matrix(fit.R_eb), euler, sigma, ok, quality, n_obs,
                                  tuple(flags), position_e_m=fit.position_e_m, rms_px=fit.rms_px,
@@ -985,6 +1028,9 @@ class SurfaceEstimator:
         B = self._rot_blocks(fit.R_eb)
         for b in np.unique(ids):
             cov_b = self._batch_cov_b.get(int(b))
+            cov_o = self._batch_offset_cov_b.get(int(b))
+            if cov_o is not None:
+                cov_b = cov_o if cov_b is None else cov_b + cov_o
             if cov_b is None or not np.any(cov_b):
                 continue
             sel = rows == b
