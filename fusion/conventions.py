@@ -179,7 +179,7 @@ def quaternion_from_matrix(R_eb: ArrayLike) -> FloatArray:
 
     Shepperd's method as scipy's ``Rotation.from_matrix`` applies it (the largest of the diagonal and the trace
     picks the component computed from it; the others from the off-diagonal sums and differences), without its
-    per-call overhead: one matrix in ~5 µs instead of ~150 µs (the vision estimator converts three a frame).
+    per-call overhead: one matrix in ~11 µs instead of ~190 µs (the vision estimator converts three a frame).
     Identical to scipy's result for orthonormal matrices."""
     Ra = _f64(R_eb)
     m = Ra.reshape(-1, 3, 3)

@@ -91,8 +91,8 @@ are taken as correlated by the cluster-robust covariance of the pose fit."""
 _OFFSET_CLUSTER_CELL_M = 0.20
 """Cells of the learnt offsets' cluster-robust spread (:meth:`SurfaceEstimator._refresh_offsets`): an error of the
 reference appearance is coherent along the texture's pattern (a panel line across the span), over more than the
-shading and curvature scale of ``_CLUSTER_CELL_M`` (monoplane 640×512 roll 3σ coverage 0.85 with 0.2 m, 0.82 with
-0.1 m, with shrunk offsets; measured, docs/vision.md)."""
+shading and curvature scale of ``_CLUSTER_CELL_M``. Monoplane 640×512 roll 3σ coverage, measured
+(docs/vision.md): 0.88 (0.1 m: 0.82 and 0.2 m: 0.85 from the shrunk offsets; 0.3 / 0.4 m: 0.88 / 0.89)."""
 _KLT_FALLBACK_FRACTION = 0.5
 """If fewer than this fraction of a view's points align from the predicted pose, KLT tracks them first."""
 _GAP_FRAMES = 3
@@ -1014,7 +1014,7 @@ class SurfaceEstimator:
         k = self._k
         out = np.zeros((k, k))
         J, w = fit.jacobian, fit.weights
-        if J is None or w is None or not self._batch_cov_b:
+        if J is None or w is None or not (self._batch_cov_b or self._batch_offset_cov_b):
             return out
         ids = np.concatenate([self.views[v].batch[idx] for v, (idx, _) in enumerate(per_view) if len(idx)])
         rows = np.repeat(ids, 2)
