@@ -248,3 +248,30 @@ def test_a_reference_locked_to_the_pixel_grid_carries_its_error_in_the_1sigma(tm
           f"{len(bad_ok)} published > 5σ")
     assert max(roll) > 0.1  # the reference error is there: this checks its 1σ, not its absence
     assert not bad_ok, bad_ok
+
+
+@pytest.mark.parametrize(("fault", "status"), [("wrong_extrinsics", "degraded"), ("none", "ok")])
+def test_the_vision_service_health_says_when_the_self_checks_keep_failing(seq: Sequence_, fault: str,
+                                                                          status: str) -> None:
+    """Withheld measurements alone leave a user guessing: the service's health turns ``degraded``, naming the
+    failing checks, when most recent frame pairs fail a self-check (camera 1° off), and stays ``ok`` on the
+    faultless sequence; the per-check counts are in its notes."""
+    from test_services_helpers import FakeNode, FakePub
+
+    from services.nodes.vision import SELF_CHECK_FLAGS, _Counters, _process_and_publish
+
+    cams, model = _belief(seq, fault)
+    est = referenced_estimator(cams, model, capture_reference(cams, model, seq.frames["true"][0], seq.q_eb[0],
+                                                              np.zeros(3)))
+    node, pub, c = FakeNode("vision"), FakePub(through_codec=True), _Counters()
+    for i in range(N_FRAMES):
+        t = float(seq.t_s[i])
+        _process_and_publish(node, pub, est, t, round(t * 1e9), seq.frames["true"][i], c)  # type: ignore[arg-type]
+    failed = {f: node.notes[f"withheld_{f}"] for f in SELF_CHECK_FLAGS}
+    print(f"{fault}: status {node.status!r}, withheld {node.notes['withheld']}/{N_FRAMES}, {failed}; {node.message}")
+    assert node.status == status
+    if status == "degraded":
+        assert "self-checks failed" in node.message and any(f"{f} " in node.message for f, n in failed.items() if n)
+        assert sum(failed.values()) >= N_FRAMES // 2
+    else:
+        assert node.message == "" and sum(failed.values()) == 0

@@ -18,6 +18,10 @@ publish). When processing falls behind by more than ``max_lag_ms``, older frames
 backlog could only grow), due frames are skipped in strides that keep the gap between processed frames within
 ``catch_up_gap_ms`` (short enough to track across); a frame that cannot be read is counted and skipped.
 
+Health counts the measurements withheld per self-check (``withheld_<check>``) and turns ``degraded`` while
+most of the latest frame pairs fail one (:data:`SELF_CHECK_DEGRADED` of :data:`SELF_CHECK_WINDOW`), its message
+naming the checks: a wrong model or wrong cameras withhold nearly every frame, and silence alone says nothing.
+
 Run-dir frames are decoded ahead of their capture time by a background thread (:class:`RunDirFrames`; a
 camera delivers decoded frames, so PNG decoding must not sit on the live path), and a frame skipped to catch
 up is never decoded.
@@ -28,6 +32,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -250,6 +255,18 @@ def measurement_message(m: Any, t_ns: int, seq: int, proc_ms: float) -> VisionAt
     )
 
 
+SELF_CHECK_FLAGS: Final = ("appearance", "view_residual", "views_disagree", "one_view_unverified")
+"""The ``surface`` self-checks' reasons for withholding a measurement (:mod:`vision.estimators.surface.selfcheck`):
+each is counted in health (``withheld_<flag>``)."""
+SELF_CHECK_WINDOW: Final = 50
+"""Health judges the self-checks over this many of the latest frame pairs..."""
+SELF_CHECK_DEGRADED: Final = 0.5
+"""...``degraded`` once at least this share of them was withheld by a self-check (a wrong model or wrong cameras
+fail on most frames; a faultless run withholds none, docs/vision.md)..."""
+SELF_CHECK_RECOVERED: Final = 0.25
+"""...and ``ok`` again below this share."""
+
+
 class _Counters:
     def __init__(self) -> None:
         self.frames = 0
@@ -259,6 +276,32 @@ class _Counters:
         self.unreadable = 0
         self.proc_ms_last = 0.0
         self.proc_ms_max = 0.0
+        self.by_check = dict.fromkeys(SELF_CHECK_FLAGS, 0)
+        self.recent: deque[tuple[str, ...]] = deque(maxlen=SELF_CHECK_WINDOW)  # self-check flags of each frame
+
+
+def _self_check_health(node: Node, c: _Counters, flags: Sequence[str]) -> None:
+    """Count a frame's self-check failures and keep health's status on them: ``degraded``, with the failing
+    checks in ``message``, while most recent frames fail one — the images do not match the model or the cameras
+    (a wrong mesh, a wrong reference, cameras moved since calibration); measurements are withheld meanwhile."""
+    failed = tuple(f for f in flags if f in c.by_check)
+    for f in failed:
+        c.by_check[f] += 1
+    c.recent.append(failed)
+    n_failed = sum(1 for fl in c.recent if fl)
+    share = n_failed / SELF_CHECK_WINDOW
+    if node.status == "ok" and share >= SELF_CHECK_DEGRADED:
+        counts = {f: sum(f in fl for fl in c.recent) for f in SELF_CHECK_FLAGS}
+        reasons = ", ".join(f"{f} {n}" for f, n in counts.items() if n)
+        node.status = "degraded"
+        node.message = (f"vision self-checks failed on {n_failed} of the last {SELF_CHECK_WINDOW} frame pairs "
+                        f"({reasons}): the images do not match the model or the cameras — check the mesh, "
+                        f"the camera calibration and the stored reference")
+        node.log.warning("self_checks_failing", message=node.message)
+    elif node.status == "degraded" and share < SELF_CHECK_RECOVERED:
+        node.status = "ok"
+        node.message = ""
+        node.log.info("self_checks_passing", failed=n_failed, window=SELF_CHECK_WINDOW)
 
 
 def _process_and_publish(
@@ -276,9 +319,11 @@ def _process_and_publish(
     c.withheld += 0 if msg.ok else 1
     c.proc_ms_last = proc_ms
     c.proc_ms_max = max(c.proc_ms_max, proc_ms)
+    _self_check_health(node, c, m.flags)
     node.notes.update(
         frames=c.frames,
         withheld=c.withheld,
+        **{f"withheld_{f}": n for f, n in c.by_check.items()},
         frames_skipped=c.skipped,
         frames_unreadable=c.unreadable,
         proc_ms_last=round(proc_ms, 2),
