@@ -177,38 +177,23 @@ def matrix_from_quaternion(q_eb: ArrayLike) -> FloatArray:
 def quaternion_from_matrix(R_eb: ArrayLike) -> FloatArray:
     """``q_eb`` (..., 4), canonical sign, from a rotation matrix ``R_eb`` (..., 3, 3).
 
-    Shepperd's method as scipy's ``Rotation.from_matrix`` applies it (the largest of the diagonal and the trace
-    picks the component computed from it; the others from the off-diagonal sums and differences), without its
-    per-call overhead: one matrix in ~11 µs instead of ~190 µs (the vision estimator converts three a frame).
-    Identical to scipy's result for orthonormal matrices."""
+    Batches go through scipy's ``Rotation.from_matrix``; one matrix (the vision estimator converts three a frame)
+    by the same Shepperd method in Python floats (:func:`_quaternion_from_one_matrix`), without scipy's per-call
+    overhead: ~11 µs instead of ~190 µs, identical for orthonormal matrices."""
     Ra = _f64(R_eb)
-    m = Ra.reshape(-1, 3, 3)
-    if m.shape[0] == 1:
-        return _quaternion_from_one_matrix(m[0].tolist()).reshape((*Ra.shape[:-2], 4))
-    diag = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
-    tr = diag.sum(axis=1)
-    choice = np.argmax(np.concatenate([diag, tr[:, None]], axis=1), axis=1)
-    q = np.empty((m.shape[0], 4))  # x, y, z, w
-    t = choice == 3
-    mt = m[t]
-    q[t, 0] = mt[:, 2, 1] - mt[:, 1, 2]
-    q[t, 1] = mt[:, 0, 2] - mt[:, 2, 0]
-    q[t, 2] = mt[:, 1, 0] - mt[:, 0, 1]
-    q[t, 3] = 1.0 + tr[t]
-    for i in range(3):
-        s = choice == i
-        j, k = (i + 1) % 3, (i + 2) % 3
-        ms = m[s]
-        q[s, i] = 1.0 - tr[s] + 2.0 * ms[:, i, i]
-        q[s, j] = ms[:, j, i] + ms[:, i, j]
-        q[s, k] = ms[:, k, i] + ms[:, i, k]
-        q[s, 3] = ms[:, k, j] - ms[:, j, k]
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return quaternion_canonical(q[:, [3, 0, 1, 2]]).reshape((*Ra.shape[:-2], 4))
+    flat = Ra.reshape(-1, 3, 3)
+    if flat.shape[0] == 1:
+        return _quaternion_from_one_matrix(flat[0].tolist()).reshape((*Ra.shape[:-2], 4))
+    from scipy.spatial.transform import Rotation
+
+    q = _quat(Rotation.from_matrix(flat))
+    return q.reshape((*Ra.shape[:-2], 4))
 
 
 def _quaternion_from_one_matrix(m: list[list[float]]) -> FloatArray:
-    """:func:`quaternion_from_matrix` of one matrix (rows as Python floats): [w, x, y, z], w ≥ 0."""
+    """:func:`quaternion_from_matrix` of one matrix (rows as Python floats): [w, x, y, z], w ≥ 0. As scipy: the
+    largest of the diagonal and the trace picks the component computed from it, the others come from the
+    off-diagonal sums and differences."""
     tr = m[0][0] + m[1][1] + m[2][2]
     dec = (m[0][0], m[1][1], m[2][2], tr)
     c = dec.index(max(dec))

@@ -258,7 +258,8 @@ def test_the_vision_service_health_says_when_the_self_checks_keep_failing(seq: S
     faultless sequence; the per-check counts are in its notes."""
     from test_services_helpers import FakeNode, FakePub
 
-    from services.nodes.vision import SELF_CHECK_FLAGS, _Counters, _process_and_publish
+    from services.nodes.vision import _Counters, _process_and_publish
+    from vision.estimators.surface.selfcheck import SELF_CHECK_FLAGS
 
     cams, model = _belief(seq, fault)
     est = referenced_estimator(cams, model, capture_reference(cams, model, seq.frames["true"][0], seq.q_eb[0],

@@ -255,9 +255,6 @@ def measurement_message(m: Any, t_ns: int, seq: int, proc_ms: float) -> VisionAt
     )
 
 
-SELF_CHECK_FLAGS: Final = ("appearance", "view_residual", "views_disagree", "one_view_unverified")
-"""The ``surface`` self-checks' reasons for withholding a measurement (:mod:`vision.estimators.surface.selfcheck`):
-each is counted in health (``withheld_<flag>``)."""
 SELF_CHECK_WINDOW: Final = 50
 """Health judges the self-checks over this many of the latest frame pairs..."""
 SELF_CHECK_DEGRADED: Final = 0.5
@@ -276,6 +273,9 @@ class _Counters:
         self.unreadable = 0
         self.proc_ms_last = 0.0
         self.proc_ms_max = 0.0
+        from vision.estimators.surface.selfcheck import SELF_CHECK_FLAGS
+
+        # withheld per self-check reason (health: withheld_<flag>)
         self.by_check = dict.fromkeys(SELF_CHECK_FLAGS, 0)
         self.recent: deque[tuple[str, ...]] = deque(maxlen=SELF_CHECK_WINDOW)  # self-check flags of each frame
 
@@ -291,7 +291,7 @@ def _self_check_health(node: Node, c: _Counters, flags: Sequence[str]) -> None:
     n_failed = sum(1 for fl in c.recent if fl)
     share = n_failed / SELF_CHECK_WINDOW
     if node.status == "ok" and share >= SELF_CHECK_DEGRADED:
-        counts = {f: sum(f in fl for fl in c.recent) for f in SELF_CHECK_FLAGS}
+        counts = {f: sum(f in fl for fl in c.recent) for f in c.by_check}
         reasons = ", ".join(f"{f} {n}" for f, n in counts.items() if n)
         node.status = "degraded"
         node.message = (f"vision self-checks failed on {n_failed} of the last {SELF_CHECK_WINDOW} frame pairs "

@@ -26,6 +26,7 @@ __all__ = [
     "OUTLIER_PX",
     "PoseFit",
     "PoseObservations",
+    "cluster_sandwich",
     "euler_covariance",
     "fit_pose",
     "pose_jacobian",
@@ -107,15 +108,22 @@ def _cluster_covariance(obs: Sequence[PoseObservations], J: FloatArray, w: Float
     for i, o in enumerate(obs):
         assert o.clusters is not None
         ids.append(np.asarray(o.clusters, dtype=np.int64) * len(obs) + i)
-    _, cl = np.unique(np.concatenate(ids), return_inverse=True)
+    score = (J * (w * r)[:, None]).reshape(-1, 2, J.shape[1]).sum(axis=1)  # (N, k) per point
+    return cluster_sandwich(score, np.concatenate(ids), H_inv)
+
+
+def cluster_sandwich(score: FloatArray, clusters: NDArray[np.int64],
+                     bread: FloatArray) -> tuple[FloatArray | None, int]:
+    """Cluster-robust covariance ``bread (G/(G−1) Σ_g s_g s_gᵀ) bread`` of per-observation scores ``score`` (N, k)
+    summed within ``clusters`` (N,) ids into ``s_g``, and the number of clusters G (None if G < 2)."""
+    _, cl = np.unique(clusters, return_inverse=True)
     g = int(cl.max()) + 1 if len(cl) else 0
     if g < 2:
         return None, g
-    score = (J * (w * r)[:, None]).reshape(-1, 2, J.shape[1]).sum(axis=1)  # (N, k) per point
-    S = np.zeros((g, J.shape[1]))
+    S = np.zeros((g, score.shape[1]))
     np.add.at(S, cl, score)
     meat = S.T @ S
-    return np.asarray(H_inv @ meat @ H_inv * (g / (g - 1.0)), dtype=np.float64), g
+    return np.asarray(bread @ meat @ bread * (g / (g - 1.0)), dtype=np.float64), g
 
 
 def _residuals_and_jacobian(

@@ -37,6 +37,7 @@ from vision.estimators.kernels import KERNELS
 from vision.estimators.posefit import (
     PoseFit,
     PoseObservations,
+    cluster_sandwich,
     fit_pose,
     pose_jacobian,
     refit_without_outliers,
@@ -142,23 +143,6 @@ _REACQ_FIXED_SIGMA = 1.0
 def _angle_rad(R_a: FloatArray, R_b: FloatArray) -> float:
     """Rotation angle (rad) between two attitudes (3, 3)."""
     return float(np.arccos(np.clip((np.trace(R_a.T @ R_b) - 1.0) / 2.0, -1.0, 1.0)))
-
-
-def _cluster_sandwich(J: FloatArray, e: FloatArray, groups: NDArray[np.int64]) -> FloatArray:
-    """Cluster-robust covariance ``(JᵀJ)⁻¹ (G/(G−1) Σ_g J_gᵀ e_g e_gᵀ J_g) (JᵀJ)⁻¹`` of a least-squares fit of
-    rows J (n, k) with residuals e (n,) in clusters ``groups`` (n,); zeros if JᵀJ is singular or G < 2."""
-    k = J.shape[1]
-    uniq, inv = np.unique(groups, return_inverse=True)
-    if len(uniq) < 2:
-        return np.zeros((k, k))
-    scores = np.zeros((len(uniq), k))
-    np.add.at(scores, inv, J * e[:, None])
-    try:
-        bread = np.linalg.inv(J.T @ J)
-    except np.linalg.LinAlgError:
-        return np.zeros((k, k))
-    meat = scores.T @ scores * (len(uniq) / (len(uniq) - 1.0))
-    return np.asarray(bread @ meat @ bread, dtype=np.float64)
 
 
 def _cluster_ids(X_b: FloatArray, cell_m: float = _CLUSTER_CELL_M) -> NDArray[np.int64]:
@@ -603,8 +587,12 @@ class SurfaceEstimator:
                                       for st, m in zip(self.views, sel, strict=True)])
                 coef_raw, *_ = np.linalg.lstsq(J, raw, rcond=1e-6)
                 X = np.concatenate([st.X_b[m] for st, m in zip(self.views, sel, strict=True)])
-                groups = np.repeat(_cluster_ids(X, _OFFSET_CLUSTER_CELL_M), 2)
-                self._batch_offset_cov_b[int(b)] = _cluster_sandwich(J, raw - J @ coef_raw, groups)
+                score = (J * (raw - J @ coef_raw)[:, None]).reshape(-1, 2, self._k).sum(axis=1)  # per point
+                try:
+                    cov_o, _ = cluster_sandwich(score, _cluster_ids(X, _OFFSET_CLUSTER_CELL_M), np.linalg.inv(J.T @ J))
+                except np.linalg.LinAlgError:
+                    cov_o = None
+                self._batch_offset_cov_b[int(b)] = cov_o if cov_o is not None else np.zeros((self._k, self._k))
             at = 0
             for mean, m in zip(means, sel, strict=True):
                 n = 2 * int(np.sum(m))
@@ -803,10 +791,9 @@ class SurfaceEstimator:
         sees too little of the model) a one-camera measurement stands on its own checks: withholding it would
         leave a restart without output for as long as the model stays turned away from one camera."""
         chk = self.last_check
-        both = chk is not None and bool(np.isfinite(chk.disagreement_deg))
-        if both and chk is not None:
+        if chk is not None and np.isfinite(chk.disagreement_deg):
             self._views_verified = chk.ok
-        if meas.ok and not first and not both and self._views_verified is False:
+        elif meas.ok and not first and self._views_verified is False:
             return replace(meas, ok=False, flags=(*meas.flags, "one_view_unverified"))
         return meas
 

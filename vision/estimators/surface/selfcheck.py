@@ -39,9 +39,12 @@ from fusion.errors import RigInputError
 from vision.estimators.posefit import PoseFit, PoseObservations, fit_pose
 from vision.estimators.surface.reacquire import ViewMap
 
-__all__ = ["SelfCheck", "SelfCheckSettings", "check_measurement"]
+__all__ = ["SELF_CHECK_FLAGS", "SelfCheck", "SelfCheckSettings", "check_measurement"]
 
 FloatArray = NDArray[np.float64]
+SELF_CHECK_FLAGS = ("appearance", "view_residual", "views_disagree", "one_view_unverified")
+"""Every reason a self-check withholds a measurement: the three checks here and the estimator's rule for a
+measurement only one camera supports (``SurfaceEstimator._verify_views``)."""
 _T = TypeVar("_T")
 _R = TypeVar("_R")
 
