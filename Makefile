@@ -1,5 +1,5 @@
 # attitude-rig — `make demo`, `make check` and `make test` build .venv from nothing, then run.
-# make check: the fast tier (lint, types, tests not marked slow; about 2 minutes of CPU).
+# make check: the fast tier (lint, types, tests not marked slow; about 5 minutes on 2 cores).
 # make test:  everything (what CI runs, .ci/run).
 PYTHON ?= python3
 VENV   := .venv
@@ -33,10 +33,10 @@ typecheck: $(STAMP)
 	$(BIN)/mypy fusion imu vision services
 
 pytest: $(STAMP)
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n logical --dist loadfile  # one worker per CPU, each test file on one worker (its module fixtures are set up once)
 
 pytest-fast: $(STAMP)
-	$(BIN)/pytest -q -m "not slow"
+	$(BIN)/pytest -q -n logical --dist loadfile -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python bench/render.py
