@@ -3,18 +3,23 @@ when the tracker is slower than the camera."""
 
 from __future__ import annotations
 
+import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 from test_services_helpers import FakeNode, FakePub
 
-from services.nodes.vision import VisionServiceSettings, _run_timed
+from services.nodes.vision import RunDirFrames, VisionServiceSettings, _run_timed
 from vision.estimators.base import VisionMeasurement
 
 CAMERA_RATE_HZ = 100.0
 N_FRAMES = 1000
 TRACK_S = 0.02
 """Tracking one frame pair: 20 ms (1280×1024 on one core: 50 pairs/s, slower than the 100 Hz camera)."""
+TRACK_S_LIVE = 0.028
+"""...and in the live demo at the full sensor beside the IMU, fusion and router on two cores: 25–30 ms."""
 TRACKABLE_GAP_S = 0.045
 """Largest gap the frame-to-frame tracker bridges (measured: 40 ms on paper-pitch at 1280×1024)."""
 REACQUIRE_S = 0.35
@@ -40,8 +45,9 @@ class _Clock:
 
 
 class _Estimator:
-    def __init__(self, clock: _Clock) -> None:
+    def __init__(self, clock: _Clock, track_s: float = TRACK_S) -> None:
         self.clock = clock
+        self.track_s = track_s
         self.t_last: float | None = None
         self.processed: list[tuple[float, float]] = []  # (capture time, publish time)
         self.reacquisitions = 0
@@ -50,7 +56,7 @@ class _Estimator:
         if self.t_last is None:
             cost = FIRST_S
         elif t_s - self.t_last <= TRACKABLE_GAP_S:
-            cost = TRACK_S
+            cost = self.track_s
         else:
             cost, self.reacquisitions = REACQUIRE_S, self.reacquisitions + 1
         self.clock.t_s += cost
@@ -59,13 +65,16 @@ class _Estimator:
         return VisionMeasurement(t_s, np.array([1.0, 0, 0, 0]), np.zeros(3), np.full(3, 1e-4), True, 1.0, 100)
 
 
-def test_vision_slower_than_the_camera_keeps_gaps_trackable() -> None:
+@pytest.mark.parametrize("track_s", [TRACK_S, TRACK_S_LIVE])
+def test_vision_slower_than_the_camera_keeps_gaps_trackable(track_s: float) -> None:
     """It used to work off the backlog up to max_lag_ms (500 ms) and then stay there: every measurement reached
     fusion > 0.5 s late (`rig up --config RUN/rig.toml` on a default 1280×1024, 100 Hz run stayed imu_only while
     the fusion service kept 0.5 s of history; with the longer jumps of a loaded machine every frame also needed
-    a re-acquisition)."""
+    a re-acquisition). At the live demo's 28 ms a pair the acquisition's backlog (its first frames were never
+    skipped) reached max_lag and every later frame was a re-acquisition: 105 of 2000 frames processed, age 0.46 s
+    (p50)."""
     clock = _Clock()
-    est = _Estimator(clock)
+    est = _Estimator(clock, track_s)
     frames = [(i / CAMERA_RATE_HZ, [None, None]) for i in range(N_FRAMES)]
     settings = VisionServiceSettings(source="run-dir", path="x")
     _run_timed(FakeNode("vision"), FakePub(), est, iter(frames), clock, settings)  # type: ignore[arg-type]
@@ -73,7 +82,7 @@ def test_vision_slower_than_the_camera_keeps_gaps_trackable() -> None:
     age = t_pub - t_cap
     assert est.reacquisitions <= 2, est.reacquisitions
     assert np.percentile(age[50:], 99) < MAX_AGE_S, np.percentile(age, [50, 90, 100])  # was 0.52 s throughout
-    assert len(t_cap) > 0.4 * N_FRAMES  # about one frame in two: as fast as the tracker goes
+    assert len(t_cap) > 0.8 * N_FRAMES / (CAMERA_RATE_HZ * track_s)  # as fast as the tracker goes (1 in 2 at 20 ms)
 
 
 def test_vision_faster_than_the_camera_processes_every_frame() -> None:
@@ -83,3 +92,44 @@ def test_vision_faster_than_the_camera_processes_every_frame() -> None:
     settings = VisionServiceSettings(source="run-dir", path="x")
     _run_timed(FakeNode("vision"), FakePub(), est, iter(frames), clock, settings)  # type: ignore[arg-type]
     assert len(est.processed) == 200 and est.reacquisitions == 0
+
+
+def _run_dir(tmp_path: Path, n: int) -> list[np.ndarray]:
+    """A run directory of ``n`` frame pairs at 100 Hz: small PNGs whose pixels say their frame and camera."""
+    from services.io.png import write_png_gray
+
+    images, lines = [], ["index,t_s,top,side"]
+    for i in range(n):
+        for cam in ("top", "side"):
+            (tmp_path / cam).mkdir(exist_ok=True)
+            img = np.random.default_rng(2 * i + (cam == "side")).integers(0, 256, (24, 32), dtype=np.uint8)
+            write_png_gray(tmp_path / cam / f"{i:06d}.png", img)
+            images.append(img)
+        lines.append(f"{i},{i / CAMERA_RATE_HZ:.6f},top/{i:06d}.png,side/{i:06d}.png")
+    (tmp_path / "frames.csv").write_text("\n".join(lines) + "\n")
+    return images
+
+
+@pytest.mark.parametrize("stride", [1, 4])
+def test_run_dir_frames_decodes_only_what_a_stride_takes(tmp_path: Path, stride: int) -> None:
+    """The decoding thread decodes ahead every frame for a consumer that takes each, and for one that strides
+    (told by ``expect``) only the frames it takes: a 1280×1024 PNG costs 5–6 ms to decode, and at 100 Hz the
+    strided-over frames cost as much CPU as the tracking."""
+    n = 60
+    images = _run_dir(tmp_path, n)
+    frames = RunDirFrames(tmp_path, ["top", "side"])
+    if stride > 1:
+        frames.expect(0.0)  # as the service does from its first frame on when it is slower than the camera
+    taken = []
+    for i, (t_s, loader) in enumerate(frames):
+        if i % stride:
+            continue
+        pair = loader()
+        assert np.array_equal(pair[0], images[2 * i]) and np.array_equal(pair[1], images[2 * i + 1]), i
+        taken.append(i)
+        frames.expect(None if stride == 1 else t_s + (stride + 0.5) / CAMERA_RATE_HZ)
+        time.sleep(0.003)  # tracking: the thread decodes meanwhile
+    assert len(taken) == -(-n // stride)
+    assert frames.unreadable == 0
+    # striding: the frames taken and the last one expected (past the end here), was all 60
+    assert frames.decoded == (n if stride == 1 else len(taken) + 1), (frames.decoded, len(taken))

@@ -24,11 +24,12 @@ naming the checks: a wrong model or wrong cameras withhold nearly every frame, a
 
 Run-dir frames are decoded ahead of their capture time by a background thread (:class:`RunDirFrames`; a
 camera delivers decoded frames, so PNG decoding must not sit on the live path), and a frame skipped to catch
-up is never decoded.
+up is never decoded: while the service strides, the thread decodes only the frame the stride takes next.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 import threading
 import time
@@ -77,10 +78,15 @@ class RunDirFrames:
 
         self.rows: list[tuple[float, tuple[Path, ...]]] = [(t, paths) for _, t, paths in read_frames_csv(
             run_dir, camera_names)]
+        self._times = [t for t, _ in self.rows]
         self.ahead = max(1, ahead)
         self.unreadable = 0
+        self.decoded = 0
+        """Frame pairs decoded so far (by the thread or on demand)."""
         self._cache: dict[int, Images] = {}
         self._pos = 0  # index of the frame the consumer is at
+        self._taken = -1  # index of the last frame the consumer decoded or took
+        self._limit_s: float | None = None  # see expect()
         self._cond = threading.Condition()
         self._closed = False
         self._thread: threading.Thread | None = None
@@ -91,7 +97,26 @@ class RunDirFrames:
     def _decode(self, i: int) -> Images:
         from services.io.png import read_png_gray
 
+        self.decoded += 1
         return [read_png_gray(path) for path in self.rows[i][1]]
+
+    def expect(self, limit_s: float | None) -> None:
+        """Which frames to decode ahead: ``None``, each in turn (the consumer takes every frame); a time, only the
+        last frame captured by then (a consumer that strides over frames to catch up takes that one next —
+        decoding the others, 5–6 ms an image at 1280×1024, was as much CPU as tracking at 100 Hz)."""
+        with self._cond:
+            self._limit_s = limit_s
+            self._cond.notify_all()
+
+    def _next_to_decode(self, nxt: int) -> int | None:
+        """The frame the thread decodes next (called with the lock held; ``nxt``: the next in turn)."""
+        if self._limit_s is not None:  # only the frame expected next, once
+            j = bisect.bisect_right(self._times, self._limit_s) - 1
+            return j if j > self._taken and j >= self._pos and j not in self._cache else None
+        nxt = max(nxt, self._pos, self._taken + 1)  # the consumer skipped ahead: never decode stale frames
+        while nxt in self._cache:
+            nxt += 1
+        return nxt if nxt < len(self.rows) and nxt < self._pos + self.ahead else None
 
     def _worker(self) -> None:
         nxt = 0
@@ -100,16 +125,16 @@ class RunDirFrames:
                 while True:
                     if self._closed:
                         return
-                    nxt = max(nxt, self._pos)  # the consumer skipped ahead: never decode stale frames
-                    if nxt < len(self.rows) and nxt < self._pos + self.ahead:
+                    i = self._next_to_decode(nxt)
+                    if i is not None:
                         break
                     self._cond.wait(0.1)
-            images = self._decode(nxt)
+            images = self._decode(i)
             with self._cond:
-                if nxt >= self._pos:
-                    self._cache[nxt] = images
+                if i >= self._pos and i > self._taken:
+                    self._cache[i] = images
                 self._cond.notify_all()
-            nxt += 1
+            nxt = i + 1
 
     def start(self) -> None:
         """Start decoding ahead (also done by the first iteration)."""
@@ -128,10 +153,12 @@ class RunDirFrames:
 
     def _get(self, i: int) -> Images:
         with self._cond:
-            # wait for the worker unless it will never decode this frame (closed, or already moved past it)
-            while i not in self._cache and not self._closed and i >= self._pos:
+            # wait for the worker if it is decoding this frame or will next; else decode it here
+            while i not in self._cache and not self._closed and i >= self._pos and (
+                    self._next_to_decode(i) == i or self._limit_s is None):
                 self._cond.wait(0.05)
             images = self._cache.pop(i, None)
+            self._taken = max(self._taken, i)
         if images is None:  # closed meanwhile, or a frame behind the iteration position
             images = self._decode(i)
         if any(img is None for img in images):
@@ -181,7 +208,8 @@ class VisionServiceSettings:
     gap between two processed frames exceeds this (ms; 40 ms: the tracker holds lock at 1280×1024 on
     paper-pitch). A camera slower than this (25 Hz) is not strided; ``max_lag_ms`` still applies."""
     acquire_frames: int = 25
-    """No frame is skipped while the first this-many frames are processed (tracker acquisition)."""
+    """While the first this-many frames are processed (tracker acquisition) the service never jumps to the newest
+    frame, whatever its lag; it only strides (``catch_up_gap_ms``)."""
     cv_threads: int = 1
     """OpenCV worker threads (``cv2.setNumThreads``): 1 keeps the vision process on one core, leaving the
     other to the IMU → fusion path on a 2-core machine (0 = OpenCV's default, all cores)."""
@@ -343,6 +371,7 @@ def _run_timed(
     t_prev: float | None = None
     t_done: float | None = None  # capture time of the last frame processed
     jumping = False  # more than max_lag behind: skipping to the newest due frame
+    expect: Callable[[float | None], None] | None = getattr(frames, "expect", None)
     for frame in frames:
         if not node.running:
             return
@@ -350,20 +379,21 @@ def _run_timed(
         dt_s = math.inf if t_prev is None else t_s - t_prev
         t_prev = t_s
         # The first processed frame is a full detection (~0.2 s, more on a loaded machine) and the tracker
-        # needs the frames after it: during acquisition the backlog is worked off, never skipped.
+        # needs the frames after it: during acquisition the backlog is never jumped over, only strided.
         acquiring = 0 < c.frames < settings.acquire_frames
         lag_s = pacer.now_s() - t_s
         # Processing slower than the camera (1280×1024 at 100 Hz on two cores): working off every frame, the
         # backlog can only grow to max_lag and then jump max_lag of motion, which the tracker cannot bridge
         # (every frame then needs a re-acquisition, slower still, and arrives too late for fusion). Catch up
         # by striding instead: skip a due frame while the next one still keeps the gap since the last
-        # processed frame within catch_up_gap_ms.
-        striding = (c.frames >= settings.acquire_frames and proc_s > dt_s and lag_s > dt_s and t_done is not None
-                    and t_s + dt_s - t_done <= max_gap_s)
+        # processed frame within catch_up_gap_ms. Also while acquiring: working off its backlog frame by frame
+        # (28 ms a pair live at 1280×1024 beside fusion) reached max_lag, and every jump after it needed a
+        # re-acquisition, which put the next frame beyond max_lag again.
+        striding = (proc_s > dt_s and lag_s > dt_s and t_done is not None and t_s + dt_s - t_done <= max_gap_s)
         # Beyond max_lag the measurement is of little use: jump to the newest due frame (skipping only back
         # under max_lag kept every measurement max_lag old, and the fused state that far behind).
         jumping = not acquiring and (lag_s > max_lag_s or (jumping and lag_s > dt_s))
-        if not acquiring and (jumping or striding):
+        if jumping or striding:
             # behind: this frame is stale; keep it only as the newest candidate
             if pending is not None:
                 c.skipped += 1
@@ -375,8 +405,11 @@ def _run_timed(
         pacer.wait_until(t_s)
         if not node.running:
             return
+        pair = _images(images)
+        if expect is not None:  # a run directory's decoder: meanwhile decode only the frame a stride takes next
+            expect(t_s + max_gap_s if proc_s > dt_s else None)
         t0_s = pacer.now_s()
-        _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), _images(images), c)
+        _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), pair, c)
         proc_s += _PROC_MEAN_WEIGHT * (pacer.now_s() - t0_s - proc_s)
         t_done = t_s
     if pending is not None and node.running:
