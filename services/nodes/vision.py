@@ -97,7 +97,8 @@ class RunDirFrames:
     def _decode(self, i: int) -> Images:
         from services.io.png import read_png_gray
 
-        self.decoded += 1
+        with self._cond:
+            self.decoded += 1
         return [read_png_gray(path) for path in self.rows[i][1]]
 
     def expect(self, limit_s: float | None) -> None:
