@@ -16,6 +16,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m fusion.filter_kernels  # compile the numba kernels into their cache once (~40 s of CPU)
 	$(BIN)/python -m fusion.live_kernels  # the live API's compiled estimate and steady-sample step likewise (~25 s of CPU)
 	$(BIN)/python -c "from vision.estimators.surface.estimator import compile_kernels; compile_kernels()"  # the vision kernels likewise (~16 s of CPU)
+	$(BIN)/python -c "from services.io.png_kernel import compile_kernel; compile_kernel()"  # the PNG reader's row filter likewise (~1 s)
 	$(BIN)/python -m fusion.kernels_aot || echo "offline kernels not built ahead of time (a C compiler?): numba's JIT runs them"  # (~40 s of CPU; rig fuse then loads no numba)
 	touch $(STAMP)
 

@@ -113,7 +113,7 @@ def _run_dir(tmp_path: Path, n: int) -> list[np.ndarray]:
 @pytest.mark.parametrize("stride", [1, 4])
 def test_run_dir_frames_decodes_only_what_a_stride_takes(tmp_path: Path, stride: int) -> None:
     """The decoding thread decodes ahead every frame for a consumer that takes each, and for one that strides
-    (told by ``expect``) only the frames it takes: a 1280×1024 PNG costs 5–6 ms to decode, and at 100 Hz the
+    (told by ``expect``) only the frames it takes: a 1280×1024 PNG costs 4–5 ms to decode, and at 100 Hz the
     strided-over frames cost as much CPU as the tracking."""
     n = 60
     images = _run_dir(tmp_path, n)

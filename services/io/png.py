@@ -11,7 +11,7 @@ Measured on a rendered 1280×1024 frame (CPU time of the encoding thread): 6.3 m
 
 The reader (:func:`read_png_gray`) decodes the files of this writer (and any 8-bit grayscale, non-interlaced
 PNG whose rows are all "Up"- or all un-filtered) with one ISA-L inflate (GIL released) and the Up filter
-undone row by row (one vectorised add per row); any other PNG is read by OpenCV.
+undone by a compiled loop (:mod:`services.io.png_kernel`, GIL released); any other PNG is read by OpenCV.
 """
 
 from __future__ import annotations
@@ -101,9 +101,10 @@ def decode_png_gray(data: bytes) -> NDArray[np.uint8] | None:
     rows = np.frombuffer(raw, dtype=np.uint8).reshape(h, w + 1)
     filters = rows[:, 0]
     if np.all(filters == _FILTER_UP):
-        out = rows[:, 1:].copy()
-        for i in range(1, h):  # undo Up: add the row above (uint8 wraps modulo 256); row by row is 4x np.cumsum
-            np.add(out[i], out[i - 1], out=out[i])
+        from services.io.png_kernel import undo_up
+
+        out = np.empty((h, w), dtype=np.uint8)
+        undo_up(rows, out)  # compiled, GIL released: 0.5 ms at 1280×1024 against 2 ms row by row in numpy
         return out
     if np.all(filters == 0):
         return rows[:, 1:].copy()

@@ -104,7 +104,7 @@ class RunDirFrames:
     def expect(self, limit_s: float | None) -> None:
         """Which frames to decode ahead: ``None``, each in turn (the consumer takes every frame); a time, only the
         last frame captured by then (a consumer that strides over frames to catch up takes that one next —
-        decoding the others, 5–6 ms an image at 1280×1024, was as much CPU as tracking at 100 Hz)."""
+        decoding the others, 4–5 ms of CPU an image at 1280×1024, cost as much CPU as tracking at 100 Hz)."""
         with self._cond:
             self._limit_s = limit_s
             self._cond.notify_all()
