@@ -3,9 +3,10 @@ frames never imports numba."""
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
+
+from fusion.filter_kernels import _jit
 
 __all__ = ["compile_kernel", "undo_up"]
 
@@ -21,10 +22,7 @@ def _undo_up(rows: NDArray[np.uint8], out: NDArray[np.uint8]) -> None:
             out[i, j] = out[i - 1, j] + rows[i, j + 1]  # uint8 + uint8 wraps modulo 256, as Up defines
 
 
-try:
-    undo_up = numba.njit(cache=True, nogil=True)(_undo_up)
-except RuntimeError:  # "cannot cache function ...: no locator available"
-    undo_up = numba.njit(nogil=True)(_undo_up)
+undo_up = _jit(_undo_up, nogil=True)
 
 
 def compile_kernel() -> None:

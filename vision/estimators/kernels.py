@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable
-from typing import Any, TypeVar, cast
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,13 +32,11 @@ KERNELS = "numpy" if os.environ.get("RIG_VISION_KERNELS") == "numpy" else "numba
 
 
 def _jit(fn: F) -> F:
-    """``numba.njit(cache=True, nogil=True)``; without a writable cache location, compiled in memory."""
-    import numba
+    """``numba.njit(cache=True, nogil=True)`` (:func:`fusion.filter_kernels._jit`: without a writable cache
+    location, compiled in memory)."""
+    from fusion.filter_kernels import _jit as jit
 
-    try:
-        return cast(F, numba.njit(cache=True, nogil=True)(fn))
-    except RuntimeError:  # "cannot cache function ...: no locator available"
-        return cast(F, numba.njit(nogil=True)(fn))
+    return jit(fn, nogil=True)
 
 
 @_jit
