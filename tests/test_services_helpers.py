@@ -155,6 +155,12 @@ class FakeNode:
         self.service = service
         self.status = "ok"
         self.message = ""
+        self.polls = 0
+
+    def poll(self, _timeout_s: float) -> int:
+        """No inputs to dispatch; counts the calls (where a real node publishes its health when due)."""
+        self.polls += 1
+        return 0
 
 
 class FakePub:

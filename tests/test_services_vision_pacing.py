@@ -124,8 +124,9 @@ def test_run_dir_frames_decodes_only_what_a_stride_takes(tmp_path: Path, stride:
     for i, (t_s, loader) in enumerate(frames):
         if i % stride:
             continue
-        pair = loader()
-        assert np.array_equal(pair[0], images[2 * i]) and np.array_equal(pair[1], images[2 * i + 1]), i
+        assert callable(loader)
+        top, side = loader()
+        assert np.array_equal(np.asarray(top), images[2 * i]) and np.array_equal(np.asarray(side), images[2 * i + 1])
         taken.append(i)
         frames.expect(None if stride == 1 else t_s + (stride + 0.5) / CAMERA_RATE_HZ)
         time.sleep(0.003)  # tracking: the thread decodes meanwhile
@@ -133,3 +134,46 @@ def test_run_dir_frames_decodes_only_what_a_stride_takes(tmp_path: Path, stride:
     assert frames.unreadable == 0
     # striding: the frames taken and the last one expected (past the end here), was all 60
     assert frames.decoded == (n if stride == 1 else len(taken) + 1), (frames.decoded, len(taken))
+
+
+@pytest.mark.parametrize(("track_s", "status"), [(TRACK_S, "ok"), (0.06, "degraded")])
+def test_health_says_when_vision_falls_behind_the_cameras(track_s: float, status: str) -> None:
+    """Tracking at 60 ms a pair cannot keep up with a 100 Hz camera even in strides of 40 ms: the measurements
+    fall ~max_lag behind and health says so (it said ``ok`` whatever the age); at 20 ms it keeps up."""
+    clock = _Clock()
+    est = _Estimator(clock, track_s)
+    node = FakeNode("vision")
+    frames = [(i / CAMERA_RATE_HZ, [None, None]) for i in range(N_FRAMES)]
+    _run_timed(node, FakePub(), est, iter(frames), clock, VisionServiceSettings(source="run-dir", path="x"))  # type: ignore[arg-type]
+    assert node.status == status, node.message
+    assert node.polls >= len(est.processed) - 1  # health published when due, also behind (it was silent then)
+    if status == "degraded":
+        assert "cannot keep up with the cameras" in node.message and "10-ms frame interval" in node.message
+    else:
+        assert node.message == ""
+
+
+def test_health_is_ok_again_once_vision_catches_up() -> None:
+    """Slow (60 ms a pair) for the first 4 s, then fast (5 ms): degraded, then ok once the median age of the
+    latest measurements is under 100 ms."""
+    clock = _Clock()
+
+    class _Speeding(_Estimator):
+        def process(self, t_s: float, images: Any) -> VisionMeasurement:
+            self.track_s = 0.06 if t_s < 4.0 else 0.005
+            return super().process(t_s, images)
+
+    est = _Speeding(clock)
+    node = FakeNode("vision")
+    statuses: list[str] = []
+
+    class _Pub(FakePub):
+        def put(self, msg: Any) -> None:
+            super().put(msg)
+            statuses.append(node.status)
+
+    pub = _Pub()
+    frames = [(i / CAMERA_RATE_HZ, [None, None]) for i in range(N_FRAMES)]
+    _run_timed(node, pub, est, iter(frames), clock, VisionServiceSettings(source="run-dir", path="x"))  # type: ignore[arg-type]
+    assert "degraded" in statuses
+    assert node.status == "ok" and node.message == ""

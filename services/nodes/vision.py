@@ -21,6 +21,8 @@ backlog could only grow), due frames are skipped in strides that keep the gap be
 Health counts the measurements withheld per self-check (``withheld_<check>``) and turns ``degraded`` while
 most of the latest frame pairs fail one (:data:`SELF_CHECK_DEGRADED` of :data:`SELF_CHECK_WINDOW`), its message
 naming the checks: a wrong model or wrong cameras withhold nearly every frame, and silence alone says nothing.
+It is also ``degraded`` while vision falls behind the cameras (the median age of its latest measurements above
+:data:`KEEP_UP_BEHIND_S`), its message saying how old they are and how many frames it processes.
 
 Run-dir frames are decoded ahead of their capture time by a background thread (:class:`RunDirFrames`; a
 camera delivers decoded frames, so PNG decoding must not sit on the live path), and a frame skipped to catch
@@ -291,6 +293,13 @@ SELF_CHECK_DEGRADED: Final = 0.5
 fail on most frames; a faultless run withholds none, docs/vision.md)..."""
 SELF_CHECK_RECOVERED: Final = 0.25
 """...and ``ok`` again below this share."""
+KEEP_UP_WINDOW: Final = 50
+"""Health judges whether vision keeps up with the cameras over this many of the latest processed frame pairs..."""
+KEEP_UP_BEHIND_S: Final = 0.25
+"""...``degraded`` while their median age at publication (capture → published) exceeds this (s: fusion then runs
+its state that far behind, and a live subscriber's vision is that old)..."""
+KEEP_UP_RECOVERED_S: Final = 0.1
+"""...and ``ok`` again under this."""
 
 
 class _Counters:
@@ -307,6 +316,18 @@ class _Counters:
         # withheld per self-check reason (health: withheld_<flag>)
         self.by_check = dict.fromkeys(SELF_CHECK_FLAGS, 0)
         self.recent: deque[tuple[str, ...]] = deque(maxlen=SELF_CHECK_WINDOW)  # self-check flags of each frame
+        self.recent_age_s: deque[float] = deque(maxlen=KEEP_UP_WINDOW)  # capture → published, per processed frame
+        self.recent_skipped: deque[int] = deque(maxlen=KEEP_UP_WINDOW)  # frames skipped before each processed one
+        self.checks_failing = ""  # why health is degraded, per cause ("" = not)
+        self.behind = ""
+
+
+def _set_status(node: Node, c: _Counters) -> None:
+    """Health's status from its causes: ``degraded`` with their messages while any holds, else ``ok``."""
+    causes = [m for m in (c.checks_failing, c.behind) if m]
+    if node.status in ("ok", "degraded"):
+        node.status = "degraded" if causes else "ok"
+        node.message = "; ".join(causes)
 
 
 def _self_check_health(node: Node, c: _Counters, flags: Sequence[str]) -> None:
@@ -319,18 +340,43 @@ def _self_check_health(node: Node, c: _Counters, flags: Sequence[str]) -> None:
     c.recent.append(failed)
     n_failed = sum(1 for fl in c.recent if fl)
     share = n_failed / SELF_CHECK_WINDOW
-    if node.status == "ok" and share >= SELF_CHECK_DEGRADED:
+    if not c.checks_failing and share >= SELF_CHECK_DEGRADED:
         counts = {f: sum(f in fl for fl in c.recent) for f in c.by_check}
         reasons = ", ".join(f"{f} {n}" for f, n in counts.items() if n)
-        node.status = "degraded"
-        node.message = (f"vision self-checks failed on {n_failed} of the last {SELF_CHECK_WINDOW} frame pairs "
-                        f"({reasons}): the images do not match the model or the cameras — check the mesh, "
-                        f"the camera calibration and the stored reference")
-        node.log.warning("self_checks_failing", message=node.message)
-    elif node.status == "degraded" and share < SELF_CHECK_RECOVERED:
-        node.status = "ok"
-        node.message = ""
+        c.checks_failing = (f"vision self-checks failed on {n_failed} of the last {SELF_CHECK_WINDOW} frame pairs "
+                            f"({reasons}): the images do not match the model or the cameras — check the mesh, "
+                            f"the camera calibration and the stored reference")
+        node.log.warning("self_checks_failing", message=c.checks_failing)
+    elif c.checks_failing and share < SELF_CHECK_RECOVERED:
+        c.checks_failing = ""
         node.log.info("self_checks_passing", failed=n_failed, window=SELF_CHECK_WINDOW)
+    _set_status(node, c)
+
+
+def _keep_up_health(node: Node, c: _Counters, age_s: float, skipped: int, frame_interval_s: float,
+                    proc_s: float) -> None:
+    """Record a processed frame's age at publication and the frames skipped before it; health turns ``degraded``
+    while vision falls behind the cameras (median age over :data:`KEEP_UP_WINDOW` frames above
+    :data:`KEEP_UP_BEHIND_S`), its message saying how far and what to change."""
+    c.recent_age_s.append(age_s)
+    c.recent_skipped.append(skipped)
+    if len(c.recent_age_s) < KEEP_UP_WINDOW:
+        return
+    age_p50 = float(np.median(c.recent_age_s))
+    if age_p50 > KEEP_UP_BEHIND_S or (c.behind and age_p50 >= KEEP_UP_RECOVERED_S):
+        was = c.behind
+        used = KEEP_UP_WINDOW / (KEEP_UP_WINDOW + sum(c.recent_skipped))
+        interval = f" at a {frame_interval_s * 1e3:.0f}-ms frame interval" if math.isfinite(frame_interval_s) else ""
+        c.behind = (f"vision cannot keep up with the cameras: its measurements are {age_p50 * 1e3:.0f} ms old "
+                    f"(median of the last {KEEP_UP_WINDOW}), {100 * used:.0f} % of the frames processed{interval}, "
+                    f"processing {proc_s * 1e3:.0f} ms a frame pair — lower the camera rate or the image size, or "
+                    f"give vision more CPU")
+        if not was:
+            node.log.warning("falling_behind", message=c.behind)
+    elif c.behind:
+        c.behind = ""
+        node.log.info("keeping_up", age_ms_p50=round(age_p50 * 1e3, 1))
+    _set_status(node, c)
 
 
 def _process_and_publish(
@@ -373,6 +419,7 @@ def _run_timed(
     t_done: float | None = None  # capture time of the last frame processed
     jumping = False  # more than max_lag behind: skipping to the newest due frame
     expect: Callable[[float | None], None] | None = getattr(frames, "expect", None)
+    skipped_before = 0  # frames skipped when the last processed one was published
     for frame in frames:
         if not node.running:
             return
@@ -413,6 +460,9 @@ def _run_timed(
         _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), pair, c)
         proc_s += _PROC_MEAN_WEIGHT * (pacer.now_s() - t0_s - proc_s)
         t_done = t_s
+        _keep_up_health(node, c, pacer.now_s() - t_s, c.skipped - skipped_before, dt_s, proc_s)
+        skipped_before = c.skipped
+        node.poll(0.0)  # health when due: behind the cameras, wait_until never waits (and health was silent)
     if pending is not None and node.running:
         t_s, images = pending
         _process_and_publish(node, pub, estimator, t_s, pacer.t_ns(t_s), _images(images), c)
