@@ -108,18 +108,19 @@ def _cluster_covariance(obs: Sequence[PoseObservations], J: FloatArray, w: Float
     for i, o in enumerate(obs):
         assert o.clusters is not None
         ids.append(np.asarray(o.clusters, dtype=np.int64) * len(obs) + i)
-    score = (J * (w * r)[:, None]).reshape(-1, 2, J.shape[1]).sum(axis=1)  # (N, k) per point
-    return cluster_sandwich(score, np.concatenate(ids), H_inv)
+    return cluster_sandwich(J, w * r, np.concatenate(ids), H_inv)
 
 
-def cluster_sandwich(score: FloatArray, clusters: NDArray[np.int64],
+def cluster_sandwich(J: FloatArray, e: FloatArray, clusters: NDArray[np.int64],
                      bread: FloatArray) -> tuple[FloatArray | None, int]:
-    """Cluster-robust covariance ``bread (G/(G−1) Σ_g s_g s_gᵀ) bread`` of per-observation scores ``score`` (N, k)
-    summed within ``clusters`` (N,) ids into ``s_g``, and the number of clusters G (None if G < 2)."""
+    """Cluster-robust covariance ``bread (G/(G−1) Σ_g s_g s_gᵀ) bread`` of a fit with rows ``J`` (2N, k) — two per
+    image point — and (weighted) residuals ``e`` (2N,): each point's score (its rows of Jᵀe) summed within its
+    cluster ``clusters`` (N,) into ``s_g``; and the number of clusters G (None if G < 2)."""
     _, cl = np.unique(clusters, return_inverse=True)
     g = int(cl.max()) + 1 if len(cl) else 0
     if g < 2:
         return None, g
+    score = (J * e[:, None]).reshape(-1, 2, J.shape[1]).sum(axis=1)  # (N, k) per point
     S = np.zeros((g, score.shape[1]))
     np.add.at(S, cl, score)
     meat = S.T @ S

@@ -587,9 +587,9 @@ class SurfaceEstimator:
                                       for st, m in zip(self.views, sel, strict=True)])
                 coef_raw, *_ = np.linalg.lstsq(J, raw, rcond=1e-6)
                 X = np.concatenate([st.X_b[m] for st, m in zip(self.views, sel, strict=True)])
-                score = (J * (raw - J @ coef_raw)[:, None]).reshape(-1, 2, self._k).sum(axis=1)  # per point
                 try:
-                    cov_o, _ = cluster_sandwich(score, _cluster_ids(X, _OFFSET_CLUSTER_CELL_M), np.linalg.inv(J.T @ J))
+                    cov_o, _ = cluster_sandwich(J, raw - J @ coef_raw, _cluster_ids(X, _OFFSET_CLUSTER_CELL_M),
+                                                np.linalg.inv(J.T @ J))
                 except np.linalg.LinAlgError:
                     cov_o = None
                 self._batch_offset_cov_b[int(b)] = cov_o if cov_o is not None else np.zeros((self._k, self._k))
